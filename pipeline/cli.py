@@ -1,0 +1,41 @@
+"""The ``asap`` command line: one entry point, one module per command group.
+
+Each command module exposes ``register(subparsers)``, which adds its parser and sets
+``func`` to a callable ``(args) -> int`` (the exit code). Exit code 2 means bad input, with a
+message on stderr naming the problem. This is the only module that imports every layer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pipeline import commands_eval, commands_generate, commands_track
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="asap",
+        description="Perception-first vision for occluded surgical scenes (ASAP): synthetic "
+        "RGB-D data, detection, tracking, pose and the delayed telesurgery loop.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    commands_generate.register(sub)
+    commands_track.register(sub)
+    commands_eval.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("asap: interrupted; partial outputs were left under temporary names only", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

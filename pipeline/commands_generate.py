@@ -1,0 +1,81 @@
+"""``asap generate peg``: the synthetic RGB-D dataset generator's command line."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+
+def _size(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(-?\d+)\s*[xX]\s*(-?\d+)\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"size must look like 640x480, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _turbulence(text: str) -> tuple[float, float]:
+    try:
+        parts = [float(p) for p in text.split(":")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"turbulence must be a number or LOW:HIGH, got {text!r}") from None
+    if len(parts) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"turbulence must be a number or LOW:HIGH, got {text!r}")
+    return (parts[0], parts[-1])
+
+
+def register(sub) -> None:
+    gen = sub.add_parser("generate", help="generate synthetic RGB-D datasets",
+                         description="Generate synthetic RGB-D datasets with exact ground truth.")
+    scenes = gen.add_subparsers(dest="scene", metavar="SCENE")
+    scenes.required = True
+    p = scenes.add_parser(
+        "peg", help="peg-transfer board partly submerged in turbulent artificial blood",
+        description="Render a peg-transfer board (12 poles, pegs, tool tips) in turbulent artificial "
+        "blood with a RealSense-like depth model. Writes images, depth (uint16 mm), masks, YOLO "
+        "labels, COCO annotations (RLE), per-frame poses, camera.json, data.yaml and meta.json.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--frames", type=int, required=True, help="number of frames (per sequence with --sequence)")
+    p.add_argument("--out", type=Path, required=True, help="output dataset folder (must be empty or absent)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the run; frame i depends only on (seed, i)")
+    p.add_argument("--turbulence", type=_turbulence, default=(0.0, 1.0),
+                   help="blood turbulence in [0, 1]: a value, or LOW:HIGH drawn per frame/sequence")
+    p.add_argument("--size", type=_size, default=(640, 480), help="image size WxH")
+    p.add_argument("--split", choices=("train", "val", "test"), default=None,
+                   help="put every frame in this split (held-out sets); default: split by ratio")
+    p.add_argument("--sequence", action="store_true",
+                   help="render pick-and-place sequences (with MOTChallenge gt.txt) instead of independent frames")
+    p.add_argument("--sequences", type=int, default=1, help="number of sequences with --sequence")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (output bytes do not depend on it)")
+    p.add_argument("--preview", action="store_true", help="write preview.png, a contact sheet to look at")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("--config", type=Path, default=None, help="generator YAML overriding synthetic/peg.yaml")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from common.config import ConfigError, load_yaml
+    from synthetic.config import GeneratorConfig
+    from synthetic.generate import GenerateError, GenerateRequest, generate
+    from synthetic.gl import GLBackendError
+
+    try:
+        config = load_yaml(GeneratorConfig, args.config) if args.config else GeneratorConfig()
+        req = GenerateRequest(out=args.out, frames=args.frames, seed=args.seed, turbulence=args.turbulence,
+                              size=args.size, split=args.split, sequence=args.sequence,
+                              sequences=args.sequences, workers=args.workers, preview=args.preview,
+                              overwrite=args.overwrite, progress=not args.quiet, config=config)
+        meta = generate(req)
+    except (GenerateError, ConfigError, GLBackendError) as exc:
+        print(f"asap generate: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. the disk filled up; the partial folder was removed
+        print(f"asap generate: error while writing: {exc}", file=sys.stderr)
+        return 1
+    splits = ", ".join(f"{k} {v['images']}" for k, v in meta["splits"].items())
+    print(f"wrote {meta['frames']} frames to {args.out} ({splits}); seed {meta['seed']}")
+    if args.preview:
+        print(f"preview: {args.out / 'preview.png'}")
+    return 0

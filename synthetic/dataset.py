@@ -1,0 +1,198 @@
+"""The dataset folder: per-frame files, and the COCO / YOLO / MOTChallenge / meta writers.
+
+Layout (``NNNNNN`` is the global frame index)::
+
+    images/<split>/NNNNNN.png        RGB, 8-bit
+    depth/<split>/NNNNNN.png         sensor depth, uint16 millimetres, 0 = no reading
+    depth_clean/<split>/NNNNNN.png   noise-free depth (liquid surface included), uint16 mm
+    masks/<split>/NNNNNN.png         uint16 visible instance ids (0 none, 65534 clot, 65535 liquid)
+    labels/<split>/NNNNNN.txt        YOLO: class cx cy w h (normalised), visible boxes
+    poses/<split>/NNNNNN.json        camera K, T_world_cam, every object's pose and fractions
+    annotations/<split>.json         COCO instances, RLE masks (visible and amodal)
+    mot/<sequence>/gt/gt.txt         MOTChallenge ground truth (sequence mode), seqinfo.ini
+    camera.json  data.yaml  meta.json  [preview.png]
+
+``meta.json`` is written last with ``"complete": true``; the folder only gets its final name
+after that, so an interrupted run never leaves a dataset that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pycocotools import mask as mask_utils
+
+from common.files import atomic_write_json, atomic_write_text
+from synthetic.config import CATEGORIES
+from synthetic.ground_truth import InstanceTruth, mask_box
+
+SPLITS = ("train", "val", "test")
+LIQUID_ID, CLOT_ID = 65535, 65534
+FORMAT_NAME = "asap-peg-dataset"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class FrameRecord:
+    """What the parent process needs of one written frame (small; no pixel arrays)."""
+
+    index: int
+    split: str
+    width: int
+    height: int
+    turbulence: float
+    sequence: int | None
+    frame_in_sequence: int | None
+    annotations: list[dict] = field(default_factory=list)
+
+
+def frame_name(index: int) -> str:
+    return f"{index:06d}"
+
+
+def depth_to_png16(depth: np.ndarray) -> np.ndarray:
+    """float32 metres (H, W) to uint16 millimetres, 0 stays 0 (invalid); clipped at 65.5 m."""
+    return np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def png16_to_depth(png: np.ndarray) -> np.ndarray:
+    """uint16 millimetres to float32 metres."""
+    return png.astype(np.float32) / 1000.0
+
+
+def encode_rle(mask: np.ndarray) -> dict:
+    """COCO compressed RLE of a bool (H, W) mask, with ``counts`` as a str (JSON-ready)."""
+    rle = mask_utils.encode(np.asfortranarray(mask).view(np.uint8))
+    rle["counts"] = rle["counts"].decode("ascii")
+    return rle
+
+
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+             cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+
+
+def _imwrite(path: Path, image: np.ndarray) -> None:
+    # zlib level 1 with the SUB filter and RLE strategy: half the time of OpenCV's default
+    # settings for files of about the same size (measured on our frames)
+    ok, buf = cv2.imencode(".png", image, _PNG_FAST)
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    path.write_bytes(buf.tobytes())
+
+
+def write_frame(root: Path, record: FrameRecord, rgb: np.ndarray, depth: np.ndarray,
+                depth_clean: np.ndarray, labels: np.ndarray, truths: list[InstanceTruth],
+                camera_dict: dict, T_world_cam: np.ndarray, min_visible_pixels: int,
+                seed: int) -> None:
+    """Write every per-frame file of one frame and fill ``record.annotations``.
+
+    Args:
+        labels: int32 (H, W) instance ids (>= 1), negative codes for liquid (-1) and clot (-2).
+    """
+    name, split = frame_name(record.index), record.split
+    H, W = labels.shape
+    _imwrite(root / "images" / split / f"{name}.png", np.ascontiguousarray(rgb[..., ::-1]))
+    _imwrite(root / "depth" / split / f"{name}.png", depth_to_png16(depth))
+    _imwrite(root / "depth_clean" / split / f"{name}.png", depth_to_png16(depth_clean))
+    ids = np.where(labels > 0, labels, 0).astype(np.uint16)
+    ids[labels == -1] = LIQUID_ID
+    ids[labels == -2] = CLOT_ID
+    _imwrite(root / "masks" / split / f"{name}.png", ids)
+    yolo_lines, anns, objects = [], [], []
+    for t in truths:
+        n_vis = t.visible_pixels
+        annotated = n_vis >= min_visible_pixels
+        bbox = mask_box(t.visible_mask)
+        objects.append({
+            "instance_id": t.instance_id, "category": t.category, "name": t.name, "shape": t.shape,
+            "symmetry": t.symmetry, "annotated": annotated, "visible_pixels": n_vis,
+            "amodal_pixels": t.amodal_pixels, "visible_fraction": round(t.visible_fraction, 6),
+            "submerged_fraction": round(t.submerged_fraction, 6), "bbox": bbox,
+            "T_world_obj": np.round(t.T_world_obj, 9).tolist(), "T_cam_obj": np.round(t.T_cam_obj, 9).tolist()})
+        if not annotated:
+            continue
+        x, y, w, h = bbox
+        yolo_lines.append(f"{t.category_index} {(x + w / 2) / W:.6f} {(y + h / 2) / H:.6f} {w / W:.6f} {h / H:.6f}")
+        anns.append({
+            "instance_id": t.instance_id, "category_id": t.category_index + 1, "bbox": bbox,
+            "area": float(n_vis), "iscrowd": 0, "segmentation": encode_rle(t.visible_mask),
+            "amodal_segmentation": encode_rle(t.amodal_mask), "amodal_bbox": mask_box(t.amodal_mask),
+            "visible_fraction": round(t.visible_fraction, 6),
+            "submerged_fraction": round(t.submerged_fraction, 6)})
+    (root / "labels" / split / f"{name}.txt").write_text("".join(line + "\n" for line in yolo_lines))
+    pose = {"index": record.index, "split": split, "seed": seed, "turbulence": record.turbulence,
+            "sequence": record.sequence, "frame_in_sequence": record.frame_in_sequence,
+            "camera": camera_dict, "T_world_cam": np.round(T_world_cam, 9).tolist(),
+            "depth_units": "mm", "objects": objects}
+    (root / "poses" / split / f"{name}.json").write_text(json.dumps(pose, sort_keys=True) + "\n")
+    record.annotations = anns
+
+
+def make_dirs(root: Path, splits) -> None:
+    for split in splits:
+        for sub in ("images", "depth", "depth_clean", "masks", "labels", "poses"):
+            (root / sub / split).mkdir(parents=True, exist_ok=True)
+    (root / "annotations").mkdir(parents=True, exist_ok=True)
+
+
+def coco_categories() -> list[dict]:
+    return [{"id": i + 1, "name": name, "supercategory": "peg_transfer"} for i, name in enumerate(CATEGORIES)]
+
+
+def write_coco(root: Path, split: str, records: list[FrameRecord], seed: int) -> dict:
+    """``annotations/<split>.json``; image ids are frame index + 1 (COCO ids start at 1)."""
+    images, annotations = [], []
+    for r in records:
+        image_id = r.index + 1
+        images.append({"id": image_id, "file_name": f"images/{split}/{frame_name(r.index)}.png",
+                       "depth_file": f"depth/{split}/{frame_name(r.index)}.png",
+                       "width": r.width, "height": r.height, "turbulence": r.turbulence,
+                       "sequence": r.sequence, "frame_in_sequence": r.frame_in_sequence})
+        for a in r.annotations:
+            annotations.append({"id": len(annotations) + 1, "image_id": image_id, **a})
+    coco = {"info": {"description": "ASAP synthetic peg transfer in artificial blood", "version": str(FORMAT_VERSION),
+                     "seed": seed},
+            "licenses": [], "categories": coco_categories(), "images": images, "annotations": annotations}
+    atomic_write_json(root / "annotations" / f"{split}.json", coco, indent=None)
+    return coco
+
+
+def write_mot(root: Path, sequence: int, records: list[FrameRecord], fps: float) -> None:
+    """MOTChallenge ``gt.txt``: frame, id, x, y, w, h, 1, class (1-based), visibility.
+
+    Boxes are the visible boxes (what a detector can see); visibility is visible / amodal area.
+    """
+    name = f"seq{sequence:04d}"
+    rows = []
+    for r in sorted(records, key=lambda r: r.frame_in_sequence):
+        for a in r.annotations:
+            x, y, w, h = a["bbox"]
+            rows.append(f"{r.frame_in_sequence + 1},{a['instance_id']},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,"
+                        f"{a['category_id']},{a['visible_fraction']:.4f}")
+    d = root / "mot" / name
+    (d / "gt").mkdir(parents=True, exist_ok=True)
+    atomic_write_text(d / "gt" / "gt.txt", "".join(row + "\n" for row in rows))
+    first = records[0]
+    split = first.split
+    frames = [frame_name(r.index) for r in sorted(records, key=lambda r: r.frame_in_sequence)]
+    atomic_write_text(d / "seqinfo.ini", "[Sequence]\n"
+                      f"name={name}\nimDir=../../images/{split}\nframeRate={fps:g}\nseqLength={len(records)}\n"
+                      f"imWidth={first.width}\nimHeight={first.height}\nimExt=.png\n"
+                      f"firstImage={frames[0]}\n")
+    atomic_write_json(d / "frames.json", {"split": split, "images": [f"images/{split}/{f}.png" for f in frames]})
+
+
+def write_data_yaml(root: Path, splits_present: list[str]) -> None:
+    """Ultralytics dataset YAML. No ``path`` key: ultralytics then uses this file's folder."""
+    lines = ["# Ultralytics dataset file written by `asap generate`; paths relative to this file"]
+    for split in SPLITS:
+        if split in splits_present:
+            lines.append(f"{split}: images/{split}")
+    lines.append(f"nc: {len(CATEGORIES)}")
+    lines.append("names:")
+    lines += [f"  {i}: {n}" for i, n in enumerate(CATEGORIES)]
+    atomic_write_text(root / "data.yaml", "\n".join(lines) + "\n")

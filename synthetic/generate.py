@@ -1,0 +1,345 @@
+"""Dataset generation: plan units of work, render them in shards (in-process, a process pool,
+or any cluster that can call :func:`render_shard`), then assemble the dataset files.
+
+A *unit* is one frame (``FRAME``) or one sequence (``SEQUENCE``); its randomness comes from
+``unit_rng(seed, kind, index)`` only, so the bytes written do not depend on the worker count
+or on which machine rendered which shard. Shards are plain picklable dataclasses and
+:func:`render_shard` is a top-level function that writes its frames under ``shard.root`` and
+returns small :class:`FrameRecord` objects; the parent then writes COCO, MOT, ``data.yaml``
+and, last, ``meta.json``. A Ray backend runs ``ray.get([ray.remote(render_shard).remote(s)
+for s in shards])`` on a shared filesystem and calls :func:`assemble` the same way.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import multiprocessing
+import os
+import platform
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.config import to_dict
+from common.files import atomic_write_json
+from synthetic.config import CATEGORIES, GeneratorConfig
+from synthetic.dataset import (FORMAT_NAME, FORMAT_VERSION, SPLITS, FrameRecord, make_dirs,
+                               write_coco, write_data_yaml, write_frame, write_mot)
+from synthetic.randomization import FRAME, SEQUENCE, SPLIT, unit_rng
+
+MIN_SIZE, MAX_SIZE = 16, 4096
+
+
+class GenerateError(ValueError):
+    """Bad generation request (size, counts, turbulence, output folder); the message says which."""
+
+
+@dataclass(frozen=True)
+class GenerateRequest:
+    """What to generate. ``frames`` is the total count, or the length of each sequence."""
+
+    out: Path
+    frames: int
+    seed: int = 0
+    turbulence: tuple[float, float] = (0.0, 1.0)   # fixed value when low == high
+    size: tuple[int, int] = (640, 480)             # width, height
+    split: str | None = None                       # every frame in this split; None = by ratio
+    sequence: bool = False
+    sequences: int = 1
+    workers: int = 1
+    preview: bool = False
+    overwrite: bool = False
+    progress: bool = True
+    config: GeneratorConfig = field(default_factory=GeneratorConfig)
+
+
+@dataclass(frozen=True)
+class Unit:
+    kind: int          # FRAME or SEQUENCE
+    index: int         # frame index, or sequence index
+    split: str
+
+
+@dataclass(frozen=True)
+class Shard:
+    """A batch of units for one worker call. Everything a remote worker needs is here."""
+
+    root: str
+    units: tuple[Unit, ...]
+    seed: int
+    turbulence: tuple[float, float]
+    size: tuple[int, int]
+    frames_per_sequence: int
+    config: GeneratorConfig
+
+
+# ---------------------------------------------------------------------------- validation
+def validate(req: GenerateRequest) -> None:
+    """Raise :class:`GenerateError` naming the first problem with ``req``."""
+    w, h = req.size
+    if not (MIN_SIZE <= w <= MAX_SIZE and MIN_SIZE <= h <= MAX_SIZE):
+        raise GenerateError(f"impossible image size {w}x{h}: width and height must lie in [{MIN_SIZE}, {MAX_SIZE}]")
+    if req.frames < 1:
+        raise GenerateError(f"--frames must be at least 1, got {req.frames}")
+    if req.sequences < 1:
+        raise GenerateError(f"--sequences must be at least 1, got {req.sequences}")
+    if req.sequence and req.frames < 2:
+        raise GenerateError("a sequence needs at least 2 frames")
+    lo, hi = req.turbulence
+    if not (0.0 <= lo <= 1.0 and 0.0 <= hi <= 1.0 and math.isfinite(lo) and math.isfinite(hi)):
+        raise GenerateError(f"turbulence must lie in [0, 1], got {lo:g}..{hi:g}")
+    if lo > hi:
+        raise GenerateError(f"turbulence range is reversed: {lo:g}..{hi:g}")
+    if req.workers < 1:
+        raise GenerateError(f"--workers must be at least 1, got {req.workers}")
+    if req.split is not None and req.split not in SPLITS:
+        raise GenerateError(f"--split must be one of {', '.join(SPLITS)}, got {req.split!r}")
+    if req.seed < 0:
+        raise GenerateError(f"--seed must be non-negative, got {req.seed}")
+    out = Path(req.out)
+    if out.exists() and not out.is_dir():
+        raise GenerateError(f"output {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not req.overwrite:
+        raise GenerateError(f"output folder {out} is not empty; pass --overwrite to replace it")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise GenerateError(f"parent folder {parent} of the output does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise GenerateError(f"cannot write to {parent}")
+
+
+# ---------------------------------------------------------------------------- planning
+def assign_splits(n: int, seed: int, ratios: tuple[float, float, float]) -> list[str]:
+    """Split of each of ``n`` units: a seeded permutation cut by ``ratios`` (train, val, test)."""
+    n_train = int(round(n * ratios[0]))
+    n_val = int(round(n * ratios[1]))
+    n_train = min(n_train, n)
+    n_val = min(n_val, n - n_train)
+    order = unit_rng(seed, SPLIT).permutation(n)
+    split = ["test"] * n
+    for rank, i in enumerate(order):
+        split[i] = "train" if rank < n_train else ("val" if rank < n_train + n_val else "test")
+    return split
+
+
+def plan_units(req: GenerateRequest) -> list[Unit]:
+    kind = SEQUENCE if req.sequence else FRAME
+    n = req.sequences if req.sequence else req.frames
+    splits = [req.split] * n if req.split else assign_splits(n, req.seed, req.config.dataset.split_ratios)
+    return [Unit(kind, i, splits[i]) for i in range(n)]
+
+
+def plan_shards(req: GenerateRequest, root: Path, units: list[Unit]) -> list[Shard]:
+    # Frames: a few shards per worker, for balance and a lively progress bar; sequences: one each.
+    per = 1 if req.sequence else max(1, min(16, math.ceil(len(units) / (4 * req.workers))))
+    return [Shard(root=str(root), units=tuple(units[i:i + per]), seed=req.seed, turbulence=req.turbulence,
+                  size=req.size, frames_per_sequence=req.frames, config=req.config)
+            for i in range(0, len(units), per)]
+
+
+# ---------------------------------------------------------------------------- rendering
+_WORKER_CACHE: dict = {}   # per process: (config, size) -> (scene, renderer)
+
+
+def _scene_for(config: GeneratorConfig, size: tuple[int, int]):
+    from synthetic.peg_scene import PegBoardScene
+    from synthetic.render import SceneRenderer
+
+    key = (config, size)
+    if key not in _WORKER_CACHE:
+        for _, old in _WORKER_CACHE.values():
+            old.close()
+        _WORKER_CACHE.clear()
+        scene = PegBoardScene(config, *size)
+        _WORKER_CACHE[key] = (scene, SceneRenderer(scene))
+    return _WORKER_CACHE[key]
+
+
+def _turbulence(rng: np.random.Generator, rng_range: tuple[float, float]) -> float:
+    lo, hi = rng_range
+    return float(lo) if lo == hi else float(rng.uniform(lo, hi))
+
+
+def _render_one(shard: Shard, scene, renderer, state, turbulence: float, rng: np.random.Generator,
+                record: FrameRecord) -> FrameRecord:
+    from synthetic.depth_sensor import simulate_depth
+    from synthetic.ground_truth import annotate
+
+    cfg = shard.config
+    scene.apply(state)
+    layers = renderer.render()
+    truths = annotate(scene, layers)
+    rgb = add_sensor_noise(layers.rgb, cfg.render.rgb_noise, rng)
+    depth = simulate_depth(layers.depth, layers.rgb, layers.labels < 0, turbulence, cfg.sensor, rng,
+                           image_width=shard.size[0])
+    camera = scene.camera_model(state.fovy_deg)
+    write_frame(Path(shard.root), record, rgb, depth, layers.depth, layers.labels, truths, camera.to_dict(),
+                state.T_world_cam, cfg.dataset.min_visible_pixels, shard.seed)
+    return record
+
+
+def add_sensor_noise(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Colour-camera noise: Gaussian, ``sigma`` in 8-bit units, drawn at half resolution and
+    upsampled (demosaicing correlates neighbouring pixels; it is also 4x fewer draws)."""
+    if sigma <= 0:
+        return rgb
+    import cv2
+
+    h, w = rgb.shape[:2]
+    small = rng.standard_normal(((h + 1) // 2, (w + 1) // 2, 3), dtype=np.float32)
+    noise = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    noise *= np.float32(sigma * 1.4)   # linear upsampling lowers the std by about 1.4x
+    noise += rgb
+    return np.clip(noise, 0, 255, out=noise).astype(np.uint8)
+
+
+def render_shard(shard: Shard) -> list[FrameRecord]:
+    """Render and write every frame of ``shard``; returns one record per frame.
+
+    Pure in its inputs: the same shard always writes the same bytes, wherever it runs.
+    """
+    from synthetic.randomization import sample_frame_state
+    from synthetic.sequence import PickAndPlace
+
+    scene, renderer = _scene_for(shard.config, shard.size)
+    W, H = shard.size
+    records = []
+    for unit in shard.units:
+        if unit.kind == FRAME:
+            rng = unit_rng(shard.seed, FRAME, unit.index)
+            turb = _turbulence(rng, shard.turbulence)
+            state, _ = sample_frame_state(rng, shard.config, turb, scene.pole_xy)
+            rec = FrameRecord(unit.index, unit.split, W, H, turb, None, None)
+            records.append(_render_one(shard, scene, renderer, state, turb, rng, rec))
+        else:
+            rng = unit_rng(shard.seed, SEQUENCE, unit.index)
+            turb = _turbulence(rng, shard.turbulence)
+            n = shard.frames_per_sequence
+            task = PickAndPlace(rng, shard.config, turb, n, shard.config.dataset.sequence_fps, scene.pole_xy)
+            for k in range(n):
+                frame_rng = unit_rng(shard.seed, SEQUENCE, unit.index, k + 1)
+                rec = FrameRecord(unit.index * n + k, unit.split, W, H, turb, unit.index, k)
+                records.append(_render_one(shard, scene, renderer, task.state(k), turb, frame_rng, rec))
+    return records
+
+
+def _init_worker() -> None:
+    """Pool initializer: one llvmpipe raster thread per worker, since the workers already fill
+    the cores (measured: 1.6x instead of 1.4x speed-up on 2 cores). Set before any GL start."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def check_gl() -> None:
+    """Fail early, in the parent, if no headless GL backend works (GLBackendError)."""
+    from synthetic.gl import make_gl_context
+
+    make_gl_context(16, 16).free()
+
+
+# ---------------------------------------------------------------------------- assembly
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("numpy", "mujoco", "opencv-python-headless", "pycocotools", "asap-vision"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def assemble(req: GenerateRequest, root: Path, records: list[FrameRecord]) -> dict:
+    """Write the dataset-level files (COCO, MOT, camera, data.yaml, preview) and meta.json last."""
+    from calibration.camera import PinholeCamera
+
+    records = sorted(records, key=lambda r: r.index)
+    present = [s for s in SPLITS if any(r.split == s for r in records)]
+    counts = {}
+    for split in present:
+        recs = [r for r in records if r.split == split]
+        write_coco(root, split, recs, req.seed)
+        per_cat = {c: 0 for c in CATEGORIES}
+        for r in recs:
+            for a in r.annotations:
+                per_cat[CATEGORIES[a["category_id"] - 1]] += 1
+        counts[split] = {"images": len(recs), "annotations": per_cat}
+    if req.sequence:
+        for s in sorted({r.sequence for r in records}):
+            write_mot(root, s, [r for r in records if r.sequence == s], req.config.dataset.sequence_fps)
+    W, H = req.size
+    PinholeCamera.from_fovy(req.config.camera.fovy_deg, W, H).save_json(root / "camera.json")
+    write_data_yaml(root, present)
+    if req.preview:
+        from synthetic.preview import write_preview
+
+        write_preview(root, root / "preview.png")
+    meta = {
+        "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "complete": True,
+        "seed": req.seed, "frames": len(records), "size": [W, H],
+        "turbulence": list(req.turbulence), "split": req.split, "sequence": req.sequence,
+        "sequences": req.sequences if req.sequence else 0,
+        "frames_per_sequence": req.frames if req.sequence else 0,
+        "splits": counts, "categories": {i: c for i, c in enumerate(CATEGORIES)},
+        "config": to_dict(req.config), "versions": _versions(),
+    }
+    atomic_write_json(root / "meta.json", meta)
+    return meta
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the finished temp folder to ``out``, replacing an old one only at the very end."""
+    if out.exists():
+        if not any(out.iterdir()):
+            out.rmdir()
+        else:
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.rename(out, old)
+            os.rename(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+            return
+    os.rename(tmp, out)
+
+
+def generate(req: GenerateRequest) -> dict:
+    """Generate the dataset described by ``req``; returns the meta.json content.
+
+    Raises:
+        GenerateError: bad request. GLBackendError: no headless OpenGL.
+    """
+    from tqdm import tqdm
+
+    validate(req)
+    check_gl()
+    out = Path(req.out).resolve()
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    units = plan_units(req)
+    try:
+        try:
+            make_dirs(tmp, sorted({u.split for u in units}))
+        except OSError as exc:
+            raise GenerateError(f"cannot create the output folder next to {out}: {exc}") from exc
+        shards = plan_shards(req, tmp, units)
+        total = len(units) * (req.frames if req.sequence else 1)
+        records: list[FrameRecord] = []
+        with tqdm(total=total, unit="frame", desc="generate", disable=not req.progress) as bar:
+            if req.workers == 1:
+                for shard in shards:
+                    got = render_shard(shard)
+                    records += got
+                    bar.update(len(got))
+            else:
+                ctx = multiprocessing.get_context("spawn")
+                with ctx.Pool(min(req.workers, len(shards)), initializer=_init_worker) as pool:
+                    for got in pool.imap_unordered(render_shard, shards):
+                        records += got
+                        bar.update(len(got))
+        meta = assemble(req, tmp, records)
+        _publish(tmp, out)
+        return meta
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

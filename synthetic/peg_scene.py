@@ -1,0 +1,195 @@
+"""The peg-transfer world: one compiled MuJoCo model, named accessors, per-frame state writes.
+
+This is the Physics role (dm_control's split): it knows the model's structure and how to pose
+it, not how frames are sampled (:mod:`synthetic.randomization`) or drawn (:mod:`synthetic.render`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.camera import PinholeCamera
+from calibration.transforms import make_transform, matrix_to_quat, opengl_to_opencv_camera
+from synthetic import mjcf
+from synthetic.config import CATEGORIES, GeneratorConfig
+from synthetic.gl import load_mujoco
+from synthetic.state import SceneState
+
+# Segmentation codes beside instance ids (which are >= 1) in the label image.
+LIQUID, CLOT = -1, -2
+
+
+@dataclass(frozen=True)
+class InstanceSpec:
+    """One annotatable object slot. ``instance_id`` is stable across frames (the MOT track id)."""
+
+    instance_id: int
+    category: str
+    name: str
+    geom_ids: tuple[int, ...]
+    symmetry: int              # rotational symmetry order about the object's z (0 = continuous)
+
+
+class PegBoardScene:
+    """The compiled scene for images of ``width`` x ``height``.
+
+    Attributes:
+        model, data: the MuJoCo model and data (kinematics only; no dynamics are stepped).
+        instances: annotatable objects: pegs 1..n, poles, then tools, in this order.
+        geom_label: int32 (ngeom + 1,) maps geom id to instance id, LIQUID, CLOT or 0; index
+            ``-1`` (the last entry) is the background.
+    """
+
+    def __init__(self, config: GeneratorConfig, width: int, height: int) -> None:
+        mujoco = load_mujoco()
+        self._mj = mujoco
+        self.config = config
+        self.width, self.height = width, height
+        self.model = mujoco.MjModel.from_xml_string(mjcf.build_mjcf(config, width, height))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        gid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
+        self._gid = gid
+        self._mat = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, name)  # noqa: E731
+        b = config.board
+        inst: list[InstanceSpec] = []
+        for i in range(b.n_pegs):
+            inst.append(InstanceSpec(len(inst) + 1, "peg", f"peg{i}",
+                                     tuple(gid(f"peg{i}_{s}") for s in mjcf.PEG_SHAPES), 3))
+        for i in range(mjcf.N_POLES):
+            inst.append(InstanceSpec(len(inst) + 1, "pole", f"pole{i}", (gid(f"pole{i}"),), 0))
+        for t in range(mjcf.N_TOOLS):
+            inst.append(InstanceSpec(len(inst) + 1, "tool", f"tool{t}",
+                                     tuple(gid(f"tool{t}_{p}") for p in ("shaft", "wrist", "jaw0", "jaw1")), 1))
+        assert all(s.category in CATEGORIES for s in inst)
+        self.instances = inst
+        self.geom_label = np.zeros(m.ngeom + 1, dtype=np.int32)
+        for s in inst:
+            self.geom_label[list(s.geom_ids)] = s.instance_id
+        self.blood_geom = gid("blood")
+        self.blood_mocap = m.body_mocapid[m.geom_bodyid[self.blood_geom]]
+        body = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
+        self._peg_mocap = [int(m.body_mocapid[body(f"peg{i}")]) for i in range(b.n_pegs)]
+        self._tool_mocap = [int(m.body_mocapid[body(f"tool{t}")]) for t in range(mjcf.N_TOOLS)]
+        self.clot_geoms = np.array([gid(f"clot{k}") for k in range(config.blood.max_clots)], dtype=int)
+        self.geom_label[self.blood_geom] = LIQUID
+        self.geom_label[self.clot_geoms] = CLOT
+        self.board_geom = gid("board")
+        self.blood_hfield = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_HFIELD, "blood_surface")
+        self.blood_texture = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "blood_tex")
+        self.blood_material = self._mat("blood_mat")
+        self.pole_xy = mjcf.pole_positions(config)
+        self._jaw_geoms = [(gid(f"tool{t}_jaw0"), gid(f"tool{t}_jaw1")) for t in range(mjcf.N_TOOLS)]
+        self._jaw_pos0 = {g: m.geom_pos[g].copy() for pair in self._jaw_geoms for g in pair}
+        self._default_group = m.geom_group.copy()
+        self.state: SceneState | None = None
+
+    # ------------------------------------------------------------------ camera
+    def camera_model(self, fovy_deg: float) -> PinholeCamera:
+        return PinholeCamera.from_fovy(fovy_deg, self.width, self.height)
+
+    # ------------------------------------------------------------------ state
+    def apply(self, s: SceneState) -> None:
+        """Write every per-frame parameter of ``s`` into the model and run the kinematics.
+
+        Every varying field is overwritten, so no state carries over from the previous frame.
+        """
+        mj, m, d = self._mj, self.model, self.data
+        cfg = self.config
+        m.geom_group[:] = self._default_group
+        # camera: MuJoCo stores the OpenGL-convention orientation
+        T_gl = opengl_to_opencv_camera(s.T_world_cam)
+        m.cam_pos[0] = T_gl[:3, 3]
+        m.cam_quat[0] = matrix_to_quat(T_gl[:3, :3])
+        m.cam_fovy[0] = s.fovy_deg
+        # lights aim at the board centre
+        for k in range(m.nlight):
+            m.light_pos[k] = s.light_pos[k]
+            direction = -s.light_pos[k] / np.linalg.norm(s.light_pos[k])
+            m.light_dir[k] = direction
+            m.light_diffuse[k] = s.light_diffuse[k]
+            # strong specular so the wavy liquid throws glints, as under an endoscope light
+            m.light_specular[k] = 0.9 * s.light_diffuse[k]
+        m.vis.headlight.diffuse[:] = s.headlight
+        m.vis.headlight.ambient[:] = 0.5 * s.headlight
+        # board and poles
+        m.geom_matid[self.board_geom] = self._mat(f"board_mat{s.board_material}")
+        m.mat_rgba[self._mat(f"board_mat{s.board_material}")] = s.board_rgba
+        m.mat_rgba[self._mat("pole_mat")] = s.pole_rgba
+        # pegs: one mocap body per slot, the unused shape parked in the hidden group
+        for i, (peg, spec) in enumerate(zip(s.pegs, self.instances)):
+            for k, g in enumerate(spec.geom_ids):
+                m.geom_group[g] = mjcf.GROUP_SCENE if (peg.present and k == peg.shape) else mjcf.GROUP_HIDDEN
+            d.mocap_pos[self._peg_mocap[i]] = peg.position if peg.present else (0.0, 0.0, -1.0)
+            d.mocap_quat[self._peg_mocap[i]] = matrix_to_quat(peg.rotation)
+            m.mat_rgba[self._mat(f"peg_mat{i}")] = peg.rgba
+        # tools
+        n_pegs = cfg.board.n_pegs
+        for t, tool in enumerate(s.tools):
+            spec = self.instances[n_pegs + mjcf.N_POLES + t]
+            for g in spec.geom_ids:
+                m.geom_group[g] = mjcf.GROUP_SCENE if tool.present else mjcf.GROUP_HIDDEN
+            d.mocap_pos[self._tool_mocap[t]] = tool.tip if tool.present else (0.0, 0.0, -1.0)
+            d.mocap_quat[self._tool_mocap[t]] = matrix_to_quat(tool.rotation)
+            m.mat_rgba[self._mat(f"metal{t}")] = tool.rgba
+            for side, g in zip((1.0, -1.0), self._jaw_geoms[t]):
+                half_len = -self._jaw_pos0[g][2]
+                a = side * tool.jaw_open
+                m.geom_pos[g] = (self._jaw_pos0[g][0] + half_len * np.sin(a), 0.0, -half_len * np.cos(a))
+                m.geom_quat[g] = (np.cos(-a / 2), 0.0, np.sin(-a / 2), 0.0)
+        self._apply_blood(s)
+        mj.mj_forward(m, d)
+        self.state = s
+
+    def _apply_blood(self, s: SceneState) -> None:
+        m, bl = self.model, s.blood
+        amp = self.config.blood.max_wave_amplitude
+        # hfield data is elevation in [0, 1] of 2*amp, so the mean level sits at its middle
+        self.data.mocap_pos[self.blood_mocap] = (0.0, 0.0, bl.level - amp)
+        norm = np.clip((bl.heights + amp) / (2 * amp), 0.0, 1.0)
+        adr = m.hfield_adr[self.blood_hfield]
+        m.hfield_data[adr:adr + norm.size] = norm.ravel().astype(np.float32)
+        m.mat_rgba[self.blood_material] = bl.rgba
+        m.mat_specular[self.blood_material] = bl.specular
+        tex_adr = m.tex_adr[self.blood_texture]
+        m.tex_data[tex_adr:tex_adr + bl.texture.size] = bl.texture.ravel()
+        clot_mat = self._mat("clot_mat")
+        m.mat_rgba[clot_mat] = (0.22, 0.02, 0.02, 1.0)
+        for k, g in enumerate(self.clot_geoms):
+            if k < len(bl.clots):
+                x, y, z, r, yaw = bl.clots[k]
+                m.geom_pos[g] = (x, y, z)
+                m.geom_size[g] = (r, 0.7 * r, 0.35 * r)
+                m.geom_quat[g] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+                m.geom_group[g] = mjcf.GROUP_BLOOD
+            else:
+                m.geom_pos[g] = (0.0, 0.0, -1.0)
+                m.geom_group[g] = mjcf.GROUP_HIDDEN
+
+    # ------------------------------------------------------------------ ground-truth geometry
+    def instance_present(self, spec: InstanceSpec) -> bool:
+        return any(self.model.geom_group[g] != mjcf.GROUP_HIDDEN for g in spec.geom_ids)
+
+    def instance_pose(self, spec: InstanceSpec) -> np.ndarray:
+        """T_world_obj (4, 4): peg centre, pole centre, or tool jaw pivot (z up the shaft)."""
+        m, d = self.model, self.data
+        body = m.geom_bodyid[spec.geom_ids[0]]
+        if body == 0:  # static geom (pole)
+            g = spec.geom_ids[0]
+            return make_transform(d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g])
+        return make_transform(d.xmat[body].reshape(3, 3), d.xpos[body])
+
+    def instance_box_corners(self, spec: InstanceSpec) -> np.ndarray:
+        """(8 * G, 3) world corners of the oriented bounding boxes of the instance's shown geoms."""
+        m, d = self.model, self.data
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        out = []
+        for g in spec.geom_ids:
+            if m.geom_group[g] == mjcf.GROUP_HIDDEN:
+                continue
+            centre, half = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
+            local = centre + signs * half
+            out.append(local @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+        return np.concatenate(out) if out else np.zeros((0, 3))

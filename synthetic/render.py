@@ -1,0 +1,226 @@
+"""Offscreen rendering of a :class:`PegBoardScene` into named layers.
+
+Passes per frame: one lit RGB pass (liquid transparent); one segmentation pass with the liquid
+drawn opaque, whose depth buffer is what a depth sensor sees (the surface, not the submerged
+object); and a few segmentation passes for amodal masks, each holding a "layer" of instances
+whose projected boxes do not overlap, with the liquid and everything else hidden.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from synthetic import mjcf
+from synthetic.gl import load_mujoco, make_gl_context
+from synthetic.peg_scene import PegBoardScene
+
+
+@dataclass
+class RenderLayers:
+    """Rendered layers of one frame.
+
+    Attributes:
+        rgb: uint8 (H, W, 3).
+        depth: float32 (H, W) metres along the optical axis, noise-free, liquid surface
+            included; 0 where nothing was hit.
+        labels: int32 (H, W): instance id (>= 1), peg_scene.LIQUID, peg_scene.CLOT, or 0.
+        amodal: dict instance id -> bool (H, W) full silhouette ignoring every occluder.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    labels: np.ndarray
+    amodal: dict[int, np.ndarray]
+
+
+class SceneRenderer:
+    """Owns the GL context of one scene; create one per process."""
+
+    def __init__(self, scene: PegBoardScene) -> None:
+        mj = load_mujoco()
+        self._mj = mj
+        self.scene = scene
+        m = scene.model
+        self.width, self.height = scene.width, scene.height
+        self._gl = make_gl_context(self.width, self.height)
+        self._ctx = mj.MjrContext(m, mj.mjtFontScale.mjFONTSCALE_150)
+        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mj.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scn = mj.MjvScene(m, maxgeom=500)
+        self._cam = mj.MjvCamera()
+        self._cam.type = mj.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = 0
+        if m.ngeom >= 255:
+            raise ValueError(f"the scene has {m.ngeom} geoms; segmentation decoding assumes fewer than 255")
+        self._opt = mj.MjvOption()
+        self._rect = mj.MjrRect(0, 0, self.width, self.height)
+        self._rgb = np.empty((self.height, self.width, 3), np.uint8)
+        self._zbuf = np.empty((self.height, self.width), np.float32)
+        near = m.vis.map.znear * m.stat.extent
+        far = m.vis.map.zfar * m.stat.extent
+        # reversed-Z perspective: metric depth = d / (buffer + c)
+        c = -(far + near) / (far - near)
+        d = -(2.0 * far * near) / (far - near)
+        self._zc, self._zd = -0.5 * c - 0.5, -0.5 * d
+
+    def close(self) -> None:
+        if self._ctx is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._gl.free()
+            self._ctx = None
+
+    def __enter__(self) -> "SceneRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ passes
+    def _update(self, groups: tuple[int, ...]) -> None:
+        mj = self._mj
+        self._opt.geomgroup[:] = 0
+        for g in groups:
+            self._opt.geomgroup[g] = 1
+        mj.mjv_updateScene(self.scene.model, self.scene.data, self._opt, None, self._cam,
+                           mj.mjtCatBit.mjCAT_ALL, self._scn)
+
+    def _draw(self, segment: bool, want_depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        mj = self._mj
+        flags = self._scn.flags
+        flags[mj.mjtRndFlag.mjRND_SEGMENT] = segment
+        flags[mj.mjtRndFlag.mjRND_IDCOLOR] = segment
+        flags[mj.mjtRndFlag.mjRND_SHADOW] = (not segment) and self.scene.config.render.shadows
+        mj.mjr_render(self._rect, self._scn, self._ctx)
+        mj.mjr_readPixels(self._rgb, self._zbuf if want_depth else None, self._rect, self._ctx)
+        rgb = np.flipud(self._rgb).copy()  # GL rows run bottom-up
+        if not want_depth:
+            return rgb, None
+        z = np.flipud(self._zbuf).astype(np.float64)
+        depth = self._zd / (z + self._zc)
+        far = self.scene.model.vis.map.zfar * self.scene.model.stat.extent
+        depth[(z <= 0) | (depth >= 0.999 * far)] = 0.0
+        return rgb, depth.astype(np.float32)
+
+    def _segment_labels(self, rgb: np.ndarray) -> np.ndarray:
+        """Decode an ID-colour image into geom-derived labels (scene.geom_label values).
+
+        MuJoCo writes segid + 1 as a 24-bit colour; the scene has fewer than 255 geoms (checked
+        at start-up), so the red channel alone holds it.
+        """
+        seg = rgb[..., 0]
+        n = self._scn.ngeom
+        lut = np.zeros(256, dtype=np.int32)  # segid 0 is the background
+        geom_type = int(self._mj.mjtObj.mjOBJ_GEOM)
+        for k in range(n):
+            g = self._scn.geoms[k]
+            if g.segid >= 0 and g.objtype == geom_type:
+                lut[g.segid + 1] = self.scene.geom_label[g.objid]
+        return lut[seg]
+
+    def upload_dynamic_assets(self) -> None:
+        """Send the liquid's height field and texture (changed every frame) to the GPU."""
+        mj = self._mj
+        self._gl.make_current()
+        mj.mjr_uploadHField(self.scene.model, self._ctx, self.scene.blood_hfield)
+        mj.mjr_uploadTexture(self.scene.model, self._ctx, self.scene.blood_texture)
+
+    def render(self, *, amodal: bool = True, liquid: bool = True) -> RenderLayers:
+        """Render the scene's current state (call ``scene.apply`` first).
+
+        ``liquid=False`` leaves out the blood and clots (ground-truth geometry, tests).
+        """
+        self._gl.make_current()
+        self.upload_dynamic_assets()
+        self._update((mjcf.GROUP_SCENE, mjcf.GROUP_BLOOD) if liquid else (mjcf.GROUP_SCENE,))
+        rgb, _ = self._draw(segment=False, want_depth=False)
+        ids, depth = self._draw(segment=True, want_depth=True)
+        labels = self._segment_labels(ids)
+        masks = self._amodal_masks() if amodal else {}
+        return RenderLayers(rgb=rgb, depth=depth, labels=labels, amodal=masks)
+
+    # ------------------------------------------------------------------ amodal masks
+    def project_footprints(self) -> dict[int, list[np.ndarray]]:
+        """Per present instance, the convex pixel polygons (K, 2) float32 of its geoms' boxes.
+
+        Each geom's oriented bounding box is projected and hulled, which is conservative (the
+        geom lies inside) yet tight for thin shapes like a tool shaft seen diagonally.
+        """
+        import cv2
+
+        scene = self.scene
+        T = scene.state.T_world_cam
+        cam = scene.camera_model(scene.state.fovy_deg)
+        full = np.array([[0, 0], [self.width, 0], [self.width, self.height], [0, self.height]], np.float32)
+        out: dict[int, list[np.ndarray]] = {}
+        for spec in scene.instances:
+            corners = scene.instance_box_corners(spec)
+            if len(corners) == 0:
+                continue
+            polys = []
+            for box in corners.reshape(-1, 8, 3):
+                pc = (box - T[:3, 3]) @ T[:3, :3]
+                if np.any(pc[:, 2] <= 1e-3):   # reaches behind the camera: take the whole image
+                    polys.append(full)
+                    continue
+                hull = cv2.convexHull(cam.project(pc).astype(np.float32))
+                polys.append(hull.reshape(-1, 2))
+            out[spec.instance_id] = polys
+        return out
+
+    @staticmethod
+    def _overlap(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
+        """Whether any polygon of ``a`` intersects (or contains) any polygon of ``b``.
+
+        No margin is needed: GL fills a pixel only if its centre lies inside a triangle, so
+        disjoint polygons never cover one pixel.
+        """
+        import cv2
+
+        for pa in a:
+            for pb in b:
+                if (pa[:, 0].min() > pb[:, 0].max() or pb[:, 0].min() > pa[:, 0].max()
+                        or pa[:, 1].min() > pb[:, 1].max() or pb[:, 1].min() > pa[:, 1].max()):
+                    continue
+                area, _ = cv2.intersectConvexConvex(pa, pb)
+                if area > 0:
+                    return True
+        return False
+
+    def _amodal_masks(self) -> dict[int, np.ndarray]:
+        scene, m = self.scene, self.scene.model
+        feet = self.project_footprints()
+        # keep only instances that reach into the image
+        feet = {k: f for k, f in feet.items()
+                if any(p[:, 0].max() >= 0 and p[:, 1].max() >= 0 and p[:, 0].min() < self.width
+                       and p[:, 1].min() < self.height for p in f)}
+        # greedy layering: an instance joins the first layer none of whose members it overlaps;
+        # instances of one layer can then share a pass without hiding each other
+        layers: list[list[int]] = []
+        for iid, f in feet.items():
+            for layer in layers:
+                if not any(self._overlap(f, feet[o]) for o in layer):
+                    layer.append(iid)
+                    break
+            else:
+                layers.append([iid])
+        saved = m.geom_group.copy()
+        masks: dict[int, np.ndarray] = {}
+        try:
+            spec_of = {s.instance_id: s for s in scene.instances}
+            for layer in layers:
+                m.geom_group[:] = mjcf.GROUP_HIDDEN
+                for iid in layer:
+                    for g in spec_of[iid].geom_ids:
+                        if saved[g] == mjcf.GROUP_SCENE:
+                            m.geom_group[g] = mjcf.GROUP_LAYER
+                self._update((mjcf.GROUP_LAYER,))
+                ids, _ = self._draw(segment=True, want_depth=False)
+                labels = np.asfortranarray(self._segment_labels(ids))
+                for iid in layer:
+                    masks[iid] = labels == iid
+        finally:
+            m.geom_group[:] = saved
+        return masks

@@ -1,0 +1,58 @@
+"""The per-frame scene parameters: everything random about one frame, as plain arrays.
+
+A :class:`SceneState` fully determines a rendered frame; :mod:`synthetic.randomization`
+samples it from an RNG and :mod:`synthetic.peg_scene` writes it into the MuJoCo model.
+Positions are metres in the world frame (board top at z = 0, +z up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class PegState:
+    present: bool
+    shape: int                 # index into mjcf.PEG_SHAPES: 0 triangular, 1 hexagonal
+    position: np.ndarray       # (3,) centre of the peg (m)
+    rotation: np.ndarray       # (3, 3) world from peg
+    rgba: np.ndarray           # (4,) float in [0, 1]
+    pole: int = -1             # pole the peg sits on, -1 if none
+
+
+@dataclass
+class ToolState:
+    present: bool
+    tip: np.ndarray            # (3,) jaw pivot (m)
+    rotation: np.ndarray       # (3, 3) world from tool; tool +z runs up the shaft
+    jaw_open: float            # opening half-angle (rad)
+    rgba: np.ndarray           # (4,)
+
+
+@dataclass
+class BloodState:
+    level: float               # mean surface height above the board (m)
+    rgba: np.ndarray           # (4,) colour and opacity of the liquid
+    specular: float
+    heights: np.ndarray        # (R, R) float64 surface offset from level (m); row = y, col = x
+    texture: np.ndarray        # (n, n, 3) uint8 surface texture
+    clots: np.ndarray          # (K, 5) x, y, z (centre), radius (m), yaw (rad)
+
+
+@dataclass
+class SceneState:
+    T_world_cam: np.ndarray    # (4, 4) OpenCV camera pose
+    fovy_deg: float
+    light_pos: np.ndarray      # (L, 3)
+    light_diffuse: np.ndarray  # (L, 3)
+    headlight: float
+    board_material: int
+    board_rgba: np.ndarray     # (4,)
+    pole_rgba: np.ndarray      # (4,)
+    pegs: list[PegState]
+    tools: list[ToolState]
+    blood: BloodState
+    turbulence: float
+    time: float = 0.0

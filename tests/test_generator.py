@@ -1,0 +1,239 @@
+"""synthetic/: the dataset a user gets from `asap generate peg`."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pycocotools import mask as mask_utils
+from pycocotools.coco import COCO
+
+from synthetic.generate import GenerateError, GenerateRequest, generate
+
+from conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_layout_and_meta(tiny_dataset):
+    meta = json.loads((tiny_dataset / "meta.json").read_text())
+    assert meta["complete"] is True and meta["seed"] == 3 and meta["frames"] == 6
+    assert meta["size"] == list(TINY)
+    assert set(meta["versions"]) >= {"python", "numpy", "mujoco"}
+    for split, info in meta["splits"].items():
+        n = info["images"]
+        for sub, ext in [("images", "png"), ("depth", "png"), ("depth_clean", "png"), ("masks", "png"),
+                         ("labels", "txt"), ("poses", "json")]:
+            assert len(list((tiny_dataset / sub / split).glob(f"*.{ext}"))) == n
+        assert (tiny_dataset / "annotations" / f"{split}.json").exists()
+    assert sum(i["images"] for i in meta["splits"].values()) == 6
+    assert (tiny_dataset / "preview.png").exists()
+    assert "path:" not in (tiny_dataset / "data.yaml").read_text()   # portable: relative to itself
+
+
+def test_image_and_depth_formats(tiny_dataset):
+    rgb = cv2.imread(str(next((tiny_dataset / "images").rglob("*.png"))), cv2.IMREAD_UNCHANGED)
+    assert rgb.shape == (TINY[1], TINY[0], 3) and rgb.dtype == np.uint8
+    for sub in ("depth", "depth_clean"):
+        d = cv2.imread(str(next((tiny_dataset / sub).rglob("*.png"))), cv2.IMREAD_UNCHANGED)
+        assert d.dtype == np.uint16 and d.shape == (TINY[1], TINY[0])
+        valid = d[d > 0]
+        assert 200 < np.median(valid) < 700      # millimetres: the board is 0.3-0.5 m away
+    noisy = cv2.imread(str(next((tiny_dataset / "depth").rglob("*.png"))), cv2.IMREAD_UNCHANGED)
+    clean = cv2.imread(str(next((tiny_dataset / "depth_clean").rglob("*.png"))), cv2.IMREAD_UNCHANGED)
+    assert (noisy == 0).sum() > (clean == 0).sum()          # the sensor loses pixels
+    both = (noisy > 0) & (clean > 0)
+    # disparity noise of the sensor model at this (tiny) resolution: sigma = z^2 * 0.08 / (f * b)
+    from synthetic.config import SensorConfig
+
+    sc = SensorConfig()
+    z = np.median(clean[both]) / 1000.0
+    sigma_mm = 1000 * z * z * sc.subpixel / (sc.focal_px * TINY[0] / 640 * sc.baseline)
+    assert np.median(np.abs(noisy[both].astype(int) - clean[both])) <= 1.0 * sigma_mm + 1
+
+
+def test_coco_loads_and_masks_decode_to_the_rendered_ones(tiny_dataset):
+    for ann_file in (tiny_dataset / "annotations").glob("*.json"):
+        coco = COCO(str(ann_file))
+        assert {c["name"] for c in coco.loadCats(coco.getCatIds())} == {"peg", "pole", "tool"}
+        for img in coco.loadImgs(coco.getImgIds()):
+            ids = cv2.imread(str(tiny_dataset / img["file_name"].replace("images/", "masks/")), cv2.IMREAD_UNCHANGED)
+            for ann in coco.loadAnns(coco.getAnnIds(imgIds=img["id"])):
+                decoded = coco.annToMask(ann).astype(bool)
+                np.testing.assert_array_equal(decoded, ids == ann["instance_id"])
+                # masks agree with boxes
+                np.testing.assert_allclose(mask_utils.toBbox(ann["segmentation"]), ann["bbox"])
+                assert ann["area"] == decoded.sum()
+                amodal = mask_utils.decode(ann["amodal_segmentation"]).astype(bool)
+                assert not np.any(decoded & ~amodal)             # visible part of the whole
+                assert 0.0 < ann["visible_fraction"] <= 1.0
+
+
+def test_yolo_labels_are_normalised_and_match_coco(tiny_dataset):
+    for ann_file in (tiny_dataset / "annotations").glob("*.json"):
+        coco = json.loads(ann_file.read_text())
+        by_image = {}
+        for a in coco["annotations"]:
+            by_image.setdefault(a["image_id"], []).append(a)
+        for img in coco["images"]:
+            label = tiny_dataset / img["file_name"].replace("images/", "labels/").replace(".png", ".txt")
+            rows = np.loadtxt(label, ndmin=2) if label.read_text().strip() else np.zeros((0, 5))
+            anns = by_image.get(img["id"], [])
+            assert len(rows) == len(anns)
+            assert np.all((rows[:, 1:] >= 0) & (rows[:, 1:] <= 1))
+            W, H = img["width"], img["height"]
+            for row, a in zip(rows, anns):
+                x, y, w, h = a["bbox"]
+                assert int(row[0]) == a["category_id"] - 1
+                np.testing.assert_allclose(row[1:], [(x + w / 2) / W, (y + h / 2) / H, w / W, h / H], atol=1e-6)
+
+
+def test_poses_are_rigid_and_consistent(tiny_dataset):
+    pose = json.loads(next((tiny_dataset / "poses").rglob("*.json")).read_text())
+    T_wc = np.array(pose["T_world_cam"])
+    cats = {o["category"] for o in pose["objects"]}
+    assert {"peg", "pole", "tool"} <= cats
+    for o in pose["objects"]:
+        T_wo, T_co = np.array(o["T_world_obj"]), np.array(o["T_cam_obj"])
+        np.testing.assert_allclose(T_wo[:3, :3] @ T_wo[:3, :3].T, np.eye(3), atol=1e-6)
+        np.testing.assert_allclose(T_wc @ T_co, T_wo, atol=1e-6)
+        assert 0.0 <= o["submerged_fraction"] <= 1.0
+    pegs = [o for o in pose["objects"] if o["category"] == "peg"]
+    assert all(o["symmetry"] in (3, 6) and o["shape"] in ("tri", "hex") for o in pegs)
+
+
+def test_same_seed_same_bytes_and_worker_count_does_not_matter(tmp_path):
+    kw = dict(frames=4, seed=9, size=(64, 48), progress=False)
+    generate(GenerateRequest(out=tmp_path / "a", **kw))
+    generate(GenerateRequest(out=tmp_path / "b", **kw))
+    generate(GenerateRequest(out=tmp_path / "c", workers=2, **kw))
+    a, b, c = (_files(tmp_path / n) for n in "abc")
+    assert a == b
+    assert a == c
+    generate(GenerateRequest(out=tmp_path / "d", **{**kw, "seed": 10}))
+    d = _files(tmp_path / "d")
+    assert [d[k] for k in sorted(d) if k.startswith("images/")] != [a[k] for k in sorted(a) if k.startswith("images/")]
+
+
+def test_frame_depends_only_on_seed_and_index(tmp_path):
+    """Frame 2 of a 3-frame run is frame 2 of a 5-frame run (same split forced)."""
+    kw = dict(seed=4, size=(64, 48), progress=False, split="test")
+    generate(GenerateRequest(out=tmp_path / "short", frames=3, **kw))
+    generate(GenerateRequest(out=tmp_path / "long", frames=5, **kw))
+    for sub in ("images", "depth", "masks"):
+        rel = f"{sub}/test/000002.png"
+        assert (tmp_path / "short" / rel).read_bytes() == (tmp_path / "long" / rel).read_bytes()
+
+
+def test_sequence_has_mot_ground_truth_and_a_moving_peg(tiny_sequence):
+    gt = np.loadtxt(tiny_sequence / "mot" / "seq0000" / "gt" / "gt.txt", delimiter=",", ndmin=2)
+    assert gt.shape[1] == 9
+    assert set(np.unique(gt[:, 0]).astype(int)) <= set(range(1, 13))
+    assert set(np.unique(gt[:, 7]).astype(int)) <= {1, 2, 3}
+    ini = (tiny_sequence / "mot" / "seq0000" / "seqinfo.ini").read_text()
+    assert "seqLength=12" in ini
+    poses = [json.loads(p.read_text()) for p in sorted((tiny_sequence / "poses" / "test").glob("*.json"))]
+    assert len(poses) == 12 and [p["frame_in_sequence"] for p in poses] == list(range(12))
+    first = {o["instance_id"]: np.array(o["T_world_obj"])[:3, 3] for o in poses[0]["objects"]}
+    last = {o["instance_id"]: np.array(o["T_world_obj"])[:3, 3] for o in poses[-1]["objects"]}
+    moved = [i for i in first if np.linalg.norm(first[i] - last[i]) > 0.02]
+    moved_pegs = [i for i in moved if i <= 6]
+    assert len(moved_pegs) == 1          # exactly the transferred peg, same id throughout
+    # the camera is fixed within a sequence
+    assert poses[0]["T_world_cam"] == poses[-1]["T_world_cam"]
+
+
+def test_peg_yaml_holds_the_defaults():
+    from common.config import load_yaml
+    from synthetic.config import GeneratorConfig
+
+    assert load_yaml(GeneratorConfig, ROOT / "synthetic" / "peg.yaml") == GeneratorConfig()
+
+
+def test_unknown_config_key_names_the_nearest(tmp_path):
+    from common.config import ConfigError, load_yaml
+    from synthetic.config import GeneratorConfig
+
+    (tmp_path / "c.yaml").write_text("blood:\n  opacty: [0.5, 0.6]\n")
+    with pytest.raises(ConfigError, match="opacity"):
+        load_yaml(GeneratorConfig, tmp_path / "c.yaml")
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(size=(0, 48)), "impossible image size"),
+    (dict(size=(10000, 48)), "impossible image size"),
+    (dict(frames=0), "at least 1"),
+    (dict(turbulence=(1.5, 1.5)), r"\[0, 1\]"),
+    (dict(turbulence=(-0.1, 0.5)), r"\[0, 1\]"),
+    (dict(turbulence=(0.8, 0.2)), "reversed"),
+    (dict(workers=0), "workers"),
+    (dict(split="holdout"), "split"),
+])
+def test_bad_requests(tmp_path, kw, match):
+    req = GenerateRequest(out=tmp_path / "x", **{"frames": 1, "size": (64, 48), "progress": False, **kw})
+    with pytest.raises(GenerateError, match=match):
+        generate(req)
+    assert not (tmp_path / "x").exists()
+
+
+def test_non_empty_output_needs_overwrite(tmp_path):
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(GenerateError, match="--overwrite"):
+        generate(GenerateRequest(out=out, frames=1, size=(64, 48), progress=False))
+    assert (out / "keep.txt").read_text() == "mine"
+    generate(GenerateRequest(out=out, frames=1, size=(64, 48), progress=False, overwrite=True))
+    assert not (out / "keep.txt").exists() and (out / "meta.json").exists()
+
+
+def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
+    import synthetic.generate as gen
+
+    calls = {"n": 0}
+    real = gen.render_shard
+
+    def dying(shard):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(shard)
+
+    monkeypatch.setattr(gen, "render_shard", dying)
+    with pytest.raises(KeyboardInterrupt):
+        generate(GenerateRequest(out=tmp_path / "ds", frames=8, size=(64, 48), progress=False))
+    assert list(tmp_path.iterdir()) == []
+
+
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, cwd=ROOT)
+
+
+def test_cli_bad_input_exit_code_2(tmp_path):
+    r = _cli("generate", "peg", "--frames", "1", "--out", str(tmp_path / "a"), "--size", "12x-3")
+    assert r.returncode == 2 and "impossible image size" in r.stderr
+    r = _cli("generate", "peg", "--frames", "1", "--out", str(tmp_path / "a"), "--turbulence", "abc")
+    assert r.returncode == 2 and "turbulence" in r.stderr
+    r = _cli("generate", "peg", "--frames", "1", "--out", str(tmp_path / "a"), "--size", "64x48",
+             env={"MUJOCO_GL": "nonexistent"})
+    assert r.returncode == 2 and "apt-get install" in r.stderr
+    assert not (tmp_path / "a").exists()
+
+
+def test_cli_generates(tmp_path):
+    r = _cli("generate", "peg", "--frames", "2", "--out", str(tmp_path / "ds"), "--size", "64x48",
+             "--turbulence", "1", "--split", "test", "--quiet")
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((tmp_path / "ds" / "meta.json").read_text())
+    assert meta["turbulence"] == [1.0, 1.0] and list(meta["splits"]) == ["test"]

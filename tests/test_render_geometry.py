@@ -1,0 +1,93 @@
+"""The rendered geometry agrees with the camera model: MuJoCo <-> OpenCV conventions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibration.transforms import transform_points
+from synthetic.config import GeneratorConfig
+from synthetic.peg_scene import LIQUID
+from synthetic.randomization import FRAME, sample_frame_state, unit_rng
+
+
+@pytest.fixture(scope="module")
+def world():
+    from synthetic.peg_scene import PegBoardScene
+    from synthetic.render import SceneRenderer
+
+    cfg = GeneratorConfig()
+    scene = PegBoardScene(cfg, 320, 240)
+    renderer = SceneRenderer(scene)
+    yield cfg, scene, renderer
+    renderer.close()
+
+
+def _frame(world, index, turbulence=0.5):
+    cfg, scene, renderer = world
+    state, _ = sample_frame_state(unit_rng(11, FRAME, index), cfg, turbulence, scene.pole_xy)
+    scene.apply(state)
+    return state
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_backprojected_pole_pixels_lie_on_the_poles(world, index):
+    """Every pixel labelled as a pole back-projects onto that pole's cap or side (< 0.5 mm)."""
+    cfg, scene, renderer = world
+    state = _frame(world, index)
+    layers = renderer.render(amodal=False, liquid=False)
+    cam = scene.camera_model(state.fovy_deg)
+    world_pts = transform_points(state.T_world_cam, cam.backproject_depth(layers.depth))
+    b = cfg.board
+    checked = 0
+    for spec in scene.instances:
+        if spec.category != "pole":
+            continue
+        mask = layers.labels == spec.instance_id
+        if not mask.any():
+            continue
+        p = world_pts[mask]
+        centre = scene.instance_pose(spec)[:3, 3]
+        radial = np.hypot(p[:, 0] - centre[0], p[:, 1] - centre[1])
+        on_cap = (np.abs(p[:, 2] - b.pole_height) < 5e-4) & (radial < b.pole_radius + 5e-4)
+        on_side = np.abs(radial - b.pole_radius) < 5e-4
+        assert np.all(on_cap | on_side), f"{spec.name}: {np.sum(~(on_cap | on_side))} pixels off the pole"
+        checked += mask.sum()
+    assert checked > 50
+
+
+def test_projected_pole_top_lands_on_its_label(world):
+    cfg, scene, renderer = world
+    state = _frame(world, 4)
+    layers = renderer.render(amodal=False, liquid=False)
+    cam = scene.camera_model(state.fovy_deg)
+    hits = 0
+    for spec in scene.instances:
+        if spec.category != "pole":
+            continue
+        top = scene.instance_pose(spec)[:3, 3] + [0, 0, cfg.board.pole_height / 2]
+        u, v = cam.project(transform_points(np.linalg.inv(state.T_world_cam), top))
+        iu, iv = int(round(u)), int(round(v))
+        if 0 <= iu < 320 and 0 <= iv < 240:
+            hits += layers.labels[iv, iu] == spec.instance_id or layers.labels[iv, iu] <= cfg.board.n_pegs
+    assert hits >= 10
+
+
+def test_liquid_shows_its_surface_in_depth(world):
+    """Where the liquid covers an object the depth is the surface: nearer than the object."""
+    cfg, scene, renderer = world
+    state = _frame(world, 5, turbulence=0.0)
+    wet = renderer.render(amodal=True, liquid=True)
+    dry = renderer.render(amodal=False, liquid=False)
+    covered = (wet.labels == LIQUID) & (dry.labels > 0)     # submerged parts of objects
+    assert covered.sum() > 20
+    assert np.all(wet.depth[covered] < dry.depth[covered])
+    # calm liquid (turbulence 0): the surface is the plane z = level everywhere it is seen
+    cam = scene.camera_model(state.fovy_deg)
+    pts = transform_points(state.T_world_cam, cam.backproject_depth(wet.depth))[wet.labels == LIQUID]
+    np.testing.assert_allclose(pts[:, 2], state.blood.level, atol=5e-4)
+    # amodal masks contain the visible ones
+    for spec in scene.instances:
+        vis = wet.labels == spec.instance_id
+        if vis.any():
+            assert not np.any(vis & ~wet.amodal[spec.instance_id])

@@ -1,0 +1,224 @@
+"""Behaviour of tracking.Sort against known answers (synthetic boxes, fixed seeds)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from common.config import ConfigError, load_yaml
+from tracking import Sort, SortConfig, TrackResult, load_config
+from tracking.sort import DEFAULT_CONFIG_PATH
+
+SORT_SETTINGS = dict(max_age=1, min_hits=3, iou_threshold=0.3, presence=False)
+EMPTY = np.empty((0, 6))
+
+
+def box(x: float, y: float, w: float = 40, h: float = 60, score: float = 0.9, cls: int = 0) -> list[float]:
+    return [x, y, x + w, y + h, score, cls]
+
+
+def frame(*rows: list[float]) -> np.ndarray:
+    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+
+
+def run(tracker: Sort, frames: list[np.ndarray]) -> list[TrackResult]:
+    return [tracker.update(f) for f in frames]
+
+
+def test_result_contract():
+    out = Sort().update(frame(box(10, 10)))
+    assert isinstance(out, TrackResult)
+    assert out.tracks.shape == (len(out), 8) and out.tracks.dtype == np.float64
+    assert out.presence.shape == (len(out),) and out.coasting.dtype == np.bool_
+    empty = Sort().update(EMPTY)
+    assert empty.tracks.shape == (0, 8) and empty.presence.shape == (0,) and empty.coasting.shape == (0,)
+    assert empty.ids.dtype == np.int64 and empty.det_index.dtype == np.int64
+
+
+@pytest.mark.parametrize("presence", [False, True])
+def test_constant_velocity_box_keeps_one_id(presence):
+    tracker = Sort(max_age=1, min_hits=3, presence=presence)
+    outs = run(tracker, [frame(box(100 + 5 * t, 50 + 2 * t)) for t in range(40)])
+    ids = np.concatenate([o.ids for o in outs])
+    assert set(ids.tolist()) == {1}
+    # SORT reports from the first frame (warm-up); presence needs presence_min matches first.
+    first = next(t for t, o in enumerate(outs) if len(o))
+    assert first == (4 if presence else 0)
+    assert all(len(o) == 1 for o in outs[first:])
+    last = outs[-1]
+    np.testing.assert_allclose(last.boxes[0], box(100 + 5 * 39, 50 + 2 * 39)[:4], atol=0.5)
+    assert last.det_index[0] == 0 and not last.coasting[0]
+    assert last.presence[0] == 1.0
+
+
+def test_two_crossing_boxes_keep_their_ids():
+    # A moves right, B moves left, 20 px apart vertically; they overlap for several frames.
+    frames = [frame(box(0 + 10 * t, 100), box(300 - 10 * t, 120)) for t in range(31)]
+    outs = run(Sort(**SORT_SETTINGS), frames)
+    overlap = [t for t in range(31) if abs((0 + 10 * t) - (300 - 10 * t)) < 40]
+    assert len(overlap) >= 3
+    for o in outs:
+        assert len(o) == 2
+        by_row = dict(zip(o.det_index.tolist(), o.ids.tolist()))
+        assert by_row == {0: 1, 1: 2}
+
+
+@pytest.mark.parametrize("gap", [1, 3, 4])
+def test_gap_shorter_than_max_age_keeps_id(gap):
+    max_age = 5
+    frames = [frame(box(100 + 4 * t, 80)) for t in range(10)] + [EMPTY] * gap
+    frames += [frame(box(100 + 4 * t, 80)) for t in range(10 + gap, 25)]
+    for presence in (False, True):
+        outs = run(Sort(max_age=max_age, min_hits=3, presence=presence), frames)
+        ids = {i for o in outs for i in o.ids.tolist()}
+        assert ids == {1}, (presence, ids)
+        assert len(outs[-1]) == 1
+        gap_outs = outs[10:10 + gap]
+        if presence:
+            # Coasting through the gap: reported, flagged, det_index -1, presence decaying.
+            assert all(len(o) == 1 and o.coasting[0] and o.det_index[0] == -1 for o in gap_outs)
+            assert [o.presence[0] for o in gap_outs] == pytest.approx([1 - 0.1 * (k + 1) for k in range(gap)])
+            assert not outs[10 + gap].coasting[0]  # re-found: reported at once with its id
+        else:
+            assert all(len(o) == 0 for o in gap_outs)  # SORT never reports coasting tracks
+
+
+def test_gap_longer_than_max_age_loses_id():
+    frames = [frame(box(100, 80)) for _ in range(10)] + [EMPTY] * 3 + [frame(box(100, 80)) for _ in range(10)]
+    outs = run(Sort(max_age=2, min_hits=3, presence=False), frames)
+    assert outs[9].ids.tolist() == [1] and outs[-1].ids.tolist() == [2]
+
+
+def test_coasting_stops_being_reported_when_presence_falls():
+    frames = [frame(box(100, 80)) for _ in range(12)] + [EMPTY] * 8
+    outs = run(Sort(max_age=20, presence=True, presence_window=10, presence_min=5), frames)
+    reported = [len(o) for o in outs[12:]]
+    # Presence after k misses is (10 - k) / 10; reported while >= 5/10.
+    assert reported == [1, 1, 1, 1, 1, 0, 0, 0]
+
+
+def _flicker_frames(n: int = 60) -> list[np.ndarray]:
+    # A steady object plus a false positive present in frames t % 10 in {2, 3, 4}: three
+    # consecutive hits, so exactly 3 of any 10 consecutive frames.
+    frames = []
+    for t in range(n):
+        rows = [box(50 + t, 50)]
+        if t >= 10 and t % 10 in (2, 3, 4):
+            rows.append(box(400, 300, score=0.6))
+        frames.append(frame(*rows))
+    return frames
+
+
+def test_flickering_detection_never_becomes_a_track_with_presence():
+    outs = run(Sort(max_age=10, min_hits=3, presence=True, presence_window=10, presence_min=5), _flicker_frames())
+    assert {i for o in outs for i in o.ids.tolist()} == {1}
+    assert all(np.all(o.boxes[:, 0] < 300) for o in outs)
+
+
+def test_flickering_detection_does_become_a_track_without_presence():
+    # The contrast case: plain SORT confirms three consecutive hits.
+    outs = run(Sort(max_age=10, min_hits=3, presence=False), _flicker_frames())
+    assert len({i for o in outs for i in o.ids.tolist()}) > 1
+
+
+def test_association_is_class_aware():
+    same = [box(100, 100, cls=0), box(100, 100, cls=1)]
+    tracker = Sort(max_age=3, min_hits=1, presence=False)
+    for _ in range(4):
+        out = tracker.update(frame(*same))
+    assert len(out) == 2
+    assert dict(zip(out.det_index.tolist(), out.tracks[:, 6].tolist())) == {0: 0.0, 1: 1.0}
+    ids_by_class = dict(zip(out.tracks[:, 6].tolist(), out.ids.tolist()))
+    # Only the class-1 box is seen: it goes to the class-1 track, never to the class-0 one.
+    out = tracker.update(frame(box(100, 100, cls=1)))
+    assert out.ids.tolist() == [ids_by_class[1.0]] and out.det_index.tolist() == [0]
+    # A box of a new class at the same place starts a new track.
+    tracker.update(frame(box(100, 100, cls=2)))
+    assert tracker.num_tracks == 3
+
+
+def test_empty_frames():
+    tracker = Sort(**SORT_SETTINGS)
+    for _ in range(3):
+        assert len(tracker.update(EMPTY)) == 0
+    assert tracker.frame_count == 3 and tracker.num_tracks == 0
+    # Integer arrays and an empty integer frame are accepted too.
+    assert len(tracker.update(np.array([[10, 10, 50, 70, 1, 0]]))) == 0  # streak 1 < min_hits
+    assert len(tracker.update(np.zeros((0, 6), dtype=np.int32))) == 0
+    assert tracker.num_tracks == 1
+
+
+def test_reset_restarts_ids_and_instances_are_independent():
+    frames = [frame(box(10 + t, 10), box(300 - t, 200)) for t in range(5)]
+    a = Sort(**SORT_SETTINGS)
+    assert sorted(run(a, frames)[-1].ids.tolist()) == [1, 2]
+    b = Sort(**SORT_SETTINGS)  # a second tracker does not continue a's numbering
+    assert sorted(run(b, frames[:1])[-1].ids.tolist()) == [1, 2]
+    a.reset()
+    assert a.frame_count == 0 and a.num_tracks == 0
+    assert sorted(run(a, frames)[-1].ids.tolist()) == [1, 2]
+
+
+def test_ids_are_assigned_at_confirmation_only():
+    # Tentative tracks that die unconfirmed do not use up ids.
+    frames = [frame(box(10, 10))] * 4 + [frame(box(10, 10), box(500, 500))] + [frame(box(10, 10))] * 3
+    frames += [frame(box(10, 10), box(300, 300))] * 4
+    outs = run(Sort(max_age=1, min_hits=3, presence=False), frames)
+    assert sorted({i for o in outs for i in o.ids.tolist()}) == [1, 2]
+
+
+def test_presence_rises_by_one_window_step_per_match():
+    tracker = Sort(presence=False, presence_window=10, min_hits=0)
+    presence = [tracker.update(frame(box(5, 5))).presence[0] for _ in range(12)]
+    assert presence == pytest.approx([0.1 * min(k + 1, 10) for k in range(12)])
+
+
+def test_outputs_are_deterministic():
+    rng = np.random.default_rng(0)
+    frames = [frame(*[box(*rng.uniform(0, 500, 2)) for _ in range(int(rng.integers(0, 6)))]) for _ in range(30)]
+    a = run(Sort(), frames)
+    b = run(Sort(), frames)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.tracks, y.tracks)
+        np.testing.assert_array_equal(x.presence, y.presence)
+
+
+def test_yaml_defaults_equal_dataclass_defaults():
+    assert load_yaml(SortConfig, DEFAULT_CONFIG_PATH) == SortConfig()
+    text = DEFAULT_CONFIG_PATH.read_text()
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            assert "# (" in line, f"key without a typed comment: {line}"
+
+
+def test_config_errors_name_the_problem(tmp_path):
+    with pytest.raises(ConfigError, match="did you mean 'max_age'"):
+        Sort(max_agee=3)
+    with pytest.raises(ConfigError, match="iou_threshold"):
+        Sort(iou_threshold=1.5)
+    with pytest.raises(ConfigError, match="presence_min"):
+        Sort(presence_window=5, presence_min=6)
+    with pytest.raises(ConfigError, match="presence_window"):
+        Sort(presence_window=65, presence_min=1)
+    with pytest.raises(ConfigError, match="kalman"):
+        Sort(kalman="ukf")
+    with pytest.raises(ConfigError, match="max_age"):
+        Sort(max_age=1.5)
+    bad = tmp_path / "t.yaml"
+    bad.write_text("max_age: 2\nmin_hit: 3\n")
+    with pytest.raises(ConfigError, match="min_hit.*did you mean 'min_hits'"):
+        load_config(bad)
+    good = tmp_path / "g.yaml"
+    good.write_text("max_age: 2\n")
+    assert load_config(good, min_hits=1) == SortConfig(max_age=2, min_hits=1)
+    assert Sort.from_yaml(good).config.max_age == 2
+
+
+def test_import_has_no_side_effects():
+    code = ("import sys, numpy; s0 = numpy.random.get_state()[1][:3].tolist(); import tracking; "
+            "assert 'matplotlib' not in sys.modules and 'trackeval' not in sys.modules; "
+            "assert numpy.random.get_state()[1][:3].tolist() == s0")
+    subprocess.run([sys.executable, "-c", code], check=True)

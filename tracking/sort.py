@@ -1,0 +1,298 @@
+"""SORT (Bewley et al., ICIP 2016) with class-aware association and a presence confidence.
+
+Each frame: predict every track with its constant-velocity Kalman filter, match detections to
+the predicted boxes (IoU, optimal assignment, same class only), correct the matched filters,
+start tentative tracks from unmatched detections, and drop tracks unmatched for more than
+``max_age`` frames.
+
+Presence confidence (the extension for turbulent scenes): the fraction of the last
+``presence_window`` frames in which the track was matched to a detection; frames before the
+track existed count as misses, so a new track has to earn it. With presence on, a track is
+confirmed (gets an id) only once it has been matched in at least ``presence_min`` of the last
+``presence_window`` frames (on top of SORT's ``min_hits`` consecutive matches); a confirmed
+track keeps its id through misses up to ``max_age`` frames and is reported while coasting as
+long as its presence stays at or above ``presence_min / presence_window``. A detection that
+flickers in fewer than ``presence_min`` of any ``presence_window`` frames never gets an id.
+
+With presence off the reporting rule is SORT's: a track is reported in a frame only when it
+was matched in that frame and has ``min_hits`` consecutive matches (or the sequence is still
+in its first ``min_hits`` frames); coasting tracks are never reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import ConfigError, from_dict, load_yaml
+from tracking.assignment import SOLVERS, associate
+from tracking.boxes import check_detections, row_problems, xyxy_to_z, z_to_xyxy
+from tracking.kalman import KALMAN_BANKS, box_model
+
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("sort.yaml")
+
+#: Columns of a track row returned by :meth:`Sort.update`.
+TRACK_COLUMNS = ("x1", "y1", "x2", "y2", "track_id", "score", "class", "det_index")
+
+# The presence history is a bit mask per track; 64 frames is the most a uint64 holds.
+_MAX_PRESENCE_WINDOW = 64
+
+
+@dataclass(frozen=True)
+class SortConfig:
+    """Tracker settings; the defaults equal ``tracking/sort.yaml`` (see its comments).
+
+    Attributes:
+        max_age: frames a track survives without a matched detection (>= 0).
+        min_hits: consecutive matches before a track is reported (>= 0).
+        iou_threshold: minimum IoU of an accepted detection-track match (0-1).
+        presence: use the presence confidence to confirm and to report coasting tracks.
+        presence_window: frames the presence confidence looks back over (1-64).
+        presence_min: matches within the window needed to confirm / keep reporting.
+        on_invalid: "raise" (ValueError on any bad detection row) or "drop" (skip and count).
+        kalman: "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track).
+        solver: assignment solver, "auto" (lap if installed), "lap" or "scipy".
+    """
+
+    max_age: int = 10
+    min_hits: int = 3
+    iou_threshold: float = 0.3
+    presence: bool = True
+    presence_window: int = 10
+    presence_min: int = 5
+    on_invalid: str = "raise"
+    kalman: str = "vectorised"
+    solver: str = "auto"
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, message: str) -> None:
+            if not ok:
+                raise ConfigError(message)
+
+        for name in ("max_age", "min_hits", "presence_window", "presence_min"):
+            value = getattr(self, name)
+            need(isinstance(value, (int, np.integer)) and not isinstance(value, bool),
+                 f"{name} must be an integer, got {value!r}")
+        need(isinstance(self.presence, bool), f"presence must be true or false, got {self.presence!r}")
+        need(self.max_age >= 0, f"max_age must be >= 0, got {self.max_age}")
+        need(self.min_hits >= 0, f"min_hits must be >= 0, got {self.min_hits}")
+        need(isinstance(self.iou_threshold, (int, float)) and 0.0 <= self.iou_threshold <= 1.0,
+             f"iou_threshold must be in [0, 1], got {self.iou_threshold!r}")
+        need(1 <= self.presence_window <= _MAX_PRESENCE_WINDOW,
+             f"presence_window must be in [1, {_MAX_PRESENCE_WINDOW}], got {self.presence_window}")
+        need(1 <= self.presence_min <= self.presence_window,
+             f"presence_min must be in [1, presence_window={self.presence_window}], got {self.presence_min}")
+        need(self.on_invalid in ("raise", "drop"), f"on_invalid must be 'raise' or 'drop', got {self.on_invalid!r}")
+        need(self.kalman in KALMAN_BANKS, f"kalman must be one of {sorted(KALMAN_BANKS)}, got {self.kalman!r}")
+        need(self.solver == "auto" or self.solver in SOLVERS,
+             f"solver must be 'auto' or one of {SOLVERS}, got {self.solver!r}")
+
+
+def load_config(path: str | Path | None = None, **overrides: Any) -> SortConfig:
+    """Read a tracker YAML (default ``tracking/sort.yaml``) and apply keyword overrides.
+
+    Raises:
+        ConfigError: unreadable file, unknown key (naming the nearest valid one), bad value.
+    """
+    config = load_yaml(SortConfig, path or DEFAULT_CONFIG_PATH)
+    return replace_config(config, **overrides)
+
+
+def replace_config(config: SortConfig, **overrides: Any) -> SortConfig:
+    """``config`` with some fields replaced; unknown names raise :class:`ConfigError`."""
+    checked = from_dict(SortConfig, {**dataclasses.asdict(config), **overrides})
+    return checked
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """The tracks reported for one frame, rows sorted by track id.
+
+    Attributes:
+        tracks: float64 (M, 8) ``[x1, y1, x2, y2, track_id, score, class, det_index]``; box in
+            pixels (the filtered state, or the prediction when coasting), score of the last
+            matched detection, det_index the row of this frame's input matched to the track
+            or -1 when coasting.
+        presence: float64 (M,) presence confidence in [0, 1] (see module docstring).
+        coasting: bool (M,) true where the track was not matched this frame.
+    """
+
+    tracks: np.ndarray
+    presence: np.ndarray
+    coasting: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.tracks)
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """float64 (M, 4) ``[x1, y1, x2, y2]``."""
+        return self.tracks[:, :4]
+
+    @property
+    def ids(self) -> np.ndarray:
+        """int64 (M,) track ids (1, 2, ... per tracker instance)."""
+        return self.tracks[:, 4].astype(np.int64)
+
+    @property
+    def det_index(self) -> np.ndarray:
+        """int64 (M,) matched input row, -1 when coasting."""
+        return self.tracks[:, 7].astype(np.int64)
+
+
+class Sort:
+    """Multi-object tracker: ``Sort(max_age=1, min_hits=3, iou_threshold=0.3, presence=False)``.
+
+    Call :meth:`update` once per frame, in order, also for frames without detections.
+
+    Args:
+        config: a :class:`SortConfig`; None uses the defaults (those of ``sort.yaml``).
+        **overrides: any :class:`SortConfig` field, e.g. ``max_age=1``; an unknown name raises
+            :class:`~common.config.ConfigError` naming the nearest valid one.
+    """
+
+    def __init__(self, config: SortConfig | None = None, **overrides: Any):
+        self.config = replace_config(config or SortConfig(), **overrides)
+        self._model = box_model()
+        self._solver = None if self.config.solver == "auto" else self.config.solver
+        self._window_mask = np.uint64((1 << self.config.presence_window) - 1)
+        self.reset()
+
+    @classmethod
+    def from_yaml(cls, path: str | Path | None = None, **overrides: Any) -> "Sort":
+        """A tracker configured from a YAML file (default ``tracking/sort.yaml``)."""
+        return cls(load_config(path, **overrides))
+
+    def reset(self) -> None:
+        """Forget all tracks; the next confirmed track gets id 1 again."""
+        self._filters = KALMAN_BANKS[self.config.kalman](self._model)
+        self._ids = np.zeros(0, dtype=np.int64)  # 0 until the track is confirmed
+        self._cls = np.zeros(0)
+        self._score = np.zeros(0)
+        self._history = np.zeros(0, dtype=np.uint64)  # bit i set: matched i frames ago
+        self._streak = np.zeros(0, dtype=np.int64)
+        self._misses = np.zeros(0, dtype=np.int64)  # frames since the last match
+        self._next_id = 1
+        self._frame_count = 0
+        self._dropped_rows = 0
+
+    @property
+    def frame_count(self) -> int:
+        """Frames processed since construction or :meth:`reset`."""
+        return self._frame_count
+
+    @property
+    def num_tracks(self) -> int:
+        """Live tracks, tentative ones included."""
+        return len(self._ids)
+
+    @property
+    def dropped_rows(self) -> int:
+        """Detection rows skipped as invalid (``on_invalid="drop"``) since the last reset."""
+        return self._dropped_rows
+
+    def update(self, dets: np.ndarray) -> TrackResult:
+        """Process one frame.
+
+        Args:
+            dets: float (N, 6) ``[x1, y1, x2, y2, score, class]`` in pixels, N >= 0 (pass
+                ``np.empty((0, 6))`` for a frame without detections). Integer dtypes are
+                accepted; class must hold non-negative integers.
+
+        Returns:
+            :class:`TrackResult` with the tracks reported in this frame.
+
+        Raises:
+            ValueError: wrong type, dtype or shape; or (``on_invalid="raise"``) a row with
+                NaN/inf, non-positive width or height, or a bad class. The tracker is left
+                exactly as it was before the call.
+        """
+        dets, row_ok = check_detections(dets)
+        if not row_ok.all():
+            bad = np.flatnonzero(~row_ok)
+            if self.config.on_invalid == "raise":
+                problem = row_problems(dets[bad[:1]])[0]
+                raise ValueError(
+                    f"detection row {bad[0]} is invalid: {problem} ({len(bad)} bad row(s) of "
+                    f"{len(dets)}; row {bad[0]} = {dets[bad[0]].tolist()})"
+                )
+            self._dropped_rows += len(bad)
+        rows = np.flatnonzero(row_ok)
+        dets = dets[row_ok]
+        # Validation is complete: nothing above has touched the tracker state.
+        return self._step(dets, rows)
+
+    def _step(self, dets: np.ndarray, rows: np.ndarray) -> TrackResult:
+        cfg = self.config
+        self._frame_count += 1
+        self._filters.predict()
+        predicted = z_to_xyxy(self._filters.x)
+
+        det_i, trk_i = associate(dets[:, :4], dets[:, 5], predicted, self._cls, cfg.iou_threshold,
+                                 solver=self._solver)
+        matched = np.zeros(len(self._ids), dtype=bool)
+        matched[trk_i] = True
+        self._filters.update(trk_i, xyxy_to_z(dets[det_i, :4]))
+        self._score[trk_i] = dets[det_i, 4]
+        self._misses = np.where(matched, 0, self._misses + 1)
+        self._streak = np.where(matched, self._streak + 1, 0)
+        self._history = ((self._history << np.uint64(1)) | matched.astype(np.uint64)) & self._window_mask
+        det_index = np.full(len(self._ids), -1, dtype=np.int64)
+        det_index[trk_i] = rows[det_i]
+
+        unmatched = np.ones(len(dets), dtype=bool)
+        unmatched[det_i] = False
+        new = np.flatnonzero(unmatched)
+        if len(new):
+            self._filters.add(xyxy_to_z(dets[new, :4]))
+            self._ids = np.concatenate([self._ids, np.zeros(len(new), dtype=np.int64)])
+            self._cls = np.concatenate([self._cls, dets[new, 5]])
+            self._score = np.concatenate([self._score, dets[new, 4]])
+            self._history = np.concatenate([self._history, np.ones(len(new), dtype=np.uint64)])
+            self._streak = np.concatenate([self._streak, np.ones(len(new), dtype=np.int64)])
+            self._misses = np.concatenate([self._misses, np.zeros(len(new), dtype=np.int64)])
+            matched = np.concatenate([matched, np.ones(len(new), dtype=bool)])
+            det_index = np.concatenate([det_index, rows[new]])
+
+        alive = self._misses <= cfg.max_age
+        if not alive.all():
+            self._keep(alive)
+            matched, det_index = matched[alive], det_index[alive]
+
+        hits = np.bitwise_count(self._history).astype(np.int64)
+        # SORT reports tracks at once during the first min_hits frames of a sequence, so the
+        # objects present at the start are not missing from the first frames of the output.
+        streak_ok = (self._streak >= cfg.min_hits) | (self._frame_count <= cfg.min_hits)
+        passes = matched & streak_ok
+        if cfg.presence:
+            passes &= hits >= cfg.presence_min
+        newly = np.flatnonzero(passes & (self._ids == 0))
+        self._ids[newly] = self._next_id + np.arange(len(newly))
+        self._next_id += len(newly)
+        if cfg.presence:
+            report = (self._ids > 0) & (matched | (hits >= cfg.presence_min))
+        else:
+            report = passes
+        return self._result(report, matched, det_index, hits)
+
+    def _keep(self, mask: np.ndarray) -> None:
+        self._filters.keep(mask)
+        for name in ("_ids", "_cls", "_score", "_history", "_streak", "_misses"):
+            setattr(self, name, getattr(self, name)[mask])
+
+    def _result(self, report: np.ndarray, matched: np.ndarray, det_index: np.ndarray,
+                hits: np.ndarray) -> TrackResult:
+        idx = np.flatnonzero(report)
+        idx = idx[np.argsort(self._ids[idx], kind="stable")]
+        tracks = np.empty((len(idx), len(TRACK_COLUMNS)))
+        tracks[:, :4] = z_to_xyxy(self._filters.x[idx])
+        tracks[:, 4] = self._ids[idx]
+        tracks[:, 5] = self._score[idx]
+        tracks[:, 6] = self._cls[idx]
+        tracks[:, 7] = det_index[idx]
+        presence = hits[idx] / self.config.presence_window
+        return TrackResult(tracks=tracks, presence=presence, coasting=~matched[idx])
