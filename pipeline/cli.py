@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline import commands_eval, commands_generate, commands_track
+from pipeline import commands_eval, commands_generate, commands_track, commands_vision
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands_generate.register(sub)
     commands_track.register(sub)
     commands_eval.register(sub)
+    commands_vision.register(sub)
     return parser
 
 

@@ -26,17 +26,19 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
     exit 0
 fi
 echo "setup: building $VENV (a few minutes on a fresh machine)"
+# pip warns once per package about this machine's extra index folders; drop only those lines
+pip_q() { "$VENV/bin/pip" "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }; }
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-"$VENV/bin/pip" install -q --upgrade pip wheel setuptools
-"$VENV/bin/pip" install -q -r requirements.txt
-"$VENV/bin/pip" install -q --no-deps -e .
+pip_q install -q --upgrade pip wheel setuptools
+pip_q install -q -r requirements.txt
+pip_q install -q --no-deps -e .
 # ultralytics and trackeval pull the GUI OpenCV; both builds write cv2/, so the headless one is
 # force-reinstalled last, at the same version (never `pip uninstall opencv-python`).
 cvver=$("$VENV/bin/python" -c "import importlib.metadata as m; print(m.version('opencv-python'))" 2>/dev/null || true)
 if [ -n "$cvver" ]; then
-    "$VENV/bin/pip" install -q --force-reinstall --no-deps "opencv-python-headless==$cvver"
+    pip_q install -q --force-reinstall --no-deps "opencv-python-headless==$cvver"
 else
-    "$VENV/bin/pip" install -q "opencv-python-headless"
+    pip_q install -q "opencv-python-headless"
 fi
-"$VENV/bin/python" -c "import cv2, torch, torchvision, ultralytics, open3d, mujoco, filterpy, lap, trackeval, pycocotools; print('setup: stack imports ok, cv2', cv2.__version__)"
+YOLO_CONFIG_DIR="${TMPDIR:-/tmp}/asap-setup-yolo" YOLO_OFFLINE=1 "$VENV/bin/python" -c "import cv2, torch, torchvision, ultralytics, open3d, mujoco, filterpy, lap, trackeval, pycocotools; print('setup: stack imports ok, cv2', cv2.__version__)"
 echo "$want" > "$stamp"

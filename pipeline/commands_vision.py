@@ -1,0 +1,79 @@
+"""``asap train detector|segmenter`` and ``asap detect``: the vision models' command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    train = sub.add_parser("train", help="train the vision models on a generated dataset",
+                           description="Train the vision models from scratch on our synthetic data.")
+    models = train.add_subparsers(dest="model_kind", metavar="MODEL")
+    models.required = True
+    p = models.add_parser("detector", help="YOLOv3-style detector (ultralytics)",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                          description="Train the YOLOv3-style detector from its model YAML (no "
+                          "downloaded weights). Writes RUN/weights/best.pt and RUN/train.json.")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder from `asap generate peg`")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--model", choices=("yolov3-tiny", "yolov3"), default="yolov3-tiny")
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--imgsz", type=int, default=640, help="training size (multiple of 32)")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="data-loader workers")
+    p.add_argument("--fraction", type=float, default=1.0, help="fraction of the train split to use")
+    p.add_argument("--install", action="store_true",
+                   help="copy the best weights and their provenance to vision/weights/ (the default weights)")
+    p.set_defaults(func=run_train_detector)
+
+    d = sub.add_parser("detect", help="detect pegs, poles and tools in images",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Run the detector on a dataset folder, an image folder or one image. "
+                       "Writes detections.json (COCO results format) and overlay PNGs.")
+    d.add_argument("--source", type=Path, required=True, help="dataset folder, image folder or image file")
+    d.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    d.add_argument("--split", default=None, help="with a dataset folder: which split (default: test, else all)")
+    d.add_argument("--out", type=Path, default=Path("out/detect"), help="output folder")
+    d.add_argument("--masks", action="store_true", help="add instance masks (RLE) from the segmenter")
+    d.add_argument("--conf", type=float, default=0.25, help="score threshold")
+    d.add_argument("--imgsz", type=int, default=640)
+    d.add_argument("--max-overlays", type=int, default=50, help="overlay PNGs to write (0 = none)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=run_detect)
+
+
+def run_train_detector(args: argparse.Namespace) -> int:
+    from vision.detector import TrainRequest, install_weights, train_detector
+
+    try:
+        record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
+                                             imgsz=args.imgsz, batch=args.batch, seed=args.seed,
+                                             workers=args.workers, fraction=args.fraction))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"asap train detector: error: {exc}", file=sys.stderr)
+        return 2
+    m = record["final_metrics"]
+    print(f"trained {args.model} for {args.epochs} epochs: mAP50 {m.get('metrics/mAP50(B)', float('nan')):.3f}, "
+          f"mAP50-95 {m.get('metrics/mAP50-95(B)', float('nan')):.3f} (val); weights {args.out / 'weights' / 'best.pt'}")
+    if args.install:
+        install_weights(args.out)
+        print("installed as the default detector weights (vision/weights/detector.pt)")
+    return 0
+
+
+def run_detect(args: argparse.Namespace) -> int:
+    from vision.detect_run import DetectError, detect_source
+
+    try:
+        summary = detect_source(args.source, out=args.out, weights=args.weights, split=args.split,
+                                masks=args.masks, conf=args.conf, imgsz=args.imgsz,
+                                max_overlays=args.max_overlays, progress=not args.quiet)
+    except DetectError as exc:
+        print(f"asap detect: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0

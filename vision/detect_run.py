@@ -1,0 +1,112 @@
+"""Run the detector over a source (dataset folder, image folder or one image) and write
+COCO-results ``detections.json`` plus overlay PNGs. A bad file is skipped and reported."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.files import atomic_write_bytes, atomic_write_json
+from vision.detector import CLASS_NAMES, Detector, WeightsError
+from vision.images import ImageError, read_rgb
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+_COLOURS_BGR = ((0, 200, 255), (255, 160, 0), (80, 255, 80))
+
+
+class DetectError(ValueError):
+    """The source, weights or options are unusable; the message says why."""
+
+
+def list_images(source: Path, split: str | None) -> list[tuple[Path, int]]:
+    """(path, image_id) pairs. In one of our dataset folders the ids are its COCO ids."""
+    source = Path(source)
+    if source.is_file():
+        return [(source, 1)]
+    if not source.is_dir():
+        raise DetectError(f"source {source} does not exist")
+    ann_dir = source / "annotations"
+    if ann_dir.is_dir():
+        splits = [split] if split else (["test"] if (ann_dir / "test.json").exists()
+                                        else sorted(p.stem for p in ann_dir.glob("*.json")))
+        out = []
+        for s in splits:
+            f = ann_dir / f"{s}.json"
+            if not f.is_file():
+                raise DetectError(f"dataset {source} has no split {s!r} (no {f.name})")
+            coco = json.loads(f.read_text())
+            out += [(source / im["file_name"], int(im["id"])) for im in coco["images"]]
+        return out
+    if split:
+        raise DetectError("--split needs a dataset folder (one with annotations/)")
+    files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise DetectError(f"no images ({', '.join(IMAGE_EXTS)}) in {source}")
+    return [(p, i + 1) for i, p in enumerate(files)]
+
+
+def draw_overlay(rgb: np.ndarray, dets: np.ndarray) -> np.ndarray:
+    """BGR uint8 image with each detection's box, class and score."""
+    import cv2
+
+    img = np.ascontiguousarray(rgb[..., ::-1])
+    for x1, y1, x2, y2, score, cls in dets:
+        c = _COLOURS_BGR[int(cls) % 3]
+        cv2.rectangle(img, (int(x1), int(y1)), (int(x2), int(y2)), c, 1)
+        cv2.putText(img, f"{CLASS_NAMES[int(cls)]} {score:.2f}", (int(x1), max(8, int(y1) - 3)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, c, 1, cv2.LINE_AA)
+    return img
+
+
+def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
+                  masks: bool = False, conf: float = 0.25, imgsz: int = 640, max_overlays: int = 50,
+                  progress: bool = True) -> dict:
+    """Detect in every image of ``source``; returns a summary (also written to summary.json)."""
+    import cv2
+    from tqdm import tqdm
+
+    items = list_images(Path(source), split)
+    try:
+        detector = Detector(weights, conf=conf, imgsz=imgsz)
+    except WeightsError as exc:
+        raise DetectError(str(exc)) from exc
+    segmenter = None
+    if masks:
+        try:
+            from vision.segmenter import Segmenter
+
+            segmenter = Segmenter.load_default()
+        except (ImportError, WeightsError, FileNotFoundError) as exc:
+            raise DetectError(f"--masks needs the segmenter: {exc}") from exc
+    out = Path(out)
+    (out / "overlays").mkdir(parents=True, exist_ok=True)
+    results, skipped = [], []
+    t0 = time.perf_counter()
+    for k, (path, image_id) in enumerate(tqdm(items, desc="detect", unit="img", disable=not progress)):
+        try:
+            rgb = read_rgb(path)
+        except ImageError as exc:
+            skipped.append({"file": str(path), "error": str(exc)})
+            continue
+        dets = detector.predict(rgb)
+        rles = segmenter.masks_for_boxes(rgb, dets) if segmenter is not None else None
+        for j, (x1, y1, x2, y2, score, cls) in enumerate(dets):
+            r = {"image_id": image_id, "category_id": int(cls) + 1, "score": round(float(score), 5),
+                 "bbox": [round(float(x1), 2), round(float(y1), 2), round(float(x2 - x1), 2), round(float(y2 - y1), 2)]}
+            if rles is not None:
+                r["segmentation"] = rles[j]
+            results.append(r)
+        if k < max_overlays:
+            ok, buf = cv2.imencode(".png", draw_overlay(rgb, dets))
+            if ok:
+                atomic_write_bytes(out / "overlays" / f"{path.stem}.png", buf.tobytes())
+    seconds = time.perf_counter() - t0
+    atomic_write_json(out / "detections.json", results, indent=None)
+    summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
+               "weights": str(detector.weights), "seconds": round(seconds, 2),
+               "detections_json": str(out / "detections.json")}
+    atomic_write_json(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,177 @@
+"""YOLOv3-style detector of pegs, poles and tool tips, through ultralytics.
+
+Built from a model YAML (no downloaded weights) and trained on our synthetic datasets. The
+default is ``vision/models/yolov3-tiny-asap.yaml`` (YOLOv3-tiny backbone, half width, three
+scales); the full YOLOv3 (ultralytics' ``yolov3u.yaml``) is selectable. ``Detector.predict``
+returns float32 (N, 6) ``[x1, y1, x2, y2, score, class]`` in pixels of the input image.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vision.images import check_rgb
+
+CLASS_NAMES = ("peg", "pole", "tool")
+MODELS_DIR = Path(__file__).parent / "models"
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "detector.pt"
+MODEL_YAMLS = {"yolov3-tiny": str(MODELS_DIR / "yolov3-tiny-asap.yaml"), "yolov3": "yolov3u.yaml"}
+TRAIN_HINT = ("train them with `asap train detector --data DATASET --out RUN --install` "
+              "(see README, 'Default weights')")
+
+
+class WeightsError(RuntimeError):
+    """Detector weights are missing or do not match our classes; the message names the fix."""
+
+
+def _load_yolo(weights: Path):
+    from vision.ultralytics_env import import_ultralytics
+
+    import_ultralytics()
+    from ultralytics import YOLO
+
+    if not weights.is_file():
+        raise WeightsError(f"no detector weights at {weights}; {TRAIN_HINT}")
+    try:
+        model = YOLO(str(weights), task="detect")
+    except Exception as exc:  # noqa: BLE001 - torch/ultralytics raise many kinds
+        raise WeightsError(f"cannot load detector weights {weights}: {exc}; {TRAIN_HINT}") from exc
+    names = tuple(model.names[i] for i in sorted(model.names))
+    if names != CLASS_NAMES:
+        raise WeightsError(f"detector weights {weights} predict classes {names}, not {CLASS_NAMES}; {TRAIN_HINT}")
+    return model
+
+
+class Detector:
+    """A trained detector.
+
+    Args:
+        weights: a ``.pt`` checkpoint from ``asap train detector``; default: the shipped weights.
+        imgsz: inference size (pixels, longest side; a multiple of 32).
+        conf: score threshold of the raw detector (the false-positive filters come after).
+        iou: NMS IoU threshold.
+        max_det: at most this many detections per image.
+    """
+
+    def __init__(self, weights: str | Path | None = None, *, imgsz: int = 640, conf: float = 0.25,
+                 iou: float = 0.6, max_det: int = 100) -> None:
+        self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
+        self.model = _load_yolo(self.weights)
+        self.imgsz, self.conf, self.iou, self.max_det = imgsz, conf, iou, max_det
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        """Detect objects in one RGB uint8 (H, W, 3) image.
+
+        Returns:
+            float32 (N, 6) ``[x1, y1, x2, y2, score, class]``; class 0 peg, 1 pole, 2 tool.
+        """
+        return self.predict_batch([image])[0]
+
+    def predict_batch(self, images: list[np.ndarray]) -> list[np.ndarray]:
+        """:meth:`predict` over several images at once; one (N_i, 6) array each."""
+        import torch
+
+        bgr = [np.ascontiguousarray(check_rgb(im, f"image {i}")[..., ::-1]) for i, im in enumerate(images)]
+        with torch.inference_mode():
+            results = self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou,
+                                         max_det=self.max_det, device="cpu", verbose=False)
+        out = []
+        for r in results:
+            b = r.boxes
+            out.append(np.column_stack([b.xyxy.numpy(), b.conf.numpy(), b.cls.numpy()]).astype(np.float32)
+                       if len(b) else np.zeros((0, 6), np.float32))
+        return out
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    data: Path
+    out: Path
+    model: str = "yolov3-tiny"
+    epochs: int = 30
+    imgsz: int = 640
+    batch: int = 16
+    seed: int = 0
+    workers: int = 2
+    patience: int = 50
+    fraction: float = 1.0
+
+
+def _dataset_meta(data: Path) -> dict:
+    meta_path = data / "meta.json"
+    if not (data / "data.yaml").is_file():
+        raise FileNotFoundError(f"{data} has no data.yaml: pass a dataset folder written by `asap generate peg`")
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    if meta and not meta.get("complete"):
+        raise ValueError(f"dataset {data} is incomplete (meta.json has no complete: true)")
+    if "train" not in meta.get("splits", {"train": 1}) or "val" not in meta.get("splits", {"val": 1}):
+        raise ValueError(f"dataset {data} needs both a train and a val split to train on")
+    return meta
+
+
+def train_detector(req: TrainRequest) -> dict:
+    """Train with ultralytics from the model YAML; returns the provenance record.
+
+    Writes ``req.out/weights/best.pt`` (fp16, ultralytics' format), the ultralytics run files
+    (results.csv, plots) and ``req.out/train.json`` (command, seed, dataset meta and config,
+    final metrics, versions).
+    """
+    if req.model not in MODEL_YAMLS:
+        raise ValueError(f"unknown model {req.model!r}; choose one of {', '.join(MODEL_YAMLS)}")
+    if req.epochs < 1 or req.imgsz < 32 or req.imgsz % 32 or req.batch < 1:
+        raise ValueError("need epochs >= 1, batch >= 1 and imgsz a positive multiple of 32")
+    data = Path(req.data).resolve()
+    meta = _dataset_meta(data)
+    from vision.ultralytics_env import import_ultralytics
+
+    import_ultralytics()
+    import torch
+    from ultralytics import YOLO
+
+    out = Path(req.out).resolve()
+    model = YOLO(MODEL_YAMLS[req.model], task="detect")
+    model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
+                seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
+                project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
+                amp=False, plots=True, verbose=False, fraction=req.fraction)
+    best = out / "weights" / "best.pt"
+    if not best.is_file():
+        raise RuntimeError(f"training finished without {best}")
+    metrics = {}
+    csv = out / "results.csv"
+    if csv.is_file():
+        lines = [ln.split(",") for ln in csv.read_text().strip().splitlines()]
+        metrics = {k.strip(): float(v) for k, v in zip(lines[0], lines[-1])}
+    record = {
+        "command": " ".join(["asap", "train", "detector"] + sys.argv[3:]) if sys.argv[1:3] == ["train", "detector"] else None,
+        "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
+        "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed,
+        "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
+                    "turbulence": meta.get("turbulence"), "size": meta.get("size"),
+                    "splits": meta.get("splits"), "config": meta.get("config")},
+        "final_metrics": metrics, "classes": list(CLASS_NAMES),
+        "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                     "ultralytics": __import__("ultralytics").__version__},
+    }
+    from common.files import atomic_write_json
+
+    atomic_write_json(out / "train.json", record)
+    return record
+
+
+def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS) -> None:
+    """Copy a run's best weights and provenance to the shipped default location."""
+    run = Path(run)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_suffix(".tmp")
+    shutil.copyfile(run / "weights" / "best.pt", tmp)
+    tmp.replace(target)
+    shutil.copyfile(run / "train.json", target.with_suffix(".json"))
