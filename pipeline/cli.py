@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline import commands_eval, commands_generate, commands_track, commands_vision
+from pipeline import commands_calibrate, commands_eval, commands_generate, commands_track, commands_vision
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,6 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands_track.register(sub)
     commands_eval.register(sub)
     commands_vision.register(sub)
+    commands_calibrate.register(sub)
     return parser
 
 

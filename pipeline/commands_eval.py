@@ -102,7 +102,72 @@ def _run_detection(args: argparse.Namespace) -> int:
     return 0
 
 
-_SUBCOMMANDS = (_register_tracking, _register_detection)
+def _register_pose(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pose", help="3D pose error (mm, deg) of the pose estimator on a rendered dataset",
+                       description="Estimate every annotated object's pose from the sensor depth and its mask "
+                       "(ground truth, or the segmenter's matched by IoU) and compare with the exact ground "
+                       "truth; prints a table per turbulence level, writes a histogram PNG.")
+    p.add_argument("--data", required=True, type=Path, nargs="+",
+                   help="dataset folder(s) (asap generate peg); several are pooled, grouped by turbulence")
+    p.add_argument("--split", default=None, help="split to evaluate (default: every split present)")
+    p.add_argument("--masks", choices=("gt", "pred"), default="gt", help="ground-truth masks or vision.segmenter's")
+    p.add_argument("--no-dilate", action="store_true", help="no mask dilation / hole filling: raw valid depth only")
+    p.add_argument("--config", type=Path, default=None, help="pose YAML (default: vision/pose.yaml)")
+    p.add_argument("--fail-mm", type=float, default=10.0, help="position error counted as a failure (mm)")
+    p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames")
+    p.add_argument("--json", type=Path, default=None, help="also write the summary (and per-object records) here")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="histogram PNG (default: next to --json, else pose_errors.png)")
+    p.set_defaults(func=_run_pose)
+
+
+def _run_pose(args: argparse.Namespace) -> int:
+    from common.config import ConfigError
+    from evaluation.pose_metrics import PoseEvalError, evaluate_pose, format_table, plot_histogram, summarize
+    from vision.pose import PoseEstimator, load_config
+
+    plot = args.plot or (args.json.with_suffix(".png") if args.json is not None else Path("pose_errors.png"))
+    try:
+        for d in args.data:
+            if not d.is_dir():
+                raise ValueError(f"dataset folder {d} does not exist")
+        if args.max_frames is not None and args.max_frames < 1:
+            raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+        if args.fail_mm <= 0:
+            raise ValueError(f"--fail-mm must be > 0, got {args.fail_mm}")
+        for out in (args.json, plot):
+            if out is not None and not out.resolve().parent.is_dir():
+                raise ValueError(f"output folder {out.parent} does not exist")
+        estimator = PoseEstimator(load_config(args.config))
+        segmenter = None
+        if args.masks == "pred":
+            from evaluation.pose_metrics import load_segmenter
+
+            segmenter = load_segmenter()
+        records, frames = [], 0
+        for d in args.data:
+            result = evaluate_pose(d, split=args.split, masks=args.masks, dilate=not args.no_dilate,
+                                   estimator=estimator, segmenter=segmenter, fail_mm=args.fail_mm,
+                                   max_frames=args.max_frames, progress=sys.stderr.isatty())
+            records += [{**r, "data": str(d)} for r in result.records]
+            frames += result.summary["frames"]
+        summary = {**result.summary, **summarize(records, fail_mm=args.fail_mm), "frames": frames,
+                   "data": [str(d) for d in args.data]}
+        plot_histogram(records, plot, title=f"peg position error ({args.masks} masks"
+                       f"{', no dilation' if args.no_dilate else ''})")
+        if args.json is not None:
+            atomic_write_json(args.json, {**summary, "plot": str(plot), "records": records})
+    except (PoseEvalError, ConfigError, ValueError) as exc:
+        print(f"asap eval pose: error: {exc}", file=sys.stderr)
+        return 2
+    mode = f"{args.masks} masks, {'no dilation' if args.no_dilate else 'dilate + fill'}"
+    names = ", ".join(str(d) for d in args.data)
+    print(format_table(summary, title=f"pose: {names} ({mode}; {frames} frames)"))
+    print(f"histogram: {plot}" + (f"; json: {args.json}" if args.json is not None else ""))
+    return 0
+
+
+_SUBCOMMANDS = (_register_tracking, _register_detection, _register_pose)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -30,6 +30,22 @@ def register(sub) -> None:
                    help="copy the best weights and their provenance to vision/weights/ (the default weights)")
     p.set_defaults(func=run_train_detector)
 
+    s = models.add_parser("segmenter", help="Mask R-CNN instance segmenter (torchvision)",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                          description="Train Mask R-CNN from scratch (no downloaded weights) on the "
+                          "dataset's COCO annotations. Writes RUN/segmenter.pt and RUN/train.json.")
+    s.add_argument("--data", type=Path, required=True, help="dataset folder from `asap generate peg`")
+    s.add_argument("--out", type=Path, required=True, help="run folder")
+    s.add_argument("--backbone", choices=("mobilenet_v3", "resnet50"), default="mobilenet_v3")
+    s.add_argument("--epochs", type=int, default=10)
+    s.add_argument("--batch", type=int, default=2)
+    s.add_argument("--lr", type=float, default=0.02)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--max-images", type=int, default=None, help="use at most this many train images")
+    s.add_argument("--install", action="store_true", help="copy the weights to vision/weights/ (the default)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=run_train_segmenter)
+
     d = sub.add_parser("detect", help="detect pegs, poles and tools in images",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                        description="Run the detector on a dataset folder, an image folder or one image. "
@@ -62,6 +78,29 @@ def run_train_detector(args: argparse.Namespace) -> int:
     if args.install:
         install_weights(args.out)
         print("installed as the default detector weights (vision/weights/detector.pt)")
+    return 0
+
+
+def run_train_segmenter(args: argparse.Namespace) -> int:
+    import shutil
+
+    from vision.segmenter import DEFAULT_WEIGHTS, SegmenterTrainRequest, train_segmenter
+
+    try:
+        meta = train_segmenter(SegmenterTrainRequest(data=args.data, out=args.out, backbone=args.backbone,
+                                                     epochs=args.epochs, batch=args.batch, lr=args.lr,
+                                                     seed=args.seed, max_images=args.max_images,
+                                                     progress=not args.quiet))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"asap train segmenter: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"trained Mask R-CNN ({args.backbone}) on {meta['train_images']} images: final loss "
+          f"{meta['final_loss']:.3f}; weights {args.out / 'segmenter.pt'}")
+    if args.install:
+        DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(args.out / "segmenter.pt", DEFAULT_WEIGHTS)
+        shutil.copyfile(args.out / "train.json", DEFAULT_WEIGHTS.with_suffix(".json"))
+        print(f"installed as the default segmenter weights ({DEFAULT_WEIGHTS})")
     return 0
 
 

@@ -5,7 +5,8 @@ Layout (``NNNNNN`` is the global frame index)::
     images/<split>/NNNNNN.png        RGB, 8-bit
     depth/<split>/NNNNNN.png         sensor depth, uint16 millimetres, 0 = no reading
     depth_clean/<split>/NNNNNN.png   noise-free depth (liquid surface included), uint16 mm
-    masks/<split>/NNNNNN.png         uint16 visible instance ids (0 none, 65534 clot, 65535 liquid)
+    masks/<split>/NNNNNN.png         uint16 visible instance ids (0 none, 65533 tool shaft,
+                                     65534 clot, 65535 liquid)
     labels/<split>/NNNNNN.txt        YOLO: class cx cy w h (normalised), visible boxes
     poses/<split>/NNNNNN.json        camera K, T_world_cam, every object's pose and fractions
     annotations/<split>.json         COCO instances, RLE masks (visible and amodal)
@@ -31,7 +32,7 @@ from synthetic.config import CATEGORIES
 from synthetic.ground_truth import InstanceTruth, mask_box
 
 SPLITS = ("train", "val", "test")
-LIQUID_ID, CLOT_ID = 65535, 65534
+LIQUID_ID, CLOT_ID, SHAFT_ID = 65535, 65534, 65533
 FORMAT_NAME = "asap-peg-dataset"
 FORMAT_VERSION = 1
 
@@ -91,7 +92,8 @@ def write_frame(root: Path, record: FrameRecord, rgb: np.ndarray, depth: np.ndar
     """Write every per-frame file of one frame and fill ``record.annotations``.
 
     Args:
-        labels: int32 (H, W) instance ids (>= 1), negative codes for liquid (-1) and clot (-2).
+        labels: int32 (H, W) instance ids (>= 1), negative codes for liquid (-1), clot (-2) and
+            tool shaft (-3).
     """
     name, split = frame_name(record.index), record.split
     H, W = labels.shape
@@ -101,6 +103,7 @@ def write_frame(root: Path, record: FrameRecord, rgb: np.ndarray, depth: np.ndar
     ids = np.where(labels > 0, labels, 0).astype(np.uint16)
     ids[labels == -1] = LIQUID_ID
     ids[labels == -2] = CLOT_ID
+    ids[labels == -3] = SHAFT_ID
     _imwrite(root / "masks" / split / f"{name}.png", ids)
     yolo_lines, anns, objects = [], [], []
     for t in truths:

@@ -167,13 +167,15 @@ def _render_one(shard: Shard, scene, renderer, state, turbulence: float, rng: np
                 record: FrameRecord) -> FrameRecord:
     from synthetic.depth_sensor import simulate_depth
     from synthetic.ground_truth import annotate
+    from synthetic.peg_scene import CLOT, LIQUID
 
     cfg = shard.config
     scene.apply(state)
     layers = renderer.render()
     truths = annotate(scene, layers)
     rgb = add_sensor_noise(layers.rgb, cfg.render.rgb_noise, rng)
-    depth = simulate_depth(layers.depth, layers.rgb, layers.labels < 0, turbulence, cfg.sensor, rng,
+    liquid = (layers.labels == LIQUID) | (layers.labels == CLOT)
+    depth = simulate_depth(layers.depth, layers.rgb, liquid, turbulence, cfg.sensor, rng,
                            image_width=shard.size[0])
     camera = scene.camera_model(state.fovy_deg)
     write_frame(Path(shard.root), record, rgb, depth, layers.depth, layers.labels, truths, camera.to_dict(),

@@ -17,8 +17,9 @@ from synthetic.config import CATEGORIES, GeneratorConfig
 from synthetic.gl import load_mujoco
 from synthetic.state import SceneState
 
-# Segmentation codes beside instance ids (which are >= 1) in the label image.
-LIQUID, CLOT = -1, -2
+# Segmentation codes beside instance ids (which are >= 1) in the label image. A tool's
+# instance is its tip (jaws and wrist, what the robot tracks); the long shaft is an occluder.
+LIQUID, CLOT, SHAFT = -1, -2, -3
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ class PegBoardScene:
             inst.append(InstanceSpec(len(inst) + 1, "pole", f"pole{i}", (gid(f"pole{i}"),), 0))
         for t in range(mjcf.N_TOOLS):
             inst.append(InstanceSpec(len(inst) + 1, "tool", f"tool{t}",
-                                     tuple(gid(f"tool{t}_{p}") for p in ("shaft", "wrist", "jaw0", "jaw1")), 1))
+                                     tuple(gid(f"tool{t}_{p}") for p in ("wrist", "jaw0", "jaw1")), 1))
         assert all(s.category in CATEGORIES for s in inst)
         self.instances = inst
         self.geom_label = np.zeros(m.ngeom + 1, dtype=np.int32)
@@ -76,6 +77,8 @@ class PegBoardScene:
         self.clot_geoms = np.array([gid(f"clot{k}") for k in range(config.blood.max_clots)], dtype=int)
         self.geom_label[self.blood_geom] = LIQUID
         self.geom_label[self.clot_geoms] = CLOT
+        self.shaft_geoms = [gid(f"tool{t}_shaft") for t in range(mjcf.N_TOOLS)]
+        self.geom_label[self.shaft_geoms] = SHAFT
         self.board_geom = gid("board")
         self.blood_hfield = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_HFIELD, "blood_surface")
         self.blood_texture = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "blood_tex")
@@ -129,7 +132,7 @@ class PegBoardScene:
         n_pegs = cfg.board.n_pegs
         for t, tool in enumerate(s.tools):
             spec = self.instances[n_pegs + mjcf.N_POLES + t]
-            for g in spec.geom_ids:
+            for g in (*spec.geom_ids, self.shaft_geoms[t]):
                 m.geom_group[g] = mjcf.GROUP_SCENE if tool.present else mjcf.GROUP_HIDDEN
             d.mocap_pos[self._tool_mocap[t]] = tool.tip if tool.present else (0.0, 0.0, -1.0)
             d.mocap_quat[self._tool_mocap[t]] = matrix_to_quat(tool.rotation)

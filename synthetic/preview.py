@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from common.files import atomic_write_bytes
-from synthetic.dataset import CLOT_ID, LIQUID_ID
+from synthetic.dataset import CLOT_ID, LIQUID_ID, SHAFT_ID
 
 _COLOURS = np.array([(0, 200, 255), (255, 160, 0), (80, 255, 80)], dtype=np.uint8)  # BGR per category
 
@@ -29,6 +29,7 @@ def _mask_overlay(bgr: np.ndarray, ids: np.ndarray, objects: list[dict]) -> np.n
     out = (bgr * 0.45).astype(np.uint8)
     out[ids == LIQUID_ID] = (out[ids == LIQUID_ID] * 0.6 + np.array([40, 40, 120]) * 0.4).astype(np.uint8)
     out[ids == CLOT_ID] = (60, 0, 90)
+    out[ids == SHAFT_ID] = (out[ids == SHAFT_ID] * 0.5 + 60).astype(np.uint8)
     cats = {"peg": 0, "pole": 1, "tool": 2}
     for o in objects:
         if not o["annotated"]:

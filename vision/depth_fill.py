@@ -107,8 +107,11 @@ def _fill_nearest(d: np.ndarray, source: np.ndarray, target: np.ndarray) -> tupl
 def _fill_inpaint(d: np.ndarray, source: np.ndarray, target: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     # Telea inpainting reads every pixel outside its mask as known, so everything that is not
     # a source is handed to it as unknown; only the target pixels are kept afterwards.
+    # cv2.inpaint returns garbage for float32 input here (OpenCV 5.1), so it runs on uint16 in
+    # units of 0.1 mm (6.5 m range), far finer than any depth sensor's quantisation.
     unknown = (~source).view(np.uint8)
-    out = cv2.inpaint(np.where(source, d, 0).astype(np.float32), unknown, float(radius), cv2.INPAINT_TELEA)
+    scaled = np.clip(np.round(np.where(source, d, 0) * 1e4), 0, 65535).astype(np.uint16)
+    out = cv2.inpaint(scaled, unknown, float(radius), cv2.INPAINT_TELEA).astype(np.float32) * np.float32(1e-4)
     dist = cv2.distanceTransform(unknown, cv2.DIST_L2, 5)
     return out[target], dist[target]
 
@@ -135,7 +138,7 @@ def _fill_normalized(d: np.ndarray, source: np.ndarray, target: np.ndarray, sigm
 
 def fill_depth_holes(depth: np.ndarray, mask: np.ndarray, *, kernel: int = 5, kernel_shape: str = "ellipse",
                      method: str = "nearest", max_distance_px: float = 0.0, inpaint_radius: float = 3.0,
-                     sigma_px: float = 1.5) -> FillResult:
+                     sigma_px: float = 1.5, exclude: np.ndarray | None = None) -> FillResult:
     """Dilate ``mask`` and fill the invalid depth pixels inside it from valid ones inside it.
 
     Args:
@@ -149,6 +152,8 @@ def fill_depth_holes(depth: np.ndarray, mask: np.ndarray, *, kernel: int = 5, ke
             0 = no limit.
         inpaint_radius: neighbourhood radius of the Telea method (pixels).
         sigma_px: Gaussian sigma of the normalised convolution (pixels).
+        exclude: optional bool (H, W) pixels that must not serve as sources even inside the
+            dilated mask (other objects: a pole through a ring would otherwise lend its depth).
     Returns:
         :class:`FillResult`; ``depth`` is a new float32 array.
     Raises:
@@ -157,6 +162,8 @@ def fill_depth_holes(depth: np.ndarray, mask: np.ndarray, *, kernel: int = 5, ke
     if method not in FILL_METHODS:
         raise DepthFillError(f"method must be one of {FILL_METHODS}, got {method!r}")
     depth, mask = _check(depth, mask)
+    if exclude is not None and np.shape(exclude) != mask.shape:
+        raise DepthFillError(f"exclude shape {np.shape(exclude)} does not match depth shape {depth.shape}")
     out = np.array(depth, dtype=np.float32, copy=True)
     bad = ~np.isfinite(out)
     out[bad] = 0.0
@@ -173,6 +180,8 @@ def fill_depth_holes(depth: np.ndarray, mask: np.ndarray, *, kernel: int = 5, ke
     if box is not None:
         r, v = region[box], valid[box]
         source, target = r & v, r & ~v
+        if exclude is not None:
+            source &= ~np.asarray(exclude, dtype=bool)[box]
         if source.any() and target.any():
             d = out[box]
             if method == "nearest":

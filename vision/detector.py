@@ -103,6 +103,8 @@ class TrainRequest:
     workers: int = 2
     patience: int = 50
     fraction: float = 1.0
+    close_mosaic: int = 2          # last epochs without mosaic augmentation
+    warmup_epochs: float = 1.0
 
 
 def _dataset_meta(data: Path) -> dict:
@@ -141,7 +143,8 @@ def train_detector(req: TrainRequest) -> dict:
     model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                 seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                 project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
-                amp=False, plots=True, verbose=False, fraction=req.fraction)
+                amp=False, plots=True, verbose=False, fraction=req.fraction,
+                close_mosaic=req.close_mosaic, warmup_epochs=req.warmup_epochs)
     best = out / "weights" / "best.pt"
     if not best.is_file():
         raise RuntimeError(f"training finished without {best}")
@@ -153,7 +156,8 @@ def train_detector(req: TrainRequest) -> dict:
     record = {
         "command": " ".join(["asap", "train", "detector"] + sys.argv[3:]) if sys.argv[1:3] == ["train", "detector"] else None,
         "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
-        "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed,
+        "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
+        "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs,
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},

@@ -17,10 +17,10 @@ fill:
   method: nearest          # (str) nearest, inpaint (cv2 Telea) or normalized (normalised convolution)
   max_distance_px: 0.0     # (float) leave holes farther than this from a valid pixel unfilled; 0 = no limit
 fit:
-  wall_samples: 4          # (int) heights along each boundary pixel's ray tested against the prism (>= 2)
+  wall_samples: 3          # (int) heights along each boundary pixel's ray tested against the prism (>= 2)
   top_spacing: 0.001       # (float) grid spacing of the model's top-face samples (m)
-  max_top_samples: 220     # (int) cap on top-face samples (subsampled evenly)
-  max_boundary_pixels: 220 # (int) cap on mask-boundary pixels used for containment
+  max_top_samples: 160     # (int) cap on top-face samples (subsampled evenly)
+  max_boundary_pixels: 150 # (int) cap on mask-boundary pixels used for containment
   yaw_starts: 8            # (int) yaw values tried across one symmetry period before refining
   coverage_weight: 1.0     # (float) weight of "every model top sample is seen or occluded"
   top_weight: 0.5          # (float) weight of "top-surface depth points lie on the ring, not in the hole"

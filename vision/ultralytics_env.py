@@ -47,6 +47,9 @@ def import_ultralytics() -> ModuleType:
     os.environ.setdefault("YOLO_CONFIG_DIR", str(cfg))
     os.environ.setdefault("YOLO_VERBOSE", "False")
     _prepare_font(Path(os.environ["YOLO_CONFIG_DIR"]))
+    from vision.torch_env import import_torch
+
+    import_torch()
     import ultralytics
 
     settings = ultralytics.utils.SETTINGS

@@ -1,0 +1,143 @@
+"""vision/: detector and segmenter plumbing on tiny training runs, and their output contracts."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vision.detector import DEFAULT_WEIGHTS, Detector, TrainRequest, WeightsError, train_detector
+from vision.images import ImageError, read_rgb
+
+
+@pytest.fixture(scope="module")
+def tiny_detector(tiny_dataset, tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("det") / "run"
+    train_detector(TrainRequest(data=tiny_dataset, out=run, epochs=1, imgsz=96, batch=2, workers=0))
+    return run
+
+
+def _first_image(ds: Path) -> np.ndarray:
+    return read_rgb(sorted((ds / "images").rglob("*.png"))[0])
+
+
+def test_training_writes_weights_and_provenance(tiny_detector, tiny_dataset):
+    assert (tiny_detector / "weights" / "best.pt").is_file()
+    rec = json.loads((tiny_detector / "train.json").read_text())
+    assert rec["seed"] == 0 and rec["dataset"]["seed"] == 3 and rec["classes"] == ["peg", "pole", "tool"]
+    assert rec["model_yaml"] == "yolov3-tiny-asap.yaml"
+
+
+def test_predict_contract(tiny_detector, tiny_dataset):
+    det = Detector(tiny_detector / "weights" / "best.pt", imgsz=96, conf=0.0)
+    rgb = _first_image(tiny_dataset)
+    out = det.predict(rgb)
+    assert out.dtype == np.float32 and out.ndim == 2 and out.shape[1] == 6
+    if len(out):
+        assert set(np.unique(out[:, 5])) <= {0.0, 1.0, 2.0}
+        assert np.all(out[:, 2] >= out[:, 0]) and np.all(out[:, 3] >= out[:, 1])
+        assert np.all((out[:, 4] >= 0) & (out[:, 4] <= 1))
+    batch = det.predict_batch([rgb, rgb])
+    assert len(batch) == 2 and batch[0].shape == out.shape
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros((10, 10, 3), np.float32), "uint8"),
+    (np.zeros((10, 10), np.uint8), r"\(H, W, 3\)"),
+    (np.zeros((10, 10, 4), np.uint8), r"\(H, W, 3\)"),
+    (np.zeros((0, 10, 3), np.uint8), "empty"),
+    ([[1, 2, 3]], "numpy array"),
+])
+def test_bad_images_are_rejected(tiny_detector, bad, match):
+    det = Detector(tiny_detector / "weights" / "best.pt", imgsz=96)
+    with pytest.raises(ImageError, match=match):
+        det.predict(bad)
+
+
+def test_missing_and_mismatched_weights_name_the_training_command(tmp_path, tiny_detector):
+    import torch
+
+    with pytest.raises(WeightsError, match="asap train detector"):
+        Detector(tmp_path / "nope.pt")
+    ckpt = torch.load(tiny_detector / "weights" / "best.pt", weights_only=False)
+    ckpt["model"].names = {0: "cat", 1: "dog", 2: "bird"}
+    torch.save(ckpt, tmp_path / "other.pt")
+    with pytest.raises(WeightsError, match="predict classes"):
+        Detector(tmp_path / "other.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(WeightsError, match="cannot load"):
+        Detector(tmp_path / "junk.pt")
+
+
+def test_corrupt_file_is_reported(tmp_path):
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG garbage")
+    with pytest.raises(ImageError, match="cannot decode"):
+        read_rgb(tmp_path / "bad.png")
+    with pytest.raises(ImageError, match="no image file"):
+        read_rgb(tmp_path / "missing.png")
+
+
+def test_detect_writes_coco_results_with_dataset_ids(tiny_detector, tiny_dataset, tmp_path):
+    from vision.detect_run import detect_source
+
+    summary = detect_source(tiny_dataset, out=tmp_path / "det", weights=tiny_detector / "weights" / "best.pt",
+                            split="train", conf=0.0, imgsz=96, progress=False)
+    coco = json.loads((tiny_dataset / "annotations" / "train.json").read_text())
+    ids = {im["id"] for im in coco["images"]}
+    results = json.loads((tmp_path / "det" / "detections.json").read_text())
+    assert summary["images"] == len(ids) and summary["skipped"] == []
+    assert all(r["image_id"] in ids and r["category_id"] in (1, 2, 3) and len(r["bbox"]) == 4 for r in results)
+    assert len(list((tmp_path / "det" / "overlays").glob("*.png"))) == len(ids)
+
+
+def test_detect_on_a_folder_skips_a_corrupt_image(tiny_detector, tiny_dataset, tmp_path):
+    from vision.detect_run import detect_source
+
+    src = tmp_path / "imgs"
+    src.mkdir()
+    cv2.imwrite(str(src / "a.png"), _first_image(tiny_dataset)[..., ::-1])
+    (src / "b.png").write_bytes(b"broken")
+    summary = detect_source(src, out=tmp_path / "out", weights=tiny_detector / "weights" / "best.pt",
+                            imgsz=96, progress=False)
+    assert summary["images"] == 1 and len(summary["skipped"]) == 1 and "b.png" in summary["skipped"][0]["file"]
+
+
+def test_segmenter_trains_and_predicts_masks(tiny_dataset, tmp_path):
+    from vision.segmenter import Segmenter, SegmenterTrainRequest, train_segmenter
+
+    meta = train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1,
+                                                 max_images=2, progress=False))
+    assert meta["train_images"] == 2 and meta["classes"] == ["peg", "pole", "tool"]
+    seg = Segmenter(tmp_path / "seg" / "segmenter.pt", score_threshold=0.0)
+    rgb = _first_image(tiny_dataset)
+    r = seg.predict(rgb)
+    assert r.masks.dtype == bool and r.masks.shape[1:] == rgb.shape[:2]
+    assert r.boxes.shape == (len(r), 4) and r.classes.dtype == np.int64
+    dets = np.array([[10, 10, 30, 30, 0.9, 0]], np.float32)
+    rles = seg.masks_for_boxes(rgb, dets)
+    assert len(rles) == 1 and set(rles[0]) == {"size", "counts"}
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default detector weights shipped yet")
+def test_default_weights_find_the_pegs_on_a_calm_frame(tmp_path):
+    from synthetic.generate import GenerateRequest, generate
+
+    generate(GenerateRequest(out=tmp_path / "ds", frames=1, seed=424242, turbulence=(0.0, 0.0), split="test",
+                             progress=False))
+    coco = json.loads((tmp_path / "ds" / "annotations" / "test.json").read_text())
+    pegs = [a for a in coco["annotations"] if a["category_id"] == 1 and a["visible_fraction"] > 0.5]
+    dets = Detector().predict(_first_image(tmp_path / "ds"))
+    found = 0
+    for a in pegs:
+        x, y, w, h = a["bbox"]
+        for d in dets[dets[:, 5] == 0]:
+            ix = max(0, min(x + w, d[2]) - max(x, d[0]))
+            iy = max(0, min(y + h, d[3]) - max(y, d[1]))
+            inter = ix * iy
+            if inter / (w * h + (d[2] - d[0]) * (d[3] - d[1]) - inter) >= 0.5:
+                found += 1
+                break
+    assert found >= 0.8 * len(pegs)

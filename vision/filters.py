@@ -1,0 +1,165 @@
+"""False-positive filters of the paper: score threshold, board-ROI area filter, aspect-ratio
+shape filter. Each is configurable per class and reports what it removed.
+
+Detections are float (N, 6) ``[x1, y1, x2, y2, score, class]`` (class 0 peg, 1 pole, 2 tool).
+The board ROI is the box spanned by the poles: corners [max x, max y], [max x, min y],
+[min x, min y], [min x, max y] of the pole centres, grown by a margin. It is estimated from the
+frame's confident pole detections (isolated "poles" far from the others are ignored, since
+real poles stand in a 2 x 6 grid), or passed in (e.g. from the previous frames).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.config import load_yaml
+
+CLASS_NAMES = ("peg", "pole", "tool")
+DEFAULT_CONFIG = Path(__file__).with_name("filters.yaml")
+
+
+@dataclass(frozen=True)
+class ClassLimits:
+    min_score: float = 0.25
+    in_roi: bool = True                                    # must lie inside the board ROI
+    aspect: tuple[float, float] | None = None              # allowed w/h range, exclusive; None = any
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    peg: ClassLimits = field(default_factory=lambda: ClassLimits(aspect=(0.5, 1.5)))
+    pole: ClassLimits = field(default_factory=ClassLimits)
+    tool: ClassLimits = field(default_factory=lambda: ClassLimits(in_roi=False))
+    roi_min_score: float = 0.5       # poles trusted to span the ROI
+    roi_min_poles: int = 4           # fewer confident poles: no ROI, the area filter passes all
+    roi_margin: float = 0.12         # ROI growth, as a fraction of its larger side
+    roi_isolation: float = 3.0       # pole ignored if its nearest pole is > this x the median spacing
+
+    def limits(self, cls: int) -> ClassLimits:
+        return getattr(self, CLASS_NAMES[cls])
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> "FilterConfig":
+        return load_yaml(cls, path or DEFAULT_CONFIG)
+
+
+@dataclass
+class StageReport:
+    """What one filter removed: per-class counts and the removed rows' indices (input order)."""
+
+    name: str
+    removed: dict[str, int]
+    removed_index: np.ndarray
+
+
+def _check(dets: np.ndarray) -> np.ndarray:
+    d = np.asarray(dets, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != 6:
+        raise ValueError(f"detections must have shape (N, 6), got {d.shape}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError("detections contain NaN or inf")
+    return d
+
+
+def centres(dets: np.ndarray) -> np.ndarray:
+    return np.column_stack([(dets[:, 0] + dets[:, 2]) / 2, (dets[:, 1] + dets[:, 3]) / 2])
+
+
+def board_roi(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray | None:
+    """ROI (x1, y1, x2, y2) spanned by the confident pole detections, or None if too few."""
+    d = _check(dets)
+    poles = d[(d[:, 5] == 1) & (d[:, 4] >= cfg.roi_min_score)]
+    poles = poles[np.argsort(-poles[:, 4])][:12]
+    if len(poles) < cfg.roi_min_poles:
+        return None
+    c = centres(poles)
+    dist = np.linalg.norm(c[:, None] - c[None], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    nearest = dist.min(axis=1)
+    keep = nearest <= cfg.roi_isolation * np.median(nearest)
+    c = c[keep]
+    if len(c) < cfg.roi_min_poles:
+        return None
+    x1, y1 = c.min(axis=0)
+    x2, y2 = c.max(axis=0)
+    m = cfg.roi_margin * max(x2 - x1, y2 - y1)
+    return np.array([x1 - m, y1 - m, x2 + m, y2 + m])
+
+
+def _report(name: str, dets: np.ndarray, removed: np.ndarray) -> StageReport:
+    counts = {n: int(np.sum(removed & (dets[:, 5] == i))) for i, n in enumerate(CLASS_NAMES)}
+    return StageReport(name, counts, np.flatnonzero(removed))
+
+
+def score_filter(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray:
+    """bool (N,): rows to remove, below their class's ``min_score``."""
+    d = _check(dets)
+    thr = np.array([cfg.limits(int(c)).min_score for c in d[:, 5]])
+    return d[:, 4] < thr
+
+
+def area_filter(dets: np.ndarray, cfg: FilterConfig, roi: np.ndarray | None) -> np.ndarray:
+    """bool (N,): rows of ROI-bound classes whose box centre lies outside ``roi``."""
+    d = _check(dets)
+    if roi is None or len(d) == 0:
+        return np.zeros(len(d), bool)
+    c = centres(d)
+    inside = (c[:, 0] >= roi[0]) & (c[:, 0] <= roi[2]) & (c[:, 1] >= roi[1]) & (c[:, 1] <= roi[3])
+    bound = np.array([cfg.limits(int(k)).in_roi for k in d[:, 5]], bool)
+    return bound & ~inside
+
+
+def shape_filter(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray:
+    """bool (N,): rows whose aspect ratio w/h is outside their class's open range."""
+    d = _check(dets)
+    w = d[:, 2] - d[:, 0]
+    h = np.maximum(d[:, 3] - d[:, 1], 1e-9)
+    a = w / h
+    out = np.zeros(len(d), bool)
+    for i, (k, ratio) in enumerate(zip(d[:, 5], a)):
+        rng = cfg.limits(int(k)).aspect
+        if rng is not None and not (rng[0] < ratio < rng[1]):
+            out[i] = True
+    return out
+
+
+STAGES = ("score", "area", "shape")
+
+
+def apply_filters(dets: np.ndarray, cfg: FilterConfig | None = None, *, roi: np.ndarray | None = None,
+                  stages: tuple[str, ...] = STAGES) -> tuple[np.ndarray, list[StageReport], np.ndarray | None]:
+    """Run the filters in order.
+
+    Args:
+        dets: (N, 6) detections.
+        roi: board ROI (x1, y1, x2, y2) to use; None estimates it from the score-filtered poles.
+        stages: which filters, in order (a prefix of ``STAGES`` for the paper's cumulative stages).
+    Returns:
+        (kept detections (M, 6) float64, one StageReport per stage, the ROI used or None).
+        Report indices refer to rows of ``dets``.
+    """
+    cfg = cfg or FilterConfig()
+    d = _check(dets)
+    alive = np.ones(len(d), bool)
+    reports = []
+    used_roi = roi
+    for name in stages:
+        cur = d[alive]
+        if name == "score":
+            drop = score_filter(cur, cfg)
+        elif name == "area":
+            if used_roi is None:
+                used_roi = board_roi(cur, cfg)
+            drop = area_filter(cur, cfg, used_roi)
+        elif name == "shape":
+            drop = shape_filter(cur, cfg)
+        else:
+            raise ValueError(f"unknown filter stage {name!r}; stages are {', '.join(STAGES)}")
+        full = np.zeros(len(d), bool)
+        full[np.flatnonzero(alive)[drop]] = True
+        reports.append(_report(name, d, full))
+        alive &= ~full
+    return d[alive], reports, used_roi

@@ -1,0 +1,270 @@
+"""Mask R-CNN instance segmentation of pegs, poles and tool tips (torchvision, from scratch).
+
+``build_maskrcnn`` makes the model with ``weights=None`` and no backbone weights (the defaults
+would download ImageNet weights): a MobileNetV3-Large FPN backbone for the CPU (default) or
+ResNet50-FPN. ``min_size``/``max_size`` are set to the input size, so 640x480 frames are not
+upscaled to 800. Batch norm is trainable (FrozenBatchNorm only makes sense on pretrained
+backbones). Anchors start at 16 px because poles are ~8x16 px at 640x480.
+
+The service runs it on demand (``--masks``, pose estimation), not on every frame: the detector
+is the per-frame model; ``masks_for_boxes`` gives each detector box the mask of its best-IoU
+Mask R-CNN instance.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError
+from vision.images import check_rgb
+
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "segmenter.pt"
+BACKBONES = ("mobilenet_v3", "resnet50")
+TRAIN_HINT = "train them with `asap train segmenter --data DATASET --out RUN --install`"
+
+
+def build_maskrcnn(*, backbone: str = "mobilenet_v3", num_classes: int = len(CLASS_NAMES) + 1,
+                   min_size: int = 480, max_size: int = 640):
+    """A randomly initialised torchvision MaskRCNN (no downloads). Classes: 0 background, 1.. ours."""
+    from vision.torch_env import import_torch
+
+    torch = import_torch()
+    from torchvision.models.detection import MaskRCNN, maskrcnn_resnet50_fpn
+    from torchvision.models.detection.anchor_utils import AnchorGenerator
+    from torchvision.models.detection.backbone_utils import mobilenet_backbone
+    from torchvision.ops import MultiScaleRoIAlign
+
+    if backbone == "resnet50":
+        return maskrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=num_classes,
+                                     trainable_backbone_layers=5, min_size=min_size, max_size=max_size)
+    if backbone != "mobilenet_v3":
+        raise ValueError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
+    body = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
+                              norm_layer=torch.nn.BatchNorm2d, trainable_layers=6)
+    # the FPN returns 3 maps ("0", "1", "pool"): one anchor set per map
+    anchors = AnchorGenerator(((16, 32, 64, 128, 256),) * 3, ((0.5, 1.0, 2.0),) * 3)
+    return MaskRCNN(body, num_classes=num_classes, min_size=min_size, max_size=max_size,
+                    rpn_anchor_generator=anchors,
+                    box_roi_pool=MultiScaleRoIAlign(["0", "1"], 7, 2),
+                    mask_roi_pool=MultiScaleRoIAlign(["0", "1"], 14, 2))
+
+
+@dataclass
+class SegmentationResult:
+    """boxes float32 (N, 4) xyxy px; scores float32 (N,); classes int64 (N,) 0 peg, 1 pole,
+    2 tool; masks bool (N, H, W)."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray
+    masks: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    tl = np.maximum(a[:, None, :2], b[None, :, :2])
+    br = np.minimum(a[:, None, 2:4], b[None, :, 2:4])
+    inter = np.prod(np.clip(br - tl, 0, None), axis=2)
+    area = lambda x: np.prod(np.clip(x[:, 2:4] - x[:, :2], 0, None), axis=1)  # noqa: E731
+    return inter / np.maximum(area(a)[:, None] + area(b)[None] - inter, 1e-9)
+
+
+class Segmenter:
+    """A trained Mask R-CNN."""
+
+    def __init__(self, weights: str | Path | None = None, *, score_threshold: float = 0.3,
+                 mask_threshold: float = 0.5) -> None:
+        from vision.torch_env import import_torch
+
+        torch = import_torch()
+
+        self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
+        if not self.weights.is_file():
+            raise WeightsError(f"no segmenter weights at {self.weights}; {TRAIN_HINT}")
+        try:
+            ckpt = torch.load(self.weights, map_location="cpu", weights_only=False)
+            meta = ckpt["meta"]
+        except Exception as exc:  # noqa: BLE001
+            raise WeightsError(f"cannot load segmenter weights {self.weights}: {exc}; {TRAIN_HINT}") from exc
+        if tuple(meta.get("classes", ())) != CLASS_NAMES:
+            raise WeightsError(f"segmenter weights {self.weights} are for classes {meta.get('classes')}, "
+                               f"not {CLASS_NAMES}; {TRAIN_HINT}")
+        self.meta = meta
+        self.model = build_maskrcnn(backbone=meta["backbone"], min_size=meta["min_size"], max_size=meta["max_size"])
+        self.model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
+        self.model.eval()
+        self.score_threshold, self.mask_threshold = score_threshold, mask_threshold
+
+    @classmethod
+    def load_default(cls) -> "Segmenter":
+        return cls()
+
+    def predict(self, image: np.ndarray) -> SegmentationResult:
+        """Instances in one RGB uint8 (H, W, 3) image, scores >= ``score_threshold``."""
+        import torch
+
+        rgb = check_rgb(image)
+        x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+        with torch.inference_mode():
+            out = self.model([x])[0]
+        keep = out["scores"].numpy() >= self.score_threshold
+        masks = (out["masks"][:, 0].numpy() >= self.mask_threshold)[keep]
+        return SegmentationResult(boxes=out["boxes"].numpy()[keep].astype(np.float32),
+                                  scores=out["scores"].numpy()[keep].astype(np.float32),
+                                  classes=(out["labels"].numpy()[keep] - 1).astype(np.int64), masks=masks)
+
+    def masks_for_boxes(self, image: np.ndarray, dets: np.ndarray, min_iou: float = 0.3) -> list[dict]:
+        """COCO RLE mask for each detector row (N, 6): the same-class instance of best box IoU.
+
+        A detection with no instance above ``min_iou`` gets an empty mask.
+        """
+        from pycocotools import mask as mask_utils
+
+        seg = self.predict(image)
+        h, w = image.shape[:2]
+        out = []
+        iou = _box_iou(np.asarray(dets)[:, :4], seg.boxes) if len(seg) and len(dets) else np.zeros((len(dets), 0))
+        for i, det in enumerate(dets):
+            m = np.zeros((h, w), bool)
+            if iou.shape[1]:
+                same = seg.classes == int(det[5])
+                cand = np.where(same, iou[i], -1.0)
+                j = int(np.argmax(cand))
+                if cand[j] >= min_iou:
+                    m = seg.masks[j]
+            rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
+            rle["counts"] = rle["counts"].decode("ascii")
+            out.append(rle)
+        return out
+
+
+# ------------------------------------------------------------------------------ training
+class CocoInstances:
+    """Our COCO split as torchvision detection targets: (image float [3, H, W] in 0..1, target)."""
+
+    def __init__(self, data: Path, split: str) -> None:
+        ann = Path(data) / "annotations" / f"{split}.json"
+        if not ann.is_file():
+            raise FileNotFoundError(f"{data} has no {split} split ({ann} missing)")
+        coco = json.loads(ann.read_text())
+        self.root = Path(data)
+        self.images = coco["images"]
+        self.by_image: dict[int, list[dict]] = {}
+        for a in coco["annotations"]:
+            self.by_image.setdefault(a["image_id"], []).append(a)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, i: int):
+        import torch
+        from pycocotools import mask as mask_utils
+
+        from vision.images import read_rgb
+
+        im = self.images[i]
+        rgb = read_rgb(self.root / im["file_name"])
+        anns = [a for a in self.by_image.get(im["id"], []) if a["bbox"][2] >= 1 and a["bbox"][3] >= 1]
+        boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
+                          for a in anns], np.float32).reshape(-1, 4)
+        masks = (np.stack([mask_utils.decode(a["segmentation"]) for a in anns]) if anns
+                 else np.zeros((0, im["height"], im["width"]), np.uint8))
+        target = {"boxes": torch.from_numpy(boxes),
+                  "labels": torch.tensor([a["category_id"] for a in anns], dtype=torch.int64),
+                  "masks": torch.from_numpy(masks.astype(np.uint8))}
+        return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0), target
+
+
+@dataclass(frozen=True)
+class SegmenterTrainRequest:
+    data: Path
+    out: Path
+    backbone: str = "mobilenet_v3"
+    epochs: int = 10
+    batch: int = 2
+    lr: float = 0.02
+    seed: int = 0
+    max_images: int | None = None     # cap on the train split (CPU budgets)
+    progress: bool = True
+
+
+def train_segmenter(req: SegmenterTrainRequest) -> dict:
+    """SGD with warm-up and cosine decay; horizontal-flip augmentation. Writes RUN/segmenter.pt
+    (fp16 state dict + meta) and RUN/train.json; returns the provenance record."""
+    from tqdm import tqdm
+
+    from vision.torch_env import import_torch
+
+    torch = import_torch()
+    if req.backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {req.backbone!r}; choose one of {', '.join(BACKBONES)}")
+    if req.epochs < 1 or req.batch < 1:
+        raise ValueError("need epochs >= 1 and batch >= 1")
+    data = Path(req.data)
+    ds = CocoInstances(data, "train")
+    w, h = ds.images[0]["width"], ds.images[0]["height"]
+    torch.manual_seed(req.seed)
+    gen = torch.Generator().manual_seed(req.seed)
+    n = len(ds) if req.max_images is None else min(len(ds), req.max_images)
+    order = torch.randperm(len(ds), generator=gen)[:n].tolist()
+    model = build_maskrcnn(backbone=req.backbone, min_size=min(w, h), max_size=max(w, h))
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.SGD(params, lr=req.lr, momentum=0.9, weight_decay=1e-4)
+    steps = req.epochs * ((n + req.batch - 1) // req.batch)
+    warm = min(200, steps // 5 + 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + np.cos(np.pi * min(s, steps) / steps)))
+    losses = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=steps, desc="train segmenter", unit="step", disable=not req.progress)
+    for epoch in range(req.epochs):
+        perm = torch.randperm(n, generator=gen).tolist()
+        for b in range(0, n, req.batch):
+            images, targets = [], []
+            for k in perm[b:b + req.batch]:
+                img, tgt = ds[order[k]]
+                if torch.rand(1, generator=gen).item() < 0.5:   # horizontal flip
+                    img = img.flip(-1)
+                    bx = tgt["boxes"].clone()
+                    tgt["boxes"] = torch.stack([img.shape[-1] - bx[:, 2], bx[:, 1], img.shape[-1] - bx[:, 0], bx[:, 3]], 1)
+                    tgt["masks"] = tgt["masks"].flip(-1)
+                images.append(img)
+                targets.append(tgt)
+            loss_dict = model(images, targets)
+            loss = sum(loss_dict.values())
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+            bar.update(1)
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}", epoch=epoch + 1)
+    bar.close()
+    out = Path(req.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path = data / "meta.json"
+    dmeta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    meta = {"backbone": req.backbone, "classes": list(CLASS_NAMES), "min_size": min(w, h), "max_size": max(w, h),
+            "epochs": req.epochs, "batch": req.batch, "lr": req.lr, "seed": req.seed, "train_images": n,
+            "final_loss": float(np.mean(losses[-50:])), "seconds": round(time.perf_counter() - t0, 1),
+            "dataset": {"path": str(data.resolve()), "seed": dmeta.get("seed"), "frames": dmeta.get("frames"),
+                        "turbulence": dmeta.get("turbulence"), "config": dmeta.get("config")},
+            "versions": {"python": platform.python_version(), "torch": torch.__version__}}
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    tmp = out / "segmenter.pt.tmp"
+    torch.save({"state_dict": state, "meta": meta}, tmp)
+    tmp.replace(out / "segmenter.pt")
+    from common.files import atomic_write_json
+
+    atomic_write_json(out / "train.json", meta)
+    return meta
