@@ -21,6 +21,7 @@ demo: setup
 bench: setup
 	$(PY) benchmarks/bench_generate.py --json bench/generate.json
 	$(PY) benchmarks/bench_tracking.py --json bench/tracking.json
+	$(PY) benchmarks/bench_vision.py --json bench/vision.json
 
 clean:
 	rm -rf out bench .pytest_cache

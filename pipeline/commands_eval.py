@@ -167,7 +167,53 @@ def _run_pose(args: argparse.Namespace) -> int:
     return 0
 
 
-_SUBCOMMANDS = (_register_tracking, _register_detection, _register_pose)
+def _register_fp(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fp", help="false-positive rates under blood turbulence, stage by stage",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Generate (or read) test sequences per turbulence level, run the "
+                       "detector and each stage (raw, score threshold, area filter, shape filter, "
+                       "tracker presence), and report FP ratio, FP per frame, recall and precision.")
+    p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    p.add_argument("--turbulence", default="0,0.25,0.5,0.75,1", help="comma-separated levels in [0, 1]")
+    p.add_argument("--sequences", type=int, default=2, help="sequences per level")
+    p.add_argument("--frames", type=int, default=60, help="frames per sequence")
+    p.add_argument("--seed", type=int, default=9000, help="test seed (training used others)")
+    p.add_argument("--data", type=Path, default=None, help="read datasets (one per level) instead of generating")
+    p.add_argument("--raw-conf", type=float, default=0.1, help="score threshold of the raw detector stage")
+    p.add_argument("--workers", type=int, default=2, help="generator workers")
+    p.add_argument("--out", type=Path, default=Path("out/eval_fp"), help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run_fp)
+
+
+def _run_fp(args: argparse.Namespace) -> int:
+    from evaluation.fp_sweep import FpSweepRequest, run_fp_sweep
+    from synthetic.generate import GenerateError
+    from vision.detector import WeightsError
+
+    try:
+        levels = tuple(float(v) for v in args.turbulence.split(",") if v.strip())
+        if not levels:
+            raise ValueError("--turbulence needs at least one level")
+        if args.sequences < 1 or args.frames < 2:
+            raise ValueError("need --sequences >= 1 and --frames >= 2")
+        result = run_fp_sweep(FpSweepRequest(out=args.out, levels=levels, sequences=args.sequences,
+                                             frames=args.frames, seed=args.seed, weights=args.weights,
+                                             data=args.data, raw_conf=args.raw_conf, workers=args.workers,
+                                             progress=not args.quiet))
+    except (ValueError, GenerateError, WeightsError, FileNotFoundError) as exc:
+        print(f"asap eval fp: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{'turbulence':>10} " + " ".join(f"{s:>16}" for s in result["stages"]))
+    for lv in result["levels"]:
+        cells = [f"{result['metrics'][lv][s]['fp_ratio']:.3f}/{result['metrics'][lv][s]['recall']:.3f}"
+                 for s in result["stages"]]
+        print(f"{lv:>10} " + " ".join(f"{c:>16}" for c in cells))
+    print(f"(FP ratio / recall per stage; {result['seconds']} s) -> {args.out / 'report.md'}")
+    return 0
+
+
+_SUBCOMMANDS = (_register_tracking, _register_detection, _register_fp, _register_pose)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -62,7 +62,7 @@ def draw_overlay(rgb: np.ndarray, dets: np.ndarray) -> np.ndarray:
 
 
 def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
-                  masks: bool = False, conf: float = 0.25, imgsz: int = 640, max_overlays: int = 50,
+                  masks: bool = False, conf: float = 0.25, imgsz: int | None = None, max_overlays: int = 50,
                   progress: bool = True) -> dict:
     """Detect in every image of ``source``; returns a summary (also written to summary.json)."""
     import cv2

@@ -55,17 +55,20 @@ class Detector:
 
     Args:
         weights: a ``.pt`` checkpoint from ``asap train detector``; default: the shipped weights.
-        imgsz: inference size (pixels, longest side; a multiple of 32).
+        imgsz: inference size (pixels, longest side; a multiple of 32); default: the size the
+            weights were trained at.
         conf: score threshold of the raw detector (the false-positive filters come after).
         iou: NMS IoU threshold.
         max_det: at most this many detections per image.
     """
 
-    def __init__(self, weights: str | Path | None = None, *, imgsz: int = 640, conf: float = 0.25,
+    def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = 0.25,
                  iou: float = 0.6, max_det: int = 100) -> None:
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
         self.model = _load_yolo(self.weights)
-        self.imgsz, self.conf, self.iou, self.max_det = imgsz, conf, iou, max_det
+        trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
+        self.imgsz = int(imgsz or trained_at)
+        self.conf, self.iou, self.max_det = conf, iou, max_det
 
     def predict(self, image: np.ndarray) -> np.ndarray:
         """Detect objects in one RGB uint8 (H, W, 3) image.

@@ -4,8 +4,9 @@ Pegs and poles are prisms standing upright on the board (z = ``board_z``). Their
 unreliable where it matters (glints on bright plastic, holes along edges, the liquid hides the
 lower part), so the estimator uses each cue for what it is good at:
 
-1. Height of the top face: a robust upper mode of the world heights of the depth points inside
-   the mask (after the optional dilate-and-fill of :mod:`vision.depth_fill`). A top within
+1. Height of the top face: a robust upper mode of the world heights of the raw depth readings
+   inside the mask (the dilated-and-filled depth of :mod:`vision.depth_fill` only when there are
+   fewer than ``min_depth_points`` readings). A top within
    ``snap_to_board`` of the seated height snaps to it; with too few depth points the seated
    height is used as a prior and the confidence is lowered (``height_source`` says which).
 2. Position and yaw in the top plane: the prism model is fitted to the mask silhouette through
@@ -470,7 +471,10 @@ class PoseEstimator:
             filled, after = res.depth, res.valid_after_mask
         meta.update(mask_pixels=n_mask, valid_before=before, valid_after=after)
         if category == "tool":
-            return self._estimate_tool(mask, filled, camera, T, meta)
+            # Raw readings only: the shaft is a few pixels wide, so filled holes copy the
+            # background behind it and bend the PCA axis (measured: p95 pivot error 11 mm with
+            # filling, 5 mm without).
+            return self._estimate_tool(mask, raw, camera, T, meta)
         if category == "pole":
             return self._estimate_prism(mask, filled, raw, camera, T, occluders, ["pole"], meta)
         choice = shape or self.config.shape

@@ -1,0 +1,228 @@
+"""False-positive rates under blood turbulence, stage by stage (the paper's experiment).
+
+For each turbulence level the detector runs on test sequences, then each stage of the stack in
+order: ``raw`` (detector at a permissive threshold), ``score`` (+ per-class score threshold),
+``area`` (+ board-ROI filter), ``shape`` (+ aspect-ratio filter), ``presence`` (+ the tracker's
+presence confidence: what confirmed tracks report). Definitions, per level, stage and class:
+
+* a detection is a true positive if it matches a visible ground-truth instance of its class with
+  IoU >= 0.5, one to one (greedy in order of decreasing score); otherwise a false positive;
+* ``fp_ratio`` = FP / all detections (0 when there are none); ``fp_per_frame`` = FP / frames;
+* ``recall`` = TP / ground-truth instances; ``precision`` = TP / detections (1 when none).
+
+Ground-truth instances are the annotated ones (at least ``min_visible_pixels`` visible).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+CLASS_NAMES = ("peg", "pole", "tool")
+STAGES = ("raw", "score", "area", "shape", "presence")
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU (N, M) of xyxy boxes a (N, 4) and b (M, 4)."""
+    tl = np.maximum(a[:, None, :2], b[None, :, :2])
+    br = np.minimum(a[:, None, 2:4], b[None, :, 2:4])
+    inter = np.prod(np.clip(br - tl, 0, None), axis=2)
+    area_a = np.prod(np.clip(a[:, 2:4] - a[:, :2], 0, None), axis=1)
+    area_b = np.prod(np.clip(b[:, 2:4] - b[:, :2], 0, None), axis=1)
+    return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-12)
+
+
+def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
+    """bool (N,): which detections (N, 6) are true positives, greedy by score, same class, 1-to-1."""
+    tp = np.zeros(len(dets), bool)
+    if len(dets) == 0 or len(gt_boxes) == 0:
+        return tp
+    iou = box_iou(dets[:, :4], gt_boxes)
+    iou[dets[:, 5][:, None].astype(int) != gt_cls[None].astype(int)] = 0.0
+    taken = np.zeros(len(gt_boxes), bool)
+    for i in np.argsort(-dets[:, 4], kind="stable"):
+        cand = np.where(taken, -1.0, iou[i])
+        j = int(np.argmax(cand))
+        if cand[j] >= iou_threshold:
+            tp[i] = True
+            taken[j] = True
+    return tp
+
+
+@dataclass
+class Counts:
+    """Running totals per class (index = class)."""
+
+    dets: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+    tp: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+    gt: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+    frames: int = 0
+
+    def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray) -> None:
+        cls = dets[:, 5].astype(int) if len(dets) else np.zeros(0, int)
+        self.dets += np.bincount(cls, minlength=3)[:3]
+        self.tp += np.bincount(cls[tp], minlength=3)[:3]
+        self.gt += np.bincount(gt_cls.astype(int), minlength=3)[:3]
+        self.frames += 1
+
+    @staticmethod
+    def _metrics(dets: int, tp: int, gt: int, frames: int) -> dict:
+        fp = dets - tp
+        return {"detections": int(dets), "tp": int(tp), "fp": int(fp), "gt": int(gt), "frames": int(frames),
+                "fp_ratio": fp / dets if dets else 0.0, "fp_per_frame": fp / frames if frames else 0.0,
+                "recall": tp / gt if gt else float("nan"), "precision": tp / dets if dets else 1.0}
+
+    def summary(self) -> dict:
+        out = self._metrics(self.dets.sum(), self.tp.sum(), self.gt.sum(), self.frames)
+        out["per_class"] = {n: self._metrics(self.dets[i], self.tp[i], self.gt[i], self.frames)
+                            for i, n in enumerate(CLASS_NAMES)}
+        return out
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    sequence: int
+    frame: int            # 0-based within its sequence
+    boxes: np.ndarray     # (G, 4) xyxy visible boxes
+    cls: np.ndarray       # (G,) 0 peg, 1 pole, 2 tool
+    ids: np.ndarray       # (G,) instance ids (MOT track ids)
+
+
+def load_truth(dataset: Path, split: str = "test") -> tuple[list[Path], list[FrameTruth], list[float]]:
+    """Image paths, per-frame ground truth and turbulence, in (sequence, frame) order."""
+    coco = json.loads((Path(dataset) / "annotations" / f"{split}.json").read_text())
+    anns: dict[int, list] = {}
+    for a in coco["annotations"]:
+        anns.setdefault(a["image_id"], []).append(a)
+    images = sorted(coco["images"], key=lambda im: (im.get("sequence") or 0, im.get("frame_in_sequence") or 0, im["id"]))
+    paths, truths, turb = [], [], []
+    for im in images:
+        a = anns.get(im["id"], [])
+        boxes = np.array([[b["bbox"][0], b["bbox"][1], b["bbox"][0] + b["bbox"][2], b["bbox"][1] + b["bbox"][3]]
+                          for b in a], float).reshape(-1, 4)
+        truths.append(FrameTruth(im.get("sequence") or 0, im.get("frame_in_sequence") or 0, boxes,
+                                 np.array([b["category_id"] - 1 for b in a], int),
+                                 np.array([b["instance_id"] for b in a], int)))
+        paths.append(Path(dataset) / im["file_name"])
+        turb.append(float(im.get("turbulence", 0.0)))
+    return paths, truths, turb
+
+
+def stage_outputs(dets: np.ndarray, filter_cfg, tracker) -> dict[str, np.ndarray]:
+    """Detections (K, 6) after each cumulative stage for one frame; ``tracker`` is updated."""
+    from vision.filters import apply_filters
+
+    d = np.asarray(dets, float).reshape(-1, 6)
+    _, reports, _ = apply_filters(d, filter_cfg)
+    out = {"raw": d}
+    alive = np.ones(len(d), bool)
+    for r in reports:
+        alive[r.removed_index] = False
+        out[r.name] = d[alive]
+    tr = tracker.update(out["shape"].astype(np.float64))
+    t = tr.tracks
+    # what a confirmed track reports: its box, the score of its last detection, its class
+    out["presence"] = np.column_stack([t[:, :4], t[:, 5], t[:, 6]]) if len(t) else np.zeros((0, 6))
+    out["_tracks"] = t
+    return out
+
+
+def evaluate_level(paths: list[Path], truths: list[FrameTruth], detections: list[np.ndarray], filter_cfg,
+                   tracker_factory) -> tuple[dict, dict[int, list[tuple[int, np.ndarray]]]]:
+    """Counts per stage for one turbulence level; also the presence-stage tracks per sequence."""
+    counts = {s: Counts() for s in STAGES}
+    tracks: dict[int, list] = {}
+    tracker, current = None, None
+    for truth, dets in zip(truths, detections):
+        if truth.sequence != current:
+            tracker, current = tracker_factory(), truth.sequence
+        outs = stage_outputs(dets, filter_cfg, tracker)
+        for s in STAGES:
+            counts[s].add(outs[s], match_frame(outs[s], truth.boxes, truth.cls), truth.cls)
+        tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs["_tracks"]))
+    return {s: c.summary() for s, c in counts.items()}, tracks
+
+
+def plot(result: dict, path: Path) -> None:
+    """FP ratio vs turbulence (one line per stage) beside recall vs turbulence."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    levels = [float(v) for v in result["levels"]]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for s in result["stages"]:
+        m = [result["metrics"][lv][s] for lv in result["levels"]]
+        axes[0].plot(levels, [x["fp_ratio"] for x in m], marker="o", label=s)
+        axes[1].plot(levels, [x["recall"] for x in m], marker="o", label=s)
+    axes[0].set(xlabel="turbulence", ylabel="FP / detections", title="false-positive ratio")
+    axes[1].set(xlabel="turbulence", ylabel="TP / ground truth", title="recall", ylim=(0, 1.02))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(title="stage (cumulative)")
+    fig.suptitle(result.get("title", "false positives under blood turbulence"))
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_outputs(result: dict, out: Path) -> None:
+    """fp.json, fp.csv, fp.png and report.md under ``out``."""
+    from common.files import atomic_write_json, atomic_write_text
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "fp.json", _finite(result))
+    rows = ["level,stage,class,detections,tp,fp,gt,frames,fp_ratio,fp_per_frame,recall,precision"]
+    for lv in result["levels"]:
+        for s in result["stages"]:
+            m = result["metrics"][lv][s]
+            for name, x in [("all", m), *m["per_class"].items()]:
+                rows.append(f"{lv},{s},{name},{x['detections']},{x['tp']},{x['fp']},{x['gt']},{x['frames']},"
+                            f"{x['fp_ratio']:.4f},{x['fp_per_frame']:.4f},{x['recall']:.4f},{x['precision']:.4f}")
+    atomic_write_text(out / "fp.csv", "\n".join(rows) + "\n")
+    plot(result, out / "fp.png")
+    atomic_write_text(out / "report.md", report_markdown(result))
+
+
+def report_markdown(result: dict) -> str:
+    lines = [f"# {result.get('title', 'False positives under blood turbulence')}", "",
+             f"Command: `{result.get('command', '')}`  ", f"Seed: {result.get('seed')}  ",
+             f"Weights: {result.get('weights')}  ", f"Versions: {result.get('versions')}", "",
+             "FP ratio = FP / all detections; recall = TP / visible ground-truth instances; a TP needs "
+             "IoU >= 0.5 with a same-class instance, one to one. Stages are cumulative.", "",
+             "| turbulence | " + " | ".join(f"{s} FP ratio / recall" for s in result["stages"]) + " |",
+             "|---" * (len(result["stages"]) + 1) + "|"]
+    for lv in result["levels"]:
+        cells = [f"{result['metrics'][lv][s]['fp_ratio']:.3f} / {result['metrics'][lv][s]['recall']:.3f}"
+                 for s in result["stages"]]
+        lines.append(f"| {lv} | " + " | ".join(cells) + " |")
+    lines += ["", "Per class (full stack = presence stage):", "",
+              "| turbulence | class | FP ratio | FP/frame | recall | precision |", "|---|---|---|---|---|---|"]
+    for lv in result["levels"]:
+        for name, x in result["metrics"][lv]["presence"]["per_class"].items():
+            lines.append(f"| {lv} | {name} | {x['fp_ratio']:.3f} | {x['fp_per_frame']:.3f} | {x['recall']:.3f} | "
+                         f"{x['precision']:.3f} |")
+    if result.get("tracking"):
+        lines += ["", "Tracking (all classes, trackeval):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",
+                  "|---|---|---|---|---|---|"]
+        for lv, t in result["tracking"].items():
+            for mode, m in t.items():
+                lines.append(f"| {lv} | {mode} | {m['HOTA']:.3f} | {m['MOTA']:.3f} | {m['IDF1']:.3f} | {m['IDSW']} |")
+    lines += ["", "![FP ratio and recall vs turbulence](fp.png)", ""]
+    return "\n".join(lines)
+
+
+def _finite(obj):
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj

@@ -1,0 +1,118 @@
+"""``asap eval fp``: the turbulence sweep behind evaluation/fp_rates.py, end to end.
+
+Generates (or reads) test sequences per turbulence level with a seed disjoint from training
+(the same seed at every level, so the scenes differ only in the blood's turbulence), runs the
+detector, every stage and the tracker, and writes fp.json, fp.csv, fp.png and report.md.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evaluation.fp_rates import STAGES, evaluate_level, load_truth, write_outputs
+
+
+@dataclass(frozen=True)
+class FpSweepRequest:
+    out: Path
+    levels: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+    sequences: int = 2
+    frames: int = 60
+    seed: int = 9000
+    weights: Path | None = None
+    data: Path | None = None
+    raw_conf: float = 0.1
+    workers: int = 2
+    size: tuple[int, int] = (640, 480)
+    progress: bool = True
+    title: str = "False positives under blood turbulence"
+
+
+def _level_dir(root: Path, level: float) -> Path:
+    return root / f"turb_{level:.2f}"
+
+
+def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
+    """One test dataset per level; reused when an earlier run made the same one."""
+    from synthetic.generate import GenerateRequest, generate
+
+    if req.data is not None:
+        found = {}
+        for d in sorted(p for p in Path(req.data).iterdir() if (p / "meta.json").is_file()) or [Path(req.data)]:
+            meta = json.loads((d / "meta.json").read_text())
+            lo, hi = meta["turbulence"]
+            if lo != hi:
+                raise ValueError(f"{d}: the sweep needs one turbulence level per dataset, got {lo}..{hi}")
+            found[f"{lo:.2f}"] = d
+        if not found:
+            raise ValueError(f"no datasets (folders with meta.json) under {req.data}")
+        return found
+    out = {}
+    for level in req.levels:
+        d = _level_dir(req.out / "data", level)
+        d.parent.mkdir(parents=True, exist_ok=True)
+        meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").is_file() else {}
+        same = (meta.get("seed") == req.seed and meta.get("sequences") == req.sequences
+                and meta.get("frames_per_sequence") == req.frames and meta.get("turbulence") == [level, level]
+                and meta.get("size") == list(req.size))
+        if not same:
+            generate(GenerateRequest(out=d, frames=req.frames, seed=req.seed, turbulence=(level, level),
+                                     size=req.size, split="test", sequence=True, sequences=req.sequences,
+                                     workers=req.workers, overwrite=True, progress=req.progress))
+        out[f"{level:.2f}"] = d
+    return out
+
+
+def run_fp_sweep(req: FpSweepRequest) -> dict:
+    from tqdm import tqdm
+
+    from evaluation.tracking_metrics import evaluate_tracking
+    from tracking import MotTable, Sort, read_mot
+    from vision.detector import Detector
+    from vision.filters import FilterConfig
+    from vision.images import read_rgb
+
+    for lv in req.levels:
+        if not 0.0 <= lv <= 1.0:
+            raise ValueError(f"turbulence levels must lie in [0, 1], got {lv}")
+    datasets = ensure_datasets(req)
+    detector = Detector(req.weights, conf=req.raw_conf)
+    filter_cfg = FilterConfig()
+    result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
+              "seed": req.seed, "raw_conf": req.raw_conf, "weights": str(detector.weights),
+              "sequences": req.sequences, "frames_per_sequence": req.frames,
+              "command": " ".join(["asap", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("asap") else None,
+              "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
+                             "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
+                             "match": "IoU >= 0.5, same class, one to one, greedy by score"},
+              "versions": {"python": platform.python_version(),
+                           **{p: importlib.metadata.version(p) for p in ("numpy", "torch", "ultralytics", "mujoco")}}}
+    t0 = time.perf_counter()
+    for level, d in datasets.items():
+        paths, truths, _ = load_truth(d)
+        dets = [detector.predict(read_rgb(p)) for p in tqdm(paths, desc=f"detect turbulence {level}",
+                                                            unit="frame", disable=not req.progress)]
+        metrics, tracks_on = evaluate_level(paths, truths, dets, filter_cfg, lambda: Sort())
+        _, tracks_off = evaluate_level(paths, truths, dets, filter_cfg, lambda: Sort(presence=False))
+        result["metrics"][level] = metrics
+        per_mode = {}
+        for mode, tracks in (("on", tracks_on), ("off", tracks_off)):
+            scores = []
+            for seq, frames in sorted(tracks.items()):
+                gt = read_mot(d / "mot" / f"seq{seq:04d}" / "gt" / "gt.txt")
+                res = MotTable.from_tracks(frames, with_class=False)
+                scores.append(evaluate_tracking(gt, res, num_frames=len(frames)))
+            per_mode[mode] = {k: (float(np.mean([s[k] for s in scores])) if k != "IDSW" else int(sum(s[k] for s in scores)))
+                              for k in ("HOTA", "MOTA", "IDF1", "IDSW")}
+        result["tracking"][level] = per_mode
+    result["seconds"] = round(time.perf_counter() - t0, 1)
+    write_outputs(result, req.out)
+    return result

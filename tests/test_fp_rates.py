@@ -1,0 +1,99 @@
+"""evaluation/fp_rates: each stage's accounting on hand-built sequences."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from evaluation.fp_rates import STAGES, FrameTruth, evaluate_level, match_frame, write_outputs
+from tracking import Sort
+from vision.filters import FilterConfig
+
+N_FRAMES = 20
+
+
+def _scene():
+    """12 poles in a 2x6 grid and 2 pegs: boxes (G, 4), classes, ids."""
+    boxes, cls = [], []
+    for gx in (100, 140, 400, 440):
+        for gy in (100, 150, 200):
+            boxes.append([gx - 4, gy - 8, gx + 4, gy + 8])
+            cls.append(1)
+    boxes += [[90, 90, 112, 112], [390, 190, 412, 212]]
+    cls += [0, 0]
+    return np.array(boxes, float), np.array(cls), np.arange(1, len(cls) + 1)
+
+
+def _truths():
+    boxes, cls, ids = _scene()
+    return [FrameTruth(0, k, boxes, cls, ids) for k in range(N_FRAMES)]
+
+
+def _perfect(extra=None):
+    boxes, cls, _ = _scene()
+    out = []
+    for k in range(N_FRAMES):
+        d = np.column_stack([boxes, np.full(len(boxes), 0.9), cls])
+        if extra is not None and extra(k) is not None:
+            d = np.vstack([d, extra(k)])
+        out.append(d)
+    return out
+
+
+def _run(dets):
+    truths = _truths()
+    metrics, _ = evaluate_level([None] * len(truths), truths, dets, FilterConfig(), lambda: Sort())
+    return metrics
+
+
+def test_perfect_detector_has_no_false_positives_and_full_recall():
+    m = _run(_perfect())
+    for s in ("raw", "score", "area", "shape"):
+        assert m[s]["fp_ratio"] == 0.0 and m[s]["recall"] == 1.0 and m[s]["precision"] == 1.0
+    # the presence stage reports an object from its 5th frame on (confirmation latency)
+    assert m["presence"]["fp_ratio"] == 0.0
+    assert m["presence"]["recall"] == pytest.approx((N_FRAMES - 4) / N_FRAMES)
+
+
+def test_false_positive_outside_the_roi_is_removed_by_the_area_stage():
+    m = _run(_perfect(lambda k: np.array([[600, 400, 622, 422, 0.9, 0]])))
+    assert m["raw"]["fp"] == N_FRAMES and m["score"]["fp"] == N_FRAMES
+    assert m["area"]["fp"] == 0 and m["area"]["recall"] == 1.0
+
+
+def test_sliver_is_removed_by_the_shape_stage():
+    m = _run(_perfect(lambda k: np.array([[200, 150, 240, 156, 0.9, 0]])))   # inside the ROI, w/h ~ 6.7
+    assert m["area"]["fp"] == N_FRAMES and m["shape"]["fp"] == 0
+
+
+def test_two_frame_flicker_is_removed_by_the_presence_stage():
+    flicker = lambda k: np.array([[250, 140, 270, 160, 0.9, 0]]) if k in (6, 7) else None  # noqa: E731
+    m = _run(_perfect(flicker))
+    assert m["shape"]["fp"] == 2 and m["presence"]["fp"] == 0
+
+
+def test_low_scores_are_removed_by_the_score_stage():
+    m = _run(_perfect(lambda k: np.array([[250, 140, 270, 160, 0.05, 0]])))
+    assert m["raw"]["fp"] == N_FRAMES and m["score"]["fp"] == 0
+    assert m["raw"]["fp_ratio"] == pytest.approx(1 / 15) and m["raw"]["fp_per_frame"] == 1.0
+
+
+def test_matching_is_one_to_one_and_class_aware():
+    gt = np.array([[0, 0, 10, 10]], float)
+    dets = np.array([[0, 0, 10, 10, 0.9, 0], [0, 0, 10, 10, 0.8, 0], [0, 0, 10, 10, 0.95, 1]])
+    np.testing.assert_array_equal(match_frame(dets, gt, np.array([0])), [True, False, False])
+
+
+def test_outputs_and_json_schema(tmp_path):
+    m = _run(_perfect())
+    result = {"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "tracking": {}, "seed": 1}
+    write_outputs(result, tmp_path)
+    fp = json.loads((tmp_path / "fp.json").read_text())
+    assert fp["levels"] == ["0.50"] and fp["stages"] == list(STAGES)
+    for s in STAGES:
+        assert {"fp_ratio", "fp_per_frame", "recall", "precision"} <= set(fp["metrics"]["0.50"][s])
+        assert set(fp["metrics"]["0.50"][s]["per_class"]) == {"peg", "pole", "tool"}
+    assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 21
+    assert "FP ratio" in (tmp_path / "report.md").read_text()
