@@ -22,6 +22,7 @@ bench: setup
 	$(PY) benchmarks/bench_generate.py --json bench/generate.json
 	$(PY) benchmarks/bench_tracking.py --json bench/tracking.json
 	$(PY) benchmarks/bench_vision.py --json bench/vision.json
+	$(PY) benchmarks/bench_pose.py --json bench/pose.json
 
 clean:
 	rm -rf out bench .pytest_cache
