@@ -117,11 +117,11 @@ def write_reports(result: dict, out_dir, json_path=None) -> None:
     """detection.json, detection.csv (level, class, images, AP50, AP50_95[, mask_AP50]) and detection.md."""
     from pathlib import Path
 
-    from common.files import atomic_write_json, atomic_write_text
+    from common.files import atomic_write_json, atomic_write_text, json_safe
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(Path(json_path) if json_path else out_dir / "detection.json", _nan_to_none(result))
+    atomic_write_json(Path(json_path) if json_path else out_dir / "detection.json", json_safe(result))
     has_segm = "segm" in result["overall"]
     lines = ["level,class,images,AP50,AP50_95" + (",mask_AP50" if has_segm else "")]
     for level, e in list(result["levels"].items()) + [("overall", result["overall"])]:
@@ -133,13 +133,3 @@ def write_reports(result: dict, out_dir, json_path=None) -> None:
             lines.append(row)
     atomic_write_text(out_dir / "detection.csv", "\n".join(lines) + "\n")
     atomic_write_text(out_dir / "detection.md", "```\n" + format_table(result) + "\n```\n")
-
-
-def _nan_to_none(obj):
-    if isinstance(obj, dict):
-        return {k: _nan_to_none(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_nan_to_none(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj

@@ -21,18 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tracking.boxes import iou_matrix
+
 CLASS_NAMES = ("peg", "pole", "tool")
 STAGES = ("raw", "score", "area", "shape", "presence")
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU (N, M) of xyxy boxes a (N, 4) and b (M, 4)."""
-    tl = np.maximum(a[:, None, :2], b[None, :, :2])
-    br = np.minimum(a[:, None, 2:4], b[None, :, 2:4])
-    inter = np.prod(np.clip(br - tl, 0, None), axis=2)
-    area_a = np.prod(np.clip(a[:, 2:4] - a[:, :2], 0, None), axis=1)
-    area_b = np.prod(np.clip(b[:, 2:4] - b[:, :2], 0, None), axis=1)
-    return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-12)
 
 
 def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
@@ -40,7 +32,7 @@ def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_
     tp = np.zeros(len(dets), bool)
     if len(dets) == 0 or len(gt_boxes) == 0:
         return tp
-    iou = box_iou(dets[:, :4], gt_boxes)
+    iou = iou_matrix(dets[:, :4], gt_boxes)
     iou[dets[:, 5][:, None].astype(int) != gt_cls[None].astype(int)] = 0.0
     taken = np.zeros(len(gt_boxes), bool)
     for i in np.argsort(-dets[:, 4], kind="stable"):
@@ -174,10 +166,10 @@ def plot(result: dict, path: Path) -> None:
 
 def write_outputs(result: dict, out: Path) -> None:
     """fp.json, fp.csv, fp.png and report.md under ``out``."""
-    from common.files import atomic_write_json, atomic_write_text
+    from common.files import atomic_write_json, atomic_write_text, json_safe
 
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "fp.json", _finite(result))
+    atomic_write_json(out / "fp.json", json_safe(result))
     rows = ["level,stage,class,detections,tp,fp,gt,frames,fp_ratio,fp_per_frame,recall,precision"]
     for lv in result["levels"]:
         for s in result["stages"]:
@@ -216,13 +208,3 @@ def report_markdown(result: dict) -> str:
                 lines.append(f"| {lv} | {mode} | {m['HOTA']:.3f} | {m['MOTA']:.3f} | {m['IDF1']:.3f} | {m['IDSW']} |")
     lines += ["", "![FP ratio and recall vs turbulence](fp.png)", ""]
     return "\n".join(lines)
-
-
-def _finite(obj):
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj

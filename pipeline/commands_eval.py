@@ -218,7 +218,7 @@ _SUBCOMMANDS = (_register_tracking, _register_detection, _register_fp, _register
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``eval`` command group to the ``asap`` subparsers."""
-    p = sub.add_parser("eval", help="evaluate results (tracking, ...)", description=__doc__)
+    p = sub.add_parser("eval", help="evaluate results: tracking, detection AP, FP rates under turbulence, pose error", description=__doc__)
     eval_sub = p.add_subparsers(dest="eval_command", metavar="WHAT")
     eval_sub.required = True
     for add in _SUBCOMMANDS:

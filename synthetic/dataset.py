@@ -25,9 +25,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from pycocotools import mask as mask_utils
 
 from common.files import atomic_write_json, atomic_write_text
+from common.rle import encode_rle
 from synthetic.config import CATEGORIES
 from synthetic.ground_truth import InstanceTruth, mask_box
 
@@ -63,13 +63,6 @@ def depth_to_png16(depth: np.ndarray) -> np.ndarray:
 def png16_to_depth(png: np.ndarray) -> np.ndarray:
     """uint16 millimetres to float32 metres."""
     return png.astype(np.float32) / 1000.0
-
-
-def encode_rle(mask: np.ndarray) -> dict:
-    """COCO compressed RLE of a bool (H, W) mask, with ``counts`` as a str (JSON-ready)."""
-    rle = mask_utils.encode(np.asfortranarray(mask).view(np.uint8))
-    rle["counts"] = rle["counts"].decode("ascii")
-    return rle
 
 
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,

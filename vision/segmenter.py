@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.rle import encode_rle
+from tracking.boxes import iou_matrix
 from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError
 from vision.images import check_rgb
 
@@ -67,14 +69,6 @@ class SegmentationResult:
 
     def __len__(self) -> int:
         return len(self.scores)
-
-
-def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    tl = np.maximum(a[:, None, :2], b[None, :, :2])
-    br = np.minimum(a[:, None, 2:4], b[None, :, 2:4])
-    inter = np.prod(np.clip(br - tl, 0, None), axis=2)
-    area = lambda x: np.prod(np.clip(x[:, 2:4] - x[:, :2], 0, None), axis=1)  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None] - inter, 1e-9)
 
 
 class Segmenter:
@@ -126,12 +120,10 @@ class Segmenter:
 
         A detection with no instance above ``min_iou`` gets an empty mask.
         """
-        from pycocotools import mask as mask_utils
-
         seg = self.predict(image)
         h, w = image.shape[:2]
         out = []
-        iou = _box_iou(np.asarray(dets)[:, :4], seg.boxes) if len(seg) and len(dets) else np.zeros((len(dets), 0))
+        iou = iou_matrix(np.asarray(dets)[:, :4], seg.boxes)
         for i, det in enumerate(dets):
             m = np.zeros((h, w), bool)
             if iou.shape[1]:
@@ -140,9 +132,7 @@ class Segmenter:
                 j = int(np.argmax(cand))
                 if cand[j] >= min_iou:
                     m = seg.masks[j]
-            rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
-            rle["counts"] = rle["counts"].decode("ascii")
-            out.append(rle)
+            out.append(encode_rle(m))
         return out
 
 
