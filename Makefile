@@ -14,9 +14,13 @@ setup:
 test: setup
 	$(PY) -m pytest tests
 
+# The main job on built-in defaults: a small held-out dataset with its preview sheet, the shipped
+# detector on it (COCO results + overlays), and a short false-positive sweep under turbulence.
 demo: setup
-	$(ASAP) generate peg --frames 24 --out $(DEMO_OUT)/dataset --seed 0 --workers 2 --preview --overwrite
-	@echo "demo: open $(DEMO_OUT)/dataset/preview.png"
+	$(ASAP) generate peg --frames 24 --out $(DEMO_OUT)/dataset --seed 7 --split test --workers 2 --preview --overwrite
+	$(ASAP) detect --source $(DEMO_OUT)/dataset --out $(DEMO_OUT)/detect --quiet
+	$(ASAP) eval fp --turbulence 0,0.5,1 --sequences 1 --frames 30 --out $(DEMO_OUT)/fp --quiet
+	@echo "demo: look at $(DEMO_OUT)/dataset/preview.png, $(DEMO_OUT)/detect/overlays/ and $(DEMO_OUT)/fp/report.md"
 
 bench: setup
 	$(PY) benchmarks/bench_generate.py --json bench/generate.json

@@ -34,9 +34,11 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         return from_dict(annotation, value, where=where)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
-        if value is None:
+        if value is None and type(None) in typing.get_args(annotation):
             return None
         return _coerce(value, args[0], where)
+    if value is None:
+        raise ConfigError(f"{where}: a value is required, got null")
     if origin is tuple and isinstance(value, (list, tuple)):
         args = typing.get_args(annotation)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -44,8 +46,10 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         if len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
         return tuple(_coerce(v, a, where) for v, a in zip(value, args))
-    if annotation is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
+    if annotation is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
     if annotation is int and isinstance(value, bool):
         raise ConfigError(f"{where}: expected an integer, got {value!r}")
     if annotation in (int, str, bool) and not isinstance(value, annotation):

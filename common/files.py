@@ -42,3 +42,14 @@ def json_safe(obj: Any) -> Any:
 def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2) -> None:
     """JSON with sorted keys, so the same object always gives the same bytes."""
     atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=True) + "\n")
+
+
+def install_file(src: str | Path, dst: str | Path) -> None:
+    """Copy ``src`` to ``dst`` through a temporary name, so ``dst`` is never half-written."""
+    import shutil
+
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)

@@ -15,7 +15,9 @@ from collections import defaultdict
 
 import numpy as np
 
-CATEGORY_NAMES = {1: "peg", 2: "pole", 3: "tool"}
+from vision.detector import CLASS_NAMES
+
+CATEGORY_NAMES = {i + 1: name for i, name in enumerate(CLASS_NAMES)}   # COCO category ids
 
 
 def turbulence_groups(images: list[dict], max_levels: int = 8) -> dict[str, list[int]]:
@@ -73,11 +75,16 @@ def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = 
     cat_ids = sorted(CATEGORY_NAMES)
     result: dict = {"levels": {}}
     if not dets:
-        empty = {name: {"AP50": 0.0, "AP50_95": 0.0} for name in ["all", *CATEGORY_NAMES.values()]}
+        # nothing detected: AP 0 where there is ground truth, NaN where there is none (as COCOeval)
         for level, ids in groups.items():
-            entry = {"images": len(ids), "bbox": empty}
+            idset = set(ids)
+            present = {a["category_id"] for a in gt_dict["annotations"] if a["image_id"] in idset}
+            per = {CATEGORY_NAMES[c]: ({"AP50": 0.0, "AP50_95": 0.0} if c in present
+                                       else {"AP50": float("nan"), "AP50_95": float("nan")}) for c in cat_ids}
+            per["all"] = {"AP50": 0.0, "AP50_95": 0.0} if present else {"AP50": float("nan"), "AP50_95": float("nan")}
+            entry = {"images": len(ids), "bbox": per}
             if masks:
-                entry["segm"] = empty
+                entry["segm"] = per
             result["levels"][level] = entry
         result["overall"] = result["levels"].pop("all")
         return result

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tracking.boxes import iou_matrix
+from tracking.boxes import iou_matrix, xywh_to_xyxy
+from vision.detector import CLASS_NAMES
 
-CLASS_NAMES = ("peg", "pole", "tool")
 STAGES = ("raw", "score", "area", "shape", "presence")
 
 
@@ -80,7 +80,6 @@ class FrameTruth:
     frame: int            # 0-based within its sequence
     boxes: np.ndarray     # (G, 4) xyxy visible boxes
     cls: np.ndarray       # (G,) 0 peg, 1 pole, 2 tool
-    ids: np.ndarray       # (G,) instance ids (MOT track ids)
 
 
 def load_truth(dataset: Path, split: str = "test") -> tuple[list[Path], list[FrameTruth], list[float]]:
@@ -93,11 +92,9 @@ def load_truth(dataset: Path, split: str = "test") -> tuple[list[Path], list[Fra
     paths, truths, turb = [], [], []
     for im in images:
         a = anns.get(im["id"], [])
-        boxes = np.array([[b["bbox"][0], b["bbox"][1], b["bbox"][0] + b["bbox"][2], b["bbox"][1] + b["bbox"][3]]
-                          for b in a], float).reshape(-1, 4)
+        boxes = xywh_to_xyxy([b["bbox"] for b in a])
         truths.append(FrameTruth(im.get("sequence") or 0, im.get("frame_in_sequence") or 0, boxes,
-                                 np.array([b["category_id"] - 1 for b in a], int),
-                                 np.array([b["instance_id"] for b in a], int)))
+                                 np.array([b["category_id"] - 1 for b in a], int)))
         paths.append(Path(dataset) / im["file_name"])
         turb.append(float(im.get("turbulence", 0.0)))
     return paths, truths, turb
@@ -122,7 +119,7 @@ def stage_outputs(dets: np.ndarray, filter_cfg, tracker) -> dict[str, np.ndarray
     return out
 
 
-def evaluate_level(paths: list[Path], truths: list[FrameTruth], detections: list[np.ndarray], filter_cfg,
+def evaluate_level(truths: list[FrameTruth], detections: list[np.ndarray], filter_cfg,
                    tracker_factory) -> tuple[dict, dict[int, list[tuple[int, np.ndarray]]]]:
     """Counts per stage for one turbulence level; also the presence-stage tracks per sequence."""
     counts = {s: Counts() for s in STAGES}

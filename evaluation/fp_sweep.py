@@ -29,6 +29,7 @@ class FpSweepRequest:
     seed: int = 9000
     weights: Path | None = None
     data: Path | None = None
+    filters: Path | None = None
     raw_conf: float = 0.1
     workers: int = 2
     size: tuple[int, int] = (640, 480)
@@ -45,26 +46,39 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
     from synthetic.generate import GenerateRequest, generate
 
     if req.data is not None:
+        root = Path(req.data)
+        dirs = [root] if (root / "meta.json").is_file() else sorted(p for p in root.iterdir() if (p / "meta.json").is_file())
+        if not dirs:
+            raise ValueError(f"no datasets (folders with meta.json) in {root}")
         found = {}
-        for d in sorted(p for p in Path(req.data).iterdir() if (p / "meta.json").is_file()) or [Path(req.data)]:
+        for d in dirs:
             meta = json.loads((d / "meta.json").read_text())
             lo, hi = meta["turbulence"]
             if lo != hi:
                 raise ValueError(f"{d}: the sweep needs one turbulence level per dataset, got {lo}..{hi}")
+            if not meta.get("sequence"):
+                raise ValueError(f"{d}: the sweep needs sequences (asap generate peg --sequence)")
+            if f"{lo:.2f}" in found:
+                raise ValueError(f"{d} and {found[f'{lo:.2f}']} have the same turbulence level {lo}")
             found[f"{lo:.2f}"] = d
-        if not found:
-            raise ValueError(f"no datasets (folders with meta.json) under {req.data}")
-        return found
+        return dict(sorted(found.items(), key=lambda kv: float(kv[0])))
     out = {}
     for level in req.levels:
         d = _level_dir(req.out / "data", level)
         d.parent.mkdir(parents=True, exist_ok=True)
         meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").is_file() else {}
+        from common.config import to_dict
+        from synthetic.config import DEFAULT_CONFIG, GeneratorConfig
+        from common.config import load_yaml
+
+        config = to_dict(load_yaml(GeneratorConfig, DEFAULT_CONFIG))
         same = (meta.get("seed") == req.seed and meta.get("sequences") == req.sequences
                 and meta.get("frames_per_sequence") == req.frames and meta.get("turbulence") == [level, level]
-                and meta.get("size") == list(req.size))
+                and meta.get("size") == list(req.size) and meta.get("config") == config
+                and meta.get("versions", {}).get("asap-vision") == importlib.metadata.version("asap-vision"))
         if not same:
             generate(GenerateRequest(out=d, frames=req.frames, seed=req.seed, turbulence=(level, level),
+                                     config=load_yaml(GeneratorConfig, DEFAULT_CONFIG),
                                      size=req.size, split="test", sequence=True, sequences=req.sequences,
                                      workers=req.workers, overwrite=True, progress=req.progress))
         out[f"{level:.2f}"] = d
@@ -85,10 +99,9 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
             raise ValueError(f"turbulence levels must lie in [0, 1], got {lv}")
     datasets = ensure_datasets(req)
     detector = Detector(req.weights, conf=req.raw_conf)
-    filter_cfg = FilterConfig()
+    filter_cfg = FilterConfig.load(req.filters)
     result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
-              "seed": req.seed, "raw_conf": req.raw_conf, "weights": str(detector.weights),
-              "sequences": req.sequences, "frames_per_sequence": req.frames,
+              "raw_conf": req.raw_conf, "weights": str(detector.weights), "datasets": {},
               "command": " ".join(["asap", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("asap") else None,
               "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
                              "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
@@ -97,11 +110,14 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
                            **{p: importlib.metadata.version(p) for p in ("numpy", "torch", "ultralytics", "mujoco")}}}
     t0 = time.perf_counter()
     for level, d in datasets.items():
+        meta = json.loads((d / "meta.json").read_text())
+        result["datasets"][level] = {"path": str(d), "seed": meta["seed"], "sequences": meta["sequences"],
+                                     "frames_per_sequence": meta["frames_per_sequence"]}
         paths, truths, _ = load_truth(d)
         dets = [detector.predict(read_rgb(p)) for p in tqdm(paths, desc=f"detect turbulence {level}",
                                                             unit="frame", disable=not req.progress)]
-        metrics, tracks_on = evaluate_level(paths, truths, dets, filter_cfg, lambda: Sort())
-        _, tracks_off = evaluate_level(paths, truths, dets, filter_cfg, lambda: Sort(presence=False))
+        metrics, tracks_on = evaluate_level(truths, dets, filter_cfg, lambda: Sort())
+        _, tracks_off = evaluate_level(truths, dets, filter_cfg, lambda: Sort(presence=False))
         result["metrics"][level] = metrics
         per_mode = {}
         for mode, tracks in (("on", tracks_on), ("off", tracks_off)):
@@ -113,6 +129,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
             per_mode[mode] = {k: (float(np.mean([s[k] for s in scores])) if k != "IDSW" else int(sum(s[k] for s in scores)))
                               for k in ("HOTA", "MOTA", "IDF1", "IDSW")}
         result["tracking"][level] = per_mode
-    result["seconds"] = round(time.perf_counter() - t0, 1)
-    write_outputs(result, req.out)
-    return result
+    seeds = sorted({v["seed"] for v in result["datasets"].values()})
+    result["seed"] = seeds[0] if len(seeds) == 1 else seeds
+    write_outputs(result, req.out)   # no timings in the files: a rerun gives the same bytes
+    return {**result, "seconds": round(time.perf_counter() - t0, 1)}

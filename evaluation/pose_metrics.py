@@ -26,9 +26,8 @@ import numpy as np
 from calibration.camera import CameraError, PinholeCamera
 from vision.pose import PoseEstimator, load_config, yaw_error
 
-LIQUID_ID, CLOT_ID = 65535, 65534
 SUBMERGED_BINS = ((0.0, 0.34), (0.34, 0.67), (0.67, 1.01))
-SEGMENTER_CLASSES = ("peg", "pole", "tool")
+from vision.detector import CLASS_NAMES as SEGMENTER_CLASSES  # noqa: E402
 
 
 class PoseEvalError(ValueError):
@@ -144,7 +143,7 @@ def evaluate_pose(root: str | Path, *, split: str | None = None, masks: str = "g
 
 
 def _evaluate_frame(root, split, pose_path, masks, estimator, segmenter, fail_mm, categories) -> list[dict]:
-    from synthetic.dataset import png16_to_depth  # format helper only
+    from synthetic.dataset import CLOT_ID, LIQUID_ID, png16_to_depth  # format helpers only
 
     try:
         meta = json.loads(pose_path.read_text())
@@ -159,7 +158,8 @@ def _evaluate_frame(root, split, pose_path, masks, estimator, segmenter, fail_mm
     gt_masks = [ids == o["instance_id"] for o in objs]
     turb = float(meta.get("turbulence", math.nan))
     if masks == "gt":
-        instances = (ids > 0) & (ids < CLOT_ID)
+        # every solid object occludes: instances and the tool shafts (not the liquid or clots)
+        instances = (ids > 0) & (ids != CLOT_ID) & (ids != LIQUID_ID)
         use = [(m, instances & ~m) for m in gt_masks]
     else:
         rgb = cv2.cvtColor(_read(root / "images" / split / f"{name}.png", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)

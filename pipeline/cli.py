@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
-        print("asap: interrupted; partial outputs were left under temporary names only", file=sys.stderr)
+        print("asap: interrupted; the outputs of this command are incomplete", file=sys.stderr)
         return 130
 
 

@@ -180,6 +180,7 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=9000, help="test seed (training used others)")
     p.add_argument("--data", type=Path, default=None, help="read datasets (one per level) instead of generating")
     p.add_argument("--raw-conf", type=float, default=0.1, help="score threshold of the raw detector stage")
+    p.add_argument("--filters", type=Path, default=None, help="filter YAML (default vision/filters.yaml)")
     p.add_argument("--workers", type=int, default=2, help="generator workers")
     p.add_argument("--out", type=Path, default=Path("out/eval_fp"), help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -197,9 +198,14 @@ def _run_fp(args: argparse.Namespace) -> int:
             raise ValueError("--turbulence needs at least one level")
         if args.sequences < 1 or args.frames < 2:
             raise ValueError("need --sequences >= 1 and --frames >= 2")
+        if args.data is not None and (args.turbulence != "0,0.25,0.5,0.75,1" or args.seed != 9000
+                                      or args.sequences != 2 or args.frames != 60):
+            raise ValueError("--data reads existing datasets: --turbulence, --seed, --sequences and --frames "
+                             "come from their meta.json and cannot be given too")
         result = run_fp_sweep(FpSweepRequest(out=args.out, levels=levels, sequences=args.sequences,
                                              frames=args.frames, seed=args.seed, weights=args.weights,
                                              data=args.data, raw_conf=args.raw_conf, workers=args.workers,
+                                             filters=args.filters,
                                              progress=not args.quiet))
     except (ValueError, GenerateError, WeightsError, FileNotFoundError) as exc:
         print(f"asap eval fp: error: {exc}", file=sys.stderr)

@@ -50,19 +50,19 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="worker processes (output bytes do not depend on it)")
     p.add_argument("--preview", action="store_true", help="write preview.png, a contact sheet to look at")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    p.add_argument("--config", type=Path, default=None, help="generator YAML overriding synthetic/peg.yaml")
+    p.add_argument("--config", type=Path, default=None, help="generator YAML (default synthetic/peg.yaml); keys left out keep the built-in defaults")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from common.config import ConfigError, load_yaml
-    from synthetic.config import GeneratorConfig
+    from synthetic.config import DEFAULT_CONFIG, GeneratorConfig
     from synthetic.generate import GenerateError, GenerateRequest, generate
     from synthetic.gl import GLBackendError
 
     try:
-        config = load_yaml(GeneratorConfig, args.config) if args.config else GeneratorConfig()
+        config = load_yaml(GeneratorConfig, args.config or DEFAULT_CONFIG)
         req = GenerateRequest(out=args.out, frames=args.frames, seed=args.seed, turbulence=args.turbulence,
                               size=args.size, split=args.split, sequence=args.sequence,
                               sequences=args.sequences, workers=args.workers, preview=args.preview,

@@ -26,6 +26,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="data-loader workers")
     p.add_argument("--fraction", type=float, default=1.0, help="fraction of the train split to use")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning) instead of scratch")
     p.add_argument("--install", action="store_true",
                    help="copy the best weights and their provenance to vision/weights/ (the default weights)")
     p.set_defaults(func=run_train_detector)
@@ -68,7 +69,7 @@ def run_train_detector(args: argparse.Namespace) -> int:
     try:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,
-                                             workers=args.workers, fraction=args.fraction))
+                                             workers=args.workers, fraction=args.fraction, init=args.init))
     except (FileNotFoundError, ValueError) as exc:
         print(f"asap train detector: error: {exc}", file=sys.stderr)
         return 2
@@ -82,9 +83,7 @@ def run_train_detector(args: argparse.Namespace) -> int:
 
 
 def run_train_segmenter(args: argparse.Namespace) -> int:
-    import shutil
-
-    from vision.segmenter import DEFAULT_WEIGHTS, SegmenterTrainRequest, train_segmenter
+    from vision.segmenter import DEFAULT_WEIGHTS, Segmenter, SegmenterTrainRequest, train_segmenter
 
     try:
         meta = train_segmenter(SegmenterTrainRequest(data=args.data, out=args.out, backbone=args.backbone,
@@ -97,9 +96,7 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
     print(f"trained Mask R-CNN ({args.backbone}) on {meta['train_images']} images: final loss "
           f"{meta['final_loss']:.3f}; weights {args.out / 'segmenter.pt'}")
     if args.install:
-        DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(args.out / "segmenter.pt", DEFAULT_WEIGHTS)
-        shutil.copyfile(args.out / "train.json", DEFAULT_WEIGHTS.with_suffix(".json"))
+        Segmenter(args.out / "segmenter.pt").install()
         print(f"installed as the default segmenter weights ({DEFAULT_WEIGHTS})")
     return 0
 

@@ -75,6 +75,15 @@ def sample_blood(rng: np.random.Generator, cfg: BloodConfig, board: BoardConfig,
     half = np.array(board.size) / 2
     drift_dir = rng.uniform(0, 2 * np.pi)
     drift = cfg.drift_speed * T * np.array([np.cos(drift_dir), np.sin(drift_dir)])
+    # Clot arrays are always drawn at full size and cut to n_clots afterwards, so the number of
+    # draws (and everything drawn after the blood) does not depend on the turbulence: the same
+    # seed gives the same scene at every level.
+    K = cfg.max_clots
+    clot_xy = rng.uniform(-0.9, 0.9, (K, 2))[:n_clots] * half
+    clot_vel = drift + rng.normal(0, 0.004, (K, 2))[:n_clots] * T
+    clot_radius = rng.uniform(*cfg.clot_radius, K)[:n_clots]
+    clot_yaw = rng.uniform(0, 2 * np.pi, K)[:n_clots]
+    clot_spin = rng.normal(0, 0.5, K)[:n_clots]
     return BloodParams(
         level=level, rgba=rgba, specular=float(rng.uniform(*cfg.specular)), turbulence=T,
         half_size=half, wave_amp=amp, wave_vec=k, wave_omega=omega,
@@ -83,11 +92,8 @@ def sample_blood(rng: np.random.Generator, cfg: BloodConfig, board: BoardConfig,
         streaks=periodic_noise(rng, cfg.texture_size, 12.0),
         contrast=0.08 + 0.35 * T,
         drift=drift,
-        clot_xy=rng.uniform(-0.9, 0.9, (n_clots, 2)) * half,
-        clot_vel=drift + rng.normal(0, 0.004, (n_clots, 2)) * T,
-        clot_radius=rng.uniform(*cfg.clot_radius, n_clots),
-        clot_yaw=rng.uniform(0, 2 * np.pi, n_clots),
-        clot_spin=rng.normal(0, 0.5, n_clots),
+        clot_xy=clot_xy, clot_vel=clot_vel, clot_radius=clot_radius, clot_yaw=clot_yaw,
+        clot_spin=clot_spin,
     )
 
 

@@ -7,9 +7,11 @@ pairs sampled uniformly from the frame's RNG. ``synthetic/peg.yaml`` holds these
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from common.config import ConfigError
 
+DEFAULT_CONFIG = Path(__file__).with_name("peg.yaml")
 CATEGORIES = ("peg", "pole", "tool")  # YOLO class = index; COCO category_id = index + 1
 
 

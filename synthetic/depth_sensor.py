@@ -79,9 +79,8 @@ def simulate_depth(depth: np.ndarray, rgb: np.ndarray, liquid: np.ndarray, turbu
     invalid = ~valid | glint
     invalid |= edges & (drop < cfg.edge_dropout)
     invalid |= drop > 1.0 - cfg.random_dropout
-    # one draw decides the liquid loss too: its own slice of [0, 1) keeps the events independent
-    p_liquid = np.float32(cfg.liquid_dropout * turbulence)
-    invalid |= liquid & (drop >= cfg.edge_dropout) & (drop < cfg.edge_dropout + p_liquid * (1 - cfg.edge_dropout))
+    # a second draw for the liquid, independent of the edge/random losses above
+    invalid |= liquid & (rng.random(z.shape, dtype=np.float32) < np.float32(cfg.liquid_dropout * turbulence))
     if cfg.stereo_shadow:
         invalid |= stereo_shadow(depth, f, cfg.baseline)
     q = np.float32(cfg.quantization)

@@ -88,6 +88,8 @@ def validate(req: GenerateRequest) -> None:
         raise GenerateError(f"--sequences must be at least 1, got {req.sequences}")
     if req.sequence and req.frames < 2:
         raise GenerateError("a sequence needs at least 2 frames")
+    if req.sequence and req.config.board.n_pegs > 11:
+        raise GenerateError("a pick-and-place sequence needs a free pole: board.n_pegs must be at most 11")
     lo, hi = req.turbulence
     if not (0.0 <= lo <= 1.0 and 0.0 <= hi <= 1.0 and math.isfinite(lo) and math.isfinite(hi)):
         raise GenerateError(f"turbulence must lie in [0, 1], got {lo:g}..{hi:g}")
@@ -113,11 +115,17 @@ def validate(req: GenerateRequest) -> None:
 
 # ---------------------------------------------------------------------------- planning
 def assign_splits(n: int, seed: int, ratios: tuple[float, float, float]) -> list[str]:
-    """Split of each of ``n`` units: a seeded permutation cut by ``ratios`` (train, val, test)."""
-    n_train = int(round(n * ratios[0]))
-    n_val = int(round(n * ratios[1]))
-    n_train = min(n_train, n)
-    n_val = min(n_val, n - n_train)
+    """Split of each of ``n`` units: a seeded permutation cut by ``ratios`` (train, val, test).
+
+    A unit's content depends only on (seed, index); which split it lands in depends on ``n``
+    too (exact proportions need the whole permutation). ``--split`` fixes it for held-out sets.
+    """
+    exact = np.asarray(ratios, float) * n
+    counts = np.floor(exact).astype(int)
+    # largest remainder: the frames left over go to the splits that lost most to the floor
+    for i in np.argsort(-(exact - counts), kind="stable")[: n - counts.sum()]:
+        counts[i] += 1
+    n_train, n_val = int(counts[0]), int(counts[1])
     order = unit_rng(seed, SPLIT).permutation(n)
     split = ["test"] * n
     for rank, i in enumerate(order):

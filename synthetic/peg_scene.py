@@ -39,8 +39,8 @@ class PegBoardScene:
     Attributes:
         model, data: the MuJoCo model and data (kinematics only; no dynamics are stepped).
         instances: annotatable objects: pegs 1..n, poles, then tools, in this order.
-        geom_label: int32 (ngeom + 1,) maps geom id to instance id, LIQUID, CLOT or 0; index
-            ``-1`` (the last entry) is the background.
+        geom_label: int32 (ngeom + 1,) maps geom id to instance id, LIQUID, CLOT, SHAFT or 0;
+            index ``-1`` (the last entry) is the background.
     """
 
     def __init__(self, config: GeneratorConfig, width: int, height: int) -> None:

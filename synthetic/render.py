@@ -25,7 +25,8 @@ class RenderLayers:
         rgb: uint8 (H, W, 3).
         depth: float32 (H, W) metres along the optical axis, noise-free, liquid surface
             included; 0 where nothing was hit.
-        labels: int32 (H, W): instance id (>= 1), peg_scene.LIQUID, peg_scene.CLOT, or 0.
+        labels: int32 (H, W): instance id (>= 1), peg_scene.LIQUID, peg_scene.CLOT,
+            peg_scene.SHAFT (a tool's shaft), or 0.
         amodal: dict instance id -> bool (H, W) full silhouette ignoring every occluder.
     """
 

@@ -76,3 +76,11 @@ def test_edges_mark_both_sides_of_a_step():
     depth[:, 5:] = 0.4
     e = depth_edges(depth, 0.004)
     assert e[:, 4].all() and e[:, 5].all() and not e[:, :4].any() and not e[:, 6:].any()
+
+
+def test_liquid_loss_matches_the_config_with_default_edge_dropout():
+    depth = np.full((H, W), 0.45)
+    liquid = np.ones((H, W), bool)
+    out = simulate_depth(depth.astype(np.float32), np.full((H, W, 3), 100, np.uint8), liquid, 1.0,
+                         SensorConfig(random_dropout=0.0), np.random.default_rng(3), image_width=640)
+    assert (out == 0).mean() == pytest.approx(SensorConfig().liquid_dropout, abs=0.02)

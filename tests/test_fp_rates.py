@@ -28,7 +28,7 @@ def _scene():
 
 def _truths():
     boxes, cls, ids = _scene()
-    return [FrameTruth(0, k, boxes, cls, ids) for k in range(N_FRAMES)]
+    return [FrameTruth(0, k, boxes, cls) for k in range(N_FRAMES)]
 
 
 def _perfect(extra=None):
@@ -44,7 +44,7 @@ def _perfect(extra=None):
 
 def _run(dets):
     truths = _truths()
-    metrics, _ = evaluate_level([None] * len(truths), truths, dets, FilterConfig(), lambda: Sort())
+    metrics, _ = evaluate_level(truths, dets, FilterConfig(), lambda: Sort())
     return metrics
 
 

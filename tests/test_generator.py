@@ -237,3 +237,38 @@ def test_cli_generates(tmp_path):
     assert r.returncode == 0, r.stderr
     meta = json.loads((tmp_path / "ds" / "meta.json").read_text())
     assert meta["turbulence"] == [1.0, 1.0] and list(meta["splits"]) == ["test"]
+
+
+def test_same_seed_same_scene_at_every_turbulence():
+    """Only the blood changes with turbulence: the draws before and after it do not shift."""
+    from synthetic.config import GeneratorConfig
+    from synthetic.mjcf import pole_positions
+    from synthetic.randomization import FRAME, sample_frame_state, unit_rng
+
+    cfg = GeneratorConfig()
+    poles = pole_positions(cfg)
+    calm, _ = sample_frame_state(unit_rng(5, FRAME, 0), cfg, 0.0, poles)
+    rough, _ = sample_frame_state(unit_rng(5, FRAME, 0), cfg, 1.0, poles)
+    assert calm.board_material == rough.board_material and calm.time == rough.time
+    np.testing.assert_array_equal(calm.T_world_cam, rough.T_world_cam)
+    assert [p.pole for p in calm.pegs] == [p.pole for p in rough.pegs]
+    assert len(calm.blood.clots) == 0 and len(rough.blood.clots) > 0
+
+
+def test_split_counts_follow_the_ratios_exactly():
+    from synthetic.generate import assign_splits
+
+    s = assign_splits(5, 0, (0.5, 0.5, 0.0))
+    assert s.count("test") == 0 and sorted([s.count("train"), s.count("val")]) == [2, 3]
+    s = assign_splits(100, 1, (0.8, 0.1, 0.1))
+    assert (s.count("train"), s.count("val"), s.count("test")) == (80, 10, 10)
+
+
+def test_config_rejects_wrong_types():
+    from common.config import ConfigError, from_dict
+    from synthetic.config import GeneratorConfig
+
+    for bad in ({"blood": {"max_wave_amplitude": "0.003"}}, {"blood": {"opacity": [0.7, True]}},
+                {"dataset": {"sequence_fps": None}}):
+        with pytest.raises(ConfigError):
+            from_dict(GeneratorConfig, bad)

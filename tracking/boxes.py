@@ -98,6 +98,12 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
+def xywh_to_xyxy(boxes) -> np.ndarray:
+    """COCO / MOTChallenge ``[x, y, w, h]`` (N, 4) to ``[x1, y1, x2, y2]`` float64 (N, 4)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    return np.concatenate([b[:, :2], b[:, :2] + b[:, 2:]], axis=1)
+
+
 def xyxy_to_z(boxes: np.ndarray) -> np.ndarray:
     """Boxes to SORT's measurement ``[u, v, s, r]``.
 

@@ -16,6 +16,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from tracking.boxes import xywh_to_xyxy
+
 from common.files import atomic_write_text
 
 
@@ -49,8 +51,7 @@ class MotTable:
     @property
     def xyxy(self) -> np.ndarray:
         """float64 (N, 4) ``[x1, y1, x2, y2]``."""
-        b = self.xywh
-        return np.concatenate([b[:, :2], b[:, :2] + b[:, 2:]], axis=1)
+        return xywh_to_xyxy(self.xywh)
 
     @property
     def num_frames(self) -> int:

@@ -82,6 +82,12 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
         except (ImportError, WeightsError, FileNotFoundError) as exc:
             raise DetectError(f"--masks needs the segmenter: {exc}") from exc
     out = Path(out)
+    # results of an earlier run must not survive into (or look like) this one
+    for stale in (out / "detections.json", out / "summary.json"):
+        stale.unlink(missing_ok=True)
+    if (out / "overlays").is_dir():
+        for old in (out / "overlays").glob("*.png"):
+            old.unlink()
     (out / "overlays").mkdir(parents=True, exist_ok=True)
     results, skipped = [], []
     t0 = time.perf_counter()
@@ -106,7 +112,6 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     seconds = time.perf_counter() - t0
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
-               "weights": str(detector.weights), "seconds": round(seconds, 2),
-               "detections_json": str(out / "detections.json")}
-    atomic_write_json(out / "summary.json", summary)
-    return summary
+               "weights": str(detector.weights), "detections_json": str(out / "detections.json")}
+    atomic_write_json(out / "summary.json", summary)   # no timings in files: same input, same bytes
+    return {**summary, "seconds": round(seconds, 2)}

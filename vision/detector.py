@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import platform
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,6 +107,7 @@ class TrainRequest:
     fraction: float = 1.0
     close_mosaic: int = 2          # last epochs without mosaic augmentation
     warmup_epochs: float = 1.0
+    init: Path | None = None       # start from these weights (a previous run) instead of the YAML
 
 
 def _dataset_meta(data: Path) -> dict:
@@ -142,7 +142,9 @@ def train_detector(req: TrainRequest) -> dict:
     from ultralytics import YOLO
 
     out = Path(req.out).resolve()
-    model = YOLO(MODEL_YAMLS[req.model], task="detect")
+    if req.init is not None:
+        _load_yolo(Path(req.init))   # same checks (exists, our classes) as for prediction
+    model = YOLO(str(req.init) if req.init else MODEL_YAMLS[req.model], task="detect")
     model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                 seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                 project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
@@ -161,6 +163,8 @@ def train_detector(req: TrainRequest) -> dict:
         "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
         "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
         "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs,
+        "init": str(req.init) if req.init else None,
+        "init_provenance": _provenance_of(req.init),
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},
@@ -174,11 +178,17 @@ def train_detector(req: TrainRequest) -> dict:
     return record
 
 
+def _provenance_of(weights: Path | None) -> dict | None:
+    """The train.json of the run that produced ``weights`` (RUN/weights/best.pt), if any."""
+    if weights is None:
+        return None
+    rec = Path(weights).resolve().parent.parent / "train.json"
+    return json.loads(rec.read_text()) if rec.is_file() else None
+
+
 def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS) -> None:
-    """Copy a run's best weights and provenance to the shipped default location."""
-    run = Path(run)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".tmp")
-    shutil.copyfile(run / "weights" / "best.pt", tmp)
-    tmp.replace(target)
-    shutil.copyfile(run / "train.json", target.with_suffix(".json"))
+    """Copy a run's best weights and provenance to the shipped default location (atomic)."""
+    from common.files import install_file
+
+    install_file(Path(run) / "weights" / "best.pt", target)
+    install_file(Path(run) / "train.json", target.with_suffix(".json"))

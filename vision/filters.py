@@ -10,14 +10,15 @@ real poles stand in a 2 x 6 grid), or passed in (e.g. from the previous frames).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from common.config import load_yaml
+from vision.detector import CLASS_NAMES
 
-CLASS_NAMES = ("peg", "pole", "tool")
 DEFAULT_CONFIG = Path(__file__).with_name("filters.yaml")
 
 
@@ -44,6 +45,11 @@ class FilterConfig:
     @classmethod
     def load(cls, path: str | Path | None = None) -> "FilterConfig":
         return load_yaml(cls, path or DEFAULT_CONFIG)
+
+
+@functools.lru_cache(maxsize=1)
+def _default_config() -> FilterConfig:
+    return FilterConfig.load()
 
 
 @dataclass
@@ -141,7 +147,7 @@ def apply_filters(dets: np.ndarray, cfg: FilterConfig | None = None, *, roi: np.
         (kept detections (M, 6) float64, one StageReport per stage, the ROI used or None).
         Report indices refer to rows of ``dets``.
     """
-    cfg = cfg or FilterConfig()
+    cfg = cfg or _default_config()
     d = _check(dets)
     alive = np.ones(len(d), bool)
     reports = []

@@ -21,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import install_file
 from common.rle import encode_rle
-from tracking.boxes import iou_matrix
+from tracking.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError
 from vision.images import check_rgb
 
@@ -116,24 +117,31 @@ class Segmenter:
                                   classes=(out["labels"].numpy()[keep] - 1).astype(np.int64), masks=masks)
 
     def masks_for_boxes(self, image: np.ndarray, dets: np.ndarray, min_iou: float = 0.3) -> list[dict]:
-        """COCO RLE mask for each detector row (N, 6): the same-class instance of best box IoU.
+        """COCO RLE mask for each detector row (N, 6): its same-class Mask R-CNN instance.
 
-        A detection with no instance above ``min_iou`` gets an empty mask.
+        Detections and instances are paired one to one, best box IoU first; a detection left
+        without an instance of IoU >= ``min_iou`` gets an empty mask.
         """
         seg = self.predict(image)
+        dets = np.asarray(dets, dtype=np.float64).reshape(-1, 6)
         h, w = image.shape[:2]
-        out = []
-        iou = iou_matrix(np.asarray(dets)[:, :4], seg.boxes)
-        for i, det in enumerate(dets):
-            m = np.zeros((h, w), bool)
-            if iou.shape[1]:
-                same = seg.classes == int(det[5])
-                cand = np.where(same, iou[i], -1.0)
-                j = int(np.argmax(cand))
-                if cand[j] >= min_iou:
-                    m = seg.masks[j]
-            out.append(encode_rle(m))
-        return out
+        iou = iou_matrix(dets[:, :4], seg.boxes)
+        iou[dets[:, 5][:, None].astype(int) != seg.classes[None, :]] = 0.0
+        owner = np.full(len(dets), -1)
+        taken = np.zeros(len(seg), bool)
+        for flat in np.argsort(-iou, axis=None, kind="stable"):
+            i, j = divmod(int(flat), iou.shape[1])
+            if iou[i, j] < min_iou:
+                break
+            if owner[i] < 0 and not taken[j]:
+                owner[i], taken[j] = j, True
+        empty = np.zeros((h, w), bool)
+        return [encode_rle(seg.masks[j] if j >= 0 else empty) for j in owner]
+
+    def install(self, target: Path = DEFAULT_WEIGHTS) -> None:
+        """Copy these weights and their provenance to the shipped default location (atomic)."""
+        install_file(self.weights, target)
+        install_file(self.weights.with_name("train.json"), target.with_suffix(".json"))
 
 
 # ------------------------------------------------------------------------------ training
@@ -163,8 +171,7 @@ class CocoInstances:
         im = self.images[i]
         rgb = read_rgb(self.root / im["file_name"])
         anns = [a for a in self.by_image.get(im["id"], []) if a["bbox"][2] >= 1 and a["bbox"][3] >= 1]
-        boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
-                          for a in anns], np.float32).reshape(-1, 4)
+        boxes = xywh_to_xyxy([a["bbox"] for a in anns]).astype(np.float32)
         masks = (np.stack([mask_utils.decode(a["segmentation"]) for a in anns]) if anns
                  else np.zeros((0, im["height"], im["width"]), np.uint8))
         target = {"boxes": torch.from_numpy(boxes),
