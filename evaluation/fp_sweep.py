@@ -42,7 +42,10 @@ def _level_dir(root: Path, level: float) -> Path:
 
 
 def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
-    """One test dataset per level; reused when an earlier run made the same one."""
+    """One test dataset per level; reused when an earlier run made the same one (same seed,
+    counts, size, generator config and package version)."""
+    from common.config import load_yaml, to_dict
+    from synthetic.config import DEFAULT_CONFIG, GeneratorConfig
     from synthetic.generate import GenerateRequest, generate
 
     if req.data is not None:
@@ -62,23 +65,19 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
                 raise ValueError(f"{d} and {found[f'{lo:.2f}']} have the same turbulence level {lo}")
             found[f"{lo:.2f}"] = d
         return dict(sorted(found.items(), key=lambda kv: float(kv[0])))
+    gen_config = load_yaml(GeneratorConfig, DEFAULT_CONFIG)
     out = {}
     for level in req.levels:
         d = _level_dir(req.out / "data", level)
         d.parent.mkdir(parents=True, exist_ok=True)
         meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").is_file() else {}
-        from common.config import to_dict
-        from synthetic.config import DEFAULT_CONFIG, GeneratorConfig
-        from common.config import load_yaml
-
-        config = to_dict(load_yaml(GeneratorConfig, DEFAULT_CONFIG))
         same = (meta.get("seed") == req.seed and meta.get("sequences") == req.sequences
                 and meta.get("frames_per_sequence") == req.frames and meta.get("turbulence") == [level, level]
-                and meta.get("size") == list(req.size) and meta.get("config") == config
+                and meta.get("size") == list(req.size) and meta.get("config") == to_dict(gen_config)
                 and meta.get("versions", {}).get("asap-vision") == importlib.metadata.version("asap-vision"))
         if not same:
             generate(GenerateRequest(out=d, frames=req.frames, seed=req.seed, turbulence=(level, level),
-                                     config=load_yaml(GeneratorConfig, DEFAULT_CONFIG),
+                                     config=gen_config,
                                      size=req.size, split="test", sequence=True, sequences=req.sequences,
                                      workers=req.workers, overwrite=True, progress=req.progress))
         out[f"{level:.2f}"] = d
