@@ -13,7 +13,8 @@ import pytest
 from calibration.camera import CameraError, PinholeCamera
 from calibration.frame import RGBDFrame
 from common.config import ConfigError
-from vision.pose import (ObjectPose, PoseEstimator, PoseInputError, PoseStore, load_config, wrap_yaw,
+from vision.pose_store import PoseStore
+from vision.pose import (ObjectPose, PoseEstimator, PoseInputError, load_config, wrap_yaw,
                          yaw_error)
 
 SIZE = (320, 240)
