@@ -10,6 +10,9 @@ presence confidence: what confirmed tracks report). Definitions, per level, stag
 * ``fp_ratio`` = FP / all detections (0 when there are none); ``fp_per_frame`` = FP / frames;
 * ``recall`` = TP / ground-truth instances; ``precision`` = TP / detections (1 when none).
 
+The board ROI of the area stage is the union of the per-frame pole ROIs seen so far in the
+sequence (the camera is fixed): one frame's poles may be partly missed.
+
 Ground-truth instances are the annotated ones (at least ``min_visible_pixels`` visible).
 """
 
@@ -100,12 +103,13 @@ def load_truth(dataset: Path, split: str = "test") -> tuple[list[Path], list[Fra
     return paths, truths, turb
 
 
-def stage_outputs(dets: np.ndarray, filter_cfg, tracker) -> dict[str, np.ndarray]:
-    """Detections (K, 6) after each cumulative stage for one frame; ``tracker`` is updated."""
+def stage_outputs(dets: np.ndarray, filter_cfg, tracker, roi_accumulator) -> dict[str, np.ndarray]:
+    """Detections (K, 6) after each cumulative stage for one frame of a sequence; the sequence's
+    ``tracker`` and board-ROI accumulator are updated."""
     from vision.filters import apply_filters
 
     d = np.asarray(dets, float).reshape(-1, 6)
-    _, reports, _ = apply_filters(d, filter_cfg)
+    _, reports, _ = apply_filters(d, filter_cfg, roi_accumulator=roi_accumulator)
     out = {"raw": d}
     alive = np.ones(len(d), bool)
     for r in reports:
@@ -122,13 +126,15 @@ def stage_outputs(dets: np.ndarray, filter_cfg, tracker) -> dict[str, np.ndarray
 def evaluate_level(truths: list[FrameTruth], detections: list[np.ndarray], filter_cfg,
                    tracker_factory) -> tuple[dict, dict[int, list[tuple[int, np.ndarray]]]]:
     """Counts per stage for one turbulence level; also the presence-stage tracks per sequence."""
+    from vision.filters import RoiAccumulator
+
     counts = {s: Counts() for s in STAGES}
     tracks: dict[int, list] = {}
-    tracker, current = None, None
+    tracker, roi, current = None, None, None
     for truth, dets in zip(truths, detections):
         if truth.sequence != current:
-            tracker, current = tracker_factory(), truth.sequence
-        outs = stage_outputs(dets, filter_cfg, tracker)
+            tracker, roi, current = tracker_factory(), RoiAccumulator(filter_cfg), truth.sequence
+        outs = stage_outputs(dets, filter_cfg, tracker, roi)
         for s in STAGES:
             counts[s].add(outs[s], match_frame(outs[s], truth.boxes, truth.cls), truth.cls)
         tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs["_tracks"]))

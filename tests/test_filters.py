@@ -67,3 +67,16 @@ def test_empty_and_bad_input():
         apply_filters(np.array([[0, 0, 1, np.nan, 0.5, 0]]))
     with pytest.raises(ValueError, match="unknown filter stage"):
         apply_filters(np.zeros((0, 6)), stages=("blur",))
+
+
+def test_roi_accumulates_over_a_sequence():
+    from vision.filters import RoiAccumulator
+
+    acc = RoiAccumulator(FilterConfig(roi_margin=0.0))
+    left = _grid_poles()[:6]        # a frame that sees only the left group
+    right = _grid_poles()[6:]       # and one that sees only the right group
+    np.testing.assert_allclose(acc.update(left), [100, 100, 140, 200])
+    np.testing.assert_allclose(acc.update(right), [100, 100, 440, 200])
+    assert acc.update(np.zeros((0, 6))) is not None      # a frame with no poles keeps the ROI
+    acc.reset()
+    assert acc.roi is None

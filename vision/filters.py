@@ -95,6 +95,29 @@ def board_roi(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray | None:
     return np.array([x1 - m, y1 - m, x2 + m, y2 + m])
 
 
+class RoiAccumulator:
+    """The board ROI over a sequence: the union of the per-frame ROIs seen so far.
+
+    The board does not move under a fixed camera, while a single frame may miss poles (submerged,
+    glinting): one frame's ROI can then cut off real objects near the board's edge.
+    """
+
+    def __init__(self, cfg: FilterConfig | None = None) -> None:
+        self.cfg = cfg or _default_config()
+        self.roi: np.ndarray | None = None
+
+    def update(self, dets: np.ndarray) -> np.ndarray | None:
+        """Fold in one frame's detections (score-filtered); returns the ROI so far (or None)."""
+        frame_roi = board_roi(dets, self.cfg)
+        if frame_roi is not None:
+            self.roi = frame_roi if self.roi is None else np.concatenate(
+                [np.minimum(self.roi[:2], frame_roi[:2]), np.maximum(self.roi[2:], frame_roi[2:])])
+        return self.roi
+
+    def reset(self) -> None:
+        self.roi = None
+
+
 def _report(name: str, dets: np.ndarray, removed: np.ndarray) -> StageReport:
     counts = {n: int(np.sum(removed & (dets[:, 5] == i))) for i, n in enumerate(CLASS_NAMES)}
     return StageReport(name, counts, np.flatnonzero(removed))
@@ -136,12 +159,14 @@ STAGES = ("score", "area", "shape")
 
 
 def apply_filters(dets: np.ndarray, cfg: FilterConfig | None = None, *, roi: np.ndarray | None = None,
+                  roi_accumulator: RoiAccumulator | None = None,
                   stages: tuple[str, ...] = STAGES) -> tuple[np.ndarray, list[StageReport], np.ndarray | None]:
     """Run the filters in order.
 
     Args:
         dets: (N, 6) detections.
-        roi: board ROI (x1, y1, x2, y2) to use; None estimates it from the score-filtered poles.
+        roi: board ROI (x1, y1, x2, y2) to use; None estimates it from the score-filtered poles,
+            through ``roi_accumulator`` when given (sequences: the union over frames so far).
         stages: which filters, in order (a prefix of ``STAGES`` for the paper's cumulative stages).
     Returns:
         (kept detections (M, 6) float64, one StageReport per stage, the ROI used or None).
@@ -158,7 +183,7 @@ def apply_filters(dets: np.ndarray, cfg: FilterConfig | None = None, *, roi: np.
             drop = score_filter(cur, cfg)
         elif name == "area":
             if used_roi is None:
-                used_roi = board_roi(cur, cfg)
+                used_roi = roi_accumulator.update(cur) if roi_accumulator is not None else board_roi(cur, cfg)
             drop = area_filter(cur, cfg, used_roi)
         elif name == "shape":
             drop = shape_filter(cur, cfg)
