@@ -11,8 +11,9 @@ DEMO_OUT ?= out/demo
 setup:
 	@bash scripts/setup.sh
 
+# pytest exits 5 when it collects nothing: that is a failure too, and says so
 test: setup
-	$(PY) -m pytest tests
+	@$(PY) -m pytest tests; rc=$$?; if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 # The main job on built-in defaults: a small held-out dataset with its preview sheet, the shipped
 # detector on it (COCO results + overlays), and a short false-positive sweep under turbulence.
