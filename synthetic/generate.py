@@ -107,10 +107,9 @@ def validate(req: GenerateRequest) -> None:
     if out.is_dir() and any(out.iterdir()) and not req.overwrite:
         raise GenerateError(f"output folder {out} is not empty; pass --overwrite to replace it")
     parent = out.resolve().parent
-    if not parent.is_dir():
-        raise GenerateError(f"parent folder {parent} of the output does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise GenerateError(f"cannot write to {parent}")
+    existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
+    if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise GenerateError(f"cannot create or write the output folder {out} (no write access to {existing})")
 
 
 # ---------------------------------------------------------------------------- planning
@@ -329,6 +328,7 @@ def generate(req: GenerateRequest) -> dict:
     units = plan_units(req)
     try:
         try:
+            out.parent.mkdir(parents=True, exist_ok=True)
             make_dirs(tmp, sorted({u.split for u in units}))
         except OSError as exc:
             raise GenerateError(f"cannot create the output folder next to {out}: {exc}") from exc
