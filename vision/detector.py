@@ -142,9 +142,8 @@ def train_detector(req: TrainRequest) -> dict:
     from ultralytics import YOLO
 
     out = Path(req.out).resolve()
-    if req.init is not None:
-        _load_yolo(Path(req.init))   # same checks (exists, our classes) as for prediction
-    model = YOLO(str(req.init) if req.init else MODEL_YAMLS[req.model], task="detect")
+    # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
+    model = _load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
     model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                 seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                 project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
