@@ -141,6 +141,13 @@ class PinholeCamera:
         v, u = np.mgrid[0:self.height, 0:self.width]
         return self.backproject(np.stack([u, v], axis=-1), depth)
 
+    def crop(self, x0: int, y0: int, width: int, height: int) -> "PinholeCamera":
+        """The camera of the window [x0, x0 + width) x [y0, y0 + height) of its image (pixels):
+        the principal point moves, focal lengths and distortion stay (distortion acts on
+        normalised coordinates, before the principal point is added)."""
+        return PinholeCamera(fx=self.fx, fy=self.fy, cx=self.cx - x0, cy=self.cy - y0, width=int(width),
+                             height=int(height), dist=self.dist)
+
     # ------------------------------------------------------------------ I/O
     def to_dict(self) -> dict:
         return {"model": "pinhole_brown_conrady", "convention": "opencv", "width": self.width,

@@ -38,6 +38,17 @@ def test_projection_known_pixel_and_behind_camera():
     assert np.isnan(cam.project([0.0, 0.0, -1.0])).all()
 
 
+@pytest.mark.parametrize("dist", [(0.0,) * 5, (-0.2, 0.05, 0.001, -0.002, 0.0)])
+def test_cropped_camera_sees_the_same_rays(dist):
+    cam = PinholeCamera(fx=600, fy=590, cx=321.5, cy=238.0, width=640, height=480, dist=dist)
+    win = cam.crop(100, 40, 200, 150)
+    pts = np.array([[0.01, -0.02, 0.4], [-0.05, 0.03, 0.6]])
+    np.testing.assert_allclose(win.project(pts), cam.project(pts) - [100, 40], atol=1e-9)
+    px = np.array([[10.0, 20.0], [150.0, 90.0]])
+    np.testing.assert_allclose(win.normalized_rays(px), cam.normalized_rays(px + [100, 40]), atol=1e-12)
+    assert win.size == (200, 150)
+
+
 def test_backproject_depth_map_shape_and_zero():
     cam = PinholeCamera.from_fovy(60.0, 8, 6)
     depth = np.full((6, 8), 2.0, np.float32)

@@ -47,6 +47,7 @@ CATEGORIES = ("peg", "pole", "tool")
 # the first shape's: on our rendered pegs the wrong shape's start cost is 3-20x higher, so 1.5
 # skips it almost always and never dropped the right one in the evaluation set.
 _SHAPE_PRUNE = 1.5
+_FIT_PAD = 24   # pixels of context around a mask for the prism fit's coverage term
 PEG_SHAPES = {"hex": 6, "tri": 3}
 
 
@@ -275,6 +276,14 @@ def _sd_shape(p: np.ndarray, centre: np.ndarray, yaw: float, sides: int, circumr
     return (d @ _polygon_normals(sides, yaw).T).max(axis=-1) - inradius
 
 
+def _sd_shape_yaws(p: np.ndarray, centre: np.ndarray, yaws: np.ndarray, sides: int,
+                   circumradius: float) -> np.ndarray:
+    """:func:`_sd_shape` of points (N, 2) for K yaws at once (polygons): (K, N) metres."""
+    a = (yaws[:, None] + np.pi / 2 + np.pi / sides + 2 * np.pi * np.arange(sides) / sides)     # (K, sides)
+    normals = np.stack([np.cos(a), np.sin(a)], axis=-1)                                        # (K, sides, 2)
+    return np.einsum("nd,ksd->kns", p - centre, normals).max(axis=-1) - circumradius * math.cos(math.pi / sides)
+
+
 def _sd_ring(p, centre, yaw, model: PrismModel) -> np.ndarray:
     sd = _sd_shape(p, centre, yaw, model.sides, model.outer_circumradius)
     if model.inner_circumradius > 0:
@@ -455,6 +464,10 @@ class PoseEstimator:
         if n_mask < self.config.min_mask_pixels:
             return _invalid(category, f"mask has {n_mask} pixels (< min_mask_pixels "
                             f"{self.config.min_mask_pixels})", mask_pixels=n_mask, **meta)
+        # Everything below works in a window around the object: at 640x480 the full-frame
+        # copies and scans cost more than the fit itself. The margin covers the fill's dilation
+        # and the fit's own padding, so the result equals a full-frame run.
+        mask, depth, occluders, camera = self._object_window(mask, depth, occluders, camera)
         raw = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
         before = float(np.count_nonzero(raw[mask] > 0)) / n_mask
         do_fill = self.config.fill.enabled if fill is None else bool(fill)
@@ -507,6 +520,17 @@ class PoseEstimator:
                                      timestamp=frame.timestamp))
         return out
 
+    def _object_window(self, mask, depth, occluders, camera):
+        import cv2
+
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        pad = _FIT_PAD + self.config.fill.kernel + 2
+        x0, y0 = max(0, x - pad), max(0, y - pad)
+        x1, y1 = min(mask.shape[1], x + w + pad), min(mask.shape[0], y + h + pad)
+        win = np.s_[y0:y1, x0:x1]
+        return (mask[win], depth[win], None if occluders is None else occluders[win],
+                camera.crop(x0, y0, x1 - x0, y1 - y0))
+
     # ------------------------------------------------------------------ prisms (pegs, poles)
     def _top_height(self, pts_world: np.ndarray, model: PrismModel) -> tuple[float, str]:
         cfg = self.config
@@ -531,7 +555,7 @@ class PoseEstimator:
         R_wc, origin = T[:3, :3], T[:3, 3]
         H, W = mask.shape
         ys, xs = np.nonzero(mask)
-        pad = 24
+        pad = _FIT_PAD
         y0, y1 = max(0, ys.min() - pad), min(H, ys.max() + pad + 1)
         x0, x1 = max(0, xs.min() - pad), min(W, xs.max() + pad + 1)
         m = mask[y0:y1, x0:x1]
@@ -680,12 +704,10 @@ class PoseEstimator:
         fx, fy = camera.fx, camera.fy
         cache: dict = {}
 
-        def evaluate(p: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        def evaluate(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             key = p.tobytes()
             if key in cache:
                 return cache[key]
-            if not with_jac:
-                return residuals_only(p), None
             c = p[:2]
             yaw = 0.0 if circle else float(p[2])
             # containment: each boundary ray must cross the prism at one of the sampled heights
@@ -736,23 +758,30 @@ class PoseEstimator:
             cache[key] = res
             return res
 
-        def residuals_only(p: np.ndarray) -> np.ndarray:
-            c = p[:2]
-            yaw = 0.0 if circle else float(p[2])
-            sd = _sd_shape(hits_flat, c, yaw, model.sides, model.outer_circumradius).reshape(nb, nk).min(axis=1)
-            cs, sn = math.cos(yaw), math.sin(yaw)
-            rot = samples @ np.array([[cs, sn], [-sn, cs]])
-            pw = np.concatenate([rot + c, np.full((len(rot), 1), h)], axis=1)
-            uv = camera.project(pw @ R_cw.T + t_cw)
-            parts = [np.maximum(sd, 0.0), _bilinear(dt, uv[:, 0] - x0, uv[:, 1] - y0)[0] * w_cov]
-            if len(top_xy):
-                parts.append(np.maximum(_sd_ring(top_xy, c, yaw, model), 0.0) * w_top)
-            return np.concatenate(parts)
-
-        def score(r: np.ndarray) -> float:
+        def score(r: np.ndarray) -> np.ndarray | float:
             # mean soft-L1 cost per residual: comparable across shapes with different sample counts
             z = (r / fc.robust_scale) ** 2
-            return float(np.mean(2 * (np.sqrt(1 + z) - 1)))
+            cost = np.mean(2 * (np.sqrt(1 + z) - 1), axis=-1)
+            return float(cost) if np.ndim(cost) == 0 else cost
+
+        def coarse_costs(yaws: np.ndarray) -> np.ndarray:
+            # the residuals of evaluate() at centre0 for every yaw start in one batch: (K,) costs
+            sd = _sd_shape_yaws(hits_flat, centre0, yaws, model.sides, model.outer_circumradius)
+            contain = np.maximum(sd.reshape(len(yaws), nb, nk).min(axis=2), 0.0)
+            cs, sn = np.cos(yaws), np.sin(yaws)
+            rot = np.stack([samples[:, 0] * cs[:, None] - samples[:, 1] * sn[:, None],
+                            samples[:, 0] * sn[:, None] + samples[:, 1] * cs[:, None]], axis=-1)  # (K, S, 2)
+            pw = np.concatenate([(rot + centre0).reshape(-1, 2), np.full((rot.shape[0] * rot.shape[1], 1), h)], 1)
+            uv = camera.project(pw @ R_cw.T + t_cw)
+            cover = _bilinear(dt, uv[:, 0] - x0, uv[:, 1] - y0)[0].reshape(len(yaws), -1) * w_cov
+            parts = [contain, cover]
+            if len(top_xy):
+                st = _sd_shape_yaws(top_xy, centre0, yaws, model.sides, model.outer_circumradius)
+                if model.inner_circumradius > 0:
+                    st = np.maximum(st, -_sd_shape_yaws(top_xy, centre0, yaws, model.sides,
+                                                        model.inner_circumradius))
+                parts.append(np.maximum(st, 0.0) * w_top)
+            return score(np.concatenate(parts, axis=1))
 
         if circle:
             starts = [np.array(centre0)]
@@ -760,19 +789,19 @@ class PoseEstimator:
         else:
             period = 2 * math.pi / model.sides
             yaws = np.arange(fc.yaw_starts) * period / fc.yaw_starts
-            cands = [np.array([*centre0, y]) for y in yaws]
-            costs = [score(evaluate(p, with_jac=False)[0]) for p in cands]
-            starts = [cands[int(np.argmin(costs))]]
-            coarse = float(min(costs))
+            costs = coarse_costs(yaws)
+            starts = [np.array([*centre0, yaws[int(np.argmin(costs))]])]
+            coarse = float(costs.min())
         if coarse_limit is not None and coarse > coarse_limit:
             return {"coarse": coarse, "x": None}
         best = None
         for p0 in starts:
             scale = np.array([0.001, 0.001, 0.05])[:n_par]
-            # tolerances: 1e-5 relative on x is ~1 um at board scale, far below the pixel size
+            # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
+            # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
             sol = least_squares(lambda q: evaluate(q)[0], p0, jac=lambda q: evaluate(q)[1], loss="soft_l1",
                                 f_scale=fc.robust_scale, x_scale=scale, max_nfev=fc.max_evaluations,
-                                ftol=1e-4, xtol=1e-5, gtol=1e-6)
+                                ftol=1e-4, xtol=1e-4, gtol=1e-6)
             r = evaluate(sol.x)[0]
             sc = score(r)
             if best is None or sc < best["score"]:

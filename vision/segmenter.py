@@ -4,7 +4,13 @@
 would download ImageNet weights): a MobileNetV3-Large FPN backbone for the CPU (default) or
 ResNet50-FPN. ``min_size``/``max_size`` are set to the input size, so 640x480 frames are not
 upscaled to 800. Batch norm is trainable (FrozenBatchNorm only makes sense on pretrained
-backbones). Anchors start at 16 px because poles are ~8x16 px at 640x480.
+backbones). Anchors start at 16 px because poles are ~16x18 px at 640x480.
+
+A frame holds at most ~30 instances, so the proposal and RoI budgets are far below
+torchvision's (1000-2000 proposals, 512 sampled RoIs per image): the box head on 1000 proposals
+made CPU inference 1.8 s per frame (0.6 s with 200), and 64 sampled RoIs instead of 512 make a
+training step of two 640x480 frames 1.7 s instead of 2.6 s on 2 cores. Training on crops was
+measured too: per object it is slower (a large share of a step's cost is per image, not per pixel).
 
 The service runs it on demand (``--masks``, pose estimation), not on every frame: the detector
 is the per-frame model; ``masks_for_boxes`` gives each detector box the mask of its best-IoU
@@ -32,9 +38,18 @@ BACKBONES = ("mobilenet_v3", "resnet50")
 TRAIN_HINT = "train them with `asap train segmenter --data DATASET --out RUN --install`"
 
 
+# proposal and RoI budgets (they do not change the weights' shapes)
+PROPOSALS = dict(rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=500,
+                 rpn_pre_nms_top_n_test=500, rpn_post_nms_top_n_test=200,
+                 box_batch_size_per_image=64, box_detections_per_img=60)
+
+
 def build_maskrcnn(*, backbone: str = "mobilenet_v3", num_classes: int = len(CLASS_NAMES) + 1,
                    min_size: int = 480, max_size: int = 640):
-    """A randomly initialised torchvision MaskRCNN (no downloads). Classes: 0 background, 1.. ours."""
+    """A randomly initialised torchvision MaskRCNN (no downloads). Classes: 0 background, 1.. ours.
+
+    ``min_size``/``max_size`` (px) are the transform's resize bounds: pass the input's own
+    short/long side so that nothing is rescaled."""
     from vision.torch_env import import_torch
 
     torch = import_torch()
@@ -45,7 +60,8 @@ def build_maskrcnn(*, backbone: str = "mobilenet_v3", num_classes: int = len(CLA
 
     if backbone == "resnet50":
         return maskrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=num_classes,
-                                     trainable_backbone_layers=5, min_size=min_size, max_size=max_size)
+                                     trainable_backbone_layers=5, min_size=min_size, max_size=max_size,
+                                     **PROPOSALS)
     if backbone != "mobilenet_v3":
         raise ValueError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
     body = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
@@ -55,7 +71,7 @@ def build_maskrcnn(*, backbone: str = "mobilenet_v3", num_classes: int = len(CLA
     return MaskRCNN(body, num_classes=num_classes, min_size=min_size, max_size=max_size,
                     rpn_anchor_generator=anchors,
                     box_roi_pool=MultiScaleRoIAlign(["0", "1"], 7, 2),
-                    mask_roi_pool=MultiScaleRoIAlign(["0", "1"], 14, 2))
+                    mask_roi_pool=MultiScaleRoIAlign(["0", "1"], 14, 2), **PROPOSALS)
 
 
 @dataclass
