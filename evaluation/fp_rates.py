@@ -167,21 +167,63 @@ def plot(result: dict, path: Path) -> None:
     tmp.replace(path)
 
 
+def plot_comparison(result: dict, path: Path) -> None:
+    """Raw and full-stack FP ratio, and full-stack recall, vs turbulence for both detectors."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    levels = [float(v) for v in result["levels"]]
+    last = result["stages"][-1]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for (label, metrics), colour in zip(_detectors(result), ("tab:blue", "tab:red")):
+        for stage, style in (("raw", "--"), (last, "-")):
+            axes[0].plot(levels, [metrics[lv][stage]["fp_ratio"] for lv in result["levels"]], style, marker="o",
+                         color=colour, label=f"{label}: {stage}")
+        axes[1].plot(levels, [metrics[lv][last]["recall"] for lv in result["levels"]], "-", marker="o",
+                     color=colour, label=f"{label}: {last}")
+    axes[0].set(xlabel="turbulence", ylabel="FP / detections", title="false-positive ratio")
+    axes[1].set(xlabel="turbulence", ylabel="TP / ground truth", title="recall", ylim=(0, 1.02))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("two detectors on the same sequences")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def _detectors(result: dict) -> list[tuple[str, dict]]:
+    """(label, metrics) of the main detector and, if the sweep had one, the compared one."""
+    out = [(result.get("label") or "detector", result["metrics"])]
+    if result.get("compare"):
+        out.append((result["compare"].get("label") or "compare", result["compare"]["metrics"]))
+    return out
+
+
 def write_outputs(result: dict, out: Path) -> None:
-    """fp.json, fp.csv, fp.png and report.md under ``out``."""
+    """fp.json, fp.csv, fp.png and report.md under ``out`` (and fp_compare.png with a compared
+    detector). CSV column ``detector`` is ``main`` or ``compare``."""
     from common.files import atomic_write_json, atomic_write_text, json_safe
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "fp.json", json_safe(result))
-    rows = ["level,stage,class,detections,tp,fp,gt,frames,fp_ratio,fp_per_frame,recall,precision"]
-    for lv in result["levels"]:
-        for s in result["stages"]:
-            m = result["metrics"][lv][s]
-            for name, x in [("all", m), *m["per_class"].items()]:
-                rows.append(f"{lv},{s},{name},{x['detections']},{x['tp']},{x['fp']},{x['gt']},{x['frames']},"
-                            f"{x['fp_ratio']:.4f},{x['fp_per_frame']:.4f},{x['recall']:.4f},{x['precision']:.4f}")
+    rows = ["detector,level,stage,class,detections,tp,fp,gt,frames,fp_ratio,fp_per_frame,recall,precision"]
+    for which, (_, metrics) in zip(("main", "compare"), _detectors(result)):
+        for lv in result["levels"]:
+            for s in result["stages"]:
+                m = metrics[lv][s]
+                for name, x in [("all", m), *m["per_class"].items()]:
+                    rows.append(f"{which},{lv},{s},{name},{x['detections']},{x['tp']},{x['fp']},{x['gt']},"
+                                f"{x['frames']},{x['fp_ratio']:.4f},{x['fp_per_frame']:.4f},{x['recall']:.4f},"
+                                f"{x['precision']:.4f}")
     atomic_write_text(out / "fp.csv", "\n".join(rows) + "\n")
     plot(result, out / "fp.png")
+    if result.get("compare"):
+        plot_comparison(result, out / "fp_compare.png")
     atomic_write_text(out / "report.md", report_markdown(result))
 
 
@@ -210,4 +252,27 @@ def report_markdown(result: dict) -> str:
             for mode, m in t.items():
                 lines.append(f"| {lv} | {mode} | {m['HOTA']:.3f} | {m['MOTA']:.3f} | {m['IDF1']:.3f} | {m['IDSW']} |")
     lines += ["", "![FP ratio and recall vs turbulence](fp.png)", ""]
+    if result.get("compare"):
+        lines += _comparison_markdown(result)
     return "\n".join(lines)
+
+
+def _comparison_markdown(result: dict) -> list[str]:
+    (a_label, a), (b_label, b) = _detectors(result)
+    last = result["stages"][-1]
+    lines = ["## Side by side", "", f"A: {a_label} (`{result.get('weights')}`)  ",
+             f"B: {b_label} (`{result['compare'].get('weights')}`)  ", "Same sequences, filters and tracker.", "",
+             "| turbulence | A raw FP ratio | B raw FP ratio | A raw FP/frame | B raw FP/frame | "
+             f"A {last} FP ratio / recall | B {last} FP ratio / recall |", "|---|---|---|---|---|---|---|"]
+    for lv in result["levels"]:
+        ra, rb, fa, fb = a[lv]["raw"], b[lv]["raw"], a[lv][last], b[lv][last]
+        lines.append(f"| {lv} | {ra['fp_ratio']:.3f} | {rb['fp_ratio']:.3f} | {ra['fp_per_frame']:.2f} | "
+                     f"{rb['fp_per_frame']:.2f} | {fa['fp_ratio']:.3f} / {fa['recall']:.3f} | "
+                     f"{fb['fp_ratio']:.3f} / {fb['recall']:.3f} |")
+    lines += ["", "B, every stage (FP ratio / recall):", "",
+              "| turbulence | " + " | ".join(result["stages"]) + " |", "|---" * (len(result["stages"]) + 1) + "|"]
+    for lv in result["levels"]:
+        lines.append(f"| {lv} | " + " | ".join(f"{b[lv][s]['fp_ratio']:.3f} / {b[lv][s]['recall']:.3f}"
+                                              for s in result["stages"]) + " |")
+    lines += ["", "![both detectors](fp_compare.png)", ""]
+    return lines

@@ -3,6 +3,8 @@
 Generates (or reads) test sequences per turbulence level with a seed disjoint from training
 (the same seed at every level, so the scenes differ only in the blood's turbulence), runs the
 detector, every stage and the tracker, and writes fp.json, fp.csv, fp.png and report.md.
+With ``compare``, a second detector (e.g. one trained on calm blood only) runs on the same
+frames and the report sets the two side by side (fp_compare.png).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class FpSweepRequest:
     frames: int = 60
     seed: int = 9000
     weights: Path | None = None
+    compare: Path | None = None          # a second detector's weights, reported side by side
     data: Path | None = None
     filters: Path | None = None
     raw_conf: float = 0.1
@@ -84,40 +87,32 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
     return out
 
 
-def run_fp_sweep(req: FpSweepRequest) -> dict:
+def detector_label(weights: Path) -> str:
+    """A short name for a detector: the turbulence range of its training data, from its provenance."""
+    from vision.detector import provenance
+
+    rec = provenance(weights) or {}
+    turb = (rec.get("dataset") or {}).get("turbulence")
+    if turb and len(turb) == 2:
+        return f"trained on turbulence {turb[0]:g}-{turb[1]:g}"
+    return Path(weights).name
+
+
+def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool) -> tuple[dict, dict]:
+    """Stage metrics and tracking scores of one detector: ({level: {stage: metrics}},
+    {level: {"on"|"off": HOTA, MOTA, IDF1, IDSW}}). ``levels``: {level: (dataset, paths, truths)}."""
     from tqdm import tqdm
 
     from evaluation.tracking_metrics import evaluate_tracking
     from tracking import MotTable, Sort, read_mot
-    from vision.detector import Detector
-    from vision.filters import FilterConfig
     from vision.images import read_rgb
 
-    for lv in req.levels:
-        if not 0.0 <= lv <= 1.0:
-            raise ValueError(f"turbulence levels must lie in [0, 1], got {lv}")
-    datasets = ensure_datasets(req)
-    detector = Detector(req.weights, conf=req.raw_conf)
-    filter_cfg = FilterConfig.load(req.filters)
-    result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
-              "raw_conf": req.raw_conf, "weights": str(detector.weights), "datasets": {},
-              "command": " ".join(["asap", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("asap") else None,
-              "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
-                             "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
-                             "match": "IoU >= 0.5, same class, one to one, greedy by score"},
-              "versions": {"python": platform.python_version(),
-                           **{p: importlib.metadata.version(p) for p in ("numpy", "torch", "ultralytics", "mujoco")}}}
-    t0 = time.perf_counter()
-    for level, d in datasets.items():
-        meta = json.loads((d / "meta.json").read_text())
-        result["datasets"][level] = {"path": str(d), "seed": meta["seed"], "sequences": meta["sequences"],
-                                     "frames_per_sequence": meta["frames_per_sequence"]}
-        paths, truths, _ = load_truth(d)
+    metrics, tracking = {}, {}
+    for level, (d, paths, truths) in levels.items():
         dets = [detector.predict(read_rgb(p)) for p in tqdm(paths, desc=f"detect turbulence {level}",
-                                                            unit="frame", disable=not req.progress)]
-        metrics, tracks_on = evaluate_level(truths, dets, filter_cfg, lambda: Sort())
+                                                            unit="frame", disable=not progress)]
+        metrics[level], tracks_on = evaluate_level(truths, dets, filter_cfg, lambda: Sort())
         _, tracks_off = evaluate_level(truths, dets, filter_cfg, lambda: Sort(presence=False))
-        result["metrics"][level] = metrics
         per_mode = {}
         for mode, tracks in (("on", tracks_on), ("off", tracks_off)):
             scores = []
@@ -127,7 +122,44 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
                 scores.append(evaluate_tracking(gt, res, num_frames=len(frames)))
             per_mode[mode] = {k: (float(np.mean([s[k] for s in scores])) if k != "IDSW" else int(sum(s[k] for s in scores)))
                               for k in ("HOTA", "MOTA", "IDF1", "IDSW")}
-        result["tracking"][level] = per_mode
+        tracking[level] = per_mode
+    return metrics, tracking
+
+
+def run_fp_sweep(req: FpSweepRequest) -> dict:
+    from vision.detector import Detector
+    from vision.filters import FilterConfig
+
+    for lv in req.levels:
+        if not 0.0 <= lv <= 1.0:
+            raise ValueError(f"turbulence levels must lie in [0, 1], got {lv}")
+    # load every detector before the (long) generation, so bad weights fail at once
+    detector = Detector(req.weights, conf=req.raw_conf)
+    other = Detector(req.compare, conf=req.raw_conf) if req.compare is not None else None
+    datasets = ensure_datasets(req)
+    filter_cfg = FilterConfig.load(req.filters)
+    result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
+              "raw_conf": req.raw_conf, "weights": str(detector.weights), "label": detector_label(detector.weights),
+              "datasets": {},
+              "command": " ".join(["asap", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("asap") else None,
+              "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
+                             "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
+                             "match": "IoU >= 0.5, same class, one to one, greedy by score"},
+              "versions": {"python": platform.python_version(),
+                           **{p: importlib.metadata.version(p) for p in ("numpy", "torch", "ultralytics", "mujoco")}}}
+    t0 = time.perf_counter()
+    levels = {}
+    for level, d in datasets.items():
+        meta = json.loads((d / "meta.json").read_text())
+        result["datasets"][level] = {"path": str(d), "seed": meta["seed"], "sequences": meta["sequences"],
+                                     "frames_per_sequence": meta["frames_per_sequence"]}
+        paths, truths, _ = load_truth(d)
+        levels[level] = (d, paths, truths)
+    result["metrics"], result["tracking"] = _sweep_detector(detector, levels, filter_cfg, req.progress)
+    if other is not None:
+        metrics, tracking = _sweep_detector(other, levels, filter_cfg, req.progress)
+        result["compare"] = {"weights": str(other.weights), "label": detector_label(other.weights),
+                             "metrics": metrics, "tracking": tracking}
     seeds = sorted({v["seed"] for v in result["datasets"].values()})
     result["seed"] = seeds[0] if len(seeds) == 1 else seeds
     write_outputs(result, req.out)   # no timings in the files: a rerun gives the same bytes

@@ -174,6 +174,9 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
                        "detector and each stage (raw, score threshold, area filter, shape filter, "
                        "tracker presence), and report FP ratio, FP per frame, recall and precision.")
     p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    p.add_argument("--compare", type=Path, default=None,
+                   help="a second detector's weights (e.g. trained on calm blood only), run on the same "
+                   "sequences and reported side by side")
     p.add_argument("--turbulence", default="0,0.25,0.5,0.75,1", help="comma-separated levels in [0, 1]")
     p.add_argument("--sequences", type=int, default=2, help="sequences per level")
     p.add_argument("--frames", type=int, default=60, help="frames per sequence")
@@ -204,6 +207,7 @@ def _run_fp(args: argparse.Namespace) -> int:
                              "come from their meta.json and cannot be given too")
         result = run_fp_sweep(FpSweepRequest(out=args.out, levels=levels, sequences=args.sequences,
                                              frames=args.frames, seed=args.seed, weights=args.weights,
+                                             compare=args.compare,
                                              data=args.data, raw_conf=args.raw_conf, workers=args.workers,
                                              filters=args.filters,
                                              progress=not args.quiet))
@@ -215,6 +219,12 @@ def _run_fp(args: argparse.Namespace) -> int:
         cells = [f"{result['metrics'][lv][s]['fp_ratio']:.3f}/{result['metrics'][lv][s]['recall']:.3f}"
                  for s in result["stages"]]
         print(f"{lv:>10} " + " ".join(f"{c:>16}" for c in cells))
+    if result.get("compare"):
+        other = result["compare"]
+        print(f"compared: {other['label']} ({other['weights']}); raw FP ratio per level: "
+              + ", ".join(f"{lv} {other['metrics'][lv]['raw']['fp_ratio']:.3f}" for lv in result["levels"])
+              + f" (main: " + ", ".join(f"{result['metrics'][lv]['raw']['fp_ratio']:.3f}" for lv in result["levels"])
+              + ")")
     print(f"(FP ratio / recall per stage; {result['seconds']} s) -> {args.out / 'report.md'}")
     return 0
 

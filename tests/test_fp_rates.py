@@ -96,4 +96,33 @@ def test_outputs_and_json_schema(tmp_path):
         assert {"fp_ratio", "fp_per_frame", "recall", "precision"} <= set(fp["metrics"]["0.50"][s])
         assert set(fp["metrics"]["0.50"][s]["per_class"]) == {"peg", "pole", "tool"}
     assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 21
+    assert not (tmp_path / "fp_compare.png").exists()
     assert "FP ratio" in (tmp_path / "report.md").read_text()
+
+
+def test_compared_detector_is_written_side_by_side(tmp_path):
+    m = _run(_perfect())
+    noisy = _run(_perfect(lambda k: np.array([[250, 140, 270, 160, 0.9, 0]]) if k in (6, 7) else None))
+    result = {"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "tracking": {}, "seed": 1,
+              "label": "trained on turbulence 0-1",
+              "compare": {"weights": "calm.pt", "label": "trained on turbulence 0-0.2", "metrics": {"0.50": noisy}}}
+    write_outputs(result, tmp_path)
+    rows = (tmp_path / "fp.csv").read_text().splitlines()
+    assert rows[0].startswith("detector,") and len(rows) == 1 + 2 * 20
+    raw_b = next(r for r in rows if r.startswith("compare,0.50,raw,all,")).split(",")
+    assert int(raw_b[6]) == 2                                  # the planted flicker: 2 raw FPs for B only
+    report = (tmp_path / "report.md").read_text()
+    assert "Side by side" in report and "trained on turbulence 0-0.2" in report
+    assert (tmp_path / "fp_compare.png").stat().st_size > 1000
+
+
+def test_detector_label_reads_the_training_turbulence(tmp_path):
+    from evaluation.fp_sweep import detector_label
+
+    run = tmp_path / "run"
+    (run / "weights").mkdir(parents=True)
+    (run / "weights" / "best.pt").write_bytes(b"x")
+    (run / "train.json").write_text(json.dumps({"dataset": {"turbulence": [0.0, 0.2]}}))
+    assert detector_label(run / "weights" / "best.pt") == "trained on turbulence 0-0.2"
+    (tmp_path / "other.pt").write_bytes(b"x")
+    assert detector_label(tmp_path / "other.pt") == "other.pt"

@@ -177,6 +177,16 @@ def train_detector(req: TrainRequest) -> dict:
     return record
 
 
+def provenance(weights: Path) -> dict | None:
+    """The training record of ``weights``: RUN/train.json for RUN/weights/*.pt, or the JSON next
+    to installed weights (vision/weights/detector.json); None when there is none."""
+    weights = Path(weights)
+    beside = weights.with_suffix(".json")
+    if beside.is_file():
+        return json.loads(beside.read_text())
+    return _provenance_of(weights)
+
+
 def _provenance_of(weights: Path | None) -> dict | None:
     """The train.json of the run that produced ``weights`` (RUN/weights/best.pt), if any."""
     if weights is None:
