@@ -23,13 +23,15 @@ Tools: open3d point cloud of the mask's depth, statistical outlier removal, PCA 
 shaft), the line moved from the visible surface onto the axis, jaw tip at the lower extreme,
 pivot one jaw length up the shaft. Roll about the shaft is not observable and is not reported.
 
+The prism fit and its geometry live in :mod:`vision.prism_fit`, the settings in
+:mod:`vision.pose_config` (``vision/pose.yaml``).
+
 :class:`vision.pose_store.PoseStore` is what the executor calls: latest pose per track id or
 class, with its confidence and age.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,145 +41,19 @@ import numpy as np
 
 from calibration.camera import PinholeCamera
 from calibration.transforms import make_transform, rotation_about_z
-from common.config import ConfigError, from_dict, load_yaml
+from vision.pose_config import DEFAULT_CONFIG_PATH, PEG_SHAPES, PoseConfig, PrismModel, load_config  # noqa: F401
+from vision.prism_fit import fit_prism, rays_world, top_face_samples, wrap_yaw, yaw_error  # noqa: F401
 
-DEFAULT_CONFIG_PATH = Path(__file__).with_name("pose.yaml")
 CATEGORIES = ("peg", "pole", "tool")
 # A second ring shape is refined only if its best yaw start costs less than this multiple of
 # the first shape's: on our rendered pegs the wrong shape's start cost is 3-20x higher, so 1.5
 # skips it almost always and never dropped the right one in the evaluation set.
 _SHAPE_PRUNE = 1.5
 _FIT_PAD = 24   # pixels of context around a mask for the prism fit's coverage term
-PEG_SHAPES = {"hex": 6, "tri": 3}
 
 
 class PoseInputError(ValueError):
     """Input the estimator cannot use at all (wrong shapes or dtypes, unknown category)."""
-
-
-# ---------------------------------------------------------------------------- configuration
-@dataclass(frozen=True)
-class PrismModel:
-    """A regular-polygon ring (or a cylinder when ``sides`` is 0), axis +z, centred."""
-
-    sides: int = 6
-    outer_circumradius: float = 0.011
-    inner_circumradius: float = 0.005
-    height: float = 0.012
-
-    def __post_init__(self) -> None:
-        if self.sides not in (0, 3, 4, 5, 6, 8):
-            raise ConfigError(f"model sides must be 0 (circle) or 3-8, got {self.sides}")
-        if not (self.outer_circumradius > 0 and 0 <= self.inner_circumradius < self.outer_circumradius):
-            raise ConfigError("model radii must satisfy 0 <= inner < outer, got "
-                              f"{self.inner_circumradius}, {self.outer_circumradius}")
-        if not self.height > 0:
-            raise ConfigError(f"model height must be > 0, got {self.height}")
-
-    @property
-    def symmetry(self) -> int:
-        return self.sides
-
-
-@dataclass(frozen=True)
-class FillConfig:
-    enabled: bool = True
-    kernel: int = 7
-    kernel_shape: str = "ellipse"
-    method: str = "nearest"
-    max_distance_px: float = 0.0
-
-
-@dataclass(frozen=True)
-class FitConfig:
-    wall_samples: int = 3
-    top_spacing: float = 0.001
-    max_top_samples: int = 160
-    max_boundary_pixels: int = 150
-    yaw_starts: int = 8
-    coverage_weight: float = 1.0
-    top_weight: float = 0.5
-    robust_scale: float = 0.0008
-    max_evaluations: int = 120
-    occluder_margin: float = 0.003
-
-    def __post_init__(self) -> None:
-        if self.wall_samples < 2 or self.yaw_starts < 1 or self.max_evaluations < 4:
-            raise ConfigError("fit: wall_samples >= 2, yaw_starts >= 1, max_evaluations >= 4 required")
-        if not (self.top_spacing > 0 and self.robust_scale > 0):
-            raise ConfigError("fit: top_spacing and robust_scale must be > 0")
-
-
-@dataclass(frozen=True)
-class ToolConfig:
-    jaw_length: float = 0.013
-    shaft_radius: float = 0.0035
-    min_points: int = 30
-    submerged_below: float = 0.012
-    outlier_neighbors: int = 16
-    outlier_std: float = 2.0
-
-
-@dataclass(frozen=True)
-class ConfidenceConfig:
-    pixels_scale: float = 150.0
-    residual_scale: float = 0.0015
-    prior_factor: float = 0.5
-    submerged_factor: float = 0.5
-
-
-@dataclass(frozen=True)
-class ModelsConfig:
-    peg_hex: PrismModel = field(default_factory=lambda: PrismModel(6, 0.011, 0.005, 0.012))
-    peg_tri: PrismModel = field(default_factory=lambda: PrismModel(3, 0.01375, 0.008, 0.012))
-    pole: PrismModel = field(default_factory=lambda: PrismModel(0, 0.0025, 0.0, 0.035))
-
-
-@dataclass(frozen=True)
-class PoseConfig:
-    """Estimator settings; defaults equal ``vision/pose.yaml`` (see its comments)."""
-
-    board_z: float = 0.0
-    snap_to_board: float = 0.003
-    axis: str = "world_z"
-    min_mask_pixels: int = 12
-    min_depth_points: int = 6
-    use_board_prior: bool = True
-    top_band: float = 0.0025
-    shape: str = "auto"
-    fill: FillConfig = field(default_factory=FillConfig)
-    fit: FitConfig = field(default_factory=FitConfig)
-    tool: ToolConfig = field(default_factory=ToolConfig)
-    confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
-    models: ModelsConfig = field(default_factory=ModelsConfig)
-
-    def __post_init__(self) -> None:
-        if self.axis not in ("world_z", "fit"):
-            raise ConfigError(f"axis must be 'world_z' or 'fit', got {self.axis!r}")
-        if self.shape not in ("auto", *PEG_SHAPES):
-            raise ConfigError(f"shape must be 'auto', 'hex' or 'tri', got {self.shape!r}")
-        from vision.depth_fill import FILL_METHODS
-
-        if self.fill.method not in FILL_METHODS:
-            raise ConfigError(f"fill.method must be one of {FILL_METHODS}, got {self.fill.method!r}")
-        if self.fill.kernel < 0:
-            raise ConfigError(f"fill.kernel must be >= 0, got {self.fill.kernel}")
-
-
-def load_config(path: str | Path | None = None, **overrides: Any) -> PoseConfig:
-    """Read a pose YAML (default ``vision/pose.yaml``); keyword overrides replace top-level keys.
-
-    Raises:
-        ConfigError: unreadable file, unknown key (naming the nearest valid one), bad value.
-    """
-    config = load_yaml(PoseConfig, path or DEFAULT_CONFIG_PATH)
-    if overrides:
-        config = from_dict(PoseConfig, {**_shallow(config), **overrides})
-    return config
-
-
-def _shallow(config: PoseConfig) -> dict:
-    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
 
 
 # ---------------------------------------------------------------------------- result types
@@ -250,136 +126,6 @@ class ObjectPose:
 
 def _invalid(category: str, reason: str, **kw: Any) -> ObjectPose:
     return ObjectPose(category=category, valid=False, reason=reason, **kw)
-
-
-# ---------------------------------------------------------------------------- geometry helpers
-def _polygon_normals(sides: int, yaw: float) -> np.ndarray:
-    """(sides, 2) outward edge normals of a regular polygon whose first vertex is at yaw + pi/2.
-
-    Matches ``synthetic.mjcf.ring_mesh``: vertices at yaw + pi/2 + 2 pi k / n, so edge normals
-    sit halfway between them.
-    """
-    a = yaw + np.pi / 2 + np.pi / sides + 2 * np.pi * np.arange(sides) / sides
-    return np.stack([np.cos(a), np.sin(a)], axis=1)
-
-
-def _sd_shape(p: np.ndarray, centre: np.ndarray, yaw: float, sides: int, circumradius: float) -> np.ndarray:
-    """Signed distance (m, > 0 outside) of points (..., 2) to a regular polygon or circle.
-
-    For polygons this is the max over edge planes: exact inside and along edges, a slight
-    underestimate beyond the corners, which is all the fit needs.
-    """
-    d = p - centre
-    if sides == 0:
-        return np.linalg.norm(d, axis=-1) - circumradius
-    inradius = circumradius * math.cos(math.pi / sides)
-    return (d @ _polygon_normals(sides, yaw).T).max(axis=-1) - inradius
-
-
-def _sd_shape_yaws(p: np.ndarray, centre: np.ndarray, yaws: np.ndarray, sides: int,
-                   circumradius: float) -> np.ndarray:
-    """:func:`_sd_shape` of points (N, 2) for K yaws at once (polygons): (K, N) metres."""
-    a = (yaws[:, None] + np.pi / 2 + np.pi / sides + 2 * np.pi * np.arange(sides) / sides)     # (K, sides)
-    normals = np.stack([np.cos(a), np.sin(a)], axis=-1)                                        # (K, sides, 2)
-    return np.einsum("nd,ksd->kns", p - centre, normals).max(axis=-1) - circumradius * math.cos(math.pi / sides)
-
-
-def _sd_ring(p, centre, yaw, model: PrismModel) -> np.ndarray:
-    sd = _sd_shape(p, centre, yaw, model.sides, model.outer_circumradius)
-    if model.inner_circumradius > 0:
-        sd = np.maximum(sd, -_sd_shape(p, centre, yaw, model.sides, model.inner_circumradius))
-    return sd
-
-
-def _sd_shape_grad(p: np.ndarray, centre: np.ndarray, yaw: float, sides: int,
-                   circumradius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_sd_shape` of points (N, 2) with its gradients: d/d centre (N, 2), d/d yaw (N,)."""
-    d = p - centre
-    if sides == 0:
-        r = np.linalg.norm(d, axis=-1)
-        g = -d / np.maximum(r, 1e-12)[:, None]
-        return r - circumradius, g, np.zeros(len(p))
-    normals = _polygon_normals(sides, yaw)
-    proj = d @ normals.T
-    k = proj.argmax(axis=1)
-    n = normals[k]
-    sd = proj[np.arange(len(p)), k] - circumradius * math.cos(math.pi / sides)
-    dn = np.stack([-n[:, 1], n[:, 0]], axis=1)          # d normal / d yaw
-    return sd, -n, np.einsum("ij,ij->i", dn, d)
-
-
-def _sd_ring_grad(p, centre, yaw, model: PrismModel):
-    sd, gc, gy = _sd_shape_grad(p, centre, yaw, model.sides, model.outer_circumradius)
-    if model.inner_circumradius > 0:
-        si, gci, gyi = _sd_shape_grad(p, centre, yaw, model.sides, model.inner_circumradius)
-        inner = -si > sd
-        sd = np.where(inner, -si, sd)
-        gc = np.where(inner[:, None], -gci, gc)
-        gy = np.where(inner, -gyi, gy)
-    return sd, gc, gy
-
-
-def top_face_samples(model: PrismModel, spacing: float, max_samples: int) -> np.ndarray:
-    """(N, 2) points on the top face of ``model`` (object frame, yaw 0), a regular grid."""
-    R = model.outer_circumradius
-    g = np.arange(-R, R + 1e-12, spacing)
-    xy = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
-    keep = _sd_ring(xy, np.zeros(2), 0.0, model) <= -0.25 * spacing
-    xy = xy[keep]
-    if len(xy) > max_samples:
-        xy = xy[np.linspace(0, len(xy) - 1, max_samples).astype(int)]
-    return xy
-
-
-def _rays_world(camera: PinholeCamera, R_wc: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """Unnormalised world ray directions (N, 3) of pixel centres (N, 2); camera z component 1."""
-    n = camera.normalized_rays(pixels.astype(np.float64))
-    d_cam = np.concatenate([n, np.ones((len(n), 1))], axis=1)
-    return d_cam @ R_wc.T
-
-
-def _plane_hits(origin: np.ndarray, dirs: np.ndarray, heights: np.ndarray) -> np.ndarray:
-    """xy (N, K, 2) where rays (N, 3) from ``origin`` cross the planes z = heights (K,)."""
-    dz = dirs[:, 2:3]
-    dz = np.where(np.abs(dz) < 1e-9, -1e-9, dz)
-    lam = (heights[None, :] - origin[2]) / dz                       # (N, K)
-    return origin[None, None, :2] + lam[..., None] * dirs[:, None, :2]
-
-
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bilinear samples of ``img`` at (x, y) (clamped to the image) and the gradients d/dx, d/dy."""
-    h, w = img.shape
-    inside_x = (x >= 0) & (x <= w - 1.0001)
-    inside_y = (y >= 0) & (y <= h - 1.0001)
-    x = np.clip(x, 0, w - 1.0001)
-    y = np.clip(y, 0, h - 1.0001)
-    x0 = x.astype(np.int64)
-    y0 = y.astype(np.int64)
-    fx, fy = x - x0, y - y0
-    i00, i01 = img[y0, x0], img[y0, x0 + 1]
-    i10, i11 = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
-    a = i00 * (1 - fx) + i01 * fx
-    b = i10 * (1 - fx) + i11 * fx
-    gx = np.where(inside_x, (i01 - i00) * (1 - fy) + (i11 - i10) * fy, 0.0)
-    gy = np.where(inside_y, b - a, 0.0)
-    return a * (1 - fy) + b * fy, gx, gy
-
-
-def wrap_yaw(yaw: float, symmetry: int) -> float:
-    """``yaw`` modulo ``2 pi / symmetry`` in [0, period); symmetry 0 gives NaN (undefined)."""
-    if symmetry <= 0 or not math.isfinite(yaw):
-        return math.nan
-    period = 2 * math.pi / symmetry
-    return float(yaw % period)
-
-
-def yaw_error(a: float, b: float, symmetry: int) -> float:
-    """Smallest angle (rad, >= 0) between yaws ``a`` and ``b`` under ``symmetry``-fold symmetry."""
-    if symmetry <= 0:
-        return math.nan
-    period = 2 * math.pi / symmetry
-    d = (a - b) % period
-    return float(min(d, period - d))
 
 
 # ---------------------------------------------------------------------------- the estimator
@@ -579,8 +325,8 @@ class PoseEstimator:
         if len(by) > fc.max_boundary_pixels:
             keep = np.linspace(0, len(by) - 1, fc.max_boundary_pixels).astype(int)
             by, bx = by[keep], bx[keep]
-        b_dirs = _rays_world(camera, R_wc, np.stack([bx + x0, by + y0], axis=1))
-        all_dirs = _rays_world(camera, R_wc, np.stack([xs, ys], axis=1)[:: max(1, len(xs) // 400)])
+        b_dirs = rays_world(camera, R_wc, np.stack([bx + x0, by + y0], axis=1))
+        all_dirs = rays_world(camera, R_wc, np.stack([xs, ys], axis=1)[:: max(1, len(xs) // 400)])
 
         best = None
         coarse_best = None
@@ -591,8 +337,8 @@ class PoseEstimator:
                 return _invalid(category, f"no usable depth inside the mask ({n_points} points) and the "
                                 "board prior is off", point_count=n_points, **meta)
             limit = None if coarse_best is None else _SHAPE_PRUNE * coarse_best
-            fit = self._fit_prism(name, model, h, origin, R_wc, camera, b_dirs, all_dirs, pts_world,
-                                  m, d, raw[y0:y1, x0:x1], occluders, (x0, y0), coarse_limit=limit)
+            fit = fit_prism(model, self._samples[name], fc, cfg.top_band, h, origin, R_wc, camera, b_dirs,
+                            all_dirs, pts_world, m, raw[y0:y1, x0:x1], occluders, (x0, y0), coarse_limit=limit)
             if fit is None or fit["x"] is None:
                 continue
             coarse_best = fit["coarse"] if coarse_best is None else min(coarse_best, fit["coarse"])
@@ -649,165 +395,6 @@ class PoseEstimator:
         k = v / s
         Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
         return np.eye(3) + s * Kx + (1 - cth) * Kx @ Kx
-
-    def _fit_prism(self, name, model, h, origin, R_wc, camera, b_dirs, all_dirs, pts_world, m, d, raw_crop,
-                   occluders, offset, coarse_limit: float | None = None) -> dict | None:
-        """Fit centre (x, y) and yaw of ``model`` with its top face at height ``h``.
-
-        Returns a dict with ``x`` (x, y, yaw), ``score`` (mean soft-L1 cost, comparable across
-        shapes), ``rms`` (m) and ``coarse`` (best cost of the yaw starts), or None when the
-        geometry does not apply. With ``coarse_limit``, a model whose best start already costs
-        more is not refined (``x`` is None): the other ring shape explains the mask far better.
-        """
-        from scipy.optimize import least_squares
-        import cv2
-
-        cfg, fc = self.config, self.config.fit
-        x0, y0 = offset
-        if origin[2] <= h:
-            return None  # camera below the top face: the model does not apply
-        heights = h - model.height * np.linspace(0.0, 1.0, fc.wall_samples)
-        hits = _plane_hits(origin, b_dirs, heights)                       # (Nb, K, 2)
-        nb, nk = hits.shape[:2]
-        hits_flat = hits.reshape(-1, 2)
-        mid = _plane_hits(origin, all_dirs, np.array([h - model.height / 2]))[:, 0]
-        centre0 = np.median(mid, axis=0)
-        # top-face depth points must lie on the ring (not in its hole): use their ray hits on
-        # the plane z = h, which are more precise than the noisy depth itself
-        top_pts = pts_world[np.abs(pts_world[:, 2] - h) <= cfg.top_band] if len(pts_world) else pts_world
-        if len(top_pts):
-            dirs = top_pts - origin
-            top_xy = _plane_hits(origin, dirs[:: max(1, len(dirs) // 150)], np.array([h]))[:, 0]
-        else:
-            top_xy = np.zeros((0, 2))
-        # coverage: distance (px) to the nearest pixel that is this mask or an occluder
-        seen = m.copy()
-        if occluders is not None:
-            seen |= occluders[y0:y0 + m.shape[0], x0:x0 + m.shape[1]]
-        ch, cw = m.shape
-        vv, uu = np.mgrid[0:ch, 0:cw]
-        dirs_crop = _rays_world(camera, R_wc, np.stack([uu.ravel() + x0, vv.ravel() + y0], axis=1))
-        dz = dirs_crop[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z_plane = np.where(dz < -1e-9, (h - origin[2]) / dz, np.inf).reshape(ch, cw)  # camera z of the plane
-        seen |= (raw_crop > 0) & (raw_crop < z_plane - fc.occluder_margin)
-        dt = cv2.distanceTransform((~seen).view(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
-        samples = self._samples[name]
-        R_cw = R_wc.T
-        t_cw = -R_cw @ origin
-        zm = z_plane[m]
-        px_size = float(np.median(zm[np.isfinite(zm)])) / camera.fx if np.isfinite(zm).any() else 0.001
-        w_cov = math.sqrt(fc.coverage_weight) * px_size
-        w_top = math.sqrt(fc.top_weight)
-        circle = model.sides == 0
-        n_par = 2 if circle else 3
-        fx, fy = camera.fx, camera.fy
-        cache: dict = {}
-
-        def evaluate(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            key = p.tobytes()
-            if key in cache:
-                return cache[key]
-            c = p[:2]
-            yaw = 0.0 if circle else float(p[2])
-            # containment: each boundary ray must cross the prism at one of the sampled heights
-            sd, gc, gy = _sd_shape_grad(hits_flat, c, yaw, model.sides, model.outer_circumradius)
-            sd = sd.reshape(nb, nk)
-            j = sd.argmin(axis=1)
-            pick = np.arange(nb) * nk + j
-            sdm = sd[np.arange(nb), j]
-            out = sdm > 0
-            J1 = np.zeros((nb, n_par))
-            J1[:, :2] = gc[pick] * out[:, None]
-            if not circle:
-                J1[:, 2] = gy[pick] * out
-            r1 = np.where(out, sdm, 0.0)
-            # coverage: every top-face sample of the model lands on the mask or an occluder
-            cs, sn = math.cos(yaw), math.sin(yaw)
-            rot = samples @ np.array([[cs, sn], [-sn, cs]])
-            pw = np.concatenate([rot + c, np.full((len(rot), 1), h)], axis=1)
-            pc = pw @ R_cw.T + t_cw
-            Z = pc[:, 2]
-            if camera.has_distortion:
-                uv = camera.project(pc)
-            else:
-                uv = np.stack([fx * pc[:, 0] / Z + camera.cx, fy * pc[:, 1] / Z + camera.cy], axis=1)
-            val, gu, gv = _bilinear(dt, uv[:, 0] - x0, uv[:, 1] - y0)
-            # d pixel / d world xy (pinhole part; distortion only bends it slightly)
-            du = fx * (R_cw[0, :2][None, :] / Z[:, None] - pc[:, :1] * R_cw[2, :2][None, :] / (Z * Z)[:, None])
-            dv = fy * (R_cw[1, :2][None, :] / Z[:, None] - pc[:, 1:2] * R_cw[2, :2][None, :] / (Z * Z)[:, None])
-            g_xy = gu[:, None] * du + gv[:, None] * dv                          # d dt / d world xy
-            J2 = np.zeros((len(rot), n_par))
-            J2[:, :2] = g_xy * w_cov
-            if not circle:
-                drot = np.stack([-rot[:, 1], rot[:, 0]], axis=1)                 # d rotated sample / d yaw
-                J2[:, 2] = np.einsum("ij,ij->i", g_xy, drot) * w_cov
-            r2 = val * w_cov
-            rs, Js = [r1, r2], [J1, J2]
-            if len(top_xy):
-                st, gct, gyt = _sd_ring_grad(top_xy, c, yaw, model)
-                o3 = st > 0
-                J3 = np.zeros((len(top_xy), n_par))
-                J3[:, :2] = gct * (o3 * w_top)[:, None]
-                if not circle:
-                    J3[:, 2] = gyt * o3 * w_top
-                rs.append(np.where(o3, st, 0.0) * w_top)
-                Js.append(J3)
-            res = (np.concatenate(rs), np.concatenate(Js))
-            cache.clear()
-            cache[key] = res
-            return res
-
-        def score(r: np.ndarray) -> np.ndarray | float:
-            # mean soft-L1 cost per residual: comparable across shapes with different sample counts
-            z = (r / fc.robust_scale) ** 2
-            cost = np.mean(2 * (np.sqrt(1 + z) - 1), axis=-1)
-            return float(cost) if np.ndim(cost) == 0 else cost
-
-        def coarse_costs(yaws: np.ndarray) -> np.ndarray:
-            # the residuals of evaluate() at centre0 for every yaw start in one batch: (K,) costs
-            sd = _sd_shape_yaws(hits_flat, centre0, yaws, model.sides, model.outer_circumradius)
-            contain = np.maximum(sd.reshape(len(yaws), nb, nk).min(axis=2), 0.0)
-            cs, sn = np.cos(yaws), np.sin(yaws)
-            rot = np.stack([samples[:, 0] * cs[:, None] - samples[:, 1] * sn[:, None],
-                            samples[:, 0] * sn[:, None] + samples[:, 1] * cs[:, None]], axis=-1)  # (K, S, 2)
-            pw = np.concatenate([(rot + centre0).reshape(-1, 2), np.full((rot.shape[0] * rot.shape[1], 1), h)], 1)
-            uv = camera.project(pw @ R_cw.T + t_cw)
-            cover = _bilinear(dt, uv[:, 0] - x0, uv[:, 1] - y0)[0].reshape(len(yaws), -1) * w_cov
-            parts = [contain, cover]
-            if len(top_xy):
-                st = _sd_shape_yaws(top_xy, centre0, yaws, model.sides, model.outer_circumradius)
-                if model.inner_circumradius > 0:
-                    st = np.maximum(st, -_sd_shape_yaws(top_xy, centre0, yaws, model.sides,
-                                                        model.inner_circumradius))
-                parts.append(np.maximum(st, 0.0) * w_top)
-            return score(np.concatenate(parts, axis=1))
-
-        if circle:
-            starts = [np.array(centre0)]
-            coarse = score(evaluate(starts[0])[0])
-        else:
-            period = 2 * math.pi / model.sides
-            yaws = np.arange(fc.yaw_starts) * period / fc.yaw_starts
-            costs = coarse_costs(yaws)
-            starts = [np.array([*centre0, yaws[int(np.argmin(costs))]])]
-            coarse = float(costs.min())
-        if coarse_limit is not None and coarse > coarse_limit:
-            return {"coarse": coarse, "x": None}
-        best = None
-        for p0 in starts:
-            scale = np.array([0.001, 0.001, 0.05])[:n_par]
-            # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
-            # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
-            sol = least_squares(lambda q: evaluate(q)[0], p0, jac=lambda q: evaluate(q)[1], loss="soft_l1",
-                                f_scale=fc.robust_scale, x_scale=scale, max_nfev=fc.max_evaluations,
-                                ftol=1e-4, xtol=1e-4, gtol=1e-6)
-            r = evaluate(sol.x)[0]
-            sc = score(r)
-            if best is None or sc < best["score"]:
-                best = {"x": sol.x if not circle else np.array([*sol.x, 0.0]), "score": sc,
-                        "rms": float(np.sqrt(np.mean(r ** 2))), "coarse": coarse}
-        return best
 
     # ------------------------------------------------------------------ tools
     def _estimate_tool(self, mask, depth, camera, T, meta) -> ObjectPose:
