@@ -34,7 +34,8 @@ def register(sub) -> None:
     s = models.add_parser("segmenter", help="Mask R-CNN instance segmenter (torchvision)",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                           description="Train Mask R-CNN from scratch (no downloaded weights) on the "
-                          "dataset's COCO annotations. Writes RUN/segmenter.pt and RUN/train.json.")
+                          "dataset's COCO annotations. Writes RUN/segmenter.pt and RUN/train.json "
+                          "after every epoch (train.json's `complete` says whether all epochs ran).")
     s.add_argument("--data", type=Path, required=True, help="dataset folder from `asap generate peg`")
     s.add_argument("--out", type=Path, required=True, help="run folder")
     s.add_argument("--backbone", choices=("mobilenet_v3", "resnet50"), default="mobilenet_v3")
@@ -89,7 +90,8 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
         meta = train_segmenter(SegmenterTrainRequest(data=args.data, out=args.out, backbone=args.backbone,
                                                      epochs=args.epochs, batch=args.batch, lr=args.lr,
                                                      seed=args.seed, max_images=args.max_images,
-                                                     progress=not args.quiet))
+                                                     progress=not args.quiet,
+                                                     command=" ".join(["asap", *sys.argv[1:]])))
     except (FileNotFoundError, ValueError) as exc:
         print(f"asap train segmenter: error: {exc}", file=sys.stderr)
         return 2

@@ -111,6 +111,7 @@ def test_segmenter_trains_and_predicts_masks(tiny_dataset, tmp_path):
     meta = train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1,
                                                  max_images=2, progress=False))
     assert meta["train_images"] == 2 and meta["classes"] == ["peg", "pole", "tool"]
+    assert meta["complete"] and meta["epochs_done"] == 1 and meta["steps"] == 1
     seg = Segmenter(tmp_path / "seg" / "segmenter.pt", score_threshold=0.0)
     rgb = _first_image(tiny_dataset)
     r = seg.predict(rgb)

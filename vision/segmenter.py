@@ -207,11 +207,13 @@ class SegmenterTrainRequest:
     seed: int = 0
     max_images: int | None = None     # cap on the train split (CPU budgets)
     progress: bool = True
+    command: str | None = None        # the command line, for the provenance record
 
 
 def train_segmenter(req: SegmenterTrainRequest) -> dict:
     """SGD with warm-up and cosine decay; horizontal-flip augmentation. Writes RUN/segmenter.pt
-    (fp16 state dict + meta) and RUN/train.json; returns the provenance record."""
+    (fp16 state dict + meta) and RUN/train.json after every epoch (atomically; ``complete`` in
+    the record says whether all epochs ran); returns the final provenance record."""
     from tqdm import tqdm
 
     from vision.torch_env import import_torch
@@ -238,6 +240,31 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
         opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + np.cos(np.pi * min(s, steps) / steps)))
     losses = []
     t0 = time.perf_counter()
+    out = Path(req.out)
+    meta_path = data / "meta.json"
+    dmeta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+
+    def save(epochs_done: int) -> dict:
+        # after every epoch, so a long CPU run that is stopped still leaves usable weights;
+        # ``complete`` says whether all requested epochs ran
+        from common.files import atomic_write_json
+
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {"backbone": req.backbone, "classes": list(CLASS_NAMES), "min_size": min(w, h), "max_size": max(w, h),
+                "epochs": req.epochs, "epochs_done": epochs_done, "complete": epochs_done == req.epochs,
+                "batch": req.batch, "lr": req.lr, "seed": req.seed, "train_images": n, "steps": len(losses),
+                "final_loss": float(np.mean(losses[-50:])), "seconds": round(time.perf_counter() - t0, 1),
+                "command": req.command,
+                "dataset": {"path": str(data.resolve()), "seed": dmeta.get("seed"), "frames": dmeta.get("frames"),
+                            "turbulence": dmeta.get("turbulence"), "config": dmeta.get("config")},
+                "versions": {"python": platform.python_version(), "torch": torch.__version__}}
+        state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+        tmp = out / "segmenter.pt.tmp"
+        torch.save({"state_dict": state, "meta": meta}, tmp)
+        tmp.replace(out / "segmenter.pt")
+        atomic_write_json(out / "train.json", meta)
+        return meta
+
     bar = tqdm(total=steps, desc="train segmenter", unit="step", disable=not req.progress)
     for epoch in range(req.epochs):
         perm = torch.randperm(n, generator=gen).tolist()
@@ -262,22 +289,7 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
             losses.append(loss.item())
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}", epoch=epoch + 1)
+        if epoch + 1 < req.epochs:
+            save(epoch + 1)
     bar.close()
-    out = Path(req.out)
-    out.mkdir(parents=True, exist_ok=True)
-    meta_path = data / "meta.json"
-    dmeta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    meta = {"backbone": req.backbone, "classes": list(CLASS_NAMES), "min_size": min(w, h), "max_size": max(w, h),
-            "epochs": req.epochs, "batch": req.batch, "lr": req.lr, "seed": req.seed, "train_images": n,
-            "final_loss": float(np.mean(losses[-50:])), "seconds": round(time.perf_counter() - t0, 1),
-            "dataset": {"path": str(data.resolve()), "seed": dmeta.get("seed"), "frames": dmeta.get("frames"),
-                        "turbulence": dmeta.get("turbulence"), "config": dmeta.get("config")},
-            "versions": {"python": platform.python_version(), "torch": torch.__version__}}
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
-    tmp = out / "segmenter.pt.tmp"
-    torch.save({"state_dict": state, "meta": meta}, tmp)
-    tmp.replace(out / "segmenter.pt")
-    from common.files import atomic_write_json
-
-    atomic_write_json(out / "train.json", meta)
-    return meta
+    return save(epoch + 1)
