@@ -161,6 +161,13 @@ def plot(result: dict, path: Path) -> None:
     axes[0].legend(title="stage (cumulative)")
     fig.suptitle(result.get("title", "false positives under blood turbulence"))
     fig.tight_layout()
+    _save_figure(fig, path)
+
+
+def _save_figure(fig, path: Path) -> None:
+    # written under a temporary name first: a crash never leaves a half-written PNG
+    import matplotlib.pyplot as plt
+
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
@@ -190,10 +197,7 @@ def plot_comparison(result: dict, path: Path) -> None:
         ax.legend(fontsize=8)
     fig.suptitle("two detectors on the same sequences")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
 
 
 def _detectors(result: dict) -> list[tuple[str, dict]]:
