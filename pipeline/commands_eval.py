@@ -223,7 +223,7 @@ def _run_fp(args: argparse.Namespace) -> int:
         other = result["compare"]
         print(f"compared: {other['label']} ({other['weights']}); raw FP ratio per level: "
               + ", ".join(f"{lv} {other['metrics'][lv]['raw']['fp_ratio']:.3f}" for lv in result["levels"])
-              + f" (main: " + ", ".join(f"{result['metrics'][lv]['raw']['fp_ratio']:.3f}" for lv in result["levels"])
+              + " (main: " + ", ".join(f"{result['metrics'][lv]['raw']['fp_ratio']:.3f}" for lv in result["levels"])
               + ")")
     print(f"(FP ratio / recall per stage; {result['seconds']} s) -> {args.out / 'report.md'}")
     return 0
