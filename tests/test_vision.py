@@ -142,3 +142,16 @@ def test_default_weights_find_the_pegs_on_a_calm_frame(tmp_path):
                 found += 1
                 break
     assert found >= 0.8 * len(pegs)
+
+
+def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector, tiny_dataset, tmp_path):
+    from pipeline.cli import main
+
+    out = tmp_path / "eval"
+    rc = main(["eval", "detection", "--data", str(tiny_dataset), "--split", "train", "--weights",
+               str(tiny_detector / "weights" / "best.pt"), "--imgsz", "64", "--out", str(out), "--quiet"])
+    assert rc == 0
+    result = json.loads((out / "detection.json").read_text())
+    assert result["imgsz"] == 64 and result["split"] == "train"
+    assert (out / "tiny" / "detections.json").is_file()
+    assert main(["eval", "detection", "--data", str(tmp_path / "missing"), "--out", str(out), "--quiet"]) == 2
