@@ -163,7 +163,7 @@ def train_detector(req: TrainRequest) -> dict:
         "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
         "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs,
         "init": str(req.init) if req.init else None,
-        "init_provenance": _provenance_of(req.init),
+        "init_provenance": provenance(req.init) if req.init is not None else None,
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},
