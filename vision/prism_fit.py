@@ -18,18 +18,20 @@ from vision.pose_config import FitConfig, PrismModel
 
 
 # ---------------------------------------------------------------------------- geometry
-def _polygon_normals(sides: int, yaw: float) -> np.ndarray:
-    """(sides, 2) outward edge normals of a regular polygon whose first vertex is at yaw + pi/2.
+def _polygon_normals(sides: int, yaw) -> np.ndarray:
+    """(sides, 2) outward edge normals of a regular polygon whose first vertex is at yaw + pi/2;
+    (K, sides, 2) for K yaws.
 
     Matches ``synthetic.mjcf.ring_mesh``: vertices at yaw + pi/2 + 2 pi k / n, so edge normals
     sit halfway between them.
     """
-    a = yaw + np.pi / 2 + np.pi / sides + 2 * np.pi * np.arange(sides) / sides
-    return np.stack([np.cos(a), np.sin(a)], axis=1)
+    a = np.asarray(yaw, dtype=np.float64)[..., None] + np.pi / 2 + np.pi / sides + 2 * np.pi * np.arange(sides) / sides
+    return np.stack([np.cos(a), np.sin(a)], axis=-1)
 
 
-def _sd_shape(p: np.ndarray, centre: np.ndarray, yaw: float, sides: int, circumradius: float) -> np.ndarray:
-    """Signed distance (m, > 0 outside) of points (..., 2) to a regular polygon or circle.
+def _sd_shape(p: np.ndarray, centre: np.ndarray, yaw, sides: int, circumradius: float) -> np.ndarray:
+    """Signed distance (m, > 0 outside) of points (N, 2) to a regular polygon or circle: (N,),
+    or (K, N) for K polygon yaws at once (the fit's yaw starts).
 
     For polygons this is the max over edge planes: exact inside and along edges, a slight
     underestimate beyond the corners, which is all the fit needs.
@@ -38,15 +40,14 @@ def _sd_shape(p: np.ndarray, centre: np.ndarray, yaw: float, sides: int, circumr
     if sides == 0:
         return np.linalg.norm(d, axis=-1) - circumradius
     inradius = circumradius * math.cos(math.pi / sides)
-    return (d @ _polygon_normals(sides, yaw).T).max(axis=-1) - inradius
+    return (d @ np.swapaxes(_polygon_normals(sides, yaw), -1, -2)).max(axis=-1) - inradius
 
 
-def _sd_shape_yaws(p: np.ndarray, centre: np.ndarray, yaws: np.ndarray, sides: int,
-                   circumradius: float) -> np.ndarray:
-    """:func:`_sd_shape` of points (N, 2) for K yaws at once (polygons): (K, N) metres."""
-    a = (yaws[:, None] + np.pi / 2 + np.pi / sides + 2 * np.pi * np.arange(sides) / sides)     # (K, sides)
-    normals = np.stack([np.cos(a), np.sin(a)], axis=-1)                                        # (K, sides, 2)
-    return np.einsum("nd,ksd->kns", p - centre, normals).max(axis=-1) - circumradius * math.cos(math.pi / sides)
+def _rotate(xy: np.ndarray, yaw) -> np.ndarray:
+    """Points (S, 2) rotated by ``yaw`` about the origin: (S, 2), or (K, S, 2) for K yaws."""
+    cs, sn = np.cos(yaw), np.sin(yaw)
+    R = np.moveaxis(np.array([[cs, sn], [-sn, cs]]), (0, 1), (-2, -1))   # (2, 2) or (K, 2, 2)
+    return xy @ R
 
 
 def _sd_ring(p, centre, yaw, model: PrismModel) -> np.ndarray:
@@ -225,8 +226,7 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: f
             J1[:, 2] = gy[pick] * out
         r1 = np.where(out, sdm, 0.0)
         # coverage: every top-face sample of the model lands on the mask or an occluder
-        cs, sn = math.cos(yaw), math.sin(yaw)
-        rot = samples @ np.array([[cs, sn], [-sn, cs]])
+        rot = _rotate(samples, yaw)
         pw = np.concatenate([rot + c, np.full((len(rot), 1), h)], axis=1)
         pc = pw @ R_cw.T + t_cw
         Z = pc[:, 2]
@@ -268,21 +268,15 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: f
 
     def coarse_costs(yaws: np.ndarray) -> np.ndarray:
         # the residuals of evaluate() at centre0 for every yaw start in one batch: (K,) costs
-        sd = _sd_shape_yaws(hits_flat, centre0, yaws, model.sides, model.outer_circumradius)
+        sd = _sd_shape(hits_flat, centre0, yaws, model.sides, model.outer_circumradius)
         contain = np.maximum(sd.reshape(len(yaws), nb, nk).min(axis=2), 0.0)
-        cs, sn = np.cos(yaws), np.sin(yaws)
-        rot = np.stack([samples[:, 0] * cs[:, None] - samples[:, 1] * sn[:, None],
-                        samples[:, 0] * sn[:, None] + samples[:, 1] * cs[:, None]], axis=-1)  # (K, S, 2)
+        rot = _rotate(samples, yaws)                                                 # (K, S, 2)
         pw = np.concatenate([(rot + centre0).reshape(-1, 2), np.full((rot.shape[0] * rot.shape[1], 1), h)], 1)
         uv = camera.project(pw @ R_cw.T + t_cw)
         cover = _bilinear(dt, uv[:, 0] - x0, uv[:, 1] - y0)[0].reshape(len(yaws), -1) * w_cov
         parts = [contain, cover]
         if len(top_xy):
-            st = _sd_shape_yaws(top_xy, centre0, yaws, model.sides, model.outer_circumradius)
-            if model.inner_circumradius > 0:
-                st = np.maximum(st, -_sd_shape_yaws(top_xy, centre0, yaws, model.sides,
-                                                    model.inner_circumradius))
-            parts.append(np.maximum(st, 0.0) * w_top)
+            parts.append(np.maximum(_sd_ring(top_xy, centre0, yaws, model), 0.0) * w_top)
         return score(np.concatenate(parts, axis=1))
 
     if circle:
