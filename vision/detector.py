@@ -178,21 +178,13 @@ def train_detector(req: TrainRequest) -> dict:
 
 
 def provenance(weights: Path) -> dict | None:
-    """The training record of ``weights``: RUN/train.json for RUN/weights/*.pt, or the JSON next
-    to installed weights (vision/weights/detector.json); None when there is none."""
+    """The training record of ``weights``: the JSON next to installed weights
+    (vision/weights/detector.json), or RUN/train.json for RUN/weights/*.pt; None when there is none."""
     weights = Path(weights)
-    beside = weights.with_suffix(".json")
-    if beside.is_file():
-        return json.loads(beside.read_text())
-    return _provenance_of(weights)
-
-
-def _provenance_of(weights: Path | None) -> dict | None:
-    """The train.json of the run that produced ``weights`` (RUN/weights/best.pt), if any."""
-    if weights is None:
-        return None
-    rec = Path(weights).resolve().parent.parent / "train.json"
-    return json.loads(rec.read_text()) if rec.is_file() else None
+    for rec in (weights.with_suffix(".json"), weights.resolve().parent.parent / "train.json"):
+        if rec.is_file():
+            return json.loads(rec.read_text())
+    return None
 
 
 def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS) -> None:
