@@ -33,12 +33,17 @@ def register(sub) -> None:
 
     s = models.add_parser("segmenter", help="Mask R-CNN instance segmenter (torchvision)",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-                          description="Train Mask R-CNN from scratch (no downloaded weights) on the "
-                          "dataset's COCO annotations. Writes RUN/segmenter.pt and RUN/train.json "
-                          "after every epoch (train.json's `complete` says whether all epochs ran).")
+                          description="Train Mask R-CNN (no downloaded weights) on the dataset's COCO "
+                          "annotations. The default backbone is our trained detector's, frozen "
+                          "(its layers are copied into the checkpoint); mobilenet_v3 and resnet50 "
+                          "train from scratch. Writes RUN/segmenter.pt and RUN/train.json after every "
+                          "epoch (train.json's `complete` says whether all epochs ran).")
     s.add_argument("--data", type=Path, required=True, help="dataset folder from `asap generate peg`")
     s.add_argument("--out", type=Path, required=True, help="run folder")
-    s.add_argument("--backbone", choices=("mobilenet_v3", "resnet50"), default="mobilenet_v3")
+    s.add_argument("--backbone", choices=("detector", "mobilenet_v3", "resnet50"), default="detector",
+                   help="detector: the frozen features of --detector-weights")
+    s.add_argument("--detector-weights", type=Path, default=None,
+                   help="with --backbone detector: these detector weights (default: the shipped ones)")
     s.add_argument("--epochs", type=int, default=10)
     s.add_argument("--batch", type=int, default=2)
     s.add_argument("--lr", type=float, default=0.02)
@@ -84,15 +89,17 @@ def run_train_detector(args: argparse.Namespace) -> int:
 
 
 def run_train_segmenter(args: argparse.Namespace) -> int:
+    from vision.detector import WeightsError
     from vision.segmenter import DEFAULT_WEIGHTS, Segmenter, SegmenterTrainRequest, train_segmenter
 
     try:
         meta = train_segmenter(SegmenterTrainRequest(data=args.data, out=args.out, backbone=args.backbone,
+                                                     detector_weights=args.detector_weights,
                                                      epochs=args.epochs, batch=args.batch, lr=args.lr,
                                                      seed=args.seed, max_images=args.max_images,
                                                      progress=not args.quiet,
                                                      command=" ".join(["asap", *sys.argv[1:]])))
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, WeightsError) as exc:
         print(f"asap train segmenter: error: {exc}", file=sys.stderr)
         return 2
     print(f"trained Mask R-CNN ({args.backbone}) on {meta['train_images']} images: final loss "

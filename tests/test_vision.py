@@ -105,13 +105,23 @@ def test_detect_on_a_folder_skips_a_corrupt_image(tiny_detector, tiny_dataset, t
     assert summary["images"] == 1 and len(summary["skipped"]) == 1 and "b.png" in summary["skipped"][0]["file"]
 
 
-def test_segmenter_trains_and_predicts_masks(tiny_dataset, tmp_path):
+@pytest.mark.parametrize("backbone", ["detector", "mobilenet_v3"])
+def test_segmenter_trains_and_predicts_masks(tiny_dataset, tiny_detector, tmp_path, backbone):
+    import shutil
+
     from vision.segmenter import Segmenter, SegmenterTrainRequest, train_segmenter
 
-    meta = train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1,
-                                                 max_images=2, progress=False))
-    assert meta["train_images"] == 2 and meta["classes"] == ["peg", "pole", "tool"]
+    det_weights = None
+    if backbone == "detector":     # a copy, removed before loading: the checkpoint must hold its layers
+        det_weights = tmp_path / "det.pt"
+        shutil.copy(tiny_detector / "weights" / "best.pt", det_weights)
+    meta = train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1, backbone=backbone,
+                                                 detector_weights=det_weights, max_images=2, progress=False))
+    assert meta["train_images"] == 2 and meta["classes"] == ["peg", "pole", "tool"] and meta["backbone"] == backbone
     assert meta["complete"] and meta["epochs_done"] == 1 and meta["steps"] == 1
+    if det_weights is not None:
+        assert meta["detector"]["weights"] == str(det_weights) and meta["detector_config"]["nc"] == 3
+        det_weights.unlink()
     seg = Segmenter(tmp_path / "seg" / "segmenter.pt", score_threshold=0.0)
     rgb = _first_image(tiny_dataset)
     r = seg.predict(rgb)
@@ -120,6 +130,41 @@ def test_segmenter_trains_and_predicts_masks(tiny_dataset, tmp_path):
     dets = np.array([[10, 10, 30, 30, 0.9, 0]], np.float32)
     rles = seg.masks_for_boxes(rgb, dets)
     assert len(rles) == 1 and set(rles[0]) == {"size", "counts"}
+
+
+def test_detector_backbone_stays_frozen_and_matches_the_detector(tiny_dataset, tiny_detector, tmp_path):
+    import torch
+
+    from vision.detector_backbone import detector_layers
+    from vision.segmenter import Segmenter, SegmenterTrainRequest, train_segmenter
+
+    weights = tiny_detector / "weights" / "best.pt"
+    train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1, detector_weights=weights,
+                                          max_images=4, lr=0.05, progress=False))
+    seg = Segmenter(tmp_path / "seg" / "segmenter.pt")
+    layers, taps, _ = detector_layers(weights)
+    trained = seg.model.backbone.layers.state_dict()
+    assert trained.keys() == layers.state_dict().keys()
+    for k, v in layers.state_dict().items():   # fp16 in the checkpoint: equal to fp16 precision
+        assert torch.allclose(trained[k], v, rtol=1e-3, atol=1e-3), k
+    # the detector's own neck outputs, and the FPN's maps at strides 8..64
+    x = torch.rand(1, 3, 96, 128)
+    maps = seg.model.backbone(x)
+    assert list(maps) == ["0", "1", "2", "pool"]
+    assert [tuple(m.shape[-2:]) for m in maps.values()] == [(12, 16), (6, 8), (3, 4), (2, 2)]
+    assert all(m.shape[1] == seg.model.backbone.out_channels for m in maps.values())
+    assert not any(p.requires_grad for p in seg.model.backbone.layers.parameters())
+
+
+def test_segmenter_rejects_detector_weights_for_other_backbones(tiny_dataset, tiny_detector, tmp_path):
+    from vision.segmenter import SegmenterTrainRequest, train_segmenter
+
+    with pytest.raises(ValueError, match="only used with the 'detector' backbone"):
+        train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", backbone="mobilenet_v3",
+                                              detector_weights=tiny_detector / "weights" / "best.pt"))
+    with pytest.raises(WeightsError, match="asap train detector"):
+        train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg",
+                                              detector_weights=tmp_path / "missing.pt"))
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default detector weights shipped yet")

@@ -30,11 +30,12 @@ import numpy as np
 from common.files import install_file
 from common.rle import encode_rle
 from tracking.boxes import iou_matrix, xywh_to_xyxy
-from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError
+from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, provenance
+from vision.detector import DEFAULT_WEIGHTS as DEFAULT_DETECTOR_WEIGHTS
 from vision.images import check_rgb
 
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "segmenter.pt"
-BACKBONES = ("mobilenet_v3", "resnet50")
+BACKBONES = ("detector", "mobilenet_v3", "resnet50")
 TRAIN_HINT = "train them with `asap train segmenter --data DATASET --out RUN --install`"
 
 
@@ -44,34 +45,57 @@ PROPOSALS = dict(rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=500,
                  box_batch_size_per_image=64, box_detections_per_img=60)
 
 
-def build_maskrcnn(*, backbone: str = "mobilenet_v3", num_classes: int = len(CLASS_NAMES) + 1,
-                   min_size: int = 480, max_size: int = 640):
-    """A randomly initialised torchvision MaskRCNN (no downloads). Classes: 0 background, 1.. ours.
+def build_maskrcnn(*, backbone: str = "detector", num_classes: int = len(CLASS_NAMES) + 1,
+                   min_size: int = 480, max_size: int = 640, detector_weights: str | Path | None = None,
+                   detector_config: dict | None = None):
+    """A torchvision MaskRCNN with randomly initialised heads (no downloads). Classes: 0
+    background, 1.. ours.
 
     ``min_size``/``max_size`` (px) are the transform's resize bounds: pass the input's own
-    short/long side so that nothing is rescaled."""
+    short/long side so that nothing is rescaled. ``backbone="detector"`` takes the frozen layers
+    of our trained detector: from ``detector_weights`` (training) or, structure only, from its
+    model config ``detector_config`` (loading a checkpoint that holds those weights)."""
     from vision.torch_env import import_torch
 
     torch = import_torch()
     from torchvision.models.detection import MaskRCNN, maskrcnn_resnet50_fpn
     from torchvision.models.detection.anchor_utils import AnchorGenerator
     from torchvision.models.detection.backbone_utils import mobilenet_backbone
+    from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+    from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
     from torchvision.ops import MultiScaleRoIAlign
 
+    if backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
     if backbone == "resnet50":
         return maskrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=num_classes,
                                      trainable_backbone_layers=5, min_size=min_size, max_size=max_size,
                                      **PROPOSALS)
-    if backbone != "mobilenet_v3":
-        raise ValueError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
-    body = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
-                              norm_layer=torch.nn.BatchNorm2d, trainable_layers=6)
-    # the FPN returns 3 maps ("0", "1", "pool"): one anchor set per map
-    anchors = AnchorGenerator(((16, 32, 64, 128, 256),) * 3, ((0.5, 1.0, 2.0),) * 3)
-    return MaskRCNN(body, num_classes=num_classes, min_size=min_size, max_size=max_size,
+    if backbone == "mobilenet_v3":
+        body = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
+                                  norm_layer=torch.nn.BatchNorm2d, trainable_layers=6)
+        # the FPN returns 3 maps ("0", "1", "pool"): one anchor set per map
+        anchors = AnchorGenerator(((16, 32, 64, 128, 256),) * 3, ((0.5, 1.0, 2.0),) * 3)
+        return MaskRCNN(body, num_classes=num_classes, min_size=min_size, max_size=max_size,
+                        rpn_anchor_generator=anchors,
+                        box_roi_pool=MultiScaleRoIAlign(["0", "1"], 7, 2),
+                        mask_roi_pool=MultiScaleRoIAlign(["0", "1"], 14, 2), **PROPOSALS)
+    from vision.detector_backbone import DetectorBackbone, detector_layers
+
+    body = DetectorBackbone(*detector_layers(detector_weights, config=detector_config))
+    c = body.out_channels
+    # maps "0" (stride 8), "1", "2", "pool" (64); pole tips are ~8x16 px, pegs ~20-40 px
+    anchors = AnchorGenerator(((12, 20), (32, 48), (64, 96), (128, 192)), ((0.5, 1.0, 2.0),) * 4)
+    # heads at the FPN's width (128) instead of torchvision's 256/1024: the objects are small and
+    # few, and the checkpoint stays ~10 MB in fp16
+    return MaskRCNN(body, min_size=min_size, max_size=max_size,
+                    image_mean=[0.0, 0.0, 0.0], image_std=[1.0, 1.0, 1.0],   # the detector's input: RGB in 0..1
                     rpn_anchor_generator=anchors,
-                    box_roi_pool=MultiScaleRoIAlign(["0", "1"], 7, 2),
-                    mask_roi_pool=MultiScaleRoIAlign(["0", "1"], 14, 2), **PROPOSALS)
+                    box_roi_pool=MultiScaleRoIAlign(["0", "1", "2"], 7, 2),
+                    box_head=TwoMLPHead(c * 7 * 7, 512), box_predictor=FastRCNNPredictor(512, num_classes),
+                    mask_roi_pool=MultiScaleRoIAlign(["0", "1", "2"], 14, 2),
+                    mask_head=MaskRCNNHeads(c, (c, c, c, c), 1), mask_predictor=MaskRCNNPredictor(c, c, num_classes),
+                    **PROPOSALS)
 
 
 @dataclass
@@ -109,7 +133,8 @@ class Segmenter:
             raise WeightsError(f"segmenter weights {self.weights} are for classes {meta.get('classes')}, "
                                f"not {CLASS_NAMES}; {TRAIN_HINT}")
         self.meta = meta
-        self.model = build_maskrcnn(backbone=meta["backbone"], min_size=meta["min_size"], max_size=meta["max_size"])
+        self.model = build_maskrcnn(backbone=meta["backbone"], min_size=meta["min_size"], max_size=meta["max_size"],
+                                    detector_config=meta.get("detector_config"))
         self.model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
         self.model.eval()
         self.score_threshold, self.mask_threshold = score_threshold, mask_threshold
@@ -200,7 +225,8 @@ class CocoInstances:
 class SegmenterTrainRequest:
     data: Path
     out: Path
-    backbone: str = "mobilenet_v3"
+    backbone: str = "detector"
+    detector_weights: Path | None = None   # backbone "detector": these weights (default: the shipped ones)
     epochs: int = 10
     batch: int = 2
     lr: float = 0.02
@@ -221,6 +247,8 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     torch = import_torch()
     if req.backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {req.backbone!r}; choose one of {', '.join(BACKBONES)}")
+    if req.backbone != "detector" and req.detector_weights is not None:
+        raise ValueError("detector weights are only used with the 'detector' backbone")
     if req.epochs < 1 or req.batch < 1:
         raise ValueError("need epochs >= 1 and batch >= 1")
     data = Path(req.data)
@@ -230,7 +258,16 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     gen = torch.Generator().manual_seed(req.seed)
     n = len(ds) if req.max_images is None else min(len(ds), req.max_images)
     order = torch.randperm(len(ds), generator=gen)[:n].tolist()
-    model = build_maskrcnn(backbone=req.backbone, min_size=min(w, h), max_size=max(w, h))
+    det_weights = Path(req.detector_weights or DEFAULT_DETECTOR_WEIGHTS) if req.backbone == "detector" else None
+    model = build_maskrcnn(backbone=req.backbone, min_size=min(w, h), max_size=max(w, h),
+                           detector_weights=det_weights)
+    detector = {}
+    if det_weights is not None:
+        record = provenance(det_weights) or {}
+        detector = {"detector_config": model.backbone.config,
+                    "detector": {"weights": str(det_weights), "command": record.get("command"),
+                                 "seed": record.get("seed"),
+                                 "init_command": (record.get("init_provenance") or {}).get("command")}}
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.SGD(params, lr=req.lr, momentum=0.9, weight_decay=1e-4)
@@ -254,7 +291,7 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
                 "epochs": req.epochs, "epochs_done": epochs_done, "complete": epochs_done == req.epochs,
                 "batch": req.batch, "lr": req.lr, "seed": req.seed, "train_images": n, "steps": len(losses),
                 "final_loss": float(np.mean(losses[-50:])), "seconds": round(time.perf_counter() - t0, 1),
-                "command": req.command,
+                "command": req.command, **detector,
                 "dataset": {"path": str(data.resolve()), "seed": dmeta.get("seed"), "frames": dmeta.get("frames"),
                             "turbulence": dmeta.get("turbulence"), "config": dmeta.get("config")},
                 "versions": {"python": platform.python_version(), "torch": torch.__version__}}
