@@ -1,16 +1,23 @@
-"""Mask R-CNN instance segmentation of pegs, poles and tool tips (torchvision, from scratch).
+"""Mask R-CNN instance segmentation of pegs, poles and tool tips (torchvision, no downloads).
 
-``build_maskrcnn`` makes the model with ``weights=None`` and no backbone weights (the defaults
-would download ImageNet weights): a MobileNetV3-Large FPN backbone for the CPU (default) or
-ResNet50-FPN. ``min_size``/``max_size`` are set to the input size, so 640x480 frames are not
-upscaled to 800. Batch norm is trainable (FrozenBatchNorm only makes sense on pretrained
-backbones). Anchors start at 16 px because poles are ~16x18 px at 640x480.
+``build_maskrcnn`` makes the model with ``weights=None``. Backbones:
 
+- ``detector`` (default): the frozen layers of our trained YOLO detector (see
+  vision/detector_backbone.py) under a trainable FPN, with RPN/box/mask heads 128 channels
+  wide. Mask R-CNN from scratch does not converge on two CPU cores in useful time (MobileNetV3,
+  one epoch, 42 min: peg mask AP50 0.19); on the detector's features only the heads learn, and
+  they learn fast.
+- ``mobilenet_v3`` (MobileNetV3-Large FPN) and ``resnet50`` (ResNet50-FPN), from scratch, for a
+  GPU. Batch norm is trainable there (FrozenBatchNorm only makes sense on pretrained
+  backbones); anchors start at 16 px because poles are ~16x18 px at 640x480.
+
+``min_size``/``max_size`` are set to the input size, so 640x480 frames are not upscaled to 800.
 A frame holds at most ~30 instances, so the proposal and RoI budgets are far below
 torchvision's (1000-2000 proposals, 512 sampled RoIs per image): the box head on 1000 proposals
 made CPU inference 1.8 s per frame (0.6 s with 200), and 64 sampled RoIs instead of 512 make a
-training step of two 640x480 frames 1.7 s instead of 2.6 s on 2 cores. Training on crops was
-measured too: per object it is slower (a large share of a step's cost is per image, not per pixel).
+training step of two 640x480 frames 1.7 s instead of 2.6 s on 2 cores (MobileNetV3). Training
+on crops was measured too: per object it is slower (a large share of a step's cost is per
+image, not per pixel).
 
 The service runs it on demand (``--masks``, pose estimation), not on every frame: the detector
 is the per-frame model; ``masks_for_boxes`` gives each detector box the mask of its best-IoU
