@@ -60,17 +60,18 @@ def _read(path: Path, flags: int) -> np.ndarray:
     return im
 
 
-def load_segmenter():
-    """``vision.segmenter.Segmenter.load_default()``, or a clear :class:`PoseEvalError`."""
+def load_segmenter(weights: Path | None = None):
+    """``vision.segmenter.Segmenter(weights)`` (default: the shipped weights), or a clear
+    :class:`PoseEvalError`."""
     try:
         from vision.segmenter import Segmenter  # written in another issue; may not exist yet
     except ImportError as exc:
         raise PoseEvalError(f"--masks pred needs vision.segmenter.Segmenter, which cannot be imported ({exc}); "
                             "train/install the segmenter or use --masks gt") from exc
     try:
-        return Segmenter.load_default()
+        return Segmenter(weights)
     except (OSError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        raise PoseEvalError(f"--masks pred: the segmenter's default weights cannot be loaded ({exc}); "
+        raise PoseEvalError(f"--masks pred: the segmenter's weights cannot be loaded ({exc}); "
                             "train the segmenter first or use --masks gt") from exc
 
 

@@ -56,6 +56,7 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
     p.add_argument("--masks", action="store_true", help="also score masks from the segmenter")
+    p.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
     p.add_argument("--conf", type=float, default=0.001, help="score threshold (low, as for AP)")
     p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the training size)")
     p.add_argument("--out", type=Path, default=Path("out/eval_detection"), help="output folder")
@@ -81,6 +82,7 @@ def _run_detection(args: argparse.Namespace) -> int:
             gt = json.loads(ann.read_text())
             out = args.out / data.name
             detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
+                          segmenter_weights=args.segmenter,
                           conf=args.conf, imgsz=args.imgsz, max_overlays=8, progress=not args.quiet)
             for im in gt["images"]:
                 merged["images"].append({**im, "id": im["id"] + offset})
@@ -99,6 +101,8 @@ def _run_detection(args: argparse.Namespace) -> int:
     result["split"] = args.split
     result["weights"] = str(args.weights) if args.weights else "default"
     result["imgsz"] = args.imgsz
+    if args.masks:
+        result["segmenter"] = str(args.segmenter) if args.segmenter else "default"
     write_reports(result, args.out, json_path=args.json)
     print(format_table(result, title=f"detection AP ({args.split}): {', '.join(map(str, args.data))}"))
     return 0
@@ -113,6 +117,8 @@ def _register_pose(sub: argparse._SubParsersAction) -> None:
                    help="dataset folder(s) (asap generate peg); several are pooled, grouped by turbulence")
     p.add_argument("--split", default=None, help="split to evaluate (default: every split present)")
     p.add_argument("--masks", choices=("gt", "pred"), default="gt", help="ground-truth masks or vision.segmenter's")
+    p.add_argument("--segmenter", type=Path, default=None,
+                   help="with --masks pred: segmenter weights (default: the shipped ones)")
     p.add_argument("--no-dilate", action="store_true", help="no mask dilation / hole filling: raw valid depth only")
     p.add_argument("--config", type=Path, default=None, help="pose YAML (default: vision/pose.yaml)")
     p.add_argument("--fail-mm", type=float, default=10.0, help="position error counted as a failure (mm)")
@@ -145,7 +151,7 @@ def _run_pose(args: argparse.Namespace) -> int:
         if args.masks == "pred":
             from evaluation.pose_metrics import load_segmenter
 
-            segmenter = load_segmenter()
+            segmenter = load_segmenter(args.segmenter)
         records, frames = [], 0
         for d in args.data:
             result = evaluate_pose(d, split=args.split, masks=args.masks, dilate=not args.no_dilate,

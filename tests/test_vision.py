@@ -156,6 +156,24 @@ def test_detector_backbone_stays_frozen_and_matches_the_detector(tiny_dataset, t
     assert not any(p.requires_grad for p in seg.model.backbone.layers.parameters())
 
 
+def test_detect_with_masks_writes_rle_segmentations(tiny_dataset, tiny_detector, tmp_path):
+    from vision.detect_run import detect_source
+    from vision.segmenter import SegmenterTrainRequest, train_segmenter
+
+    train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1, max_images=2,
+                                          detector_weights=tiny_detector / "weights" / "best.pt", progress=False))
+    detect_source(tiny_dataset, out=tmp_path / "det", weights=tiny_detector / "weights" / "best.pt", split="train",
+                  masks=True, segmenter_weights=tmp_path / "seg" / "segmenter.pt", conf=0.0, imgsz=96,
+                  max_overlays=0, progress=False)
+    results = json.loads((tmp_path / "det" / "detections.json").read_text())
+    assert results and all(r["segmentation"]["size"] == [72, 96] for r in results)
+    from vision.detect_run import DetectError
+
+    with pytest.raises(DetectError, match="--masks needs the segmenter"):
+        detect_source(tiny_dataset, out=tmp_path / "det2", weights=tiny_detector / "weights" / "best.pt",
+                      masks=True, segmenter_weights=tmp_path / "none.pt", imgsz=96, progress=False)
+
+
 def test_segmenter_rejects_detector_weights_for_other_backbones(tiny_dataset, tiny_detector, tmp_path):
     from vision.segmenter import SegmenterTrainRequest, train_segmenter
 

@@ -62,9 +62,12 @@ def draw_overlay(rgb: np.ndarray, dets: np.ndarray) -> np.ndarray:
 
 
 def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
-                  masks: bool = False, conf: float = 0.25, imgsz: int | None = None, max_overlays: int = 50,
-                  progress: bool = True) -> dict:
-    """Detect in every image of ``source``; returns a summary (also written to summary.json)."""
+                  masks: bool = False, segmenter_weights: Path | None = None, conf: float = 0.25,
+                  imgsz: int | None = None, max_overlays: int = 50, progress: bool = True) -> dict:
+    """Detect in every image of ``source``; returns a summary (also written to summary.json).
+
+    With ``masks``, each detection gets the mask of the segmenter (``segmenter_weights``, default
+    the shipped ones) that best matches its box."""
     import cv2
     from tqdm import tqdm
 
@@ -78,7 +81,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
         try:
             from vision.segmenter import Segmenter
 
-            segmenter = Segmenter.load_default()
+            segmenter = Segmenter(segmenter_weights)
         except (ImportError, WeightsError, FileNotFoundError) as exc:
             raise DetectError(f"--masks needs the segmenter: {exc}") from exc
     out = Path(out)
