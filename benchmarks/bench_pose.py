@@ -1,11 +1,14 @@
-"""Pose estimation benchmark: milliseconds per object (goal < 10 ms), by class, fill on and off.
+"""Pose estimation benchmark: milliseconds per object (goal < 10 ms), by class and mode.
 
     .venv/bin/python benchmarks/bench_pose.py [--data DIR] [--frames 8] [--repeats 3] [--json bench/pose.json]
 
 Without ``--data`` it renders ``--frames`` frames at 640x480, turbulence 0.5, seed 9100 into a
 temporary folder (about 1 s). Every annotated object is estimated with its ground-truth mask
 (other objects' masks as occluders), ``--repeats`` times; the table gives the median and 90th
-percentile per object of the best repeat, and the whole-frame time per frame. The first call
+percentile per object of the best repeat, and the whole-frame time per frame. Modes: ``fill``
+(the default estimator), ``no_fill`` (no mask dilation / hole filling) and ``known_shape``
+(pegs fitted with their own shape only, as a tracked peg whose shape the pose store already
+knows; the other classes as in ``fill``). The first call
 is made before timing (scipy/open3d imports are not counted). Prints a table and writes JSON
 (machine, versions, seed included).
 """
@@ -43,7 +46,7 @@ def load_jobs(root: Path):
         for o in meta["objects"]:
             if o["annotated"]:
                 m = ids == o["instance_id"]
-                jobs.append((name, o["category"], m, depth, cam, T, inst & ~m))
+                jobs.append((name, o["category"], m, depth, cam, T, inst & ~m, o.get("shape") or None))
     return jobs
 
 
@@ -75,16 +78,20 @@ def main() -> int:
         print("bench_pose: no annotated objects", file=sys.stderr)
         return 2
     results = {}
-    for fill in (True, False):
+    # fill: the default; no_fill: raw depth only; known_shape: the default for a tracked peg whose
+    # shape is already known (vision.pose_store.PoseStore.shapes), so only that shape is fitted
+    for mode in ("fill", "no_fill", "known_shape"):
+        fill = mode != "no_fill"
         est = PoseEstimator(load_config())
         j0 = jobs[0]
         est.estimate(j0[2], j0[3], j0[4], j0[5], category=j0[1], occluders=j0[6], fill=fill)  # imports
         best = None
         for _ in range(args.repeats):
             times = {}
-            for name, cat, m, d, cam, T, occ in jobs:
+            for name, cat, m, d, cam, T, occ, shape in jobs:
                 t0 = time.perf_counter()
-                est.estimate(m, d, cam, T, category=cat, occluders=occ, fill=fill)
+                est.estimate(m, d, cam, T, category=cat, occluders=occ, fill=fill,
+                             shape=shape if mode == "known_shape" and cat == "peg" else None)
                 times.setdefault(cat, []).append(time.perf_counter() - t0)
             total = sum(sum(v) for v in times.values())
             if best is None or total < best[0]:
@@ -96,14 +103,14 @@ def main() -> int:
         all_t = np.concatenate([np.asarray(v) for v in times.values()])
         row["all"] = {"objects": int(len(all_t)), "median_ms": 1000 * float(np.median(all_t)),
                       "p90_ms": 1000 * float(np.percentile(all_t, 90)), "per_frame_ms": 1000 * total / n_frames}
-        results["fill" if fill else "no_fill"] = row
+        results[mode] = row
     print(f"pose estimation, {len(jobs)} objects in {len({j[0] for j in jobs})} frames at 640x480 "
           f"(best of {args.repeats}; goal < 10 ms per object)")
-    print(f"{'mode':>8} {'class':>6} {'objects':>8} {'median ms':>10} {'p90 ms':>8}")
+    print(f"{'mode':>11} {'class':>6} {'objects':>8} {'median ms':>10} {'p90 ms':>8}")
     for mode, row in results.items():
         for cat, r in row.items():
-            print(f"{mode:>8} {cat:>6} {r['objects']:>8} {r['median_ms']:>10.2f} {r['p90_ms']:>8.2f}")
-        print(f"{mode:>8} {'frame':>6} {'':>8} {row['all']['per_frame_ms']:>10.1f}  (all objects of one frame)")
+            print(f"{mode:>11} {cat:>6} {r['objects']:>8} {r['median_ms']:>10.2f} {r['p90_ms']:>8.2f}")
+        print(f"{mode:>11} {'frame':>6} {'':>8} {row['all']['per_frame_ms']:>10.1f}  (all objects of one frame)")
     import cv2
     import scipy
 

@@ -177,6 +177,23 @@ def test_estimate_frame_uses_other_masks_as_occluders(scenes, estimator):
         assert p.valid and np.linalg.norm(p.position - np.asarray(o["T_world_obj"])[:3, 3]) < 0.005
 
 
+def test_store_remembers_peg_shapes_for_the_next_frame(scenes, estimator):
+    meta, cam, T, depth, ids = load(scenes, "000000")
+    objs = [o for o in meta["objects"] if o["annotated"] and o["category"] in ("peg", "pole")][:5]
+    masks = np.stack([ids == o["instance_id"] for o in objs])
+    frame = RGBDFrame(rgb=np.zeros((SIZE[1], SIZE[0], 3), np.uint8), depth=depth, camera=cam, T_world_cam=T)
+    cats, tids = [o["category"] for o in objs], list(range(1, len(objs) + 1))
+    store = PoseStore()
+    assert store.shapes(tids) == [None] * len(tids)
+    first = estimator.estimate_frame(frame, masks, cats, track_ids=tids)
+    store.update_many(first)
+    shapes = store.shapes(tids)
+    assert shapes == [o.get("shape") if o["category"] == "peg" else None for o in objs] and any(shapes)
+    again = estimator.estimate_frame(frame, masks, cats, track_ids=tids, shapes=shapes)
+    for a, b in zip(first, again):
+        assert a.shape == b.shape and np.allclose(a.position, b.position, atol=2e-4)
+
+
 def test_store_latest_pose_confidence_and_age():
     now = [100.0]
     store = PoseStore(max_age=1.0, clock=lambda: now[0])

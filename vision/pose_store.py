@@ -119,6 +119,16 @@ class PoseStore:
             untracked = list(self._untracked.values())
         return [self._wrap(p, k, now) for k, p in tracked] + [self._wrap(p, None, now) for p in untracked]
 
+    def shapes(self, track_ids) -> list[str | None]:
+        """The recognised peg shape ("hex", "tri") of each track id; None where unknown.
+
+        For :meth:`vision.pose.PoseEstimator.estimate_frame`'s ``shapes``: a peg's shape does
+        not change, and fitting only the known shape costs about half of fitting both
+        (``benchmarks/bench_pose.py``, mode ``known_shape``)."""
+        with self._lock:
+            poses = [self._by_id.get(int(k)) for k in track_ids]
+        return [p.shape if p is not None and p.category == "peg" and p.shape else None for p in poses]
+
     def forget(self, track_id: int) -> None:
         with self._lock:
             self._by_id.pop(int(track_id), None)
