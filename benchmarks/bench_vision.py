@@ -59,16 +59,19 @@ def main(argv=None) -> int:
 
     if SEG_WEIGHTS.is_file():
         seg = Segmenter()
+        backbone = seg.meta["backbone"]
         run = lambda: seg.predict(frame)  # noqa: E731
     else:
-        model = build_maskrcnn(backbone="mobilenet_v3").eval()
+        backbone = "detector" if trained else "mobilenet_v3"
+        model = build_maskrcnn(backbone=backbone, detector_weights=DEFAULT_WEIGHTS if trained else None).eval()
         x = torch.from_numpy(frame).permute(2, 0, 1).float() / 255
 
         def run():
             with torch.inference_mode():
                 model([x])
-    rows.append({"model": "Mask R-CNN MobileNetV3-FPN", "input": "640x480", "weights": "shipped" if SEG_WEIGHTS.is_file()
-                 else "random init", **_time(run, max(3, args.repeats // 4))})
+    rows.append({"model": f"Mask R-CNN ({backbone} backbone)", "input": "640x480",
+                 "weights": "shipped" if SEG_WEIGHTS.is_file() else "random heads",
+                 **_time(run, max(3, args.repeats // 4))})
     print(f"vision latency, CPU threads {torch.get_num_threads()}, {platform.machine()}")
     print(f"{'model':<30} {'input':<22} {'weights':<12} {'median ms':>10} {'p90 ms':>8} {'fps':>7}")
     for r in rows:

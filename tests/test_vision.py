@@ -185,15 +185,25 @@ def test_segmenter_rejects_detector_weights_for_other_backbones(tiny_dataset, ti
                                               detector_weights=tmp_path / "missing.pt"))
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default detector weights shipped yet")
-def test_default_weights_find_the_pegs_on_a_calm_frame(tmp_path):
+@pytest.fixture(scope="module")
+def calm_frame(tmp_path_factory) -> Path:
+    """One 640x480 test frame at turbulence 0, seed 424242 (never used in training)."""
     from synthetic.generate import GenerateRequest, generate
 
-    generate(GenerateRequest(out=tmp_path / "ds", frames=1, seed=424242, turbulence=(0.0, 0.0), split="test",
-                             progress=False))
-    coco = json.loads((tmp_path / "ds" / "annotations" / "test.json").read_text())
-    pegs = [a for a in coco["annotations"] if a["category_id"] == 1 and a["visible_fraction"] > 0.5]
-    dets = Detector().predict(_first_image(tmp_path / "ds"))
+    out = tmp_path_factory.mktemp("calm") / "ds"
+    generate(GenerateRequest(out=out, frames=1, seed=424242, turbulence=(0.0, 0.0), split="test", progress=False))
+    return out
+
+
+def _visible_pegs(ds: Path) -> list[dict]:
+    coco = json.loads((ds / "annotations" / "test.json").read_text())
+    return [a for a in coco["annotations"] if a["category_id"] == 1 and a["visible_fraction"] > 0.5]
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default detector weights shipped yet")
+def test_default_weights_find_the_pegs_on_a_calm_frame(calm_frame):
+    pegs = _visible_pegs(calm_frame)
+    dets = Detector().predict(_first_image(calm_frame))
     found = 0
     for a in pegs:
         x, y, w, h = a["bbox"]
@@ -205,6 +215,22 @@ def test_default_weights_find_the_pegs_on_a_calm_frame(tmp_path):
                 found += 1
                 break
     assert found >= 0.8 * len(pegs)
+
+
+def test_default_segmenter_masks_the_pegs_on_a_calm_frame(calm_frame):
+    from pycocotools import mask as mask_utils
+
+    from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter
+
+    if not SEG_WEIGHTS.is_file():
+        pytest.skip("no default segmenter weights shipped")
+    pegs = _visible_pegs(calm_frame)
+    pred = Segmenter().predict(_first_image(calm_frame))
+    pm = pred.masks[pred.classes == 0]
+    assert len(pegs) >= 3 and len(pm)
+    rles = mask_utils.encode(np.asfortranarray(pm.transpose(1, 2, 0).astype(np.uint8)))
+    iou = mask_utils.iou([a["segmentation"] for a in pegs], rles, [0] * len(rles))
+    assert np.mean(np.max(iou, axis=1) >= 0.5) >= 0.8
 
 
 def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector, tiny_dataset, tmp_path):
