@@ -31,7 +31,9 @@ class WeightsError(RuntimeError):
     """Detector weights are missing or do not match our classes; the message names the fix."""
 
 
-def _load_yolo(weights: Path):
+def load_yolo(weights: Path):
+    """The ultralytics ``YOLO`` of ``weights``, offline; :class:`WeightsError` naming the training
+    command when the file is missing, unreadable or for other classes."""
     from vision.ultralytics_env import import_ultralytics
 
     import_ultralytics()
@@ -64,7 +66,7 @@ class Detector:
     def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = 0.25,
                  iou: float = 0.6, max_det: int = 100) -> None:
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
-        self.model = _load_yolo(self.weights)
+        self.model = load_yolo(self.weights)
         trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
         self.imgsz = int(imgsz or trained_at)
         self.conf, self.iou, self.max_det = conf, iou, max_det
@@ -143,7 +145,7 @@ def train_detector(req: TrainRequest) -> dict:
 
     out = Path(req.out).resolve()
     # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
-    model = _load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
+    model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
     model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                 seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                 project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,

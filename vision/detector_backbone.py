@@ -38,9 +38,9 @@ def detector_layers(weights: str | Path | None = None, *, config: dict | None = 
     _, nn = _import_nn()
     import_ultralytics()
     if weights is not None:
-        from vision.detector import _load_yolo
+        from vision.detector import load_yolo
 
-        model = _load_yolo(Path(weights)).model.float()
+        model = load_yolo(Path(weights)).model.float()
     else:
         from ultralytics.nn.tasks import DetectionModel
 
