@@ -1,6 +1,7 @@
 """Pose estimation benchmark: milliseconds per object (goal < 10 ms), by class and mode.
 
-    .venv/bin/python benchmarks/bench_pose.py [--data DIR] [--frames 8] [--repeats 3] [--json bench/pose.json]
+    .venv/bin/python benchmarks/bench_pose.py [--data DIR] [--frames 8] [--repeats 3] [--config POSE.yaml]
+                                              [--json bench/pose.json]
 
 Without ``--data`` it renders ``--frames`` frames at 640x480, turbulence 0.5, seed 9100 into a
 temporary folder (about 1 s). Every annotated object is estimated with its ground-truth mask
@@ -57,6 +58,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=9100)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=Path("bench/pose.json"))
+    ap.add_argument("--config", type=Path, default=None, help="pose YAML (default: vision/pose.yaml)")
     args = ap.parse_args()
 
     from vision.pose import PoseEstimator, load_config
@@ -82,7 +84,7 @@ def main() -> int:
     # shape is already known (vision.pose_store.PoseStore.shapes), so only that shape is fitted
     for mode in ("fill", "no_fill", "known_shape"):
         fill = mode != "no_fill"
-        est = PoseEstimator(load_config())
+        est = PoseEstimator(load_config(args.config))
         j0 = jobs[0]
         est.estimate(j0[2], j0[3], j0[4], j0[5], category=j0[1], occluders=j0[6], fill=fill)  # imports
         best = None
@@ -114,7 +116,7 @@ def main() -> int:
     import cv2
     import scipy
 
-    out = {"results": results, "seed": args.seed, "frames": args.frames if args.data is None else None,
+    out = {"results": results, "seed": args.seed, "config": str(args.config or "vision/pose.yaml"), "frames": args.frames if args.data is None else None,
            "data": str(args.data) if args.data else "rendered 640x480 turbulence 0.5",
            "machine": {"python": platform.python_version(), "processor": platform.machine(),
                        "numpy": np.__version__, "scipy": scipy.__version__, "opencv": cv2.__version__}}
