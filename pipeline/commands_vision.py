@@ -29,6 +29,9 @@ def register(sub) -> None:
     p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning) instead of scratch")
     p.add_argument("--install", action="store_true",
                    help="copy the best weights and their provenance to vision/weights/ (the default weights)")
+    p.add_argument("--inference-imgsz", type=int, default=None,
+                   help="with --install: the size the installed weights predict at by default "
+                   "(default: the training size)")
     p.set_defaults(func=run_train_detector)
 
     s = models.add_parser("segmenter", help="Mask R-CNN instance segmenter (torchvision)",
@@ -73,6 +76,10 @@ def register(sub) -> None:
 def run_train_detector(args: argparse.Namespace) -> int:
     from vision.detector import TrainRequest, install_weights, train_detector
 
+    if args.inference_imgsz is not None and (not args.install or args.inference_imgsz < 32 or args.inference_imgsz % 32):
+        print("asap train detector: error: --inference-imgsz needs --install and a positive multiple of 32",
+              file=sys.stderr)
+        return 2
     try:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,
@@ -84,7 +91,7 @@ def run_train_detector(args: argparse.Namespace) -> int:
     print(f"trained {args.model} for {args.epochs} epochs: mAP50 {m.get('metrics/mAP50(B)', float('nan')):.3f}, "
           f"mAP50-95 {m.get('metrics/mAP50-95(B)', float('nan')):.3f} (val); weights {args.out / 'weights' / 'best.pt'}")
     if args.install:
-        install_weights(args.out)
+        install_weights(args.out, inference_imgsz=args.inference_imgsz)
         print("installed as the default detector weights (vision/weights/detector.pt)")
     return 0
 

@@ -44,6 +44,32 @@ def test_predict_contract(tiny_detector, tiny_dataset):
     assert len(batch) == 2 and batch[0].shape == out.shape
 
 
+def test_installed_weights_predict_at_their_recorded_size(tiny_detector, tmp_path):
+    from vision.detector import install_weights
+
+    target = tmp_path / "weights" / "detector.pt"
+    install_weights(tiny_detector, target)
+    assert Detector(target).imgsz == 96                        # the training size
+    install_weights(tiny_detector, target, inference_imgsz=64)
+    rec = json.loads(target.with_suffix(".json").read_text())
+    assert rec["inference_imgsz"] == 64 and rec["seed"] == 0     # the run's provenance is kept
+    assert Detector(target).imgsz == 64 and Detector(target, imgsz=128).imgsz == 128
+    with pytest.raises(ValueError, match="multiple of 32"):
+        install_weights(tiny_detector, target, inference_imgsz=100)
+
+
+def test_prediction_leaves_torch_threads_as_they_were(tiny_detector, tiny_dataset):
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)       # ultralytics would set cpu_count - 1 (at most 8): never 2 on 2 cores
+    try:
+        Detector(tiny_detector / "weights" / "best.pt", imgsz=96).predict(_first_image(tiny_dataset))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("bad, match", [
     (np.zeros((10, 10, 3), np.float32), "uint8"),
     (np.zeros((10, 10), np.uint8), r"\(H, W, 3\)"),

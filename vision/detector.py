@@ -56,8 +56,9 @@ class Detector:
 
     Args:
         weights: a ``.pt`` checkpoint from ``asap train detector``; default: the shipped weights.
-        imgsz: inference size (pixels, longest side; a multiple of 32); default: the size the
-            weights were trained at.
+        imgsz: inference size (pixels, longest side; a multiple of 32); default: the
+            ``inference_imgsz`` recorded with installed weights (:func:`install_weights`), else
+            the size the weights were trained at.
         conf: score threshold of the raw detector (the false-positive filters come after).
         iou: NMS IoU threshold.
         max_det: at most this many detections per image.
@@ -68,7 +69,7 @@ class Detector:
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
         self.model = load_yolo(self.weights)
         trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
-        self.imgsz = int(imgsz or trained_at)
+        self.imgsz = int(imgsz or (provenance(self.weights) or {}).get("inference_imgsz") or trained_at)
         self.conf, self.iou, self.max_det = conf, iou, max_det
 
     def predict(self, image: np.ndarray) -> np.ndarray:
@@ -84,9 +85,14 @@ class Detector:
         import torch
 
         bgr = [np.ascontiguousarray(check_rgb(im, f"image {i}")[..., ::-1]) for i, im in enumerate(images)]
+        threads = torch.get_num_threads()
         with torch.inference_mode():
             results = self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou,
                                          max_det=self.max_det, device="cpu", verbose=False)
+        # ultralytics' CPU device set-up leaves torch at cpu_count - 1 threads (one core spared for
+        # its training data loaders): on 2 cores that halves inference speed, for this model and
+        # for every torch model run after it in the process (the segmenter)
+        torch.set_num_threads(threads)
         out = []
         for r in results:
             b = r.boxes
@@ -189,9 +195,18 @@ def provenance(weights: Path) -> dict | None:
     return None
 
 
-def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS) -> None:
-    """Copy a run's best weights and provenance to the shipped default location (atomic)."""
-    from common.files import install_file
+def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS, *, inference_imgsz: int | None = None) -> None:
+    """Copy a run's best weights and provenance to the shipped default location (atomic).
 
+    ``inference_imgsz`` (a multiple of 32) is recorded in the installed JSON as the size
+    :class:`Detector` predicts at by default (else the training size): a detector trained at one
+    size may be better at another (measure with ``asap eval detection --imgsz``)."""
+    from common.files import atomic_write_json, install_file
+
+    if inference_imgsz is not None and (inference_imgsz < 32 or inference_imgsz % 32):
+        raise ValueError(f"inference_imgsz must be a positive multiple of 32, got {inference_imgsz}")
     install_file(Path(run) / "weights" / "best.pt", target)
-    install_file(Path(run) / "train.json", target.with_suffix(".json"))
+    record = json.loads((Path(run) / "train.json").read_text())
+    if inference_imgsz is not None:
+        record["inference_imgsz"] = int(inference_imgsz)
+    atomic_write_json(target.with_suffix(".json"), record)
