@@ -47,13 +47,15 @@ def main(argv=None) -> int:
     frame = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
     rows = []
     trained = DEFAULT_WEIGHTS.is_file()
-    for imgsz in (480, 640):
+    default = Detector().imgsz if trained else 640
+    for imgsz in sorted({480, default, 640}):
         if trained:
             det = Detector(imgsz=imgsz)
         else:
             det = Detector.__new__(Detector)
             det.model, det.imgsz, det.conf, det.iou, det.max_det = YOLO(MODEL_YAMLS["yolov3-tiny"]), imgsz, 0.25, 0.6, 100
-        rows.append({"model": "detector yolov3-tiny-asap", "input": f"640x480 @ imgsz {imgsz}",
+        rows.append({"model": "detector yolov3-tiny-asap",
+                     "input": f"640x480 @ imgsz {imgsz}{' (default)' if imgsz == default else ''}",
                      "weights": "shipped" if trained else "random init", **_time(lambda: det.predict(frame), args.repeats)})
     from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter, build_maskrcnn
 
