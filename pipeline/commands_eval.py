@@ -58,7 +58,7 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", action="store_true", help="also score masks from the segmenter")
     p.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
     p.add_argument("--conf", type=float, default=0.001, help="score threshold (low, as for AP)")
-    p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the training size)")
+    p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     p.add_argument("--out", type=Path, default=Path("out/eval_detection"), help="output folder")
     p.add_argument("--json", type=Path, default=None, help="JSON path (default OUT/detection.json)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -81,9 +81,9 @@ def _run_detection(args: argparse.Namespace) -> int:
                 raise DetectError(f"{data} has no {args.split} split ({ann} missing)")
             gt = json.loads(ann.read_text())
             out = args.out / data.name
-            detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
-                          segmenter_weights=args.segmenter,
-                          conf=args.conf, imgsz=args.imgsz, max_overlays=8, progress=not args.quiet)
+            run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
+                                segmenter_weights=args.segmenter, conf=args.conf, imgsz=args.imgsz,
+                                max_overlays=8, progress=not args.quiet)
             for im in gt["images"]:
                 merged["images"].append({**im, "id": im["id"] + offset})
             for a in gt["annotations"]:
@@ -100,7 +100,7 @@ def _run_detection(args: argparse.Namespace) -> int:
     result["data"] = [str(d) for d in args.data]
     result["split"] = args.split
     result["weights"] = str(args.weights) if args.weights else "default"
-    result["imgsz"] = args.imgsz
+    result["imgsz"] = run["imgsz"]     # the size used (the weights' default when --imgsz is left out)
     if args.masks:
         result["segmenter"] = str(args.segmenter) if args.segmenter else "default"
     write_reports(result, args.out, json_path=args.json)

@@ -67,7 +67,7 @@ def register(sub) -> None:
     d.add_argument("--masks", action="store_true", help="add instance masks (RLE) from the segmenter")
     d.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
     d.add_argument("--conf", type=float, default=0.25, help="score threshold")
-    d.add_argument("--imgsz", type=int, default=None, help="inference size (default: the training size)")
+    d.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     d.add_argument("--max-overlays", type=int, default=50, help="overlay PNGs to write (0 = none)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=run_detect)

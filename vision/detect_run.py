@@ -115,6 +115,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     seconds = time.perf_counter() - t0
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
-               "weights": str(detector.weights), "detections_json": str(out / "detections.json")}
+               "weights": str(detector.weights), "imgsz": detector.imgsz,
+               "detections_json": str(out / "detections.json")}
     atomic_write_json(out / "summary.json", summary)   # no timings in files: same input, same bytes
     return {**summary, "seconds": round(seconds, 2)}
