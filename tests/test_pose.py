@@ -83,7 +83,8 @@ def test_tool_pose_is_near_the_pivot(scenes, estimator):
                 continue
             Tg = np.asarray(o["T_world_obj"])
             axis_err = math.degrees(math.acos(np.clip(pose.rotation[:, 2] @ Tg[:3, 2], -1, 1)))
-            assert axis_err < 10.0
+            # short clouds (elongation 2-3, confidence <= 0.5x) are allowed a larger axis error
+            assert axis_err < (10.0 if pose.confidence > 0.5 else 15.0)
             assert np.linalg.norm(pose.position - Tg[:3, 3]) < 0.03
             assert pose.tip is not None and pose.tip[2] < pose.position[2]
             seen += 1

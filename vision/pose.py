@@ -418,8 +418,9 @@ class PoseEstimator:
         if axis[2] < 0:
             axis = -axis
         elong = math.sqrt(max(evals[-1], 0) / max(evals[-2], 1e-12))
-        if elong < 3.0:
-            return _invalid("tool", f"tool points are not elongated (axis ratio {elong:.1f} < 3): no shaft axis",
+        if elong < tc.min_elongation:
+            return _invalid("tool", f"tool points are not elongated (axis ratio {elong:.1f} < "
+                            f"tool.min_elongation {tc.min_elongation:g}): no shaft axis",
                             point_count=len(pts), **meta)
         # Visible surface points sit on the camera side of the shaft: their mean is 2r/pi off
         # the axis (mean of a half circle), so move the line away from the camera by that much.
@@ -437,6 +438,9 @@ class PoseEstimator:
         x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([1.0, 0.0, 0.0])
         R = np.stack([x, np.cross(axis, x), axis], axis=1)
         conf = (1 - math.exp(-len(pts) / c.pixels_scale)) * math.exp(-(resid / c.residual_scale) ** 2)
+        # a short cloud (little shaft in view) gives a less certain axis: full trust from an
+        # elongation of 3 on, half at 2 (axis error p95 ~10 deg at >= 3, ~11 deg from 2)
+        conf *= min(1.0, (elong - 1.0) / 2.0)
         reason = ""
         if tip[2] < self.config.board_z + tc.submerged_below:
             conf *= c.submerged_factor

@@ -34,6 +34,7 @@ tool:
   submerged_below: 0.012   # (float) a lowest visible point under this world height may be the liquid line (m)
   outlier_neighbors: 16    # (int) open3d statistical outlier removal: neighbours
   outlier_std: 2.0         # (float) open3d statistical outlier removal: std ratio
+  min_elongation: 2.0      # (float) sqrt of the largest / second eigenvalue of the cloud below which no shaft axis is trusted (3: 43 of 91 tools valid, p95 4.6 mm; 2: 73, p95 6.6 mm)
 confidence:
   pixels_scale: 150.0      # (float) mask pixels at which the support term reaches 63 %
   residual_scale: 0.0015   # (float) RMS fit residual (m) at which the fit term falls to 37 %

@@ -74,6 +74,7 @@ class ToolConfig:
     submerged_below: float = 0.012
     outlier_neighbors: int = 16
     outlier_std: float = 2.0
+    min_elongation: float = 2.0
 
 
 @dataclass(frozen=True)
