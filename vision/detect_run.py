@@ -48,11 +48,20 @@ def list_images(source: Path, split: str | None) -> list[tuple[Path, int]]:
     return [(p, i + 1) for i, p in enumerate(files)]
 
 
-def draw_overlay(rgb: np.ndarray, dets: np.ndarray) -> np.ndarray:
-    """BGR uint8 image with each detection's box, class and score."""
+def draw_overlay(rgb: np.ndarray, dets: np.ndarray, masks: list[dict] | None = None) -> np.ndarray:
+    """BGR uint8 image with each detection's box, class and score; with ``masks`` (one COCO RLE
+    per detection) each mask tinted in its class colour."""
     import cv2
 
     img = np.ascontiguousarray(rgb[..., ::-1])
+    if masks:
+        from pycocotools import mask as mask_utils
+
+        tint = img.astype(np.float32)
+        for rle, cls in zip(masks, dets[:, 5]):
+            m = mask_utils.decode(rle).astype(bool)
+            tint[m] = 0.5 * tint[m] + 0.5 * np.asarray(_COLOURS_BGR[int(cls) % 3], np.float32)
+        img = tint.astype(np.uint8)
     for x1, y1, x2, y2, score, cls in dets:
         c = _COLOURS_BGR[int(cls) % 3]
         cv2.rectangle(img, (int(x1), int(y1)), (int(x2), int(y2)), c, 1)
@@ -109,7 +118,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
                 r["segmentation"] = rles[j]
             results.append(r)
         if k < max_overlays:
-            ok, buf = cv2.imencode(".png", draw_overlay(rgb, dets))
+            ok, buf = cv2.imencode(".png", draw_overlay(rgb, dets, rles))
             if ok:
                 atomic_write_bytes(out / "overlays" / f"{path.stem}.png", buf.tobytes())
     seconds = time.perf_counter() - t0
