@@ -328,20 +328,26 @@ class PoseEstimator:
         b_dirs = rays_world(camera, R_wc, np.stack([bx + x0, by + y0], axis=1))
         all_dirs = rays_world(camera, R_wc, np.stack([xs, ys], axis=1)[:: max(1, len(xs) // 400)])
 
-        best = None
-        coarse_best = None
+        # coarse stage of every shape first, then refine from the cheapest: a shape whose best
+        # yaw start already costs _SHAPE_PRUNE x more is not refined (the other ring explains
+        # the mask far better), whichever order the shapes are listed in
+        staged = []
         for name in names:
             model = getattr(cfg.models, name)
             h, source = self._top_height(pts_world, model)
             if not math.isfinite(h):
                 return _invalid(category, f"no usable depth inside the mask ({n_points} points) and the "
                                 "board prior is off", point_count=n_points, **meta)
-            limit = None if coarse_best is None else _SHAPE_PRUNE * coarse_best
             fit = fit_prism(model, self._samples[name], fc, cfg.top_band, h, origin, R_wc, camera, b_dirs,
-                            all_dirs, pts_world, m, raw[y0:y1, x0:x1], occluders, (x0, y0), coarse_limit=limit)
-            if fit is None or fit["x"] is None:
-                continue
-            coarse_best = fit["coarse"] if coarse_best is None else min(coarse_best, fit["coarse"])
+                            all_dirs, pts_world, m, raw[y0:y1, x0:x1], occluders, (x0, y0))
+            if fit is not None:
+                staged.append((fit["coarse"], name, h, source, model, fit["refine"]))
+        staged.sort(key=lambda t: t[0])
+        best = None
+        for coarse, name, h, source, model, refine in staged:
+            if coarse > _SHAPE_PRUNE * staged[0][0]:
+                break
+            fit = refine()
             fit.update(height=h, source=source, model=model, name=name)
             if best is None or fit["score"] < best["score"]:
                 best = fit

@@ -123,8 +123,9 @@ class PoseStore:
         """The recognised peg shape ("hex", "tri") of each track id; None where unknown.
 
         For :meth:`vision.pose.PoseEstimator.estimate_frame`'s ``shapes``: a peg's shape does
-        not change, and fitting only the known shape costs about half of fitting both
-        (``benchmarks/bench_pose.py``, mode ``known_shape``)."""
+        not change, and fitting only the known shape skips the other shape's coarse stage and,
+        for ambiguous masks, its refinement (5.7 instead of 7.0 ms per peg,
+        ``benchmarks/bench_pose.py`` mode ``known_shape``)."""
         with self._lock:
             poses = [self._by_id.get(int(k)) for k in track_ids]
         return [p.shape if p is not None and p.category == "peg" and p.shape else None for p in poses]

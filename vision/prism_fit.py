@@ -150,8 +150,7 @@ def yaw_error(a: float, b: float, symmetry: int) -> float:
 
 # ---------------------------------------------------------------------------- the fit
 def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: float, h: float, origin, R_wc,
-              camera: PinholeCamera, b_dirs, all_dirs, pts_world, m, raw_crop, occluders, offset,
-              coarse_limit: float | None = None) -> dict | None:
+              camera: PinholeCamera, b_dirs, all_dirs, pts_world, m, raw_crop, occluders, offset) -> dict | None:
     """Fit centre (x, y) and yaw of ``model`` with its top face at height ``h`` (world, metres).
 
     ``samples`` (S, 2) are the model's top-face samples (:func:`top_face_samples`); ``b_dirs``
@@ -159,10 +158,11 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: f
     ``pts_world`` (N, 3) its depth points; ``m`` and ``raw_crop`` the mask and raw depth in the
     window whose top-left pixel is ``offset``; ``occluders`` full-window bool or None.
 
-    Returns a dict with ``x`` (x, y, yaw), ``score`` (mean soft-L1 cost, comparable across
-    shapes), ``rms`` (m) and ``coarse`` (best cost of the yaw starts), or None when the
-    geometry does not apply. With ``coarse_limit``, a model whose best start already costs
-    more is not refined (``x`` is None): the other ring shape explains the mask far better.
+    Two stages, so that a caller comparing shapes refines only the plausible ones: returns
+    ``{"coarse": c, "refine": f}`` (``c`` the best cost of the yaw starts, same scale as
+    ``score``), or None when the geometry does not apply; ``f()`` runs the least-squares
+    refinement and returns ``x`` (x, y, yaw), ``score`` (mean soft-L1 cost, comparable across
+    shapes), ``rms`` (m) and ``coarse``.
     """
     import cv2
     from scipy.optimize import least_squares
@@ -288,19 +288,20 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: f
         costs = coarse_costs(yaws)
         starts = [np.array([*centre0, yaws[int(np.argmin(costs))]])]
         coarse = float(costs.min())
-    if coarse_limit is not None and coarse > coarse_limit:
-        return {"coarse": coarse, "x": None}
-    best = None
-    for p0 in starts:
-        scale = np.array([0.001, 0.001, 0.05])[:n_par]
-        # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
-        # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
-        sol = least_squares(lambda q: evaluate(q)[0], p0, jac=lambda q: evaluate(q)[1], loss="soft_l1",
-                            f_scale=fc.robust_scale, x_scale=scale, max_nfev=fc.max_evaluations,
-                            ftol=1e-4, xtol=1e-4, gtol=1e-6)
-        r = evaluate(sol.x)[0]
-        sc = score(r)
-        if best is None or sc < best["score"]:
-            best = {"x": sol.x if not circle else np.array([*sol.x, 0.0]), "score": sc,
-                    "rms": float(np.sqrt(np.mean(r ** 2))), "coarse": coarse}
-    return best
+    def refine() -> dict:
+        best = None
+        for p0 in starts:
+            scale = np.array([0.001, 0.001, 0.05])[:n_par]
+            # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
+            # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
+            sol = least_squares(lambda q: evaluate(q)[0], p0, jac=lambda q: evaluate(q)[1], loss="soft_l1",
+                                f_scale=fc.robust_scale, x_scale=scale, max_nfev=fc.max_evaluations,
+                                ftol=1e-4, xtol=1e-4, gtol=1e-6)
+            r = evaluate(sol.x)[0]
+            sc = score(r)
+            if best is None or sc < best["score"]:
+                best = {"x": sol.x if not circle else np.array([*sol.x, 0.0]), "score": sc,
+                        "rms": float(np.sqrt(np.mean(r ** 2))), "coarse": coarse}
+        return best
+
+    return {"coarse": coarse, "refine": refine}
