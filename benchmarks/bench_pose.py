@@ -9,9 +9,8 @@ temporary folder (about 1 s). Every annotated object is estimated with its groun
 percentile per object of the best repeat, and the whole-frame time per frame. Modes: ``fill``
 (the default estimator), ``no_fill`` (no mask dilation / hole filling) and ``known_shape``
 (pegs fitted with their own shape only, as a tracked peg whose shape the pose store already
-knows; the other classes as in ``fill``). The first call
-is made before timing (scipy/open3d imports are not counted). Prints a table and writes JSON
-(machine, versions, seed included).
+knows; the other classes as in ``fill``). The first call is made before timing (scipy/open3d
+imports are not counted). Prints a table and writes JSON (machine, versions, seed included).
 """
 
 from __future__ import annotations
@@ -116,7 +115,8 @@ def main() -> int:
     import cv2
     import scipy
 
-    out = {"results": results, "seed": args.seed, "config": str(args.config or "vision/pose.yaml"), "frames": args.frames if args.data is None else None,
+    out = {"results": results, "seed": args.seed, "config": str(args.config or "vision/pose.yaml"),
+           "frames": args.frames if args.data is None else None,
            "data": str(args.data) if args.data else "rendered 640x480 turbulence 0.5",
            "machine": {"python": platform.python_version(), "processor": platform.machine(),
                        "numpy": np.__version__, "scipy": scipy.__version__, "opencv": cv2.__version__}}

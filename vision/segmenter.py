@@ -94,7 +94,7 @@ def build_maskrcnn(*, backbone: str = "detector", num_classes: int = len(CLASS_N
     # maps "0" (stride 8), "1", "2", "pool" (64); pole tips are ~8x16 px, pegs ~20-40 px
     anchors = AnchorGenerator(((12, 20), (32, 48), (64, 96), (128, 192)), ((0.5, 1.0, 2.0),) * 4)
     # heads at the FPN's width (128) instead of torchvision's 256/1024: the objects are small and
-    # few, and the checkpoint stays ~10 MB in fp16
+    # few, and the checkpoint stays ~14 MB in fp16 (detector layers included)
     return MaskRCNN(body, min_size=min_size, max_size=max_size,
                     image_mean=[0.0, 0.0, 0.0], image_std=[1.0, 1.0, 1.0],   # the detector's input: RGB in 0..1
                     rpn_anchor_generator=anchors,
@@ -139,6 +139,9 @@ class Segmenter:
         if tuple(meta.get("classes", ())) != CLASS_NAMES:
             raise WeightsError(f"segmenter weights {self.weights} are for classes {meta.get('classes')}, "
                                f"not {CLASS_NAMES}; {TRAIN_HINT}")
+        if meta.get("backbone") == "detector" and not meta.get("detector_config"):
+            raise WeightsError(f"segmenter weights {self.weights} lack the detector model config of their "
+                               f"backbone; {TRAIN_HINT}")
         self.meta = meta
         self.model = build_maskrcnn(backbone=meta["backbone"], min_size=meta["min_size"], max_size=meta["max_size"],
                                     detector_config=meta.get("detector_config"))
