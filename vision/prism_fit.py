@@ -280,28 +280,23 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: f
         return score(np.concatenate(parts, axis=1))
 
     if circle:
-        starts = [np.array(centre0)]
-        coarse = score(evaluate(starts[0])[0])
+        start = np.array(centre0)
+        coarse = score(evaluate(start)[0])
     else:
         period = 2 * math.pi / model.sides
         yaws = np.arange(fc.yaw_starts) * period / fc.yaw_starts
         costs = coarse_costs(yaws)
-        starts = [np.array([*centre0, yaws[int(np.argmin(costs))]])]
+        start = np.array([*centre0, yaws[int(np.argmin(costs))]])   # refine from the best yaw start only
         coarse = float(costs.min())
+
     def refine() -> dict:
-        best = None
-        for p0 in starts:
-            scale = np.array([0.001, 0.001, 0.05])[:n_par]
-            # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
-            # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
-            sol = least_squares(lambda q: evaluate(q)[0], p0, jac=lambda q: evaluate(q)[1], loss="soft_l1",
-                                f_scale=fc.robust_scale, x_scale=scale, max_nfev=fc.max_evaluations,
-                                ftol=1e-4, xtol=1e-4, gtol=1e-6)
-            r = evaluate(sol.x)[0]
-            sc = score(r)
-            if best is None or sc < best["score"]:
-                best = {"x": sol.x if not circle else np.array([*sol.x, 0.0]), "score": sc,
-                        "rms": float(np.sqrt(np.mean(r ** 2))), "coarse": coarse}
-        return best
+        # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
+        # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
+        sol = least_squares(lambda q: evaluate(q)[0], start, jac=lambda q: evaluate(q)[1], loss="soft_l1",
+                            f_scale=fc.robust_scale, x_scale=np.array([0.001, 0.001, 0.05])[:n_par],
+                            max_nfev=fc.max_evaluations, ftol=1e-4, xtol=1e-4, gtol=1e-6)
+        r = evaluate(sol.x)[0]
+        return {"x": sol.x if not circle else np.array([*sol.x, 0.0]), "score": score(r),
+                "rms": float(np.sqrt(np.mean(r ** 2))), "coarse": coarse}
 
     return {"coarse": coarse, "refine": refine}
