@@ -74,12 +74,17 @@ def register(sub) -> None:
 
 
 def run_train_detector(args: argparse.Namespace) -> int:
-    from vision.detector import TrainRequest, install_weights, train_detector
+    from vision.detector import TrainRequest, check_inference_imgsz, install_weights, train_detector
 
-    if args.inference_imgsz is not None and (not args.install or args.inference_imgsz < 32 or args.inference_imgsz % 32):
-        print("asap train detector: error: --inference-imgsz needs --install and a positive multiple of 32",
-              file=sys.stderr)
-        return 2
+    # checked before training, not after hours of it
+    if args.inference_imgsz is not None:
+        try:
+            if not args.install:
+                raise ValueError("--inference-imgsz needs --install")
+            check_inference_imgsz(args.inference_imgsz)
+        except ValueError as exc:
+            print(f"asap train detector: error: {exc}", file=sys.stderr)
+            return 2
     try:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,

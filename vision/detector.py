@@ -195,6 +195,12 @@ def provenance(weights: Path) -> dict | None:
     return None
 
 
+def check_inference_imgsz(imgsz: int) -> None:
+    """ValueError unless ``imgsz`` is a positive multiple of 32 (the detector's largest stride)."""
+    if imgsz < 32 or imgsz % 32:
+        raise ValueError(f"inference_imgsz must be a positive multiple of 32, got {imgsz}")
+
+
 def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS, *, inference_imgsz: int | None = None) -> None:
     """Copy a run's best weights and provenance to the shipped default location (atomic).
 
@@ -203,8 +209,8 @@ def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS, *, inference_imgs
     size may be better at another (measure with ``asap eval detection --imgsz``)."""
     from common.files import atomic_write_json, install_file
 
-    if inference_imgsz is not None and (inference_imgsz < 32 or inference_imgsz % 32):
-        raise ValueError(f"inference_imgsz must be a positive multiple of 32, got {inference_imgsz}")
+    if inference_imgsz is not None:
+        check_inference_imgsz(inference_imgsz)
     install_file(Path(run) / "weights" / "best.pt", target)
     record = json.loads((Path(run) / "train.json").read_text())
     if inference_imgsz is not None:

@@ -9,8 +9,8 @@ torchvision ``FeaturePyramidNetwork``; Mask R-CNN's RPN and RoI heads train on t
 the detector is updated, so a training step costs one detector forward pass plus the heads.
 
 The segmenter's checkpoint keeps the detector layers' weights (so it does not depend on which
-detector is installed later); ``detector_layers(config=...)`` rebuilds their structure from the model config kept in
-the checkpoint's meta.
+detector is installed later); ``detector_layers(config=...)`` rebuilds their structure from the
+model config kept in the checkpoint's meta.
 """
 
 from __future__ import annotations

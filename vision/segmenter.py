@@ -255,8 +255,6 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     from vision.torch_env import import_torch
 
     torch = import_torch()
-    if req.backbone not in BACKBONES:
-        raise ValueError(f"unknown backbone {req.backbone!r}; choose one of {', '.join(BACKBONES)}")
     if req.backbone != "detector" and req.detector_weights is not None:
         raise ValueError("detector weights are only used with the 'detector' backbone")
     if req.epochs < 1 or req.batch < 1:
