@@ -158,17 +158,25 @@ def test_segmenter_trains_and_predicts_masks(tiny_dataset, tiny_detector, tmp_pa
     assert len(rles) == 1 and set(rles[0]) == {"size", "counts"}
 
 
-def test_detector_backbone_stays_frozen_and_matches_the_detector(tiny_dataset, tiny_detector, tmp_path):
+@pytest.fixture(scope="module")
+def tiny_segmenter(tiny_dataset, tiny_detector, tmp_path_factory) -> Path:
+    """A detector-backbone segmenter, 2 steps at a high rate (a backbone that were not frozen would move)."""
+    from vision.segmenter import SegmenterTrainRequest, train_segmenter
+
+    run = tmp_path_factory.mktemp("seg") / "run"
+    train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=run, epochs=1, max_images=4, lr=0.05,
+                                          detector_weights=tiny_detector / "weights" / "best.pt", progress=False))
+    return run / "segmenter.pt"
+
+
+def test_detector_backbone_stays_frozen_and_matches_the_detector(tiny_detector, tiny_segmenter):
     import torch
 
     from vision.detector_backbone import detector_layers
-    from vision.segmenter import Segmenter, SegmenterTrainRequest, train_segmenter
+    from vision.segmenter import Segmenter
 
-    weights = tiny_detector / "weights" / "best.pt"
-    train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1, detector_weights=weights,
-                                          max_images=4, lr=0.05, progress=False))
-    seg = Segmenter(tmp_path / "seg" / "segmenter.pt")
-    layers, taps, _ = detector_layers(weights)
+    seg = Segmenter(tiny_segmenter)
+    layers, taps, _ = detector_layers(tiny_detector / "weights" / "best.pt")
     trained = seg.model.backbone.layers.state_dict()
     assert trained.keys() == layers.state_dict().keys()
     for k, v in layers.state_dict().items():   # fp16 in the checkpoint: equal to fp16 precision
@@ -182,14 +190,11 @@ def test_detector_backbone_stays_frozen_and_matches_the_detector(tiny_dataset, t
     assert not any(p.requires_grad for p in seg.model.backbone.layers.parameters())
 
 
-def test_detect_with_masks_writes_rle_segmentations(tiny_dataset, tiny_detector, tmp_path):
+def test_detect_with_masks_writes_rle_segmentations(tiny_dataset, tiny_detector, tiny_segmenter, tmp_path):
     from vision.detect_run import detect_source
-    from vision.segmenter import SegmenterTrainRequest, train_segmenter
 
-    train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", epochs=1, max_images=2,
-                                          detector_weights=tiny_detector / "weights" / "best.pt", progress=False))
     detect_source(tiny_dataset, out=tmp_path / "det", weights=tiny_detector / "weights" / "best.pt", split="train",
-                  masks=True, segmenter_weights=tmp_path / "seg" / "segmenter.pt", conf=0.0, imgsz=96,
+                  masks=True, segmenter_weights=tiny_segmenter, conf=0.0, imgsz=96,
                   max_overlays=0, progress=False)
     results = json.loads((tmp_path / "det" / "detections.json").read_text())
     assert results and all(r["segmentation"]["size"] == [72, 96] for r in results)
