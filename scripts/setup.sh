@@ -40,5 +40,5 @@ if [ -n "$cvver" ]; then
 else
     pip_q install -q "opencv-python-headless"
 fi
-YOLO_CONFIG_DIR="${TMPDIR:-/tmp}/asap-setup-yolo" YOLO_OFFLINE=1 "$VENV/bin/python" -c "import cv2, torch, torchvision, ultralytics, open3d, mujoco, filterpy, lap, trackeval, pycocotools; print('setup: stack imports ok, cv2', cv2.__version__)"
+YOLO_CONFIG_DIR="${TMPDIR:-/tmp}/asap-setup-yolo" YOLO_OFFLINE=1 "$VENV/bin/python" -c "import cv2, torch, torchvision, ultralytics, open3d, mujoco, filterpy, lap, trackeval, pycocotools, cryptography, hypothesis; print('setup: stack imports ok, cv2', cv2.__version__)"
 echo "$want" > "$stamp"

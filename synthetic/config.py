@@ -12,7 +12,7 @@ from pathlib import Path
 from common.config import ConfigError
 
 DEFAULT_CONFIG = Path(__file__).with_name("peg.yaml")
-CATEGORIES = ("peg", "pole", "tool")  # YOLO class = index; COCO category_id = index + 1
+from common.classes import CATEGORIES  # noqa: F401  (YOLO class = index; COCO category_id = index + 1)
 
 
 @dataclass(frozen=True)

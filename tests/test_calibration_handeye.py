@@ -68,7 +68,7 @@ def test_camera_in_world_chains_the_frames():
 
 
 def test_cli_and_json_round_trip(tmp_path, capsys):
-    from pipeline.cli import main
+    from pipeline.cli.main import main
 
     A, B, X, _ = synthetic_stations(10, np.random.default_rng(3))
     poses = tmp_path / "poses.json"

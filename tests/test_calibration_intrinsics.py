@@ -108,7 +108,7 @@ def test_bad_inputs():
 
 
 def test_cli_writes_a_camera_file(tmp_path, maps, capsys):
-    from pipeline.cli import main
+    from pipeline.cli.main import main
 
     spec = SPECS["chessboard"]
     images, _ = views(spec, 8, seed=4, maps=maps)

@@ -225,7 +225,7 @@ def test_store_latest_pose_confidence_and_age():
 
 
 def test_eval_pose_cli(scenes, tmp_path, capsys):
-    from pipeline.cli import main
+    from pipeline.cli.main import main
 
     out = tmp_path / "pose.json"
     assert main(["eval", "pose", "--data", str(scenes), "--json", str(out), "--max-frames", "2"]) == 0

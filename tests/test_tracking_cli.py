@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import commands_eval, commands_track
+from pipeline.cli import evaluate as eval_commands, track as track_commands
 from tracking import MotTable, read_mot, write_mot
 
 DATA = Path(__file__).parent / "data" / "mot15"
@@ -20,8 +20,8 @@ def asap(argv: list[str]) -> int:
     """The two commands under a parser built like pipeline.cli's (which also needs other layers)."""
     parser = argparse.ArgumentParser(prog="asap")
     sub = parser.add_subparsers(dest="command", required=True)
-    commands_track.register(sub)
-    commands_eval.register(sub)
+    track_commands.register(sub)
+    eval_commands.register(sub)
     args = parser.parse_args([str(a) for a in argv])
     return args.func(args)
 

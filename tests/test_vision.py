@@ -265,7 +265,7 @@ def test_default_segmenter_masks_the_pegs_on_a_calm_frame(calm_frame):
 
 
 def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector, tiny_dataset, tmp_path):
-    from pipeline.cli import main
+    from pipeline.cli.main import main
 
     out = tmp_path / "eval"
     rc = main(["eval", "detection", "--data", str(tiny_dataset), "--split", "train", "--weights",

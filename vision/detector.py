@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common.classes import CATEGORIES
 from vision.images import check_rgb
 
-CLASS_NAMES = ("peg", "pole", "tool")
+CLASS_NAMES = CATEGORIES  # the detector's class index = position in common.classes.CATEGORIES
 MODELS_DIR = Path(__file__).parent / "models"
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "detector.pt"

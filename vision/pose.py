@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 
+from common.classes import CATEGORIES  # noqa: F401  (re-exported: vision.pose.CATEGORIES)
 from calibration.camera import PinholeCamera
 from calibration.transforms import make_transform, rotation_about_z
 from vision.pose_config import DEFAULT_CONFIG_PATH, PEG_SHAPES, PoseConfig, PrismModel, load_config  # noqa: F401
 from vision.prism_fit import fit_prism, rays_world, top_face_samples, wrap_yaw, yaw_error  # noqa: F401
 
-CATEGORIES = ("peg", "pole", "tool")
 # A second ring shape is refined only if its best yaw start costs less than this multiple of
 # the first shape's: on our rendered pegs the wrong shape's start cost is 3-20x higher, so 1.5
 # skips it almost always and never dropped the right one in the evaluation set.

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline import commands_calibrate, commands_eval, commands_generate, commands_track, commands_vision
+from pipeline.cli import calibrate, evaluate, generate, link, track, vision
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,11 +21,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    commands_generate.register(sub)
-    commands_track.register(sub)
-    commands_eval.register(sub)
-    commands_vision.register(sub)
-    commands_calibrate.register(sub)
+    generate.register(sub)
+    track.register(sub)
+    evaluate.register(sub)
+    vision.register(sub)
+    calibrate.register(sub)
+    link.register(sub)
     return parser
 
 
