@@ -23,9 +23,8 @@ connections locally; the link's own key handshake still costs one round trip).
 from __future__ import annotations
 
 import asyncio
-import heapq
-import itertools
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -191,35 +190,30 @@ def impairments(model: LinkModel, rng: np.random.Generator) -> tuple[Impairment,
 
 # ---- the live relay -----------------------------------------------------------------------------
 class _Scheduler:
-    """Runs callbacks at release times on the event loop (a release-time heap, one timer)."""
+    """Runs callbacks at release times on the event loop.
+
+    asyncio's timers fire up to ~1 ms late (epoll waits in whole milliseconds), which alone
+    would break "measured delay within 1 ms of the injected one"; so each timer is set
+    EARLY_S early and the last stretch is slept/spun precisely (at most ~1 ms of the
+    loop per packet, fine at the link's packet rates).
+    """
+
+    EARLY_S = 0.0012
 
     def __init__(self, clock: Callable[[], float]) -> None:
-        self._heap: list[tuple[float, int, Callable[[], None]]] = []
-        self._order = itertools.count()
         self._clock = clock
-        self._wake = asyncio.Event()
 
     def at(self, t: float, fn: Callable[[], None]) -> None:
-        heapq.heappush(self._heap, (t, next(self._order), fn))
-        self._wake.set()
+        loop = asyncio.get_running_loop()
+        loop.call_at(loop.time() + (t - self._clock()) - self.EARLY_S, self._fire, t, fn)
 
-    async def run(self) -> None:
-        while True:
-            if not self._heap:
-                self._wake.clear()
-                await self._wake.wait()
-                continue
-            t, _, fn = self._heap[0]
-            wait = t - self._clock()
-            if wait > 0:
-                self._wake.clear()
-                try:
-                    await asyncio.wait_for(self._wake.wait(), timeout=wait)
-                except asyncio.TimeoutError:
-                    pass
-                continue
-            heapq.heappop(self._heap)
-            fn()
+    def _fire(self, t: float, fn: Callable[[], None]) -> None:
+        remaining = t - self._clock()
+        if remaining > 0.0005:
+            time.sleep(remaining - 0.0005)   # time.sleep overshoots by up to ~0.3 ms here: spin the rest
+        while self._clock() < t:
+            pass
+        fn()
 
 
 @dataclass
@@ -238,7 +232,7 @@ class Relay:
     UDP ``udp_listen -> udp_target`` (feedback, robot -> operator), with :class:`LinkModel`.
 
     Args:
-        model: the impairments; outage times count from :meth:`start`.
+        model: the impairments; outage times count from :meth:`start` (or :meth:`restart_clock`).
         rng: the one generator; split into one stream per direction and channel.
         listen, target: (host, port) of the TCP side (None: no TCP relay).
         udp_listen, udp_target: (host, port) of the UDP side (None: no UDP relay).
@@ -254,6 +248,7 @@ class Relay:
         self._clock = clock
         self._sched = _Scheduler(clock)
         self._pairs: set[tuple[asyncio.Transport, asyncio.Transport]] = set()
+        self._queues: dict[asyncio.Transport, deque] = {}
         self._tasks: list[asyncio.Task] = []
         self._server: asyncio.base_events.Server | None = None
         self._udp: asyncio.DatagramTransport | None = None
@@ -268,7 +263,6 @@ class Relay:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         self.t0 = self._clock()
-        self._tasks.append(asyncio.create_task(self._sched.run()))
         self._tasks.append(asyncio.create_task(self._outages()))
         if self._listen is not None:
             self._server = await loop.create_server(lambda: _Downstream(self), *self._listen)
@@ -288,9 +282,18 @@ class Relay:
         if self._udp is not None:
             self._udp.close()
 
+    def set_target(self, target: tuple[str, int]) -> None:
+        """Where new TCP connections go (when the robot's port is known only after start)."""
+        self._target = target
+
+    def restart_clock(self) -> None:
+        """Outage times count from now (e.g. once both ends are up)."""
+        self.t0 = self._clock()
+
     async def _outages(self) -> None:
         for o in sorted(self.model.outages, key=lambda o: o.start_s):
-            await asyncio.sleep(max(0.0, o.start_s - self.elapsed()))
+            while (wait := o.start_s - self.elapsed()) > 0:   # re-read: restart_clock may move t0
+                await asyncio.sleep(min(wait, 0.05))
             for a, b in list(self._pairs):   # a reset: both ends see the connection die
                 a.abort()
                 b.abort()
@@ -298,9 +301,31 @@ class Relay:
             self._pairs.clear()
 
     # -- TCP ----------------------------------------------------------------------------------
-    def _forward(self, imp: Impairment, dst: asyncio.Transport, data: bytes, key: str) -> None:
-        self.stats.stream_bytes[key] += len(data)
-        self._sched.at(imp.stream(self._clock()), lambda: None if dst.is_closing() else dst.write(data))
+    def _forward(self, imp: Impairment, dst: asyncio.Transport, data: bytes | None, key: str) -> None:
+        """Send ``data`` (None: close) to ``dst`` at the stream's next release time, in order.
+
+        Release times of a direction never decrease, but asyncio may fire equal-time timers in
+        any order; so every timer releases the *oldest* pending chunk of its queue.
+        """
+        if data is not None:
+            self.stats.stream_bytes[key] += len(data)
+        queue = self._queues.setdefault(dst, deque())
+        queue.append(data)
+        self._sched.at(imp.stream(self._clock()), lambda: self._release(dst))
+
+    def _release(self, dst: asyncio.Transport) -> None:
+        queue = self._queues.get(dst)
+        if not queue:
+            return
+        data = queue.popleft()
+        if not queue:
+            del self._queues[dst]
+        if dst.is_closing():
+            return
+        if data is None:
+            dst.close()
+        else:
+            dst.write(data)
 
     # -- UDP ----------------------------------------------------------------------------------
     def _datagram(self, data: bytes) -> None:
@@ -365,7 +390,7 @@ class _Downstream(asyncio.Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         if self.upstream is not None and self.upstream.transport is not None:
             self.relay._pairs.discard((self.transport, self.upstream.transport))
-            self.relay._sched.at(self.relay._up.stream(self.relay._clock()), self.upstream.transport.close)
+            self.relay._forward(self.relay._up, self.upstream.transport, None, "up")
 
 
 class _Upstream(asyncio.Protocol):
@@ -382,7 +407,7 @@ class _Upstream(asyncio.Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         relay = self.down.relay
         relay._pairs.discard((self.down.transport, self.transport))
-        relay._sched.at(relay._down.stream(relay._clock()), self.down.transport.close)
+        relay._forward(relay._down, self.down.transport, None, "down")
 
 
 class _UdpIn(asyncio.DatagramProtocol):
