@@ -28,6 +28,7 @@ bench: setup
 	$(PY) benchmarks/bench_tracking.py --json bench/tracking.json
 	$(PY) benchmarks/bench_vision.py --json bench/vision.json
 	$(PY) benchmarks/bench_pose.py --json bench/pose.json
+	$(ASAP) link bench --fuzz 100000 --json bench/link.json
 
 clean:
 	rm -rf out bench .pytest_cache

@@ -64,7 +64,7 @@ def load_segmenter(weights: Path | None = None):
     """``vision.segmenter.Segmenter(weights)`` (default: the shipped weights), or a clear
     :class:`PoseEvalError`."""
     try:
-        from vision.segmenter import Segmenter  # written in another issue; may not exist yet
+        from vision.segmenter import Segmenter  # lazily: torch and torchvision load only for --masks pred
     except ImportError as exc:
         raise PoseEvalError(f"--masks pred needs vision.segmenter.Segmenter, which cannot be imported ({exc}); "
                             "train/install the segmenter or use --masks gt") from exc

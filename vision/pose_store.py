@@ -141,5 +141,4 @@ class PoseStore:
             self.rejected = 0
 
 
-__all__ = ["PoseEstimator", "PoseConfig", "ObjectPose", "PoseStore", "StoredPose", "PoseInputError",
-           "load_config", "wrap_yaw", "yaw_error"]
+__all__ = ["PoseStore", "StoredPose"]

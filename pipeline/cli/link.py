@@ -90,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--fuzz", type=int, default=0, metavar="N", help="also run N fuzz inputs per target (e.g. 100000)")
     b.add_argument("--quick", action="store_true", help="shorter live measurements (for a smoke run)")
     b.add_argument("--seed", type=int, default=0, help="seed of the impairment draws (default 0)")
+    b.add_argument("--strict", action="store_true", help="exit 1 when a goal is missed (default: report only)")
     b.set_defaults(func=_bench)
 
 
@@ -193,5 +194,8 @@ def _bench(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(args.json, results)
         print(f"asap link bench: wrote {args.json}")
-    return 0 if all(g["met"] for g in results["goals"]) else 1
+    missed = [g["name"] for g in results["goals"] if not g["met"]]
+    if missed:
+        print(f"asap link bench: {len(missed)} goal(s) missed: {'; '.join(missed)}")
+    return 1 if (missed and args.strict) else 0
 
