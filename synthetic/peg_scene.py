@@ -48,7 +48,7 @@ class PegBoardScene:
         self._mj = mujoco
         self.config = config
         self.width, self.height = width, height
-        self.model = mujoco.MjModel.from_xml_string(mjcf.build_mjcf(config, width, height))
+        self.model = self._compile(mjcf.build_mjcf(config, width, height))
         self.data = mujoco.MjData(self.model)
         m = self.model
         gid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
@@ -89,6 +89,10 @@ class PegBoardScene:
         self._default_group = m.geom_group.copy()
         self.state: SceneState | None = None
 
+    def _compile(self, xml: str):
+        """The MjModel of the scene's MJCF (a physical world edits the spec first)."""
+        return self._mj.MjModel.from_xml_string(xml)
+
     # ------------------------------------------------------------------ camera
     def camera_model(self, fovy_deg: float) -> PinholeCamera:
         return PinholeCamera.from_fovy(fovy_deg, self.width, self.height)
@@ -121,13 +125,12 @@ class PegBoardScene:
         m.geom_matid[self.board_geom] = self._mat(f"board_mat{s.board_material}")
         m.mat_rgba[self._mat(f"board_mat{s.board_material}")] = s.board_rgba
         m.mat_rgba[self._mat("pole_mat")] = s.pole_rgba
-        # pegs: one mocap body per slot, the unused shape parked in the hidden group
+        # pegs: one body per slot, the unused shape parked in the hidden group
         for i, (peg, spec) in enumerate(zip(s.pegs, self.instances)):
             for k, g in enumerate(spec.geom_ids):
                 m.geom_group[g] = mjcf.GROUP_SCENE if (peg.present and k == peg.shape) else mjcf.GROUP_HIDDEN
-            d.mocap_pos[self._peg_mocap[i]] = peg.position if peg.present else (0.0, 0.0, -1.0)
-            d.mocap_quat[self._peg_mocap[i]] = matrix_to_quat(peg.rotation)
             m.mat_rgba[self._mat(f"peg_mat{i}")] = peg.rgba
+        self._place_pegs(s)
         # tools
         n_pegs = cfg.board.n_pegs
         for t, tool in enumerate(s.tools):
@@ -145,6 +148,12 @@ class PegBoardScene:
         self._apply_blood(s)
         mj.mj_forward(m, d)
         self.state = s
+
+    def _place_pegs(self, s: SceneState) -> None:
+        """Pose the pegs of ``s`` (here: mocap bodies; a physical world leaves them to physics)."""
+        for i, peg in enumerate(s.pegs):
+            self.data.mocap_pos[self._peg_mocap[i]] = peg.position if peg.present else (0.0, 0.0, -1.0)
+            self.data.mocap_quat[self._peg_mocap[i]] = matrix_to_quat(peg.rotation)
 
     def _apply_blood(self, s: SceneState) -> None:
         m, bl = self.model, s.blood
