@@ -1,0 +1,282 @@
+"""The robot's eyes: RGB-D frames in, tracked object poses in the robot base frame out.
+
+Per processed frame: detector -> false-positive filters -> tracker (SORT + presence) -> masks
+(the segmenter's instance of best IoU for each tracked detection) -> pose per tracked peg, pole
+and tool -> a :class:`~vision.pose_store.PoseStore` keyed by track id, in the base frame. The
+service processes the newest frame it is given and never queues: a frame offered while the
+last one is still "being computed" on the world clock is dropped (see ``pipeline/robot/run.py``).
+
+Frames: where a frame comes from (the renderer's ``T_world_cam``) is never read. Two estimates
+replace it: ``T_cam_board``, the board plane (z = 0, z up) fitted to the tops of the seated pegs
+and poles in depth (their heights are known object dimensions, like the pose models'), and
+``T_base_cam``, from the hand-eye calibration. The pose estimator runs in the board frame (its
+models assume the board at z = 0); results are turned into the base frame with
+``T_base_cam @ T_cam_board``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.frame import RGBDFrame
+from calibration.transforms import invert, make_transform
+from pipeline.link import messages as m
+from tracking.boxes import iou_matrix
+from vision.pose import ObjectPose
+from vision.pose_store import PoseStore, StoredPose
+
+CLASS_PEG, CLASS_POLE, CLASS_TOOL = 0, 1, 2
+
+
+class VisionError(RuntimeError):
+    """The vision cannot give what was asked (no board plane, no calibration); the message says why."""
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    max_pose_age_s: float = 2.0      # a pose older than this is stale for the executor
+    mask_min_iou: float = 0.3        # detector box vs segmenter instance, same class
+    peg_top_m: float = 0.012         # known object heights above the board (the board config's)
+    pole_top_m: float = 0.035
+    min_plane_points: int = 6
+
+
+@dataclass
+class Observation:
+    """One processed frame: the tracked poses (base frame) and what it cost."""
+
+    frame_time: float
+    poses: list[ObjectPose]
+    compute_s: float
+    detections: int
+    tracks: np.ndarray
+
+
+def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None:
+    """Camera-frame (3,) point on an object's top face: the median of the nearest third of its
+    depth readings (the top is what faces the camera; the liquid hides the rest)."""
+    ys, xs = np.nonzero(mask & (depth > 0))
+    if len(xs) < 4:
+        return None
+    z = depth[ys, xs]
+    near = z <= np.percentile(z, 33)
+    pts = camera.backproject(np.stack([xs[near], ys[near]], axis=1).astype(np.float64), z[near].astype(np.float64))
+    return np.median(pts, axis=0)
+
+
+def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """T_cam_board (4, 4) from camera-frame points at known heights above the board.
+
+    Solves ``n . p + d = h`` for the board's up normal ``n`` (unit, in the camera frame) and
+    offset ``d`` by least squares, then builds a board frame: origin where the camera's optical
+    axis meets the plane, z = n, x along the camera's x projected onto the plane.
+    """
+    P, h = np.asarray(points_cam, float), np.asarray(heights, float)
+    A = np.column_stack([P, np.ones(len(P))])
+    sol, *_ = np.linalg.lstsq(A, h, rcond=None)
+    scale = np.linalg.norm(sol[:3])
+    n, d = sol[:3] / scale, sol[3] / scale
+    if n[2] > 0:   # the board faces the camera: its up normal points back towards it (-z_cam)
+        raise VisionError("the fitted board plane faces away from the camera: the pegs/poles found are not on a board")
+    t = -d / n[2]  # optical axis (0, 0, t) meets the plane n.p + d = 0
+    origin = np.array([0.0, 0.0, t])
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    x /= np.linalg.norm(x)
+    y = np.cross(n, x)
+    return make_transform(np.stack([x, y, n], axis=1), origin)
+
+
+class VisionService:
+    """Detector, filters, tracker, segmenter masks and pose, in the robot base frame.
+
+    Args:
+        detector: ``vision.detector.Detector`` (``predict(rgb) -> (N, 6)``).
+        segmenter: ``vision.segmenter.Segmenter`` (``predict(rgb)`` with masks).
+        estimator: ``vision.pose.PoseEstimator``; default built from its config.
+        tracker: ``tracking.sort.Sort``; default its config (presence on).
+        filters: ``vision.filters.FilterConfig``; default its config.
+        config: :class:`VisionConfig`.
+        clock: () -> seconds on the world clock (pose ages).
+    """
+
+    def __init__(self, *, detector, segmenter, estimator=None, tracker=None, filters=None,
+                 config: VisionConfig | None = None, clock=None) -> None:
+        from tracking.sort import Sort
+        from vision.filters import FilterConfig, RoiAccumulator
+        from vision.pose import PoseEstimator
+
+        self.detector, self.segmenter = detector, segmenter
+        self.estimator = estimator or PoseEstimator()
+        self.tracker = tracker or Sort()
+        self.filters = filters or FilterConfig.load()
+        self._roi = RoiAccumulator(self.filters)
+        self.config = config or VisionConfig()
+        self._clock = clock or time.monotonic
+        self.store = PoseStore(max_age=self.config.max_pose_age_s, clock=self._clock)
+        self.T_cam_board: np.ndarray | None = None
+        self.T_base_cam: np.ndarray | None = None
+        self.frames_processed = 0
+        self.last: Observation | None = None
+
+    # ---------------------------------------------------------------------------- calibration
+    @property
+    def T_base_board(self) -> np.ndarray:
+        if self.T_cam_board is None or self.T_base_cam is None:
+            raise VisionError("no board plane or no hand-eye calibration yet: call fit_board / set_extrinsics")
+        return self.T_base_cam @ self.T_cam_board
+
+    def set_extrinsics(self, T_base_cam: np.ndarray) -> None:
+        """The calibrated camera pose in the robot base frame (hand-eye result)."""
+        self.T_base_cam = np.asarray(T_base_cam, float)
+
+    def fit_board(self, frame: RGBDFrame) -> np.ndarray:
+        """Estimate the board plane from the tops of the pegs and poles in ``frame``; returns
+        T_cam_board. Call with the pegs seated (the task's start)."""
+        dets = self.detector.predict(frame.rgb)
+        masks = self._masks(frame.rgb, dets)
+        pts, hs = [], []
+        for det, mask in zip(dets, masks):
+            cls = int(det[5])
+            if cls not in (CLASS_PEG, CLASS_POLE) or mask is None:
+                continue
+            p = _top_point(mask, frame.depth, frame.camera)
+            if p is not None:
+                pts.append(p)
+                hs.append(self.config.peg_top_m if cls == CLASS_PEG else self.config.pole_top_m)
+        if len(pts) < self.config.min_plane_points:
+            raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
+                              "to fit the board plane")
+        self.T_cam_board = fit_board_plane(np.array(pts), np.array(hs))
+        return self.T_cam_board
+
+    # ---------------------------------------------------------------------------- per frame
+    def _masks(self, rgb: np.ndarray, dets: np.ndarray) -> list[np.ndarray | None]:
+        """The segmenter's mask for each detection (same class, best IoU >= mask_min_iou), or None."""
+        seg = self.segmenter.predict(rgb)
+        if len(dets) == 0 or len(seg) == 0:
+            return [None] * len(dets)
+        iou = iou_matrix(dets[:, :4].astype(np.float64), seg.boxes.astype(np.float64))
+        iou[dets[:, 5][:, None].astype(int) != seg.classes[None, :]] = 0.0
+        out: list[np.ndarray | None] = [None] * len(dets)
+        taken = np.zeros(len(seg), bool)
+        for flat in np.argsort(-iou, axis=None, kind="stable"):
+            i, j = divmod(int(flat), iou.shape[1])
+            if iou[i, j] < self.config.mask_min_iou:
+                break
+            if out[i] is None and not taken[j]:
+                out[i], taken[j] = seg.masks[j], True
+        return out
+
+    def commit(self, obs: Observation) -> None:
+        """Publish ``obs``'s poses to the store (when the result would exist on the world clock)."""
+        if self.T_base_cam is not None:
+            self.store.update_many(obs.poses)
+        self.last = obs
+
+    def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
+        """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` (no tracking:
+        for calibration, with one tool in view), or None."""
+        if self.T_cam_board is None:
+            raise VisionError("fit the board plane first")
+        dets = self.detector.predict(frame.rgb)
+        tools = dets[dets[:, 5] == CLASS_TOOL]
+        if len(tools) == 0:
+            return None
+        best = tools[np.argmax(tools[:, 4])][None]
+        mask = self._masks(frame.rgb, best)[0]
+        if mask is None:
+            return None
+        pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
+                                       timestamp=frame.timestamp)
+        if not pose.valid:
+            return None
+        return self.T_cam_board[:3, :3] @ pose.position + self.T_cam_board[:3, 3]
+
+    def process(self, frame: RGBDFrame) -> Observation:
+        """Run the whole pipeline on ``frame``; :meth:`commit` publishes the result."""
+        from vision.filters import apply_filters
+
+        if self.T_cam_board is None:
+            raise VisionError("fit the board plane first (fit_board on a frame with the pegs seated)")
+        t0 = time.perf_counter()
+        raw = self.detector.predict(frame.rgb)
+        kept, _, _ = apply_filters(raw, self.filters, roi_accumulator=self._roi)
+        result = self.tracker.update(kept)
+        tracks = result.tracks
+        matched = tracks[tracks[:, 7] >= 0]
+        dets = kept[matched[:, 7].astype(int)] if len(matched) else np.zeros((0, 6))
+        masks = self._masks(frame.rgb, dets)
+        board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
+        T_base_board = self.T_base_board if self.T_base_cam is not None else None
+        union = np.zeros(frame.depth.shape, bool)
+        for mk in masks:
+            if mk is not None:
+                union |= mk
+        poses = []
+        for row, det, mask in zip(matched, dets, masks):
+            if mask is None:
+                continue
+            category = ("peg", "pole", "tool")[int(det[5])]
+            pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
+                                           category=category, occluders=union & ~mask, track_id=int(row[4]),
+                                           timestamp=frame.timestamp)
+            if not pose.valid:
+                continue
+            pose = dataclasses.replace(pose, confidence=float(pose.confidence * row[5]))
+            if T_base_board is not None:
+                pose = _to_frame(pose, T_base_board)
+            poses.append(pose)
+        obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=time.perf_counter() - t0,
+                          detections=len(raw), tracks=tracks)
+        self.frames_processed += 1
+        return obs
+
+    # ---------------------------------------------------------------------------- queries
+    def _fresh(self, category: str) -> list[StoredPose]:
+        return [s for s in self.store.all() if s.pose.category == category and not s.stale]
+
+    def nearest(self, category: str, p_base: np.ndarray, *, exclude: set[int] = frozenset()) -> StoredPose | None:
+        """The fresh pose of ``category`` nearest (in x, y) to ``p_base``, or None."""
+        cands = [s for s in self._fresh(category) if s.key not in exclude]
+        if not cands:
+            return None
+        p = np.asarray(p_base, float)
+        return min(cands, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
+
+    def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
+        """The fresh pole nearest to ``p_base`` with no fresh peg within ``min_gap`` of its axis."""
+        pegs = [s.position[:2] for s in self._fresh("peg")]
+        free = [s for s in self._fresh("pole")
+                if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
+        if not free:
+            return None
+        p = np.asarray(p_base, float)
+        return min(free, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
+
+    def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = ()) -> dict:
+        """``RobotSession.feedback_datagram`` fields of the current view (fresh poses only)."""
+        objects = []
+        for category in ("peg", "pole", "tool"):
+            for s in self._fresh(category)[:m.MAX_OBJECTS - len(objects)]:
+                yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan
+                objects.append(m.FeedbackObject(track_id=int(s.key or 0), category=category,
+                                                position=tuple(float(v) for v in s.position),
+                                                yaw=yaw, confidence=float(np.clip(s.confidence, 0, 1))))
+        stamp = self.last.frame_time if self.last is not None else now
+        return {"stamp": stamp, "objects": tuple(objects), "tools": tuple(tools)}
+
+
+def _to_frame(pose: ObjectPose, T: np.ndarray) -> ObjectPose:
+    """``pose`` (board frame) expressed in the frame T maps the board frame into."""
+    R, t = T[:3, :3], T[:3, 3]
+    tip = None if pose.tip is None else R @ pose.tip + t
+    yaw = pose.yaw
+    if math.isfinite(yaw):   # yaw about the board normal, re-measured in the new frame's x-y plane
+        x_axis = R @ pose.rotation[:, 0]
+        yaw = math.atan2(x_axis[1], x_axis[0])
+    return dataclasses.replace(pose, position=R @ pose.position + t, rotation=R @ pose.rotation, tip=tip, yaw=yaw)
