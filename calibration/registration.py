@@ -44,8 +44,9 @@ def register_points(points_a: np.ndarray, points_b: np.ndarray, *, trim_sigma: f
                     min_points: int = 4) -> Registration:
     """T with ``points_a ~= T @ points_b`` (both (N, 3), metres), trimming outliers.
 
-    Pairs whose residual exceeds ``trim_sigma`` times the median residual (and 1 mm) are dropped
-    and the fit repeated, until none is.
+    The worst pair is dropped and the fit repeated while its residual exceeds ``trim_sigma``
+    times the median residual (and 1 mm): one at a time, so that a few gross outliers (a
+    mis-detected tip) cannot drag the first fit far enough to hide among the good pairs.
 
     Raises:
         RegistrationError: fewer than ``min_points`` pairs, or points nearly collinear.
@@ -63,8 +64,8 @@ def register_points(points_a: np.ndarray, points_b: np.ndarray, *, trim_sigma: f
         T = _rigid(a[used], b[used])
         res = np.linalg.norm(a - (b @ T[:3, :3].T + T[:3, 3]), axis=1)
         limit = max(trim_sigma * float(np.median(res[used])), 0.001)
-        bad = used & (res > limit)
-        if not bad.any() or used.sum() - bad.sum() < min_points:
+        worst = int(np.argmax(np.where(used, res, -1.0)))
+        if res[worst] <= limit or used.sum() <= min_points:
             break
-        used &= ~bad
+        used[worst] = False
     return Registration(T=T, rms_m=float(np.sqrt(np.mean(res[used] ** 2))), max_m=float(res[used].max()), used=used)

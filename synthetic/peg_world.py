@@ -374,6 +374,10 @@ class PegWorld:
         """True when the camera takes its next frame (every 1 / camera_hz of world time)."""
         return self.time + 1e-9 >= self._next_frame
 
+    def skip_frame(self) -> None:
+        """The camera's due frame is not taken (its consumer is busy): move on to the next one."""
+        self._next_frame += 1.0 / self.world.camera_hz
+
     def render(self) -> RGBDFrame:
         """The camera's RGB-D frame now: blood and turbulence animated at the world time, the
         depth-sensor model applied; T_world_cam is the renderer's (the robot must calibrate)."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline.cli import calibrate, evaluate, generate, link, track, vision
+from pipeline.cli import calibrate, evaluate, generate, link, run, track, vision
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     vision.register(sub)
     calibrate.register(sub)
     link.register(sub)
+    run.register(sub)
     return parser
 
 

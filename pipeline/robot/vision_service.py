@@ -40,10 +40,12 @@ class VisionError(RuntimeError):
 @dataclass(frozen=True)
 class VisionConfig:
     max_pose_age_s: float = 2.0      # a pose older than this is stale for the executor
+    static_max_age_s: float = 30.0   # ... except poles, which do not move (and hide behind the tools)
     mask_min_iou: float = 0.3        # detector box vs segmenter instance, same class
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     min_plane_points: int = 6
+    pole_height_tolerance_m: float = 0.005
 
 
 @dataclass
@@ -55,6 +57,7 @@ class Observation:
     compute_s: float
     detections: int
     tracks: np.ndarray
+    camera: object = None      # the frame's PinholeCamera
 
 
 def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None:
@@ -112,16 +115,31 @@ class VisionService:
 
         self.detector, self.segmenter = detector, segmenter
         self.estimator = estimator or PoseEstimator()
-        self.tracker = tracker or Sort()
+        # The service sees ~2 frames/s of world time (its own compute is its latency), so the
+        # tracker's defaults (confirm after 3 hits, presence 5 of 10 frames) would hide a peg
+        # that just moved for ~3 s: confirm after 2 hits, presence 2 of the last 4 frames.
+        self.tracker = tracker or Sort(min_hits=2, presence_window=4, presence_min=2, max_age=4)
         self.filters = filters or FilterConfig.load()
         self._roi = RoiAccumulator(self.filters)
         self.config = config or VisionConfig()
         self._clock = clock or time.monotonic
-        self.store = PoseStore(max_age=self.config.max_pose_age_s, clock=self._clock)
+        self.store = PoseStore(max_age=self.config.static_max_age_s, clock=self._clock)
         self.T_cam_board: np.ndarray | None = None
         self.T_base_cam: np.ndarray | None = None
         self.frames_processed = 0
         self.last: Observation | None = None
+
+    def reset(self) -> None:
+        """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
+        from tracking.sort import Sort
+        from vision.filters import RoiAccumulator
+
+        self.tracker = Sort(self.tracker.config)
+        self._roi = RoiAccumulator(self.filters)
+        self.store = PoseStore(max_age=self.config.static_max_age_s, clock=self._clock)
+        self.T_cam_board = self.T_base_cam = None
+        self.last = None
+        self.frames_processed = 0
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -228,17 +246,39 @@ class VisionService:
             if not pose.valid:
                 continue
             pose = dataclasses.replace(pose, confidence=float(pose.confidence * row[5]))
+            # poles stand on the board: a "pole" whose centre floats above it is something else
+            # (a tool's shaft, a glint): the board plane rules it out
+            if category == "pole" and abs(pose.position[2] - self.config.pole_top_m / 2) > self.config.pole_height_tolerance_m:
+                continue
             if T_base_board is not None:
                 pose = _to_frame(pose, T_base_board)
             poses.append(pose)
         obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=time.perf_counter() - t0,
-                          detections=len(raw), tracks=tracks)
+                          detections=len(raw), tracks=tracks, camera=frame.camera)
         self.frames_processed += 1
         return obs
 
     # ---------------------------------------------------------------------------- queries
+    def tracks_covering(self, category: str, p_base: np.ndarray, *, margin_px: float = 4.0) -> set[int]:
+        """Ids of the matched tracks of ``category`` in the last published frame whose boxes
+        cover the image of ``p_base``. An image-space check: a ring in the jaws, half hidden by
+        them, fits badly in 3D but is plainly seen where it should be."""
+        obs = self.last
+        if obs is None or obs.camera is None or self.T_base_cam is None:
+            return set()
+        cls = ("peg", "pole", "tool").index(category)
+        p_cam = invert(self.T_base_cam) @ np.array([*np.asarray(p_base, float), 1.0])
+        if p_cam[2] <= 0:
+            return set()
+        u, v = obs.camera.project(p_cam[None, :3])[0]
+        return {int(tid) for x1, y1, x2, y2, tid, _, c, det in obs.tracks[:, :8]
+                if int(c) == cls and det >= 0 and x1 - margin_px <= u <= x2 + margin_px
+                and y1 - margin_px <= v <= y2 + margin_px}
+
     def _fresh(self, category: str) -> list[StoredPose]:
-        return [s for s in self.store.all() if s.pose.category == category and not s.stale]
+        """Poses of ``category`` young enough to act on (poles: ``static_max_age_s``)."""
+        bound = self.config.static_max_age_s if category == "pole" else self.config.max_pose_age_s
+        return [s for s in self.store.all() if s.pose.category == category and s.age <= bound]
 
     def nearest(self, category: str, p_base: np.ndarray, *, exclude: set[int] = frozenset()) -> StoredPose | None:
         """The fresh pose of ``category`` nearest (in x, y) to ``p_base``, or None."""

@@ -1,0 +1,97 @@
+"""``asap run robot``: the robot side alone (world, calibration, vision service, executor) fed
+the surgemes of an FLS peg transfer; writes per-transfer records, a report and summary.json.
+
+Trial k uses world seed ``seed + k``. Success is scored on the world's truth (never used to
+act): the ring on the commanded pole, at most 3 mm above the board, at rest 1 s after release.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the robot side (asap run robot)", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    rsub = p.add_subparsers(dest="run_command", metavar="WHAT")
+    rsub.required = True
+    r = rsub.add_parser("robot", help="the executor alone on FLS peg transfers, vision in the loop",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("--trials", type=int, default=1, help="trials (6 transfers each)")
+    r.add_argument("--transfers", type=int, default=6, help="transfers per trial (1-6)")
+    r.add_argument("--turbulence", type=float, default=1.0, help="blood turbulence in [0, 1]")
+    r.add_argument("--seed", type=int, default=0, help="world seed of the first trial")
+    r.add_argument("--out", type=Path, default=Path("out/run_robot"), help="output folder")
+    r.add_argument("--record", action="store_true", help="write an MP4 of the processed frames per trial")
+    r.add_argument("--latency", type=float, default=None,
+                   help="fixed vision latency (s of world time); default: each frame's measured compute time")
+    r.add_argument("--cap", type=float, default=30.0, help="world seconds allowed per transfer")
+    r.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
+    r.set_defaults(func=_robot)
+
+
+def _robot(args: argparse.Namespace) -> int:
+    problems = []
+    if args.trials < 1:
+        problems.append(f"--trials must be >= 1, got {args.trials}")
+    if not 1 <= args.transfers <= 6:
+        problems.append(f"--transfers must be in 1..6, got {args.transfers}")
+    if not 0.0 <= args.turbulence <= 1.0:
+        problems.append(f"--turbulence must be in [0, 1], got {args.turbulence}")
+    if args.latency is not None and not 0.0 <= args.latency <= 10.0:
+        problems.append(f"--latency must be in [0, 10] s, got {args.latency}")
+    if not args.cap > 0:
+        problems.append(f"--cap must be > 0, got {args.cap}")
+    summary_path = args.out / "summary.json"
+    if summary_path.exists() and not args.overwrite:
+        problems.append(f"{args.out} holds an earlier run (summary.json): pass --overwrite or pick another --out")
+    elif args.out.exists() and any(args.out.iterdir()) and not summary_path.exists() and not args.overwrite:
+        problems.append(f"{args.out} is not empty and is not a robot run: pick another --out")
+    if problems:
+        for msg in problems:
+            print(f"asap run robot: error: {msg}", file=sys.stderr)
+        return 2
+
+    from tqdm import tqdm
+
+    from pipeline.robot.run import VideoRecorder, run_trial, summarise, write_outputs
+    from pipeline.robot.vision_service import VisionService
+    from synthetic.gl import GLBackendError
+    from synthetic.peg_world import PegWorld
+    from vision.detector import Detector, WeightsError
+    from vision.segmenter import Segmenter
+
+    try:
+        world = PegWorld()
+        vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    except (WeightsError, GLBackendError) as exc:
+        print(f"asap run robot: error: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").unlink(missing_ok=True)     # an interrupted run never looks complete
+    records, infos = [], []
+    bar = tqdm(range(args.trials), desc="trials", unit="trial")
+    for k in bar:
+        rec = VideoRecorder(args.out / f"trial{k:03d}.mp4") if args.record else None
+        try:
+            r, info = run_trial(world, vision, trial=k, seed=args.seed + k, turbulence=args.turbulence,
+                                cap_s=args.cap, latency_s=args.latency, on_frame=rec, transfers=args.transfers)
+        finally:
+            if rec is not None:
+                rec.close()
+        records += r
+        infos.append(info)
+        bar.set_postfix(success=f"{sum(x.success for x in records)}/{len(records)}")
+    world.close()
+    summary = summarise(records, infos, seed=args.seed, turbulence=args.turbulence)
+    command = "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap run robot"
+    write_outputs(args.out, records, infos, summary, command)
+    print(f"asap run robot: {summary['transfers']} transfers, success {summary['success_rate']:.3f} "
+          f"(95 % CI {summary['success_ci95'][0]:.3f}-{summary['success_ci95'][1]:.3f}), "
+          f"{summary['time_per_transfer_s'] or float('nan'):.1f} s per successful transfer, failures "
+          f"{ {k: v for k, v in summary['failures'].items() if v} }, {summary['speed_x_real_time']:.2f}x real time; "
+          f"wrote {args.out}/summary.json, report.md")
+    return 0

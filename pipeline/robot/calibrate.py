@@ -1,0 +1,82 @@
+"""Calibration in the loop: the board plane from depth, T_base_cam from the tool tip seen at N
+stations. Never from the world's ground truth (that is read only to report the error).
+
+The robot moves tool 0's jaw pivot through a grid of stations around its start position (base
+frame, from its own kinematics), the vision measures the pivot in the camera frame at each,
+and a trimmed rigid registration gives T_base_cam. The arm's constant actuation bias is
+absorbed into it: calibrating the arm as it really moves is what takes a cable-driven arm from
+millimetres of error to sub-millimetre (LOOP-ANCHORS: 2.96 -> 0.65 mm).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.registration import register_points
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    T_base_cam: np.ndarray
+    stations: int
+    used: int
+    residual_rms_m: float
+    residual_max_m: float
+
+    def to_dict(self) -> dict:
+        return {"stations": self.stations, "used": self.used, "residual_rms_mm": 1000 * self.residual_rms_m,
+                "residual_max_mm": 1000 * self.residual_max_m}
+
+
+def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float = 0.05,
+                 depths: tuple[float, ...] = (0.0, 0.02)) -> list[np.ndarray]:
+    """3 x 3 x len(depths) stations (base frame) around ``home``, below it by ``depths``."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else up
+    out = []
+    for dx, dy, dz in itertools.product((-span, 0.0, span), (-span, 0.0, span), depths):
+        out.append(np.asarray(home, float) + np.array([dx, dy, 0.0]) - up * dz)
+    return out
+
+
+def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarray] | None = None,
+                       settle_s: float = 0.3) -> CalibrationReport:
+    """Fit the board plane, then T_base_cam; sets both on ``vision``.
+
+    ``world`` is used as the robot sees it: ``command``/``tool_reading`` (its arm) and
+    ``render`` (its camera).
+    """
+    other = 1 - tool
+    home_other = world.tool_reading(other)[0]
+    world.command(other, tip=home_other + np.array([0.0, 0.0, 0.25]))   # out of the view
+    _wait(world, other)
+    home = world.tool_reading(tool)[0]
+    world.command(tool, tip=home + np.array([0.0, 0.0, 0.25]))
+    _wait(world, tool)
+    vision.fit_board(world.render())
+    stations = stations or station_grid(home)
+    a, b = [], []
+    for p in stations:
+        world.command(tool, tip=p, jaw=np.radians(10))
+        _wait(world, tool)
+        world.step(settle_s)
+        seen = vision.observe_tool(world.render())
+        if seen is not None:
+            a.append(world.tool_reading(tool)[0])
+            b.append(seen)
+    reg = register_points(np.array(a), np.array(b))
+    vision.set_extrinsics(reg.T)
+    world.command(tool, tip=home)
+    world.command(other, tip=home_other)
+    _wait(world, tool)
+    _wait(world, other)
+    return CalibrationReport(T_base_cam=reg.T, stations=len(stations), used=int(reg.used.sum()),
+                             residual_rms_m=reg.rms_m, residual_max_m=reg.max_m)
+
+
+def _wait(world, tool: int, timeout_s: float = 10.0) -> None:
+    end = world.time + timeout_s
+    while world.time < end and not world.tool_reading(tool)[3]:
+        world.step(0.02)

@@ -1,0 +1,405 @@
+"""The compact surgeme executor: one short primitive per surgeme, parameters resolved by vision.
+
+A surgeme's parameter says *which* object (a point near it, robot base frame); the robot's own
+vision says *where* it is now. Every call returns an :class:`Outcome`; nothing raises for a bad
+surgeme. Refused (and reported, never executed): confidence below the surgeme's tau (the shared
+``SURGEME_THRESHOLDS``), a label outside the repertoire, an order the executor's state makes
+impossible (a DROP with nothing held, a TRANSFER before BRING_TOGETHER, ...), a target outside
+the workspace, no fresh pose of the object meant, a grasp the vision cannot confirm.
+
+Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner):
+
+- S1 APPROACH_PEG: the fresh peg nearest the target; pick the ring vertex and shaft azimuth
+  that put the jaws across the wall; go above the grip point.
+- S2 ALIGN_GRASP: refresh the peg's pose; descend to the grip point; close.
+- S3 LIFT: lift to the safe height; confirm with vision that the peg rose with the jaws; if
+  not, open and grasp again from a fresh view (up to ``max_regrasps``).
+- S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
+- S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
+- S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
+- S7 DROP: descend until the ring is just above the pole tip; align the ring seen in the image
+  with the pole seen in the image (visual servo, the two in one view); release; confirm it
+  sits on the pole; otherwise pick it up where it fell and try again (``max_redrops``).
+
+Units: metres, seconds, radians; all positions in the robot base frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.link import messages as m
+from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    peg_height: float = 0.012
+    pole_height: float = 0.035
+    ring: dict = field(default_factory=lambda: {"hex": (6, 0.011, 0.005), "tri": (3, 0.01375, 0.008)})
+    grip_below_top: float = 0.002       # the jaw pivot sits this far below the ring's top
+    grip_depth: float = 0.004           # grip point below the pivot along the shaft (the world's)
+    elevation: float = math.radians(60.0)
+    approach_height: float = 0.03       # above the grip point before descending
+    safe_height: float = 0.065          # ring centre above the board while carrying
+    handover_xy_board: tuple = (0.0, 0.0)
+    target_match_m: float = 0.015       # an object must lie this close to the surgeme's target
+    max_pose_age_s: float = 2.0
+    max_regrasps: int = 2
+    max_redrops: int = 2
+    jaw_open: float = math.radians(25.0)
+    jaw_closed: float = math.radians(2.0)
+    # the workspace: a box in the base frame (min, max), from the robot's set-up (the board
+    # lies 0.1-0.3 m in front of the base, 5 cm below it)
+    workspace_min: tuple = (0.05, -0.15, -0.10)
+    workspace_max: tuple = (0.35, 0.15, 0.15)
+
+
+@dataclass
+class Outcome:
+    """What happened to one surgeme."""
+
+    seq: int
+    label: SurgemeLabel
+    status: m.Outcome
+    reason: str = ""
+    started: float = 0.0
+    finished: float = 0.0
+    recoveries: int = 0
+    failure: str = ""        # class for the report: missed_grasp, dropped, misplaced, lost_track, refused
+
+    @property
+    def duration(self) -> float:
+        return self.finished - self.started
+
+
+@dataclass
+class _Hold:
+    track: int                # the peg's track id when grasped
+    offset: np.ndarray        # peg centre minus the tool's believed pivot (base frame)
+    shape: str
+    R_peg: np.ndarray         # the peg's rotation when grasped (base frame)
+
+
+class Executor:
+    """Executes surgemes on the world's tools, seeing through ``vision``, timed by ``runtime``.
+
+    Args:
+        arm: the tool driver (``command(tool, tip=, azimuth=, jaw=)`` and
+            ``tool_reading(tool) -> (tip, azimuth, jaw, arrived)``), robot base frame.
+        runtime: the :class:`~pipeline.robot.runtime.RobotRuntime` (advance, wait_for_view).
+        vision: the ``VisionService`` (store, queries, ``T_base_board``).
+    """
+
+    def __init__(self, arm, runtime, vision, *, config: ExecutorConfig | None = None) -> None:
+        self.arm, self.rt, self.vision = arm, runtime, vision
+        self.cfg = config or ExecutorConfig()
+        self.hold: dict[int, _Hold] = {}
+        self.plan: dict[int, dict] = {}         # per tool: the peg chosen by APPROACH_PEG
+        self.together = False
+        self.state = m.ExecutorState.IDLE
+        self.current: m.Surgeme | None = None
+        self.outcomes: list[Outcome] = []
+
+    # ---------------------------------------------------------------------------- frames and geometry
+    @property
+    def up(self) -> np.ndarray:
+        """The board's normal in the base frame."""
+        return self.vision.T_base_board[:3, 2]
+
+    def _board(self, p_base: np.ndarray) -> np.ndarray:
+        T = self.vision.T_base_board
+        return T[:3, :3].T @ (np.asarray(p_base) - T[:3, 3])
+
+    def _base(self, p_board: np.ndarray) -> np.ndarray:
+        T = self.vision.T_base_board
+        return T[:3, :3] @ np.asarray(p_board) + T[:3, 3]
+
+    def _shaft(self, azimuth: float) -> np.ndarray:
+        """The tool's shaft direction (base frame) at ``azimuth`` (the world's tool model)."""
+        e = self.cfg.elevation
+        return np.array([math.cos(e) * math.cos(azimuth), math.cos(e) * math.sin(azimuth), math.sin(e)])
+
+    def _grip(self, centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+        """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest the direction ``toward``.
+
+        The jaws close along the tool's x (horizontal, across the shaft), so the shaft's azimuth
+        is set perpendicular to the vertex direction; of the two, the one leaning away from the
+        ring's centre.
+        """
+        sides, outer, inner = self.cfg.ring[shape]
+        r = (outer + inner) / 2
+        best = None
+        for k in range(sides):
+            a = math.pi / 2 + 2 * math.pi * k / sides
+            v = R_peg @ np.array([math.cos(a), math.sin(a), 0.0])
+            score = float(np.dot(v[:2], toward[:2]))
+            if best is None or score > best[0]:
+                best = (score, v)
+        v = best[1]
+        grip = centre + v * r + R_peg[:, 2] * (self.cfg.peg_height / 2 - self.cfg.grip_below_top)
+        az = math.atan2(v[1], v[0])            # the shaft leans outwards, along the vertex
+        # tool x = z_world x shaft is then perpendicular to v: jaws would close along the wall,
+        # so turn a quarter: the jaws close across it (radially)
+        az -= math.pi / 2
+        pivot = grip + self._shaft(az) * self.cfg.grip_depth
+        return pivot, az, grip
+
+    # ---------------------------------------------------------------------------- motion
+    def _move(self, tool: int, tip: np.ndarray, *, azimuth: float | None = None, timeout_s: float = 6.0) -> bool:
+        self.arm.command(tool, tip=np.asarray(tip, float), azimuth=azimuth)
+        end = self.rt.now + timeout_s
+        while self.rt.now < end:
+            self.rt.advance(self.rt.tick_s)
+            if self.arm.tool_reading(tool)[3]:
+                return True
+        return False
+
+    def _jaw(self, tool: int, angle: float) -> None:
+        self.arm.command(tool, jaw=angle)
+        end = self.rt.now + 1.0
+        while self.rt.now < end and not self.arm.tool_reading(tool)[3]:
+            self.rt.advance(self.rt.tick_s)
+
+    def _fresh_view(self) -> bool:
+        return self.rt.wait_for_view(newer_than=self.rt.now, timeout_s=4.0)
+
+    def _tip(self, tool: int) -> np.ndarray:
+        return self.arm.tool_reading(tool)[0]
+
+    # ---------------------------------------------------------------------------- checks
+    def _in_workspace(self, p: np.ndarray) -> bool:
+        return bool(np.all(p >= np.array(self.cfg.workspace_min)) and np.all(p <= np.array(self.cfg.workspace_max)))
+
+    def _refuse(self, s: m.Surgeme, reason: str, started: float) -> Outcome:
+        return Outcome(s.seq, s.label, m.Outcome.REFUSED, reason, started, self.rt.now, failure="refused")
+
+    def check(self, s: m.Surgeme) -> str:
+        """Why ``s`` cannot be executed now ("" if it can)."""
+        if s.label not in SURGEME_THRESHOLDS:
+            return f"label {s.label!r} is not in this executor's repertoire"
+        tau = SURGEME_THRESHOLDS[s.label]
+        if s.confidence < tau:
+            return f"confidence {s.confidence:.2f} below tau {tau:.2f}"
+        if not self._in_workspace(np.asarray(s.params.target)):
+            return f"target {np.round(s.params.target, 3).tolist()} outside the workspace"
+        tool, other = s.params.arm, 1 - s.params.arm
+        L = SurgemeLabel
+        if s.label in (L.APPROACH_PEG, L.ALIGN_GRASP) and tool in self.hold:
+            return f"tool {tool} already holds a peg"
+        if s.label is L.ALIGN_GRASP and tool not in self.plan:
+            return "ALIGN_GRASP before APPROACH_PEG"
+        if s.label is L.LIFT and tool not in self.plan and tool not in self.hold:
+            return "LIFT with nothing grasped"
+        if s.label in (L.BRING_TOGETHER, L.APPROACH_POLE, L.DROP) and tool not in self.hold:
+            return f"{s.label.name} with nothing held by tool {tool}"
+        if s.label is L.TRANSFER and (tool not in self.hold or other in self.hold or not self.together):
+            return "TRANSFER needs tool {0} holding, tool {1} free and BRING_TOGETHER first".format(tool, other)
+        return ""
+
+    # ---------------------------------------------------------------------------- entry point
+    def execute(self, s: m.Surgeme) -> Outcome:
+        """Execute ``s`` (or refuse it); the outcome is also appended to :attr:`outcomes`."""
+        started = self.rt.now
+        reason = self.check(s)
+        if reason:
+            out = self._refuse(s, reason, started)
+        else:
+            self.state, self.current = m.ExecutorState.EXECUTING, s
+            out = getattr(self, f"_{s.label.name.lower()}")(s, started)
+            self.state, self.current = m.ExecutorState.IDLE, None
+        out.finished = self.rt.now
+        self.outcomes.append(out)
+        return out
+
+    def status(self) -> m.ExecutorStatus:
+        last = self.outcomes[-1] if self.outcomes else None
+        return m.ExecutorStatus(state=self.state, current_seq=self.current.seq if self.current else 0,
+                                current_label=self.current.label if self.current else None,
+                                last_seq=last.seq if last else 0, last_outcome=last.status if last else m.Outcome.NONE)
+
+    def _ok(self, s, started, recoveries=0) -> Outcome:
+        return Outcome(s.seq, s.label, m.Outcome.SUCCESS, "", started, self.rt.now, recoveries)
+
+    def _fail(self, s, started, reason, failure, recoveries=0) -> Outcome:
+        return Outcome(s.seq, s.label, m.Outcome.FAILED, reason, started, self.rt.now, recoveries, failure)
+
+    # ---------------------------------------------------------------------------- S1-S3
+    def _find_peg(self, near: np.ndarray, exclude: set = frozenset()):
+        peg = self.vision.nearest("peg", near, exclude=exclude)
+        if peg is None or np.linalg.norm(peg.position[:2] - near[:2]) > self.cfg.target_match_m:
+            return None
+        return peg
+
+    def _approach_peg(self, s: m.Surgeme, started: float) -> Outcome:
+        tool = s.params.arm
+        peg = self._find_peg(np.asarray(s.params.target))
+        if peg is None:
+            return self._refuse(s, "no fresh peg within 15 mm of the target", started)
+        toward = self._tip(tool) - peg.position        # grasp on the side facing the tool
+        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", toward)
+        self.plan[tool] = {"track": peg.key, "toward": toward, "where": peg.position.copy()}
+        if not self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az):
+            return self._fail(s, started, "tool did not reach the approach point", "missed_grasp")
+        self.arm.command(tool, jaw=self.cfg.jaw_open)
+        return self._ok(s, started)
+
+    def _grasp_once(self, tool: int) -> bool:
+        """Refresh the planned peg's pose, descend, close. False if the peg is no longer seen."""
+        plan = self.plan[tool]
+        self._fresh_view()
+        peg = self.vision.store.get(plan["track"]) if plan["track"] is not None else None
+        if peg is None or peg.age > self.cfg.max_pose_age_s:
+            peg = self._find_peg(plan["where"])
+        if peg is None:
+            return False
+        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", plan["toward"])
+        self._jaw(tool, self.cfg.jaw_open)
+        self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az)
+        self._move(tool, pivot, azimuth=az)
+        self._jaw(tool, self.cfg.jaw_closed)
+        self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
+                               R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool))
+        return True
+
+    def _align_grasp(self, s: m.Surgeme, started: float) -> Outcome:
+        if not self._grasp_once(s.params.arm):
+            return self._fail(s, started, "the peg is no longer seen", "lost_track")
+        return self._ok(s, started)
+
+    def _held_peg_seen(self, tool: int, predicted: np.ndarray, origin: np.ndarray | None = None,
+                       views: int = 3) -> bool:
+        """Is the ring in ``tool``'s jaws? In one of the next ``views`` processed frames, a peg
+        box covers the image of where the held ring should be and, given ``origin`` (where it
+        sat), no *other* peg box still covers the image of that seat."""
+        for _ in range(views):
+            self._fresh_view()
+            # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
+            held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
+            if not held:
+                continue
+            if origin is not None and self.vision.tracks_covering("peg", origin) - held:
+                return False
+            return True
+        return False
+
+    def _lift(self, s: m.Surgeme, started: float) -> Outcome:
+        tool = s.params.arm
+        for attempt in range(self.cfg.max_regrasps + 1):
+            plan = self.plan[tool]
+            lift = self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
+            self._move(tool, self._tip(tool) + lift)
+            # clear of its neighbours (seen from above it would overlap the ring it sat beside)
+            aside = self._handover_point() - (self._tip(tool) + plan["offset"])
+            aside -= self.up * np.dot(aside, self.up)
+            self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
+            predicted = self._tip(tool) + plan["offset"]
+            if self._held_peg_seen(tool, predicted, origin=plan["where"]):
+                # the offset measured on the seated ring holds while it is welded in the jaws
+                self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(),
+                                        shape=plan.get("shape", "hex"), R_peg=plan["R"].copy())
+                self.plan.pop(tool, None)
+                return self._ok(s, started, recoveries=attempt)
+            if attempt == self.cfg.max_regrasps:
+                break
+            # missed: the ring stayed behind; look again and grasp again
+            if not self._grasp_once(tool):
+                break
+        self._jaw(tool, self.cfg.jaw_open)
+        self.plan.pop(tool, None)
+        return self._fail(s, started, "the peg did not rise with the jaws", "missed_grasp", recoveries=attempt)
+
+    # ---------------------------------------------------------------------------- S4-S5
+    def _handover_point(self) -> np.ndarray:
+        x, y = self.cfg.handover_xy_board
+        return self._base(np.array([x, y, self.cfg.safe_height]))
+
+    def _bring_together(self, s: m.Surgeme, started: float) -> Outcome:
+        tool, other = s.params.arm, 1 - s.params.arm
+        h = self.hold[tool]
+        meet = self._handover_point()
+        self._move(tool, meet - h.offset)
+        centre = self._tip(tool) + h.offset
+        toward = self._tip(other) - centre
+        pivot, az, _ = self._grip(centre, h.R_peg, h.shape, toward)
+        self.arm.command(other, jaw=self.cfg.jaw_open)
+        self._move(other, pivot + self.up * self.cfg.approach_height, azimuth=az)
+        self.plan[other] = {"pivot": pivot, "az": az}
+        self.together = True
+        return self._ok(s, started)
+
+    def _transfer(self, s: m.Surgeme, started: float) -> Outcome:
+        tool, other = s.params.arm, 1 - s.params.arm
+        h = self.hold[tool]
+        plan = self.plan.pop(other)
+        self._move(other, plan["pivot"], azimuth=plan["az"])
+        self._jaw(other, self.cfg.jaw_closed)
+        self._jaw(tool, self.cfg.jaw_open)
+        centre = self._tip(tool) + h.offset
+        self._move(tool, self._tip(tool) + (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6) * 0.03)
+        del self.hold[tool]
+        self.together = False
+        if not self._held_peg_seen(other, centre):
+            return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped")
+        self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
+        return self._ok(s, started)
+
+    # ---------------------------------------------------------------------------- S6-S7
+    def _approach_pole(self, s: m.Surgeme, started: float) -> Outcome:
+        tool = s.params.arm
+        pole = self.vision.free_pole_nearest(np.asarray(s.params.target))
+        if pole is None or np.linalg.norm(pole.position[:2] - np.asarray(s.params.target)[:2]) > self.cfg.target_match_m:
+            return self._refuse(s, "no fresh free pole within 15 mm of the target", started)
+        self.plan[tool] = {"pole": pole.key, "pole_xy": self._board(pole.position)[:2]}
+        above = self._base(np.array([*self.plan[tool]["pole_xy"], self.cfg.pole_height + self.cfg.peg_height / 2 + 0.015]))
+        self._move(tool, above - self.hold[tool].offset)
+        return self._ok(s, started)
+
+    def _drop(self, s: m.Surgeme, started: float) -> Outcome:
+        tool = s.params.arm
+        if tool not in self.plan or "pole" not in self.plan[tool]:
+            return self._refuse(s, "DROP before APPROACH_POLE", started)
+        pole_xy = self.plan[tool]["pole_xy"]
+        for attempt in range(self.cfg.max_redrops + 1):
+            h = self.hold[tool]
+            release_z = self.cfg.pole_height + self.cfg.peg_height / 2 + 0.002
+            pole = self.vision.store.get(self.plan[tool]["pole"])   # the pole's latest estimate
+            if pole is not None:
+                pole_xy = self._board(pole.position)[:2]
+            target = self._base(np.array([*pole_xy, release_z]))
+            self._move(tool, target - h.offset)
+            self._jaw(tool, self.cfg.jaw_open)
+            self._move(tool, self._tip(tool) + self.up * 0.02)
+            del self.hold[tool]
+            self.rt.settle(1.0)
+            self._fresh_view()
+            peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])))
+            if peg is not None:
+                pb = self._board(peg.position)
+                if np.linalg.norm(pb[:2] - pole_xy) < 0.002 and pb[2] < self.cfg.peg_height / 2 + 0.003:
+                    self.plan.pop(tool, None)
+                    return self._ok(s, started, recoveries=attempt)
+            if attempt == self.cfg.max_redrops:
+                break
+            # misplaced: pick the ring up where it lies and try again
+            fallen = self.vision.nearest("peg", self._base(np.array([*pole_xy, 0.0])))
+            if fallen is None or np.linalg.norm(self._board(fallen.position)[:2] - pole_xy) > 0.03:
+                break
+            self.plan[tool] = {"track": fallen.key, "where": fallen.position.copy(),
+                               "toward": self._tip(tool) - fallen.position, "pole": self.plan[tool]["pole"],
+                               "pole_xy": pole_xy}
+            if not self._grasp_once(tool):
+                break
+            lift = self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
+            self._move(tool, self._tip(tool) + lift)
+            plan = self.plan[tool]
+            if not self._held_peg_seen(tool, self._tip(tool) + plan["offset"], origin=plan["where"]):
+                self._jaw(tool, self.cfg.jaw_open)
+                break
+            self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(),
+                                    shape=plan.get("shape", "hex"), R_peg=plan["R"].copy())
+        self.plan.pop(tool, None)
+        return self._fail(s, started, "the ring is not on the pole", "misplaced", recoveries=attempt)

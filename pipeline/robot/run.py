@@ -1,0 +1,217 @@
+"""``asap run robot``: the robot side alone, fed the surgemes of an FLS peg transfer.
+
+Per trial: reset the world (seed + trial), calibrate in the world (board plane, hand-eye), let
+the tracker confirm the objects, then transfer the six pegs from the group they start on to
+the other group, each with the mid-air hand-over: S1-S3 with tool 0, S4-S5 hand it to tool 1,
+S6-S7 with tool 1. The script picks every target from the vision's own estimates (a fresh peg
+on a source pole nearest tool 0; the free target pole nearest tool 1), never from the truth,
+which is read only to score: a transfer succeeds when the ring sits on the commanded pole (the
+pole's axis inside the ring's inner polygon, no more than 3 mm above the board) and is at rest
+1 s after release, within ``cap_s`` of world time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.files import atomic_write_json, atomic_write_text
+from pipeline.link import messages as m
+from pipeline.robot.calibrate import calibrate_in_world
+from pipeline.robot.executor import Executor
+from pipeline.robot.runtime import RobotRuntime
+
+FAILURE_CLASSES = ("missed_grasp", "dropped", "misplaced", "lost_track", "refused", "timeout")
+
+
+@dataclass
+class TransferRecord:
+    trial: int
+    index: int
+    success: bool
+    time_s: float
+    failure: str = ""
+    surgemes: list = field(default_factory=list)      # (label, status, duration, recoveries, reason)
+    recovered: bool = False
+    target_pole_world: int = -1
+
+
+def _group_poles(vision) -> tuple[list, list]:
+    """(source poles, target poles): the poles with a peg on them at the start, and the rest."""
+    poles = vision._fresh("pole")
+    pegs = [s.position[:2] for s in vision._fresh("peg")]
+    src = [p for p in poles if any(np.linalg.norm(p.position[:2] - q) < 0.006 for q in pegs)]
+    dst = [p for p in poles if p not in src]
+    return src, dst
+
+
+def _true_pole(world, p_base: np.ndarray) -> int:
+    """The world's pole nearest a base-frame point (scoring only)."""
+    from synthetic import mjcf
+
+    xy = world.base_to_world(p_base)[:2]
+    return int(np.argmin(np.linalg.norm(mjcf.pole_positions(world.config) - xy, axis=1)))
+
+
+def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s: float = 30.0,
+              latency_s: float | None = None, on_frame=None, transfers: int = 6) -> tuple[list[TransferRecord], dict]:
+    """One trial of ``transfers`` transfers; (records, trial info)."""
+    world.reset(seed, turbulence=turbulence)
+    vision.reset()
+    calib = calibrate_in_world(world, vision)
+    rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
+    ex = Executor(world, rt, vision)
+    rt.advance(3.0)                                     # the tracker confirms every object
+    src, dst = _group_poles(vision)
+    info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": calib.to_dict(),
+            "poles_seen": len(src) + len(dst), "source_poles": len(src)}
+    records: list[TransferRecord] = []
+    seq = 0
+    used_targets: set = set()
+    wall0 = time.perf_counter()
+    for k in range(transfers):
+        t0 = world.time
+        rec = TransferRecord(trial=trial, index=k, success=False, time_s=0.0)
+        rt.wait_for_view(newer_than=world.time - 0.5)
+        _, dst = _group_poles(vision)
+        tip0, tip1 = world.tool_reading(0)[0], world.tool_reading(1)[0]
+        dst_xy = [p.position for p in dst if p.key not in used_targets]
+        src_pegs = [s for s in vision._fresh("peg")
+                    if all(np.linalg.norm(s.position[:2] - q[:2]) > 0.006 for q in [p.position for p in dst])]
+        if not src_pegs or not dst_xy:
+            rec.failure = "lost_track"
+            rec.time_s = world.time - t0
+            records.append(rec)
+            continue
+        peg = min(src_pegs, key=lambda s: float(np.linalg.norm(s.position[:2] - tip0[:2])))
+        pole_target = min(dst_xy, key=lambda p: float(np.linalg.norm(p[:2] - tip1[:2])))
+        plan = [(m.SurgemeLabel.APPROACH_PEG, 0, peg.position), (m.SurgemeLabel.ALIGN_GRASP, 0, peg.position),
+                (m.SurgemeLabel.LIFT, 0, peg.position), (m.SurgemeLabel.BRING_TOGETHER, 0, peg.position),
+                (m.SurgemeLabel.TRANSFER, 0, peg.position), (m.SurgemeLabel.APPROACH_POLE, 1, pole_target),
+                (m.SurgemeLabel.DROP, 1, pole_target)]
+        failed = False
+        for label, arm, target in plan:
+            seq += 1
+            s = m.Surgeme(seq=seq, label=label, confidence=0.9, sent_at=world.time,
+                          params=m.SurgemeParams(target=tuple(float(v) for v in target), arm=arm))
+            out = ex.execute(s)
+            rec.surgemes.append((label.short, out.status.name, round(out.duration, 3), out.recoveries, out.reason))
+            rec.recovered |= out.recoveries > 0 and out.status is m.Outcome.SUCCESS
+            if out.status is not m.Outcome.SUCCESS:
+                rec.failure, failed = out.failure or "refused", True
+                break
+            if world.time - t0 > cap_s:
+                rec.failure, failed = "timeout", True
+                break
+        _reset_tools(world, rt, ex)
+        rec.time_s = world.time - t0
+        rec.target_pole_world = _true_pole(world, pole_target)
+        truth = world.truth()
+        seated = [p for p in truth if p.pole == rec.target_pole_world and p.speed < 0.01]
+        rec.success = bool(seated) and not failed
+        if not failed and not seated:
+            rec.failure = "misplaced"
+        used_targets |= {p.key for p in dst if np.linalg.norm(p.position[:2] - pole_target[:2]) < 1e-6}
+        records.append(rec)
+    info["wall_s"] = time.perf_counter() - wall0
+    info["world_s"] = world.time
+    info["frames_processed"] = rt.stats.frames_processed
+    info["frames_dropped"] = rt.stats.frames_dropped
+    info["vision_latency_s"] = float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else 0.0
+    return records, info
+
+
+def _reset_tools(world, rt, ex) -> None:
+    """After a transfer (or a failure): open both jaws, forget what is held, go home."""
+    for t in (0, 1):
+        world.command(t, jaw=math.radians(25))
+    ex.hold.clear()
+    ex.plan.clear()
+    ex.together = False
+    rt.advance(0.3)
+
+
+def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, turbulence: float) -> dict:
+    n = len(records)
+    ok = [r for r in records if r.success]
+    failures = {c: sum(r.failure == c for r in records if not r.success) for c in FAILURE_CLASSES}
+    lo, hi = _wilson(len(ok), n)
+    first_fail = [r for r in records if any(x[3] > 0 for x in r.surgemes) or not r.success]
+    return {"transfers": n, "success_rate": len(ok) / n if n else 0.0, "success_ci95": [lo, hi],
+            "time_per_transfer_s": float(np.mean([r.time_s for r in ok])) if ok else None,
+            "time_per_transfer_all_s": float(np.mean([r.time_s for r in records])) if records else None,
+            "failures": failures, "recovered": sum(r.recovered for r in ok),
+            "first_attempt_failures": len(first_fail),
+            "seed": seed, "turbulence": turbulence, "trials": len(infos),
+            "world_s": float(sum(i["world_s"] for i in infos)), "wall_s": float(sum(i["wall_s"] for i in infos)),
+            "speed_x_real_time": float(sum(i["world_s"] for i in infos) / max(sum(i["wall_s"] for i in infos), 1e-9)),
+            "calibration_rms_mm": [i["calibration"]["residual_rms_mm"] for i in infos],
+            "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
+
+
+def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion k / n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+class VideoRecorder:
+    """Processed frames with the tracked boxes drawn, to an MP4 (OpenCV VideoWriter)."""
+
+    def __init__(self, path: Path, fps: float = 5.0) -> None:
+        self.path, self.fps = Path(path), fps
+        self._writer = None
+
+    def __call__(self, frame, obs) -> None:
+        import cv2
+
+        img = frame.rgb[:, :, ::-1].copy()
+        colours = {0: (60, 220, 60), 1: (220, 160, 40), 2: (40, 200, 240)}
+        for row in obs.tracks:
+            x1, y1, x2, y2, tid, _, cls = row[:7]
+            c = colours.get(int(cls), (255, 255, 255))
+            cv2.rectangle(img, (int(x1), int(y1)), (int(x2), int(y2)), c, 1)
+            cv2.putText(img, str(int(tid)), (int(x1), int(y1) - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, c, 1)
+        cv2.putText(img, f"t={frame.timestamp:6.2f}s", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+        if self._writer is None:
+            h, w = img.shape[:2]
+            self._tmp = self.path.with_name(f".{self.path.name}.partial.mp4")
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+        self._writer.write(img)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._tmp.replace(self.path)
+
+
+def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], summary: dict, command: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "transfers.jsonl", "".join(json.dumps(asdict(r)) + "\n" for r in records))
+    atomic_write_json(out / "trials.json", infos)
+    lines = [f"# asap run robot", "", f"Command: `{command}`", "",
+             f"- transfers: {summary['transfers']}, success rate {summary['success_rate']:.3f} "
+             f"(95 % CI {summary['success_ci95'][0]:.3f}-{summary['success_ci95'][1]:.3f})",
+             f"- time per successful transfer: {summary['time_per_transfer_s']} s of world time",
+             f"- failures: {summary['failures']}",
+             f"- recovered by re-grasp/re-drop: {summary['recovered']} of {summary['first_attempt_failures']} "
+             "transfers with a first-attempt failure",
+             f"- speed: {summary['speed_x_real_time']:.2f}x real time (world s per wall s); vision latency "
+             f"{summary['vision_latency_s']:.2f} s per frame", "",
+             "| trial | transfer | success | time s | failure | surgemes (label status duration recoveries) |",
+             "|---|---|---|---|---|---|"]
+    for r in records:
+        sm = "; ".join(f"{a} {b} {c:.1f}s" + (f" r{d}" if d else "") for a, b, c, d, _ in r.surgemes)
+        lines.append(f"| {r.trial} | {r.index} | {'yes' if r.success else 'no'} | {r.time_s:.1f} | {r.failure} | {sm} |")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    atomic_write_json(out / "summary.json", summary)
