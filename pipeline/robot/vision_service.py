@@ -61,31 +61,63 @@ class Observation:
 
 
 def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None:
-    """Camera-frame (3,) point on an object's top face: the median of the nearest third of its
-    depth readings (the top is what faces the camera; the liquid hides the rest)."""
+    """Camera-frame (3,) point on an object's top face: the median of the nearest 5 % of its
+    depth readings (the top faces the camera; a mask's edges and a hex ring's hole read the
+    liquid behind, which a larger share would average in)."""
     ys, xs = np.nonzero(mask & (depth > 0))
     if len(xs) < 4:
         return None
     z = depth[ys, xs]
-    near = z <= np.percentile(z, 33)
+    near = z <= np.percentile(z, 5)
     pts = camera.backproject(np.stack([xs[near], ys[near]], axis=1).astype(np.float64), z[near].astype(np.float64))
     return np.median(pts, axis=0)
 
 
-def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray) -> np.ndarray:
+def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: np.ndarray | None = None,
+                    outlier_m: float = 0.004, iterations: int = 8) -> np.ndarray:
     """T_cam_board (4, 4) from camera-frame points at known heights above the board.
 
-    Solves ``n . p + d = h`` for the board's up normal ``n`` (unit, in the camera frame) and
-    offset ``d`` by least squares, then builds a board frame: origin where the camera's optical
-    axis meets the plane, z = n, x along the camera's x projected onto the plane.
+    Each point is moved down its height along the current normal onto the board and a plane is
+    fitted to those by SVD (total least squares), the normal turned to face the camera. The
+    offset comes from the ``reference`` points only (bool mask; default all); the others get one
+    shared height bias of their own (thin pole tops read a few mm low in a stereo sensor's
+    depth, and this fit measures by how much instead of assuming it). Points further than
+    ``outlier_m`` from their expected height are dropped; repeated. The board frame: origin
+    where the optical axis meets the plane, z the up normal, x along the camera's x projected
+    onto the plane.
+
+    Raises:
+        VisionError: fewer than 3 points survive, or the plane is seen edge-on.
     """
     P, h = np.asarray(points_cam, float), np.asarray(heights, float)
-    A = np.column_stack([P, np.ones(len(P))])
-    sol, *_ = np.linalg.lstsq(A, h, rcond=None)
-    scale = np.linalg.norm(sol[:3])
-    n, d = sol[:3] / scale, sol[3] / scale
-    if n[2] > 0:   # the board faces the camera: its up normal points back towards it (-z_cam)
-        raise VisionError("the fitted board plane faces away from the camera: the pegs/poles found are not on a board")
+    ref = np.ones(len(P), bool) if reference is None else np.asarray(reference, bool)
+    # the board's objects stand within a few cm of it; a tool held above them is much nearer
+    # the camera: start from the points near the median range only
+    rng_ = np.linalg.norm(P, axis=1)
+    keep = np.abs(rng_ - np.median(rng_)) < 0.06
+    bias = 0.0
+    n = np.linalg.svd(P[keep] - P[keep].mean(axis=0))[2][-1]
+    n = -n if n[2] > 0 else n
+    for _ in range(iterations):
+        if keep.sum() < 3 or (keep & ref).sum() < 1:
+            raise VisionError(f"only {int(keep.sum())} object tops agree on a board plane (need 3)")
+        expected = h + np.where(ref, 0.0, bias)
+        q = P[keep] - expected[keep, None] * n
+        centre = q.mean(axis=0)
+        n = np.linalg.svd(q - centre)[2][-1]
+        if n[2] > 0:   # the board faces the camera: its up normal points back towards it (-z_cam)
+            n = -n
+        s_ = P @ n - h                     # = -d for reference points, -d + bias for the others
+        d = -float(np.median(s_[keep & ref]))
+        others = keep & ~ref
+        bias = float(np.median(s_[others] + d)) if others.any() else 0.0
+        resid = np.abs(P @ n + d - h - np.where(ref, 0.0, bias))
+        new_keep = resid <= outlier_m
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    if abs(n[2]) < 0.2:
+        raise VisionError("the fitted board plane is seen edge-on: the object tops found are not on a board")
     t = -d / n[2]  # optical axis (0, 0, t) meets the plane n.p + d = 0
     origin = np.array([0.0, 0.0, t])
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
@@ -169,7 +201,8 @@ class VisionService:
         if len(pts) < self.config.min_plane_points:
             raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
                               "to fit the board plane")
-        self.T_cam_board = fit_board_plane(np.array(pts), np.array(hs))
+        hs = np.array(hs)
+        self.T_cam_board = fit_board_plane(np.array(pts), hs, reference=hs == self.config.peg_top_m)
         return self.T_cam_board
 
     # ---------------------------------------------------------------------------- per frame

@@ -1,0 +1,116 @@
+"""The robot side: board plane and hand-eye registration, the executor's refusals, and one seeded
+peg transfer end to end (world, calibration, vision, executor) scored on the world's truth."""
+
+from __future__ import annotations
+
+import math
+import types
+
+import numpy as np
+import pytest
+
+from calibration.registration import RegistrationError, register_points
+from calibration.transforms import make_transform, rotation_about_z
+from pipeline.link import messages as m
+from pipeline.robot.executor import Executor
+from pipeline.robot.vision_service import VisionError, VisionService, fit_board_plane
+from vision.pose import ObjectPose
+
+
+def test_board_plane_from_object_tops_at_known_heights():
+    rng = np.random.default_rng(0)
+    n = np.array([0.1, -0.6, -0.79])
+    n /= np.linalg.norm(n)                   # the board's up normal faces the camera (-z_cam)
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    x /= np.linalg.norm(x)
+    T_cam_board = make_transform(np.stack([x, np.cross(n, x), n], axis=1), np.array([0.01, -0.02, 0.4]))
+    heights = np.array([0.012] * 6 + [0.035] * 12)
+    board_pts = np.column_stack([rng.uniform(-0.1, 0.1, 18), rng.uniform(-0.07, 0.07, 18), heights])
+    cam_pts = board_pts @ T_cam_board[:3, :3].T + T_cam_board[:3, 3] + rng.normal(0, 0.0003, (18, 3))
+    T = fit_board_plane(cam_pts, heights)
+    assert math.degrees(math.acos(np.clip(T[:3, 2] @ T_cam_board[:3, 2], -1, 1))) < 0.5
+    assert abs((T[:3, 3] - T_cam_board[:3, 3]) @ T_cam_board[:3, 2]) < 0.0005
+
+
+def test_registration_recovers_the_transform_and_trims_outliers():
+    rng = np.random.default_rng(1)
+    T = make_transform(rotation_about_z(1.1), np.array([0.2, -0.1, 0.3]))
+    b = rng.uniform(-0.05, 0.05, (18, 3))
+    a = b @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0003, (18, 3))
+    a[[3, 7]] += np.array([0.0, 0.0, 0.012])       # two mis-detected tips
+    reg = register_points(a, b)
+    assert not reg.used[3] and not reg.used[7] and reg.used.sum() >= 14
+    assert np.abs(reg.T - T).max() < 0.002 and reg.rms_m < 0.001
+    with pytest.raises(RegistrationError, match="one line"):
+        register_points(np.outer(np.arange(5), [1, 0, 0]) * 0.01, np.outer(np.arange(5), [1, 0, 0]) * 0.01)
+    with pytest.raises(RegistrationError, match="at least 4"):
+        register_points(a[:3], b[:3])
+
+
+def _executor(now: float = 10.0) -> tuple[Executor, VisionService]:
+    clock = types.SimpleNamespace(now=now, tick_s=0.02)
+    vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+    return Executor(arm=None, runtime=clock, vision=vision), vision
+
+
+def _s(label, *, conf=0.9, target=(0.2, 0.0, 0.0), arm=0, seq=1):
+    return m.Surgeme(seq=seq, label=label, confidence=conf, params=m.SurgemeParams(target=target, arm=arm), sent_at=0.0)
+
+
+@pytest.mark.parametrize("surgeme, fragment", [
+    (_s(m.SurgemeLabel.APPROACH_PEG, conf=0.69), "below tau 0.70"),
+    (_s(m.SurgemeLabel.APPROACH_PEG, target=(0.0, 0.0, 0.0)), "outside the workspace"),
+    (_s(m.SurgemeLabel.DROP), "DROP with nothing held"),
+    (_s(m.SurgemeLabel.LIFT), "LIFT with nothing grasped"),
+    (_s(m.SurgemeLabel.ALIGN_GRASP), "ALIGN_GRASP before APPROACH_PEG"),
+    (_s(m.SurgemeLabel.TRANSFER), "TRANSFER needs"),
+    (_s(m.SurgemeLabel.APPROACH_POLE, arm=1), "nothing held by tool 1"),
+])
+def test_executor_refuses_with_a_reason_and_never_moves(surgeme, fragment):
+    ex, _ = _executor()
+    out = ex.execute(surgeme)
+    assert out.status is m.Outcome.REFUSED and fragment in out.reason and out.failure == "refused"
+    assert ex.status().last_outcome is m.Outcome.REFUSED and ex.status().last_seq == surgeme.seq
+
+
+def test_unknown_labels_never_reach_the_executor():
+    with pytest.raises(m.MessageError, match="surgeme label"):
+        m.Surgeme(seq=1, label=42, confidence=0.9, params=m.SurgemeParams(target=(0.2, 0, 0)), sent_at=0.0)
+
+
+def test_stale_or_missing_poses_are_refused():
+    ex, vision = _executor(now=10.0)
+    peg = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                     confidence=0.9, timestamp=7.0, shape="hex", track_id=3)
+    vision.store.update(peg)                           # 3 s old: past the 2 s bound
+    out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.2, 0.0, 0.006)))
+    assert out.status is m.Outcome.REFUSED and "no fresh peg" in out.reason
+    out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.25, 0.05, 0.006), seq=2))
+    assert out.status is m.Outcome.REFUSED
+
+
+def test_vision_needs_a_board_plane_first():
+    vision = VisionService(detector=None, segmenter=None)
+    with pytest.raises(VisionError, match="board plane"):
+        vision.process(None)
+
+
+@pytest.mark.slow
+def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
+    from pipeline.robot.run import run_trial
+    from synthetic.peg_world import PegWorld
+    from vision.detector import Detector
+    from vision.segmenter import Segmenter
+
+    world = PegWorld()                                  # 640 x 480: poles are ~8 px wide already
+    vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    try:
+        records, info = run_trial(world, vision, trial=0, seed=1, turbulence=0.0, transfers=1, latency_s=0.5)
+    finally:
+        world.close()
+    assert info["calibration"]["residual_rms_mm"] < 1.0
+    rec = records[0]
+    assert rec.success, rec
+    assert [s[0] for s in rec.surgemes] == [f"S{i}" for i in range(1, 8)] and rec.time_s < 30
