@@ -114,3 +114,18 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
     rec = records[0]
     assert rec.success, rec
     assert [s[0] for s in rec.surgemes] == [f"S{i}" for i in range(1, 8)] and rec.time_s < 30
+
+
+def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
+    ex, vision = _executor(now=10.0)
+    for k, (cat, pos, ts) in enumerate([("peg", (0.2, 0.0, 0.006), 9.5), ("pole", (0.22, 0.03, 0.0175), 1.0),
+                                        ("peg", (0.18, -0.03, 0.006), 5.0)]):
+        vision.store.update(ObjectPose(category=cat, valid=True, position=np.array(pos), rotation=np.eye(3),
+                                       yaw=0.3 if cat == "peg" else math.nan, confidence=0.8, timestamp=ts,
+                                       track_id=k + 1))
+    fields = vision.feedback_fields(10.0, tools=(m.ToolState(tip=(0.2, 0.0, 0.05), jaw=0.2),))
+    fb = m.Feedback(seq=1, **fields, executor=ex.status())
+    back = m.decode(m.MessageType.FEEDBACK, m.encode(fb))
+    # the 5 s old peg is stale (2 s bound); the 9 s old pole is not (poles: 30 s)
+    assert sorted((o.track_id, o.category) for o in back.objects) == [(1, "peg"), (2, "pole")]
+    assert len(back.tools) == 1

@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fixed vision latency (s of world time); default: each frame's measured compute time")
     r.add_argument("--cap", type=float, default=30.0, help="world seconds allowed per transfer")
     r.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
+    r.add_argument("--truth-poses", action="store_true",
+                   help="diagnosis only: replace the vision by the world's ground truth (perfect perception "
+                        "and calibration); the gap to a normal run is the price of perception")
     r.set_defaults(func=_robot)
 
 
@@ -66,7 +69,12 @@ def _robot(args: argparse.Namespace) -> int:
 
     try:
         world = PegWorld()
-        vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+        if args.truth_poses:
+            from pipeline.robot.truth_vision import TruthVision
+
+            vision = TruthVision(world)
+        else:
+            vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
     except (WeightsError, GLBackendError) as exc:
         print(f"asap run robot: error: {exc}", file=sys.stderr)
         return 2
@@ -87,6 +95,7 @@ def _robot(args: argparse.Namespace) -> int:
         bar.set_postfix(success=f"{sum(x.success for x in records)}/{len(records)}")
     world.close()
     summary = summarise(records, infos, seed=args.seed, turbulence=args.turbulence)
+    summary["perception"] = "ground truth (diagnosis)" if args.truth_poses else "vision service"
     command = "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap run robot"
     write_outputs(args.out, records, infos, summary, command)
     print(f"asap run robot: {summary['transfers']} transfers, success {summary['success_rate']:.3f} "

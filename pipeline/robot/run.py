@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import types
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -63,7 +64,12 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     """One trial of ``transfers`` transfers; (records, trial info)."""
     world.reset(seed, turbulence=turbulence)
     vision.reset()
-    calib = calibrate_in_world(world, vision)
+    if hasattr(vision, "calibrate_from_truth"):          # diagnosis: perfect perception
+        vision.calibrate_from_truth()
+        calib = types.SimpleNamespace(to_dict=lambda: {"stations": 0, "used": 0, "residual_rms_mm": 0.0,
+                                                       "residual_max_mm": 0.0, "truth": True})
+    else:
+        calib = calibrate_in_world(world, vision)
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
     rt.advance(3.0)                                     # the tracker confirms every object
