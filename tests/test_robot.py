@@ -84,7 +84,9 @@ def test_stale_or_missing_poses_are_refused():
     ex, vision = _executor(now=10.0)
     peg = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
                      confidence=0.9, timestamp=7.0, shape="hex", track_id=3)
-    vision.store.update(peg)                           # 3 s old: past the 2 s bound
+    peg = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                     confidence=0.9, timestamp=4.0, shape="hex", track_id=3)
+    vision.store.update(peg)                           # 6 s old: past the 5 s bound
     out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.2, 0.0, 0.006)))
     assert out.status is m.Outcome.REFUSED and "no fresh peg" in out.reason
     out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.25, 0.05, 0.006), seq=2))
@@ -119,13 +121,13 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
 def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
     ex, vision = _executor(now=10.0)
     for k, (cat, pos, ts) in enumerate([("peg", (0.2, 0.0, 0.006), 9.5), ("pole", (0.22, 0.03, 0.0175), 1.0),
-                                        ("peg", (0.18, -0.03, 0.006), 5.0)]):
+                                        ("peg", (0.18, -0.03, 0.006), 4.0)]):
         vision.store.update(ObjectPose(category=cat, valid=True, position=np.array(pos), rotation=np.eye(3),
                                        yaw=0.3 if cat == "peg" else math.nan, confidence=0.8, timestamp=ts,
                                        track_id=k + 1))
     fields = vision.feedback_fields(10.0, tools=(m.ToolState(tip=(0.2, 0.0, 0.05), jaw=0.2),))
     fb = m.Feedback(seq=1, **fields, executor=ex.status())
     back = m.decode(m.MessageType.FEEDBACK, m.encode(fb))
-    # the 5 s old peg is stale (2 s bound); the 9 s old pole is not (poles: 30 s)
+    # the 6 s old peg is stale (5 s bound); the 9 s old pole is not (poles: 30 s)
     assert sorted((o.track_id, o.category) for o in back.objects) == [(1, "peg"), (2, "pole")]
     assert len(back.tools) == 1

@@ -47,7 +47,8 @@ class ExecutorConfig:
     safe_height: float = 0.065          # ring centre above the board while carrying
     handover_xy_board: tuple = (0.0, 0.0)
     target_match_m: float = 0.015       # an object must lie this close to the surgeme's target
-    max_pose_age_s: float = 2.0
+    max_pose_age_s: float = 5.0          # as the vision service's bound
+    seated_tolerance_m: float = 0.0035   # ring centre to pole axis, seen (clearance 1.5-1.8 mm + pose error)
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -379,7 +380,7 @@ class Executor:
             peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])))
             if peg is not None:
                 pb = self._board(peg.position)
-                if np.linalg.norm(pb[:2] - pole_xy) < 0.002 and pb[2] < self.cfg.peg_height / 2 + 0.003:
+                if np.linalg.norm(pb[:2] - pole_xy) < self.cfg.seated_tolerance_m and pb[2] < self.cfg.peg_height / 2 + 0.003:
                     self.plan.pop(tool, None)
                     return self._ok(s, started, recoveries=attempt)
             if attempt == self.cfg.max_redrops:

@@ -39,7 +39,10 @@ class VisionError(RuntimeError):
 
 @dataclass(frozen=True)
 class VisionConfig:
-    max_pose_age_s: float = 2.0      # a pose older than this is stale for the executor
+    # A pose older than this is stale for the executor. The service publishes a frame every
+    # ~0.5-0.9 s and a ring under turbulent blood gets no valid pose in some of them; 2 s left
+    # seated rings "unseen" in ~1 of 6 grasps on held-out seeds. Rings move only when grasped.
+    max_pose_age_s: float = 5.0
     static_max_age_s: float = 30.0   # ... except poles, which do not move (and hide behind the tools)
     mask_min_iou: float = 0.3        # detector box vs segmenter instance, same class
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
