@@ -433,10 +433,12 @@ def _decode_feedback(payload: bytes) -> Feedback:
     _exact(payload, _FEEDBACK_HEAD.size + n_tools * _TOOL.size + n_obj * _OBJECT.size, "feedback")
     off = _FEEDBACK_HEAD.size
     tools = []
-    for _ in range(n_tools):
-        x, y, z, jaw = _TOOL.unpack_from(payload, off)
-        tools.append(ToolState(tip=(x, y, z), jaw=jaw))
-        off += _TOOL.size
+    for x, y, z, jaw in _TOOL.iter_unpack(payload[off:off + n_tools * _TOOL.size]) if n_tools else ():
+        if not (-MAX_COORD_M <= x <= MAX_COORD_M and -MAX_COORD_M <= y <= MAX_COORD_M
+                and -MAX_COORD_M <= z <= MAX_COORD_M and 0.0 <= jaw <= math.pi):
+            ToolState(tip=(x, y, z), jaw=jaw)           # raises, naming the field
+        tools.append(_trusted(ToolState, tip=(x, y, z), jaw=jaw))
+    off += n_tools * _TOOL.size
     objects = []
     block = payload[off:off + n_obj * _OBJECT.size]
     for tid, cls, x, y, z, yaw, conf in _OBJECT.iter_unpack(block) if n_obj else ():
@@ -447,21 +449,24 @@ def _decode_feedback(payload: bytes) -> Feedback:
                 and (-_YAW_LIMIT <= yaw <= _YAW_LIMIT or yaw != yaw) and 0.0 <= conf <= 1.0):
             FeedbackObject(track_id=tid, category=_category(cls), position=(x, y, z), yaw=yaw, confidence=conf)
             raise MessageError(f"invalid feedback object {tid}")  # pragma: no cover (the constructor raised)
-        objects.append(_checked_object(tid, CATEGORIES[cls], (x, y, z), yaw, conf))
+        objects.append(_trusted(FeedbackObject, track_id=tid, category=CATEGORIES[cls], position=(x, y, z),
+                                yaw=yaw, confidence=conf))
     executor = ExecutorStatus(state=state, current_seq=cur_seq, current_label=cur_label or None,
                               last_seq=last_seq, last_outcome=outcome)
-    return Feedback(seq=seq, stamp=stamp, objects=tuple(objects), tools=tuple(tools), executor=executor)
+    _check_seq("feedback.seq", seq)
+    _check_finite("feedback.stamp", stamp)
+    return _trusted(Feedback, seq=seq, stamp=stamp, objects=tuple(objects), tools=tuple(tools), executor=executor)
 
 
 _N_CATEGORIES = len(CATEGORIES)
 _YAW_LIMIT = 4 * math.pi
 
 
-def _checked_object(track_id: int, category: str, position: tuple[float, float, float], yaw: float,
-                    confidence: float) -> FeedbackObject:
-    """A FeedbackObject whose fields the caller has already validated (no second check)."""
-    obj = object.__new__(FeedbackObject)
-    obj.__dict__.update(track_id=track_id, category=category, position=position, yaw=yaw, confidence=confidence)
+def _trusted(cls: type, **fields):
+    """An instance of the frozen dataclass ``cls`` whose fields the caller has already validated
+    with the same conditions as its ``__post_init__`` (the decoder's hot path; no second check)."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
     return obj
 
 
