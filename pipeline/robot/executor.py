@@ -299,6 +299,7 @@ class Executor:
             self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
             predicted = self._tip(tool) + plan["offset"]
             if self._held_peg_seen(tool, predicted, origin=plan["where"]):
+                self._forget_seat(plan["track"], plan["where"])
                 # the offset measured on the seated ring holds while it is welded in the jaws
                 self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(),
                                         shape=plan.get("shape", "hex"), R_peg=plan["R"].copy())
@@ -312,6 +313,15 @@ class Executor:
         self._jaw(tool, self.cfg.jaw_open)
         self.plan.pop(tool, None)
         return self._fail(s, started, "the peg did not rise with the jaws", "missed_grasp", recoveries=attempt)
+
+    def _forget_seat(self, track: int | None, where: np.ndarray) -> None:
+        """The ring is in the jaws: its seated pose (and any other pose at that seat) is a ghost
+        that would stay "fresh" for ``max_pose_age_s`` and be picked again."""
+        if track is not None:
+            self.vision.store.forget(track)
+        for s in self.vision.store.all():
+            if s.pose.category == "peg" and s.key is not None and np.linalg.norm(s.position[:2] - where[:2]) < 0.006:
+                self.vision.store.forget(s.key)
 
     # ---------------------------------------------------------------------------- S4-S5
     def _handover_point(self) -> np.ndarray:
@@ -400,6 +410,7 @@ class Executor:
             if not self._held_peg_seen(tool, self._tip(tool) + plan["offset"], origin=plan["where"]):
                 self._jaw(tool, self.cfg.jaw_open)
                 break
+            self._forget_seat(plan["track"], plan["where"])
             self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(),
                                     shape=plan.get("shape", "hex"), R_peg=plan["R"].copy())
         self.plan.pop(tool, None)

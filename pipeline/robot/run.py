@@ -43,11 +43,21 @@ class TransferRecord:
 
 
 def _group_poles(vision) -> tuple[list, list]:
-    """(source poles, target poles): the poles with a peg on them at the start, and the rest."""
+    """(source poles, target poles): the FLS board's two groups of six, split along the line
+    through the pole cloud's long axis; the source group is the one with more rings on it (a
+    ring whose pose is missing at the start still counts as on its group)."""
     poles = vision._fresh("pole")
+    if len(poles) < 2:
+        return poles, []
+    xy = np.array([p.position[:2] for p in poles])
+    centre = xy.mean(axis=0)
+    axis = np.linalg.svd(xy - centre)[2][0]
+    side = (xy - centre) @ axis > 0
     pegs = [s.position[:2] for s in vision._fresh("peg")]
-    src = [p for p in poles if any(np.linalg.norm(p.position[:2] - q) < 0.006 for q in pegs)]
-    dst = [p for p in poles if p not in src]
+    on = np.array([any(np.linalg.norm(p.position[:2] - q) < 0.006 for q in pegs) for p in poles])
+    src_side = (on & side).sum() >= (on & ~side).sum()
+    src = [p for p, sd in zip(poles, side) if sd == src_side]
+    dst = [p for p, sd in zip(poles, side) if sd != src_side]
     return src, dst
 
 
@@ -73,7 +83,9 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
     rt.advance(3.0)                                     # the tracker confirms every object
-    src, dst = _group_poles(vision)
+    src, dst = _group_poles(vision)      # once, at the start: where the rings are, and where they go
+    src_xy = [p.position.copy() for p in src]
+    dst_xy_all = [p.position.copy() for p in dst]
     info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": calib.to_dict(),
             "poles_seen": len(src) + len(dst), "source_poles": len(src)}
     records: list[TransferRecord] = []
@@ -84,11 +96,15 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         t0 = world.time
         rec = TransferRecord(trial=trial, index=k, success=False, time_s=0.0)
         rt.wait_for_view(newer_than=world.time - 0.5)
-        _, dst = _group_poles(vision)
         tip0, tip1 = world.tool_reading(0)[0], world.tool_reading(1)[0]
-        dst_xy = [p.position for p in dst if p.key not in used_targets]
-        src_pegs = [s for s in vision._fresh("peg")
-                    if all(np.linalg.norm(s.position[:2] - q[:2]) > 0.006 for q in [p.position for p in dst])]
+        dst_xy = [q for i, q in enumerate(dst_xy_all) if i not in used_targets]
+        src_pegs = []
+        for _ in range(4):              # a ring under turbulent blood may miss a frame's pose
+            src_pegs = [s for s in vision._fresh("peg")
+                        if any(np.linalg.norm(s.position[:2] - q[:2]) < 0.006 for q in src_xy)]
+            if src_pegs:
+                break
+            rt.wait_for_view(newer_than=world.time)
         if not src_pegs or not dst_xy:
             rec.failure = "lost_track"
             rec.time_s = world.time - t0
@@ -122,7 +138,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         rec.success = bool(seated) and not failed
         if not failed and not seated:
             rec.failure = "misplaced"
-        used_targets |= {p.key for p in dst if np.linalg.norm(p.position[:2] - pole_target[:2]) < 1e-6}
+        used_targets |= {i for i, q in enumerate(dst_xy_all) if np.linalg.norm(q[:2] - pole_target[:2]) < 1e-9}
         records.append(rec)
     info["wall_s"] = time.perf_counter() - wall0
     info["world_s"] = world.time
