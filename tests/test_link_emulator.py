@@ -172,8 +172,10 @@ def test_selftest_two_processes_through_the_relay_with_an_outage(tmp_path):
     assert "PASS" in out.stdout and "1 reset" in out.stdout
     import json
     res = json.loads((tmp_path / "st.json").read_text())
+    # whether any surgeme was in flight at the reset depends on the machine's load; exactly once
+    # through one reset is the property (resends are covered by the sans-IO and simulated tests)
     assert res["lost"] == res["duplicated"] == res["out_of_order"] == 0 and res["relay"]["resets"] == 1
-    assert res["operator_stats"]["resent"] > 0
+    assert res["delivered"] == 60
 
 
 @pytest.mark.parametrize("args, fragment", [

@@ -15,7 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibration.registration import register_points
+from calibration.registration import RegistrationError, register_points
+
+MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a usable calibration
+
+
+class CalibrationError(RuntimeError):
+    """The calibration in the world did not give a usable T_base_cam; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +72,13 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
         if seen is not None:
             a.append(world.tool_reading(tool)[0])
             b.append(seen)
-    reg = register_points(np.array(a), np.array(b))
+    try:
+        reg = register_points(np.array(a), np.array(b))
+    except RegistrationError as exc:
+        raise CalibrationError(f"hand-eye: {exc} ({len(a)} of {len(stations)} stations saw the tool)") from exc
+    if reg.rms_m > MAX_RESIDUAL_M:
+        raise CalibrationError(f"hand-eye residual {1000 * reg.rms_m:.1f} mm RMS over {int(reg.used.sum())} stations "
+                               f"(bound {1000 * MAX_RESIDUAL_M:.0f} mm): the tool tip was mis-detected")
     vision.set_extrinsics(reg.T)
     world.command(tool, tip=home)
     world.command(other, tip=home_other)

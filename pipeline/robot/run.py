@@ -23,11 +23,12 @@ import numpy as np
 
 from common.files import atomic_write_json, atomic_write_text
 from pipeline.link import messages as m
-from pipeline.robot.calibrate import calibrate_in_world
+from pipeline.robot.calibrate import CalibrationError, calibrate_in_world
+from pipeline.robot.vision_service import VisionError
 from pipeline.robot.executor import Executor
 from pipeline.robot.runtime import RobotRuntime
 
-FAILURE_CLASSES = ("missed_grasp", "dropped", "misplaced", "lost_track", "refused", "timeout")
+FAILURE_CLASSES = ("missed_grasp", "dropped", "misplaced", "lost_track", "refused", "timeout", "calibration")
 
 
 @dataclass
@@ -79,7 +80,15 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         calib = types.SimpleNamespace(to_dict=lambda: {"stations": 0, "used": 0, "residual_rms_mm": 0.0,
                                                        "residual_max_mm": 0.0, "truth": True})
     else:
-        calib = calibrate_in_world(world, vision)
+        try:
+            calib = calibrate_in_world(world, vision)
+        except (CalibrationError, VisionError) as exc:
+            # the robot refuses to work uncalibrated: every transfer of the trial fails, said so
+            info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": {"error": str(exc),
+                    "residual_rms_mm": None}, "wall_s": 0.0, "world_s": world.time, "frames_processed": 0,
+                    "frames_dropped": 0, "vision_latency_s": 0.0}
+            return [TransferRecord(trial=trial, index=k, success=False, time_s=0.0, failure="calibration")
+                    for k in range(transfers)], info
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
     rt.advance(3.0)                                     # the tracker confirms every object
@@ -172,7 +181,7 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
             "seed": seed, "turbulence": turbulence, "trials": len(infos),
             "world_s": float(sum(i["world_s"] for i in infos)), "wall_s": float(sum(i["wall_s"] for i in infos)),
             "speed_x_real_time": float(sum(i["world_s"] for i in infos) / max(sum(i["wall_s"] for i in infos), 1e-9)),
-            "calibration_rms_mm": [i["calibration"]["residual_rms_mm"] for i in infos],
+            "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
             "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
 
 
