@@ -81,7 +81,6 @@ class LiveOperator(_EventSink):
         self._connect = connect
 
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
         # Feedback is read on the timer, not on arrival: keep-last-1 data gains nothing from
         # waking the loop per datagram (at 100 Hz that alone costs ~1 % of a core), and a datagram
         # waits at most one tick.

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from pipeline.link import messages as m
-from pipeline.link import records as r
 from pipeline.link.keys import LinkKey
 from pipeline.link.session import (CommandDelivered, FeedbackReceived, LinkConfig, OperatorSession, RobotSession)
 

@@ -230,7 +230,7 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "transfers.jsonl", "".join(json.dumps(asdict(r)) + "\n" for r in records))
     atomic_write_json(out / "trials.json", infos)
-    lines = [f"# asap run robot", "", f"Command: `{command}`", "",
+    lines = ["# asap run robot", "", f"Command: `{command}`", "",
              f"- transfers: {summary['transfers']}, success rate {summary['success_rate']:.3f} "
              f"(95 % CI {summary['success_ci95'][0]:.3f}-{summary['success_ci95'][1]:.3f})",
              f"- time per successful transfer: {summary['time_per_transfer_s']} s of world time",
