@@ -131,3 +131,16 @@ def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
     # the 6 s old peg is stale (5 s bound); the 9 s old pole is not (poles: 30 s)
     assert sorted((o.track_id, o.category) for o in back.objects) == [(1, "peg"), (2, "pole")]
     assert len(back.tools) == 1
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--trials", "0"], "--trials must be >= 1"),
+    (["--transfers", "7"], "--transfers must be in 1..6"),
+    (["--turbulence", "1.5"], "--turbulence"),
+    (["--out", "README.md"], "is a file"),
+])
+def test_run_robot_bad_input_exit_code_2(args, fragment, capsys):
+    from pipeline.cli.main import main
+
+    assert main(["run", "robot", *args]) == 2
+    assert fragment in capsys.readouterr().err

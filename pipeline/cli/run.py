@@ -49,7 +49,9 @@ def _robot(args: argparse.Namespace) -> int:
     if not args.cap > 0:
         problems.append(f"--cap must be > 0, got {args.cap}")
     summary_path = args.out / "summary.json"
-    if summary_path.exists() and not args.overwrite:
+    if args.out.exists() and not args.out.is_dir():
+        problems.append(f"--out {args.out} is a file, not a folder")
+    elif summary_path.exists() and not args.overwrite:
         problems.append(f"{args.out} holds an earlier run (summary.json): pass --overwrite or pick another --out")
     elif args.out.exists() and any(args.out.iterdir()) and not summary_path.exists() and not args.overwrite:
         problems.append(f"{args.out} is not empty and is not a robot run: pick another --out")
