@@ -137,10 +137,14 @@ def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
     (["--trials", "0"], "--trials must be >= 1"),
     (["--transfers", "7"], "--transfers must be in 1..6"),
     (["--turbulence", "1.5"], "--turbulence"),
-    (["--out", "README.md"], "is a file"),
+    (["--out", "{file}"], "is a file"),
 ])
-def test_run_robot_bad_input_exit_code_2(args, fragment, capsys):
+def test_run_robot_bad_input_exit_code_2(args, fragment, capsys, tmp_path):
     from pipeline.cli.main import main
 
+    (tmp_path / "f.txt").write_text("x")
+    args = [a.replace("{file}", str(tmp_path / "f.txt")) for a in args]
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "run")]
     assert main(["run", "robot", *args]) == 2
     assert fragment in capsys.readouterr().err
