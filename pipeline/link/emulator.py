@@ -159,11 +159,13 @@ class Impairment:
             return float(d)
         return float(max(0.0, p.delay_s + p.jitter_s * z))
 
-    def datagram(self, now: float) -> list[float]:
-        """Arrival times of a datagram sent at ``now``: [] lost, one, or two (duplicated)."""
+    def datagram(self, now: float, *, blocked: bool = False) -> list[float]:
+        """Arrival times of a datagram sent at ``now``: [] lost, one, or two (duplicated).
+        ``blocked`` (an outage) loses it too, after the same draws: an outage does not shift
+        later packets' fates."""
         u_loss, u_dup, z1, z2 = self._rng.random(), self._rng.random(), self._rng.standard_normal(), self._rng.standard_normal()
         d1, d2 = self._delay(z1), self._delay(z2) if u_dup < self.path.duplicate else None
-        if u_loss < self.path.loss:
+        if blocked or u_loss < self.path.loss:
             return []
         return [now + d1] if d2 is None else [now + d1, now + d2]
 
@@ -331,11 +333,7 @@ class Relay:
     def _datagram(self, data: bytes) -> None:
         self.stats.datagrams_in += 1
         now = self._clock()
-        if self.model.in_outage(now - self.t0):
-            self._dg.datagram(now)   # draw anyway: an outage does not shift later packets' fates
-            self.stats.datagrams_lost += 1
-            return
-        times = self._dg.datagram(now)
+        times = self._dg.datagram(now, blocked=self.model.in_outage(now - self.t0))
         if not times:
             self.stats.datagrams_lost += 1
         for t in times:

@@ -200,6 +200,15 @@ def _open_inner(aead: ChaCha20Poly1305, nonce: bytes, body: bytes, aad: bytes) -
     return tx_time, kind, plain[_INNER.size:]
 
 
+def _seal(aead: ChaCha20Poly1305, direction: Direction, counter: int, head: bytes, tx_time: float, kind: int,
+          payload: bytes, what: str) -> bytes:
+    """``head`` + the sealed inner record under nonce (direction, counter), within MAX_RECORD."""
+    body = aead.encrypt(_nonce(direction, counter), _inner(tx_time, kind, payload), head)
+    if len(head) + len(body) > MAX_RECORD:
+        raise RecordError("malformed", f"{what} of {len(head) + len(body)} bytes > {MAX_RECORD}")
+    return head + body
+
+
 class StreamSealer:
     """Seals the records of one direction of one connection; the counter starts at 0."""
 
@@ -212,11 +221,8 @@ class StreamSealer:
         if self.counter > MAX_COUNTER:
             raise RecordError("replay", "stream counter exhausted: reconnect")
         head = _SEALED_HEAD.pack(VERSION, RecordKind.SEALED, self.counter)
-        body = self._aead.encrypt(_nonce(self._direction, self.counter), _inner(tx_time, kind, payload), head)
-        self.counter += 1
-        if len(head) + len(body) > MAX_RECORD:
-            raise RecordError("malformed", f"sealed record of {len(head) + len(body)} bytes > {MAX_RECORD}")
-        return head + body
+        self.counter += 1      # consumed even if the record is refused: a nonce is never reused
+        return _seal(self._aead, self._direction, self.counter - 1, head, tx_time, kind, payload, "sealed record")
 
 
 class StreamOpener:
@@ -251,11 +257,8 @@ class DatagramSealer:
 
     def seal(self, tx_time: float, kind: int, payload: bytes) -> bytes:
         head = _DATAGRAM_HEAD.pack(VERSION, RecordKind.DATAGRAM, self.epoch, self.counter)
-        body = self._aead.encrypt(_nonce(Direction.DATAGRAM, self.counter), _inner(tx_time, kind, payload), head)
-        self.counter += 1
-        if len(head) + len(body) > MAX_RECORD:
-            raise RecordError("malformed", f"datagram of {len(head) + len(body)} bytes > {MAX_RECORD}")
-        return head + body
+        self.counter += 1      # consumed even if the datagram is refused: a nonce is never reused
+        return _seal(self._aead, Direction.DATAGRAM, self.counter - 1, head, tx_time, kind, payload, "datagram")
 
 
 class DatagramOpener:

@@ -205,6 +205,18 @@ class _Conn:
         self.authenticated = False
         self.close_reason: str | None = None
 
+    def take_out(self) -> bytes:
+        """The queued bytes, and an empty queue."""
+        out = bytes(self.out)
+        self.out.clear()
+        return out
+
+    def reject(self, exc: "r.RecordError | _Rejection", now: float, stats: LinkStats) -> Rejected:
+        """A stream record failed: count it and mark the connection for closing (as TLS does)."""
+        stats.rejected[exc.reason] += 1
+        self.close_reason = f"rejected stream record ({exc.reason})"
+        return Rejected(channel="stream", reason=exc.reason, detail=str(exc), at=now)
+
     def send(self, msg: m.Message, now: float, stats: LinkStats) -> None:
         assert self.sealer is not None
         rec = r.frame(self.sealer.seal(now, m.message_type(msg), m.encode(msg)))
@@ -297,11 +309,7 @@ class OperatorSession:
 
     def data_to_send(self) -> bytes:
         """Bytes queued for the current connection (and clears the queue)."""
-        if self._conn is None or not self._conn.out:
-            return b""
-        out = bytes(self._conn.out)
-        self._conn.out.clear()
-        return out
+        return self._conn.take_out() if self._conn is not None else b""
 
     def receive_stream(self, data: bytes, now: float) -> list[Event]:
         """Bytes from the connection. Never raises for anything the peer sends."""
@@ -314,9 +322,7 @@ class OperatorSession:
             for rec in conn.deframer.feed(data):
                 events += self._record(conn, rec, now)
         except (r.RecordError, _Rejection) as exc:
-            self.stats.rejected[exc.reason] += 1
-            conn.close_reason = f"rejected stream record ({exc.reason})"
-            events.append(Rejected(channel="stream", reason=exc.reason, detail=str(exc), at=now))
+            events.append(conn.reject(exc, now, self.stats))
         return events
 
     def _record(self, conn: _Conn, rec: bytes, now: float) -> list[Event]:
@@ -466,11 +472,7 @@ class RobotSession:
 
     def data_to_send(self, conn_id: object) -> bytes:
         conn = self._conns.get(conn_id)
-        if conn is None or not conn.out:
-            return b""
-        out = bytes(conn.out)
-        conn.out.clear()
-        return out
+        return conn.take_out() if conn is not None else b""
 
     def receive_stream(self, conn_id: object, data: bytes, now: float) -> list[Event]:
         """Bytes from connection ``conn_id``. Never raises for anything the peer sends."""
@@ -486,9 +488,7 @@ class RobotSession:
                 events += got
                 ack_due |= ack
         except (r.RecordError, _Rejection) as exc:
-            self.stats.rejected[exc.reason] += 1
-            conn.close_reason = f"rejected stream record ({exc.reason})"
-            events.append(Rejected(channel="stream", reason=exc.reason, detail=str(exc), at=now))
+            events.append(conn.reject(exc, now, self.stats))
         if ack_due and conn.close_reason is None:
             conn.send(m.Ack(upto=self.delivered), now, self.stats)
         return events

@@ -69,11 +69,8 @@ class SimulatedLink:
     def send_feedback(self, **fields) -> m.Feedback:
         """Robot side: a feedback datagram now (fields as :meth:`RobotSession.feedback_datagram`)."""
         fb, data = self.robot.feedback_datagram(self.now, **fields)
-        if self.model.in_outage(self.now - self.t0):
-            self._dg.datagram(self.now)   # draw anyway: an outage does not shift later packets' fates
-        else:
-            for t in self._dg.datagram(self.now):
-                self._at(t, lambda: self._op_events.extend(self.operator.receive_datagram(data, self.now)))
+        for t in self._dg.datagram(self.now, blocked=self.model.in_outage(self.now - self.t0)):
+            self._at(t, lambda: self._op_events.extend(self.operator.receive_datagram(data, self.now)))
         return fb
 
     def operator_events(self) -> list[Event]:
