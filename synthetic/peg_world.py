@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibration.frame import RGBDFrame
-from calibration.transforms import make_transform, matrix_to_quat, rotation_about_z
+from calibration.transforms import make_transform, matrix_to_quat, quat_to_matrix, rotation_about_z
 from synthetic import mjcf
 from synthetic.blood import blood_at
 from synthetic.config import GeneratorConfig
@@ -353,7 +353,7 @@ class PegWorld:
         k, pb = self.scene.weld[(tool, i)], self.scene.peg_bodies[i]
         # the tool's mocap pose was just written: use it, not the last step's xpos
         p_t = d.mocap_pos[self.scene._tool_mocap[tool]]
-        R_t = _quat_to_matrix(d.mocap_quat[self.scene._tool_mocap[tool]])
+        R_t = quat_to_matrix(d.mocap_quat[self.scene._tool_mocap[tool]])
         R_p, p_p = d.xmat[pb].reshape(3, 3), d.xpos[pb]
         rel_R = R_t.T @ R_p                  # peg in the tool's frame: the pose kept while welded
         rel_p = R_t.T @ (p_p - p_t)
@@ -435,9 +435,3 @@ class PegWorld:
     def world_to_base(self, p_world: np.ndarray) -> np.ndarray:
         return self.T_world_base[:3, :3].T @ (np.asarray(p_world, float) - self.T_world_base[:3, 3])
 
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])

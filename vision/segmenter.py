@@ -118,6 +118,26 @@ class SegmentationResult:
     def __len__(self) -> int:
         return len(self.scores)
 
+    def owners(self, dets: np.ndarray, min_iou: float = 0.3) -> np.ndarray:
+        """int (N,): the instance paired with each detector row (N, 6), or -1.
+
+        Same class only, one to one, best box IoU first; pairs under ``min_iou`` are left out.
+        """
+        dets = np.asarray(dets, dtype=np.float64).reshape(-1, 6)
+        owner = np.full(len(dets), -1)
+        if len(dets) == 0 or len(self) == 0:
+            return owner
+        iou = iou_matrix(dets[:, :4], self.boxes)
+        iou[dets[:, 5][:, None].astype(int) != self.classes[None, :]] = 0.0
+        taken = np.zeros(len(self), bool)
+        for flat in np.argsort(-iou, axis=None, kind="stable"):
+            i, j = divmod(int(flat), iou.shape[1])
+            if iou[i, j] < min_iou:
+                break
+            if owner[i] < 0 and not taken[j]:
+                owner[i], taken[j] = j, True
+        return owner
+
 
 class Segmenter:
     """A trained Mask R-CNN."""
@@ -174,20 +194,8 @@ class Segmenter:
         without an instance of IoU >= ``min_iou`` gets an empty mask.
         """
         seg = self.predict(image)
-        dets = np.asarray(dets, dtype=np.float64).reshape(-1, 6)
-        h, w = image.shape[:2]
-        iou = iou_matrix(dets[:, :4], seg.boxes)
-        iou[dets[:, 5][:, None].astype(int) != seg.classes[None, :]] = 0.0
-        owner = np.full(len(dets), -1)
-        taken = np.zeros(len(seg), bool)
-        for flat in np.argsort(-iou, axis=None, kind="stable"):
-            i, j = divmod(int(flat), iou.shape[1])
-            if iou[i, j] < min_iou:
-                break
-            if owner[i] < 0 and not taken[j]:
-                owner[i], taken[j] = j, True
-        empty = np.zeros((h, w), bool)
-        return [encode_rle(seg.masks[j] if j >= 0 else empty) for j in owner]
+        empty = np.zeros(image.shape[:2], bool)
+        return [encode_rle(seg.masks[j] if j >= 0 else empty) for j in seg.owners(dets, min_iou)]
 
     def install(self, target: Path = DEFAULT_WEIGHTS) -> None:
         """Copy these weights and their provenance to the shipped default location (atomic)."""

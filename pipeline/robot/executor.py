@@ -17,9 +17,9 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
-- S7 DROP: descend until the ring is just above the pole tip; align the ring seen in the image
-  with the pole seen in the image (visual servo, the two in one view); release; confirm it
-  sits on the pole; otherwise pick it up where it fell and try again (``max_redrops``).
+- S7 DROP: descend until the ring is just above the pole's latest estimated tip (placement by
+  the in-workspace calibration; no visual servo on the held ring yet); release; confirm it sits
+  on the pole; otherwise pick it up where it fell and try again (``max_redrops``).
 
 Units: metres, seconds, radians; all positions in the robot base frame.
 """
@@ -128,8 +128,8 @@ class Executor:
         """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest the direction ``toward``.
 
         The jaws close along the tool's x (horizontal, across the shaft), so the shaft's azimuth
-        is set perpendicular to the vertex direction; of the two, the one leaning away from the
-        ring's centre.
+        is set a quarter turn from the vertex direction: the jaws then close radially across the
+        wall at that vertex.
         """
         sides, outer, inner = self.cfg.ring[shape]
         r = (outer + inner) / 2
@@ -142,10 +142,8 @@ class Executor:
                 best = (score, v)
         v = best[1]
         grip = centre + v * r + R_peg[:, 2] * (self.cfg.peg_height / 2 - self.cfg.grip_below_top)
-        az = math.atan2(v[1], v[0])            # the shaft leans outwards, along the vertex
-        # tool x = z_world x shaft is then perpendicular to v: jaws would close along the wall,
-        # so turn a quarter: the jaws close across it (radially)
-        az -= math.pi / 2
+        # tool x = z_world x shaft = (-sin az, cos az, 0): equal to v when az = angle(v) - pi/2
+        az = math.atan2(v[1], v[0]) - math.pi / 2
         pivot = grip + self._shaft(az) * self.cfg.grip_depth
         return pivot, az, grip
 
@@ -297,12 +295,7 @@ class Executor:
             aside = self._handover_point() - (self._tip(tool) + plan["offset"])
             aside -= self.up * np.dot(aside, self.up)
             self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
-            predicted = self._tip(tool) + plan["offset"]
-            if self._held_peg_seen(tool, predicted, origin=plan["where"]):
-                self._forget_seat(plan["track"], plan["where"])
-                # the offset measured on the seated ring holds while it is welded in the jaws
-                self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(),
-                                        shape=plan.get("shape", "hex"), R_peg=plan["R"].copy())
+            if self._take_hold(tool):
                 self.plan.pop(tool, None)
                 return self._ok(s, started, recoveries=attempt)
             if attempt == self.cfg.max_regrasps:
@@ -313,6 +306,18 @@ class Executor:
         self._jaw(tool, self.cfg.jaw_open)
         self.plan.pop(tool, None)
         return self._fail(s, started, "the peg did not rise with the jaws", "missed_grasp", recoveries=attempt)
+
+    def _take_hold(self, tool: int) -> bool:
+        """After lifting the ring planned by the last grasp: if the vision confirms it is in the
+        jaws, forget its seat and hold it (the offset measured on the seated ring holds while it
+        is welded in the jaws)."""
+        plan = self.plan[tool]
+        if not self._held_peg_seen(tool, self._tip(tool) + plan["offset"], origin=plan["where"]):
+            return False
+        self._forget_seat(plan["track"], plan["where"])
+        self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(), shape=plan.get("shape", "hex"),
+                                R_peg=plan["R"].copy())
+        return True
 
     def _forget_seat(self, track: int | None, where: np.ndarray) -> None:
         """The ring is in the jaws: its seated pose (and any other pose at that seat) is a ghost
@@ -406,12 +411,8 @@ class Executor:
                 break
             lift = self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
             self._move(tool, self._tip(tool) + lift)
-            plan = self.plan[tool]
-            if not self._held_peg_seen(tool, self._tip(tool) + plan["offset"], origin=plan["where"]):
+            if not self._take_hold(tool):
                 self._jaw(tool, self.cfg.jaw_open)
                 break
-            self._forget_seat(plan["track"], plan["where"])
-            self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(),
-                                    shape=plan.get("shape", "hex"), R_peg=plan["R"].copy())
         self.plan.pop(tool, None)
         return self._fail(s, started, "the ring is not on the pole", "misplaced", recoveries=attempt)

@@ -158,7 +158,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
 
 
 def _reset_tools(world, rt, ex) -> None:
-    """After a transfer (or a failure): open both jaws, forget what is held, go home."""
+    """After a transfer (or a failure): open both jaws and forget what is held and planned."""
     for t in (0, 1):
         world.command(t, jaw=math.radians(25))
     ex.hold.clear()

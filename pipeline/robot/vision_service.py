@@ -26,7 +26,6 @@ import numpy as np
 from calibration.frame import RGBDFrame
 from calibration.transforms import invert, make_transform
 from pipeline.link import messages as m
-from tracking.boxes import iou_matrix
 from vision.pose import ObjectPose
 from vision.pose_store import PoseStore, StoredPose
 
@@ -212,19 +211,7 @@ class VisionService:
     def _masks(self, rgb: np.ndarray, dets: np.ndarray) -> list[np.ndarray | None]:
         """The segmenter's mask for each detection (same class, best IoU >= mask_min_iou), or None."""
         seg = self.segmenter.predict(rgb)
-        if len(dets) == 0 or len(seg) == 0:
-            return [None] * len(dets)
-        iou = iou_matrix(dets[:, :4].astype(np.float64), seg.boxes.astype(np.float64))
-        iou[dets[:, 5][:, None].astype(int) != seg.classes[None, :]] = 0.0
-        out: list[np.ndarray | None] = [None] * len(dets)
-        taken = np.zeros(len(seg), bool)
-        for flat in np.argsort(-iou, axis=None, kind="stable"):
-            i, j = divmod(int(flat), iou.shape[1])
-            if iou[i, j] < self.config.mask_min_iou:
-                break
-            if out[i] is None and not taken[j]:
-                out[i], taken[j] = seg.masks[j], True
-        return out
+        return [seg.masks[j] if j >= 0 else None for j in seg.owners(dets, self.config.mask_min_iou)]
 
     def commit(self, obs: Observation) -> None:
         """Publish ``obs``'s poses to the store (when the result would exist on the world clock)."""
