@@ -225,6 +225,31 @@ class PegWorld:
         self._sync_tools()
         self.scene.apply(self._state)
 
+    def place_pegs(self, shapes: tuple[str, ...], poses_world: list[np.ndarray]) -> None:
+        """Rings of ``shapes`` (``"hex"``/``"tri"``, one per peg) at ``poses_world`` ((4, 4) each),
+        at rest and released; tools, time and blood are kept. For the operator's replica, which
+        places the objects the robot reports (call :meth:`reset` once first)."""
+        if len(shapes) != self.config.board.n_pegs or len(poses_world) != len(shapes):
+            raise ValueError(f"need {self.config.board.n_pegs} shapes and poses, got {len(shapes)} and {len(poses_world)}")
+        codes = tuple(mjcf.PEG_SHAPES.index(sh) for sh in shapes)
+        if codes != self._shapes:
+            self._build(codes)
+        m, d = self.scene.model, self.scene.data
+        self._mj.mj_resetData(m, d)
+        for i, T in enumerate(poses_world):
+            q, dof = self.scene.peg_qpos[i], self.scene.peg_dof[i]
+            d.qpos[q:q + 3] = T[:3, 3]
+            d.qpos[q + 3:q + 7] = matrix_to_quat(T[:3, :3])
+            d.qvel[dof:dof + 6] = 0.0
+            self._state.pegs[i].shape, self._state.pegs[i].position = codes[i], T[:3, 3].copy()
+        m.eq_active0[:] = 0
+        d.eq_active[:] = 0
+        for t in self._tools:
+            t.holding.clear()
+        self.shapes = list(shapes)
+        self._sync_tools()
+        self._mj.mj_forward(m, d)
+
     def _build(self, shapes: tuple[int, ...]) -> None:
         from synthetic.render import SceneRenderer
 

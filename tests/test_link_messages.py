@@ -104,7 +104,8 @@ def test_feedback_fast_decode_accepts_exactly_what_the_checked_constructor_accep
     head = struct.pack("<IdBIBIBBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 1)
     payload = head + struct.pack("<IB3fff", tid, cls, x, y, z, yaw, conf)
     try:
-        expected = m.FeedbackObject(tid, m.CATEGORIES[cls] if cls < 3 else "?", (x, y, z), yaw, conf)
+        expected = m.FeedbackObject(tid, m.CATEGORIES[cls & 15] if cls & 15 < 3 else "?", (x, y, z), yaw, conf,
+                                    m.SHAPES[cls >> 4] if cls >> 4 < 3 else "?")
     except m.MessageError:
         expected = None
     try:

@@ -31,6 +31,7 @@ MAX_OBJECTS = 64         # a peg board has 6 pegs + 12 poles + 2 tools; 64 leave
 MAX_TOOLS = 4
 MAX_SEQ = 2**32 - 1      # u32 on the wire; 4e9 surgemes is more than any session sends
 MAX_TRACK_ID = 2**31 - 1
+SHAPES = ("", "hex", "tri")   # a peg's ring shape in feedback ("" unknown); codes 0-2
 
 
 class MessageError(ValueError):
@@ -238,13 +239,17 @@ class Heartbeat:
 
 @dataclass(frozen=True)
 class FeedbackObject:
-    """One tracked object as the robot sees it: track id, class, position (m, base), yaw (rad), confidence."""
+    """One tracked object as the robot sees it: track id, class, position (m, base), yaw (rad),
+    confidence, and a peg's ring shape (``"hex"``/``"tri"``; ``""`` unknown or not a peg), which
+    the operator's replica needs to build the ring. On the wire the shape shares the class byte
+    (low nibble class, high nibble shape), so the record stays 21 bytes."""
 
     track_id: int
     category: str
     position: tuple[float, float, float]
     yaw: float = math.nan        # NaN: not applicable (tools) or unknown
     confidence: float = 1.0
+    shape: str = ""
 
     def __post_init__(self) -> None:
         if type(self.track_id) is not int or not 0 <= self.track_id <= MAX_TRACK_ID:
@@ -255,6 +260,8 @@ class FeedbackObject:
         if not (-_YAW_LIMIT <= self.yaw <= _YAW_LIMIT or math.isnan(self.yaw)):
             raise MessageError(f"object.yaw must be within +-4 pi rad or NaN, got {self.yaw!r}")
         _check_unit("object.confidence", self.confidence)
+        if self.shape not in SHAPES:
+            raise MessageError(f"object.shape must be one of {SHAPES}, got {self.shape!r}")
 
 
 @dataclass(frozen=True)
@@ -374,7 +381,8 @@ def encode(msg: Message) -> bytes:
                                      0 if e.current_label is None else int(e.current_label),
                                      e.last_seq, int(e.last_outcome), len(msg.tools), len(msg.objects))]
         parts += [_TOOL.pack(*t.tip, t.jaw) for t in msg.tools]
-        parts += [_OBJECT.pack(o.track_id, CATEGORIES.index(o.category), *o.position, o.yaw, o.confidence)
+        parts += [_OBJECT.pack(o.track_id, CATEGORIES.index(o.category) | SHAPES.index(o.shape) << 4, *o.position,
+                               o.yaw, o.confidence)
                   for o in msg.objects]
         return b"".join(parts)
     raise MessageError(f"cannot encode {type(msg).__name__}")
@@ -384,6 +392,12 @@ def _category(code: int) -> str:
     if code >= len(CATEGORIES):
         raise MessageError(f"unknown object class code {code}")
     return CATEGORIES[code]
+
+
+def _shape(code: int) -> str:
+    if code >= len(SHAPES):
+        raise MessageError(f"unknown ring shape code {code}")
+    return SHAPES[code]
 
 
 def _exact(payload: bytes, size: int, what: str) -> None:
@@ -444,13 +458,14 @@ def _decode_feedback(payload: bytes) -> Feedback:
     for tid, cls, x, y, z, yaw, conf in _OBJECT.iter_unpack(block) if n_obj else ():
         # The same conditions as FeedbackObject.__post_init__, in one expression (this is the hot
         # path: 12 objects at 100 Hz); the checked constructor runs only to word the error.
-        if not (tid <= MAX_TRACK_ID and cls < _N_CATEGORIES and -MAX_COORD_M <= x <= MAX_COORD_M
+        if not (tid <= MAX_TRACK_ID and cls & 15 < _N_CATEGORIES and cls >> 4 < _N_SHAPES and -MAX_COORD_M <= x <= MAX_COORD_M
                 and -MAX_COORD_M <= y <= MAX_COORD_M and -MAX_COORD_M <= z <= MAX_COORD_M
                 and (-_YAW_LIMIT <= yaw <= _YAW_LIMIT or yaw != yaw) and 0.0 <= conf <= 1.0):
-            FeedbackObject(track_id=tid, category=_category(cls), position=(x, y, z), yaw=yaw, confidence=conf)
+            FeedbackObject(track_id=tid, category=_category(cls & 15), position=(x, y, z), yaw=yaw, confidence=conf,
+                           shape=_shape(cls >> 4))
             raise MessageError(f"invalid feedback object {tid}")  # pragma: no cover (the constructor raised)
-        objects.append(_trusted(FeedbackObject, track_id=tid, category=CATEGORIES[cls], position=(x, y, z),
-                                yaw=yaw, confidence=conf))
+        objects.append(_trusted(FeedbackObject, track_id=tid, category=CATEGORIES[cls & 15], position=(x, y, z),
+                                yaw=yaw, confidence=conf, shape=SHAPES[cls >> 4]))
     executor = ExecutorStatus(state=state, current_seq=cur_seq, current_label=cur_label or None,
                               last_seq=last_seq, last_outcome=outcome)
     _check_seq("feedback.seq", seq)
@@ -459,6 +474,7 @@ def _decode_feedback(payload: bytes) -> Feedback:
 
 
 _N_CATEGORIES = len(CATEGORIES)
+_N_SHAPES = len(SHAPES)
 _YAW_LIMIT = 4 * math.pi
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.geometry import ring_grip
 from pipeline.link import messages as m
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
 
@@ -39,7 +40,6 @@ from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
 class ExecutorConfig:
     peg_height: float = 0.012
     pole_height: float = 0.035
-    ring: dict = field(default_factory=lambda: {"hex": (6, 0.011, 0.005), "tri": (3, 0.01375, 0.008)})
     grip_below_top: float = 0.002       # the jaw pivot sits this far below the ring's top
     grip_depth: float = 0.004           # grip point below the pivot along the shaft (the world's)
     elevation: float = math.radians(60.0)
@@ -119,33 +119,11 @@ class Executor:
         T = self.vision.T_base_board
         return T[:3, :3] @ np.asarray(p_board) + T[:3, 3]
 
-    def _shaft(self, azimuth: float) -> np.ndarray:
-        """The tool's shaft direction (base frame) at ``azimuth`` (the world's tool model)."""
-        e = self.cfg.elevation
-        return np.array([math.cos(e) * math.cos(azimuth), math.cos(e) * math.sin(azimuth), math.sin(e)])
-
     def _grip(self, centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-        """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest the direction ``toward``.
-
-        The jaws close along the tool's x (horizontal, across the shaft), so the shaft's azimuth
-        is set a quarter turn from the vertex direction: the jaws then close radially across the
-        wall at that vertex.
-        """
-        sides, outer, inner = self.cfg.ring[shape]
-        r = (outer + inner) / 2
-        best = None
-        for k in range(sides):
-            a = math.pi / 2 + 2 * math.pi * k / sides
-            v = R_peg @ np.array([math.cos(a), math.sin(a), 0.0])
-            score = float(np.dot(v[:2], toward[:2]))
-            if best is None or score > best[0]:
-                best = (score, v)
-        v = best[1]
-        grip = centre + v * r + R_peg[:, 2] * (self.cfg.peg_height / 2 - self.cfg.grip_below_top)
-        # tool x = z_world x shaft = (-sin az, cos az, 0): equal to v when az = angle(v) - pi/2
-        az = math.atan2(v[1], v[0]) - math.pi / 2
-        pivot = grip + self._shaft(az) * self.cfg.grip_depth
-        return pivot, az, grip
+        """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest ``toward``
+        (:func:`pipeline.geometry.ring_grip` with this executor's tool model)."""
+        return ring_grip(centre, R_peg, shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth,
+                         grip_below_top=self.cfg.grip_below_top, peg_height=self.cfg.peg_height)
 
     # ---------------------------------------------------------------------------- motion
     def _move(self, tool: int, tip: np.ndarray, *, azimuth: float | None = None, timeout_s: float = 6.0) -> bool:
@@ -191,8 +169,8 @@ class Executor:
             return f"tool {tool} already holds a peg"
         if s.label is L.ALIGN_GRASP and tool not in self.plan:
             return "ALIGN_GRASP before APPROACH_PEG"
-        if s.label is L.LIFT and tool not in self.plan and tool not in self.hold:
-            return "LIFT with nothing grasped"
+        if s.label is L.LIFT and "offset" not in self.plan.get(tool, {}):
+            return "LIFT with nothing grasped" if tool not in self.hold else f"tool {tool} has already lifted its peg"
         if s.label in (L.BRING_TOGETHER, L.APPROACH_POLE, L.DROP) and tool not in self.hold:
             return f"{s.label.name} with nothing held by tool {tool}"
         if s.label is L.TRANSFER and (tool not in self.hold or other in self.hold or not self.together):

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import types
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -70,32 +69,41 @@ def _true_pole(world, p_base: np.ndarray) -> int:
     return int(np.argmin(np.linalg.norm(mjcf.pole_positions(world.config) - xy, axis=1)))
 
 
+def calibrate_for_trial(world, vision) -> dict:
+    """Calibrate the robot in ``world`` (board plane, hand-eye); the calibration's record.
+
+    A ground-truth vision (``--truth-poses``, diagnosis) calibrates from the truth instead.
+
+    Raises:
+        CalibrationError, VisionError: the robot cannot calibrate (it then refuses to work).
+    """
+    if hasattr(vision, "calibrate_from_truth"):          # diagnosis: perfect perception
+        vision.calibrate_from_truth()
+        return {"stations": 0, "used": 0, "residual_rms_mm": 0.0, "residual_max_mm": 0.0, "truth": True}
+    return calibrate_in_world(world, vision).to_dict()
+
+
 def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s: float = 30.0,
               latency_s: float | None = None, on_frame=None, transfers: int = 6) -> tuple[list[TransferRecord], dict]:
     """One trial of ``transfers`` transfers; (records, trial info)."""
     world.reset(seed, turbulence=turbulence)
     vision.reset()
-    if hasattr(vision, "calibrate_from_truth"):          # diagnosis: perfect perception
-        vision.calibrate_from_truth()
-        calib = types.SimpleNamespace(to_dict=lambda: {"stations": 0, "used": 0, "residual_rms_mm": 0.0,
-                                                       "residual_max_mm": 0.0, "truth": True})
-    else:
-        try:
-            calib = calibrate_in_world(world, vision)
-        except (CalibrationError, VisionError) as exc:
-            # the robot refuses to work uncalibrated: every transfer of the trial fails, said so
-            info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": {"error": str(exc),
-                    "residual_rms_mm": None}, "wall_s": 0.0, "world_s": world.time, "frames_processed": 0,
-                    "frames_dropped": 0, "vision_latency_s": 0.0}
-            return [TransferRecord(trial=trial, index=k, success=False, time_s=0.0, failure="calibration")
-                    for k in range(transfers)], info
+    try:
+        calib = calibrate_for_trial(world, vision)
+    except (CalibrationError, VisionError) as exc:
+        # the robot refuses to work uncalibrated: every transfer of the trial fails, said so
+        info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": {"error": str(exc),
+                "residual_rms_mm": None}, "wall_s": 0.0, "world_s": world.time, "frames_processed": 0,
+                "frames_dropped": 0, "vision_latency_s": 0.0}
+        return [TransferRecord(trial=trial, index=k, success=False, time_s=0.0, failure="calibration")
+                for k in range(transfers)], info
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
     rt.advance(3.0)                                     # the tracker confirms every object
     src, dst = _group_poles(vision)      # once, at the start: where the rings are, and where they go
     src_xy = [p.position.copy() for p in src]
     dst_xy_all = [p.position.copy() for p in dst]
-    info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": calib.to_dict(),
+    info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": calib,
             "poles_seen": len(src) + len(dst), "source_poles": len(src)}
     records: list[TransferRecord] = []
     seq = 0

@@ -329,7 +329,8 @@ class VisionService:
                 yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan
                 objects.append(m.FeedbackObject(track_id=int(s.key or 0), category=category,
                                                 position=tuple(float(v) for v in s.position),
-                                                yaw=yaw, confidence=float(np.clip(s.confidence, 0, 1))))
+                                                yaw=yaw, confidence=float(np.clip(s.confidence, 0, 1)),
+                                                shape=s.pose.shape if category == "peg" and s.pose.shape in m.SHAPES else ""))
         stamp = self.last.frame_time if self.last is not None else now
         return {"stamp": stamp, "objects": tuple(objects), "tools": tuple(tools)}
 

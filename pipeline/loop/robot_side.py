@@ -1,0 +1,123 @@
+"""The robot's end of the loop: commands from the link into the executor, feedback back out.
+
+Commands arrive in order (the link guarantees it) into a queue; the executor runs one surgeme
+at a time (its primitives advance the world, and with it the link and the operator, through
+the runtime's hooks). A RESYNC reset jumps the queue: the surgemes queued before it are
+dropped (the operator re-plans them), the tools let go of what they hold and rise, the
+executor forgets its plan, and once a fresh view has been processed the reset is reported as
+done (``last_seq`` = the reset's seq). Feedback goes out at ``feedback_hz`` from the vision
+service's fresh poses, the tools' own readings and the executor's status.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.link import messages as m
+from pipeline.link.session import CommandDelivered
+
+
+@dataclass
+class Executed:
+    """What the robot did with one command (robot clock = world time)."""
+
+    seq: int
+    kind: str                 # "surgeme" / "reset"
+    label: str
+    delivered_at: float
+    start: float | None = None
+    end: float | None = None
+    status: str = "queued"    # queued / SUCCESS / FAILED / REFUSED / dropped
+    reason: str = ""
+    failure: str = ""
+
+
+class RobotSide:
+    """Args:
+        world: the :class:`~synthetic.peg_world.PegWorld` (its tools; never its truth).
+        runtime: the :class:`~pipeline.robot.runtime.RobotRuntime`.
+        vision: the ``VisionService``.
+        executor: the :class:`~pipeline.robot.executor.Executor`.
+    """
+
+    def __init__(self, world, runtime, vision, executor) -> None:
+        self.world, self.rt, self.vision, self.ex = world, runtime, vision, executor
+        self.queue: deque = deque()
+        self.log: dict[int, Executed] = {}
+        self._last_seq, self._last_outcome = 0, m.Outcome.NONE
+        self._busy: m.Command | None = None
+
+    def on_events(self, events) -> None:
+        for ev in events:
+            if not isinstance(ev, CommandDelivered):
+                continue
+            cmd = ev.command
+            kind = "reset" if isinstance(cmd, m.Reset) else "surgeme"
+            label = cmd.reason.name if kind == "reset" else cmd.label.short
+            self.log[cmd.seq] = Executed(seq=cmd.seq, kind=kind, label=label, delivered_at=ev.rx_time)
+            if kind == "reset":
+                for old in self.queue:
+                    self.log[old.seq].status = "dropped"
+                self.queue.clear()
+            self.queue.append(cmd)
+
+    def status(self) -> m.ExecutorStatus:
+        cur = self._busy
+        executing = cur is not None
+        return m.ExecutorStatus(state=m.ExecutorState.EXECUTING if executing else m.ExecutorState.IDLE,
+                                current_seq=cur.seq if executing else 0,
+                                current_label=cur.label if executing and isinstance(cur, m.Surgeme) else None,
+                                last_seq=self._last_seq, last_outcome=self._last_outcome)
+
+    def feedback_fields(self, now: float) -> dict:
+        tools = []
+        for k in (0, 1):
+            tip, _, jaw, _ = self.world.tool_reading(k)
+            tools.append(m.ToolState(tip=tuple(float(v) for v in tip), jaw=float(jaw)))
+        return {**self.vision.feedback_fields(now, tools=tuple(tools)), "executor": self.status()}
+
+    def step(self) -> None:
+        """Execute the next queued command, or advance one tick when there is none."""
+        if not self.queue:
+            self.rt.advance(self.rt.tick_s)
+            return
+        cmd = self.queue.popleft()
+        rec = self.log[cmd.seq]
+        rec.start = self.rt.now
+        self._busy = cmd
+        if isinstance(cmd, m.Reset):
+            self._reset()
+            rec.status, outcome = "SUCCESS", m.Outcome.SUCCESS
+        else:
+            out = self.ex.execute(cmd)
+            rec.status, rec.reason, rec.failure, outcome = out.status.name, out.reason, out.failure, out.status
+        rec.end = self.rt.now
+        self._busy = None
+        self._last_seq, self._last_outcome = cmd.seq, outcome
+
+    def _reset(self) -> None:
+        """Let go, rise 2 cm, forget the plan, look again."""
+        for k in (0, 1):
+            self.world.command(k, jaw=math.radians(25.0))
+        self.rt.advance(0.3)
+        for k in (0, 1):
+            tip = self.world.tool_reading(k)[0]
+            self.world.command(k, tip=tip + self.ex.up * 0.02)
+        self.ex.hold.clear()
+        self.ex.plan.clear()
+        self.ex.together = False
+        self.rt.settle(1.0)
+        self.rt.wait_for_view(newer_than=self.rt.now)
+
+    @property
+    def last_end(self) -> float | None:
+        ends = [r.end for r in self.log.values() if r.kind == "surgeme" and r.end is not None and r.status != "REFUSED"]
+        return max(ends) if ends else None
+
+    def surgeme_durations(self) -> np.ndarray:
+        return np.array([r.end - r.start for r in self.log.values()
+                         if r.kind == "surgeme" and r.end is not None and r.status == "SUCCESS"])

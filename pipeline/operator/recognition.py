@@ -1,0 +1,229 @@
+"""Recognising surgemes while they happen, and sending them early (the paper's early recognition).
+
+:class:`Recogniser` is the interface a frame-wise recogniser implements: at each master sample
+it returns the surgeme it believes is under way and its confidence. Until the learned LSTM
+exists (the recognition issue), :class:`ScriptedRecogniser` plays one from the truth:
+
+- for each surgeme the operator performs it names the true label with probability
+  ``accuracy``, otherwise another label of the seven (uniformly);
+- its confidence in that label rises linearly from 0.2 at the surgeme's start and crosses tau
+  after ``history_fraction`` of the surgeme's planned duration (the paper's live system: 70 %
+  accuracy, 49 % of the history), then saturates at 0.95;
+- a wrong first label is corrected later in the surgeme (``correct_at``, fraction of the
+  planned duration; None: never), as a frame-wise recogniser's argmax changes when more of
+  the motion is seen. The correction is sent too, as a new surgeme.
+
+:class:`SurgemeSender` applies the send rule (a label is sent when its confidence first
+crosses its tau, ``SURGEME_THRESHOLDS``, and it differs from the last label sent) and fills the
+parameters from what is observable in the replica at that moment, never from the operator
+model's intention: the arm that is moving or holding, and the object the motion is heading for
+(the ring or free pole nearest where the movement will end, extrapolated from how far it has
+come: a minimum-jerk reach is half done at its peak speed) or the one the tool holds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from pipeline.link import messages as m
+from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
+from pipeline.geometry import ring_grip
+from pipeline.operator.human import HumanConfig, Segment
+from pipeline.operator.scene import Scene
+
+L = SurgemeLabel
+LABELS = tuple(SurgemeLabel)
+
+
+def _mj(s):
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+_MJ_S = np.linspace(0.02, 0.98, 97)
+_MJ_RATIO = _mj(_MJ_S) / (_MJ_S * (30 * _MJ_S**2 - 60 * _MJ_S**3 + 30 * _MJ_S**4))   # increasing in s
+
+# presets of the scripted recogniser: (accuracy, history fraction at the send, correction)
+PRESETS = {"perfect": (1.0, 0.49, None), "live": (0.70, 0.49, 0.80)}
+
+
+class Recogniser(Protocol):
+    def update(self, now: float, segment: Segment | None) -> tuple[SurgemeLabel | None, float]:
+        """(label, confidence in [0, 1]) at ``now``; ``segment`` is the truth (scripted only)."""
+
+
+class ScriptedRecogniser:
+    """Args:
+        accuracy: probability that a surgeme's first label is right.
+        history_fraction: fraction of a surgeme's planned duration at which confidence crosses tau.
+        correct_at: fraction at which a wrong label gives way to the right one (None: never).
+        rng: the one generator of its draws.
+    """
+
+    def __init__(self, rng: np.random.Generator, *, accuracy: float = 1.0, history_fraction: float = 0.49,
+                 correct_at: float | None = None, tau: float = 0.7) -> None:
+        if not 0.0 <= accuracy <= 1.0:
+            raise ValueError(f"accuracy must be in [0, 1], got {accuracy}")
+        if not 0.0 < history_fraction <= 1.0:
+            raise ValueError(f"history_fraction must be in (0, 1], got {history_fraction}")
+        self.rng, self.accuracy, self.h, self.correct_at, self.tau = rng, accuracy, history_fraction, correct_at, tau
+        self._plan: dict[int, SurgemeLabel] = {}
+
+    @classmethod
+    def preset(cls, name: str, rng: np.random.Generator) -> "ScriptedRecogniser":
+        if name not in PRESETS:
+            raise ValueError(f"unknown recogniser preset {name!r}; choose from {sorted(PRESETS)}")
+        acc, h, corr = PRESETS[name]
+        return cls(rng, accuracy=acc, history_fraction=h, correct_at=corr)
+
+    def update(self, now: float, segment: Segment | None) -> tuple[SurgemeLabel | None, float]:
+        if segment is None:
+            return None, 0.0
+        if segment.index not in self._plan:
+            wrong = self.rng.random() >= self.accuracy
+            others = [x for x in LABELS if x is not segment.label]
+            self._plan[segment.index] = others[int(self.rng.integers(len(others)))] if wrong else segment.label
+        label = self._plan[segment.index]
+        frac = (now - segment.start) / segment.expected_s
+        if label is not segment.label and self.correct_at is not None and frac >= self.correct_at:
+            label, frac = segment.label, frac - self.correct_at + self.h
+        conf = 0.2 + (self.tau - 0.2) * frac / self.h if frac < self.h else min(0.95, self.tau + (frac - self.h))
+        return label, float(np.clip(conf, 0.0, 1.0))
+
+
+@dataclass
+class SentSurgeme:
+    """One sent surgeme, with the truth it is scored against."""
+
+    seq: int
+    label: SurgemeLabel
+    arm: int
+    target: tuple
+    sent_at: float
+    segment: int                 # the operator's segment it was sent during
+    true_label: SurgemeLabel
+    segment_start: float
+    right_label: bool
+    right_object: bool | None    # None: the label names no object the operator meant
+    outcome: str = ""
+    robot_start: float | None = None
+    robot_end: float | None = None
+    delivered_at: float | None = None
+
+
+@dataclass
+class SurgemeSender:
+    """The send rule and the parameters (see the module docstring). ``send`` is the link's
+    ``send_surgeme(label, confidence, params) -> Surgeme``."""
+
+    send: object
+    sent: list = field(default_factory=list)
+    _last: tuple | None = None             # (segment index, label) of the last send
+    _track: list = field(default_factory=list)    # (t, tool tips (2, 3)) of the last 2 s
+    _last_held: dict = field(default_factory=dict)   # tool -> the ring it held last
+    tool: HumanConfig = field(default_factory=HumanConfig)   # the replica tools' geometry
+
+    def observe(self, now: float, scene: Scene) -> None:
+        self._track.append((now, scene.tools.copy()))
+        for k in (0, 1):
+            held = scene.held_by(k)
+            if held is not None:
+                self._last_held[k] = held.index
+        while self._track and self._track[0][0] < now - 2.0:
+            self._track.pop(0)
+
+    def _motion(self, tool: int) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(displacement over the last 0.5 s, displacement since the current movement began,
+        seconds since it began, current speed m/s) of a tool tip. A movement begins where the
+        tip last stood still (under 1 mm in 0.1 s, so that tremor does not count as motion)."""
+        if len(self._track) < 2:
+            return np.zeros(3), np.zeros(3), 0.0, 0.0
+        t_now, p_now = self._track[-1][0], self._track[-1][1][tool]
+        recent = next((p[tool] for t, p in self._track if t >= t_now - 0.5), p_now)
+        before = next((p[tool] for t, p in reversed(self._track) if t <= t_now - 0.1), self._track[0][1][tool])
+        start, t_start, later, t_ref = self._track[0][1][tool], self._track[0][0], p_now, t_now
+        for t, p in reversed(self._track):              # back in 0.1 s steps
+            if t <= t_ref - 0.1:
+                if np.linalg.norm(p[tool] - later) < 0.001:
+                    start, t_start = later, t_ref
+                    break
+                later, t_ref = p[tool], t
+        return p_now - recent, p_now - start, t_now - t_start, float(np.linalg.norm(p_now - before)) / 0.1
+
+    def _moving_arm(self) -> int:
+        return int(np.argmax([np.linalg.norm(self._motion(k)[0]) for k in (0, 1)]))
+
+    def _landing(self, tool: int, origin: np.ndarray) -> np.ndarray:
+        """Where the current movement of ``tool`` will end, carried to ``origin`` (the tip, or a
+        held ring). A minimum-jerk reach x(s) = 10s^3 - 15s^4 + 6s^5 travelled d in time t at
+        speed v satisfies d / (v t) = x(s) / (s x'(s)), which fixes the phase s and so the
+        whole distance D = d / x(s)."""
+        _, since, t, v = self._motion(tool)
+        d = float(np.linalg.norm(since))
+        if d < 0.003 or t <= 0:
+            return origin
+        ratio = d / max(v * t, 1e-9)
+        s = float(np.interp(ratio, _MJ_RATIO, _MJ_S))
+        total = d / max(_mj(s), 1e-3)
+        return origin + since / d * (total - d)
+
+    def _approach_point(self, peg, tip: np.ndarray, up: np.ndarray) -> np.ndarray:
+        """Where a tool at ``tip`` goes to grasp ``peg``: above the grip pivot at the vertex facing it."""
+        pivot, _, _ = ring_grip(peg.centre, peg.R, peg.shape, tip - peg.centre, elevation=self.tool.elevation,
+                                grip_depth=self.tool.grip_depth)
+        return pivot + up * self.tool.approach_height
+
+    def params(self, label: SurgemeLabel, scene: Scene) -> tuple[int, np.ndarray, tuple]:
+        """(arm, target (3,), object named ("peg", index) / ("pole", index)) from the replica's view."""
+        holders = [k for k in (0, 1) if scene.held_by(k) is not None]
+        free_pegs = [p for p in scene.pegs if not p.held_by]
+        if label in (L.APPROACH_PEG, L.ALIGN_GRASP):
+            arm = self._moving_arm() if label is L.APPROACH_PEG else int(np.argmin(
+                [min((np.linalg.norm(p.centre - scene.tools[k]) for p in free_pegs), default=9.0) for k in (0, 1)]))
+            pegs = free_pegs or list(scene.pegs)
+            if label is L.APPROACH_PEG:      # the tool heads for a ring's grip point, not its centre
+                aim = self._landing(arm, scene.tools[arm])
+                pts = np.array([self._approach_point(p, scene.tools[arm], scene.up) for p in pegs])
+            else:
+                aim, pts = scene.tools[arm], np.array([p.centre for p in pegs])
+            i = int(np.argmin(np.linalg.norm(pts[:, :2] - aim[:2], axis=1)))
+            return arm, pegs[i].centre, ("peg", pegs[i].index)
+        if label in (L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
+            if label is L.TRANSFER and len(holders) == 2:       # mid hand-over: the giver is the one not moving away yet
+                arm = next((s.arm for s in reversed(self.sent) if s.label is L.BRING_TOGETHER), holders[0])
+            else:
+                arm = holders[0] if holders else self._moving_arm()
+            peg = scene.held_by(arm) or min(scene.pegs, key=lambda p: float(np.linalg.norm(p.centre - scene.tools[arm])))
+            return arm, peg.centre, ("peg", peg.index)
+        arm = holders[-1] if holders else self._moving_arm()
+        held = scene.held_by(arm)
+        if held is None and label is L.DROP and arm in self._last_held:   # just released: the ring it let go
+            held = scene.peg(self._last_held[arm])
+        origin = held.centre if held is not None else scene.tools[arm]
+        free = [k for k in range(len(scene.pole_tips)) if scene.free_pole(k, ignore=held.index if held else None)]
+        pts = scene.pole_tips[free]
+        aim = self._landing(arm, origin) if label is L.APPROACH_POLE else origin
+        i = int(np.argmin(np.linalg.norm(pts[:, :2] - aim[:2], axis=1)))
+        k = free[i]
+        return arm, scene.pole_tips[k], ("pole", k)
+
+    def update(self, now: float, label: SurgemeLabel | None, confidence: float, segment: Segment | None,
+               scene: Scene) -> SentSurgeme | None:
+        """Send ``label`` if its confidence has just crossed its tau (and it is new)."""
+        if label is None or segment is None or confidence < SURGEME_THRESHOLDS[label]:
+            return None
+        if self._last == (segment.index, label):
+            return None
+        arm, target, obj = self.params(label, scene)
+        s = self.send(label, float(confidence), m.SurgemeParams(target=tuple(float(v) for v in target), arm=arm))
+        self._last = (segment.index, label)
+        right_object = None
+        if label is segment.label and segment.intended:
+            right_object = obj == segment.intended
+        rec = SentSurgeme(seq=s.seq, label=label, arm=arm, target=tuple(target), sent_at=now, segment=segment.index,
+                          true_label=segment.label, segment_start=segment.start, right_label=label is segment.label,
+                          right_object=right_object)
+        self.sent.append(rec)
+        return rec

@@ -1,0 +1,146 @@
+"""The operator's replica: the same MuJoCo peg world, without blood, built from the robot's feedback.
+
+The surgeon works in this local copy of the remote scene with no delay. It is the robot's
+world class (:class:`~synthetic.peg_world.PegWorld`: the same board, rings, physics and grasp
+rule) with the robot-only imperfections switched off: no actuation bias (the tools are the
+master's hands) and fast tool limits (a hand is not a cable-driven arm).
+
+Its objects come from the robot's reports, never from the remote world's truth:
+
+- the board is registered to the poles the robot reports (their nominal layout fitted to the
+  reported centres, rigid, trimmed: ``calibration.registration.register_points``), which puts
+  the replica's world frame where the robot's base frame says the board is;
+- each reported ring is placed at its reported position and yaw (on the pole it sits on when it
+  is within the ring's clearance of one, else flat on the board) with the reported shape;
+  a ring the robot did not report keeps its place in the replica (the operator's memory).
+
+:meth:`Replica.sync` does both (the first feedback, and every reset-to-sync);
+:meth:`Replica.divergence` measures how far the replica's rings are from a feedback's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from calibration.registration import RegistrationError, register_points
+from calibration.transforms import make_transform, rotation_about_z
+from pipeline.geometry import PEG_HEIGHT, POLE_HEIGHT
+from pipeline.link import messages as m
+from synthetic import mjcf
+from synthetic.peg_world import PegWorld, ToolLimits, WorldConfig
+
+SEAT_RADIUS = 0.004          # a reported ring this close (xy) to a pole is placed on it
+
+
+class ReplicaError(RuntimeError):
+    """The feedback cannot place the replica (too few poles reported, ...)."""
+
+
+@dataclass
+class SyncReport:
+    poles_used: int
+    pegs_placed: int
+    pegs_kept: int
+    registration_rms_mm: float | None
+
+
+class Replica:
+    """Args:
+        world_config: the remote world's nominal set-up (image size, camera rate, base pose);
+            bias and tool limits are replaced as described above.
+    """
+
+    def __init__(self, world_config: WorldConfig | None = None, *, seed: int = 0) -> None:
+        base = world_config or WorldConfig()
+        cfg = WorldConfig(width=base.width, height=base.height, physics_dt=base.physics_dt, camera_hz=base.camera_hz,
+                          bias_mm=(0.0, 0.0), grip_depth=base.grip_depth, wall_tolerance=base.wall_tolerance,
+                          limits=ToolLimits(max_speed=1.0, max_accel=40.0, jaw_speed=10.0, azimuth_speed=20.0,
+                                            close_below=base.limits.close_below, open_above=base.limits.open_above,
+                                            elevation=base.limits.elevation),
+                          base_xyz=base.base_xyz, base_yaw=base.base_yaw)
+        self.world = PegWorld(world=cfg)
+        self.world.reset(seed, turbulence=0.0)
+        self.synced = False
+        self.syncs = 0
+
+    # ---------------------------------------------------------------------------- the master's side
+    def command(self, tool: int, tip: np.ndarray, azimuth: float, jaw: float) -> None:
+        self.world.command(tool, tip=tip, azimuth=azimuth, jaw=float(np.clip(jaw, 0.0, math.radians(45))))
+
+    def step(self, dt: float) -> None:
+        self.world.step(dt)
+
+    def peg_positions_base(self) -> np.ndarray:
+        """(6, 3) ring centres in the base frame."""
+        return np.array([self.world.world_to_base(t.T_world_peg[:3, 3]) for t in self.world.truth()])
+
+    # ---------------------------------------------------------------------------- synchronisation
+    def _register_board(self, poles: list[m.FeedbackObject]) -> tuple[int, float]:
+        nominal = np.column_stack([mjcf.pole_positions(self.world.config), np.full(mjcf.N_POLES, POLE_HEIGHT / 2)])
+        reported = np.array([o.position for o in poles])
+        guess = np.array([self.world.base_to_world(p) for p in reported])
+        pairs = []
+        for i, g in enumerate(guess):
+            d = np.linalg.norm(nominal[:, :2] - g[:2], axis=1)
+            j = int(np.argmin(d))
+            if d[j] < 0.02:
+                pairs.append((j, i))
+        if len(pairs) < 4:
+            raise ReplicaError(f"the feedback reports {len(pairs)} poles near the board's layout; need 4 to place the board")
+        a = nominal[[j for j, _ in pairs]]
+        b = reported[[i for _, i in pairs]]
+        try:
+            reg = register_points(a, b)
+        except RegistrationError as exc:
+            raise ReplicaError(f"cannot place the board from the reported poles: {exc}") from None
+        self.world.T_world_base = reg.T
+        return int(reg.used.sum()), float(reg.rms_m) * 1000.0
+
+    def sync(self, fb: m.Feedback) -> SyncReport:
+        """Place the board and the rings as ``fb`` reports them (see the module docstring)."""
+        poles = [o for o in fb.objects if o.category == "pole"]
+        pegs = [o for o in fb.objects if o.category == "peg"]
+        used, rms = (0, None)
+        if not self.synced:
+            used, rms = self._register_board(poles)
+        truth = self.world.truth()
+        n = len(truth)
+        shapes = [s for s in (o.shape for o in pegs) if s]
+        shape = Counter(shapes).most_common(1)[0][0] if shapes else truth[0].shape
+        current = np.array([t.T_world_peg for t in truth])
+        poses = [T.copy() for T in current]
+        placed = 0
+        if pegs:
+            rep = np.array([self.world.base_to_world(o.position) for o in pegs])
+            cost = np.linalg.norm(current[:, None, :2, 3] - rep[None, :, :2], axis=2)
+            rows, cols = linear_sum_assignment(cost)
+            pole_xy = mjcf.pole_positions(self.world.config)
+            for i, j in zip(rows, cols):
+                p = rep[j]
+                d = np.linalg.norm(pole_xy - p[:2], axis=1)
+                k = int(np.argmin(d))
+                xy = pole_xy[k] if d[k] < SEAT_RADIUS else p[:2]
+                yaw_base = pegs[j].yaw if math.isfinite(pegs[j].yaw) else 0.0
+                yaw = yaw_base + math.atan2(self.world.T_world_base[1, 0], self.world.T_world_base[0, 0])
+                poses[i] = make_transform(rotation_about_z(yaw), np.array([xy[0], xy[1], PEG_HEIGHT / 2 + 1e-4]))
+                placed += 1
+        self.world.place_pegs((shape,) * n, poses)
+        self.synced = True
+        self.syncs += 1
+        return SyncReport(poles_used=used, pegs_placed=placed, pegs_kept=n - placed, registration_rms_mm=rms)
+
+    def divergence(self, fb: m.Feedback) -> np.ndarray:
+        """Distances (m) from each reported ring to the nearest distinct replica ring (assignment)."""
+        pegs = [o for o in fb.objects if o.category == "peg"]
+        if not pegs:
+            return np.zeros(0)
+        mine = self.peg_positions_base()
+        rep = np.array([o.position for o in pegs])
+        cost = np.linalg.norm(mine[:, None, :] - rep[None, :, :], axis=2)
+        rows, cols = linear_sum_assignment(cost)
+        return cost[rows, cols]

@@ -1,0 +1,159 @@
+"""The operator's station: replica, simulated surgeon, recogniser and sender around one link end.
+
+Per master sample (:meth:`OperatorStation.tick`): the surgeon's hands move the replica's tools,
+the replica steps, the surgeon sees the replica, the recogniser labels the motion and the
+sender sends a surgeme when its confidence first crosses tau. Feedback from the robot
+(:meth:`on_events`) keeps the latest remote view and drives the two recoveries of the paper:
+
+- **error recovery**: the robot reports a FAILED surgeme: the surgeon stops, the station sends
+  a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
+  once the robot reports the reset done the replica is reset to the remote state and the
+  surgeon carries on from there (re-planning: the ring that fell is picked up again);
+- **reset-to-sync**: whenever the robot has caught up (idle, every sent command finished) the
+  replica is compared with the remote view; a ring more than ``divergence_m`` away from where
+  the robot sees it triggers the same reset. When they agree and every ring is on a target
+  pole in the replica, the task is done.
+
+The station never reads the remote world: only feedback.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.link import messages as m
+from pipeline.link.session import FeedbackReceived
+from pipeline.operator.human import HumanOperator
+from pipeline.operator.recognition import SurgemeSender
+from pipeline.operator.replica import Replica
+from pipeline.operator.scene import scene_of_world
+from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
+
+
+@dataclass
+class StationStats:
+    error_recoveries: int = 0
+    resyncs: int = 0
+    wait_s: float = 0.0            # the surgeon idle, waiting for the robot (resets, the final check)
+    syncs: list = field(default_factory=list)   # (time, reason, max divergence m before)
+
+
+class OperatorStation:
+    """Args:
+        replica: the :class:`Replica` (built, not yet synced).
+        make_human: ``target_poles -> HumanOperator`` (called once, at the first feedback).
+        recogniser: a :class:`~pipeline.operator.recognition.Recogniser`.
+        send_surgeme, send_reset: the link end's calls.
+        divergence_m: the reset-to-sync bound.
+        tick_s: the master's sample period.
+    """
+
+    def __init__(self, replica: Replica, make_human, recogniser, *, send_surgeme, send_reset,
+                 divergence_m: float = 0.005, tick_s: float = 0.02) -> None:
+        self.replica, self.make_human, self.recogniser = replica, make_human, recogniser
+        self.sender = SurgemeSender(send=send_surgeme)
+        self.send_reset = send_reset
+        self.divergence_m, self.tick_s = divergence_m, tick_s
+        self.human: HumanOperator | None = None
+        self.feedback: m.Feedback | None = None
+        self.state = "waiting"              # waiting -> working -> (resetting) -> done
+        self.reset_seq: int | None = None
+        self.handled_seq = 0                # outcomes up to this seq have been acted on
+        self.stats = StationStats()
+        self.done_at: float | None = None
+        self.on_sync = None                 # optional callback(time, reason) for scoring the replica
+
+    # ---------------------------------------------------------------------------- link events
+    def on_events(self, events) -> None:
+        for ev in events:
+            if isinstance(ev, FeedbackReceived):
+                if self.feedback is None or ev.feedback.seq > self.feedback.seq:
+                    self.feedback = ev.feedback
+
+    # ---------------------------------------------------------------------------- per master sample
+    def tick(self, now: float) -> None:
+        if self.state == "waiting":
+            if self.feedback is not None:
+                self._first_sync(now)
+            return
+        w = self.replica.world
+        if now > w.time:
+            self.replica.step(now - w.time)
+        scene = scene_of_world(w)
+        h = self.human
+        h.see(scene, now)
+        h.tick(now)
+        for k in (0, 1):
+            tip, az, jaw = h.command(k)
+            self.replica.command(k, tip, az, jaw)
+        self.sender.observe(now, scene)
+        if self.state == "working" and not h.waiting:
+            label, conf = self.recogniser.update(now, h.current)
+            self.sender.update(now, label, conf, h.current, scene)
+        if self.state in ("resetting", "done") or (h.done and self.state == "working"):
+            self.stats.wait_s += self.tick_s
+        self._check_feedback(now)
+
+    def _first_sync(self, now: float) -> None:
+        self.replica.sync(self.feedback)
+        seated = [t.pole for t in self.replica.world.truth() if t.pole >= 0]
+        left = sum(p in LEFT_POLES for p in seated)
+        targets = RIGHT_POLES if left >= len(seated) - left else LEFT_POLES
+        self.human = self.make_human(targets)
+        self.human.see(scene_of_world(self.replica.world), now)
+        self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
+        self.state = "working"
+        self.stats.syncs.append((now, "first", 0.0))
+        if self.on_sync is not None:
+            self.on_sync(now, "first")
+
+    def _caught_up(self, fb: m.Feedback) -> bool:
+        last_sent = max([s.seq for s in self.sender.sent] + [self.reset_seq or 0])
+        e = fb.executor
+        return e.state is m.ExecutorState.IDLE and e.last_seq >= last_sent
+
+    def _check_feedback(self, now: float) -> None:
+        fb = self.feedback
+        if fb is None or self.state == "done":
+            return
+        e = fb.executor
+        if self.state == "working":
+            if e.last_outcome is m.Outcome.FAILED and e.last_seq > self.handled_seq:
+                self.stats.error_recoveries += 1
+                self._reset(now, "error")
+                return
+            if self.human.done and self._caught_up(fb):
+                div = self.replica.divergence(fb)
+                worst = float(div.max()) if len(div) else 0.0
+                if worst > self.divergence_m:
+                    self.stats.resyncs += 1
+                    self._reset(now, "diverged", worst)
+                else:
+                    self.state, self.done_at = "done", now
+        elif self.state == "resetting" and e.last_seq >= self.reset_seq and e.state is m.ExecutorState.IDLE:
+            worst = self.replica.divergence(fb)
+            self.replica.sync(fb)
+            self.stats.syncs.append((now, self._reset_reason, float(worst.max()) if len(worst) else 0.0))
+            if self.on_sync is not None:
+                self.on_sync(now, self._reset_reason)
+            self.handled_seq = e.last_seq
+            self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
+            self.state = "working"
+
+    def _reset(self, now: float, reason: str, worst: float = 0.0) -> None:
+        self.human.pause()
+        cmd = self.send_reset(m.ResetReason.RESYNC)
+        self.reset_seq, self._reset_reason = cmd.seq, reason
+        self.handled_seq = max(self.handled_seq, cmd.seq - 1)
+        self.state = "resetting"
+
+    def positions_error(self, truth_base: np.ndarray) -> np.ndarray:
+        """Distances (m) from each true ring (base frame, scoring only) to the nearest replica ring."""
+        from scipy.optimize import linear_sum_assignment
+
+        mine = self.replica.peg_positions_base()
+        cost = np.linalg.norm(mine[:, None, :] - truth_base[None, :, :], axis=2)
+        r, c = linear_sum_assignment(cost)
+        return cost[r, c]
