@@ -334,9 +334,10 @@ class HumanOperator:
         yield from self._wait_until(lambda: abs(self._view().jaws[tool] - angle) < math.radians(2.0))
 
     # ---------------------------------------------------------------------------- geometry
-    def _grip(self, v: Scene, peg_index: int, tool: int):
+    def _grip(self, v: Scene, peg_index: int, toward: np.ndarray):
+        """(pivot, azimuth, grip point) on ring ``peg_index`` at the vertex facing ``toward``
+        (chosen once per grasp: a vertex that changed under a moving tool would turn the jaws)."""
         p = v.peg(peg_index)
-        toward = v.tools[tool] - p.centre
         return ring_grip(p.centre, p.R, p.shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth)
 
     # ---------------------------------------------------------------------------- the task
@@ -370,17 +371,19 @@ class HumanOperator:
             return
         # S1 approach the peg: above its grip point, jaws open
         yield from self._hesitate()
-        above = lambda w: self._grip(w, ring, p)[0] + w.up * c.approach_height  # noqa: E731
+        v = self._view()
+        side_p = v.tools[p] - v.peg(ring).centre         # grasp on the side facing the tool
+        above = lambda w: self._grip(w, ring, side_p)[0] + w.up * c.approach_height  # noqa: E731
         self._begin(L.APPROACH_PEG, p, ("peg", ring), S.reaction_s + S.movement_time(
             float(np.linalg.norm(above(v) - v.tools[p])), c.reach_width) + 0.3)
         self.hands[p].jaw_target = JAW_OPEN
-        if not (yield from self._reach(p, above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, p)[1])):
+        if not (yield from self._reach(p, above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, side_p)[1])):
             return
         # S2 align and grasp: descend onto the wall, close, look
         self._begin(L.ALIGN_GRASP, p, ("peg", ring), S.reaction_s + S.movement_time(c.approach_height, c.grasp_width) + 0.6)
         for attempt in range(c.max_tries):
             miss = self.rng.random() < S.miss_p
-            grip = lambda w: self._grip(w, ring, p)[0]  # noqa: E731
+            grip = lambda w: self._grip(w, ring, side_p)[0]  # noqa: E731
             if not (yield from self._reach(p, grip, c.grasp_width, miss=miss)):
                 return
             yield from self._set_jaw(p, JAW_CLOSED)
@@ -406,13 +409,15 @@ class HumanOperator:
         self._begin(L.BRING_TOGETHER, p, ("peg", ring), 2 * S.reaction_s + S.movement_time(
             float(np.linalg.norm(meet - v.held_by(p).centre)), c.reach_width) + S.movement_time(0.05, c.reach_width))
         yield from self._reach(p, lambda w: meet - offset, c.reach_width)
-        partner_above = lambda w: self._grip(w, ring, q)[0] + w.up * c.approach_height  # noqa: E731
+        v = self._view()
+        side_q = v.tools[q] - v.peg(ring).centre
+        partner_above = lambda w: self._grip(w, ring, side_q)[0] + w.up * c.approach_height  # noqa: E731
         self.hands[q].jaw_target = JAW_OPEN
-        yield from self._reach(q, partner_above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, q)[1])
+        yield from self._reach(q, partner_above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, side_q)[1])
         # S5 transfer: the partner grasps, the holder lets go and backs off
         self._begin(L.TRANSFER, p, ("peg", ring), 3 * S.reaction_s + S.movement_time(c.approach_height, c.grasp_width) + 1.2)
         for attempt in range(c.max_tries):
-            if not (yield from self._reach(q, lambda w: self._grip(w, ring, q)[0], c.grasp_width)):
+            if not (yield from self._reach(q, lambda w: self._grip(w, ring, side_q)[0], c.grasp_width)):
                 return
             yield from self._set_jaw(q, JAW_CLOSED)
             if (yield from self._wait_until(lambda: q in (self._view().peg(ring).held_by), timeout_s=S.reaction_s + 1.0)):
