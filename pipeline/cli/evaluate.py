@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from common.files import atomic_write_json
+from pipeline.cli import loop
 from tracking.mot import MotFormatError, read_mot
 
 
@@ -242,8 +243,9 @@ _SUBCOMMANDS = (_register_tracking, _register_detection, _register_fp, _register
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``eval`` command group to the ``asap`` subparsers."""
-    p = sub.add_parser("eval", help="evaluate results: tracking, detection AP, FP rates under turbulence, pose error", description=__doc__)
+    p = sub.add_parser("eval", help="evaluate results: tracking, detection AP, FP rates under turbulence, pose error, the loop under delay", description=__doc__)
     eval_sub = p.add_subparsers(dest="eval_command", metavar="WHAT")
     eval_sub.required = True
     for add in _SUBCOMMANDS:
         add(eval_sub)
+    loop.register_eval(eval_sub)

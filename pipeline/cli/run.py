@@ -12,9 +12,11 @@ import shlex
 import sys
 from pathlib import Path
 
+from pipeline.cli import loop
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="run the robot side (asap run robot)", description=__doc__,
+    p = sub.add_parser("run", help="run the robot side (asap run robot) or the full loop (asap run loop)", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     rsub = p.add_subparsers(dest="run_command", metavar="WHAT")
     rsub.required = True
@@ -34,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="diagnosis only: replace the vision by the world's ground truth (perfect perception "
                         "and calibration); the gap to a normal run is the price of perception")
     r.set_defaults(func=_robot)
+    loop.register_run(rsub)
 
 
 def _robot(args: argparse.Namespace) -> int:

@@ -37,8 +37,11 @@ from pipeline.robot.vision_service import VisionError
 
 
 def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subject, replica: Replica | None = None,
-                   on_frame=None, progress=None) -> tuple[TrialResult, dict]:
-    """One trial; (result, artefacts: the station, robot side and link, for recording)."""
+                   on_frame=None, progress=None, display=None, display_hz: float = 5.0) -> tuple[TrialResult, dict]:
+    """One trial; (result, artefacts: the station, robot side and link, for recording).
+
+    ``on_frame(frame, observation)`` sees every remote frame the robot processes;
+    ``display(now, station)`` is called ``display_hz`` times a second once the operator works."""
     wall0 = time.perf_counter()
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x41534150]))   # "ASAP"
     link_rng, human_rng, rec_rng = rng.spawn(3)
@@ -81,7 +84,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         replica_err.extend(station.positions_error(truth).tolist())
 
     station.on_sync = score_replica
-    next_fb = [t_start]
+    next_fb, next_display = [t_start], [t_start]
     period = 1.0 / cfg.feedback_hz
 
     def hook(now: float) -> None:
@@ -92,6 +95,9 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         if now + 1e-9 >= next_fb[0]:
             link.send_feedback(**robot.feedback_fields(now))
             next_fb[0] += period
+        if display is not None and station.state != "waiting" and now + 1e-9 >= next_display[0]:
+            display(now, station)
+            next_display[0] += 1.0 / display_hz
 
     rt.hooks.append(hook)
     try:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_write_json, atomic_write_text
+from evaluation.stats import wilson_interval
 from pipeline.link import messages as m
 from pipeline.robot.calibrate import CalibrationError, calibrate_in_world
 from pipeline.robot.vision_service import VisionError
@@ -179,7 +180,7 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
     n = len(records)
     ok = [r for r in records if r.success]
     failures = {c: sum(r.failure == c for r in records if not r.success) for c in FAILURE_CLASSES}
-    lo, hi = _wilson(len(ok), n)
+    lo, hi = wilson_interval(len(ok), n)
     first_fail = [r for r in records if any(x[3] > 0 for x in r.surgemes) or not r.success]
     return {"transfers": n, "success_rate": len(ok) / n if n else 0.0, "success_ci95": [lo, hi],
             "time_per_transfer_s": float(np.mean([r.time_s for r in ok])) if ok else None,
@@ -191,17 +192,6 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
             "speed_x_real_time": float(sum(i["world_s"] for i in infos) / max(sum(i["wall_s"] for i in infos), 1e-9)),
             "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
             "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
-
-
-def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a proportion k / n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
 
 
 class VideoRecorder:

@@ -1,0 +1,249 @@
+"""``asap run loop`` (one trial of the full loop) and ``asap eval loop`` (the delay sweep).
+
+A trial: the operator simulator performs the FLS peg transfer in its replica; in ``asap`` mode
+the recognised surgemes cross the link to the robot, which executes them with its own vision
+on the blood-covered board, and its feedback comes back; in ``teleop`` mode the same person
+drives the robot's tools directly through delayed video. Default: one process on the
+simulated link and a virtual clock (deterministic when ``--vision-latency`` is fixed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+DELAYS = "0,0.25,0.5,1,5"
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--turbulence", type=float, default=1.0, help="blood turbulence in [0, 1]")
+    p.add_argument("--seed", type=int, default=0, help="world seed (trial k uses seed + k) and subject seed")
+    p.add_argument("--jitter", type=float, default=0.0, help="one-way delay jitter, normal sd (s)")
+    p.add_argument("--loss", type=float, default=0.0, help="datagram loss probability (feedback, video, commands)")
+    p.add_argument("--outage", action="append", default=[], metavar="T:D",
+                   help="link outage starting T s after the trial starts, lasting D s (repeatable)")
+    p.add_argument("--recogniser", choices=("perfect", "live"), default="perfect",
+                   help="scripted recogniser: perfect labels, or the paper's live figures (70 %% accuracy, "
+                        "sent at 49 %% of the surgeme)")
+    p.add_argument("--cap", type=float, default=300.0, help="world seconds allowed per trial")
+    p.add_argument("--vision-latency", type=float, default=None,
+                   help="fixed robot vision latency (s); default: each frame's measured compute time")
+    p.add_argument("--truth-poses", action="store_true",
+                   help="diagnosis only: the robot's vision replaced by the world's truth")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
+
+
+def register_run(rsub: argparse._SubParsersAction) -> None:
+    r = rsub.add_parser("loop", help="one trial of the full loop (ASAP or teleoperation) under delay",
+                        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("--task", choices=("peg",), default="peg", help="the task (peg transfer)")
+    r.add_argument("--mode", choices=("asap", "teleop"), default="asap", help="ASAP (surgemes) or teleoperation")
+    r.add_argument("--delay", type=float, default=1.0, help="one-way delay each way (s)")
+    r.add_argument("--trial", type=int, default=0, help="trial index (world seed = seed + trial; subject index)")
+    r.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="write the video(s), kinematics and surgeme log of the trial to DIR")
+    r.add_argument("--out", type=Path, default=Path("out/run_loop"), help="output folder (result.json, report.md)")
+    _common(r)
+    r.set_defaults(func=_run_loop)
+
+
+def register_eval(esub: argparse._SubParsersAction) -> None:
+    e = esub.add_parser("loop", help="the delay sweep: success and time, ASAP vs teleoperation, traffic",
+                        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    e.add_argument("--delays", default=DELAYS, help="one-way delays (s), comma-separated")
+    e.add_argument("--modes", default="asap,teleop", help="modes, comma-separated (asap, teleop)")
+    e.add_argument("--trials", type=int, default=20, help="trials per mode and delay")
+    e.add_argument("--workers", type=int, default=1, help="worker processes (each loads the vision models)")
+    e.add_argument("--out", type=Path, default=Path("out/eval_loop"), help="output folder")
+    _common(e)
+    e.set_defaults(func=_eval_loop)
+
+
+def _config(args, mode: str, delay: float):
+    from pipeline.loop.trial import LoopConfig
+
+    outages = []
+    for spec in args.outage:
+        try:
+            start, dur = (float(x) for x in spec.split(":"))
+        except ValueError:
+            raise ValueError(f"--outage {spec!r} must be START:DURATION in seconds") from None
+        outages.append((start, dur))
+    return LoopConfig(mode=mode, delay_s=delay, jitter_s=args.jitter, loss=args.loss, outages=tuple(outages),
+                      turbulence=args.turbulence, cap_s=args.cap, recogniser=args.recogniser,
+                      vision_latency_s=args.vision_latency)
+
+
+def _check_out(out: Path, overwrite: bool, marker: str, what: str) -> str | None:
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file, not a folder"
+    if (out / marker).exists() and not overwrite:
+        return f"{out} holds an earlier {what} ({marker}): pass --overwrite or pick another --out"
+    if out.exists() and any(out.iterdir()) and not (out / marker).exists():
+        return f"{out} is not empty and is not a {what}: pick another --out"
+    return None
+
+
+def _command() -> str:
+    return "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap"
+
+
+def _fail(prog: str, problems: list[str]) -> int:
+    for msg in problems:
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _run_loop(args: argparse.Namespace) -> int:
+    prog = "asap run loop"
+    problems = []
+    try:
+        cfg = _config(args, args.mode, args.delay)
+    except ValueError as exc:
+        problems.append(str(exc))
+    if args.trial < 0:
+        problems.append(f"--trial must be >= 0, got {args.trial}")
+    bad = _check_out(args.out, args.overwrite, "result.json", "loop run")
+    if bad:
+        problems.append(bad)
+    if args.record is not None:
+        bad = _check_out(args.record, args.overwrite, "surgemes.jsonl" if args.mode == "asap" else "kinematics.csv",
+                         "loop recording")
+        if bad:
+            problems.append(bad.replace("--out", "--record"))
+    if problems:
+        return _fail(prog, problems)
+    from tqdm import tqdm
+
+    from common.files import atomic_write_json, atomic_write_text
+    from pipeline.loop.record import Recording
+    from pipeline.loop.sweep import run_one
+    from synthetic.gl import GLBackendError
+    from vision.detector import WeightsError
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "result.json").unlink(missing_ok=True)
+    recording = Recording(args.record, mode=args.mode) if args.record is not None else None
+    bar = tqdm(total=round(args.cap), desc=f"{args.mode} {args.delay:g} s", unit="world s")
+
+    def progress(t: float) -> None:
+        n = min(int(t), bar.total)
+        if n != bar.n:
+            bar.n = n
+            bar.refresh()
+
+    try:
+        result, art = run_one(cfg, seed=args.seed, trial=args.trial, perception="truth" if args.truth_poses else "vision",
+                              on_frame=recording.on_remote_frame if recording else None, progress=progress,
+                              display=recording.display if recording else None, want_artefacts=True)
+    except (WeightsError, GLBackendError) as exc:
+        bar.close()
+        return _fail(prog, [str(exc)])
+    bar.close()
+    result["command"] = _command()
+    if recording is not None:
+        recording.finish(result, art)
+    details = result["details"]
+    lines = [f"# {prog}", "", f"Command: `{result['command']}`", "",
+             f"- mode {result['mode']}, delay {result['delay_s']:g} s each way, seed {result['seed']}, "
+             f"subject {result['subject']}",
+             f"- success: {'yes' if result['success'] else 'no'} ({result['seated']} of 6 rings on target poles)"
+             + (f"; failure: {result['failure']}" if result["failure"] else ""),
+             f"- completion time: {result['completion_time_s']:.1f} s" if result["completion_time_s"] is not None
+             else "- completion time: none (not finished)",
+             f"- traffic: up {result['bytes_per_s'][0]:.0f} B/s, down {result['bytes_per_s'][1]:.0f} B/s; one compressed "
+             f"RGB-D frame {result['rgbd_frame_bytes']} B ({result['rgbd_frame_bytes'] * 30 / 1e6:.2f} MB/s at 30 fps)",
+             f"- speed: {result['world_s'] / max(result['wall_s'], 1e-9):.2f}x real time",
+             "", "```json", json.dumps(details, indent=1, default=str)[:6000], "```"]
+    atomic_write_text(args.out / "report.md", "\n".join(lines) + "\n")
+    atomic_write_json(args.out / "result.json", result)
+    ct = result["completion_time_s"]
+    print(f"{prog}: {result['mode']} at {result['delay_s']:g} s: {'success' if result['success'] else 'failure'} "
+          f"({result['seated']}/6), completion {('%.1f s' % ct) if ct is not None else '-'}; wrote {args.out}/result.json, "
+          f"report.md" + (f"; recording in {args.record}" if args.record else ""))
+    return 0
+
+
+def _eval_loop(args: argparse.Namespace) -> int:
+    prog = "asap eval loop"
+    problems = []
+    try:
+        delays = [float(x) for x in args.delays.split(",") if x.strip()]
+    except ValueError:
+        delays = []
+        problems.append(f"--delays {args.delays!r} must be comma-separated numbers of seconds")
+    modes = [x.strip() for x in args.modes.split(",") if x.strip()]
+    if any(mo not in ("asap", "teleop") for mo in modes) or not modes:
+        problems.append(f"--modes {args.modes!r}: choose from asap, teleop")
+    if not delays and not problems:
+        problems.append("--delays is empty")
+    if not 1 <= args.trials <= 1000:
+        problems.append(f"--trials must be in 1..1000, got {args.trials}")
+    if not 1 <= args.workers <= 64:
+        problems.append(f"--workers must be in 1..64, got {args.workers}")
+    tasks = []
+    if not problems:
+        try:
+            from pipeline.loop.sweep import sweep_tasks
+
+            base = _config(args, modes[0], delays[0])
+            tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
+        except ValueError as exc:
+            problems.append(str(exc))
+    bad = _check_out(args.out, args.overwrite, "summary.json", "loop sweep")
+    if bad:
+        problems.append(bad)
+    if problems:
+        return _fail(prog, problems)
+    import platform
+
+    from tqdm import tqdm
+
+    from common.files import atomic_write_json, atomic_write_text
+    from evaluation.loop_metrics import summarise, write_report
+    from pipeline.loop.sweep import run_sweep
+    from synthetic.gl import GLBackendError
+    from vision.detector import WeightsError
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").unlink(missing_ok=True)
+    partial = args.out / "trials.partial.jsonl"
+    partial.write_text("")
+    bar = tqdm(total=len(tasks), desc="trials", unit="trial")
+
+    def on_result(i: int, r: dict) -> None:
+        with partial.open("a") as f:
+            f.write(json.dumps(r, default=str) + "\n")
+        bar.update(1)
+        bar.set_postfix(last=f"{r['mode']} {r['delay_s']:g}s {'ok' if r['success'] else 'fail'}")
+
+    try:
+        results = run_sweep(tasks, workers=args.workers, perception="truth" if args.truth_poses else "vision",
+                            on_result=on_result)
+    except (WeightsError, GLBackendError) as exc:
+        bar.close()
+        return _fail(prog, [str(exc)])
+    bar.close()
+    atomic_write_text(args.out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
+    partial.unlink(missing_ok=True)
+    summary = summarise(results)
+    import mujoco
+    import torch
+
+    meta = {"command": _command(), "seed": args.seed, "trials": args.trials, "turbulence": args.turbulence,
+            "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
+            "delays": delays, "modes": modes,
+            "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
+    summary.update({k: meta[k] for k in ("command", "seed", "trials", "turbulence", "recogniser", "perception", "versions")})
+    write_report(args.out, summary, meta)
+    atomic_write_json(args.out / "summary.json", summary)
+    for e in summary["results"]:
+        c = e["completion_time_s"]
+        print(f"{prog}: {e['mode']:6s} {e['delay_s']:5g} s: success {e['success_rate']:.2f} "
+              f"({e['success_ci95'][0]:.2f}-{e['success_ci95'][1]:.2f}), time "
+              f"{('%.1f' % c['mean']) if c['mean'] is not None else '-'} s")
+    print(f"{prog}: wrote {args.out}/summary.json, report.md, fig11_success.png, fig12_time.png")
+    return 0

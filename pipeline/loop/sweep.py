@@ -1,0 +1,98 @@
+"""Run loop trials: one (``run_one``) or a sweep over modes x delays x trials (``run_sweep``).
+
+Trial ``k`` of every cell uses world seed ``seed + k`` and evaluation subject ``k`` of
+``seed`` (a paired design: each mode and delay meets the same boards and the same people).
+Workers are processes, each with its own world and vision (models loaded once per worker);
+results come back as dicts and are written by the caller, in task order, so that a rerun with
+the same seed writes the same records whatever the worker count (the vision latency is the
+measured compute time unless fixed, which the machine's load changes: fix it for bit-exact
+reruns).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+
+from pipeline.loop.trial import LoopConfig
+
+_WORKER: dict = {}
+
+
+def _load(perception: str):
+    """(world, vision) for this process."""
+    from synthetic.peg_world import PegWorld
+
+    world = PegWorld()
+    if perception == "truth":
+        from pipeline.robot.truth_vision import TruthVision
+
+        return world, TruthVision(world)
+    from pipeline.robot.vision_service import VisionService
+    from vision.detector import Detector
+    from vision.segmenter import Segmenter
+
+    return world, VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+
+
+def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, perception: str = "vision",
+            on_frame=None, progress=None, display=None, want_artefacts: bool = False):
+    """Trial ``trial`` of ``cfg`` (world seed ``seed + trial``); the result dict (and artefacts)."""
+    from pipeline.loop.asap import run_asap_trial
+    from pipeline.loop.teleop import run_teleop_trial
+    from pipeline.operator.subjects import draw_subject
+
+    if world is None:
+        world, vision = _load(perception if cfg.mode == "asap" else "truth")
+    subject = draw_subject(seed, trial, cfg.subject_split)
+    if cfg.mode == "asap":
+        res, art = run_asap_trial(world, vision, cfg, seed=seed + trial, subject=subject, on_frame=on_frame,
+                                  progress=progress, display=display)
+    else:
+        res, art = run_teleop_trial(world, cfg, seed=seed + trial, subject=subject, on_frame=on_frame,
+                                    progress=progress)
+    out = res.to_dict()
+    out["trial"] = trial
+    return (out, art) if want_artefacts else out
+
+
+def _init(perception: str, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    _WORKER["world"], _WORKER["vision"] = _load(perception)
+
+
+def _task(args) -> dict:
+    cfg, seed, trial = args
+    return run_one(cfg, seed=seed, trial=trial, world=_WORKER["world"], vision=_WORKER["vision"])
+
+
+def sweep_tasks(base: LoopConfig, *, modes, delays, trials: int, seed: int) -> list[tuple[LoopConfig, int, int]]:
+    return [(replace(base, mode=mode, delay_s=float(d)), seed, k) for d in delays for mode in modes for k in range(trials)]
+
+
+def run_sweep(tasks, *, workers: int = 1, perception: str = "vision", on_result=None) -> list[dict]:
+    """Every task ``(cfg, seed, trial)``; results in task order. ``on_result(i, result)`` as each ends."""
+    results: list[dict | None] = [None] * len(tasks)
+    if workers <= 1:
+        _init(perception, max(1, os.cpu_count() or 1))
+        for i, t in enumerate(tasks):
+            results[i] = _task(t)
+            if on_result is not None:
+                on_result(i, results[i])
+        return results
+    import multiprocessing as mp
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(perception, threads)) as pool:
+        for i, r in pool.imap_unordered(_indexed, list(enumerate(tasks))):
+            results[i] = r
+            if on_result is not None:
+                on_result(i, r)
+    return results
+
+
+def _indexed(item):
+    i, t = item
+    return i, _task(t)
