@@ -26,7 +26,7 @@ from pipeline.loop.robot_side import RobotSide
 from pipeline.loop.trial import LoopConfig, TrialResult, encoded_rgbd_bytes, seated_on_targets
 from pipeline.operator.human import HumanOperator
 from pipeline.operator.recognition import ScriptedRecogniser
-from pipeline.operator.replica import Replica, ReplicaError
+from pipeline.operator.replica import Replica
 from pipeline.operator.station import OperatorStation
 from pipeline.operator.subjects import Subject
 from pipeline.robot.calibrate import CalibrationError
@@ -75,7 +75,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
     link = SimulatedLink(OperatorSession(key), RobotSession(key), cfg.link_model(t_start), link_rng, start=t_start)
     replica = replica or Replica()
     recogniser = ScriptedRecogniser.preset(cfg.recogniser, rec_rng)
-    station = OperatorStation(replica, lambda targets: HumanOperator(subject, human_rng, targets), recogniser,
+    station = OperatorStation(replica, lambda targets: HumanOperator(subject, human_rng, targets, goal=cfg.transfers), recogniser,
                               send_surgeme=link.send_surgeme, send_reset=link.send_reset, divergence_m=cfg.divergence_m)
     replica_err: list[float] = []
 
@@ -108,16 +108,17 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
             robot.step()
             if progress is not None:
                 progress(world.time - t_start)
-    except ReplicaError as exc:
-        return failed("replica", {"error": str(exc)})
     finally:
         rt.hooks.remove(hook)
+    if station.human is None:
+        return failed("replica", {"error": station.last_error or "no feedback reached the operator",
+                                  "calibration_rms_mm": calib.get("residual_rms_mm")})
     h = station.human
     first = h.first_motion if h is not None and h.first_motion is not None else t_start
     seated, _ = seated_on_targets(world)
     done = station.state == "done"
     end = robot.last_end if done and robot.last_end is not None else None
-    success = done and seated == 6
+    success = done and seated >= cfg.transfers
     completion = (end - first) if (success and end is not None) else None
     active = world.time - first
     sent = station.sender.sent
@@ -125,7 +126,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         r = robot.log.get(s.seq)
         if r is not None:
             s.outcome, s.robot_start, s.robot_end, s.delivered_at = r.status, r.start, r.end, r.delivered_at
-    failure = "" if success else ("timeout" if not done else f"{6 - seated} rings not on target poles")
+    failure = "" if success else ("timeout" if not done else f"{cfg.transfers - seated} rings not on target poles")
     details = {
         "calibration_rms_mm": calib.get("residual_rms_mm"),
         "recogniser": cfg.recogniser,
@@ -137,6 +138,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         "wrong_object": sum(s.right_object is False for s in sent),
         "named_object": sum(s.right_object is not None for s in sent),
         "error_recoveries": station.stats.error_recoveries,
+        "incomplete_views": station.stats.incomplete_views,
         "resyncs": station.stats.resyncs,
         "operator_wait_s": station.stats.wait_s,
         "operator_done_s": (max((sg.end or 0.0) for sg in h.segments) - first) if h and h.segments else None,

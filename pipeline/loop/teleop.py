@@ -50,7 +50,7 @@ def run_teleop_trial(world, cfg: LoopConfig, *, seed: int, subject: Subject, on_
     model = cfg.link_model(t_start)
     up, down = Impairment(model.up, up_rng), Impairment(model.down, down_rng)
     _, targets = seated_on_targets(world)
-    human = HumanOperator(subject, human_rng, targets)
+    human = HumanOperator(subject, human_rng, targets, goal=cfg.transfers)
     heap: list = []
     order = itertools.count()
     tick = 1.0 / cfg.command_hz
@@ -100,13 +100,13 @@ def run_teleop_trial(world, cfg: LoopConfig, *, seed: int, subject: Subject, on_
                     heapq.heappush(heap, (t, next(order), "command", (cmd_seq, poses), COMMAND.size))
                 next_cmd += tick
         world.step(tick)
-        if seated_at is None and int(round(world.time / tick)) % 25 == 0 and seated_on_targets(world)[0] == 6:
+        if seated_at is None and int(round(world.time / tick)) % 25 == 0 and seated_on_targets(world)[0] >= cfg.transfers:
             seated_at = world.time
         if progress is not None:
             progress(world.time - t_start)
     first = human.first_motion if human.first_motion is not None else t_start
     seated, _ = seated_on_targets(world)
-    success = seated == 6 and human.done
+    success = seated >= cfg.transfers and human.done
     completion = (seated_at - first) if success and seated_at is not None else None
     active = world.time - first
     hs = human.stats
@@ -114,7 +114,7 @@ def run_teleop_trial(world, cfg: LoopConfig, *, seed: int, subject: Subject, on_
                "observed_lag_s": float(np.median(hs.lag_samples)) if hs.lag_samples else None,
                "homing": dict(hs.modes), "submovements": hs.submovements, "corrections": hs.corrections,
                "regrasps": hs.regrasps, "redrops": hs.redrops, "operator_done_s": None}
-    failure = "" if success else ("timeout" if not human.done else f"{6 - seated} rings not on target poles")
+    failure = "" if success else ("timeout" if not human.done else f"{cfg.transfers - seated} rings not on target poles")
     result = TrialResult(mode="teleop", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,
                          completion_time_s=completion, seated=seated, world_s=world.time,
                          wall_s=time.perf_counter() - wall0, bytes_up=bytes_up, bytes_down=bytes_down,

@@ -4,7 +4,7 @@ Definitions (the issue's): ``delay_s`` is one-way, applied in each direction; co
 runs on the world clock from the operator's first motion to the end of the robot's last
 surgeme (teleoperation: to the moment the last ring is seen seated by the scorer); a trial is
 capped at ``cap_s`` of world time after the first motion, and reaching the cap is a failure;
-success = all six rings on distinct poles of the target group, at rest (the robot side's
+success = all six rings (``transfers``) on distinct poles of the target group, at rest (the robot side's
 definition of a transfer, read from the world's truth, for scoring only).
 """
 
@@ -39,6 +39,7 @@ class LoopConfig:
     divergence_m: float = 0.005        # reset-to-sync bound (ASAP)
     vision_latency_s: float | None = None   # None: the vision's measured compute time
     subject_split: str = "eval"
+    transfers: int = 6                 # rings the task moves (6: the FLS task; fewer for short tests)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -53,6 +54,8 @@ class LoopConfig:
             raise ValueError(f"turbulence must be in [0, 1], got {self.turbulence}")
         if not 0 < self.cap_s <= 3600:
             raise ValueError(f"cap_s must be in (0, 3600], got {self.cap_s}")
+        if not 1 <= self.transfers <= 6:
+            raise ValueError(f"transfers must be in 1..6, got {self.transfers}")
         for name in ("feedback_hz", "video_hz", "command_hz"):
             if not 0.5 <= getattr(self, name) <= 100.0:
                 raise ValueError(f"{name} must be in [0.5, 100], got {getattr(self, name)}")

@@ -111,8 +111,9 @@ class HumanOperator:
     """
 
     def __init__(self, subject: Subject, rng: np.random.Generator, target_poles: tuple[int, ...], *,
-                 config: HumanConfig | None = None) -> None:
+                 goal: int = 6, config: HumanConfig | None = None) -> None:
         self.subject, self.rng, self.cfg = subject, rng, config or HumanConfig()
+        self.goal = int(goal)            # the task ends when this many rings sit on target poles
         self.targets = tuple(int(p) for p in target_poles)
         self.hands: list[_Hand] = []
         self.now = 0.0
@@ -120,8 +121,7 @@ class HumanOperator:
         self._lag_seen = False
         self._views: deque = deque()     # (time it reached the eye, Scene) not yet perceived
         self._seen: deque = deque(maxlen=32)   # perceived views, newest last
-        self._watch = None               # (tool, seen position, hand-moved time): a lag sample in progress
-        self._watching = False
+        self._watch = None               # (tool, seen position, hand-moved time, direction): a lag sample in progress
         self._last_move: dict = {0: (np.zeros(3),) * 3, 1: (np.zeros(3),) * 3}
         self._script = None
         self.segments: list[Segment] = []
@@ -193,12 +193,13 @@ class HumanOperator:
         return self._seen[-1][1] if self._seen else None
 
     def _watch_lag(self) -> None:
-        """Sample the lag: the time from the hand moving 1 mm to the view showing the tool move 1 mm."""
+        """Sample the lag: the time from the hand moving 1 mm to the view showing the tool move 1 mm
+        the same way (beyond the person's own reaction time, which it knows)."""
         if self._watch is None:
             return
-        tool, seen_from, hand_moved_at = self._watch
+        tool, seen_from, hand_moved_at, direction = self._watch
         v = self._view()
-        if v is not None and np.linalg.norm(v.tools[tool] - seen_from) > 0.001:
+        if v is not None and float(np.dot(v.tools[tool] - seen_from, direction)) > 0.001:
             sample = max(0.0, self.now - hand_moved_at - self.subject.reaction_s)
             self.lag_s = sample if not self.stats.lag_samples else 0.5 * self.lag_s + 0.5 * sample
             self.stats.lag_samples.append(sample)
@@ -261,17 +262,19 @@ class HumanOperator:
             self.first_motion = self.now
         seen_from = self._view().tools[tool].copy()
         self._last_move[tool] = (seen_from, start, end)
+        # a lag sample needs a tool seen at rest, so that the motion that shows is this one
+        can_watch = self._watch is None and D > 0.003 and self._settled(tool)
+        direction = delta / D if D > 1e-9 else np.zeros(3)
         for i in range(1, n + 1):
             s = i / n
             mj = 10 * s**3 - 15 * s**4 + 6 * s**5
             h.pos = start + (end - start) * mj + bump * math.sin(math.pi * s)
             if azimuth is not None:
                 h.azimuth = az0 + (azimuth - az0) * mj
-            if self._watch is None and D > 0.003 and np.linalg.norm(h.pos - start) > 0.001 and not self._watching:
-                self._watch, self._watching = (tool, seen_from, self.now), True
+            if can_watch and np.linalg.norm(h.pos - start) > 0.001:
+                self._watch, can_watch = (tool, seen_from, self.now, direction), False
             self._watch_lag()
             yield
-        self._watching = False
 
     def _wait_until(self, cond, timeout_s: float | None = None):
         """Yield until ``cond()`` holds on the current view (True) or the look times out (False)."""
@@ -295,7 +298,10 @@ class HumanOperator:
             if self.mode == "continuous":
                 self.stats.modes["continuous"] += 1
                 yield from self._pause(self.subject.reaction_s)
-                return (yield from self._home(tool, goal_fn, width))
+                outcome = yield from self._home(tool, goal_fn, width)
+                if outcome != "lag":
+                    return outcome == "there"
+                continue                                  # the lag it just saw calls for move-and-wait
             self.stats.modes["move_and_wait"] += 1
             if not (yield from self._wait_until(lambda: self._settled(tool) and self._responded(tool))):
                 return False
@@ -308,18 +314,21 @@ class HumanOperator:
         return False
 
     def _home(self, tool: int, goal_fn, width: float):
-        """Crossover homing: hand velocity = omega * seen error, omega lowered for the observed lag."""
+        """Crossover homing: hand velocity = omega * seen error, omega lowered for the observed lag.
+        Returns "there", "lag" (the lag seen meanwhile calls for move-and-wait) or "timeout"."""
         tau = self.subject.reaction_s
-        omega = self.subject.crossover_rad_s * tau / (tau + self.lag_s)
         inside_since, end = None, self.now + self.cfg.give_up_s
         cap = self.cfg.max_hand_speed * self.cfg.tick_s
         while self.now < end:
+            if self.mode != "continuous":
+                return "lag"
+            omega = self.subject.crossover_rad_s * tau / (tau + self.lag_s)
             v = self._view()
             e = goal_fn(v) - v.tools[tool]
             if np.linalg.norm(e) <= width / 2:
                 inside_since = self.now if inside_since is None else inside_since
                 if self.now - inside_since >= 0.2:
-                    return True
+                    return "there"
             else:
                 inside_since = None
             step = omega * e * self.cfg.tick_s
@@ -327,7 +336,7 @@ class HumanOperator:
             self.hands[tool].pos = self.hands[tool].pos + (step * cap / n if n > cap else step)
             self._watch_lag()
             yield
-        return False
+        return "timeout"
 
     def _set_jaw(self, tool: int, angle: float):
         self.hands[tool].jaw_target = angle
@@ -344,7 +353,7 @@ class HumanOperator:
     def _plan(self, v: Scene):
         todo = [p for p in v.pegs if p.pole not in self.targets]
         free = [k for k in self.targets if v.free_pole(k)]
-        if not todo or not free:
+        if not todo or not free or len(v.pegs) - len(todo) >= self.goal:
             return None
         hand = self.subject.hand
         peg = min(todo, key=lambda p: float(np.linalg.norm(p.centre - v.tools[hand])))
@@ -352,6 +361,8 @@ class HumanOperator:
         return peg.index, pole
 
     def _task(self):
+        # look first: a still picture of both tools (and, with it, the first move's lag sample)
+        yield from self._wait_until(lambda: self._settled(0) and self._settled(1), timeout_s=5.0)
         while True:
             v = self._view()
             for h in (0, 1):                          # nothing held at a (re)start

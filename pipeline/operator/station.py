@@ -9,6 +9,8 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
   a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
   once the robot reports the reset done the replica is reset to the remote state and the
   surgeon carries on from there (re-planning: the ring that fell is picked up again);
+- the first feedback that reports enough of the board (4 poles) builds the replica; until then
+  the surgeon waits;
 - **reset-to-sync**: whenever the robot has caught up (idle, every sent command finished) the
   replica is compared with the remote view; a ring more than ``divergence_m`` away from where
   the robot sees it triggers the same reset. When they agree and every ring is on a target
@@ -27,7 +29,7 @@ from pipeline.link import messages as m
 from pipeline.link.session import FeedbackReceived
 from pipeline.operator.human import HumanOperator
 from pipeline.operator.recognition import SurgemeSender
-from pipeline.operator.replica import Replica
+from pipeline.operator.replica import Replica, ReplicaError
 from pipeline.operator.scene import scene_of_world
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
@@ -37,6 +39,7 @@ class StationStats:
     error_recoveries: int = 0
     resyncs: int = 0
     wait_s: float = 0.0            # the surgeon idle, waiting for the robot (resets, the final check)
+    incomplete_views: int = 0      # first feedbacks that could not place the replica (waited for the next)
     syncs: list = field(default_factory=list)   # (time, reason, max divergence m before)
 
 
@@ -64,6 +67,8 @@ class OperatorStation:
         self.stats = StationStats()
         self.done_at: float | None = None
         self.on_sync = None                 # optional callback(time, reason) for scoring the replica
+        self._tried_seq = -1
+        self.last_error = ""
 
     # ---------------------------------------------------------------------------- link events
     def on_events(self, events) -> None:
@@ -75,8 +80,13 @@ class OperatorStation:
     # ---------------------------------------------------------------------------- per master sample
     def tick(self, now: float) -> None:
         if self.state == "waiting":
-            if self.feedback is not None:
-                self._first_sync(now)
+            if self.feedback is not None and self.feedback.seq != self._tried_seq:
+                self._tried_seq = self.feedback.seq
+                try:
+                    self._first_sync(now)
+                except ReplicaError as exc:       # an incomplete view (poles not yet tracked): wait for the next
+                    self.stats.incomplete_views += 1
+                    self.last_error = str(exc)
             return
         w = self.replica.world
         if now > w.time:

@@ -1,0 +1,218 @@
+"""The full loop: operator model, replica, recogniser and sender, the ASAP and teleoperation
+trials, the sweep's summary. Trials here use the world's truth as the robot's perception and a
+fixed vision latency (fast and deterministic); the real vision runs in ``asap eval loop``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.link import messages as m
+from pipeline.loop.trial import LoopConfig
+from pipeline.operator.recognition import ScriptedRecogniser, SurgemeSender
+from pipeline.operator.replica import Replica
+from pipeline.operator.subjects import STYLE_RANGES, draw_subject
+from synthetic import mjcf
+from synthetic.peg_world import PegWorld
+
+
+def _feedback_of(world: PegWorld, seq: int = 1) -> m.Feedback:
+    """What a perfect robot would report of ``world`` (base frame)."""
+    objs = []
+    for t in world.truth():
+        p = world.world_to_base(t.T_world_peg[:3, 3])
+        R = world.T_world_base[:3, :3].T @ t.T_world_peg[:3, :3]
+        objs.append(m.FeedbackObject(t.index + 1, "peg", tuple(p), math.atan2(R[1, 0], R[0, 0]), 1.0, t.shape))
+    for k, xy in enumerate(mjcf.pole_positions(world.config)):
+        objs.append(m.FeedbackObject(100 + k, "pole", tuple(world.world_to_base((xy[0], xy[1], 0.0175))), math.nan, 1.0))
+    return m.Feedback(seq=seq, stamp=world.time, objects=tuple(objs))
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = PegWorld()
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def truth_vision(world):
+    from pipeline.robot.truth_vision import TruthVision
+
+    return TruthVision(world)
+
+
+def test_subjects_are_deterministic_and_train_eval_styles_do_not_overlap():
+    assert draw_subject(3, 1, "eval") == draw_subject(3, 1, "eval")
+    assert draw_subject(3, 1, "eval") != draw_subject(3, 2, "eval")
+    for key in ("fitts_b", "hesitation_p", "tremor_m"):
+        assert STYLE_RANGES["train"][key][1] < STYLE_RANGES["eval"][key][0]
+    s = draw_subject(0, 0, "train")
+    assert s.movement_time(0.05, 0.005) > s.movement_time(0.01, 0.005) > 0
+    with pytest.raises(ValueError, match="split"):
+        draw_subject(0, 0, "test")
+
+
+def test_reset_to_sync_restores_the_replica(world):
+    world.reset(5, turbulence=0.0)
+    fb = _feedback_of(world)
+    replica = Replica()
+    replica.sync(fb)
+    assert replica.divergence(fb).max() < 0.001
+    # the replica's ring 0 is moved (the operator carried it); now it disagrees with the remote view
+    truth = replica.world.truth()
+    poses = [t.T_world_peg.copy() for t in truth]
+    poses[0][:2, 3] += 0.04
+    replica.world.place_pegs(tuple(t.shape for t in truth), poses)
+    assert replica.divergence(fb).max() > 0.03
+    replica.sync(fb)
+    assert replica.divergence(fb).max() < 0.001
+    seated = sorted(t.pole for t in replica.world.truth())
+    assert seated == sorted(world.pegs_initial)     # every ring placed back on its pole
+    assert {t.shape for t in replica.world.truth()} == set(world.shapes)
+
+
+def test_replica_refuses_feedback_without_enough_poles(world):
+    from pipeline.operator.replica import ReplicaError
+
+    world.reset(5, turbulence=0.0)
+    fb = _feedback_of(world)
+    few = m.Feedback(seq=2, stamp=0.0, objects=tuple(o for o in fb.objects if o.category == "peg")
+                     + tuple(o for o in fb.objects if o.category == "pole")[:3])
+    with pytest.raises(ReplicaError, match="poles"):
+        Replica().sync(few)
+
+
+def test_scripted_recogniser_crosses_tau_at_its_history_fraction():
+    from pipeline.operator.human import Segment
+
+    rec = ScriptedRecogniser(np.random.default_rng(0), accuracy=1.0, history_fraction=0.5)
+    seg = Segment(index=0, label=m.SurgemeLabel.LIFT, arm=0, start=10.0, expected_s=2.0, intended=("peg", 1), transfer=0)
+    label, c = rec.update(10.9, seg)
+    assert label is m.SurgemeLabel.LIFT and c < m.SURGEME_THRESHOLDS[label]
+    _, c = rec.update(11.01, seg)
+    assert c >= m.SURGEME_THRESHOLDS[label]
+    wrong = ScriptedRecogniser(np.random.default_rng(0), accuracy=0.0, history_fraction=0.5, correct_at=0.8)
+    assert wrong.update(10.5, seg)[0] is not m.SurgemeLabel.LIFT
+    assert wrong.update(11.7, seg)[0] is m.SurgemeLabel.LIFT          # corrected later in the surgeme
+
+
+def test_sender_never_sends_below_tau_and_sends_each_label_once_per_surgeme(world):
+    from pipeline.operator.human import Segment
+    from pipeline.operator.scene import scene_of_world
+
+    world.reset(5, turbulence=0.0)
+    sent = []
+
+    def send(label, conf, params):
+        sent.append((label, conf))
+        return m.Surgeme(seq=len(sent), label=label, confidence=conf, params=params, sent_at=0.0)
+
+    sender = SurgemeSender(send=send)
+    scene = scene_of_world(world)
+    seg = Segment(index=0, label=m.SurgemeLabel.APPROACH_PEG, arm=0, start=0.0, expected_s=1.0, intended=("peg", 0),
+                  transfer=0)
+    sender.observe(0.0, scene)
+    assert sender.update(0.1, m.SurgemeLabel.APPROACH_PEG, 0.69, seg, scene) is None
+    assert sender.update(0.2, m.SurgemeLabel.APPROACH_PEG, 0.71, seg, scene) is not None
+    assert sender.update(0.3, m.SurgemeLabel.APPROACH_PEG, 0.9, seg, scene) is None
+    assert sent == [(m.SurgemeLabel.APPROACH_PEG, 0.71)]
+
+
+def _trial(world, vision, **kw):
+    from pipeline.loop.sweep import run_one
+
+    cfg = LoopConfig(**{"transfers": 1, "vision_latency_s": 0.5, "cap_s": 120.0, **kw})
+    return run_one(cfg, seed=40, trial=0, world=world, vision=vision, want_artefacts=True)
+
+
+@pytest.mark.slow
+def test_asap_trial_succeeds_at_0_and_5_s_and_pays_the_delay_once(world, truth_vision):
+    r0, art0 = _trial(world, truth_vision, delay_s=0.0)
+    r5, art5 = _trial(world, truth_vision, delay_s=5.0)
+    assert r0["success"] and r5["success"], (r0["failure"], r5["failure"])
+    shift = r5["completion_time_s"] - r0["completion_time_s"]
+    assert 4.0 < shift < 7.0, shift
+    # every sent surgeme crossed tau and was executed in order, none refused
+    for art in (art0, art5):
+        sent = art["station"].sender.sent
+        assert [s.seq for s in sent] == list(range(1, len(sent) + 1))
+        assert all(s.outcome == "SUCCESS" for s in sent)
+        assert [s.label.short for s in sent] == ["S1", "S2", "S3", "S4", "S5", "S6", "S7"]
+    assert r5["details"]["table_v"]["wait_s"] > 5.0 > r0["details"]["table_v"]["wait_s"]
+
+
+@pytest.mark.slow
+def test_an_outage_mid_trial_loses_no_surgeme(world, truth_vision):
+    r, art = _trial(world, truth_vision, delay_s=0.5, outages=((4.0, 3.0),))
+    assert r["success"], r["failure"]
+    robot = art["robot"]
+    delivered = sorted(robot.log)
+    assert delivered == [s.seq for s in art["station"].sender.sent]
+    assert r["details"]["link_up"]["rejected"] == {}
+
+
+@pytest.mark.slow
+def test_teleoperator_sees_the_lag_and_switches_to_move_and_wait(world):
+    from pipeline.loop.sweep import run_one
+
+    cfg = LoopConfig(mode="teleop", transfers=1, delay_s=1.0, cap_s=200.0)
+    r = run_one(cfg, seed=40, trial=0, world=world, vision=None)
+    assert r["details"]["observed_lag_s"] == pytest.approx(2.0, abs=0.4)    # the round trip, as seen
+    assert r["details"]["homing"]["move_and_wait"] > 0
+    assert r["bytes_per_s"][1] > 1e6                                        # video down, real frames
+
+
+def test_summary_schema_and_report(tmp_path):
+    from evaluation.loop_metrics import summarise, write_report
+
+    def trial(mode, delay, ok, t):
+        return {"mode": mode, "delay_s": delay, "success": ok, "completion_time_s": t if ok else None, "seated": 6,
+                "world_s": 100.0, "wall_s": 90.0, "bytes_per_s": [100.0, 5000.0], "rgbd_frame_bytes": 240000,
+                "failure": "" if ok else "timeout",
+                "details": {"table_v": {"recognition_s": 1.0, "robot_s": 2.0, "user_s": 2.0, "wait_s": 1.0},
+                            "named_object": 7, "wrong_object": 1, "surgemes_sent": 7, "wrong_label": 0,
+                            "replica_error_mm": [1.0, 2.0], "observed_lag_s": delay * 2,
+                            "homing": {"continuous": 3, "move_and_wait": 1}}}
+
+    results = [trial("asap", 0.0, True, 90.0), trial("asap", 0.0, True, 94.0), trial("teleop", 0.0, True, 150.0),
+               trial("teleop", 0.0, False, None), trial("asap", 5.0, True, 97.0), trial("teleop", 5.0, False, None)]
+    s = summarise(results)
+    keys = {"mode", "delay_s", "trials", "success_rate", "success_ci95", "completion_time_s", "bytes_per_s",
+            "traffic_ratio"}
+    assert all(keys <= set(e) for e in s["results"])
+    a0 = next(e for e in s["results"] if e["mode"] == "asap" and e["delay_s"] == 0.0)
+    assert a0["success_rate"] == 1.0 and a0["completion_time_s"]["mean"] == 92.0
+    assert 0.0 <= a0["success_ci95"][0] < 1.0 == a0["success_ci95"][1]
+    assert a0["traffic_ratio"] == pytest.approx(5100.0 / (240000 * 30))
+    t0 = next(e for e in s["results"] if e["mode"] == "teleop" and e["delay_s"] == 0.0)
+    assert t0["success_rate"] == 0.5 and t0["failures"] == {"timeout": 1}
+    write_report(tmp_path, s, {"command": "asap eval loop", "seed": 1, "trials": 2})
+    assert (tmp_path / "fig11_success.png").stat().st_size > 0 and (tmp_path / "fig12_time.png").exists()
+    assert "| asap | 0 | 2 |" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "loop", "--delays", "a,b"], "--delays"),
+    (["eval", "loop", "--modes", "asap,fly"], "--modes"),
+    (["eval", "loop", "--trials", "0"], "--trials"),
+    (["run", "loop", "--outage", "3"], "START:DURATION"),
+    (["run", "loop", "--delay", "-1"], "delay_s"),
+    (["run", "loop", "--loss", "1.5"], "loss"),
+])
+def test_loop_commands_reject_bad_input(argv, message, capsys, tmp_path):
+    from pipeline.cli.main import main
+
+    assert main(argv + ["--out", str(tmp_path / "o")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, capsys):
+    from pipeline.cli.main import main
+
+    (tmp_path / "mine.txt").write_text("keep me")
+    assert main(["run", "loop", "--out", str(tmp_path)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (tmp_path / "mine.txt").read_text() == "keep me"
