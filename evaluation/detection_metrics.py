@@ -13,7 +13,6 @@ import copy
 import io
 from collections import defaultdict
 
-import numpy as np
 
 from vision.detector import CLASS_NAMES
 

@@ -29,6 +29,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="scripted recogniser: perfect labels, or the paper's live figures (70 %% accuracy, "
                         "sent at 49 %% of the surgeme)")
     p.add_argument("--cap", type=float, default=300.0, help="world seconds allowed per trial")
+    p.add_argument("--transfers", type=int, default=6, help="rings to transfer (6: the FLS task; fewer: a short trial)")
     p.add_argument("--vision-latency", type=float, default=None,
                    help="fixed robot vision latency (s); default: each frame's measured compute time")
     p.add_argument("--truth-poses", action="store_true",
@@ -74,7 +75,7 @@ def _config(args, mode: str, delay: float):
         outages.append((start, dur))
     return LoopConfig(mode=mode, delay_s=delay, jitter_s=args.jitter, loss=args.loss, outages=tuple(outages),
                       turbulence=args.turbulence, cap_s=args.cap, recogniser=args.recogniser,
-                      vision_latency_s=args.vision_latency)
+                      vision_latency_s=args.vision_latency, transfers=args.transfers)
 
 
 def _check_out(out: Path, overwrite: bool, marker: str, what: str) -> str | None:
@@ -150,20 +151,22 @@ def _run_loop(args: argparse.Namespace) -> int:
     lines = [f"# {prog}", "", f"Command: `{result['command']}`", "",
              f"- mode {result['mode']}, delay {result['delay_s']:g} s each way, seed {result['seed']}, "
              f"subject {result['subject']}",
-             f"- success: {'yes' if result['success'] else 'no'} ({result['seated']} of 6 rings on target poles)"
+             f"- success: {'yes' if result['success'] else 'no'} ({result['seated']} of {args.transfers} rings on target poles)"
              + (f"; failure: {result['failure']}" if result["failure"] else ""),
              f"- completion time: {result['completion_time_s']:.1f} s" if result["completion_time_s"] is not None
              else "- completion time: none (not finished)",
              f"- traffic: up {result['bytes_per_s'][0]:.0f} B/s, down {result['bytes_per_s'][1]:.0f} B/s; one compressed "
              f"RGB-D frame {result['rgbd_frame_bytes']} B ({result['rgbd_frame_bytes'] * 30 / 1e6:.2f} MB/s at 30 fps)",
              f"- speed: {result['world_s'] / max(result['wall_s'], 1e-9):.2f}x real time",
-             "", "```json", json.dumps(details, indent=1, default=str)[:6000], "```"]
+             "", "Details (full record in result.json):", "", "```json",
+             json.dumps({k: v for k, v in details.items() if k not in ("link_up", "link_down", "replica_error_mm")},
+                        indent=1, default=str), "```"]
     atomic_write_text(args.out / "report.md", "\n".join(lines) + "\n")
     atomic_write_json(args.out / "result.json", result)
     ct = result["completion_time_s"]
     print(f"{prog}: {result['mode']} at {result['delay_s']:g} s: {'success' if result['success'] else 'failure'} "
-          f"({result['seated']}/6), completion {('%.1f s' % ct) if ct is not None else '-'}; wrote {args.out}/result.json, "
-          f"report.md" + (f"; recording in {args.record}" if args.record else ""))
+          f"({result['seated']}/{args.transfers}), completion {('%.1f s' % ct) if ct is not None else '-'}; "
+          f"wrote {args.out}/result.json, report.md" + (f"; recording in {args.record}" if args.record else ""))
     return 0
 
 

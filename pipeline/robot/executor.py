@@ -27,7 +27,7 @@ Units: metres, seconds, radians; all positions in the robot base frame.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
