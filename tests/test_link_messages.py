@@ -33,6 +33,8 @@ def test_vocabulary_is_the_papers_seven_surgemes_with_one_threshold_table():
     m.Feedback(seq=9, stamp=3.5, tools=(m.ToolState((0.0, 0.125, 0.0625), 0.25), m.ToolState((0.5, -0.125, 0.0), 0.0))),
     m.Feedback(seq=9, stamp=3.5, objects=(m.FeedbackObject(2, "tool", (0.5, 0.25, 0.125), math.nan, 0.5),),
                executor=m.ExecutorStatus(m.ExecutorState.RECOVERING, 4, m.SurgemeLabel.TRANSFER, 3, m.Outcome.FAILED)),
+    m.Feedback(seq=10, stamp=4.0, objects=(m.FeedbackObject(3, "peg", (0.25, 0.0, -0.03125), 1.5, 1.0, "tri"),
+                                           m.FeedbackObject(4, "peg", (0.25, 0.0625, -0.03125), 0.5, 0.75, "hex"))),
 ], ids=lambda x: type(x).__name__)
 def test_round_trip_is_exact_for_float32_values(msg):
     back = m.decode(m.message_type(msg), m.encode(msg))
@@ -73,6 +75,7 @@ def test_compact_sizes_meet_the_goals():
     (lambda: m.Heartbeat(stamp=1.0, echo_hold=-1.0), "echo_hold"),
     (lambda: m.FeedbackObject(1, "peg", (0, 0, 0), yaw=100.0), "yaw"),
     (lambda: m.FeedbackObject(1, "peg", (0, 0, 0), confidence=-0.1), "confidence"),
+    (lambda: m.FeedbackObject(1, "peg", (0, 0, 0), shape="square"), "shape"),
     (lambda: m.ToolState(tip=(0, 0, 0), jaw=-0.5), "jaw"),
     (lambda: m.Feedback(seq=1, stamp=0.0, objects=(m.FeedbackObject(1, "peg", (0, 0, 0)),) * 65), "at most 64"),
     (lambda: m.ExecutorStatus(last_outcome=9), "outcome"),

@@ -179,10 +179,11 @@ class HumanOperator:
         h = self.hands[tool]
         t = self.now
         ph = self._tremor_phase[tool]
-        amp = self.subject.tremor_m / math.sqrt(2.0)   # two sinusoids of this amplitude: RMS tremor_m
+        # two sinusoids per axis of amplitude tremor_m / 2: RMS tremor_m / 2 per axis, 0.87 tremor_m in 3-D
+        amp = self.subject.tremor_m / 2.0
         tremor = np.array([amp * (math.sin(2 * math.pi * self.subject.tremor_hz * t + ph[i, 0])
                                   + math.sin(2 * math.pi * self._tremor_f2 * t + ph[i, 1])) for i in range(3)])
-        return h.pos + tremor / math.sqrt(2.0), h.azimuth, h.jaw
+        return h.pos + tremor, h.azimuth, h.jaw
 
     # ---------------------------------------------------------------------------- perception
     def _view(self) -> Scene | None:

@@ -10,12 +10,11 @@ perception noise a person has reading a 640x480 image).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.geometry import PEG_HEIGHT, POLE_HEIGHT
+from pipeline.geometry import POLE_HEIGHT
 from synthetic import mjcf
 
 
@@ -77,12 +76,3 @@ def scene_of_world(world, *, noise_m: float = 0.0, rng: np.random.Generator | No
         jaws.append(world._tools[k].jaw)
     return Scene(time=world.time, pegs=tuple(pegs), pole_tips=pole_tips, tools=np.array(tools),
                  jaws=np.array(jaws), up=Rb @ np.array([0.0, 0.0, 1.0]))
-
-
-def ring_centre_height() -> float:
-    """A seated ring's centre above the board (m)."""
-    return PEG_HEIGHT / 2
-
-
-def angle_of(v: np.ndarray) -> float:
-    return math.atan2(float(v[1]), float(v[0]))
