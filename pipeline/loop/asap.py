@@ -144,6 +144,9 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         "operator_done_s": (max((sg.end or 0.0) for sg in h.segments) - first) if h and h.segments else None,
         "replica_error_mm": [round(1000 * e, 3) for e in replica_err],
         "table_v": _table_v(sent, h.segments if h else []),
+        "commands": [[r.seq, r.label, r.status, round(r.end - r.start, 2) if r.end is not None else None, r.reason]
+                     for r in sorted(robot.log.values(), key=lambda r: r.seq)],
+        "pegs_reported_at_end": sum(o.category == "peg" for o in station.feedback.objects) if station.feedback else 0,
         "link_up": link.operator.stats.as_dict(),
         "link_down": link.robot.stats.as_dict(),
         "frames_processed": rt.stats.frames_processed,

@@ -14,7 +14,8 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
 - **reset-to-sync**: whenever the robot has caught up (idle, every sent command finished) the
   replica is compared with the remote view; a ring more than ``divergence_m`` away from where
   the robot sees it triggers the same reset. When they agree and every ring is on a target
-  pole in the replica, the task is done.
+  pole in the replica, the task is done (after waiting up to 10 s for a view that shows all six
+  rings: a ring the robot does not see would otherwise keep its replica place unchecked).
 
 The station never reads the remote world: only feedback.
 """
@@ -68,6 +69,8 @@ class OperatorStation:
         self.done_at: float | None = None
         self.on_sync = None                 # optional callback(time, reason) for scoring the replica
         self._tried_seq = -1
+        self._caught_up_since: float | None = None
+        self.see_all_s = 10.0
         self.last_error = ""
 
     # ---------------------------------------------------------------------------- link events
@@ -135,6 +138,11 @@ class OperatorStation:
                 self._reset(now, "error")
                 return
             if self.human.done and self._caught_up(fb):
+                # before calling it done, wait (up to see_all_s) for a view that shows every ring
+                self._caught_up_since = now if self._caught_up_since is None else self._caught_up_since
+                reported = sum(o.category == "peg" for o in fb.objects)
+                if reported < len(self.replica.world.truth()) and now - self._caught_up_since < self.see_all_s:
+                    return
                 div = self.replica.divergence(fb)
                 worst = float(div.max()) if len(div) else 0.0
                 if worst > self.divergence_m:
@@ -153,6 +161,7 @@ class OperatorStation:
             self.state = "working"
 
     def _reset(self, now: float, reason: str, worst: float = 0.0) -> None:
+        self._caught_up_since = None
         self.human.pause()
         cmd = self.send_reset(m.ResetReason.RESYNC)
         self.reset_seq, self._reset_reason = cmd.seq, reason
