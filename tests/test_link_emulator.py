@@ -164,9 +164,11 @@ def test_one_trace_through_the_simulated_and_the_live_link_gives_the_same_delive
 
 
 def test_selftest_two_processes_through_the_relay_with_an_outage(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "link", "selftest", "--surgemes", "60",
+    # the outage comes 2 s in, while surgemes still flow (200 at 60 Hz), so that a robot process
+    # slow to start on a loaded machine is connected by then (at 0.4 s it sometimes was not)
+    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "link", "selftest", "--surgemes", "200",
                           "--rate", "60", "--delay", "0.05", "--jitter", "0.01", "--loss", "0.3",
-                          "--outage", "0.4:0.3", "--json", str(tmp_path / "st.json")],
+                          "--outage", "2.0:0.3", "--json", str(tmp_path / "st.json")],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "PASS" in out.stdout and "1 reset" in out.stdout
@@ -175,7 +177,7 @@ def test_selftest_two_processes_through_the_relay_with_an_outage(tmp_path):
     # whether any surgeme was in flight at the reset depends on the machine's load; exactly once
     # through one reset is the property (resends are covered by the sans-IO and simulated tests)
     assert res["lost"] == res["duplicated"] == res["out_of_order"] == 0 and res["relay"]["resets"] == 1
-    assert res["delivered"] == 60
+    assert res["delivered"] == 200
 
 
 @pytest.mark.parametrize("args, fragment", [
