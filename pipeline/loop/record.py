@@ -23,48 +23,24 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_write_text
+from common.video import Mp4Writer
+from pipeline.robot.run import VideoRecorder
 
 YELLOW = (40, 220, 255)        # BGR
 RADIUS_M = {"peg": 0.011, "pole": 0.003, "tool": 0.004}
-
-
-class _Mp4:
-    def __init__(self, path: Path, fps: float) -> None:
-        self.path, self.fps, self._w = path, fps, None
-        self._tmp = path.with_name(f".{path.stem}.partial.mp4")
-
-    def write(self, bgr: np.ndarray) -> None:
-        import cv2
-
-        if self._w is None:
-            h, w = bgr.shape[:2]
-            self._w = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-        self._w.write(bgr)
-
-    def close(self) -> None:
-        if self._w is not None:
-            self._w.release()
-            self._tmp.replace(self.path)
 
 
 class Recording:
     def __init__(self, folder: Path, *, mode: str, display_hz: float = 5.0) -> None:
         self.dir, self.mode, self.display_hz = Path(folder), mode, display_hz
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.remote = _Mp4(self.dir / "remote.mp4", 5.0 if mode == "asap" else 10.0)
-        self.display_video = _Mp4(self.dir / "display.mp4", display_hz)
+        self.remote = VideoRecorder(self.dir / "remote.mp4", 5.0 if mode == "asap" else 10.0, label="remote t")
+        self.display_video = Mp4Writer(self.dir / "display.mp4", display_hz)
         self._n_display = 0
 
     def on_remote_frame(self, frame, obs) -> None:
-        import cv2
-
-        img = np.ascontiguousarray(frame.rgb[:, :, ::-1])
-        if obs is not None:
-            for row in obs.tracks:
-                x1, y1, x2, y2, tid = (int(v) for v in row[:5])
-                cv2.rectangle(img, (x1, y1), (x2, y2), (60, 220, 60), 1)
-        cv2.putText(img, f"remote t={frame.timestamp:6.2f}s", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
-        self.remote.write(img)
+        """A remote camera frame (with the robot's tracks when ``obs`` is given) to ``remote.mp4``."""
+        self.remote(frame, obs)
 
     def display(self, now: float, station) -> None:
         """The operator's alpha-blended view now: replica without blood + the feedback in yellow."""

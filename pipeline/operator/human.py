@@ -339,6 +339,22 @@ class HumanOperator:
             yield
         return "timeout"
 
+    def _grasp(self, tool: int, grip_fn, above_fn, held_fn, *, miss_p: float | None = None):
+        """Descend onto the wall (``grip_fn``), close, look (``held_fn``); when it did not hold,
+        open, go back above (``above_fn``) and try again, ``max_tries`` in all. True when held.
+        ``miss_p``: the chance that an attempt is misaimed (drawn per attempt; None: never)."""
+        for _ in range(self.cfg.max_tries):
+            miss = miss_p is not None and self.rng.random() < miss_p
+            if not (yield from self._reach(tool, grip_fn, self.cfg.grasp_width, miss=miss)):
+                return False
+            yield from self._set_jaw(tool, JAW_CLOSED)
+            if (yield from self._wait_until(held_fn, timeout_s=self.subject.reaction_s + 1.0)):
+                return True
+            self.stats.regrasps += 1
+            yield from self._set_jaw(tool, JAW_OPEN)
+            yield from self._reach(tool, above_fn, self.cfg.reach_width)
+        return False
+
     def _set_jaw(self, tool: int, angle: float):
         self.hands[tool].jaw_target = angle
         yield from self._wait_until(lambda: abs(self._view().jaws[tool] - angle) < math.radians(2.0))
@@ -393,19 +409,8 @@ class HumanOperator:
             return
         # S2 align and grasp: descend onto the wall, close, look
         self._begin(L.ALIGN_GRASP, p, ("peg", ring), S.reaction_s + S.movement_time(c.approach_height, c.grasp_width) + 0.6)
-        for attempt in range(c.max_tries):
-            miss = self.rng.random() < S.miss_p
-            grip = lambda w: self._grip(w, ring, side_p)[0]  # noqa: E731
-            if not (yield from self._reach(p, grip, c.grasp_width, miss=miss)):
-                return
-            yield from self._set_jaw(p, JAW_CLOSED)
-            ok = yield from self._wait_until(lambda: self._view().held_by(p) is not None, timeout_s=S.reaction_s + 1.0)
-            if ok:
-                break
-            self.stats.regrasps += 1
-            yield from self._set_jaw(p, JAW_OPEN)
-            yield from self._reach(p, above, c.reach_width)
-        else:
+        if not (yield from self._grasp(p, lambda w: self._grip(w, ring, side_p)[0], above,
+                                       lambda: self._view().held_by(p) is not None, miss_p=S.miss_p)):
             return
         # S3 lift to the safe height
         v = self._view()
@@ -428,16 +433,8 @@ class HumanOperator:
         yield from self._reach(q, partner_above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, side_q)[1])
         # S5 transfer: the partner grasps, the holder lets go and backs off
         self._begin(L.TRANSFER, p, ("peg", ring), 3 * S.reaction_s + S.movement_time(c.approach_height, c.grasp_width) + 1.2)
-        for attempt in range(c.max_tries):
-            if not (yield from self._reach(q, lambda w: self._grip(w, ring, side_q)[0], c.grasp_width)):
-                return
-            yield from self._set_jaw(q, JAW_CLOSED)
-            if (yield from self._wait_until(lambda: q in (self._view().peg(ring).held_by), timeout_s=S.reaction_s + 1.0)):
-                break
-            self.stats.regrasps += 1
-            yield from self._set_jaw(q, JAW_OPEN)
-            yield from self._reach(q, partner_above, c.reach_width)
-        else:
+        if not (yield from self._grasp(q, lambda w: self._grip(w, ring, side_q)[0], partner_above,
+                                       lambda: q in self._view().peg(ring).held_by)):
             return
         yield from self._set_jaw(p, JAW_OPEN)
         v = self._view()

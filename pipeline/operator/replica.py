@@ -134,13 +134,17 @@ class Replica:
         self.syncs += 1
         return SyncReport(poles_used=used, pegs_placed=placed, pegs_kept=n - placed, registration_rms_mm=rms)
 
-    def divergence(self, fb: m.Feedback) -> np.ndarray:
-        """Distances (m) from each reported ring to the nearest distinct replica ring (assignment)."""
-        pegs = [o for o in fb.objects if o.category == "peg"]
-        if not pegs:
+    def distances_to(self, points_base: np.ndarray) -> np.ndarray:
+        """Distances (m) from each of ``points_base`` ((N, 3), base frame) to a distinct replica
+        ring (the assignment that minimises their sum); empty for no points."""
+        pts = np.asarray(points_base, float).reshape(-1, 3)
+        if not len(pts):
             return np.zeros(0)
         mine = self.peg_positions_base()
-        rep = np.array([o.position for o in pegs])
-        cost = np.linalg.norm(mine[:, None, :] - rep[None, :, :], axis=2)
+        cost = np.linalg.norm(mine[:, None, :] - pts[None, :, :], axis=2)
         rows, cols = linear_sum_assignment(cost)
         return cost[rows, cols]
+
+    def divergence(self, fb: m.Feedback) -> np.ndarray:
+        """Distances (m) from each reported ring to a distinct replica ring (:meth:`distances_to`)."""
+        return self.distances_to(np.array([o.position for o in fb.objects if o.category == "peg"]))

@@ -147,7 +147,7 @@ class OperatorStation:
                 worst = float(div.max()) if len(div) else 0.0
                 if worst > self.divergence_m:
                     self.stats.resyncs += 1
-                    self._reset(now, "diverged", worst)
+                    self._reset(now, "diverged")
                 else:
                     self.state, self.done_at = "done", now
         elif self.state == "resetting" and e.last_seq >= self.reset_seq and e.state is m.ExecutorState.IDLE:
@@ -160,7 +160,7 @@ class OperatorStation:
             self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
             self.state = "working"
 
-    def _reset(self, now: float, reason: str, worst: float = 0.0) -> None:
+    def _reset(self, now: float, reason: str) -> None:
         self._caught_up_since = None
         self.human.pause()
         cmd = self.send_reset(m.ResetReason.RESYNC)
@@ -169,10 +169,5 @@ class OperatorStation:
         self.state = "resetting"
 
     def positions_error(self, truth_base: np.ndarray) -> np.ndarray:
-        """Distances (m) from each true ring (base frame, scoring only) to the nearest replica ring."""
-        from scipy.optimize import linear_sum_assignment
-
-        mine = self.replica.peg_positions_base()
-        cost = np.linalg.norm(mine[:, None, :] - truth_base[None, :, :], axis=2)
-        r, c = linear_sum_assignment(cost)
-        return cost[r, c]
+        """Distances (m) from each true ring (base frame, scoring only) to a distinct replica ring."""
+        return self.replica.distances_to(truth_base)

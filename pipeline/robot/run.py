@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_write_json, atomic_write_text
+from common.video import Mp4Writer
 from evaluation.stats import wilson_interval
 from pipeline.link import messages as m
 from pipeline.robot.calibrate import CalibrationError, calibrate_in_world
@@ -195,33 +196,29 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
 
 
 class VideoRecorder:
-    """Processed frames with the tracked boxes drawn, to an MP4 (OpenCV VideoWriter)."""
+    """Processed frames with the tracked boxes drawn, to an MP4 (``common.video.Mp4Writer``).
+    ``obs`` may be None (a frame nobody tracked: drawn as it is)."""
 
-    def __init__(self, path: Path, fps: float = 5.0) -> None:
-        self.path, self.fps = Path(path), fps
-        self._writer = None
+    def __init__(self, path: Path, fps: float = 5.0, *, label: str = "t") -> None:
+        self.path, self.label = Path(path), label
+        self._writer = Mp4Writer(self.path, fps)
 
     def __call__(self, frame, obs) -> None:
         import cv2
 
         img = frame.rgb[:, :, ::-1].copy()
         colours = {0: (60, 220, 60), 1: (220, 160, 40), 2: (40, 200, 240)}
-        for row in obs.tracks:
+        for row in (obs.tracks if obs is not None else ()):
             x1, y1, x2, y2, tid, _, cls = row[:7]
             c = colours.get(int(cls), (255, 255, 255))
             cv2.rectangle(img, (int(x1), int(y1)), (int(x2), int(y2)), c, 1)
             cv2.putText(img, str(int(tid)), (int(x1), int(y1) - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, c, 1)
-        cv2.putText(img, f"t={frame.timestamp:6.2f}s", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
-        if self._writer is None:
-            h, w = img.shape[:2]
-            self._tmp = self.path.with_name(f".{self.path.name}.partial.mp4")
-            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+        cv2.putText(img, f"{self.label}={frame.timestamp:6.2f}s", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 255), 1)
         self._writer.write(img)
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.release()
-            self._tmp.replace(self.path)
+        self._writer.close()
 
 
 def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], summary: dict, command: str) -> None:
