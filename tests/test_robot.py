@@ -3,6 +3,7 @@ peg transfer end to end (world, calibration, vision, executor) scored on the wor
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import types
 
@@ -13,23 +14,49 @@ from calibration.registration import RegistrationError, register_points
 from calibration.transforms import make_transform, rotation_about_z
 from pipeline.link import messages as m
 from pipeline.robot.executor import Executor
-from pipeline.robot.vision_service import VisionError, VisionService, fit_board_plane
+from pipeline.robot.vision_service import VisionError, VisionService, board_plane_from_tops, fit_board_plane
 from vision.pose import ObjectPose
 
 
-def test_board_plane_from_object_tops_at_known_heights():
-    rng = np.random.default_rng(0)
+def _tops_in_camera(heights: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(T_cam_board, camera-frame points at ``heights`` above a tilted board)."""
+    rng = np.random.default_rng(seed)
     n = np.array([0.1, -0.6, -0.79])
     n /= np.linalg.norm(n)                   # the board's up normal faces the camera (-z_cam)
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     x /= np.linalg.norm(x)
     T_cam_board = make_transform(np.stack([x, np.cross(n, x), n], axis=1), np.array([0.01, -0.02, 0.4]))
+    k = len(heights)
+    board_pts = np.column_stack([rng.uniform(-0.1, 0.1, k), rng.uniform(-0.07, 0.07, k), heights])
+    return T_cam_board, board_pts @ T_cam_board[:3, :3].T + T_cam_board[:3, 3] + rng.normal(0, 0.0003, (k, 3))
+
+
+def _plane_error(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(normal error in degrees, origin height error in metres)."""
+    return (math.degrees(math.acos(np.clip(T[:3, 2] @ T_true[:3, 2], -1, 1))),
+            abs((T[:3, 3] - T_true[:3, 3]) @ T_true[:3, 2]))
+
+
+def test_board_plane_from_object_tops_at_known_heights():
     heights = np.array([0.012] * 6 + [0.035] * 12)
-    board_pts = np.column_stack([rng.uniform(-0.1, 0.1, 18), rng.uniform(-0.07, 0.07, 18), heights])
-    cam_pts = board_pts @ T_cam_board[:3, :3].T + T_cam_board[:3, 3] + rng.normal(0, 0.0003, (18, 3))
-    T = fit_board_plane(cam_pts, heights)
-    assert math.degrees(math.acos(np.clip(T[:3, 2] @ T_cam_board[:3, 2], -1, 1))) < 0.5
-    assert abs((T[:3, 3] - T_cam_board[:3, 3]) @ T_cam_board[:3, 2]) < 0.0005
+    T_cam_board, cam_pts = _tops_in_camera(heights)
+    deg, dz = _plane_error(fit_board_plane(cam_pts, heights), T_cam_board)
+    assert deg < 0.5 and dz < 0.0005
+
+
+def test_board_plane_ignores_rings_under_the_blood():
+    # four of six rings read the liquid's surface 18 mm above their tops; the poles read 1.5 mm low
+    heights = np.array([0.012 + 0.018] * 4 + [0.012] * 2 + [0.035 - 0.0015] * 12)
+    T_cam_board, cam_pts = _tops_in_camera(heights, seed=1)
+    is_peg = np.arange(18) < 6
+    with pytest.raises(AssertionError):      # the plain fit trusts the majority of the rings
+        deg, dz = _plane_error(fit_board_plane(cam_pts, np.where(is_peg, 0.012, 0.035), reference=is_peg), T_cam_board)
+        assert dz < 0.002
+    deg, dz = _plane_error(board_plane_from_tops(cam_pts, is_peg), T_cam_board)
+    assert deg < 0.5 and dz < 0.001
+    with pytest.raises(VisionError, match="under the blood"):
+        wet = np.r_[0:4, 6:18]                 # only the submerged rings, and the poles
+        board_plane_from_tops(cam_pts[wet], is_peg[wet])
 
 
 def test_registration_recovers_the_transform_and_trims_outliers():
@@ -45,6 +72,11 @@ def test_registration_recovers_the_transform_and_trims_outliers():
         register_points(np.outer(np.arange(5), [1, 0, 0]) * 0.01, np.outer(np.arange(5), [1, 0, 0]) * 0.01)
     with pytest.raises(RegistrationError, match="at least 4"):
         register_points(a[:3], b[:3])
+
+
+def _tilt_about_x(angle: float) -> np.ndarray:
+    c, s_ = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])
 
 
 def _executor(now: float = 10.0) -> tuple[Executor, VisionService]:
@@ -82,15 +114,43 @@ def test_unknown_labels_never_reach_the_executor():
 
 def test_stale_or_missing_poses_are_refused():
     ex, vision = _executor(now=10.0)
-    peg = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
-                     confidence=0.9, timestamp=7.0, shape="hex", track_id=3)
-    peg = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
-                     confidence=0.9, timestamp=4.0, shape="hex", track_id=3)
-    vision.store.update(peg)                           # 6 s old: past the 5 s bound
+    lifted = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.03]), rotation=np.eye(3),
+                        confidence=0.9, timestamp=4.0, shape="hex", track_id=3)
+    vision.store.update(lifted)                        # 6 s old and off the board: past the 5 s bound
     out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.2, 0.0, 0.006)))
     assert out.status is m.Outcome.REFUSED and "no fresh peg" in out.reason
     out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.25, 0.05, 0.006), seq=2))
     assert out.status is m.Outcome.REFUSED
+
+
+def test_an_undisturbed_ring_at_rest_keeps_its_pose_until_a_tool_acts_near_it():
+    _, vision = _executor(now=100.0)
+    seated = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                        confidence=0.9, timestamp=4.0, shape="hex", track_id=3)
+    vision.store.update(seated)                        # 96 s old, but nothing touched it
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])).key == 3
+    vision.disturb(np.array([0.25, 0.0, 0.0]), 50.0)   # a grasp 50 mm away: no matter
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])) is not None
+    vision.disturb(np.array([0.21, 0.0, 0.0]), 50.0)   # a grasp 10 mm away, after the pose was taken
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])) is None
+    vision.store.update(dataclasses.replace(seated, timestamp=60.0))   # seen again since
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])).key == 3
+    tilted = dataclasses.replace(seated, track_id=4, position=np.array([0.1, 0.0, 0.006]),
+                                 rotation=_tilt_about_x(math.radians(30)), timestamp=4.0)
+    vision.store.update(tilted)                        # leaning (on a pole?): may still slide
+    assert vision.nearest("peg", np.array([0.1, 0.0, 0.0])).key == 3
+
+
+def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
+    _, vision = _executor(now=100.0)
+    vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),
+                                   rotation=np.eye(3), confidence=0.9, timestamp=95.0, track_id=100))
+    for k, xy in ((1, (0.2, 0.001)), (2, (0.25, 0.0))):     # on the pole; on the bare board
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.024]), rotation=np.eye(3),
+                                       confidence=0.9, timestamp=10.0, shape="hex", track_id=k))
+    seated = vision.nearest("peg", np.array([0.2, 0.0, 0.0]), resting=True)
+    assert seated.key == 1 and abs(seated.position[2] - 0.006) < 1e-9      # the depth saw the blood's surface
+    assert vision.nearest("peg", np.array([0.25, 0.0, 0.0]), resting=True).key == 1   # ring 2 is not at rest
 
 
 def test_vision_needs_a_board_plane_first():
@@ -121,14 +181,14 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
 def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
     ex, vision = _executor(now=10.0)
     for k, (cat, pos, ts) in enumerate([("peg", (0.2, 0.0, 0.006), 9.5), ("pole", (0.22, 0.03, 0.0175), 1.0),
-                                        ("peg", (0.18, -0.03, 0.006), 4.0)]):
+                                        ("peg", (0.18, -0.03, 0.03), 4.0)]):
         vision.store.update(ObjectPose(category=cat, valid=True, position=np.array(pos), rotation=np.eye(3),
                                        yaw=0.3 if cat == "peg" else math.nan, confidence=0.8, timestamp=ts,
                                        track_id=k + 1))
     fields = vision.feedback_fields(10.0, tools=(m.ToolState(tip=(0.2, 0.0, 0.05), jaw=0.2),))
     fb = m.Feedback(seq=1, **fields, executor=ex.status())
     back = m.decode(m.MessageType.FEEDBACK, m.encode(fb))
-    # the 6 s old peg is stale (5 s bound); the 9 s old pole is not (poles: 30 s)
+    # the 6 s old peg in the air is stale (5 s bound); the 9 s old pole is not (poles: 30 s)
     assert sorted((o.track_id, o.category) for o in back.objects) == [(1, "peg"), (2, "pole")]
     assert len(back.tools) == 1
 

@@ -48,12 +48,19 @@ def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float 
 
 
 def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarray] | None = None,
-                       settle_s: float = 0.3) -> CalibrationReport:
+                       settle_s: float = 0.3, attempts: int = 3) -> CalibrationReport:
     """Fit the board plane, then T_base_cam; sets both on ``vision``.
 
     ``world`` is used as the robot sees it: ``command``/``tool_reading`` (its arm) and
-    ``render`` (its camera).
+    ``render`` (its camera). Each step is tried up to ``attempts`` times (the blood moves: a
+    frame with too few dry ring tops, or a sweep with mis-detected tips, is followed by another
+    a second later); the last failure is raised.
+
+    Raises:
+        CalibrationError: the hand-eye sweep failed ``attempts`` times.
+        VisionError: no frame of ``attempts`` gave a board plane.
     """
+    from pipeline.robot.vision_service import VisionError
     other = 1 - tool
     home_other = world.tool_reading(other)[0]
     world.command(other, tip=home_other + np.array([0.0, 0.0, 0.25]))   # out of the view
@@ -61,8 +68,33 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
     home = world.tool_reading(tool)[0]
     world.command(tool, tip=home + np.array([0.0, 0.0, 0.25]))
     _wait(world, tool)
-    vision.fit_board(world.render())
+    for attempt in range(attempts):
+        try:
+            vision.fit_board(world.render())
+            break
+        except VisionError:
+            if attempt == attempts - 1:
+                raise
+            world.step(1.0)
     stations = stations or station_grid(home)
+    for attempt in range(attempts):
+        try:
+            reg = _hand_eye(world, vision, tool, stations, settle_s)
+            break
+        except CalibrationError:
+            if attempt == attempts - 1:
+                raise
+    vision.set_extrinsics(reg.T)
+    world.command(tool, tip=home)
+    world.command(other, tip=home_other)
+    _wait(world, tool)
+    _wait(world, other)
+    return CalibrationReport(T_base_cam=reg.T, stations=len(stations), used=int(reg.used.sum()),
+                             residual_rms_m=reg.rms_m, residual_max_m=reg.max_m)
+
+
+def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float):
+    """One sweep of ``stations``: the registration of the believed pivots to the seen ones."""
     a, b = [], []
     for p in stations:
         world.command(tool, tip=p, jaw=np.radians(10))
@@ -79,13 +111,7 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
     if reg.rms_m > MAX_RESIDUAL_M:
         raise CalibrationError(f"hand-eye residual {1000 * reg.rms_m:.1f} mm RMS over {int(reg.used.sum())} stations "
                                f"(bound {1000 * MAX_RESIDUAL_M:.0f} mm): the tool tip was mis-detected")
-    vision.set_extrinsics(reg.T)
-    world.command(tool, tip=home)
-    world.command(other, tip=home_other)
-    _wait(world, tool)
-    _wait(world, other)
-    return CalibrationReport(T_base_cam=reg.T, stations=len(stations), used=int(reg.used.sum()),
-                             residual_rms_m=reg.rms_m, residual_max_m=reg.max_m)
+    return reg
 
 
 def _wait(world, tool: int, timeout_s: float = 10.0) -> None:

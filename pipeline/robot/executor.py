@@ -47,7 +47,9 @@ class ExecutorConfig:
     safe_height: float = 0.065          # ring centre above the board while carrying
     handover_xy_board: tuple = (0.0, 0.0)
     target_match_m: float = 0.015       # an object must lie this close to the surgeme's target
-    max_pose_age_s: float = 5.0          # as the vision service's bound
+    regrasp_match_m: float = 0.010      # a refreshed pose this far from the planned one is another object
+    back_off_m: float = 0.03            # after letting go, the jaws back away this far along the shaft
+    fall_radius_m: float = 0.06          # a ring dropped at the hand-over may land and bounce this far
     seated_tolerance_m: float = 0.0035   # ring centre to pole axis, seen (clearance 1.5-1.8 mm + pose error)
     max_regrasps: int = 2
     max_redrops: int = 2
@@ -206,7 +208,9 @@ class Executor:
 
     # ---------------------------------------------------------------------------- S1-S3
     def _find_peg(self, near: np.ndarray, exclude: set = frozenset()):
-        peg = self.vision.nearest("peg", near, exclude=exclude)
+        """The usable ring at rest nearest ``near`` (within ``target_match_m``), at its resting
+        height (under the blood the depth reads the surface, not the ring), or None."""
+        peg = self.vision.nearest("peg", near, exclude=exclude, resting=True)
         if peg is None or np.linalg.norm(peg.position[:2] - near[:2]) > self.cfg.target_match_m:
             return None
         return peg
@@ -218,28 +222,39 @@ class Executor:
             return self._refuse(s, "no fresh peg within 15 mm of the target", started)
         toward = self._tip(tool) - peg.position        # grasp on the side facing the tool
         pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", toward)
-        self.plan[tool] = {"track": peg.key, "toward": toward, "where": peg.position.copy()}
+        self.plan[tool] = {"track": peg.key, "toward": toward, "where": peg.position.copy(), "seen": peg}
         if not self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az):
             return self._fail(s, started, "tool did not reach the approach point", "missed_grasp")
         self.arm.command(tool, jaw=self.cfg.jaw_open)
         return self._ok(s, started)
 
-    def _grasp_once(self, tool: int) -> bool:
-        """Refresh the planned peg's pose, descend, close. False if the peg is no longer seen."""
+    def _grasp_once(self, tool: int, views: int = 3) -> bool:
+        """Refresh the planned peg's pose, descend, close. False if no usable pose of the peg
+        comes in ``views`` processed frames (after a missed grasp only a pose taken since counts)."""
         plan = self.plan[tool]
-        self._fresh_view()
-        peg = self.vision.store.get(plan["track"]) if plan["track"] is not None else None
-        if peg is None or peg.age > self.cfg.max_pose_age_s:
-            peg = self._find_peg(plan["where"])
+        peg = None
+        for _ in range(views):
+            self._fresh_view()
+            # the planned track's latest pose, if it still shows that ring at rest (with the tool
+            # hovering over it, a track may take in the jaws), else the ring at rest seen there
+            peg = self.vision.store.get(plan["track"]) if plan["track"] is not None else None
+            peg = self.vision.resting(peg) if peg is not None and self.vision.usable(peg) else None
+            if peg is None or np.linalg.norm(peg.position[:2] - plan["where"][:2]) > self.cfg.regrasp_match_m:
+                peg = self._find_peg(plan["where"])
+            if peg is None and plan.get("seen") is not None and self.vision.usable(plan["seen"]):
+                peg = plan["seen"]      # the store keeps a track's latest pose only; this one is still good
+            if peg is not None:
+                break
         if peg is None:
             return False
         pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", plan["toward"])
         self._jaw(tool, self.cfg.jaw_open)
         self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az)
+        self.vision.disturb(peg.position, self.rt.now)      # the jaws may push the ring from here on
         self._move(tool, pivot, azimuth=az)
         self._jaw(tool, self.cfg.jaw_closed)
         self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
-                               R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool))
+                               R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool), seen=None)
         return True
 
     def _align_grasp(self, s: m.Surgeme, started: float) -> Outcome:
@@ -299,7 +314,7 @@ class Executor:
 
     def _forget_seat(self, track: int | None, where: np.ndarray) -> None:
         """The ring is in the jaws: its seated pose (and any other pose at that seat) is a ghost
-        that would stay "fresh" for ``max_pose_age_s`` and be picked again."""
+        (already unusable: the grasp disturbed the seat; forgotten so that nothing lists it)."""
         if track is not None:
             self.vision.store.forget(track)
         for s in self.vision.store.all():
@@ -333,10 +348,12 @@ class Executor:
         self._jaw(other, self.cfg.jaw_closed)
         self._jaw(tool, self.cfg.jaw_open)
         centre = self._tip(tool) + h.offset
-        self._move(tool, self._tip(tool) + (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6) * 0.03)
+        self._move(tool, self._tip(tool) + (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6) * self.cfg.back_off_m)
         del self.hold[tool]
         self.together = False
         if not self._held_peg_seen(other, centre):
+            # it fell from the hand-over point: whatever it landed on may have moved
+            self.vision.disturb(centre, self.rt.now, radius_m=self.cfg.fall_radius_m)
             return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped")
         self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
         return self._ok(s, started)
@@ -352,6 +369,16 @@ class Executor:
         self._move(tool, above - self.hold[tool].offset)
         return self._ok(s, started)
 
+    def _seated_seen(self, pole_xy: np.ndarray, views: int = 3) -> bool:
+        """Is a ring seen at rest on the pole at ``pole_xy`` (board frame) in one of the next
+        ``views`` processed frames? (Under turbulent blood a seated ring misses some frames.)"""
+        for _ in range(views):
+            self._fresh_view()
+            peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])), resting=True)
+            if peg is not None and np.linalg.norm(self._board(peg.position)[:2] - pole_xy) < self.cfg.seated_tolerance_m:
+                return True
+        return False
+
     def _drop(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
         if tool not in self.plan or "pole" not in self.plan[tool]:
@@ -364,18 +391,18 @@ class Executor:
             if pole is not None:
                 pole_xy = self._board(pole.position)[:2]
             target = self._base(np.array([*pole_xy, release_z]))
+            self.vision.disturb(target, self.rt.now)
             self._move(tool, target - h.offset)
             self._jaw(tool, self.cfg.jaw_open)
-            self._move(tool, self._tip(tool) + self.up * 0.02)
+            # up and back along the shaft: from above, the jaws would hide the ring they let go
+            back = -h.offset - self.up * np.dot(-h.offset, self.up)
+            back *= self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6)
+            self._move(tool, self._tip(tool) + self.up * 0.02 + back)
             del self.hold[tool]
             self.rt.settle(1.0)
-            self._fresh_view()
-            peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])))
-            if peg is not None:
-                pb = self._board(peg.position)
-                if np.linalg.norm(pb[:2] - pole_xy) < self.cfg.seated_tolerance_m and pb[2] < self.cfg.peg_height / 2 + 0.003:
-                    self.plan.pop(tool, None)
-                    return self._ok(s, started, recoveries=attempt)
+            if self._seated_seen(pole_xy):
+                self.plan.pop(tool, None)
+                return self._ok(s, started, recoveries=attempt)
             if attempt == self.cfg.max_redrops:
                 break
             # misplaced: pick the ring up where it lies and try again

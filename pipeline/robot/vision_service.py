@@ -43,10 +43,21 @@ class VisionConfig:
     # seated rings "unseen" in ~1 of 6 grasps on held-out seeds. Rings move only when grasped.
     max_pose_age_s: float = 5.0
     static_max_age_s: float = 30.0   # ... except poles, which do not move (and hide behind the tools)
+    # ... and rings at rest on the board that no tool has touched since: a seated ring under
+    # turbulent blood goes unseen for tens of seconds, but only a tool can move it, and the
+    # robot knows where its tools went (``disturb``)
+    undisturbed_max_age_s: float = 600.0
+    rest_height_tolerance_m: float = 0.003   # ring centre this close to its resting height
+    rest_tilt_deg: float = 10.0
+    seated_axis_m: float = 0.004             # a ring centre this close to a pole's axis is on the pole
+    duplicate_m: float = 0.008               # two rings' centres are 22 mm apart or more (side by side)
+    submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
+    disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
     mask_min_iou: float = 0.3        # detector box vs segmenter instance, same class
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     min_plane_points: int = 6
+    max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     pole_height_tolerance_m: float = 0.005
 
 
@@ -76,8 +87,9 @@ def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None
 
 
 def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: np.ndarray | None = None,
-                    outlier_m: float = 0.004, iterations: int = 8) -> np.ndarray:
-    """T_cam_board (4, 4) from camera-frame points at known heights above the board.
+                    outlier_m: float = 0.004, iterations: int = 8, return_bias: bool = False):
+    """T_cam_board (4, 4) from camera-frame points at known heights above the board
+    (with ``return_bias``: (T_cam_board, the non-reference points' height bias in metres)).
 
     Each point is moved down its height along the current normal onto the board and a plane is
     fitted to those by SVD (total least squares), the normal turned to face the camera. The
@@ -125,7 +137,41 @@ def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: n
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     x /= np.linalg.norm(x)
     y = np.cross(n, x)
-    return make_transform(np.stack([x, y, n], axis=1), origin)
+    T = make_transform(np.stack([x, y, n], axis=1), origin)
+    return (T, bias) if return_bias else T
+
+
+def board_plane_from_tops(points_cam: np.ndarray, is_peg: np.ndarray, *, peg_top_m: float = 0.012,
+                          pole_top_m: float = 0.035, max_pole_bias_m: float = 0.006) -> np.ndarray:
+    """T_cam_board (4, 4) from the top points (N, 3) (camera frame, m) of seated rings
+    (``is_peg``) and poles.
+
+    Rings under the blood read the liquid's surface, not their tops (higher, by up to ~2 cm):
+    only rings whose tops sit at their height (within ``max_pole_bias_m``) above the plane of
+    the pole tops (poles stand out of the blood) are the plane's reference; the poles' own small
+    height bias (thin tops read a few mm low in depth) is then measured against them
+    (:func:`fit_board_plane`).
+
+    Raises:
+        VisionError: fewer than 3 pole tops, no ring top at its height, or a pole bias above
+            ``max_pole_bias_m`` (ring and pole tops disagree).
+    """
+    P, is_peg = np.asarray(points_cam, float), np.asarray(is_peg, bool)
+    hs = np.where(is_peg, peg_top_m, pole_top_m)
+    if (~is_peg).sum() < 3:
+        raise VisionError(f"only {int((~is_peg).sum())} pole tops with depth (need 3) to fit the board plane")
+    T_poles = fit_board_plane(P[~is_peg], hs[~is_peg])
+    n, origin = T_poles[:3, 2], T_poles[:3, 3]
+    dry = is_peg & (np.abs((P - origin) @ n - hs) <= max_pole_bias_m)
+    if not dry.any():
+        raise VisionError(f"none of {int(is_peg.sum())} ring tops reads its height above the poles' plane "
+                          "(all under the blood?): no reference for the board plane")
+    keep = ~is_peg | dry
+    T, bias = fit_board_plane(P[keep], hs[keep], reference=dry[keep], return_bias=True)
+    if abs(bias) > max_pole_bias_m:
+        raise VisionError(f"the pole tops read {1000 * bias:+.1f} mm off their height above the ring tops' plane "
+                          f"(bound {1000 * max_pole_bias_m:.0f} mm): ring tops and pole tops disagree")
+    return T
 
 
 class VisionService:
@@ -157,11 +203,12 @@ class VisionService:
         self._roi = RoiAccumulator(self.filters)
         self.config = config or VisionConfig()
         self._clock = clock or time.monotonic
-        self.store = PoseStore(max_age=self.config.static_max_age_s, clock=self._clock)
+        self.store = PoseStore(max_age=self.config.undisturbed_max_age_s, clock=self._clock)
         self.T_cam_board: np.ndarray | None = None
         self.T_base_cam: np.ndarray | None = None
         self.frames_processed = 0
         self.last: Observation | None = None
+        self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -170,10 +217,11 @@ class VisionService:
 
         self.tracker = Sort(self.tracker.config)
         self._roi = RoiAccumulator(self.filters)
-        self.store = PoseStore(max_age=self.config.static_max_age_s, clock=self._clock)
+        self.store = PoseStore(max_age=self.config.undisturbed_max_age_s, clock=self._clock)
         self.T_cam_board = self.T_base_cam = None
         self.last = None
         self.frames_processed = 0
+        self._disturbed = []
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -191,20 +239,27 @@ class VisionService:
         T_cam_board. Call with the pegs seated (the task's start)."""
         dets = self.detector.predict(frame.rgb)
         masks = self._masks(frame.rgb, dets)
+        # a seated ring's mask may take in the pole standing through its hole, whose top is
+        # 23 mm nearer the camera than the ring's: a ring's top is read outside every pole mask
+        poles = np.zeros(frame.depth.shape, bool)
+        for det, mask in zip(dets, masks):
+            if int(det[5]) == CLASS_POLE and mask is not None:
+                poles |= mask
         pts, hs = [], []
         for det, mask in zip(dets, masks):
             cls = int(det[5])
             if cls not in (CLASS_PEG, CLASS_POLE) or mask is None:
                 continue
-            p = _top_point(mask, frame.depth, frame.camera)
+            p = _top_point(mask & ~poles if cls == CLASS_PEG else mask, frame.depth, frame.camera)
             if p is not None:
                 pts.append(p)
                 hs.append(self.config.peg_top_m if cls == CLASS_PEG else self.config.pole_top_m)
         if len(pts) < self.config.min_plane_points:
             raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
                               "to fit the board plane")
-        hs = np.array(hs)
-        self.T_cam_board = fit_board_plane(np.array(pts), hs, reference=hs == self.config.peg_top_m)
+        self.T_cam_board = board_plane_from_tops(np.array(pts), np.array(hs) == self.config.peg_top_m,
+                                                 peg_top_m=self.config.peg_top_m, pole_top_m=self.config.pole_top_m,
+                                                 max_pole_bias_m=self.config.max_pole_bias_m)
         return self.T_cam_board
 
     # ---------------------------------------------------------------------------- per frame
@@ -298,14 +353,70 @@ class VisionService:
                 if int(c) == cls and det >= 0 and x1 - margin_px <= u <= x2 + margin_px
                 and y1 - margin_px <= v <= y2 + margin_px}
 
-    def _fresh(self, category: str) -> list[StoredPose]:
-        """Poses of ``category`` young enough to act on (poles: ``static_max_age_s``)."""
-        bound = self.config.static_max_age_s if category == "pole" else self.config.max_pose_age_s
-        return [s for s in self.store.all() if s.pose.category == category and s.age <= bound]
+    def disturb(self, p_base: np.ndarray, t: float, *, radius_m: float | None = None) -> None:
+        """A tool acted at ``p_base`` (base frame) at world time ``t`` (a grasp, a release, a
+        drop): peg poses within ``radius_m`` (x-y) taken before ``t`` no longer say where a ring is."""
+        r = self.config.disturb_radius_m if radius_m is None else float(radius_m)
+        self._disturbed.append((np.asarray(p_base, float)[:2].copy(), float(t), r))
 
-    def nearest(self, category: str, p_base: np.ndarray, *, exclude: set[int] = frozenset()) -> StoredPose | None:
-        """The fresh pose of ``category`` nearest (in x, y) to ``p_base``, or None."""
+    def resting(self, s: StoredPose) -> StoredPose | None:
+        """``s`` as a ring at rest, its centre at the resting height (base frame), or None.
+
+        At rest: lying flat on the board (centre within ``rest_height_tolerance_m`` of half a
+        ring's height), or flat on a pole's axis (within ``seated_axis_m``) reading up to
+        ``submerged_max_m`` higher: depth sees the blood's surface over a ring under it, and a
+        ring on a pole that no tool holds has slid down it.
+        """
+        if s.pose.category != "peg":
+            return None
+        T = self.T_base_board
+        up = T[:3, 2]
+        z = float(up @ (s.position - T[:3, 3]))
+        rest = self.config.peg_top_m / 2
+        if float(up @ s.pose.rotation[:, 2]) < math.cos(math.radians(self.config.rest_tilt_deg)):
+            return None
+        if abs(z - rest) > self.config.rest_height_tolerance_m:
+            on_pole = any(np.linalg.norm(q.position[:2] - s.position[:2]) <= self.config.seated_axis_m
+                          for q in self.store.all() if q.pose.category == "pole" and self.usable(q))
+            if not (on_pole and rest < z <= rest + self.config.submerged_max_m):
+                return None
+        pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
+        return dataclasses.replace(s, pose=pose)
+
+    def usable(self, s: StoredPose) -> bool:
+        """May the robot act on ``s``? Poles: ``static_max_age_s``. Pegs: not taken before a tool
+        acted near them, and either younger than ``max_pose_age_s`` or at rest on the board
+        (``undisturbed_max_age_s``): a ring nobody touched is where it was last seen."""
+        age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
+        if s.pose.category == "pole":
+            return age <= self.config.static_max_age_s
+        if s.pose.category == "peg" and any(s.pose.timestamp < t and np.linalg.norm(s.position[:2] - xy) < r
+                                            for xy, t, r in self._disturbed):
+            return False
+        if age <= self.config.max_pose_age_s:
+            return True
+        return s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s and self.resting(s) is not None
+
+    def _fresh(self, category: str) -> list[StoredPose]:
+        """Poses of ``category`` the robot may act on (:meth:`usable`). Pegs: one per ring, the
+        newest (a track lost under the blood and found again leaves its old id's pose behind;
+        two rings' centres cannot lie within ``duplicate_m``)."""
+        usable = [s for s in self.store.all() if s.pose.category == category and self.usable(s)]
+        if category != "peg":
+            return usable
+        kept: list[StoredPose] = []
+        for s in sorted(usable, key=lambda s: -s.pose.timestamp):
+            if all(np.linalg.norm(s.position[:2] - k.position[:2]) > self.config.duplicate_m for k in kept):
+                kept.append(s)
+        return sorted(kept, key=lambda s: s.key if s.key is not None else -1)
+
+    def nearest(self, category: str, p_base: np.ndarray, *, exclude: set[int] = frozenset(),
+                resting: bool = False) -> StoredPose | None:
+        """The usable pose of ``category`` nearest (in x, y) to ``p_base``, or None. With
+        ``resting``: only rings at rest, at their resting height (:meth:`resting`)."""
         cands = [s for s in self._fresh(category) if s.key not in exclude]
+        if resting:
+            cands = [r for r in map(self.resting, cands) if r is not None]
         if not cands:
             return None
         p = np.asarray(p_base, float)
@@ -322,10 +433,12 @@ class VisionService:
         return min(free, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
 
     def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = ()) -> dict:
-        """``RobotSession.feedback_datagram`` fields of the current view (fresh poses only)."""
+        """``RobotSession.feedback_datagram`` fields of the current view (usable poses only; rings
+        at rest reported at their resting height)."""
         objects = []
         for category in ("peg", "pole", "tool"):
             for s in self._fresh(category)[:m.MAX_OBJECTS - len(objects)]:
+                s = (self.resting(s) or s) if category == "peg" else s     # rings at rest at their height
                 yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan
                 objects.append(m.FeedbackObject(track_id=int(s.key or 0), category=category,
                                                 position=tuple(float(v) for v in s.position),
