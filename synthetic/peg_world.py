@@ -83,6 +83,7 @@ class _Tool:
     target_azimuth: float
     target_jaw: float
     holding: set = field(default_factory=set)
+    rotation_cache: tuple | None = None     # (key, R, quaternion): see PegWorld._tool_rotation_world
 
 
 @dataclass(frozen=True)
@@ -308,6 +309,9 @@ class PegWorld:
             self.time += dt
 
     def _move(self, k: int, t: _Tool, dt: float) -> None:
+        if (t.jaw == t.target_jaw and t.azimuth == t.target_azimuth and not t.vel.any()
+                and np.array_equal(t.pos, t.target)):
+            return                      # at rest where it was sent: this step would change nothing
         lim = self.world.limits
         err = t.target - t.pos
         dist = float(np.linalg.norm(err))
@@ -330,19 +334,28 @@ class PegWorld:
         elif before <= lim.open_above < t.jaw:
             self._release(k)
 
+    def _tool_rotation_world(self, t: _Tool) -> tuple[np.ndarray, np.ndarray]:
+        """(R (3, 3), quaternion (4,)) of a tool's shaft in the world. Cached per tool on its
+        azimuth and the base pose: a tool turns far less often than the physics steps."""
+        key = (t.azimuth, self.T_world_base.tobytes())
+        if t.rotation_cache is None or t.rotation_cache[0] != key:
+            R = self.T_world_base[:3, :3] @ tool_rotation(t.azimuth, self.world.limits.elevation, 0.0)
+            t.rotation_cache = (key, R, matrix_to_quat(R))
+        return t.rotation_cache[1], t.rotation_cache[2]
+
     def _tool_pose_world(self, t: _Tool) -> tuple[np.ndarray, np.ndarray]:
-        R_base = tool_rotation(t.azimuth, self.world.limits.elevation, 0.0)
-        R = self.T_world_base[:3, :3] @ R_base
+        R = self._tool_rotation_world(t)[0]
         p = self.T_world_base[:3, :3] @ t.pos + self.T_world_base[:3, 3] + self.bias_world
-        return p, R
+        return p, R.copy()
 
     def _sync_tools(self) -> None:
         d = self.scene.data
         for k, t in enumerate(self._tools):
-            p, R = self._tool_pose_world(t)
+            R, quat = self._tool_rotation_world(t)
+            p = self.T_world_base[:3, :3] @ t.pos + self.T_world_base[:3, 3] + self.bias_world
             mocap = self.scene._tool_mocap[k]
             d.mocap_pos[mocap] = p
-            d.mocap_quat[mocap] = matrix_to_quat(R)
+            d.mocap_quat[mocap] = quat
             st = self._state.tools[k]
             st.tip, st.rotation, st.jaw_open = p, R, t.jaw
 

@@ -50,7 +50,9 @@ class ExecutorConfig:
     regrasp_match_m: float = 0.010      # a refreshed pose this far from the planned one is another object
     back_off_m: float = 0.03            # after letting go, the jaws back away this far along the shaft
     fall_radius_m: float = 0.06          # a ring dropped at the hand-over may land and bounce this far
-    seated_tolerance_m: float = 0.0035   # ring centre to pole axis, seen (clearance 1.5-1.8 mm + pose error)
+    # ring centre to pole axis, seen. A flat ring at rest that near a pole can only be on it (off
+    # it, the pole would stand in its wall: 13.5 mm or more); the clearance is 2.5 mm, pose error ~2 mm
+    seated_tolerance_m: float = 0.006
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -129,11 +131,16 @@ class Executor:
 
     # ---------------------------------------------------------------------------- motion
     def _move(self, tool: int, tip: np.ndarray, *, azimuth: float | None = None, timeout_s: float = 6.0) -> bool:
-        self.arm.command(tool, tip=np.asarray(tip, float), azimuth=azimuth)
+        return self._move_both({tool: (tip, azimuth)}, timeout_s)
+
+    def _move_both(self, targets: dict[int, tuple[np.ndarray, float | None]], timeout_s: float = 6.0) -> bool:
+        """Move several tools at once ({tool: (tip, azimuth or None)}); True when all arrived."""
+        for tool, (tip, az) in targets.items():
+            self.arm.command(tool, tip=np.asarray(tip, float), azimuth=az)
         end = self.rt.now + timeout_s
         while self.rt.now < end:
             self.rt.advance(self.rt.tick_s)
-            if self.arm.tool_reading(tool)[3]:
+            if all(self.arm.tool_reading(t)[3] for t in targets):
                 return True
         return False
 
@@ -329,13 +336,11 @@ class Executor:
     def _bring_together(self, s: m.Surgeme, started: float) -> Outcome:
         tool, other = s.params.arm, 1 - s.params.arm
         h = self.hold[tool]
-        meet = self._handover_point()
-        self._move(tool, meet - h.offset)
-        centre = self._tip(tool) + h.offset
-        toward = self._tip(other) - centre
-        pivot, az, _ = self._grip(centre, h.R_peg, h.shape, toward)
+        meet = self._handover_point()                   # the held ring's centre once there
+        pivot, az, _ = self._grip(meet, h.R_peg, h.shape, self._tip(other) - meet)
         self.arm.command(other, jaw=self.cfg.jaw_open)
-        self._move(other, pivot + self.up * self.cfg.approach_height, azimuth=az)
+        # both tools at once: the partner's approach point is known before the holder arrives
+        self._move_both({tool: (meet - h.offset, None), other: (pivot + self.up * self.cfg.approach_height, az)})
         self.plan[other] = {"pivot": pivot, "az": az}
         self.together = True
         return self._ok(s, started)
@@ -369,7 +374,7 @@ class Executor:
         self._move(tool, above - self.hold[tool].offset)
         return self._ok(s, started)
 
-    def _seated_seen(self, pole_xy: np.ndarray, views: int = 3) -> bool:
+    def _seated_seen(self, pole_xy: np.ndarray, views: int = 5) -> bool:
         """Is a ring seen at rest on the pole at ``pole_xy`` (board frame) in one of the next
         ``views`` processed frames? (Under turbulent blood a seated ring misses some frames.)"""
         for _ in range(views):

@@ -49,7 +49,7 @@ class VisionConfig:
     undisturbed_max_age_s: float = 600.0
     rest_height_tolerance_m: float = 0.003   # ring centre this close to its resting height
     rest_tilt_deg: float = 10.0
-    seated_axis_m: float = 0.004             # a ring centre this close to a pole's axis is on the pole
+    seated_axis_m: float = 0.006             # a flat ring centre this close to a pole's axis is on the pole
     duplicate_m: float = 0.008               # two rings' centres are 22 mm apart or more (side by side)
     submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
