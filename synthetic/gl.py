@@ -30,8 +30,23 @@ def load_mujoco() -> ModuleType:
     return mujoco
 
 
+def _load_llvm_users_first() -> None:
+    """Load triton (torch's compiler, which bundles its own LLVM) before Mesa does.
+
+    Mesa's software rasteriser loads the system LLVM when the first context is made; if triton
+    is imported after that in the same process (torch imports it on the first optimizer, via
+    torch._dynamo), the two LLVMs clash and the process segfaults. Loaded first, both work.
+    Costs ~0.4 s once; nothing if triton is not installed.
+    """
+    try:
+        import triton  # noqa: F401
+    except Exception:  # noqa: BLE001 - absent or broken: nothing to protect
+        pass
+
+
 def make_gl_context(width: int, height: int):
     """A current offscreen GL context of at least ``width`` x ``height`` pixels."""
+    _load_llvm_users_first()
     mujoco = load_mujoco()
     backend = os.environ.get("MUJOCO_GL", "egl")
     if backend not in ("egl", "osmesa", "glfw"):

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from common.files import atomic_write_json
-from pipeline.cli import loop
+from pipeline.cli import loop, recognition
 from tracking.mot import MotFormatError, read_mot
 
 
@@ -249,3 +249,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     for add in _SUBCOMMANDS:
         add(eval_sub)
     loop.register_eval(eval_sub)
+    recognition.register_eval(eval_sub)

@@ -7,6 +7,8 @@ import re
 import sys
 from pathlib import Path
 
+from pipeline.cli import recognition
+
 
 def _size(text: str) -> tuple[int, int]:
     m = re.fullmatch(r"\s*(-?\d+)\s*[xX]\s*(-?\d+)\s*", text)
@@ -53,6 +55,7 @@ def register(sub) -> None:
     p.add_argument("--config", type=Path, default=None, help="generator YAML (default synthetic/peg.yaml); keys left out keep the built-in defaults")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+    recognition.register_generate(scenes)
 
 
 def run(args: argparse.Namespace) -> int:

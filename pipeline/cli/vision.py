@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from pipeline.cli import recognition
+
 
 def register(sub) -> None:
     train = sub.add_parser("train", help="train the vision models on a generated dataset",
@@ -55,6 +57,7 @@ def register(sub) -> None:
     s.add_argument("--install", action="store_true", help="copy the weights to vision/weights/ (the default)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=run_train_segmenter)
+    recognition.register_train(models)
 
     d = sub.add_parser("detect", help="detect pegs, poles and tools in images",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter,

@@ -105,3 +105,122 @@ def record_trial(seed: int, subject: Subject, *, cap_s: float = 300.0) -> Kinema
     t, x, y = features_of(human.kinematics, w.world.limits.elevation)
     segs = [(int(s.label), int(s.arm), float(s.start), float(now if s.end is None else s.end)) for s in human.segments]
     return KinematicsTrial(t=t, x=x, y=y, subject=subject, seed=int(seed), completed=bool(human.done), segments=segs)
+
+
+class KinematicsDatasetError(RuntimeError):
+    """A kinematics folder is missing, incomplete or not ours; the message says which."""
+
+
+def trial_seed(seed: int, split: str, subject: int, trial: int) -> int:
+    """The replica layout seed of one trial (distinct per split, subject and trial)."""
+    ss = np.random.SeedSequence([int(seed), ("train", "eval").index(split), int(subject), int(trial), 0x4B545331])
+    return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def write_trial(folder: Path, name: str, trial: KinematicsTrial) -> None:
+    """``folder/trials/name.npz`` (written under a temporary name, then renamed)."""
+    d = Path(folder) / "trials"
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{name}.tmp.npz"
+    np.savez_compressed(tmp, t=trial.t, x=trial.x, y=trial.y, seed=np.int64(trial.seed),
+                        subject=np.array(json.dumps(trial.subject.to_dict())),
+                        segments=np.array(trial.segments, dtype=np.float64).reshape(-1, 4))
+    tmp.replace(d / f"{name}.npz")
+
+
+def write_index(folder: Path, entries: list[dict], meta: dict) -> None:
+    atomic_write_json(Path(folder) / "index.json", {"format": FORMAT, "features": list(FEATURES),
+                                                     "labels": {"0": "none", **{str(int(k)): k.name for k in _labels()}},
+                                                     "tick_s": TICK_S, **meta, "trials": entries})
+
+
+def _labels():
+    from pipeline.link.messages import SurgemeLabel
+
+    return list(SurgemeLabel)
+
+
+@dataclass
+class LoadedTrial:
+    name: str
+    subject: str
+    split: str
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    segments: np.ndarray      # (S, 4): label, arm, start s, end s
+
+
+def load_dataset(folder: Path) -> tuple[dict, list[LoadedTrial]]:
+    """(index, trials) of a kinematics folder written by ``asap generate kinematics``.
+
+    Raises:
+        KinematicsDatasetError: no ``index.json`` (absent or incomplete), another format, or a
+            trial file missing or malformed.
+    """
+    folder = Path(folder)
+    path = folder / "index.json"
+    if not path.is_file():
+        raise KinematicsDatasetError(f"{folder} has no index.json: not a kinematics dataset (or its run did not finish)")
+    try:
+        index = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise KinematicsDatasetError(f"{path} is not readable JSON: {exc}") from None
+    if index.get("format") != FORMAT:
+        raise KinematicsDatasetError(f"{path}: format {index.get('format')!r}, expected {FORMAT!r}")
+    trials = []
+    for e in index.get("trials", []):
+        f = folder / e["file"]
+        try:
+            with np.load(f) as z:
+                x, y, t, segs = z["x"], z["y"], z["t"], z["segments"]
+        except (OSError, KeyError, ValueError) as exc:
+            raise KinematicsDatasetError(f"{f}: cannot read trial ({exc})") from None
+        if x.ndim != 2 or x.shape[1] != len(FEATURES) or len(y) != len(x) or len(t) != len(x):
+            raise KinematicsDatasetError(f"{f}: shapes x {x.shape}, y {y.shape}, t {t.shape} do not match the format")
+        trials.append(LoadedTrial(name=Path(e["file"]).stem, subject=e["subject"], split=e["split"], t=t, x=x, y=y,
+                                  segments=segs))
+    if not trials:
+        raise KinematicsDatasetError(f"{path} lists no trials")
+    return index, trials
+
+
+def _record_and_write(job: tuple) -> dict:
+    out, seed, split, s, k, cap_s = job
+    subject = draw_subject(seed, s, split)
+    ts = trial_seed(seed, split, s, k)
+    trial = record_trial(ts, subject, cap_s=cap_s)
+    name = f"{split}-s{s:02d}-t{k:03d}"
+    write_trial(out, name, trial)
+    return {"file": f"trials/{name}.npz", "subject": subject.name, "subject_index": s, "split": split, "seed": ts,
+            "frames": int(len(trial.t)), "duration_s": float(trial.t[-1]) if len(trial.t) else 0.0,
+            "completed": trial.completed}
+
+
+def generate_dataset(out: Path, *, subjects: int, trials: int, split: str, seed: int, cap_s: float = 300.0,
+                     workers: int = 1, progress=None) -> dict:
+    """Record ``trials`` trials of each of ``subjects`` subjects of ``split``; returns the index.
+
+    Trial files are written as they finish; ``index.json`` last (the folder is a dataset only
+    once it exists). Every trial depends only on (seed, split, subject, trial): ``workers``
+    processes give the same files. ``progress``: optional callable(done, total) per trial.
+    """
+    jobs = [(Path(out), int(seed), split, s, k, float(cap_s)) for s in range(subjects) for k in range(trials)]
+    entries: list[dict] = []
+    if workers <= 1:
+        for job in jobs:
+            entries.append(_record_and_write(job))
+            if progress is not None:
+                progress(len(entries), len(jobs))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for e in pool.imap(_record_and_write, jobs):
+                entries.append(e)
+                if progress is not None:
+                    progress(len(entries), len(jobs))
+    meta = {"task": "peg", "seed": int(seed), "split": split, "subjects": int(subjects), "trials_per_subject": int(trials),
+            "cap_s": float(cap_s)}
+    write_index(out, entries, meta)
+    return {**meta, "trials": entries}

@@ -399,10 +399,11 @@ class Executor:
             self.vision.disturb(target, self.rt.now)
             self._move(tool, target - h.offset)
             self._jaw(tool, self.cfg.jaw_open)
-            # up and back along the shaft: from above, the jaws would hide the ring they let go
+            # straight up out of the ring (moving sideways, the open jaws would drag it off the
+            # pole), then back along the shaft: from above, the jaws would hide it from the camera
+            self._move(tool, self._tip(tool) + self.up * 0.02)
             back = -h.offset - self.up * np.dot(-h.offset, self.up)
-            back *= self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6)
-            self._move(tool, self._tip(tool) + self.up * 0.02 + back)
+            self._move(tool, self._tip(tool) + back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6))
             del self.hold[tool]
             self.rt.settle(1.0)
             if self._seated_seen(pole_xy):
