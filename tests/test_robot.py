@@ -141,6 +141,23 @@ def test_an_undisturbed_ring_at_rest_keeps_its_pose_until_a_tool_acts_near_it():
     assert vision.nearest("peg", np.array([0.1, 0.0, 0.0])).key == 3
 
 
+def test_a_spoilt_later_pose_of_a_ring_at_rest_does_not_hide_it():
+    from pipeline.robot.vision_service import Observation
+
+    _, vision = _executor(now=20.0)
+    seated = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                        confidence=0.9, timestamp=10.0, shape="hex", track_id=3)
+    spoilt = dataclasses.replace(seated, position=np.array([0.205, 0.0, 0.05]), timestamp=19.0)   # the jaws above it
+    for pose in (seated, spoilt):
+        vision.commit(Observation(frame_time=pose.timestamp, poses=[pose], compute_s=0.0, detections=1,
+                                  tracks=np.zeros((0, 8))))
+    assert vision.store.get(3).position[2] == 0.05                  # the store holds the latest
+    found = vision.nearest("peg", np.array([0.2, 0.0, 0.0]), resting=True)
+    assert found is not None and found.position[2] == 0.006
+    vision.disturb(np.array([0.2, 0.0, 0.0]), 19.5)                 # a grasp there: both are past
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])) is None
+
+
 def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     _, vision = _executor(now=100.0)
     vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),

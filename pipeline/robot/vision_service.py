@@ -209,6 +209,7 @@ class VisionService:
         self.frames_processed = 0
         self.last: Observation | None = None
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
+        self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its last pose at rest
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -222,6 +223,7 @@ class VisionService:
         self.last = None
         self.frames_processed = 0
         self._disturbed = []
+        self._at_rest = {}
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -272,6 +274,14 @@ class VisionService:
         """Publish ``obs``'s poses to the store (when the result would exist on the world clock)."""
         if self.T_base_cam is not None:
             self.store.update_many(obs.poses)
+            # the store keeps a track's latest pose; a ring at rest keeps its last resting pose
+            # here too, for when a later frame's pose of that track is spoilt (a tool hovering
+            # over it, the blood): only a tool can move it (``disturb``)
+            for pose in obs.poses:
+                if pose.category == "peg" and pose.track_id is not None and pose.valid:
+                    sp = StoredPose(pose=pose, key=pose.track_id, age=0.0, stale=False)
+                    if self.resting(sp) is not None:
+                        self._at_rest[pose.track_id] = pose
         self.last = obs
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
@@ -398,14 +408,20 @@ class VisionService:
         return s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s and self.resting(s) is not None
 
     def _fresh(self, category: str) -> list[StoredPose]:
-        """Poses of ``category`` the robot may act on (:meth:`usable`). Pegs: one per ring, the
-        newest (a track lost under the blood and found again leaves its old id's pose behind;
-        two rings' centres cannot lie within ``duplicate_m``)."""
+        """Poses of ``category`` the robot may act on (:meth:`usable`). Pegs: the tracks' latest
+        poses and their last poses at rest, one per ring (a track lost under the blood and found
+        again leaves its old id's pose behind; two rings' centres cannot lie within
+        ``duplicate_m``): at rest first, then the newest."""
         usable = [s for s in self.store.all() if s.pose.category == category and self.usable(s)]
         if category != "peg":
             return usable
+        now = self._clock()
+        usable += [s for s in (StoredPose(pose=p, key=k, age=max(0.0, now - p.timestamp), stale=False)
+                               for k, p in self._at_rest.items()) if self.usable(s)]
         kept: list[StoredPose] = []
-        for s in sorted(usable, key=lambda s: -s.pose.timestamp):
+        # a usable pose at rest wins over a newer one that is not (no tool acted there since, so
+        # the newer one is spoilt), then the newest
+        for s in sorted(usable, key=lambda s: (self.resting(s) is None, -s.pose.timestamp)):
             if all(np.linalg.norm(s.position[:2] - k.position[:2]) > self.config.duplicate_m for k in kept):
                 kept.append(s)
         return sorted(kept, key=lambda s: s.key if s.key is not None else -1)
