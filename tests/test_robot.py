@@ -158,6 +158,26 @@ def test_a_spoilt_later_pose_of_a_ring_at_rest_does_not_hide_it():
     assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])) is None
 
 
+def test_the_pole_layout_is_placed_on_the_poles_seen_despite_misses_and_a_ghost():
+    from synthetic import mjcf
+    from synthetic.config import GeneratorConfig
+
+    _, vision = _executor(now=10.0)
+    nominal = mjcf.pole_positions(GeneratorConfig())
+    R = rotation_about_z(0.7)[:2, :2]
+    true = nominal @ R.T + np.array([0.2, -0.01])
+    rng = np.random.default_rng(3)
+    seen = [*true[[0, 1, 3, 4, 6, 8, 9, 10, 11]] + rng.normal(0, 0.0005, (9, 2)), np.array([0.25, 0.04])]   # 3 missed, 1 ghost
+    for k, xy in enumerate(seen):
+        vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*xy, 0.0175]), rotation=np.eye(3),
+                                       confidence=0.9, timestamp=9.0, track_id=50 + k))
+    report = vision.fit_pole_layout(nominal)
+    assert report["used"] and report["matched"] == 9 and report["rms_mm"] < 1.0
+    poles = np.array([p.position[:2] for p in vision.free_poles()])
+    assert len(poles) == 12
+    assert np.linalg.norm(poles[:, None] - true[None], axis=2).min(axis=1).max() < 0.0006   # all twelve, the ghost gone
+
+
 def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     _, vision = _executor(now=100.0)
     vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),

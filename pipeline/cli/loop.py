@@ -25,9 +25,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", type=float, default=0.0, help="datagram loss probability (feedback, video, commands)")
     p.add_argument("--outage", action="append", default=[], metavar="T:D",
                    help="link outage starting T s after the trial starts, lasting D s (repeatable)")
-    p.add_argument("--recogniser", choices=("perfect", "live"), default="perfect",
-                   help="scripted recogniser: perfect labels, or the paper's live figures (70 %% accuracy, "
-                        "sent at 49 %% of the surgeme)")
+    p.add_argument("--recogniser", choices=("perfect", "live", "lstm"), default="perfect",
+                   help="perfect: scripted true labels; live: scripted at the paper's live figures (70 %% "
+                        "accuracy, sent at 49 %% of the surgeme); lstm: the learned frame-wise recogniser")
+    p.add_argument("--recogniser-weights", type=Path, default=None,
+                   help="with --recogniser lstm: weights file (default: the shipped ones)")
     p.add_argument("--cap", type=float, default=300.0, help="world seconds allowed per trial")
     p.add_argument("--transfers", type=int, default=6, help="rings to transfer (6: the FLS task; fewer: a short trial)")
     p.add_argument("--vision-latency", type=float, default=None,
@@ -75,6 +77,7 @@ def _config(args, mode: str, delay: float):
         outages.append((start, dur))
     return LoopConfig(mode=mode, delay_s=delay, jitter_s=args.jitter, loss=args.loss, outages=tuple(outages),
                       turbulence=args.turbulence, cap_s=args.cap, recogniser=args.recogniser,
+                      recogniser_weights=None if args.recogniser_weights is None else str(args.recogniser_weights),
                       vision_latency_s=args.vision_latency, transfers=args.transfers)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pipeline.cli.loop import _check_out, _command, _fail
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "recognition" / "weights" / "recogniser.pt"
+from pipeline.recognition.paths import DEFAULT_WEIGHTS
 
 
 def register_generate(scenes) -> None:

@@ -25,15 +25,16 @@ from pipeline.link.simlink import SimulatedLink
 from pipeline.loop.robot_side import RobotSide
 from pipeline.loop.trial import LoopConfig, TrialResult, encoded_rgbd_bytes, seated_on_targets
 from pipeline.operator.human import HumanOperator
-from pipeline.operator.recognition import ScriptedRecogniser
+from pipeline.operator.recognition import LearnedRecogniser, ScriptedRecogniser
 from pipeline.operator.replica import Replica
 from pipeline.operator.station import OperatorStation
 from pipeline.operator.subjects import Subject
 from pipeline.robot.calibrate import CalibrationError
 from pipeline.robot.executor import Executor
-from pipeline.robot.run import calibrate_for_trial
+from pipeline.robot.run import calibrate_for_trial, place_pole_layout
 from pipeline.robot.runtime import RobotRuntime
 from pipeline.robot.vision_service import VisionError
+from pipeline.recognition.paths import DEFAULT_WEIGHTS
 
 
 def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subject, replica: Replica | None = None,
@@ -69,12 +70,16 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
     rt = RobotRuntime(world, vision, latency_s=cfg.vision_latency_s, on_frame=first_frame)
     ex = Executor(world, rt, vision)
     rt.advance(3.0)
+    place_pole_layout(world, vision)
     robot = RobotSide(world, rt, vision, ex)
     key = LinkKey(bytes(rng.integers(0, 256, 32, dtype=np.uint8)))
     t_start = world.time
     link = SimulatedLink(OperatorSession(key), RobotSession(key), cfg.link_model(t_start), link_rng, start=t_start)
     replica = replica or Replica()
-    recogniser = ScriptedRecogniser.preset(cfg.recogniser, rec_rng)
+    if cfg.recogniser == "lstm":
+        recogniser = LearnedRecogniser(cfg.recogniser_weights or DEFAULT_WEIGHTS, elevation=world.world.limits.elevation)
+    else:
+        recogniser = ScriptedRecogniser.preset(cfg.recogniser, rec_rng)
     station = OperatorStation(replica, lambda targets: HumanOperator(subject, human_rng, targets, goal=cfg.transfers), recogniser,
                               send_surgeme=link.send_surgeme, send_reset=link.send_reset, divergence_m=cfg.divergence_m)
     replica_err: list[float] = []

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -32,7 +33,8 @@ class LoopConfig:
     outages: tuple = ()                # ((start_s, duration_s), ...) after the first motion
     turbulence: float = 1.0
     cap_s: float = 300.0
-    recogniser: str = "perfect"        # scripted recogniser preset (ASAP)
+    recogniser: str = "perfect"        # ASAP: a scripted preset ("perfect", "live") or "lstm" (learned)
+    recogniser_weights: str | None = None   # with "lstm": weights file (default: the shipped ones)
     feedback_hz: float = 10.0          # robot -> operator views (ASAP)
     video_hz: float = 10.0             # remote video frames rendered and sent (teleoperation)
     command_hz: float = 50.0           # teleoperation motion commands
@@ -44,6 +46,14 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.recogniser not in ("perfect", "live", "lstm"):
+            raise ValueError(f"recogniser must be perfect, live or lstm, got {self.recogniser!r}")
+        if self.recogniser == "lstm":
+            from pipeline.recognition.paths import DEFAULT_WEIGHTS
+
+            w = Path(self.recogniser_weights) if self.recogniser_weights else DEFAULT_WEIGHTS
+            if not w.is_file():
+                raise ValueError(f"recogniser weights {w} not found (train them with `asap train recogniser`)")
         for name in ("delay_s", "jitter_s"):
             v = getattr(self, name)
             if not 0.0 <= v <= 30.0:

@@ -50,8 +50,37 @@ PRESETS = {"perfect": (1.0, 0.49, None), "live": (0.70, 0.49, 0.80)}
 
 
 class Recogniser(Protocol):
-    def update(self, now: float, segment: Segment | None) -> tuple[SurgemeLabel | None, float]:
-        """(label, confidence in [0, 1]) at ``now``; ``segment`` is the truth (scripted only)."""
+    def update(self, now: float, segment: Segment | None, kinematics: tuple | None = None) -> tuple[SurgemeLabel | None, float]:
+        """(label, confidence in [0, 1]) at ``now``; ``segment`` is the truth (scripted only);
+        ``kinematics`` the master's latest sample (``HumanOperator.kinematics`` row: t, per arm
+        x y z azimuth jaw, label; a learned recogniser reads it, never the label)."""
+
+
+class LearnedRecogniser:
+    """The frame-wise LSTM (:mod:`pipeline.recognition.model`) on the master's samples, live:
+    one LSTM step per sample; the most probable surgeme and its probability (None between
+    surgemes). The truth (``segment``, the row's label) is never read.
+
+    Args:
+        weights: a recogniser weights file (``asap train recogniser``).
+        elevation: the tools' shaft elevation (rad), for the orientation features.
+    """
+
+    def __init__(self, weights, *, elevation: float) -> None:
+        from pipeline.recognition.model import Recogniser as Model
+
+        self.stream = Model.load(weights).stream()
+        self.elevation = float(elevation)
+
+    def update(self, now: float, segment: Segment | None, kinematics: tuple | None = None) -> tuple[SurgemeLabel | None, float]:
+        from pipeline.recognition.kinematics import features_of
+
+        if kinematics is None:
+            return None, 0.0
+        _, x, _ = features_of([kinematics], self.elevation)
+        p = self.stream.push(x[0])
+        c = int(np.argmax(p))
+        return (SurgemeLabel(c) if c > 0 else None), float(p[c])
 
 
 class ScriptedRecogniser:
@@ -78,7 +107,7 @@ class ScriptedRecogniser:
         acc, h, corr = PRESETS[name]
         return cls(rng, accuracy=acc, history_fraction=h, correct_at=corr)
 
-    def update(self, now: float, segment: Segment | None) -> tuple[SurgemeLabel | None, float]:
+    def update(self, now: float, segment: Segment | None, kinematics: tuple | None = None) -> tuple[SurgemeLabel | None, float]:
         if segment is None:
             return None, 0.0
         if segment.index not in self._plan:

@@ -103,7 +103,7 @@ class OperatorStation:
             self.replica.command(k, tip, az, jaw)
         self.sender.observe(now, scene)
         if self.state == "working" and not h.waiting:
-            label, conf = self.recogniser.update(now, h.current)
+            label, conf = self.recogniser.update(now, h.current, h.kinematics[-1])
             self.sender.update(now, label, conf, h.current, scene)
         if self.state in ("resetting", "done") or (h.done and self.state == "working"):
             self.stats.wait_s += self.tick_s

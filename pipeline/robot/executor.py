@@ -273,17 +273,29 @@ class Executor:
                        views: int = 3) -> bool:
         """Is the ring in ``tool``'s jaws? In one of the next ``views`` processed frames, a peg
         box covers the image of where the held ring should be and, given ``origin`` (where it
-        sat), no *other* peg box still covers the image of that seat."""
+        sat), no *other* peg box still covers the image of that seat, and the box is not the
+        seated ring itself (seen from the camera's slant, a point above and beside a seat can
+        fall inside the seated ring's box: a track whose pose in that frame is at rest on the
+        seat is the ring left behind)."""
         for _ in range(views):
+            t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
+            if origin is not None:
+                held = {k for k in held if not self._seated_at(k, origin, since=t_view)}
             if not held:
                 continue
             if origin is not None and self.vision.tracks_covering("peg", origin) - held:
                 return False
             return True
         return False
+
+    def _seated_at(self, track: int, origin: np.ndarray, *, since: float) -> bool:
+        """Does ``track``'s pose, taken after ``since``, show a ring at rest on the seat ``origin``?"""
+        s = self.vision.store.get(track)
+        r = self.vision.resting(s) if s is not None and s.pose.timestamp > since else None
+        return r is not None and float(np.linalg.norm(r.position[:2] - np.asarray(origin)[:2])) < self.cfg.seated_tolerance_m
 
     def _lift(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
@@ -320,13 +332,9 @@ class Executor:
         return True
 
     def _forget_seat(self, track: int | None, where: np.ndarray) -> None:
-        """The ring is in the jaws: its seated pose (and any other pose at that seat) is a ghost
-        (already unusable: the grasp disturbed the seat; forgotten so that nothing lists it)."""
-        if track is not None:
-            self.vision.store.forget(track)
-        for s in self.vision.store.all():
-            if s.pose.category == "peg" and s.key is not None and np.linalg.norm(s.position[:2] - where[:2]) < 0.006:
-                self.vision.store.forget(s.key)
+        """The ring is in the jaws: every pose of it at its seat is a ghost, including those of
+        frames taken between the grasp's start and the lift (the ring still sat there)."""
+        self.vision.forget_ring(track, where, self.rt.now)
 
     # ---------------------------------------------------------------------------- S4-S5
     def _handover_point(self) -> np.ndarray:

@@ -3,8 +3,9 @@
 Per trial: reset the world (seed + trial), calibrate in the world (board plane, hand-eye), let
 the tracker confirm the objects, then transfer the six pegs from the group they start on to
 the other group, each with the mid-air hand-over: S1-S3 with tool 0, S4-S5 hand it to tool 1,
-S6-S7 with tool 1. The script picks every target from the vision's own estimates (a fresh peg
-on a source pole nearest tool 0; the free target pole nearest tool 1), never from the truth,
+S6-S7 with tool 1. The script picks every target from the vision's own estimates at the start
+of each transfer (a ring at rest on the source side nearest tool 0; the free pole on the other
+side nearest tool 1, not used before; the sides split once at the start), never from the truth,
 which is read only to score: a transfer succeeds when the ring sits on the commanded pole (the
 pole's axis inside the ring's inner polygon, no more than 3 mm above the board) and is at rest
 1 s after release, within ``cap_s`` of world time.
@@ -44,23 +45,24 @@ class TransferRecord:
     target_pole_world: int = -1
 
 
-def _group_poles(vision) -> tuple[list, list]:
-    """(source poles, target poles): the FLS board's two groups of six, split along the line
-    through the pole cloud's long axis; the source group is the one with more rings on it (a
-    ring whose pose is missing at the start still counts as on its group)."""
+def _board_sides(vision) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """(centre (2,), axis (2,), source side) splitting the FLS board's two groups of six poles
+    along the pole cloud's long axis (base x-y); the source side (``(xy - centre) @ axis > 0``
+    or not) is the one with more rings on it. None with fewer than 2 poles seen."""
     poles = vision._fresh("pole")
     if len(poles) < 2:
-        return poles, []
+        return None
     xy = np.array([p.position[:2] for p in poles])
     centre = xy.mean(axis=0)
     axis = np.linalg.svd(xy - centre)[2][0]
-    side = (xy - centre) @ axis > 0
-    pegs = [s.position[:2] for s in vision._fresh("peg")]
-    on = np.array([any(np.linalg.norm(p.position[:2] - q) < 0.006 for q in pegs) for p in poles])
-    src_side = (on & side).sum() >= (on & ~side).sum()
-    src = [p for p, sd in zip(poles, side) if sd == src_side]
-    dst = [p for p, sd in zip(poles, side) if sd != src_side]
-    return src, dst
+    pegs = np.array([s.position[:2] for s in vision._fresh("peg")]).reshape(-1, 2)
+    ahead = int(((pegs - centre) @ axis > 0).sum())
+    return centre, axis, ahead >= len(pegs) - ahead
+
+
+def _on_side(p: np.ndarray, sides, source: bool) -> bool:
+    centre, axis, src = sides
+    return bool(((np.asarray(p)[:2] - centre) @ axis > 0) == (src if source else not src))
 
 
 def _true_pole(world, p_base: np.ndarray) -> int:
@@ -85,6 +87,14 @@ def calibrate_for_trial(world, vision) -> dict:
     return calibrate_in_world(world, vision).to_dict()
 
 
+def place_pole_layout(world, vision) -> dict:
+    """Fit the FLS board's pole layout (its design, ``synthetic.mjcf.pole_positions``: a
+    standard object, like the rings' dimensions) to the poles the vision sees now."""
+    from synthetic import mjcf
+
+    return vision.fit_pole_layout(mjcf.pole_positions(world.config))
+
+
 def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s: float = 30.0,
               latency_s: float | None = None, on_frame=None, transfers: int = 6) -> tuple[list[TransferRecord], dict]:
     """One trial of ``transfers`` transfers; (records, trial info)."""
@@ -102,35 +112,36 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
     rt.advance(3.0)                                     # the tracker confirms every object
-    src, dst = _group_poles(vision)      # once, at the start: where the rings are, and where they go
-    src_xy = [p.position.copy() for p in src]
-    dst_xy_all = [p.position.copy() for p in dst]
-    info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": calib,
-            "poles_seen": len(src) + len(dst), "source_poles": len(src)}
+    layout = place_pole_layout(world, vision)
+    sides = _board_sides(vision)         # once, at the start: which group the rings leave
+    info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": calib, "pole_layout": layout}
     records: list[TransferRecord] = []
     seq = 0
-    used_targets: set = set()
+    used_targets: list[np.ndarray] = []
     wall0 = time.perf_counter()
     for k in range(transfers):
         t0 = world.time
         rec = TransferRecord(trial=trial, index=k, success=False, time_s=0.0)
         rt.wait_for_view(newer_than=world.time - 0.5)
         tip0, tip1 = world.tool_reading(0)[0], world.tool_reading(1)[0]
-        dst_xy = [q for i, q in enumerate(dst_xy_all) if i not in used_targets]
-        src_pegs = []
-        for _ in range(4):              # a ring under turbulent blood may miss a frame's pose
-            src_pegs = [s for s in vision._fresh("peg")
-                        if any(np.linalg.norm(s.position[:2] - q[:2]) < 0.006 for q in src_xy)]
-            if src_pegs:
+        src_pegs, dst = [], []
+        for _ in range(4):              # a ring or pole under turbulent blood may miss a frame
+            if sides is not None:
+                src_pegs = [s for s in vision._fresh("peg") if _on_side(s.position, sides, True)
+                            and vision.resting(s) is not None]
+                dst = [p for p in vision.free_poles() if _on_side(p.position, sides, False)
+                       and all(np.linalg.norm(p.position[:2] - q[:2]) > 0.01 for q in used_targets)]
+            if src_pegs and dst:
                 break
             rt.wait_for_view(newer_than=world.time)
-        if not src_pegs or not dst_xy:
+            sides = sides or _board_sides(vision)
+        if not src_pegs or not dst:
             rec.failure = "lost_track"
             rec.time_s = world.time - t0
             records.append(rec)
             continue
         peg = min(src_pegs, key=lambda s: float(np.linalg.norm(s.position[:2] - tip0[:2])))
-        pole_target = min(dst_xy, key=lambda p: float(np.linalg.norm(p[:2] - tip1[:2])))
+        pole_target = min(dst, key=lambda p: float(np.linalg.norm(p.position[:2] - tip1[:2]))).position.copy()
         plan = [(m.SurgemeLabel.APPROACH_PEG, 0, peg.position), (m.SurgemeLabel.ALIGN_GRASP, 0, peg.position),
                 (m.SurgemeLabel.LIFT, 0, peg.position), (m.SurgemeLabel.BRING_TOGETHER, 0, peg.position),
                 (m.SurgemeLabel.TRANSFER, 0, peg.position), (m.SurgemeLabel.APPROACH_POLE, 1, pole_target),
@@ -157,7 +168,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         rec.success = bool(seated) and not failed
         if not failed and not seated:
             rec.failure = "misplaced"
-        used_targets |= {i for i, q in enumerate(dst_xy_all) if np.linalg.norm(q[:2] - pole_target[:2]) < 1e-9}
+        used_targets.append(pole_target)
         records.append(rec)
     info["wall_s"] = time.perf_counter() - wall0
     info["world_s"] = world.time

@@ -30,6 +30,7 @@ from vision.pose import ObjectPose
 from vision.pose_store import PoseStore, StoredPose
 
 CLASS_PEG, CLASS_POLE, CLASS_TOOL = 0, 1, 2
+LAYOUT_ID = 1000        # track ids of the fitted pole layout's poles (1000 + pole index)
 
 
 class VisionError(RuntimeError):
@@ -210,6 +211,7 @@ class VisionService:
         self.last: Observation | None = None
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
         self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its last pose at rest
+        self.pole_layout: np.ndarray | None = None     # (12, 3) pole centres, base frame (fit_pole_layout)
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -224,6 +226,7 @@ class VisionService:
         self.frames_processed = 0
         self._disturbed = []
         self._at_rest = {}
+        self.pole_layout = None
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -369,6 +372,60 @@ class VisionService:
         r = self.config.disturb_radius_m if radius_m is None else float(radius_m)
         self._disturbed.append((np.asarray(p_base, float)[:2].copy(), float(t), r))
 
+    def fit_pole_layout(self, layout_xy: np.ndarray, *, min_matched: int = 6, max_rms_m: float = 0.003) -> dict:
+        """Place the board's known pole layout (``layout_xy`` (N, 2), m, its design frame) on the
+        poles seen (a 2-D rigid fit in the board plane, from a coarse search over rotations, then
+        nearest-neighbour refinement); from then on the poles are the layout's, at their
+        design positions: poles do not move, hide behind the tools and the blood, and a tool's
+        shaft is now and then taken for one. Returns a report (matched, rms_mm); the layout is
+        kept only with ``min_matched`` poles matched within 4 mm and an RMS below ``max_rms_m``."""
+        from scipy.spatial.distance import cdist
+
+        nominal = np.asarray(layout_xy, float)
+        T = self.T_base_board
+        seen = np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self._fresh("pole")]).reshape(-1, 2)
+        if len(seen) < min_matched:
+            return {"matched": 0, "rms_mm": None, "poles_seen": len(seen), "used": False}
+        # coarse: every rotation (5 deg steps) and every pairing of a seen pole with a layout
+        # pole as the translation; the hypothesis that puts most seen poles within 6 mm wins
+        best = None
+        for theta in np.radians(np.arange(0.0, 360.0, 5.0)):
+            R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+            rn = nominal @ R.T
+            shifts = (seen[:, None, :] - rn[None, :, :]).reshape(-1, 2)          # (M * N, 2)
+            placed = rn[None, :, :] + shifts[:, None, :]                           # (M * N, N, 2)
+            d = np.linalg.norm(seen[None, :, None, :] - placed[:, None, :, :], axis=3).min(axis=2)
+            votes = (d < 0.006).sum(axis=1)
+            i = int(np.argmax(votes))
+            if best is None or votes[i] > best[0]:
+                best = (int(votes[i]), R, shifts[i])
+        _, R, t = best
+        for _ in range(10):                     # refine: nearest layout pole of each seen pole
+            d = cdist(seen, nominal @ R.T + t)
+            j, close = d.argmin(axis=1), d.min(axis=1) < 0.006
+            if close.sum() < 3:
+                break
+            R, t = _rigid_2d(nominal[j[close]], seen[close])
+        d = cdist(seen, nominal @ R.T + t).min(axis=1)
+        ok = d < 0.004
+        best = ((int(ok.sum()), -float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else -1.0), R, t)
+        (matched, neg_rms), R, t = best
+        report = {"matched": matched, "rms_mm": -1000 * neg_rms if matched else None, "poles_seen": len(seen)}
+        report["used"] = matched >= min_matched and -neg_rms <= max_rms_m
+        if report["used"]:
+            xy = nominal @ R.T + t
+            board = np.column_stack([xy, np.full(len(xy), self.config.pole_top_m / 2)])
+            self.pole_layout = board @ T[:3, :3].T + T[:3, 3]
+        return report
+
+    def forget_ring(self, track: int | None, where: np.ndarray, t: float) -> None:
+        """A ring left ``where`` (base frame) by ``t`` (lifted by a tool): forget its track's
+        poses and treat every pose there taken before ``t`` as past (:meth:`disturb`)."""
+        if track is not None:
+            self.store.forget(track)
+            self._at_rest.pop(int(track), None)
+        self.disturb(where, t)
+
     def resting(self, s: StoredPose) -> StoredPose | None:
         """``s`` as a ring at rest, its centre at the resting height (base frame), or None.
 
@@ -387,7 +444,7 @@ class VisionService:
             return None
         if abs(z - rest) > self.config.rest_height_tolerance_m:
             on_pole = any(np.linalg.norm(q.position[:2] - s.position[:2]) <= self.config.seated_axis_m
-                          for q in self.store.all() if q.pose.category == "pole" and self.usable(q))
+                          for q in self._fresh("pole"))
             if not (on_pole and rest < z <= rest + self.config.submerged_max_m):
                 return None
         pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
@@ -412,6 +469,11 @@ class VisionService:
         poses and their last poses at rest, one per ring (a track lost under the blood and found
         again leaves its old id's pose behind; two rings' centres cannot lie within
         ``duplicate_m``): at rest first, then the newest."""
+        if category == "pole" and self.pole_layout is not None:
+            now = self._clock()
+            return [StoredPose(pose=ObjectPose(category="pole", valid=True, position=p.copy(), rotation=self.T_base_board[:3, :3],
+                                               confidence=1.0, timestamp=now, track_id=LAYOUT_ID + k),
+                               key=LAYOUT_ID + k, age=0.0, stale=False) for k, p in enumerate(self.pole_layout)]
         usable = [s for s in self.store.all() if s.pose.category == category and self.usable(s)]
         if category != "peg":
             return usable
@@ -438,11 +500,14 @@ class VisionService:
         p = np.asarray(p_base, float)
         return min(cands, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
 
-    def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
-        """The fresh pole nearest to ``p_base`` with no fresh peg within ``min_gap`` of its axis."""
+    def free_poles(self, *, min_gap: float = 0.008) -> list[StoredPose]:
+        """The usable poles with no usable peg within ``min_gap`` (x-y) of their axis."""
         pegs = [s.position[:2] for s in self._fresh("peg")]
-        free = [s for s in self._fresh("pole")
-                if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
+        return [s for s in self._fresh("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
+
+    def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
+        """The free pole (:meth:`free_poles`) nearest to ``p_base``, or None."""
+        free = self.free_poles(min_gap=min_gap)
         if not free:
             return None
         p = np.asarray(p_base, float)
@@ -462,6 +527,15 @@ class VisionService:
                                                 shape=s.pose.shape if category == "peg" and s.pose.shape in m.SHAPES else ""))
         stamp = self.last.frame_time if self.last is not None else now
         return {"stamp": stamp, "objects": tuple(objects), "tools": tuple(tools)}
+
+
+def _rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R (2, 2), t (2,)) minimising |R a + t - b| over paired 2-D points (Kabsch, no reflection)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
 
 
 def _to_frame(pose: ObjectPose, T: np.ndarray) -> ObjectPose:
