@@ -49,13 +49,13 @@ def _board_sides(vision) -> tuple[np.ndarray, np.ndarray, bool] | None:
     """(centre (2,), axis (2,), source side) splitting the FLS board's two groups of six poles
     along the pole cloud's long axis (base x-y); the source side (``(xy - centre) @ axis > 0``
     or not) is the one with more rings on it. None with fewer than 2 poles seen."""
-    poles = vision._fresh("pole")
+    poles = vision.usable_poses("pole")
     if len(poles) < 2:
         return None
     xy = np.array([p.position[:2] for p in poles])
     centre = xy.mean(axis=0)
     axis = np.linalg.svd(xy - centre)[2][0]
-    pegs = np.array([s.position[:2] for s in vision._fresh("peg")]).reshape(-1, 2)
+    pegs = np.array([s.position[:2] for s in vision.usable_poses("peg")]).reshape(-1, 2)
     ahead = int(((pegs - centre) @ axis > 0).sum())
     return centre, axis, ahead >= len(pegs) - ahead
 
@@ -127,7 +127,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         src_pegs, dst = [], []
         for _ in range(4):              # a ring or pole under turbulent blood may miss a frame
             if sides is not None:
-                src_pegs = [s for s in vision._fresh("peg") if _on_side(s.position, sides, True)
+                src_pegs = [s for s in vision.usable_poses("peg") if _on_side(s.position, sides, True)
                             and vision.resting(s) is not None]
                 dst = [p for p in vision.free_poles() if _on_side(p.position, sides, False)
                        and all(np.linalg.norm(p.position[:2] - q[:2]) > 0.01 for q in used_targets)]

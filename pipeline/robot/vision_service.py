@@ -383,7 +383,7 @@ class VisionService:
 
         nominal = np.asarray(layout_xy, float)
         T = self.T_base_board
-        seen = np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self._fresh("pole")]).reshape(-1, 2)
+        seen = np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self.usable_poses("pole")]).reshape(-1, 2)
         if len(seen) < min_matched:
             return {"matched": 0, "rms_mm": None, "poles_seen": len(seen), "used": False}
         # coarse: every rotation (5 deg steps) and every pairing of a seen pole with a layout
@@ -444,7 +444,7 @@ class VisionService:
             return None
         if abs(z - rest) > self.config.rest_height_tolerance_m:
             on_pole = any(np.linalg.norm(q.position[:2] - s.position[:2]) <= self.config.seated_axis_m
-                          for q in self._fresh("pole"))
+                          for q in self.usable_poses("pole"))
             if not (on_pole and rest < z <= rest + self.config.submerged_max_m):
                 return None
         pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
@@ -464,7 +464,7 @@ class VisionService:
             return True
         return s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s and self.resting(s) is not None
 
-    def _fresh(self, category: str) -> list[StoredPose]:
+    def usable_poses(self, category: str) -> list[StoredPose]:
         """Poses of ``category`` the robot may act on (:meth:`usable`). Pegs: the tracks' latest
         poses and their last poses at rest, one per ring (a track lost under the blood and found
         again leaves its old id's pose behind; two rings' centres cannot lie within
@@ -492,7 +492,7 @@ class VisionService:
                 resting: bool = False) -> StoredPose | None:
         """The usable pose of ``category`` nearest (in x, y) to ``p_base``, or None. With
         ``resting``: only rings at rest, at their resting height (:meth:`resting`)."""
-        cands = [s for s in self._fresh(category) if s.key not in exclude]
+        cands = [s for s in self.usable_poses(category) if s.key not in exclude]
         if resting:
             cands = [r for r in map(self.resting, cands) if r is not None]
         if not cands:
@@ -502,8 +502,8 @@ class VisionService:
 
     def free_poles(self, *, min_gap: float = 0.008) -> list[StoredPose]:
         """The usable poles with no usable peg within ``min_gap`` (x-y) of their axis."""
-        pegs = [s.position[:2] for s in self._fresh("peg")]
-        return [s for s in self._fresh("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
+        pegs = [s.position[:2] for s in self.usable_poses("peg")]
+        return [s for s in self.usable_poses("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
 
     def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
         """The free pole (:meth:`free_poles`) nearest to ``p_base``, or None."""
@@ -518,7 +518,7 @@ class VisionService:
         at rest reported at their resting height)."""
         objects = []
         for category in ("peg", "pole", "tool"):
-            for s in self._fresh(category)[:m.MAX_OBJECTS - len(objects)]:
+            for s in self.usable_poses(category)[:m.MAX_OBJECTS - len(objects)]:
                 s = (self.resting(s) or s) if category == "peg" else s     # rings at rest at their height
                 yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan
                 objects.append(m.FeedbackObject(track_id=int(s.key or 0), category=category,
