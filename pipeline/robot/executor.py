@@ -9,17 +9,23 @@ the workspace, no fresh pose of the object meant, a grasp the vision cannot conf
 
 Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner):
 
-- S1 APPROACH_PEG: the fresh peg nearest the target; pick the ring vertex and shaft azimuth
-  that put the jaws across the wall; go above the grip point.
-- S2 ALIGN_GRASP: refresh the peg's pose; descend to the grip point; close.
+- S1 APPROACH_PEG: the ring at rest nearest the target (usable pose, at its resting height);
+  pick the ring vertex and shaft azimuth that put the jaws across the wall; go above the grip
+  point.
+- S2 ALIGN_GRASP: refresh the ring's pose (a refreshed pose not at rest, or off the planned one
+  by more than 10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
 - S3 LIFT: lift to the safe height; confirm with vision that the peg rose with the jaws; if
   not, open and grasp again from a fresh view (up to ``max_regrasps``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
-- S7 DROP: descend until the ring is just above the pole's latest estimated tip (placement by
-  the in-workspace calibration; no visual servo on the held ring yet); release; confirm it sits
-  on the pole; otherwise pick it up where it fell and try again (``max_redrops``).
+- S7 DROP: descend until the ring is just above the pole's tip (placement by the in-workspace
+  calibration; no visual servo on the held ring yet); release; rise out of it and back off;
+  confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views); otherwise
+  pick it up where it fell and try again (``max_redrops``).
+
+The executor tells the vision where its tools acted (``VisionService.disturb``/``forget_ring``):
+a ring's pose taken before a tool acted near it no longer says where the ring is.
 
 Units: metres, seconds, radians; all positions in the robot base frame.
 """
