@@ -465,9 +465,10 @@ class VisionService:
         return s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s and self.resting(s) is not None
 
     def usable_poses(self, category: str) -> list[StoredPose]:
-        """Poses of ``category`` the robot may act on (:meth:`usable`). Pegs: the tracks' latest
-        poses and their last poses at rest, one per ring (a track lost under the blood and found
-        again leaves its old id's pose behind; two rings' centres cannot lie within
+        """Poses of ``category`` the robot may act on (:meth:`usable`). Poles: the placed pole
+        layout's twelve (:meth:`fit_pole_layout`), else the pole tracks'. Pegs: the tracks'
+        latest poses and their last poses at rest, one per ring (a track lost under the blood
+        and found again leaves its old id's pose behind; two rings' centres cannot lie within
         ``duplicate_m``): at rest first, then the newest."""
         if category == "pole" and self.pole_layout is not None:
             now = self._clock()
