@@ -33,6 +33,7 @@ from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
 from pipeline.geometry import ring_grip
 from pipeline.operator.human import HumanConfig, Segment
 from pipeline.operator.scene import Scene
+from pipeline.recognition.kinematics import features_of
 
 L = SurgemeLabel
 LABELS = tuple(SurgemeLabel)
@@ -73,8 +74,6 @@ class LearnedRecogniser:
         self.elevation = float(elevation)
 
     def update(self, now: float, segment: Segment | None, kinematics: tuple | None = None) -> tuple[SurgemeLabel | None, float]:
-        from pipeline.recognition.kinematics import features_of
-
         if kinematics is None:
             return None, 0.0
         _, x, _ = features_of([kinematics], self.elevation)

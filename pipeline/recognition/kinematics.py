@@ -19,7 +19,6 @@ folder without ``index.json`` is not a dataset.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,22 +46,12 @@ class KinematicsTrial:
 
 
 def shaft_rotvec(azimuth: np.ndarray, elevation: float) -> np.ndarray:
-    """(N, 3) rotation vectors of tool shafts at ``azimuth`` (N,) rad, tilted by ``elevation`` rad.
+    """(N, 3) rotation vectors of tool shafts at ``azimuth`` (N,) rad, tilted by ``elevation``
+    rad: the rotation R_z(azimuth) R_y(elevation)."""
+    from scipy.spatial.transform import Rotation
 
-    The rotation is R_z(azimuth) R_y(elevation): continuous in the azimuth away from the
-    rotation vector's pi wrap, which the shaft's tilt keeps clear of.
-    """
     az = np.asarray(azimuth, float)
-    ca, sa, ce, se = np.cos(az), np.sin(az), math.cos(elevation), math.sin(elevation)
-    R = np.zeros((len(az), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = ca * ce, -sa, ca * se
-    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = sa * ce, ca, sa * se
-    R[:, 2, 0], R[:, 2, 2] = -se, ce
-    R[:, 2, 1] = 0.0
-    angle = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
-    axis = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    s = 2 * np.sin(angle)
-    return np.where(s[:, None] > 1e-9, axis / np.where(s > 1e-9, s, 1)[:, None] * angle[:, None], 0.0)
+    return Rotation.from_euler("ZY", np.column_stack([az, np.full(len(az), elevation)])).as_rotvec()
 
 
 def features_of(rows: list[tuple], elevation: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -212,6 +212,8 @@ class VisionService:
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
         self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its last pose at rest
         self.pole_layout: np.ndarray | None = None     # (12, 3) pole centres, base frame (fit_pole_layout)
+        self.frames_committed = 0
+        self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -227,6 +229,8 @@ class VisionService:
         self._disturbed = []
         self._at_rest = {}
         self.pole_layout = None
+        self.frames_committed = 0
+        self._pole_axes_cache = None
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -275,6 +279,7 @@ class VisionService:
 
     def commit(self, obs: Observation) -> None:
         """Publish ``obs``'s poses to the store (when the result would exist on the world clock)."""
+        self.frames_committed += 1
         if self.T_base_cam is not None:
             self.store.update_many(obs.poses)
             # the store keeps a track's latest pose; a ring at rest keeps its last resting pose
@@ -408,14 +413,15 @@ class VisionService:
             R, t = _rigid_2d(nominal[j[close]], seen[close])
         d = cdist(seen, nominal @ R.T + t).min(axis=1)
         ok = d < 0.004
-        best = ((int(ok.sum()), -float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else -1.0), R, t)
-        (matched, neg_rms), R, t = best
-        report = {"matched": matched, "rms_mm": -1000 * neg_rms if matched else None, "poles_seen": len(seen)}
-        report["used"] = matched >= min_matched and -neg_rms <= max_rms_m
+        matched = int(ok.sum())
+        rms = float(np.sqrt(np.mean(d[ok] ** 2))) if matched else math.inf
+        report = {"matched": matched, "rms_mm": 1000 * rms if matched else None, "poles_seen": len(seen),
+                  "used": matched >= min_matched and rms <= max_rms_m}
         if report["used"]:
             xy = nominal @ R.T + t
             board = np.column_stack([xy, np.full(len(xy), self.config.pole_top_m / 2)])
             self.pole_layout = board @ T[:3, :3].T + T[:3, 3]
+            self._pole_axes_cache = None
         return report
 
     def forget_ring(self, track: int | None, where: np.ndarray, t: float) -> None:
@@ -425,6 +431,16 @@ class VisionService:
             self.store.forget(track)
             self._at_rest.pop(int(track), None)
         self.disturb(where, t)
+
+    def _pole_axes(self) -> np.ndarray:
+        """(P, 2) base x-y of the usable poles' axes. Asked for every ring pose a query looks at,
+        so kept for the instant it was computed in (the poles change only with the clock and a
+        commit)."""
+        key = (self._clock(), self.frames_committed)
+        if self._pole_axes_cache is None or self._pole_axes_cache[0] != key:
+            axes = np.array([q.position[:2] for q in self.usable_poses("pole")]).reshape(-1, 2)
+            self._pole_axes_cache = (key, axes)
+        return self._pole_axes_cache[1]
 
     def resting(self, s: StoredPose) -> StoredPose | None:
         """``s`` as a ring at rest, its centre at the resting height (base frame), or None.
@@ -443,8 +459,8 @@ class VisionService:
         if float(up @ s.pose.rotation[:, 2]) < math.cos(math.radians(self.config.rest_tilt_deg)):
             return None
         if abs(z - rest) > self.config.rest_height_tolerance_m:
-            on_pole = any(np.linalg.norm(q.position[:2] - s.position[:2]) <= self.config.seated_axis_m
-                          for q in self.usable_poses("pole"))
+            axes = self._pole_axes()
+            on_pole = len(axes) > 0 and float(np.linalg.norm(axes - s.position[:2], axis=1).min()) <= self.config.seated_axis_m
             if not (on_pole and rest < z <= rest + self.config.submerged_max_m):
                 return None
         pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
