@@ -245,3 +245,21 @@ def test_run_robot_bad_input_exit_code_2(args, fragment, capsys, tmp_path):
         args += ["--out", str(tmp_path / "run")]
     assert main(["run", "robot", *args]) == 2
     assert fragment in capsys.readouterr().err
+
+
+def test_hand_eye_ignores_the_parked_tool_in_view():
+    # seed 31004: the parked tool (lifted 25 cm, 15 cm from the lens) stays in view and was the
+    # more confident tool detection at half the stations (119 mm RMS, the trial refused)
+    from pipeline.robot.calibrate import calibrate_in_world
+    from synthetic.peg_world import PegWorld
+    from vision.detector import Detector
+    from vision.segmenter import Segmenter
+
+    world = PegWorld()
+    vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    try:
+        world.reset(31004, turbulence=1.0)
+        report = calibrate_in_world(world, vision, attempts=1)
+    finally:
+        world.close()
+    assert report.residual_rms_m < 0.0015 and report.used >= 9, report.to_dict()

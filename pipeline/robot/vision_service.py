@@ -60,6 +60,7 @@ class VisionConfig:
     min_plane_points: int = 6
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     pole_height_tolerance_m: float = 0.005
+    tool_max_height_m: float = 0.15          # the working volume's top above the board (calibration stations 3-10 cm)
 
 
 @dataclass
@@ -293,23 +294,26 @@ class VisionService:
         self.last = obs
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
-        """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` (no tracking:
-        for calibration, with one tool in view), or None."""
+        """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` that is inside the
+        working volume (no tracking: for calibration, with the other tool parked), or None.
+
+        A tool whose pivot is more than ``tool_max_height_m`` above the board is the parked
+        one: lifted out of the way, it can still be in view (seed 31004: the parked tool, 15 cm
+        from the lens, was the more confident detection at half the stations: 119 mm RMS)."""
         if self.T_cam_board is None:
             raise VisionError("fit the board plane first")
         dets = self.detector.predict(frame.rgb)
         tools = dets[dets[:, 5] == CLASS_TOOL]
-        if len(tools) == 0:
-            return None
-        best = tools[np.argmax(tools[:, 4])][None]
-        mask = self._masks(frame.rgb, best)[0]
-        if mask is None:
-            return None
-        pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
-                                       timestamp=frame.timestamp)
-        if not pose.valid:
-            return None
-        return self.T_cam_board[:3, :3] @ pose.position + self.T_cam_board[:3, 3]
+        for det in tools[np.argsort(-tools[:, 4])]:
+            mask = self._masks(frame.rgb, det[None])[0]
+            if mask is None:
+                continue
+            pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
+                                           timestamp=frame.timestamp)
+            if not pose.valid or pose.position[2] > self.config.tool_max_height_m:
+                continue
+            return self.T_cam_board[:3, :3] @ pose.position + self.T_cam_board[:3, 3]
+        return None
 
     def process(self, frame: RGBDFrame) -> Observation:
         """Run the whole pipeline on ``frame``; :meth:`commit` publishes the result."""
