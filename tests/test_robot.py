@@ -263,3 +263,20 @@ def test_hand_eye_ignores_the_parked_tool_in_view():
     finally:
         world.close()
     assert report.residual_rms_m < 0.0015 and report.used >= 9, report.to_dict()
+
+
+def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch):
+    # seed 32007: at the hand-over the ring fell straight down; seen from above, its box still
+    # covered the image of the jaws' grip point, and S5 reported it in the partner's jaws
+    ex, vision = _executor(now=50.0)
+    ex.rt.wait_for_view = lambda newer_than, timeout_s: True
+    monkeypatch.setattr(vision, "tracks_covering", lambda category, p, margin_px=4.0: {7})
+    grip = np.array([0.2, 0.0, 0.059])
+    fallen = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                        confidence=0.9, timestamp=50.2, shape="hex", track_id=7)
+    vision.store.update(dataclasses.replace(fallen, height_source="prior"))
+    assert ex._held_peg_seen(1, grip)       # too little depth: the seated height is only a prior
+    vision.store.update(dataclasses.replace(fallen, height_source="depth", timestamp=50.3))
+    assert not ex._held_peg_seen(1, grip)
+    vision.store.update(dataclasses.replace(fallen, position=grip.copy(), timestamp=50.4))
+    assert ex._held_peg_seen(1, grip)

@@ -12,7 +12,7 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S1 APPROACH_PEG: the ring at rest nearest the target (usable pose, at its resting height);
   pick the ring vertex and shaft azimuth that put the jaws across the wall; go above the grip
   point.
-- S2 ALIGN_GRASP: refresh the ring's pose (a refreshed pose not at rest, or off the planned one
+- S2 ALIGN_GRASP: the ring's latest pose (a refreshed pose not at rest, or off the planned one
   by more than 10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
 - S3 LIFT: lift to the safe height; confirm with vision that the peg rose with the jaws; if
   not, open and grasp again from a fresh view (up to ``max_regrasps``).
@@ -21,8 +21,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
 - S7 DROP: descend until the ring is just above the pole's tip (placement by the in-workspace
   calibration; no visual servo on the held ring yet); release; rise out of it and back off;
-  confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views); otherwise
-  pick it up where it fell and try again (``max_redrops``).
+  confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views; if unseen,
+  the tool clears out of the view and 4 more); otherwise pick it up where it fell and try again (``max_redrops``).
 
 The executor tells the vision where its tools acted (``VisionService.disturb``/``forget_ring``):
 a ring's pose taken before a tool acted near it no longer says where the ring is.
@@ -59,6 +59,7 @@ class ExecutorConfig:
     # ring centre to pole axis, seen. A flat ring at rest that near a pole can only be on it (off
     # it, the pole would stand in its wall: 13.5 mm or more); the clearance is 2.5 mm, pose error ~2 mm
     seated_tolerance_m: float = 0.006
+    settle_s: float = 0.3               # after a release, before looking: a ring slides down a pole in ~0.1 s
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -241,13 +242,16 @@ class Executor:
         self.arm.command(tool, jaw=self.cfg.jaw_open)
         return self._ok(s, started)
 
-    def _grasp_once(self, tool: int, views: int = 3) -> bool:
+    def _grasp_once(self, tool: int, views: int = 3, *, look_first: bool = True) -> bool:
         """Refresh the planned peg's pose, descend, close. False if no usable pose of the peg
-        comes in ``views`` processed frames (after a missed grasp only a pose taken since counts)."""
+        comes in ``views`` processed frames (after a missed grasp only a pose taken since counts).
+        ``look_first=False`` takes the latest view as it is (the first grasp, right after S1:
+        frames came in during the approach, and waiting for another costs ~1 s)."""
         plan = self.plan[tool]
         peg = None
-        for _ in range(views):
-            self._fresh_view()
+        for k in range(views):
+            if k > 0 or look_first:
+                self._fresh_view()
             # the planned track's latest pose, if it still shows that ring at rest (with the tool
             # hovering over it, a track may take in the jaws), else the ring at rest seen there
             peg = self.vision.store.get(plan["track"]) if plan["track"] is not None else None
@@ -271,7 +275,7 @@ class Executor:
         return True
 
     def _align_grasp(self, s: m.Surgeme, started: float) -> Outcome:
-        if not self._grasp_once(s.params.arm):
+        if not self._grasp_once(s.params.arm, look_first=False):
             return self._fail(s, started, "the peg is no longer seen", "lost_track")
         return self._ok(s, started)
 
@@ -279,17 +283,16 @@ class Executor:
                        views: int = 3) -> bool:
         """Is the ring in ``tool``'s jaws? In one of the next ``views`` processed frames, a peg
         box covers the image of where the held ring should be and, given ``origin`` (where it
-        sat), no *other* peg box still covers the image of that seat, and the box is not the
-        seated ring itself (seen from the camera's slant, a point above and beside a seat can
-        fall inside the seated ring's box: a track whose pose in that frame is at rest on the
-        seat is the ring left behind)."""
+        sat), no *other* peg box still covers the image of that seat; a box whose track's pose
+        in that frame is at rest is not the held ring (seen from the camera, a point above a ring
+        lying on the board can fall inside its box: the ring left on its seat at a lift, or one
+        that fell straight down from the hand-over point, seed 32007)."""
         for _ in range(views):
             t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
-            if origin is not None:
-                held = {k for k in held if not self._seated_at(k, origin, since=t_view)}
+            held = {k for k in held if not self._at_rest_since(k, t_view)}
             if not held:
                 continue
             if origin is not None and self.vision.tracks_covering("peg", origin) - held:
@@ -297,11 +300,13 @@ class Executor:
             return True
         return False
 
-    def _seated_at(self, track: int, origin: np.ndarray, *, since: float) -> bool:
-        """Does ``track``'s pose, taken after ``since``, show a ring at rest on the seat ``origin``?"""
+    def _at_rest_since(self, track: int, since: float) -> bool:
+        """Does ``track``'s pose, taken after ``since``, show a ring at rest, its height measured?
+        (A ring in the jaws with too little depth gets the seated height as a prior: at rest
+        by its numbers, in the air in fact; seed 32021.)"""
         s = self.vision.store.get(track)
-        r = self.vision.resting(s) if s is not None and s.pose.timestamp > since else None
-        return r is not None and float(np.linalg.norm(r.position[:2] - np.asarray(origin)[:2])) < self.cfg.seated_tolerance_m
+        return (s is not None and s.pose.timestamp > since and s.pose.height_source != "prior"
+                and self.vision.resting(s) is not None)
 
     def _lift(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
@@ -419,8 +424,14 @@ class Executor:
             back = -h.offset - self.up * np.dot(-h.offset, self.up)
             self._move(tool, self._tip(tool) + back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6))
             del self.hold[tool]
-            self.rt.settle(1.0)
-            if self._seated_seen(pole_xy):
+            self.rt.settle(self.cfg.settle_s)
+            seated = self._seated_seen(pole_xy)
+            if not seated:
+                # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
+                # 32022: seated, yet no box over it in 5 views): clear out of the view and look again
+                self._move(tool, self._tip(tool) + self.up * 0.04 + back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6))
+                seated = self._seated_seen(pole_xy, views=4)
+            if seated:
                 self.plan.pop(tool, None)
                 return self._ok(s, started, recoveries=attempt)
             if attempt == self.cfg.max_redrops:

@@ -340,6 +340,8 @@ class VisionService:
             if mask is None:
                 continue
             category = ("peg", "pole", "tool")[int(det[5])]
+            if category == "pole" and self.pole_layout is not None:
+                continue        # the poles are the placed layout's now (usable_poses): no pose needed
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
                                            category=category, occluders=union & ~mask, track_id=int(row[4]),
                                            timestamp=frame.timestamp)
