@@ -17,6 +17,7 @@ import numpy as np
 from calibration.camera import PinholeCamera
 
 PATTERNS = ("chessboard", "circles", "acircles", "charuco")
+MAX_GRID = 200     # features per side of a calibration target
 ARUCO_DICTIONARIES = {"DICT_4X4_50": cv2.aruco.DICT_4X4_50, "DICT_4X4_100": cv2.aruco.DICT_4X4_100,
                       "DICT_5X5_100": cv2.aruco.DICT_5X5_100, "DICT_6X6_250": cv2.aruco.DICT_6X6_250}
 
@@ -53,6 +54,9 @@ class TargetSpec:
             raise TargetError(f"pattern must be one of {PATTERNS}, got {self.pattern!r}")
         if self.cols < 2 or self.rows < 2:
             raise TargetError(f"grid must be at least 2x2, got {self.cols}x{self.rows}")
+        if self.cols > MAX_GRID or self.rows > MAX_GRID:
+            # a real target has tens of features a side; 1e5 x 1e5 built 1e10 points (OOM)
+            raise TargetError(f"grid must be at most {MAX_GRID}x{MAX_GRID}, got {self.cols}x{self.rows}")
         if not self.spacing > 0:
             raise TargetError(f"spacing must be > 0 metres, got {self.spacing}")
         if self.pattern == "charuco":

@@ -10,11 +10,26 @@ from pathlib import Path
 from typing import Any
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# read once: os.umask can only be read by setting it, which is not safe to do while other
+# threads create files
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
+    """Write ``data`` to a temporary file beside ``path``, then rename it into place.
+
+    The file gets the permissions a plain ``open(path, "w")`` would (0666 less the umask), not
+    the temporary file's 0600: a dataset's annotations must be as readable as its images."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, path)
@@ -52,4 +67,57 @@ def install_file(src: str | Path, dst: str | Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(f".{dst.name}.tmp")
     shutil.copyfile(src, tmp)
+    os.chmod(tmp, _FILE_MODE)
     os.replace(tmp, dst)
+
+
+def output_folder_problem(out: str | Path, *, overwrite: bool, marker: str, what: str,
+                          is_ours=None) -> str | None:
+    """Why ``out`` may not be used as the output folder of a ``what`` (None if it may).
+
+    A command overwrites only what it wrote: an empty or missing folder is fine; a folder
+    holding ``marker`` (the file the command writes last) is an earlier ``what``, replaced only
+    with ``overwrite`` (and only if ``is_ours(folder)`` agrees, where given); anything else is
+    refused, so that ``--out .`` or an unset ``--out "$DIR"`` never deletes a user's files."""
+    text = str(out)
+    if not text.strip():
+        return "--out is empty (an unset variable?): name an output folder"
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file, not a folder"
+    if not out.exists() or not any(out.iterdir()):
+        return None
+    if out.resolve() == Path.cwd().resolve() or out.resolve() == Path.home().resolve():
+        return f"--out {out} is the current or home folder: name a folder of its own"
+    if not (out / marker).exists() or (is_ours is not None and not is_ours(out)):
+        return f"{out} is not empty and is not a {what} (no {marker} of ours): pick another --out"
+    if not overwrite:
+        return f"{out} holds an earlier {what} ({marker}): pass --overwrite or pick another --out"
+    return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:          # another user's process: alive
+        return True
+    return True
+
+
+def remove_stale_partials(out: str | Path) -> list[Path]:
+    """Remove ``.NAME.partial-PID`` / ``.NAME.old-PID`` folders beside ``out`` whose process is
+    gone (a run killed with SIGKILL, or a machine that lost power, leaves them); the removed
+    paths. A running process's partial folder is left alone."""
+    import shutil
+
+    out = Path(out).resolve()
+    removed = []
+    for kind in ("partial", "old"):
+        for p in out.parent.glob(f".{out.name}.{kind}-*"):
+            pid = p.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and p.is_dir() and not _alive(int(pid)):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+    return removed

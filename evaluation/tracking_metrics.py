@@ -47,18 +47,24 @@ def trackeval_data(gt: MotTable, res: MotTable, *, num_frames: int | None = None
     tr_ids, n_tr = _relabel(res.id)
     gt_boxes, tr_boxes = gt.xyxy, res.xyxy
     data: dict[str, Any] = {"gt_ids": [], "tracker_ids": [], "similarity_scores": []}
-    for f in range(1, frames + 1):
-        g = gt.frame == f
-        t = res.frame == f
-        if len(np.unique(gt.id[g])) != int(g.sum()):
+    # Only frames with a row in either table become timesteps: trackeval's metrics skip a
+    # timestep with neither ground truth nor results before touching any state (CLEAR's
+    # `continue`s; HOTA and Identity only sum over timesteps), so every score is unchanged,
+    # while time and memory follow the rows, not the largest frame number (a hostile 1e9 hung).
+    g_order, t_order = np.argsort(gt.frame, kind="stable"), np.argsort(res.frame, kind="stable")
+    g_frames, t_frames = gt.frame[g_order], res.frame[t_order]
+    for f in np.union1d(g_frames, t_frames):
+        g = g_order[np.searchsorted(g_frames, f):np.searchsorted(g_frames, f, side="right")]
+        t = t_order[np.searchsorted(t_frames, f):np.searchsorted(t_frames, f, side="right")]
+        if len(np.unique(gt.id[g])) != len(g):
             raise ValueError(f"ground truth has a repeated id in frame {f}")
-        if len(np.unique(res.id[t])) != int(t.sum()):
+        if len(np.unique(res.id[t])) != len(t):
             raise ValueError(f"results have a repeated track id in frame {f}")
         data["gt_ids"].append(gt_ids[g])
         data["tracker_ids"].append(tr_ids[t])
         data["similarity_scores"].append(iou_matrix(gt_boxes[g], tr_boxes[t]))
-    data.update(num_timesteps=frames, num_gt_ids=n_gt, num_tracker_ids=n_tr,
-                num_gt_dets=len(gt), num_tracker_dets=len(res))
+    data.update(num_timesteps=len(data["gt_ids"]), num_gt_ids=n_gt, num_tracker_ids=n_tr,
+                num_gt_dets=len(gt), num_tracker_dets=len(res), sequence_frames=int(frames))
     return data
 
 
@@ -86,7 +92,8 @@ def evaluate_tracking(gt: MotTable, res: MotTable, *, num_frames: int | None = N
         "HOTA": float(np.mean(hota["HOTA"])),
         "DetA": float(np.mean(hota["DetA"])),
         "AssA": float(np.mean(hota["AssA"])),
-        "LocA": float(np.mean(hota["LocA"])),
+        # trackeval's LocA is 1e-10 / 1e-10 = 1 with no match at all: no localisation, not a perfect one
+        "LocA": float(np.mean(hota["LocA"])) if np.any(hota["HOTA_TP"] > 0) else 0.0,
         "MOTA": float(clear["MOTA"]),
         "MOTP": float(clear["MOTP"]),
         "IDF1": float(ident["IDF1"]),
@@ -106,7 +113,7 @@ def evaluate_tracking(gt: MotTable, res: MotTable, *, num_frames: int | None = N
         "Tracker_IDs": int(data["num_tracker_ids"]),
         "GT_Dets": int(data["num_gt_dets"]),
         "Tracker_Dets": int(data["num_tracker_dets"]),
-        "Frames": int(data["num_timesteps"]),
+        "Frames": int(data["sequence_frames"]),
     }
     return out
 

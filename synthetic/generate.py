@@ -13,18 +13,20 @@ for s in shards])`` on a shared filesystem and calls :func:`assemble` the same w
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import math
 import multiprocessing
 import os
 import platform
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from common.config import to_dict
-from common.files import atomic_write_json
+from common.files import atomic_write_json, output_folder_problem, remove_stale_partials
 from synthetic.config import CATEGORIES, GeneratorConfig
 from synthetic.dataset import (FORMAT_NAME, FORMAT_VERSION, SPLITS, FrameRecord, make_dirs,
                                write_coco, write_data_yaml, write_frame, write_mot)
@@ -101,15 +103,25 @@ def validate(req: GenerateRequest) -> None:
         raise GenerateError(f"--split must be one of {', '.join(SPLITS)}, got {req.split!r}")
     if req.seed < 0:
         raise GenerateError(f"--seed must be non-negative, got {req.seed}")
+    bad = output_folder_problem(req.out, overwrite=req.overwrite, marker="meta.json", what="dataset",
+                                is_ours=is_our_dataset)
+    if bad:
+        raise GenerateError(bad)
     out = Path(req.out)
-    if out.exists() and not out.is_dir():
-        raise GenerateError(f"output {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not req.overwrite:
-        raise GenerateError(f"output folder {out} is not empty; pass --overwrite to replace it")
     parent = out.resolve().parent
     existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
     if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise GenerateError(f"cannot create or write the output folder {out} (no write access to {existing})")
+
+
+def is_our_dataset(folder: Path) -> bool:
+    """Does ``folder`` hold a dataset this generator wrote (its meta.json names our format)?
+    Only such a folder may be replaced by ``--overwrite``."""
+    try:
+        meta = json.loads((Path(folder) / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == FORMAT_NAME
 
 
 # ---------------------------------------------------------------------------- planning
@@ -322,6 +334,8 @@ def generate(req: GenerateRequest) -> dict:
     validate(req)
     check_gl()
     out = Path(req.out).resolve()
+    for stale in remove_stale_partials(out):
+        print(f"removed {stale.name}, left by an earlier run that did not finish", file=sys.stderr)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)

@@ -99,6 +99,8 @@ def test_bad_inputs():
         TargetSpec("chessboard", 9, 6, -1.0)
     with pytest.raises(TargetError):
         parse_grid("9by6")
+    with pytest.raises(TargetError, match="at most 200x200"):      # 1e10 points ran a 24 GB machine out of memory
+        TargetSpec("chessboard", *parse_grid("100000x100000"), 0.02)
     assert parse_grid("9x6") == (9, 6)
     blank = [np.zeros((120, 160), np.uint8)] * 5
     with pytest.raises(CalibrationError, match="found in 0 of 5"):

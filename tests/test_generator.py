@@ -186,15 +186,26 @@ def test_bad_requests(tmp_path, kw, match):
     assert not (tmp_path / "x").exists()
 
 
-def test_non_empty_output_needs_overwrite(tmp_path):
+def test_overwrite_replaces_only_our_own_datasets(tmp_path, monkeypatch):
     out = tmp_path / "ds"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    with pytest.raises(GenerateError, match="--overwrite"):
-        generate(GenerateRequest(out=out, frames=1, size=(64, 48), progress=False))
+    for overwrite in (False, True):          # not a dataset of ours: never deleted
+        with pytest.raises(GenerateError, match="not a dataset"):
+            generate(GenerateRequest(out=out, frames=1, size=(64, 48), progress=False, overwrite=overwrite))
     assert (out / "keep.txt").read_text() == "mine"
-    generate(GenerateRequest(out=out, frames=1, size=(64, 48), progress=False, overwrite=True))
-    assert not (out / "keep.txt").exists() and (out / "meta.json").exists()
+    monkeypatch.chdir(out)
+    for where in ("", "."):                  # an unset variable, the current folder
+        with pytest.raises(GenerateError, match="--out"):
+            generate(GenerateRequest(out=where, frames=1, size=(64, 48), progress=False, overwrite=True))
+    assert (out / "keep.txt").read_text() == "mine"
+    ds = tmp_path / "ours"
+    generate(GenerateRequest(out=ds, frames=1, size=(64, 48), progress=False))
+    with pytest.raises(GenerateError, match="--overwrite"):
+        generate(GenerateRequest(out=ds, frames=1, size=(64, 48), progress=False))
+    (ds / "extra.txt").write_text("x")
+    generate(GenerateRequest(out=ds, frames=1, size=(64, 48), progress=False, overwrite=True))
+    assert not (ds / "extra.txt").exists() and (ds / "meta.json").exists()
 
 
 def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):

@@ -102,3 +102,45 @@ def test_eval_bad_inputs_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         asap(["eval"])
     assert exc.value.code == 2
+
+
+def _shifted(table: MotTable, shift: int, after: int) -> MotTable:
+    """``table`` with every frame past ``after`` moved ``shift`` frames later (a long empty gap)."""
+    frame = np.where(table.frame > after, table.frame + shift, table.frame)
+    return MotTable(frame, table.id, table.xywh, table.conf, table.cls, table.visibility)
+
+
+def test_long_empty_gaps_change_nothing_and_cost_nothing(tmp_path, capsys):
+    import time
+
+    from evaluation.tracking_metrics import evaluate_tracking
+
+    dets = tmp_path / "det.txt"
+    noisy_detections(dets)
+    table, gt = read_mot(dets), read_mot(GT)
+    for shift, name in ((50, "near"), (1_000_000_000, "far")):     # a gap the tracker sees, and a hostile one
+        write_mot(tmp_path / f"{name}.txt", _shifted(table, shift, 30))
+        t0 = time.perf_counter()
+        assert asap(["track", "--dets", tmp_path / f"{name}.txt", "--out", tmp_path / f"res_{name}.txt"]) == 0
+        assert time.perf_counter() - t0 < 20
+    near, far = read_mot(tmp_path / "res_near.txt"), read_mot(tmp_path / "res_far.txt")
+    # the same tracks: frames past the gap differ by the shift only
+    assert np.array_equal(_shifted(near, 1_000_000_000 - 50, 30 + 50).frame, far.frame)
+    assert np.array_equal(near.id, far.id) and np.allclose(near.xywh, far.xywh)
+    # trackeval's scores are those of the sequence without the gap, and they come in seconds
+    t0 = time.perf_counter()
+    m_far = evaluate_tracking(_shifted(gt, 1_000_000_000, 30), far)
+    assert time.perf_counter() - t0 < 20
+    m_near = evaluate_tracking(_shifted(gt, 50, 30), near)
+    assert m_far["Frames"] == gt.num_frames + 1_000_000_000
+    assert {k: v for k, v in m_far.items() if k != "Frames"} == {k: v for k, v in m_near.items() if k != "Frames"}
+    capsys.readouterr()
+
+
+def test_an_empty_result_scores_no_localisation():
+    from evaluation.tracking_metrics import evaluate_tracking
+
+    gt = read_mot(GT)
+    empty = MotTable(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros(0))
+    m = evaluate_tracking(gt, empty)
+    assert m["TP"] == 0 and m["LocA"] == 0.0 and m["HOTA"] == 0.0

@@ -160,12 +160,18 @@ def write_mot(path: str | Path, table: MotTable) -> None:
     atomic_write_text(path, "".join(line + "\n" for line in lines))
 
 
-def detections_by_frame(table: MotTable, *, num_frames: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+def detections_by_frame(table: MotTable, *, num_frames: int | None = None,
+                        quiet_after: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Tracker input for every frame from 1 to ``num_frames``, empty frames included.
 
     Args:
         table: detections (e.g. from :func:`read_mot` of a ``det.txt``).
         num_frames: last frame to yield; default the table's last frame.
+        quiet_after: if given, a run of empty frames is cut short after this many (and after
+            the first ``quiet_after`` frames of the sequence): once a tracker has seen more
+            empty frames than its ``max_age`` and ``min_hits``, no track is left and more empty
+            frames change nothing, so time follows the detections, not the largest frame
+            number (a hostile frame of 1e9 took ~600 MB/s and never ended).
 
     Yields:
         ``(frame, dets)`` with dets float64 (N, 6) ``[x1, y1, x2, y2, score, class]`` in file
@@ -175,6 +181,15 @@ def detections_by_frame(table: MotTable, *, num_frames: int | None = None) -> It
     order = np.argsort(table.frame, kind="stable")
     frames = table.frame[order]
     dets = np.concatenate([table.xyxy, table.conf[:, None], np.maximum(table.cls, 0)[:, None]], axis=1)[order]
-    starts = np.searchsorted(frames, np.arange(1, last + 2))
-    for f in range(1, last + 1):
-        yield f, dets[starts[f - 1]:starts[f]]
+    busy = np.unique(frames[frames <= last])
+    f = 1
+    for b in np.append(busy, last + 1):
+        # the empty frames before busy frame b: all of them, or the first quiet_after
+        gap_end = int(b) if quiet_after is None else int(min(b, f + quiet_after))
+        for g in range(f, gap_end):
+            yield g, dets[:0]
+        if b > last:
+            return
+        lo, hi = np.searchsorted(frames, b), np.searchsorted(frames, b, side="right")
+        yield int(b), dets[lo:hi]
+        f = int(b) + 1

@@ -15,6 +15,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from common.files import output_folder_problem
+
 DELAYS = "0,0.25,0.5,1,5"
 
 
@@ -81,16 +83,6 @@ def _config(args, mode: str, delay: float):
                       vision_latency_s=args.vision_latency, transfers=args.transfers)
 
 
-def _check_out(out: Path, overwrite: bool, marker: str, what: str) -> str | None:
-    if out.exists() and not out.is_dir():
-        return f"--out {out} is a file, not a folder"
-    if (out / marker).exists() and not overwrite:
-        return f"{out} holds an earlier {what} ({marker}): pass --overwrite or pick another --out"
-    if out.exists() and any(out.iterdir()) and not (out / marker).exists():
-        return f"{out} is not empty and is not a {what}: pick another --out"
-    return None
-
-
 def _command() -> str:
     return "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap"
 
@@ -110,12 +102,13 @@ def _run_loop(args: argparse.Namespace) -> int:
         problems.append(str(exc))
     if args.trial < 0:
         problems.append(f"--trial must be >= 0, got {args.trial}")
-    bad = _check_out(args.out, args.overwrite, "result.json", "loop run")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="result.json", what="loop run")
     if bad:
         problems.append(bad)
     if args.record is not None:
-        bad = _check_out(args.record, args.overwrite, "surgemes.jsonl" if args.mode == "asap" else "kinematics.csv",
-                         "loop recording")
+        bad = output_folder_problem(args.record, overwrite=args.overwrite,
+                                    marker="surgemes.jsonl" if args.mode == "asap" else "kinematics.csv",
+                                    what="loop recording")
         if bad:
             problems.append(bad.replace("--out", "--record"))
     if problems:
@@ -199,7 +192,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
             tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
         except ValueError as exc:
             problems.append(str(exc))
-    bad = _check_out(args.out, args.overwrite, "summary.json", "loop sweep")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
     if bad:
         problems.append(bad)
     if problems:

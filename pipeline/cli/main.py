@@ -8,6 +8,7 @@ message on stderr naming the problem. This is the only module that imports every
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from pipeline.cli import calibrate, evaluate, generate, link, run, track, vision
@@ -31,14 +32,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is so that it unwinds like Ctrl-C: every command's
+    clean-up of its partial outputs runs (``except BaseException`` / ``finally``)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("asap: interrupted; the outputs of this command are incomplete", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"asap: {what}; the outputs of this command are incomplete", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

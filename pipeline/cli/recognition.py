@@ -7,7 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from pipeline.cli.loop import _check_out, _command, _fail
+from common.files import output_folder_problem
+from pipeline.cli.loop import _command, _fail
 
 from pipeline.recognition.paths import DEFAULT_WEIGHTS
 
@@ -77,7 +78,7 @@ def run_generate(args: argparse.Namespace) -> int:
         problems.append(f"--workers must be in 1..64, got {args.workers}")
     if args.subjects * args.trials > 100_000:
         problems.append(f"--subjects x --trials = {args.subjects * args.trials} trials; at most 100000 per run")
-    bad = _check_out(args.out, args.overwrite, "index.json", "kinematics dataset")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="index.json", what="kinematics dataset")
     if bad:
         problems.append(bad)
     if problems:
@@ -163,7 +164,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 def run_eval(args: argparse.Namespace) -> int:
     prog = "asap eval recognition"
-    bad = _check_out(args.out, args.overwrite, "summary.json", "recognition report")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="recognition report")
     if bad:
         return _fail(prog, [bad])
     if not args.weights.is_file():

@@ -12,6 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from common.files import output_folder_problem
 from pipeline.cli import loop
 
 
@@ -51,13 +52,9 @@ def _robot(args: argparse.Namespace) -> int:
         problems.append(f"--latency must be in [0, 10] s, got {args.latency}")
     if not args.cap > 0:
         problems.append(f"--cap must be > 0, got {args.cap}")
-    summary_path = args.out / "summary.json"
-    if args.out.exists() and not args.out.is_dir():
-        problems.append(f"--out {args.out} is a file, not a folder")
-    elif summary_path.exists() and not args.overwrite:
-        problems.append(f"{args.out} holds an earlier run (summary.json): pass --overwrite or pick another --out")
-    elif args.out.exists() and any(args.out.iterdir()) and not summary_path.exists() and not args.overwrite:
-        problems.append(f"{args.out} is not empty and is not a robot run: pick another --out")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="robot run")
+    if bad:
+        problems.append(bad)
     if problems:
         for msg in problems:
             print(f"asap run robot: error: {msg}", file=sys.stderr)

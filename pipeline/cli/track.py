@@ -51,7 +51,10 @@ def run(args: argparse.Namespace) -> int:
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
         frames = []
-        for frame, d in detections_by_frame(dets, num_frames=args.frames):
+        cfg = tracker.config
+        quiet = max(cfg.max_age, cfg.min_hits, cfg.presence_window) + 2     # no track survives this many empty frames
+        last = args.frames or dets.num_frames
+        for frame, d in detections_by_frame(dets, num_frames=args.frames, quiet_after=quiet):
             try:
                 frames.append((frame, tracker.update(d).tracks))
             except ValueError as exc:
@@ -64,6 +67,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"asap track: error: {exc}", file=sys.stderr)
         return 2
     dropped = f", {tracker.dropped_rows} invalid detection rows dropped" if tracker.dropped_rows else ""
-    print(f"asap track: {tracker.frame_count} frames, {len(dets)} detections -> {len(results)} track boxes, "
+    print(f"asap track: {last} frames, {len(dets)} detections -> {len(results)} track boxes, "
           f"{len(set(results.id.tolist()))} tracks{dropped}; wrote {args.out}")
     return 0
