@@ -115,7 +115,8 @@ def _average_transform(Ts: list[np.ndarray]) -> tuple[np.ndarray, float, float]:
 
 
 def calibrate_hand_eye(T_base_gripper, T_cam_target, *, setup: str = "eye_in_hand",
-                       method: str = "park") -> HandEyeResult:
+                       method: str = "park", max_rotation_residual_deg: float = 2.0,
+                       max_translation_residual_m: float = 0.01) -> HandEyeResult:
     """Solve the hand-eye problem AX = XB with OpenCV.
 
     Args:
@@ -124,11 +125,15 @@ def calibrate_hand_eye(T_base_gripper, T_cam_target, *, setup: str = "eye_in_han
             :func:`calibration.intrinsics.estimate_target_pose`.
         setup: "eye_in_hand" (camera on the gripper) or "eye_to_hand" (fixed camera).
         method: one of ``METHODS`` (tsai, park, horaud, andreff, daniilidis).
+        max_rotation_residual_deg, max_translation_residual_m: bounds on the residual (the
+            spread of the other fixed transform over the stations) above which the stations
+            are taken to disagree and nothing is returned.
     Returns:
         :class:`HandEyeResult`.
     Raises:
         HandEyeError: fewer than 3 stations, mismatched counts, non-rigid matrices, too
-            little rotation between stations (the problem is then degenerate).
+            little rotation between stations (the problem is then degenerate), a residual
+            above its bound (unrelated or mis-paired poses).
     """
     if setup not in SETUPS:
         raise HandEyeError(f"setup must be one of {SETUPS}, got {setup!r}")
@@ -151,6 +156,13 @@ def calibrate_hand_eye(T_base_gripper, T_cam_target, *, setup: str = "eye_in_han
     X[:3, :3], X[:3, 3] = R_x, np.ravel(t_x)
     # the other fixed transform, once per station: robot * X * target
     T_other, rot, tr = _average_transform([Tr @ X @ Tb for Tr, Tb in zip(robot, B)])
+    if rot > max_rotation_residual_deg or tr > max_translation_residual_m:
+        # a good PnP at 0.4 m gives ~0.1 deg / 0.5 mm; unrelated or mis-paired poses give tens of
+        # degrees / hundreds of mm, and a result that looks like any other
+        raise HandEyeError(f"the stations disagree: the fixed transform varies by {rot:.2f} deg / {1000 * tr:.1f} mm "
+                           f"RMS across them (bounds {max_rotation_residual_deg:g} deg / "
+                           f"{1000 * max_translation_residual_m:g} mm): are the robot and target poses of the same "
+                           "moments, in the same order and units (metres)?")
     return HandEyeResult(setup=setup, method=method, T=X, T_target=T_other, rotation_residual_deg=rot,
                          translation_residual_m=tr, n_stations=len(A))
 

@@ -132,7 +132,7 @@ def _view_rms(det: Detection, K, dist, rvec, tvec) -> float:
 
 def calibrate_intrinsics(images, spec: TargetSpec, *, names=None, fix_k3: bool = False, zero_tangent: bool = False,
                          outlier_factor: float = 3.0, drop_outliers: bool = False,
-                         min_views: int = 4) -> IntrinsicsResult:
+                         min_views: int = 4, min_tilt_deg: float = 10.0) -> IntrinsicsResult:
     """Calibrate K and distortion (k1, k2, p1, p2, k3) from images of one planar target.
 
     Args:
@@ -145,8 +145,10 @@ def calibrate_intrinsics(images, spec: TargetSpec, *, names=None, fix_k3: bool =
             is an outlier.
         drop_outliers: rerun the calibration without the outlier views.
         min_views: fewer views with the target found raises :class:`CalibrationError`.
+        min_tilt_deg: the views' target orientations must span at least this angle.
     Raises:
-        CalibrationError: mixed image sizes, too few views with the target.
+        CalibrationError: mixed image sizes, too few views with the target, views that
+            hardly differ in orientation (degenerate).
     """
     images = list(images)
     names = list(names) if names is not None else [f"view{i:03d}" for i in range(len(images))]
@@ -174,6 +176,15 @@ def calibrate_intrinsics(images, spec: TargetSpec, *, names=None, fix_k3: bool =
         return cv2.calibrateCamera(obj, img, (w, h), None, None, flags=flags, criteria=crit)
 
     rms, K, dist, rvecs, tvecs = run(found)
+    R0 = cv2.Rodrigues(rvecs[0])[0]
+    tilt = max(float(np.degrees(np.arccos(np.clip((np.trace(R0.T @ cv2.Rodrigues(r)[0]) - 1) / 2, -1, 1))))
+               for r in rvecs)
+    if tilt < min_tilt_deg:
+        # a planar target seen at one orientation leaves the focal length undetermined (Zhang
+        # 2000): copies of one view, or a target only slid about, give a camera that looks fine
+        raise CalibrationError(f"the {len(found)} views show the target at nearly one orientation (at most "
+                               f"{tilt:.1f} deg apart, need {min_tilt_deg:g}): tilt it between views, "
+                               "about both axes")
     per = [_view_rms(d, K, dist, r, t) for d, r, t in zip(found, rvecs, tvecs)]
     med = float(np.median(per))
     outliers = [d.name for d, e in zip(found, per) if e > outlier_factor * med and e > 0.5]

@@ -43,6 +43,22 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+class JsonFileError(ValueError):
+    """A JSON input file that cannot be parsed; the message names the file and the place."""
+
+
+def read_json(path: str | Path) -> Any:
+    """The parsed content of the JSON file ``path``; :class:`JsonFileError` (a ValueError)
+    naming the file, line and column if it is not valid JSON (e.g. truncated)."""
+    path = Path(path)
+    text = path.read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise JsonFileError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno}"
+                            f"{': the file ends early' if exc.pos >= len(text.rstrip()) else ''})") from None
+
+
 def json_safe(obj: Any) -> Any:
     """``obj`` with every non-finite float (NaN, inf) replaced by None, which JSON can hold."""
     if isinstance(obj, dict):
@@ -78,7 +94,9 @@ def output_folder_problem(out: str | Path, *, overwrite: bool, marker: str, what
     A command overwrites only what it wrote: an empty or missing folder is fine; a folder
     holding ``marker`` (the file the command writes last) is an earlier ``what``, replaced only
     with ``overwrite`` (and only if ``is_ours(folder)`` agrees, where given); anything else is
-    refused, so that ``--out .`` or an unset ``--out "$DIR"`` never deletes a user's files."""
+    refused, so that ``--out .`` or an unset ``--out "$DIR"`` never deletes a user's files.
+    ``is_ours(folder)``, where given, decides instead of the marker (a command whose interrupted
+    run leaves its own files but no marker may still claim them)."""
     text = str(out)
     if not text.strip():
         return "--out is empty (an unset variable?): name an output folder"
@@ -89,10 +107,23 @@ def output_folder_problem(out: str | Path, *, overwrite: bool, marker: str, what
         return None
     if out.resolve() == Path.cwd().resolve() or out.resolve() == Path.home().resolve():
         return f"--out {out} is the current or home folder: name a folder of its own"
-    if not (out / marker).exists() or (is_ours is not None and not is_ours(out)):
+    if not (is_ours(out) if is_ours is not None else (out / marker).exists()):
         return f"{out} is not empty and is not a {what} (no {marker} of ours): pick another --out"
     if not overwrite:
         return f"{out} holds an earlier {what} ({marker}): pass --overwrite or pick another --out"
+    return None
+
+
+def output_file_problem(path: str | Path | None, flag: str) -> str | None:
+    """Why ``path`` cannot take an output file given by ``flag`` (None if it can, or if no
+    path was given): it is a folder, or its folder does not exist."""
+    if path is None:
+        return None
+    path = Path(path)
+    if not str(path).strip() or path.is_dir():
+        return f"{flag} {path} is a folder: name a file"
+    if not path.resolve().parent.is_dir():
+        return f"{flag} {path}: the folder {path.parent} does not exist"
     return None
 
 

@@ -18,12 +18,12 @@ Ground-truth instances are the annotated ones (at least ``min_visible_pixels`` v
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from common.files import read_json
 from tracking.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES
 
@@ -87,7 +87,7 @@ class FrameTruth:
 
 def load_truth(dataset: Path, split: str = "test") -> tuple[list[Path], list[FrameTruth], list[float]]:
     """Image paths, per-frame ground truth and turbulence, in (sequence, frame) order."""
-    coco = json.loads((Path(dataset) / "annotations" / f"{split}.json").read_text())
+    coco = read_json(Path(dataset) / "annotations" / f"{split}.json")
     anns: dict[int, list] = {}
     for a in coco["annotations"]:
         anns.setdefault(a["image_id"], []).append(a)

@@ -10,15 +10,14 @@ frames and the report sets the two side by side (fp_compare.png).
 from __future__ import annotations
 
 import importlib.metadata
-import json
 import platform
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.files import read_json
 from evaluation.fp_rates import STAGES, evaluate_level, load_truth, write_outputs
 
 
@@ -38,6 +37,7 @@ class FpSweepRequest:
     size: tuple[int, int] = (640, 480)
     progress: bool = True
     title: str = "False positives under blood turbulence"
+    command: str | None = None           # the command line that asked for this run (provenance)
 
 
 def _level_dir(root: Path, level: float) -> Path:
@@ -58,7 +58,7 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
             raise ValueError(f"no datasets (folders with meta.json) in {root}")
         found = {}
         for d in dirs:
-            meta = json.loads((d / "meta.json").read_text())
+            meta = read_json(d / "meta.json")
             lo, hi = meta["turbulence"]
             if lo != hi:
                 raise ValueError(f"{d}: the sweep needs one turbulence level per dataset, got {lo}..{hi}")
@@ -73,7 +73,7 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
     for level in req.levels:
         d = _level_dir(req.out / "data", level)
         d.parent.mkdir(parents=True, exist_ok=True)
-        meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").is_file() else {}
+        meta = read_json(d / "meta.json") if (d / "meta.json").is_file() else {}
         same = (meta.get("seed") == req.seed and meta.get("sequences") == req.sequences
                 and meta.get("frames_per_sequence") == req.frames and meta.get("turbulence") == [level, level]
                 and meta.get("size") == list(req.size) and meta.get("config") == to_dict(gen_config)
@@ -141,7 +141,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
               "raw_conf": req.raw_conf, "weights": str(detector.weights), "label": detector_label(detector.weights),
               "datasets": {},
-              "command": " ".join(["asap", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("asap") else None,
+              "command": req.command,
               "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
                              "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
                              "match": "IoU >= 0.5, same class, one to one, greedy by score"},
@@ -150,7 +150,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     t0 = time.perf_counter()
     levels = {}
     for level, d in datasets.items():
-        meta = json.loads((d / "meta.json").read_text())
+        meta = read_json(d / "meta.json")
         result["datasets"][level] = {"path": str(d), "seed": meta["seed"], "sequences": meta["sequences"],
                                      "frames_per_sequence": meta["frames_per_sequence"]}
         paths, truths, _ = load_truth(d)

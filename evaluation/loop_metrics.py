@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_write_text
-from evaluation.stats import unpaired_t_test, wilson_interval
+from common.stats import unpaired_t_test, wilson_interval
 
 STREAM_FPS = 30.0
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.files import read_json
 from calibration.camera import CameraError, PinholeCamera
 from vision.pose import PoseEstimator, load_config, yaw_error
 
@@ -147,7 +148,7 @@ def _evaluate_frame(root, split, pose_path, masks, estimator, segmenter, fail_mm
     from synthetic.dataset import CLOT_ID, LIQUID_ID, png16_to_depth  # format helpers only
 
     try:
-        meta = json.loads(pose_path.read_text())
+        meta = read_json(pose_path)
         camera = PinholeCamera.from_dict(meta["camera"])
         T = np.asarray(meta["T_world_cam"], dtype=np.float64)
     except (OSError, json.JSONDecodeError, KeyError, CameraError) as exc:

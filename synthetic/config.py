@@ -129,3 +129,41 @@ class GeneratorConfig:
             raise ConfigError(f"dataset.split_ratios must be >= 0 and sum to 1, got {r}")
         if self.blood.hfield_resolution < 4:
             raise ConfigError("blood.hfield_resolution must be at least 4")
+        if not 0 < self.camera.fovy_deg < 180:
+            raise ConfigError(f"camera.fovy_deg must lie in (0, 180), got {self.camera.fovy_deg}")
+        if not self.camera.distance[0] > 0:
+            raise ConfigError(f"camera.distance must be > 0 m, got {self.camera.distance}")
+        for b_field in ("thickness", "pole_radius", "pole_height", "pole_spacing", "peg_height"):
+            if not getattr(b, b_field) > 0:
+                raise ConfigError(f"board.{b_field} must be > 0, got {getattr(b, b_field)}")
+        if not all(v > 0 for v in b.size):
+            raise ConfigError(f"board.size must be > 0 m each way, got {b.size}")
+        _check_values(self)
+
+
+# (section, field) pairs that are not (low, high) ranges although they are pairs
+_NOT_RANGES = {("board", "size")}
+
+
+def _check_values(config: "GeneratorConfig") -> None:
+    """The rules every section shares: a (low, high) range is not reversed, a probability
+    (``p_*``) lies in [0, 1], a count or size (int) and every length, speed or amount (float)
+    is not negative (angles ``*_deg`` may be)."""
+    from dataclasses import fields
+
+    for section in fields(config):
+        sub = getattr(config, section.name)
+        for f in fields(sub):
+            name, value = f"{section.name}.{f.name}", getattr(sub, f.name)
+            if isinstance(value, tuple) and len(value) == 2 and (section.name, f.name) not in _NOT_RANGES:
+                if value[0] > value[1]:
+                    raise ConfigError(f"{name} is a (low, high) range but is reversed: {list(value)}")
+                values = value
+            elif isinstance(value, tuple):
+                continue
+            else:
+                values = (value,)
+            if f.name.startswith("p_") and not all(0.0 <= v <= 1.0 for v in values):
+                raise ConfigError(f"{name} is a probability and must lie in [0, 1], got {value}")
+            if not f.name.endswith("_deg") and any(isinstance(v, (int, float)) and v < 0 for v in values):
+                raise ConfigError(f"{name} must not be negative, got {value}")

@@ -33,8 +33,7 @@ from synthetic.ground_truth import InstanceTruth, mask_box
 
 SPLITS = ("train", "val", "test")
 LIQUID_ID, CLOT_ID, SHAFT_ID = 65535, 65534, 65533
-FORMAT_NAME = "asap-peg-dataset"
-FORMAT_VERSION = 1
+from common.dataset_format import FORMAT_NAME, FORMAT_VERSION  # noqa: E402,F401  (the format's one home)
 
 
 @dataclass

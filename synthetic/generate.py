@@ -39,6 +39,9 @@ class GenerateError(ValueError):
     """Bad generation request (size, counts, turbulence, output folder); the message says which."""
 
 
+MAX_FRAMES = 1_000_000     # per run
+
+
 @dataclass(frozen=True)
 class GenerateRequest:
     """What to generate. ``frames`` is the total count, or the length of each sequence."""
@@ -83,11 +86,18 @@ def validate(req: GenerateRequest) -> None:
     """Raise :class:`GenerateError` naming the first problem with ``req``."""
     w, h = req.size
     if not (MIN_SIZE <= w <= MAX_SIZE and MIN_SIZE <= h <= MAX_SIZE):
-        raise GenerateError(f"impossible image size {w}x{h}: width and height must lie in [{MIN_SIZE}, {MAX_SIZE}]")
+        raise GenerateError(f"impossible image size --size {w}x{h}: width and height must lie in [{MIN_SIZE}, {MAX_SIZE}]")
     if req.frames < 1:
         raise GenerateError(f"--frames must be at least 1, got {req.frames}")
     if req.sequences < 1:
         raise GenerateError(f"--sequences must be at least 1, got {req.sequences}")
+    if req.sequences > 1 and not req.sequence:
+        raise GenerateError(f"--sequences {req.sequences} needs --sequence (without it --frames counts independent frames)")
+    total = req.frames * (req.sequences if req.sequence else 1)
+    if total > MAX_FRAMES:
+        raise GenerateError(f"--frames {req.frames}" + (f" x --sequences {req.sequences}" if req.sequence else "")
+                            + f" = {total} frames in one run; at most {MAX_FRAMES} (~28 h at 10 frames/s): "
+                            "split the work into runs with different --seed")
     if req.sequence and req.frames < 2:
         raise GenerateError("a sequence needs at least 2 frames")
     if req.sequence and req.config.board.n_pegs > 11:

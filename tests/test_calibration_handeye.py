@@ -53,6 +53,9 @@ def test_degenerate_and_bad_inputs():
         calibrate_hand_eye(pure_translation, B[:5])
     with pytest.raises(HandEyeError, match="setup"):
         calibrate_hand_eye(A, B, setup="eye_on_head")
+    unrelated, _, _, _ = synthetic_stations(6, np.random.default_rng(7))    # robot poses of another session
+    with pytest.raises(HandEyeError, match="the stations disagree"):
+        calibrate_hand_eye(unrelated, B)
 
 
 def test_camera_in_world_chains_the_frames():

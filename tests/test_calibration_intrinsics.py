@@ -105,6 +105,9 @@ def test_bad_inputs():
     blank = [np.zeros((120, 160), np.uint8)] * 5
     with pytest.raises(CalibrationError, match="found in 0 of 5"):
         calibrate_intrinsics(blank, SPECS["chessboard"])
+    good, _ = views(SPECS["chessboard"], 1, seed=4, maps=None)
+    with pytest.raises(CalibrationError, match="nearly one orientation"):     # 5 copies of one view
+        calibrate_intrinsics(good * 5, SPECS["chessboard"])
     with pytest.raises(CalibrationError, match="one size"):
         calibrate_intrinsics([np.zeros((120, 160), np.uint8), np.zeros((100, 160), np.uint8)], SPECS["chessboard"])
 

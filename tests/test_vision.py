@@ -36,10 +36,10 @@ def test_predict_contract(tiny_detector, tiny_dataset):
     rgb = _first_image(tiny_dataset)
     out = det.predict(rgb)
     assert out.dtype == np.float32 and out.ndim == 2 and out.shape[1] == 6
-    if len(out):
-        assert set(np.unique(out[:, 5])) <= {0.0, 1.0, 2.0}
-        assert np.all(out[:, 2] >= out[:, 0]) and np.all(out[:, 3] >= out[:, 1])
-        assert np.all((out[:, 4] >= 0) & (out[:, 4] <= 1))
+    assert len(out) > 0          # at conf 0 even a barely trained detector returns boxes: the checks below must run
+    assert set(np.unique(out[:, 5])) <= {0.0, 1.0, 2.0}
+    assert np.all(out[:, 2] >= out[:, 0]) and np.all(out[:, 3] >= out[:, 1])
+    assert np.all((out[:, 4] >= 0) & (out[:, 4] <= 1))
     batch = det.predict_batch([rgb, rgb])
     assert len(batch) == 2 and batch[0].shape == out.shape
 
@@ -94,8 +94,9 @@ def test_missing_and_mismatched_weights_name_the_training_command(tmp_path, tiny
     with pytest.raises(WeightsError, match="predict classes"):
         Detector(tmp_path / "other.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(WeightsError, match="cannot load"):
+    with pytest.raises(WeightsError, match="not a PyTorch checkpoint") as err:
         Detector(tmp_path / "junk.pt")
+    assert "download" not in str(err.value)          # ultralytics' advice; we never download
 
 
 def test_corrupt_file_is_reported(tmp_path):
@@ -245,7 +246,7 @@ def test_default_weights_find_the_pegs_on_a_calm_frame(calm_frame):
             if inter / (w * h + (d[2] - d[0]) * (d[3] - d[1]) - inter) >= 0.5:
                 found += 1
                 break
-    assert found >= 0.8 * len(pegs)
+    assert len(pegs) >= 3 and found >= 0.8 * len(pegs)
 
 
 def test_default_segmenter_masks_the_pegs_on_a_calm_frame(calm_frame):

@@ -3,17 +3,17 @@ COCO-results ``detections.json`` plus overlay PNGs. A bad file is skipped and re
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common.files import atomic_write_bytes, atomic_write_json
-from vision.detector import CLASS_NAMES, Detector, WeightsError
+from common.files import atomic_write_bytes, atomic_write_json, output_folder_problem, read_json
+from vision.detector import CLASS_NAMES, Detector, WeightsError, check_weights_file
 from vision.images import ImageError, read_rgb
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+DETECT_OUTPUTS = ("detections.json", "summary.json", "overlays")
 _COLOURS_BGR = ((0, 200, 255), (255, 160, 0), (80, 255, 80))
 
 
@@ -37,7 +37,7 @@ def list_images(source: Path, split: str | None) -> list[tuple[Path, int]]:
             f = ann_dir / f"{s}.json"
             if not f.is_file():
                 raise DetectError(f"dataset {source} has no split {s!r} (no {f.name})")
-            coco = json.loads(f.read_text())
+            coco = read_json(f)
             out += [(source / im["file_name"], int(im["id"])) for im in coco["images"]]
         return out
     if split:
@@ -46,6 +46,20 @@ def list_images(source: Path, split: str | None) -> list[tuple[Path, int]]:
     if not files:
         raise DetectError(f"no images ({', '.join(IMAGE_EXTS)}) in {source}")
     return [(p, i + 1) for i, p in enumerate(files)]
+
+
+def check_detect_options(*, conf: float, imgsz: int | None, weights: Path | None) -> None:
+    """DetectError naming the flag if the score threshold, the inference size or the weights
+    file cannot be used (checked before any image is read or model loaded)."""
+    if not 0.0 <= conf <= 1.0:
+        raise DetectError(f"--conf must lie in [0, 1], got {conf}")
+    if imgsz is not None and (imgsz < 32 or imgsz % 32):
+        raise DetectError(f"--imgsz must be a positive multiple of 32 (the detector's stride), got {imgsz}")
+    if weights is not None:
+        try:
+            check_weights_file(Path(weights))
+        except WeightsError as exc:
+            raise DetectError(f"--weights: {exc}") from None
 
 
 def draw_overlay(rgb: np.ndarray, dets: np.ndarray, masks: list[dict] | None = None) -> np.ndarray:
@@ -80,6 +94,14 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     import cv2
     from tqdm import tqdm
 
+    check_detect_options(conf=conf, imgsz=imgsz, weights=weights)
+    if max_overlays < 0:
+        raise DetectError(f"--max-overlays must be >= 0, got {max_overlays}")
+    # ours: what a run writes (an interrupted one leaves overlays and no summary.json)
+    bad = output_folder_problem(out, overwrite=True, marker="summary.json", what="detection run",
+                                is_ours=lambda d: all(p.name in DETECT_OUTPUTS for p in d.iterdir()))
+    if bad:
+        raise DetectError(bad)
     items = list_images(Path(source), split)
     try:
         detector = Detector(weights, conf=conf, imgsz=imgsz)
@@ -122,6 +144,14 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
             if ok:
                 atomic_write_bytes(out / "overlays" / f"{path.stem}.png", buf.tobytes())
     seconds = time.perf_counter() - t0
+    if len(skipped) == len(items):
+        for empty in (out / "overlays", out):      # nothing of this run's is left
+            try:
+                empty.rmdir()
+            except OSError:
+                pass
+        names = ", ".join(Path(s["file"]).name for s in skipped[:5]) + (" ..." if len(skipped) > 5 else "")
+        raise DetectError(f"none of the {len(items)} images could be read ({names}): {skipped[0]['error']}")
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
                "weights": str(detector.weights), "imgsz": detector.imgsz,

@@ -8,14 +8,14 @@ returns float32 (N, 6) ``[x1, y1, x2, y2, score, class]`` in pixels of the input
 
 from __future__ import annotations
 
-import json
 import platform
-import sys
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.files import read_json
 from common.classes import CATEGORIES
 from vision.images import check_rgb
 
@@ -32,6 +32,16 @@ class WeightsError(RuntimeError):
     """Detector weights are missing or do not match our classes; the message names the fix."""
 
 
+def check_weights_file(weights: Path) -> None:
+    """WeightsError unless ``weights`` is a file in PyTorch's checkpoint format (a zip): cheap,
+    before anything is loaded (else ultralytics answers with advice to download a model, which
+    we never do)."""
+    if not weights.is_file():
+        raise WeightsError(f"no detector weights at {weights}; {TRAIN_HINT}")
+    if not zipfile.is_zipfile(weights):
+        raise WeightsError(f"{weights} is not a PyTorch checkpoint (.pt); {TRAIN_HINT}")
+
+
 def load_yolo(weights: Path):
     """The ultralytics ``YOLO`` of ``weights``, offline; :class:`WeightsError` naming the training
     command when the file is missing, unreadable or for other classes."""
@@ -40,12 +50,12 @@ def load_yolo(weights: Path):
     import_ultralytics()
     from ultralytics import YOLO
 
-    if not weights.is_file():
-        raise WeightsError(f"no detector weights at {weights}; {TRAIN_HINT}")
+    check_weights_file(weights)
     try:
         model = YOLO(str(weights), task="detect")
     except Exception as exc:  # noqa: BLE001 - torch/ultralytics raise many kinds
-        raise WeightsError(f"cannot load detector weights {weights}: {exc}; {TRAIN_HINT}") from exc
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise WeightsError(f"cannot load detector weights {weights}: {first}; {TRAIN_HINT}") from exc
     names = tuple(model.names[i] for i in sorted(model.names))
     if names != CLASS_NAMES:
         raise WeightsError(f"detector weights {weights} predict classes {names}, not {CLASS_NAMES}; {TRAIN_HINT}")
@@ -87,13 +97,15 @@ class Detector:
 
         bgr = [np.ascontiguousarray(check_rgb(im, f"image {i}")[..., ::-1]) for i, im in enumerate(images)]
         threads = torch.get_num_threads()
-        with torch.inference_mode():
-            results = self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou,
-                                         max_det=self.max_det, device="cpu", verbose=False)
-        # ultralytics' CPU device set-up leaves torch at cpu_count - 1 threads (one core spared for
-        # its training data loaders): on 2 cores that halves inference speed, for this model and
-        # for every torch model run after it in the process (the segmenter)
-        torch.set_num_threads(threads)
+        try:
+            with torch.inference_mode():
+                results = self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou,
+                                             max_det=self.max_det, device="cpu", verbose=False)
+        finally:
+            # ultralytics' CPU device set-up leaves torch at cpu_count - 1 threads (one core spared
+            # for its training data loaders): on 2 cores that halves inference speed, for this model
+            # and for every torch model run after it in the process (the segmenter)
+            torch.set_num_threads(threads)
         out = []
         for r in results:
             b = r.boxes
@@ -117,15 +129,16 @@ class TrainRequest:
     close_mosaic: int = 2          # last epochs without mosaic augmentation
     warmup_epochs: float = 1.0
     init: Path | None = None       # start from these weights (a previous run) instead of the YAML
+    command: str | None = None     # the command line that asked for this run (provenance)
 
 
 def _dataset_meta(data: Path) -> dict:
-    meta_path = data / "meta.json"
-    if not (data / "data.yaml").is_file():
-        raise FileNotFoundError(f"{data} has no data.yaml: pass a dataset folder written by `asap generate peg`")
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    if meta and not meta.get("complete"):
-        raise ValueError(f"dataset {data} is incomplete (meta.json has no complete: true)")
+    from common.dataset_format import dataset_problem
+
+    bad = dataset_problem(data)
+    if bad:
+        raise ValueError(bad)
+    meta = read_json(data / "meta.json")
     if "train" not in meta.get("splits", {"train": 1}) or "val" not in meta.get("splits", {"val": 1}):
         raise ValueError(f"dataset {data} needs both a train and a val split to train on")
     return meta
@@ -141,7 +154,8 @@ def train_detector(req: TrainRequest) -> dict:
     if req.model not in MODEL_YAMLS:
         raise ValueError(f"unknown model {req.model!r}; choose one of {', '.join(MODEL_YAMLS)}")
     if req.epochs < 1 or req.imgsz < 32 or req.imgsz % 32 or req.batch < 1:
-        raise ValueError("need epochs >= 1, batch >= 1 and imgsz a positive multiple of 32")
+        raise ValueError(f"need --epochs >= 1, --batch >= 1 and --imgsz a positive multiple of 32, got "
+                         f"{req.epochs}, {req.batch} and {req.imgsz}")
     data = Path(req.data).resolve()
     meta = _dataset_meta(data)
     from vision.ultralytics_env import import_ultralytics
@@ -167,7 +181,7 @@ def train_detector(req: TrainRequest) -> dict:
         lines = [ln.split(",") for ln in csv.read_text().strip().splitlines()]
         metrics = {k.strip(): float(v) for k, v in zip(lines[0], lines[-1])}
     record = {
-        "command": " ".join(["asap", "train", "detector"] + sys.argv[3:]) if sys.argv[1:3] == ["train", "detector"] else None,
+        "command": req.command,
         "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
         "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
         "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs,
@@ -192,7 +206,7 @@ def provenance(weights: Path) -> dict | None:
     weights = Path(weights)
     for rec in (weights.with_suffix(".json"), weights.resolve().parent.parent / "train.json"):
         if rec.is_file():
-            return json.loads(rec.read_text())
+            return read_json(rec)
     return None
 
 
@@ -213,7 +227,7 @@ def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS, *, inference_imgs
     if inference_imgsz is not None:
         check_inference_imgsz(inference_imgsz)
     install_file(Path(run) / "weights" / "best.pt", target)
-    record = json.loads((Path(run) / "train.json").read_text())
+    record = read_json(Path(run) / "train.json")
     if inference_imgsz is not None:
         record["inference_imgsz"] = int(inference_imgsz)
     atomic_write_json(target.with_suffix(".json"), record)

@@ -54,51 +54,68 @@ def detector_layers(weights: str | Path | None = None, *, config: dict | None = 
     return nn.ModuleList(list(model.model)[:-1]), [int(i) for i in head.f], dict(model.yaml)
 
 
-class DetectorBackbone(_import_nn()[1].Module):
-    """Frozen detector layers + a trainable FPN; the interface torchvision's detection models want.
+def _make_backbone_class():
+    """The ``DetectorBackbone`` class; built on first use, because its base class is torch's
+    ``nn.Module`` and importing torch (with :func:`vision.torch_env.import_torch`'s triton
+    guard) must not happen when this module is merely imported."""
+    _, nn = _import_nn()
 
-    ``forward(x)`` takes a float batch (B, 3, H, W) in 0..1 (RGB, as the detector was trained;
-    H and W multiples of 32) and returns an ``OrderedDict`` of feature maps "0" (stride 8),
-    "1" (16), "2" (32) and "pool" (64), each with ``out_channels`` channels.
-    """
+    class DetectorBackbone(nn.Module):
+        """Frozen detector layers + a trainable FPN; the interface torchvision's detection models want.
 
-    def __init__(self, layers, taps: list[int], config: dict, *, out_channels: int = 128) -> None:
-        torch, nn = _import_nn()
-        from torchvision.ops import FeaturePyramidNetwork
-        from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+        ``forward(x)`` takes a float batch (B, 3, H, W) in 0..1 (RGB, as the detector was trained;
+        H and W multiples of 32) and returns an ``OrderedDict`` of feature maps "0" (stride 8),
+        "1" (16), "2" (32) and "pool" (64), each with ``out_channels`` channels.
+        """
 
-        super().__init__()
-        self.layers = layers
-        self.froms = [m.f for m in layers]     # each layer's input: -1 (previous) or layer indices
-        self.taps = list(taps)
-        self.config = config                   # the detector's model YAML, to rebuild this structure
-        for p in self.layers.parameters():
-            p.requires_grad_(False)
-        self.layers.eval()
-        with torch.no_grad():
-            shapes = [f.shape for f in self._detector_features(torch.zeros(1, 3, 64, 64))]
-        # finest map first, as the FPN and the RoI pools expect
-        self.order = sorted(range(len(shapes)), key=lambda k: -shapes[k][-1])
-        self.fpn = FeaturePyramidNetwork([shapes[k][1] for k in self.order], out_channels,
-                                         extra_blocks=LastLevelMaxPool())
-        self.out_channels = out_channels
+        def __init__(self, layers, taps: list[int], config: dict, *, out_channels: int = 128) -> None:
+            torch, nn = _import_nn()
+            from torchvision.ops import FeaturePyramidNetwork
+            from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-    def _detector_features(self, x):
-        outputs = []
-        for layer, src in zip(self.layers, self.froms):
-            if src != -1:
-                x = outputs[src] if isinstance(src, int) else [x if j == -1 else outputs[j] for j in src]
-            x = layer(x)
-            outputs.append(x)
-        return [outputs[i] for i in self.taps]
+            super().__init__()
+            self.layers = layers
+            self.froms = [m.f for m in layers]     # each layer's input: -1 (previous) or layer indices
+            self.taps = list(taps)
+            self.config = config                   # the detector's model YAML, to rebuild this structure
+            for p in self.layers.parameters():
+                p.requires_grad_(False)
+            self.layers.eval()
+            with torch.no_grad():
+                shapes = [f.shape for f in self._detector_features(torch.zeros(1, 3, 64, 64))]
+            # finest map first, as the FPN and the RoI pools expect
+            self.order = sorted(range(len(shapes)), key=lambda k: -shapes[k][-1])
+            self.fpn = FeaturePyramidNetwork([shapes[k][1] for k in self.order], out_channels,
+                                             extra_blocks=LastLevelMaxPool())
+            self.out_channels = out_channels
 
-    def train(self, mode: bool = True):
-        super().train(mode)
-        self.layers.eval()     # frozen: never in training mode
-        return self
+        def _detector_features(self, x):
+            outputs = []
+            for layer, src in zip(self.layers, self.froms):
+                if src != -1:
+                    x = outputs[src] if isinstance(src, int) else [x if j == -1 else outputs[j] for j in src]
+                x = layer(x)
+                outputs.append(x)
+            return [outputs[i] for i in self.taps]
 
-    def forward(self, x):
-        torch, _ = _import_nn()
-        with torch.no_grad():
-            feats = self._detector_features(x)
-        return self.fpn(OrderedDict((str(n), feats[k]) for n, k in enumerate(self.order)))
+        def train(self, mode: bool = True):
+            super().train(mode)
+            self.layers.eval()     # frozen: never in training mode
+            return self
+
+        def forward(self, x):
+            torch, _ = _import_nn()
+            with torch.no_grad():
+                feats = self._detector_features(x)
+            return self.fpn(OrderedDict((str(n), feats[k]) for n, k in enumerate(self.order)))
+
+    return DetectorBackbone
+
+
+def __getattr__(name: str):
+    # PEP 562: ``from vision.detector_backbone import DetectorBackbone`` builds the class then
+    if name == "DetectorBackbone":
+        cls = _make_backbone_class()
+        globals()[name] = cls
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

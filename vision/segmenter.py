@@ -26,7 +26,6 @@ Mask R-CNN instance.
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from dataclasses import dataclass
@@ -34,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import install_file
+from common.files import install_file, read_json
 from common.rle import encode_rle
 from tracking.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, provenance
@@ -153,9 +152,13 @@ class Segmenter:
             raise WeightsError(f"no segmenter weights at {self.weights}; {TRAIN_HINT}")
         try:
             ckpt = torch.load(self.weights, map_location="cpu", weights_only=False)
-            meta = ckpt["meta"]
         except Exception as exc:  # noqa: BLE001
-            raise WeightsError(f"cannot load segmenter weights {self.weights}: {exc}; {TRAIN_HINT}") from exc
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise WeightsError(f"cannot load segmenter weights {self.weights}: {first}; {TRAIN_HINT}") from exc
+        if not isinstance(ckpt, dict) or "meta" not in ckpt or "state_dict" not in ckpt:
+            raise WeightsError(f"{self.weights} is not a segmenter checkpoint of ours (no 'meta'/'state_dict': "
+                               f"detector weights?); {TRAIN_HINT}")
+        meta = ckpt["meta"]
         if tuple(meta.get("classes", ())) != CLASS_NAMES:
             raise WeightsError(f"segmenter weights {self.weights} are for classes {meta.get('classes')}, "
                                f"not {CLASS_NAMES}; {TRAIN_HINT}")
@@ -211,7 +214,7 @@ class CocoInstances:
         ann = Path(data) / "annotations" / f"{split}.json"
         if not ann.is_file():
             raise FileNotFoundError(f"{data} has no {split} split ({ann} missing)")
-        coco = json.loads(ann.read_text())
+        coco = read_json(ann)
         self.root = Path(data)
         self.images = coco["images"]
         self.by_image: dict[int, list[dict]] = {}
@@ -266,7 +269,14 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     if req.backbone != "detector" and req.detector_weights is not None:
         raise ValueError("detector weights are only used with the 'detector' backbone")
     if req.epochs < 1 or req.batch < 1:
-        raise ValueError("need epochs >= 1 and batch >= 1")
+        raise ValueError(f"need --epochs >= 1 and --batch >= 1, got {req.epochs} and {req.batch}")
+    if not req.lr > 0:
+        raise ValueError(f"--lr must be > 0, got {req.lr}")
+    from common.dataset_format import dataset_problem
+
+    bad = dataset_problem(req.data, split="train")
+    if bad:
+        raise ValueError(bad)
     data = Path(req.data)
     ds = CocoInstances(data, "train")
     w, h = ds.images[0]["width"], ds.images[0]["height"]
@@ -295,7 +305,7 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     t0 = time.perf_counter()
     out = Path(req.out)
     meta_path = data / "meta.json"
-    dmeta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    dmeta = read_json(meta_path) if meta_path.is_file() else {}
 
     def save(epochs_done: int) -> dict:
         # after every epoch, so a long CPU run that is stopped still leaves usable weights;

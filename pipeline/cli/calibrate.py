@@ -67,8 +67,11 @@ def _spec(args):
 
 
 def _check_out(path: Path) -> None:
-    if not path.resolve().parent.is_dir():
-        raise ValueError(f"output folder {path.parent} does not exist")
+    from common.files import output_file_problem
+
+    bad = output_file_problem(path, "--out")
+    if bad:
+        raise ValueError(bad)
 
 
 def _run_intrinsics(args: argparse.Namespace) -> int:

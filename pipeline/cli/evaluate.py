@@ -10,7 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from common.files import atomic_write_json
+from common.dataset_format import dataset_problem
+from common.files import atomic_write_json, output_file_problem, output_folder_problem, read_json
 from pipeline.cli import loop, recognition
 from tracking.mot import MotFormatError, read_mot
 
@@ -36,10 +37,14 @@ def _run_tracking(args: argparse.Namespace) -> int:
             raise ValueError(f"ground truth {args.gt} has no rows")
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        if args.frames is not None and args.frames < max(gt.num_frames, res.num_frames):
+            raise ValueError(f"--frames {args.frames} but the files have rows up to frame "
+                             f"{max(gt.num_frames, res.num_frames)}: they would be left out silently")
+        bad = output_file_problem(args.json, "--json")
+        if bad:
+            raise ValueError(bad)
         metrics = evaluate_tracking(gt, res, num_frames=args.frames)
         if args.json is not None:
-            if not args.json.parent.is_dir():
-                raise ValueError(f"output folder {args.json.parent} does not exist")
             atomic_write_json(args.json, {**metrics, "gt": str(args.gt), "res": str(args.res)})
     except (MotFormatError, ValueError) as exc:
         print(f"asap eval tracking: error: {exc}", file=sys.stderr)
@@ -67,31 +72,38 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_detection(args: argparse.Namespace) -> int:
-    import json
 
     from evaluation.detection_metrics import evaluate_detections, format_table, write_reports
-    from vision.detect_run import DetectError, detect_source
+    from vision.detect_run import DetectError, check_detect_options, detect_source
 
     try:
+        # the flags first: a typo must not cost a dataset's worth of detection
+        check_detect_options(conf=args.conf, imgsz=args.imgsz, weights=args.weights)
         merged = {"images": [], "annotations": [], "categories": None}
         dets = []
         offset = 0
         for data in args.data:
+            bad = dataset_problem(data, split=args.split)
+            if bad:
+                raise DetectError(bad)
             ann = data / "annotations" / f"{args.split}.json"
-            if not ann.is_file():
-                raise DetectError(f"{data} has no {args.split} split ({ann} missing)")
-            gt = json.loads(ann.read_text())
+            gt = read_json(ann)
             out = args.out / data.name
             run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
                                 segmenter_weights=args.segmenter, conf=args.conf, imgsz=args.imgsz,
                                 max_overlays=8, progress=not args.quiet)
+            if run["skipped"]:
+                # an image left out would count as all its objects missed: a wrong AP, not a smaller test
+                names = ", ".join(s["file"] for s in run["skipped"][:5])
+                raise DetectError(f"{len(run['skipped'])} of {len(gt['images'])} images of {data} could not be "
+                                  f"read ({names}): {run['skipped'][0]['error']}")
             for im in gt["images"]:
                 merged["images"].append({**im, "id": im["id"] + offset})
             for a in gt["annotations"]:
                 merged["annotations"].append({**a, "id": len(merged["annotations"]) + 1,
                                               "image_id": a["image_id"] + offset})
             merged["categories"] = gt["categories"]
-            for d in json.loads((out / "detections.json").read_text()):
+            for d in read_json(out / "detections.json"):
                 dets.append({**d, "image_id": d["image_id"] + offset})
             offset += max((im["id"] for im in gt["images"]), default=0)
         result = evaluate_detections(merged, dets, masks=args.masks)
@@ -137,16 +149,18 @@ def _run_pose(args: argparse.Namespace) -> int:
 
     plot = args.plot or (args.json.with_suffix(".png") if args.json is not None else Path("pose_errors.png"))
     try:
-        for d in args.data:
-            if not d.is_dir():
-                raise ValueError(f"dataset folder {d} does not exist")
         if args.max_frames is not None and args.max_frames < 1:
             raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
         if args.fail_mm <= 0:
             raise ValueError(f"--fail-mm must be > 0, got {args.fail_mm}")
-        for out in (args.json, plot):
-            if out is not None and not out.resolve().parent.is_dir():
-                raise ValueError(f"output folder {out.parent} does not exist")
+        for d in args.data:
+            bad = dataset_problem(d, split=args.split)
+            if bad:
+                raise ValueError(bad)
+        for flag, out in (("--json", args.json), ("--plot", plot)):
+            bad = output_file_problem(out, flag)
+            if bad:
+                raise ValueError(bad)
         estimator = PoseEstimator(load_config(args.config))
         segmenter = None
         if args.masks == "pred":
@@ -186,14 +200,14 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compare", type=Path, default=None,
                    help="a second detector's weights (e.g. trained on calm blood only), run on the same "
                    "sequences and reported side by side")
-    p.add_argument("--turbulence", default="0,0.25,0.5,0.75,1", help="comma-separated levels in [0, 1]")
-    p.add_argument("--sequences", type=int, default=2, help="sequences per level")
-    p.add_argument("--frames", type=int, default=60, help="frames per sequence")
-    p.add_argument("--seed", type=int, default=9000, help="test seed (training used others)")
+    p.add_argument("--turbulence", default=None, help="comma-separated levels in [0, 1] (default 0,0.25,0.5,0.75,1)")
+    p.add_argument("--sequences", type=int, default=None, help="sequences per level (default 2)")
+    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 60)")
+    p.add_argument("--seed", type=int, default=None, help="test seed, training used others (default 9000)")
     p.add_argument("--data", type=Path, default=None, help="read datasets (one per level) instead of generating")
-    p.add_argument("--raw-conf", type=float, default=0.1, help="score threshold of the raw detector stage")
+    p.add_argument("--raw-conf", type=float, default=None, help="score threshold of the raw detector stage (default 0.1)")
     p.add_argument("--filters", type=Path, default=None, help="filter YAML (default vision/filters.yaml)")
-    p.add_argument("--workers", type=int, default=2, help="generator workers")
+    p.add_argument("--workers", type=int, default=None, help="generator workers (default 2)")
     p.add_argument("--out", type=Path, default=Path("out/eval_fp"), help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_fp)
@@ -204,22 +218,42 @@ def _run_fp(args: argparse.Namespace) -> int:
     from synthetic.generate import GenerateError
     from vision.detector import WeightsError
 
+    # flags left out keep FpSweepRequest's defaults (the one source); --data's datasets say
+    # their own levels, seed, sequences and frames
+    given = {name: getattr(args, name) for name in ("sequences", "frames", "seed", "raw_conf", "workers")
+             if getattr(args, name) is not None}
     try:
-        levels = tuple(float(v) for v in args.turbulence.split(",") if v.strip())
-        if not levels:
-            raise ValueError("--turbulence needs at least one level")
-        if args.sequences < 1 or args.frames < 2:
-            raise ValueError("need --sequences >= 1 and --frames >= 2")
-        if args.data is not None and (args.turbulence != "0,0.25,0.5,0.75,1" or args.seed != 9000
-                                      or args.sequences != 2 or args.frames != 60):
-            raise ValueError("--data reads existing datasets: --turbulence, --seed, --sequences and --frames "
-                             "come from their meta.json and cannot be given too")
-        result = run_fp_sweep(FpSweepRequest(out=args.out, levels=levels, sequences=args.sequences,
-                                             frames=args.frames, seed=args.seed, weights=args.weights,
-                                             compare=args.compare,
-                                             data=args.data, raw_conf=args.raw_conf, workers=args.workers,
-                                             filters=args.filters,
-                                             progress=not args.quiet))
+        if args.turbulence is not None:
+            try:
+                given["levels"] = tuple(float(v) for v in args.turbulence.split(",") if v.strip())
+            except ValueError:
+                raise ValueError(f"--turbulence {args.turbulence!r} must be comma-separated levels in [0, 1]") from None
+            if not given["levels"] or not all(0.0 <= v <= 1.0 for v in given["levels"]):
+                raise ValueError(f"--turbulence {args.turbulence!r} must be comma-separated levels in [0, 1]")
+        req = FpSweepRequest(out=args.out, weights=args.weights, compare=args.compare, data=args.data,
+                             filters=args.filters, progress=not args.quiet,
+                             command=" ".join(["asap", *sys.argv[1:]]), **given)
+        if req.sequences < 1 or req.frames < 2:
+            raise ValueError(f"need --sequences >= 1 and --frames >= 2, got {req.sequences} and {req.frames}")
+        if not 0.0 <= req.raw_conf <= 1.0:
+            raise ValueError(f"--raw-conf must lie in [0, 1], got {req.raw_conf}")
+        if req.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {req.workers}")
+        for flag, w in (("--weights", args.weights), ("--compare", args.compare)):
+            if w is not None and not w.is_file():
+                raise ValueError(f"{flag} {w}: no such weights file")
+        if args.data is not None:
+            clash = sorted(k for k in ("levels", "seed", "sequences", "frames") if k in given)
+            if clash:
+                raise ValueError("--data reads existing datasets: their meta.json gives " + ", ".join(clash)
+                                 + "; do not pass them too")
+            if not args.data.is_dir():
+                raise ValueError(f"--data {args.data} is not a folder of datasets (or a dataset)")
+        # an earlier sweep's folder (fp.json, or the generated datasets it reuses, data/) is ours
+        bad = output_folder_problem(args.out, overwrite=True, marker="fp.json", what="FP sweep")
+        if bad and not (args.out / "data").is_dir():
+            raise ValueError(bad)
+        result = run_fp_sweep(req)
     except (ValueError, GenerateError, WeightsError, FileNotFoundError) as exc:
         print(f"asap eval fp: error: {exc}", file=sys.stderr)
         return 2
@@ -243,7 +277,10 @@ _SUBCOMMANDS = (_register_tracking, _register_detection, _register_fp, _register
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``eval`` command group to the ``asap`` subparsers."""
-    p = sub.add_parser("eval", help="evaluate results: tracking, detection AP, FP rates under turbulence, pose error, the loop under delay", description=__doc__)
+    p = sub.add_parser("eval", help="evaluate results: tracking, detection AP, FP rates under turbulence, pose error, the loop under delay",
+                       description="Evaluate results: a tracker's MOTChallenge output, the detector's AP on a "
+                       "dataset, false-positive rates under blood turbulence, 3D pose error, the loop's delay "
+                       "sweep, surgeme recognition. `asap eval WHAT --help` for each.")
     eval_sub = p.add_subparsers(dest="eval_command", metavar="WHAT")
     eval_sub.required = True
     for add in _SUBCOMMANDS:

@@ -20,7 +20,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from common.files import atomic_write_json
+from common.files import atomic_write_json, output_file_problem
 
 def _hostport(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
@@ -48,11 +48,16 @@ def _add_impairments(p: argparse.ArgumentParser, *, delay: float, jitter: float,
 def _model(args: argparse.Namespace):
     from pipeline.link.emulator import LinkModel, parse_outage, read_delay_trace
 
+    from pipeline.cli.loop import flag_names
+
     trace = read_delay_trace(args.delay_trace) if args.delay_trace else ()
-    return LinkModel.symmetric(delay_s=args.delay, jitter_s=args.jitter, loss=args.loss, duplicate=args.duplicate,
-                               stream_loss=args.stream_loss, trace_s=trace,
-                               outages=tuple(parse_outage(o) for o in (args.outage if args.outage is not None
-                                                                       else args.default_outages)))
+    try:
+        return LinkModel.symmetric(delay_s=args.delay, jitter_s=args.jitter, loss=args.loss, duplicate=args.duplicate,
+                                   stream_loss=args.stream_loss, trace_s=trace,
+                                   outages=tuple(parse_outage(o) for o in (args.outage if args.outage is not None
+                                                                           else args.default_outages)))
+    except ValueError as exc:
+        raise ValueError(flag_names(str(exc))) from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -159,6 +164,9 @@ def _selftest(args: argparse.Namespace) -> int:
         model = _model(args)
         if args.surgemes < 1 or not args.rate > 0 or not args.feedback_hz > 0:
             raise ValueError("--surgemes, --rate and --feedback-hz must be positive")
+        bad = output_file_problem(args.json, "--json")
+        if bad:
+            raise ValueError(bad)
     except ValueError as exc:
         print(f"asap link selftest: error: {exc}", file=sys.stderr)
         return 2
@@ -186,8 +194,9 @@ def _selftest(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from pipeline.link.bench import run_bench
 
-    if args.surgemes < 1 or args.fuzz < 0:
-        print("asap link bench: error: --surgemes must be >= 1 and --fuzz >= 0", file=sys.stderr)
+    bad = output_file_problem(args.json, "--json") if args.json is not None and args.json.parent.exists() else None
+    if args.surgemes < 1 or args.fuzz < 0 or bad:
+        print(f"asap link bench: error: {bad or '--surgemes must be >= 1 and --fuzz >= 0'}", file=sys.stderr)
         return 2
     results = run_bench(surgemes=args.surgemes, fuzz=args.fuzz, quick=args.quick, seed=args.seed)
     if args.json:

@@ -83,13 +83,41 @@ def _config(args, mode: str, delay: float):
                       vision_latency_s=args.vision_latency, transfers=args.transfers)
 
 
+def _recogniser_weights_problems(args) -> list[str]:
+    """The LSTM's weights are loaded only when a trial starts: check them before any work."""
+    if args.recogniser != "lstm" or args.recogniser_weights is None:
+        return []
+    from pipeline.recognition.model import Recogniser
+
+    try:
+        Recogniser.load(args.recogniser_weights)
+    except (OSError, ValueError) as exc:
+        return [f"--recogniser-weights: {exc}"]
+    return []
+
+
 def _command() -> str:
     return "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap"
 
 
+# LoopConfig's and the link's field names, as the flags that set them
+_FLAGS = (("delay_s", "--delay"), ("jitter_s", "--jitter"), ("loss", "--loss"), ("cap_s", "--cap"),
+          ("turbulence", "--turbulence"), ("transfers", "--transfers"), ("vision_latency_s", "--vision-latency"),
+          ("duplicate", "--duplicate"), ("stream_loss", "--stream-loss"))
+
+
+def flag_names(msg: str, **renamed: str) -> str:
+    """``msg`` with a config field name at its start said as the flag that sets it
+    (``renamed`` overrides a field's flag, e.g. ``delay_s="--delays"`` for the sweep)."""
+    for field_name, flag in _FLAGS:
+        if msg.startswith(field_name + " "):
+            return f"{renamed.get(field_name, flag)} ({field_name}){msg[len(field_name):]}"
+    return msg
+
+
 def _fail(prog: str, problems: list[str]) -> int:
     for msg in problems:
-        print(f"{prog}: error: {msg}", file=sys.stderr)
+        print(f"{prog}: error: {flag_names(msg)}", file=sys.stderr)
     return 2
 
 
@@ -102,6 +130,7 @@ def _run_loop(args: argparse.Namespace) -> int:
         problems.append(str(exc))
     if args.trial < 0:
         problems.append(f"--trial must be >= 0, got {args.trial}")
+    problems += _recogniser_weights_problems(args)
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="result.json", what="loop run")
     if bad:
         problems.append(bad)
@@ -183,6 +212,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
         problems.append(f"--trials must be in 1..1000, got {args.trials}")
     if not 1 <= args.workers <= 64:
         problems.append(f"--workers must be in 1..64, got {args.workers}")
+    problems += _recogniser_weights_problems(args)
     tasks = []
     if not problems:
         try:
@@ -191,7 +221,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
             base = _config(args, modes[0], delays[0])
             tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
         except ValueError as exc:
-            problems.append(str(exc))
+            problems.append(flag_names(str(exc), delay_s="--delays"))
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
     if bad:
         problems.append(bad)

@@ -8,6 +8,7 @@ message on stderr naming the problem. This is the only module that imports every
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 
@@ -41,12 +42,29 @@ def _raise_terminated(signum, frame) -> None:
     raise Terminated()
 
 
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--size -160x120`` as ``--size=-160x120``: argparse takes a value that starts with
+    "-" (and is not a plain number) for an option and says only "expected one argument";
+    joined, the value reaches the option's own check, whose message names what is valid."""
+    out: list[str] = []
+    for tok in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and re.match(r"-\.?\d", tok):
+            out[-1] = f"{out[-1]}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return int(args.func(args) or 0)
+    except (IsADirectoryError, NotADirectoryError, FileNotFoundError, PermissionError) as exc:
+        # a path the user gave that cannot be used, met where no command checked it first
+        print(f"asap {args.command}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         print(f"asap: {what}; the outputs of this command are incomplete", file=sys.stderr)

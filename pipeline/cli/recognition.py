@@ -167,8 +167,12 @@ def run_eval(args: argparse.Namespace) -> int:
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="recognition report")
     if bad:
         return _fail(prog, [bad])
-    if not args.weights.is_file():
-        return _fail(prog, [f"recogniser weights {args.weights} not found (train them with `asap train recogniser`)"])
+    from pipeline.recognition.model import Recogniser
+
+    try:
+        rec = Recogniser.load(args.weights)
+    except (OSError, ValueError) as exc:
+        return _fail(prog, [f"--weights: {exc}"])
     indices, trials = _load(prog, [args.data])
     if trials is None:
         return 2
@@ -178,9 +182,8 @@ def run_eval(args: argparse.Namespace) -> int:
 
     from common.files import atomic_write_json, atomic_write_text
     from evaluation import recognition_metrics as rm
-    from pipeline.recognition.model import Recogniser, rule_baseline
+    from pipeline.recognition.model import rule_baseline
 
-    rec = Recogniser.load(args.weights)
     overlap = sorted(set(rec.meta.get("subjects", [])) & {t.subject for t in trials})
     if overlap:
         print(f"{prog}: warning: {len(overlap)} subjects were also trained on: {overlap[:3]}...", file=sys.stderr)

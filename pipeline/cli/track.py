@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from common.config import ConfigError
+from common.files import output_file_problem
 from tracking.mot import MotFormatError, MotTable, detections_by_frame, read_mot, write_mot
 from tracking.sort import Sort, load_config
 
@@ -46,10 +47,16 @@ def run(args: argparse.Namespace) -> int:
     if args.no_presence:
         overrides["presence"] = False
     try:
+        bad = output_file_problem(args.out, "--out")
+        if bad:
+            raise ValueError(bad)
         tracker = Sort(load_config(args.config, **overrides))
         dets = read_mot(args.dets)
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        if args.frames is not None and args.frames < dets.num_frames:
+            raise ValueError(f"--frames {args.frames} but {args.dets} has detections up to frame {dets.num_frames}: "
+                             "they would be dropped silently")
         frames = []
         cfg = tracker.config
         quiet = max(cfg.max_age, cfg.min_hits, cfg.presence_window) + 2     # no track survives this many empty frames
@@ -60,8 +67,6 @@ def run(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise ValueError(f"{args.dets}: frame {frame}: {exc}") from None
         results = MotTable.from_tracks(frames, with_class=bool(len(dets) and (dets.cls >= 0).all()))
-        if not args.out.parent.is_dir():
-            raise ValueError(f"output folder {args.out.parent} does not exist")
         write_mot(args.out, results)
     except (ConfigError, MotFormatError, ValueError) as exc:
         print(f"asap track: error: {exc}", file=sys.stderr)

@@ -91,7 +91,8 @@ def run_train_detector(args: argparse.Namespace) -> int:
     try:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,
-                                             workers=args.workers, fraction=args.fraction, init=args.init))
+                                             workers=args.workers, fraction=args.fraction, init=args.init,
+                                             command=" ".join(["asap", *sys.argv[1:]])))
     except (FileNotFoundError, ValueError) as exc:
         print(f"asap train detector: error: {exc}", file=sys.stderr)
         return 2

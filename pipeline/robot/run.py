@@ -23,7 +23,7 @@ import numpy as np
 
 from common.files import atomic_write_json, atomic_write_text
 from common.video import Mp4Writer
-from evaluation.stats import wilson_interval
+from common.stats import wilson_interval
 from pipeline.link import messages as m
 from pipeline.robot.calibrate import CalibrationError, calibrate_in_world
 from pipeline.robot.vision_service import VisionError
