@@ -88,6 +88,8 @@ CASES = [
     (["eval", "pose", "--data", "{empty}"], "dataset"),
     (["eval", "pose", "--data", "{dir}", "--fail-mm", "-1"], "--fail-mm"),
     (["eval", "pose", "--data", "{dir}", "--max-frames", "0"], "--max-frames"),
+    (["eval", "pose", "--data", "{dir}", "--json", "{empty}"], "is a folder"),
+    (["eval", "pose", "--data", "{dir}", "--json", "{missing}/sub/p.json"], "does not exist"),
     (["eval", "fp", "--turbulence", "2", "--out", "{missing}"], "turbulence"),
     (["eval", "fp", "--turbulence", "x", "--out", "{missing}"], "turbulence"),
     (["eval", "fp", "--sequences", "0", "--out", "{missing}"], "--sequences"),
@@ -231,3 +233,36 @@ def test_bad_input_exits_2_with_a_message(argv, fragment, places, capsys):
 
 def test_the_table_is_big_enough():
     assert len(CASES) >= 100
+
+
+def test_help_shows_no_internal_names(capsys):
+    from pipeline.cli.main import main
+
+    for argv in (["eval", "--help"], ["run", "--help"], ["train", "--help"], ["generate", "--help"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        out = capsys.readouterr().out
+        assert "_register" not in out and "_SUBCOMMANDS" not in out, argv
+
+
+def test_the_segmenter_refuses_the_detectors_weights_by_name():
+    from vision.detector import DEFAULT_WEIGHTS, WeightsError
+    from vision.segmenter import Segmenter
+
+    with pytest.raises(WeightsError, match="not a segmenter checkpoint"):
+        Segmenter(DEFAULT_WEIGHTS)
+
+
+def test_an_evaluation_that_cannot_read_an_image_fails_and_names_it(tmp_path, capsys):
+    from pipeline.cli.main import main
+
+    data = tmp_path / "ds"
+    assert main(["generate", "peg", "--frames", "3", "--size", "320x240", "--split", "test", "--seed", "5",
+                 "--out", str(data), "--quiet"]) == 0
+    victim = sorted((data / "images" / "test").glob("*.png"))[1]
+    victim.write_bytes(b"\x89PNG truncated")
+    capsys.readouterr()
+    assert main(["eval", "detection", "--data", str(data), "--out", str(tmp_path / "ev"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert victim.name in err and "1 of 3 images" in err
+    assert not (tmp_path / "ev" / "detection.json").exists()

@@ -153,12 +153,12 @@ def _run_pose(args: argparse.Namespace) -> int:
             raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
         if args.fail_mm <= 0:
             raise ValueError(f"--fail-mm must be > 0, got {args.fail_mm}")
-        for d in args.data:
-            bad = dataset_problem(d, split=args.split)
-            if bad:
-                raise ValueError(bad)
         for flag, out in (("--json", args.json), ("--plot", plot)):
             bad = output_file_problem(out, flag)
+            if bad:
+                raise ValueError(bad)
+        for d in args.data:
+            bad = dataset_problem(d, split=args.split)
             if bad:
                 raise ValueError(bad)
         estimator = PoseEstimator(load_config(args.config))
