@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from common.files import read_json
-from tracking.boxes import iou_matrix, xywh_to_xyxy
+from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES
 
 STAGES = ("raw", "score", "area", "shape", "presence")

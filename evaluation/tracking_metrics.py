@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from tracking.boxes import iou_matrix
+from common.boxes import iou_matrix
 from tracking.mot import MotTable
 
 #: Keys of :func:`evaluate_tracking`'s result, in table order. Fractions are in [0, 1]

@@ -77,7 +77,7 @@ def _imwrite(path: Path, image: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def write_frame(root: Path, record: FrameRecord, rgb: np.ndarray, depth: np.ndarray,
+def write_frame(root: Path, record: FrameRecord, *, rgb: np.ndarray, depth: np.ndarray,
                 depth_clean: np.ndarray, labels: np.ndarray, truths: list[InstanceTruth],
                 camera_dict: dict, T_world_cam: np.ndarray, min_visible_pixels: int,
                 seed: int) -> None:

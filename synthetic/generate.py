@@ -207,8 +207,9 @@ def _render_one(shard: Shard, scene, renderer, state, turbulence: float, rng: np
     depth = simulate_depth(layers.depth, layers.rgb, liquid, turbulence, cfg.sensor, rng,
                            image_width=shard.size[0])
     camera = scene.camera_model(state.fovy_deg)
-    write_frame(Path(shard.root), record, rgb, depth, layers.depth, layers.labels, truths, camera.to_dict(),
-                state.T_world_cam, cfg.dataset.min_visible_pixels, shard.seed)
+    write_frame(Path(shard.root), record, rgb=rgb, depth=depth, depth_clean=layers.depth, labels=layers.labels,
+                truths=truths, camera_dict=camera.to_dict(), T_world_cam=state.T_world_cam,
+                min_visible_pixels=cfg.dataset.min_visible_pixels, seed=shard.seed)
     return record
 
 

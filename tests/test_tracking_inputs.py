@@ -113,7 +113,7 @@ def test_drop_mode_skips_and_counts_bad_rows_keeping_input_row_indices():
 
 
 def test_fast_row_check_agrees_with_row_problems():
-    from tracking.boxes import check_detections, row_problems
+    from common.boxes import check_detections, row_problems
 
     rng = np.random.default_rng(0)
     d = rng.uniform(-5, 5, (500, 6))

@@ -7,7 +7,7 @@ import pytest
 
 from tracking import Sort
 from tracking.assignment import SOLVERS, associate, solve_assignment
-from tracking.boxes import iou_matrix, xyxy_to_z, z_to_xyxy
+from common.boxes import iou_matrix, xyxy_to_z, z_to_xyxy
 from tracking.kalman import FilterpyBoxFilters, VectorisedBoxFilters, box_model
 
 

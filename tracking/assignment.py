@@ -15,7 +15,7 @@ try:  # optional speed-up; the scipy solver gives the same optimum
 except ImportError:  # pragma: no cover - depends on the environment
     _lap = None
 
-from tracking.boxes import iou_matrix
+from common.boxes import iou_matrix
 
 SOLVERS = ("lap", "scipy") if _lap is not None else ("scipy",)
 

@@ -16,7 +16,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from tracking.boxes import xywh_to_xyxy
+from common.boxes import xywh_to_xyxy
 
 from common.files import atomic_write_text
 

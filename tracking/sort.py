@@ -30,7 +30,7 @@ import numpy as np
 
 from common.config import ConfigError, from_dict, load_yaml
 from tracking.assignment import SOLVERS, associate
-from tracking.boxes import check_detections, row_problems, xyxy_to_z, z_to_xyxy
+from common.boxes import check_detections, row_problems, xyxy_to_z, z_to_xyxy
 from tracking.kalman import KALMAN_BANKS, box_model
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("sort.yaml")

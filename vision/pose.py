@@ -233,10 +233,10 @@ class PoseEstimator:
             # filling, 5 mm without).
             return self._estimate_tool(mask, raw, camera, T, meta)
         if category == "pole":
-            return self._estimate_prism(mask, filled, raw, camera, T, occluders, ["pole"], meta)
+            return self._estimate_prism(mask, filled, raw, camera, T, occluders, names=["pole"], meta=meta)
         choice = shape or self.config.shape
         names = ["peg_hex", "peg_tri"] if choice == "auto" else [f"peg_{choice}"]
-        return self._estimate_prism(mask, filled, raw, camera, T, occluders, names, meta)
+        return self._estimate_prism(mask, filled, raw, camera, T, occluders, names=names, meta=meta)
 
     def estimate_frame(self, frame, masks: np.ndarray, categories, *, track_ids=None,
                        shapes=None) -> list[ObjectPose]:
@@ -295,7 +295,7 @@ class PoseEstimator:
             return (seated, "prior") if cfg.use_board_prior else (math.nan, "")
         return h, "depth"
 
-    def _estimate_prism(self, mask, depth, raw, camera, T, occluders, names, meta) -> ObjectPose:
+    def _estimate_prism(self, mask, depth, raw, camera, T, occluders, *, names, meta) -> ObjectPose:
         cfg, fc = self.config, self.config.fit
         category = "pole" if names == ["pole"] else "peg"
         R_wc, origin = T[:3, :3], T[:3, 3]
@@ -338,8 +338,9 @@ class PoseEstimator:
             if not math.isfinite(h):
                 return _invalid(category, f"no usable depth inside the mask ({n_points} points) and the "
                                 "board prior is off", point_count=n_points, **meta)
-            fit = fit_prism(model, self._samples[name], fc, cfg.top_band, h, origin, R_wc, camera, b_dirs,
-                            all_dirs, pts_world, m, raw[y0:y1, x0:x1], occluders, (x0, y0))
+            fit = fit_prism(model, self._samples[name], fc, top_band=cfg.top_band, h=h, origin=origin, R_wc=R_wc,
+                            camera=camera, b_dirs=b_dirs, all_dirs=all_dirs, pts_world=pts_world, m=m,
+                            raw_crop=raw[y0:y1, x0:x1], occluders=occluders, offset=(x0, y0))
             if fit is not None:
                 staged.append((fit["coarse"], name, h, source, model, fit["refine"]))
         staged.sort(key=lambda t: t[0])

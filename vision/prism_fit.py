@@ -149,7 +149,7 @@ def yaw_error(a: float, b: float, symmetry: int) -> float:
 
 
 # ---------------------------------------------------------------------------- the fit
-def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, top_band: float, h: float, origin, R_wc,
+def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, *, top_band: float, h: float, origin, R_wc,
               camera: PinholeCamera, b_dirs, all_dirs, pts_world, m, raw_crop, occluders, offset) -> dict | None:
     """Fit centre (x, y) and yaw of ``model`` with its top face at height ``h`` (world, metres).
 

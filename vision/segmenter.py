@@ -35,7 +35,7 @@ import numpy as np
 
 from common.files import install_file, read_json
 from common.rle import encode_rle
-from tracking.boxes import iou_matrix, xywh_to_xyxy
+from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, provenance
 from vision.detector import DEFAULT_WEIGHTS as DEFAULT_DETECTOR_WEIGHTS
 from vision.images import check_rgb

@@ -22,7 +22,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S7 DROP: descend until the ring is just above the pole's tip (placement by the in-workspace
   calibration; no visual servo on the held ring yet); release; rise out of it and back off;
   confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views; if unseen,
-  the tool clears out of the view and 4 more); otherwise pick it up where it fell and try again (``max_redrops``).
+  the tool clears out of the view and 4 more); otherwise pick it up where it fell and try again
+  (``max_redrops``).
 
 The executor tells the vision where its tools acted (``VisionService.disturb``/``forget_ring``):
 a ring's pose taken before a tool acted near it no longer says where the ring is.
@@ -422,14 +423,15 @@ class Executor:
             # pole), then back along the shaft: from above, the jaws would hide it from the camera
             self._move(tool, self._tip(tool) + self.up * 0.02)
             back = -h.offset - self.up * np.dot(-h.offset, self.up)
-            self._move(tool, self._tip(tool) + back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6))
+            away = back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6)
+            self._move(tool, self._tip(tool) + away)
             del self.hold[tool]
             self.rt.settle(self.cfg.settle_s)
             seated = self._seated_seen(pole_xy)
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
                 # 32022: seated, yet no box over it in 5 views): clear out of the view and look again
-                self._move(tool, self._tip(tool) + self.up * 0.04 + back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6))
+                self._move(tool, self._tip(tool) + self.up * 0.04 + away)
                 seated = self._seated_seen(pole_xy, views=4)
             if seated:
                 self.plan.pop(tool, None)

@@ -1,4 +1,4 @@
-"""Box geometry for the tracker: validation, IoU, and SORT's box <-> measurement conversion.
+"""Box geometry shared by vision, tracking and evaluation: validation, IoU, and SORT's box <-> measurement conversion.
 
 All boxes are pixel coordinates ``[x1, y1, x2, y2]`` (top-left, bottom-right corners, OpenCV
 pixel convention). Arrays are float64 unless stated otherwise.
