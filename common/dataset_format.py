@@ -9,8 +9,9 @@ give numbers that look real but are not. Vision and evaluation may import this m
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+
+from common.files import read_json
 
 FORMAT_NAME = "asap-peg-dataset"
 FORMAT_VERSION = 1
@@ -26,11 +27,11 @@ def dataset_problem(path: str | Path, *, split: str | None = None) -> str | None
         return f"{path} is a file, not a dataset folder"
     meta_path = path / "meta.json"
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path)
     except FileNotFoundError:
         return f"{path} is not a dataset (no meta.json): pass a folder written by `asap generate peg`"
     except (OSError, ValueError) as exc:
-        return f"{meta_path} cannot be read as JSON ({exc}): the dataset is damaged"
+        return f"{exc}: the dataset is damaged"
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         return f"{path} is not a dataset of ours ({meta_path.name} does not say format {FORMAT_NAME!r})"
     if not meta.get("complete"):

@@ -43,6 +43,13 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message, or its type's name if it has none (library errors
+    such as torch's unpickling ones run to many lines of advice)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class JsonFileError(ValueError):
     """A JSON input file that cannot be parsed; the message names the file and the place."""
 
@@ -93,10 +100,10 @@ def output_folder_problem(out: str | Path, *, overwrite: bool, marker: str, what
 
     A command overwrites only what it wrote: an empty or missing folder is fine; a folder
     holding ``marker`` (the file the command writes last) is an earlier ``what``, replaced only
-    with ``overwrite`` (and only if ``is_ours(folder)`` agrees, where given); anything else is
-    refused, so that ``--out .`` or an unset ``--out "$DIR"`` never deletes a user's files.
-    ``is_ours(folder)``, where given, decides instead of the marker (a command whose interrupted
-    run leaves its own files but no marker may still claim them)."""
+    with ``overwrite``; anything else is refused, so that ``--out .`` or an unset
+    ``--out "$DIR"`` never deletes a user's files. ``is_ours(folder)``, where given, decides
+    instead of the marker's presence (a stricter test of the marker's content, or a command
+    whose interrupted run leaves its own files but no marker)."""
     text = str(out)
     if not text.strip():
         return "--out is empty (an unset variable?): name an output folder"

@@ -15,7 +15,6 @@ the object).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -151,7 +150,7 @@ def _evaluate_frame(root, split, pose_path, masks, estimator, segmenter, fail_mm
         meta = read_json(pose_path)
         camera = PinholeCamera.from_dict(meta["camera"])
         T = np.asarray(meta["T_world_cam"], dtype=np.float64)
-    except (OSError, json.JSONDecodeError, KeyError, CameraError) as exc:
+    except (OSError, ValueError, KeyError, CameraError) as exc:     # ValueError: read_json's JsonFileError
         raise PoseEvalError(f"bad pose file {pose_path}: {exc}") from exc
     name = pose_path.stem
     depth = png16_to_depth(_read(root / "depth" / split / f"{name}.png", cv2.IMREAD_UNCHANGED))

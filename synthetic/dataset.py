@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.dataset_format import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (the format's one home; re-exported)
 from common.files import atomic_write_json, atomic_write_text
 from common.rle import encode_rle
 from synthetic.config import CATEGORIES
@@ -33,7 +34,6 @@ from synthetic.ground_truth import InstanceTruth, mask_box
 
 SPLITS = ("train", "val", "test")
 LIQUID_ID, CLOT_ID, SHAFT_ID = 65535, 65534, 65533
-from common.dataset_format import FORMAT_NAME, FORMAT_VERSION  # noqa: E402,F401  (the format's one home)
 
 
 @dataclass

@@ -13,7 +13,6 @@ for s in shards])`` on a shared filesystem and calls :func:`assemble` the same w
 from __future__ import annotations
 
 import importlib.metadata
-import json
 import math
 import multiprocessing
 import os
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import to_dict
+from common.dataset_format import dataset_problem
 from common.files import atomic_write_json, output_folder_problem, remove_stale_partials
 from synthetic.config import CATEGORIES, GeneratorConfig
 from synthetic.dataset import (FORMAT_NAME, FORMAT_VERSION, SPLITS, FrameRecord, make_dirs,
@@ -114,7 +114,7 @@ def validate(req: GenerateRequest) -> None:
     if req.seed < 0:
         raise GenerateError(f"--seed must be non-negative, got {req.seed}")
     bad = output_folder_problem(req.out, overwrite=req.overwrite, marker="meta.json", what="dataset",
-                                is_ours=is_our_dataset)
+                                is_ours=lambda d: dataset_problem(d) is None)
     if bad:
         raise GenerateError(bad)
     out = Path(req.out)
@@ -122,16 +122,6 @@ def validate(req: GenerateRequest) -> None:
     existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
     if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise GenerateError(f"cannot create or write the output folder {out} (no write access to {existing})")
-
-
-def is_our_dataset(folder: Path) -> bool:
-    """Does ``folder`` hold a dataset this generator wrote (its meta.json names our format)?
-    Only such a folder may be replaced by ``--overwrite``."""
-    try:
-        meta = json.loads((Path(folder) / "meta.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(meta, dict) and meta.get("format") == FORMAT_NAME
 
 
 # ---------------------------------------------------------------------------- planning

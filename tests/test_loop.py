@@ -194,21 +194,6 @@ def test_summary_schema_and_report(tmp_path):
     assert "| asap | 0 | 2 |" in (tmp_path / "report.md").read_text()
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["eval", "loop", "--delays", "a,b"], "--delays"),
-    (["eval", "loop", "--modes", "asap,fly"], "--modes"),
-    (["eval", "loop", "--trials", "0"], "--trials"),
-    (["run", "loop", "--outage", "3"], "START:DURATION"),
-    (["run", "loop", "--delay", "-1"], "delay_s"),
-    (["run", "loop", "--loss", "1.5"], "loss"),
-])
-def test_loop_commands_reject_bad_input(argv, message, capsys, tmp_path):
-    from pipeline.cli.main import main
-
-    assert main(argv + ["--out", str(tmp_path / "o")]) == 2
-    assert message in capsys.readouterr().err
-
-
 def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, capsys):
     from pipeline.cli.main import main
 

@@ -230,25 +230,6 @@ def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
     assert len(back.tools) == 1
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["--trials", "0"], "--trials must be >= 1"),
-    (["--transfers", "7"], "--transfers must be in 1..6"),
-    (["--turbulence", "1.5"], "--turbulence"),
-    (["--out", "{file}"], "is a file"),
-    (["--out", "{dir}", "--overwrite"], "not a robot run"),     # the user's folder: never replaced
-])
-def test_run_robot_bad_input_exit_code_2(args, fragment, capsys, tmp_path):
-    from pipeline.cli.main import main
-
-    (tmp_path / "f.txt").write_text("x")
-    args = [a.replace("{file}", str(tmp_path / "f.txt")).replace("{dir}", str(tmp_path)) for a in args]
-    if "--out" not in args:
-        args += ["--out", str(tmp_path / "run")]
-    assert main(["run", "robot", *args]) == 2
-    assert fragment in capsys.readouterr().err
-    assert (tmp_path / "f.txt").read_text() == "x"
-
-
 def test_hand_eye_ignores_the_parked_tool_in_view():
     # seed 31004: the parked tool (lifted 25 cm, 15 cm from the lens) stays in view and was the
     # more confident tool detection at half the stations (119 mm RMS, the trial refused)

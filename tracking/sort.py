@@ -91,6 +91,13 @@ class SortConfig:
         need(self.solver == "auto" or self.solver in SOLVERS,
              f"solver must be 'auto' or one of {SOLVERS}, got {self.solver!r}")
 
+    @property
+    def forget_after(self) -> int:
+        """Empty frames after which no track is left and the first-frames rule (``min_hits``)
+        no longer applies, so that more empty frames change nothing
+        (:func:`tracking.mot.detections_by_frame`'s ``quiet_after``)."""
+        return max(self.max_age, self.min_hits, self.presence_window) + 2
+
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> SortConfig:
     """Read a tracker YAML (default ``tracking/sort.yaml``) and apply keyword overrides.

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import read_json
 from common.classes import CATEGORIES
+from common.files import first_line, read_json
 from vision.images import check_rgb
 
 CLASS_NAMES = CATEGORIES  # the detector's class index = position in common.classes.CATEGORIES
@@ -54,8 +54,7 @@ def load_yolo(weights: Path):
     try:
         model = YOLO(str(weights), task="detect")
     except Exception as exc:  # noqa: BLE001 - torch/ultralytics raise many kinds
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise WeightsError(f"cannot load detector weights {weights}: {first}; {TRAIN_HINT}") from exc
+        raise WeightsError(f"cannot load detector weights {weights}: {first_line(exc)}; {TRAIN_HINT}") from exc
     names = tuple(model.names[i] for i in sorted(model.names))
     if names != CLASS_NAMES:
         raise WeightsError(f"detector weights {weights} predict classes {names}, not {CLASS_NAMES}; {TRAIN_HINT}")

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import install_file, read_json
+from common.files import first_line, install_file, read_json
 from common.rle import encode_rle
 from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, provenance
@@ -153,8 +153,7 @@ class Segmenter:
         try:
             ckpt = torch.load(self.weights, map_location="cpu", weights_only=False)
         except Exception as exc:  # noqa: BLE001
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise WeightsError(f"cannot load segmenter weights {self.weights}: {first}; {TRAIN_HINT}") from exc
+            raise WeightsError(f"cannot load segmenter weights {self.weights}: {first_line(exc)}; {TRAIN_HINT}") from exc
         if not isinstance(ckpt, dict) or "meta" not in ckpt or "state_dict" not in ckpt:
             raise WeightsError(f"{self.weights} is not a segmenter checkpoint of ours (no 'meta'/'state_dict': "
                                f"detector weights?); {TRAIN_HINT}")
@@ -304,8 +303,7 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     losses = []
     t0 = time.perf_counter()
     out = Path(req.out)
-    meta_path = data / "meta.json"
-    dmeta = read_json(meta_path) if meta_path.is_file() else {}
+    dmeta = read_json(data / "meta.json")      # there: dataset_problem checked it
 
     def save(epochs_done: int) -> dict:
         # after every epoch, so a long CPU run that is stopped still leaves usable weights;

@@ -72,7 +72,6 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_detection(args: argparse.Namespace) -> int:
-
     from evaluation.detection_metrics import evaluate_detections, format_table, write_reports
     from vision.detect_run import DetectError, check_detect_options, detect_source
 
@@ -216,7 +215,7 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
 def _run_fp(args: argparse.Namespace) -> int:
     from evaluation.fp_sweep import FpSweepRequest, run_fp_sweep
     from synthetic.generate import GenerateError
-    from vision.detector import WeightsError
+    from vision.detector import WeightsError, check_weights_file
 
     # flags left out keep FpSweepRequest's defaults (the one source); --data's datasets say
     # their own levels, seed, sequences and frames
@@ -240,8 +239,11 @@ def _run_fp(args: argparse.Namespace) -> int:
         if req.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {req.workers}")
         for flag, w in (("--weights", args.weights), ("--compare", args.compare)):
-            if w is not None and not w.is_file():
-                raise ValueError(f"{flag} {w}: no such weights file")
+            if w is not None:
+                try:
+                    check_weights_file(w)
+                except WeightsError as exc:
+                    raise ValueError(f"{flag}: {exc}") from None
         if args.data is not None:
             clash = sorted(k for k in ("levels", "seed", "sequences", "frames") if k in given)
             if clash:

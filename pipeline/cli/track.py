@@ -58,10 +58,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--frames {args.frames} but {args.dets} has detections up to frame {dets.num_frames}: "
                              "they would be dropped silently")
         frames = []
-        cfg = tracker.config
-        quiet = max(cfg.max_age, cfg.min_hits, cfg.presence_window) + 2     # no track survives this many empty frames
         last = args.frames or dets.num_frames
-        for frame, d in detections_by_frame(dets, num_frames=args.frames, quiet_after=quiet):
+        for frame, d in detections_by_frame(dets, num_frames=args.frames, quiet_after=tracker.config.forget_after):
             try:
                 frames.append((frame, tracker.update(d).tracks))
             except ValueError as exc:

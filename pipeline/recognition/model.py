@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import first_line
+
 N_CLASSES = 8
 N_RAW = 14
 
@@ -110,9 +112,8 @@ class Recogniser:
             ck = torch.load(path, map_location="cpu", weights_only=False)
             ck["state"], ck["n_in"], ck["hidden"]
         except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a file that is not ours
-            raise ValueError(f"{path} is not recogniser weights of ours ({type(exc).__name__}: "
-                             f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''}); train them with "
-                             "`asap train recogniser`") from None
+            raise ValueError(f"{path} is not recogniser weights of ours ({type(exc).__name__}: {first_line(exc)}); "
+                             "train them with `asap train recogniser`") from None
         module = _module(int(ck["n_in"]), int(ck["hidden"]))
         module.load_state_dict(ck["state"])
         return cls(module, ck["mean"], ck["std"], ck["meta"])

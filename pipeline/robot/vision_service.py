@@ -275,7 +275,10 @@ class VisionService:
     # ---------------------------------------------------------------------------- per frame
     def _masks(self, rgb: np.ndarray, dets: np.ndarray) -> list[np.ndarray | None]:
         """The segmenter's mask for each detection (same class, best IoU >= mask_min_iou), or None."""
-        seg = self.segmenter.predict(rgb)
+        return self._paired_masks(self.segmenter.predict(rgb), dets)
+
+    def _paired_masks(self, seg, dets: np.ndarray) -> list[np.ndarray | None]:
+        """:meth:`_masks` on an instance segmentation already made."""
         return [seg.masks[j] if j >= 0 else None for j in seg.owners(dets, self.config.mask_min_iou)]
 
     def commit(self, obs: Observation) -> None:
@@ -304,8 +307,9 @@ class VisionService:
             raise VisionError("fit the board plane first")
         dets = self.detector.predict(frame.rgb)
         tools = dets[dets[:, 5] == CLASS_TOOL]
+        seg = self.segmenter.predict(frame.rgb) if len(tools) else None
         for det in tools[np.argsort(-tools[:, 4])]:
-            mask = self._masks(frame.rgb, det[None])[0]
+            mask = self._paired_masks(seg, det[None])[0]        # each candidate its own best instance
             if mask is None:
                 continue
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
