@@ -49,6 +49,28 @@ def _coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) ->
     return (ap50 if ap50 >= 0 else float("nan")), (ap if ap >= 0 else float("nan"))
 
 
+def merge_coco(parts: list[tuple[dict, list[dict]]]) -> tuple[dict, list[dict]]:
+    """One COCO ground truth and one results list from several (ground truth, detections)
+    pairs (several datasets evaluated together): each part's image ids are shifted past the
+    previous parts' largest id, so that they stay distinct, and annotation ids run 1..N.
+
+    Returns:
+        (ground-truth dict with images, annotations and the last part's categories, detections).
+    """
+    merged: dict = {"images": [], "annotations": [], "categories": None}
+    dets: list[dict] = []
+    offset = 0
+    for gt, part_dets in parts:
+        for im in gt["images"]:
+            merged["images"].append({**im, "id": im["id"] + offset})
+        for a in gt["annotations"]:
+            merged["annotations"].append({**a, "id": len(merged["annotations"]) + 1, "image_id": a["image_id"] + offset})
+        merged["categories"] = gt["categories"]
+        dets += [{**d, "image_id": d["image_id"] + offset} for d in part_dets]
+        offset += max((im["id"] for im in gt["images"]), default=0)
+    return merged, dets
+
+
 def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = False) -> dict:
     """AP per turbulence level and class.
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import read_json
+from common.dataset_format import Dataset
 from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES
 
@@ -85,21 +85,17 @@ class FrameTruth:
     cls: np.ndarray       # (G,) 0 peg, 1 pole, 2 tool
 
 
-def load_truth(dataset: Path, split: str = "test") -> tuple[list[Path], list[FrameTruth], list[float]]:
-    """Image paths, per-frame ground truth and turbulence, in (sequence, frame) order."""
-    coco = read_json(Path(dataset) / "annotations" / f"{split}.json")
-    anns: dict[int, list] = {}
-    for a in coco["annotations"]:
-        anns.setdefault(a["image_id"], []).append(a)
-    images = sorted(coco["images"], key=lambda im: (im.get("sequence") or 0, im.get("frame_in_sequence") or 0, im["id"]))
+def load_truth(ds: Dataset, split: str = "test") -> tuple[list[Path], list[FrameTruth], list[float]]:
+    """Image paths, per-frame ground truth and turbulence of a split of ``ds``, in (sequence, frame) order."""
+    anns = ds.annotations_by_image(split)
     paths, truths, turb = [], [], []
-    for im in images:
-        a = anns.get(im["id"], [])
-        boxes = xywh_to_xyxy([b["bbox"] for b in a])
-        truths.append(FrameTruth(im.get("sequence") or 0, im.get("frame_in_sequence") or 0, boxes,
-                                 np.array([b["category_id"] - 1 for b in a], int)))
-        paths.append(Path(dataset) / im["file_name"])
-        turb.append(float(im.get("turbulence", 0.0)))
+    for seq, frames in ds.sequences(split).items():
+        for f in frames:
+            a = anns.get(f.image_id, [])
+            truths.append(FrameTruth(seq, f.frame_in_sequence or 0, xywh_to_xyxy([b["bbox"] for b in a]),
+                                     np.array([b["category_id"] - 1 for b in a], int)))
+            paths.append(f.image_path)
+            turb.append(f.turbulence)
     return paths, truths, turb
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.dataset_format import open_dataset
 from common.files import read_json
 from evaluation.fp_rates import STAGES, evaluate_level, load_truth, write_outputs
 
@@ -58,7 +59,7 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
             raise ValueError(f"no datasets (folders with meta.json) in {root}")
         found = {}
         for d in dirs:
-            meta = read_json(d / "meta.json")
+            meta = open_dataset(d).meta       # DatasetError (a ValueError) if incomplete
             lo, hi = meta["turbulence"]
             if lo != hi:
                 raise ValueError(f"{d}: the sweep needs one turbulence level per dataset, got {lo}..{hi}")
@@ -105,7 +106,7 @@ def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool) -> tuple
 
     from evaluation.tracking_metrics import evaluate_tracking
     from tracking import MotTable, Sort, read_mot
-    from vision.images import read_rgb
+    from common.images import read_rgb
 
     metrics, tracking = {}, {}
     for level, (d, paths, truths) in levels.items():
@@ -117,7 +118,7 @@ def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool) -> tuple
         for mode, tracks in (("on", tracks_on), ("off", tracks_off)):
             scores = []
             for seq, frames in sorted(tracks.items()):
-                gt = read_mot(d / "mot" / f"seq{seq:04d}" / "gt" / "gt.txt")
+                gt = read_mot(d.mot_gt_path(seq))
                 res = MotTable.from_tracks(frames, with_class=False)
                 scores.append(evaluate_tracking(gt, res, num_frames=len(frames)))
             per_mode[mode] = {k: (float(np.mean([s[k] for s in scores])) if k != "IDSW" else int(sum(s[k] for s in scores)))
@@ -149,9 +150,10 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
                            **{p: importlib.metadata.version(p) for p in ("numpy", "torch", "ultralytics", "mujoco")}}}
     t0 = time.perf_counter()
     levels = {}
-    for level, d in datasets.items():
-        meta = read_json(d / "meta.json")
-        result["datasets"][level] = {"path": str(d), "seed": meta["seed"], "sequences": meta["sequences"],
+    for level, path in datasets.items():
+        d = open_dataset(path, split="test")
+        meta = d.meta
+        result["datasets"][level] = {"path": str(path), "seed": meta["seed"], "sequences": meta["sequences"],
                                      "frames_per_sequence": meta["frames_per_sequence"]}
         paths, truths, _ = load_truth(d)
         levels[level] = (d, paths, truths)

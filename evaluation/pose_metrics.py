@@ -19,11 +19,12 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from common.files import read_json
 from calibration.camera import CameraError, PinholeCamera
+from common.classes import CATEGORIES
+from common.dataset_format import CLOT_ID, LIQUID_ID, DatasetError, Frame, open_dataset
+from common.images import ImageError
 from vision.pose import PoseEstimator, load_config, yaw_error
 
 SUBMERGED_BINS = ((0.0, 0.34), (0.34, 0.67), (0.67, 1.01))
@@ -40,24 +41,6 @@ class PoseEvaluation:
 
     records: list[dict]
     summary: dict
-
-
-def _splits(root: Path, split: str | None) -> list[str]:
-    if split is not None:
-        if not (root / "poses" / split).is_dir():
-            raise PoseEvalError(f"{root} has no split {split!r} (no poses/{split}/)")
-        return [split]
-    found = [s for s in ("train", "val", "test") if (root / "poses" / s).is_dir()]
-    if not found:
-        raise PoseEvalError(f"{root} is not a dataset: no poses/<split>/ folder")
-    return found
-
-
-def _read(path: Path, flags: int) -> np.ndarray:
-    im = cv2.imread(str(path), flags)
-    if im is None:
-        raise PoseEvalError(f"cannot read {path}")
-    return im
 
 
 def load_segmenter(weights: Path | None = None):
@@ -97,7 +80,7 @@ def match_masks(pred_masks: np.ndarray, pred_classes: np.ndarray, gt_masks: list
 
 def evaluate_pose(root: str | Path, *, split: str | None = None, masks: str = "gt", dilate: bool = True,
                   estimator: PoseEstimator | None = None, segmenter=None, fail_mm: float = 10.0,
-                  max_frames: int | None = None, categories=("peg", "pole", "tool"),
+                  max_frames: int | None = None, categories=CATEGORIES,
                   progress: bool = False) -> PoseEvaluation:
     """Run the estimator over a dataset and measure its errors.
 
@@ -124,7 +107,11 @@ def evaluate_pose(root: str | Path, *, split: str | None = None, masks: str = "g
         estimator = PoseEstimator(replace(estimator.config, fill=replace(estimator.config.fill, enabled=False)))
     if masks == "pred" and segmenter is None:
         segmenter = load_segmenter()
-    frames = [(s, p) for s in _splits(root, split) for p in sorted((root / "poses" / s).glob("*.json"))]
+    try:
+        ds = open_dataset(root, split=split)
+    except DatasetError as exc:
+        raise PoseEvalError(str(exc)) from None
+    frames = [f for s in ([split] if split is not None else ds.splits) for f in ds.frames(s)]
     if max_frames is not None:
         frames = frames[:max_frames]
     if not frames:
@@ -135,26 +122,27 @@ def evaluate_pose(root: str | Path, *, split: str | None = None, masks: str = "g
 
         it = tqdm(frames, desc="eval pose", unit="frame")
     records: list[dict] = []
-    for split_name, pose_path in it:
-        records += _evaluate_frame(root, split_name, pose_path, masks, estimator, segmenter, fail_mm, categories)
+    for frame in it:
+        try:
+            records += _evaluate_frame(frame, masks, estimator, segmenter, fail_mm, categories)
+        except (DatasetError, ImageError) as exc:      # an unreadable file of the dataset
+            raise PoseEvalError(str(exc)) from None
     summary = summarize(records, fail_mm=fail_mm)
     summary.update(data=str(root), masks=masks, dilate=dilate, frames=len(frames), fail_mm=fail_mm,
                    fill=dict(vars(estimator.config.fill)) if dilate else None)
     return PoseEvaluation(records=records, summary=summary)
 
 
-def _evaluate_frame(root, split, pose_path, masks, estimator, segmenter, fail_mm, categories) -> list[dict]:
-    from synthetic.dataset import CLOT_ID, LIQUID_ID, png16_to_depth  # format helpers only
-
+def _evaluate_frame(frame: Frame, masks, estimator, segmenter, fail_mm, categories) -> list[dict]:
+    meta = frame.poses()
     try:
-        meta = read_json(pose_path)
         camera = PinholeCamera.from_dict(meta["camera"])
         T = np.asarray(meta["T_world_cam"], dtype=np.float64)
-    except (OSError, ValueError, KeyError, CameraError) as exc:     # ValueError: read_json's JsonFileError
-        raise PoseEvalError(f"bad pose file {pose_path}: {exc}") from exc
-    name = pose_path.stem
-    depth = png16_to_depth(_read(root / "depth" / split / f"{name}.png", cv2.IMREAD_UNCHANGED))
-    ids = _read(root / "masks" / split / f"{name}.png", cv2.IMREAD_UNCHANGED)
+    except (KeyError, CameraError) as exc:
+        raise PoseEvalError(f"bad pose file {frame.pose_path}: {exc}") from exc
+    name, split = frame.name, frame.split
+    depth = frame.depth()
+    ids = frame.instance_ids()
     objs = [o for o in meta["objects"] if o.get("annotated") and o["category"] in categories]
     gt_masks = [ids == o["instance_id"] for o in objs]
     turb = float(meta.get("turbulence", math.nan))
@@ -163,7 +151,7 @@ def _evaluate_frame(root, split, pose_path, masks, estimator, segmenter, fail_mm
         instances = (ids > 0) & (ids != CLOT_ID) & (ids != LIQUID_ID)
         use = [(m, instances & ~m) for m in gt_masks]
     else:
-        rgb = cv2.cvtColor(_read(root / "images" / split / f"{name}.png", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        rgb = frame.rgb()
         pred = segmenter.predict(rgb)
         pm = np.asarray(pred.masks, dtype=bool).reshape(-1, *ids.shape)
         pc = np.asarray(pred.classes, dtype=int).reshape(-1)
@@ -239,7 +227,7 @@ def summarize(records: list[dict], *, fail_mm: float = 10.0) -> dict:
                                                                    fail_mm)
                             for lo, hi in SUBMERGED_BINS}
     summary["categories"] = {c: _stats([r for r in records if r["category"] == c], fail_mm)
-                             for c in ("peg", "pole", "tool") if any(r["category"] == c for r in records)}
+                             for c in CATEGORIES if any(r["category"] == c for r in records)}
     return summary
 
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Prove that a refactoring changed structure, not results: run `asap generate`, `asap detect`,
-# `asap eval pose` and `asap eval fp` on a fixed seed at two git revisions and compare every
-# output file byte for byte (timings, absolute paths and version stamps left out).
+# `asap eval pose`, `asap eval detection` (on two datasets: the COCO merge) and `asap eval fp`
+# on fixed seeds at two git revisions and compare every output file byte for byte (timings,
+# absolute paths and version stamps left out).
 #
 #   scripts/same_bytes.sh REV_BEFORE [REV_AFTER]      (REV_AFTER default: the working tree)
 #
@@ -25,6 +26,9 @@ run_all() {   # $1 source tree, $2 output folder
      "$PY" -m pipeline.cli generate peg --frames 6 --seed 123 --size 640x480 --split test --out "$out/ds" --quiet &&
      "$PY" -m pipeline.cli detect --source "$out/ds" --out "$out/det" --quiet --max-overlays 2 > /dev/null &&
      "$PY" -m pipeline.cli eval pose --data "$out/ds" --json "$out/pose.json" > /dev/null &&
+     "$PY" -m pipeline.cli generate peg --frames 3 --seed 321 --size 640x480 --split test --out "$out/ds2" --quiet &&
+     "$PY" -m pipeline.cli eval detection --data "$out/ds" "$out/ds2" --out "$out/evdet" --json "$out/evdet.json" \
+         --quiet > /dev/null &&
      "$PY" -m pipeline.cli eval fp --turbulence 0,1 --sequences 1 --frames 8 --seed 77 --workers 1 \
          --out "$out/fp" --quiet > /dev/null)
 }

@@ -1,20 +1,9 @@
-"""The dataset folder: per-frame files, and the COCO / YOLO / MOTChallenge / meta writers.
+"""The dataset writers: per-frame files, and the COCO / YOLO / MOTChallenge / meta files.
 
-Layout (``NNNNNN`` is the global frame index)::
-
-    images/<split>/NNNNNN.png        RGB, 8-bit
-    depth/<split>/NNNNNN.png         sensor depth, uint16 millimetres, 0 = no reading
-    depth_clean/<split>/NNNNNN.png   noise-free depth (liquid surface included), uint16 mm
-    masks/<split>/NNNNNN.png         uint16 visible instance ids (0 none, 65533 tool shaft,
-                                     65534 clot, 65535 liquid)
-    labels/<split>/NNNNNN.txt        YOLO: class cx cy w h (normalised), visible boxes
-    poses/<split>/NNNNNN.json        camera K, T_world_cam, every object's pose and fractions
-    annotations/<split>.json         COCO instances, RLE masks (visible and amodal)
-    mot/<sequence>/gt/gt.txt         MOTChallenge ground truth (sequence mode), seqinfo.ini
-    camera.json  data.yaml  meta.json  [preview.png]
-
-``meta.json`` is written last with ``"complete": true``; the folder only gets its final name
-after that, so an interrupted run never leaves a dataset that looks complete.
+The layout, label codes, depth encoding and frame names are defined in
+:mod:`common.dataset_format` (the readers use the same definitions); ``meta.json`` is written
+last with ``"complete": true``, and the folder only gets its final name after that, so an
+interrupted run never leaves a dataset that looks complete.
 """
 
 from __future__ import annotations
@@ -26,14 +15,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.dataset_format import FORMAT_NAME, FORMAT_VERSION  # noqa: F401  (the format's one home; re-exported)
+from common.dataset_format import CLOT_ID, FORMAT_VERSION, LIQUID_ID, SHAFT_ID, SPLITS, depth_to_png16, frame_name
 from common.files import atomic_write_json, atomic_write_text
 from common.rle import encode_rle
 from synthetic.config import CATEGORIES
 from synthetic.ground_truth import InstanceTruth, mask_box
-
-SPLITS = ("train", "val", "test")
-LIQUID_ID, CLOT_ID, SHAFT_ID = 65535, 65534, 65533
 
 
 @dataclass
@@ -48,20 +34,6 @@ class FrameRecord:
     sequence: int | None
     frame_in_sequence: int | None
     annotations: list[dict] = field(default_factory=list)
-
-
-def frame_name(index: int) -> str:
-    return f"{index:06d}"
-
-
-def depth_to_png16(depth: np.ndarray) -> np.ndarray:
-    """float32 metres (H, W) to uint16 millimetres, 0 stays 0 (invalid); clipped at 65.5 m."""
-    return np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
-
-
-def png16_to_depth(png: np.ndarray) -> np.ndarray:
-    """uint16 millimetres to float32 metres."""
-    return png.astype(np.float32) / 1000.0
 
 
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,

@@ -25,11 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from common.config import to_dict
-from common.dataset_format import dataset_problem
+from common.dataset_format import FORMAT_NAME, FORMAT_VERSION, SPLITS, dataset_problem
 from common.files import atomic_write_json, output_folder_problem, remove_stale_partials
 from synthetic.config import CATEGORIES, GeneratorConfig
-from synthetic.dataset import (FORMAT_NAME, FORMAT_VERSION, SPLITS, FrameRecord, make_dirs,
-                               write_coco, write_data_yaml, write_frame, write_mot)
+from synthetic.dataset import FrameRecord, make_dirs, write_coco, write_data_yaml, write_frame, write_mot
 from synthetic.randomization import FRAME, SEQUENCE, SPLIT, unit_rng
 
 MIN_SIZE, MAX_SIZE = 16, 4096

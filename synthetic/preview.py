@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from common.files import atomic_write_bytes
-from synthetic.dataset import CLOT_ID, LIQUID_ID, SHAFT_ID
+from common.dataset_format import CLOT_ID, LIQUID_ID, SHAFT_ID
 
 _COLOURS = np.array([(0, 200, 255), (255, 160, 0), (80, 255, 80)], dtype=np.uint8)  # BGR per category
 

@@ -144,6 +144,72 @@ def test_asap_trial_succeeds_at_0_and_5_s_and_pays_the_delay_once(world, truth_v
     assert r5["details"]["table_v"]["wait_s"] > 5.0 > r0["details"]["table_v"]["wait_s"]
 
 
+def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world, truth_vision):
+    """Under delay the operator sends the rest of a transfer before it learns a step failed: the
+    robot must not execute (or refuse, hiding the failure) what follows, only the reset. A
+    refusal does not halt (the robot did not move): the next surgeme is judged on its own."""
+    import dataclasses
+
+    from pipeline.link.session import CommandDelivered
+    from pipeline.loop.robot_side import RobotSide
+    from pipeline.robot.executor import Executor
+    from pipeline.robot.runtime import RobotRuntime
+
+    world.reset(3, turbulence=0.0)
+    truth_vision.reset()
+    truth_vision.calibrate_from_truth()
+    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
+    robot = RobotSide(world, rt, truth_vision, Executor(world, rt, truth_vision))
+    rt.advance(0.5)
+    params = m.SurgemeParams(target=(0.2, 0.0, 0.0), arm=0)
+
+    def deliver(*cmds):
+        robot.on_events([CommandDelivered(c, 0.0, rt.now) for c in cmds])
+
+    def surgeme(seq, label):
+        return m.Surgeme(seq=seq, label=label, confidence=0.9, params=params, sent_at=0.0)
+
+    deliver(surgeme(1, m.SurgemeLabel.BRING_TOGETHER), surgeme(2, m.SurgemeLabel.TRANSFER))
+    robot.step()
+    robot.step()                                   # a refusal does not halt: 2 is judged (and refused) too
+    assert [robot.log[k].status for k in (1, 2)] == ["REFUSED", "REFUSED"]
+    assert robot.status().state is m.ExecutorState.IDLE
+    real = robot.ex.execute                        # the third surgeme FAILS (as a grasp that slipped)
+    robot.ex.execute = lambda cmd: dataclasses.replace(real(cmd), status=m.Outcome.FAILED, failure="dropped")
+    deliver(surgeme(3, m.SurgemeLabel.LIFT), surgeme(4, m.SurgemeLabel.BRING_TOGETHER), surgeme(5, m.SurgemeLabel.TRANSFER))
+    robot.step()
+    robot.ex.execute = real
+    robot.step()
+    robot.step()
+    st = robot.status()
+    assert [robot.log[k].status for k in (3, 4, 5)] == ["FAILED", "dropped", "dropped"]
+    assert "halted after surgeme 3" in robot.log[4].reason
+    assert st.state is m.ExecutorState.STOPPED and (st.last_seq, st.last_outcome) == (3, m.Outcome.FAILED)
+    deliver(m.Reset(seq=6, reason=m.ResetReason.RESYNC, sent_at=0.0), surgeme(7, m.SurgemeLabel.DROP))
+    robot.step()
+    st = robot.status()
+    assert st.state is m.ExecutorState.IDLE and (st.last_seq, st.last_outcome) == (6, m.Outcome.SUCCESS)
+    robot.step()                                   # after the reset, surgemes run again (this one is refused)
+    assert robot.log[7].status == "REFUSED" and robot.status().last_seq == 7
+
+
+def test_a_refusal_is_an_error_unless_a_later_surgeme_of_its_step_corrected_it():
+    import types
+
+    from pipeline.operator.station import OperatorStation
+
+    station = OperatorStation(types.SimpleNamespace(), None, None, send_surgeme=None, send_reset=None)
+    station.sender.sent = [types.SimpleNamespace(seq=1, segment=0), types.SimpleNamespace(seq=2, segment=0),
+                           types.SimpleNamespace(seq=3, segment=1)]
+    station.human = types.SimpleNamespace(current=types.SimpleNamespace(index=1))
+    station._refused = {1}                 # refused, then corrected by 2 in the same step 0
+    assert not station._refusal_stands() and not station._refused
+    station._refused = {3}                 # refused while its step 1 goes on: a correction may still come
+    assert not station._refusal_stands() and station._refused == {3}
+    station.human.current = types.SimpleNamespace(index=2)
+    assert station._refusal_stands()       # step 1 is over and nothing replaced 3
+
+
 @pytest.mark.slow
 def test_an_outage_mid_trial_loses_no_surgeme(world, truth_vision):
     r, art = _trial(world, truth_vision, delay_s=0.5, outages=((4.0, 3.0),))

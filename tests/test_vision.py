@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vision.detector import DEFAULT_WEIGHTS, Detector, TrainRequest, WeightsError, train_detector
-from vision.images import ImageError, read_rgb
+from common.images import ImageError, read_rgb
 
 
 @pytest.fixture(scope="module")

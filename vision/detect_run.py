@@ -8,9 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import atomic_write_bytes, atomic_write_json, output_folder_problem, read_json
+from common.dataset_format import DatasetError, open_dataset
+from common.files import atomic_write_bytes, atomic_write_json, output_folder_problem
+from common.images import ImageError, read_rgb
 from vision.detector import CLASS_NAMES, Detector, WeightsError, check_weights_file
-from vision.images import ImageError, read_rgb
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DETECT_OUTPUTS = ("detections.json", "summary.json", "overlays")
@@ -28,18 +29,13 @@ def list_images(source: Path, split: str | None) -> list[tuple[Path, int]]:
         return [(source, 1)]
     if not source.is_dir():
         raise DetectError(f"source {source} does not exist")
-    ann_dir = source / "annotations"
-    if ann_dir.is_dir():
-        splits = [split] if split else (["test"] if (ann_dir / "test.json").exists()
-                                        else sorted(p.stem for p in ann_dir.glob("*.json")))
-        out = []
-        for s in splits:
-            f = ann_dir / f"{s}.json"
-            if not f.is_file():
-                raise DetectError(f"dataset {source} has no split {s!r} (no {f.name})")
-            coco = read_json(f)
-            out += [(source / im["file_name"], int(im["id"])) for im in coco["images"]]
-        return out
+    if (source / "meta.json").exists() or (source / "annotations").is_dir():
+        try:
+            ds = open_dataset(source, split=split)
+        except DatasetError as exc:
+            raise DetectError(str(exc)) from None
+        splits = [split] if split else (["test"] if "test" in ds.splits else sorted(ds.splits))
+        return [(f.image_path, f.image_id) for s in splits for f in ds.frames(s)]
     if split:
         raise DetectError("--split needs a dataset folder (one with annotations/)")
     files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_EXTS)

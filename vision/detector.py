@@ -17,7 +17,7 @@ import numpy as np
 
 from common.classes import CATEGORIES
 from common.files import first_line, read_json
-from vision.images import check_rgb
+from common.images import check_rgb
 
 CLASS_NAMES = CATEGORIES  # the detector's class index = position in common.classes.CATEGORIES
 MODELS_DIR = Path(__file__).parent / "models"
@@ -132,12 +132,9 @@ class TrainRequest:
 
 
 def _dataset_meta(data: Path) -> dict:
-    from common.dataset_format import dataset_problem
+    from common.dataset_format import open_dataset
 
-    bad = dataset_problem(data)
-    if bad:
-        raise ValueError(bad)
-    meta = read_json(data / "meta.json")
+    meta = open_dataset(data).meta       # DatasetError (a ValueError) if it is not a dataset
     if "train" not in meta.get("splits", {"train": 1}) or "val" not in meta.get("splits", {"val": 1}):
         raise ValueError(f"dataset {data} needs both a train and a val split to train on")
     return meta

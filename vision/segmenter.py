@@ -33,12 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import first_line, install_file, read_json
+from common.files import first_line, install_file
 from common.rle import encode_rle
 from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, provenance
 from vision.detector import DEFAULT_WEIGHTS as DEFAULT_DETECTOR_WEIGHTS
-from vision.images import check_rgb
+from common.images import check_rgb
 
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "segmenter.pt"
 BACKBONES = ("detector", "mobilenet_v3", "resnet50")
@@ -207,34 +207,25 @@ class Segmenter:
 
 # ------------------------------------------------------------------------------ training
 class CocoInstances:
-    """Our COCO split as torchvision detection targets: (image float [3, H, W] in 0..1, target)."""
+    """A split of our dataset as torchvision detection targets: (image float [3, H, W] in 0..1, target)."""
 
-    def __init__(self, data: Path, split: str) -> None:
-        ann = Path(data) / "annotations" / f"{split}.json"
-        if not ann.is_file():
-            raise FileNotFoundError(f"{data} has no {split} split ({ann} missing)")
-        coco = read_json(ann)
-        self.root = Path(data)
-        self.images = coco["images"]
-        self.by_image: dict[int, list[dict]] = {}
-        for a in coco["annotations"]:
-            self.by_image.setdefault(a["image_id"], []).append(a)
+    def __init__(self, dataset, split: str) -> None:
+        self.frames = dataset.frames(split)
+        self.by_image = dataset.annotations_by_image(split)
 
     def __len__(self) -> int:
-        return len(self.images)
+        return len(self.frames)
 
     def __getitem__(self, i: int):
         import torch
         from pycocotools import mask as mask_utils
 
-        from vision.images import read_rgb
-
-        im = self.images[i]
-        rgb = read_rgb(self.root / im["file_name"])
-        anns = [a for a in self.by_image.get(im["id"], []) if a["bbox"][2] >= 1 and a["bbox"][3] >= 1]
+        f = self.frames[i]
+        rgb = f.rgb()
+        anns = [a for a in self.by_image.get(f.image_id, []) if a["bbox"][2] >= 1 and a["bbox"][3] >= 1]
         boxes = xywh_to_xyxy([a["bbox"] for a in anns]).astype(np.float32)
         masks = (np.stack([mask_utils.decode(a["segmentation"]) for a in anns]) if anns
-                 else np.zeros((0, im["height"], im["width"]), np.uint8))
+                 else np.zeros((0, f.height, f.width), np.uint8))
         target = {"boxes": torch.from_numpy(boxes),
                   "labels": torch.tensor([a["category_id"] for a in anns], dtype=torch.int64),
                   "masks": torch.from_numpy(masks.astype(np.uint8))}
@@ -271,14 +262,12 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
         raise ValueError(f"need --epochs >= 1 and --batch >= 1, got {req.epochs} and {req.batch}")
     if not req.lr > 0:
         raise ValueError(f"--lr must be > 0, got {req.lr}")
-    from common.dataset_format import dataset_problem
+    from common.dataset_format import open_dataset
 
-    bad = dataset_problem(req.data, split="train")
-    if bad:
-        raise ValueError(bad)
-    data = Path(req.data)
-    ds = CocoInstances(data, "train")
-    w, h = ds.images[0]["width"], ds.images[0]["height"]
+    dataset = open_dataset(req.data, split="train")      # DatasetError (a ValueError) if it is not one
+    data = dataset.root
+    ds = CocoInstances(dataset, "train")
+    w, h = ds.frames[0].width, ds.frames[0].height
     torch.manual_seed(req.seed)
     gen = torch.Generator().manual_seed(req.seed)
     n = len(ds) if req.max_images is None else min(len(ds), req.max_images)
@@ -303,7 +292,7 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     losses = []
     t0 = time.perf_counter()
     out = Path(req.out)
-    dmeta = read_json(data / "meta.json")      # there: dataset_problem checked it
+    dmeta = dataset.meta
 
     def save(epochs_done: int) -> dict:
         # after every epoch, so a long CPU run that is stopped still leaves usable weights;

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from common.dataset_format import dataset_problem
+from common.dataset_format import dataset_problem, open_dataset
 from common.files import atomic_write_json, output_file_problem, output_folder_problem, read_json
 from pipeline.cli import loop, recognition
 from tracking.mot import MotFormatError, read_mot
@@ -72,21 +72,15 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_detection(args: argparse.Namespace) -> int:
-    from evaluation.detection_metrics import evaluate_detections, format_table, write_reports
+    from evaluation.detection_metrics import evaluate_detections, format_table, merge_coco, write_reports
     from vision.detect_run import DetectError, check_detect_options, detect_source
 
     try:
         # the flags first: a typo must not cost a dataset's worth of detection
         check_detect_options(conf=args.conf, imgsz=args.imgsz, weights=args.weights)
-        merged = {"images": [], "annotations": [], "categories": None}
-        dets = []
-        offset = 0
+        parts = []
         for data in args.data:
-            bad = dataset_problem(data, split=args.split)
-            if bad:
-                raise DetectError(bad)
-            ann = data / "annotations" / f"{args.split}.json"
-            gt = read_json(ann)
+            gt = open_dataset(data, split=args.split).coco(args.split)
             out = args.out / data.name
             run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
                                 segmenter_weights=args.segmenter, conf=args.conf, imgsz=args.imgsz,
@@ -96,15 +90,8 @@ def _run_detection(args: argparse.Namespace) -> int:
                 names = ", ".join(s["file"] for s in run["skipped"][:5])
                 raise DetectError(f"{len(run['skipped'])} of {len(gt['images'])} images of {data} could not be "
                                   f"read ({names}): {run['skipped'][0]['error']}")
-            for im in gt["images"]:
-                merged["images"].append({**im, "id": im["id"] + offset})
-            for a in gt["annotations"]:
-                merged["annotations"].append({**a, "id": len(merged["annotations"]) + 1,
-                                              "image_id": a["image_id"] + offset})
-            merged["categories"] = gt["categories"]
-            for d in read_json(out / "detections.json"):
-                dets.append({**d, "image_id": d["image_id"] + offset})
-            offset += max((im["id"] for im in gt["images"]), default=0)
+            parts.append((gt, read_json(out / "detections.json")))
+        merged, dets = merge_coco(parts)
         result = evaluate_detections(merged, dets, masks=args.masks)
     except (DetectError, ValueError) as exc:
         print(f"asap eval detection: error: {exc}", file=sys.stderr)

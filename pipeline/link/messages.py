@@ -69,10 +69,12 @@ class ResetReason(enum.IntEnum):
 
 
 class ExecutorState(enum.IntEnum):
+    """What the executor is doing (codes on the wire)."""
+
     IDLE = 0
     EXECUTING = 1
-    RECOVERING = 2
-    STOPPED = 3
+    RECOVERING = 2       # retrying within a surgeme
+    STOPPED = 3          # halted after a FAILED surgeme: drops surgemes until a reset
 
 
 class Outcome(enum.IntEnum):

@@ -2,10 +2,16 @@
 
 Commands arrive in order (the link guarantees it) into a queue; the executor runs one surgeme
 at a time (its primitives advance the world, and with it the link and the operator, through
-the runtime's hooks). A RESYNC reset jumps the queue: the surgemes queued before it are
-dropped (the operator re-plans them), the tools let go of what they hold and rise, the
-executor forgets its plan, and once a fresh view has been processed the reset is reported as
-done (``last_seq`` = the reset's seq). Feedback goes out at ``feedback_hz`` from the vision
+the runtime's hooks). A surgeme that ends FAILED **halts** the robot (state STOPPED): the
+surgemes behind it were planned by an operator who did not yet know (under a 5 s delay, the
+rest of the transfer), so they are dropped unexecuted, and the failure stays the reported last
+outcome until the operator's reset arrives; otherwise the refusals of the surgemes that
+followed would overwrite it before the operator saw it. A REFUSED surgeme does not halt: the
+robot did not move, and each later surgeme is checked against the real state on its own (a
+mislabelled surgeme followed by its correction costs nothing). A RESYNC reset jumps the
+queue: the surgemes queued before it are dropped (the operator re-plans them), the tools let
+go of what they hold and rise, the executor forgets its plan, and once a fresh view has been
+processed the reset is reported as done (``last_seq`` = the reset's seq). Feedback goes out at ``feedback_hz`` from the vision
 service's fresh poses, the tools' own readings and the executor's status.
 """
 
@@ -50,6 +56,7 @@ class RobotSide:
         self.log: dict[int, Executed] = {}
         self._last_seq, self._last_outcome = 0, m.Outcome.NONE
         self._busy: m.Command | None = None
+        self.halted_after: int | None = None    # seq of the FAILED surgeme the robot stopped at
 
     def on_events(self, events) -> None:
         for ev in events:
@@ -68,7 +75,8 @@ class RobotSide:
     def status(self) -> m.ExecutorStatus:
         cur = self._busy
         executing = cur is not None
-        return m.ExecutorStatus(state=m.ExecutorState.EXECUTING if executing else m.ExecutorState.IDLE,
+        idle = m.ExecutorState.IDLE if self.halted_after is None else m.ExecutorState.STOPPED
+        return m.ExecutorStatus(state=m.ExecutorState.EXECUTING if executing else idle,
                                 current_seq=cur.seq if executing else 0,
                                 current_label=cur.label if executing and isinstance(cur, m.Surgeme) else None,
                                 last_seq=self._last_seq, last_outcome=self._last_outcome)
@@ -87,14 +95,20 @@ class RobotSide:
             return
         cmd = self.queue.popleft()
         rec = self.log[cmd.seq]
+        if self.halted_after is not None and not isinstance(cmd, m.Reset):
+            rec.status, rec.reason = "dropped", f"halted after surgeme {self.halted_after} (waiting for a reset)"
+            return
         rec.start = self.rt.now
         self._busy = cmd
         if isinstance(cmd, m.Reset):
             self._reset()
             rec.status, outcome = "SUCCESS", m.Outcome.SUCCESS
+            self.halted_after = None
         else:
             out = self.ex.execute(cmd)
             rec.status, rec.reason, rec.failure, outcome = out.status.name, out.reason, out.failure, out.status
+            if outcome is m.Outcome.FAILED:
+                self.halted_after = cmd.seq
         rec.end = self.rt.now
         self._busy = None
         self._last_seq, self._last_outcome = cmd.seq, outcome

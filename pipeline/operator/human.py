@@ -195,16 +195,24 @@ class HumanOperator:
 
     def _watch_lag(self) -> None:
         """Sample the lag: the time from the hand moving 1 mm to the view showing the tool move 1 mm
-        the same way (beyond the person's own reaction time, which it knows)."""
+        the same way (beyond the person's own reaction time, which it knows). While no response
+        shows, the lag is known to be at least the time waited so far: a person who moved and
+        still sees nothing knows the picture is late, whatever an earlier sample said (one
+        misleading sample, a tool that drifted the same way, must not lock the lag low)."""
         if self._watch is None:
             return
         tool, seen_from, hand_moved_at, direction = self._watch
         v = self._view()
+        waited = self.now - hand_moved_at - self.subject.reaction_s
         if v is not None and float(np.dot(v.tools[tool] - seen_from, direction)) > 0.001:
-            sample = max(0.0, self.now - hand_moved_at - self.subject.reaction_s)
+            sample = max(0.0, waited)
             self.lag_s = sample if not self.stats.lag_samples else 0.5 * self.lag_s + 0.5 * sample
             self.stats.lag_samples.append(sample)
             self._watch = None
+        elif waited > self.lag_s:
+            self.lag_s = waited
+            if waited > self.cfg.give_up_s:          # the motion never showed (blocked): stop watching it
+                self._watch = None
 
     @property
     def mode(self) -> str:

@@ -5,8 +5,10 @@ the replica steps, the surgeon sees the replica, the recogniser labels the motio
 sender sends a surgeme when its confidence first crosses tau. Feedback from the robot
 (:meth:`on_events`) keeps the latest remote view and drives the two recoveries of the paper:
 
-- **error recovery**: the robot reports a FAILED surgeme: the surgeon stops, the station sends
-  a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
+- **error recovery**: the robot reports a FAILED surgeme (it has halted, dropping what the
+  surgeon sent after it), or a REFUSED one that no later surgeme of the same step replaced
+  (a mislabel corrected by the recogniser is not an error): the surgeon stops, the station
+  sends a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
   once the robot reports the reset done the replica is reset to the remote state and the
   surgeon carries on from there (re-planning: the ring that fell is picked up again);
 - the first feedback that reports enough of the board (4 poles) builds the replica; until then
@@ -70,6 +72,7 @@ class OperatorStation:
         self.on_sync = None                 # optional callback(time, reason) for scoring the replica
         self._tried_seq = -1
         self._caught_up_since: float | None = None
+        self._refused: set[int] = set()     # refused surgemes not yet judged (see _refusal_stands)
         self.see_all_s = 10.0
         self.last_error = ""
 
@@ -137,6 +140,12 @@ class OperatorStation:
                 self.stats.error_recoveries += 1
                 self._reset(now, "error")
                 return
+            if e.last_outcome is m.Outcome.REFUSED and e.last_seq > self.handled_seq:
+                self._refused.add(e.last_seq)
+            if self._refusal_stands():
+                self.stats.error_recoveries += 1
+                self._reset(now, "error")
+                return
             if self.human.done and self._caught_up(fb):
                 # before calling it done, wait (up to see_all_s) for a view that shows every ring
                 self._caught_up_since = now if self._caught_up_since is None else self._caught_up_since
@@ -159,6 +168,19 @@ class OperatorStation:
             self.handled_seq = e.last_seq
             self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
             self.state = "working"
+
+    def _refusal_stands(self) -> bool:
+        """A refused surgeme whose step is over and that no later surgeme of that step replaced
+        (a corrected mislabel is no error; while the step goes on, a correction may still come)."""
+        for seq in sorted(self._refused):
+            step = next((s.segment for s in self.sender.sent if s.seq == seq), None)
+            if seq <= self.handled_seq:
+                self._refused.discard(seq)
+            elif self.human.current is None or self.human.current.index != step:
+                self._refused.discard(seq)
+                if not any(s.seq > seq and s.segment == step for s in self.sender.sent):
+                    return True
+        return False
 
     def _reset(self, now: float, reason: str) -> None:
         self._caught_up_since = None

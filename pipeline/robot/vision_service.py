@@ -25,6 +25,7 @@ import numpy as np
 
 from calibration.frame import RGBDFrame
 from calibration.transforms import invert, make_transform
+from common.classes import CATEGORIES
 from pipeline.link import messages as m
 from vision.pose import ObjectPose
 from vision.pose_store import PoseStore, StoredPose
@@ -343,7 +344,7 @@ class VisionService:
         for row, det, mask in zip(matched, dets, masks):
             if mask is None:
                 continue
-            category = ("peg", "pole", "tool")[int(det[5])]
+            category = CATEGORIES[int(det[5])]
             if category == "pole" and self.pole_layout is not None:
                 continue        # the poles are the placed layout's now (usable_poses): no pose needed
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
@@ -372,7 +373,7 @@ class VisionService:
         obs = self.last
         if obs is None or obs.camera is None or self.T_base_cam is None:
             return set()
-        cls = ("peg", "pole", "tool").index(category)
+        cls = CATEGORIES.index(category)
         p_cam = invert(self.T_base_cam) @ np.array([*np.asarray(p_base, float), 1.0])
         if p_cam[2] <= 0:
             return set()
@@ -544,7 +545,7 @@ class VisionService:
         """``RobotSession.feedback_datagram`` fields of the current view (usable poses only; rings
         at rest reported at their resting height)."""
         objects = []
-        for category in ("peg", "pole", "tool"):
+        for category in CATEGORIES:
             for s in self.usable_poses(category)[:m.MAX_OBJECTS - len(objects)]:
                 s = (self.resting(s) or s) if category == "peg" else s     # rings at rest at their height
                 yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan

@@ -1,4 +1,5 @@
-"""Input checks shared by the vision models: one clear error per kind of bad image."""
+"""Reading and checking RGB images: one clear error per kind of bad image (every layer reads
+images: the dataset reader, the vision models, the evaluations)."""
 
 from __future__ import annotations
 
