@@ -25,6 +25,7 @@ import numpy as np
 
 from common.dataset_format import Dataset
 from common.boxes import iou_matrix, xywh_to_xyxy
+from vision.detections import Detections
 from vision.detector import CLASS_NAMES
 
 STAGES = ("raw", "score", "area", "shape", "presence")
@@ -99,27 +100,33 @@ def load_truth(ds: Dataset, split: str = "test") -> tuple[list[Path], list[Frame
     return paths, truths, turb
 
 
-def stage_outputs(dets: np.ndarray, filter_cfg, tracker, roi_accumulator) -> dict[str, np.ndarray]:
-    """Detections (K, 6) after each cumulative stage for one frame of a sequence; the sequence's
+@dataclass(frozen=True)
+class StageOutputs:
+    """One frame's detections after each cumulative stage."""
+
+    by_stage: dict[str, np.ndarray]   # stage name -> (K, 6) float64 rows [x1, y1, x2, y2, score, class]
+    tracks: np.ndarray                # (M, 8) the tracker's reported tracks (``tracking.sort`` rows)
+
+
+def stage_outputs(dets: Detections, filter_cfg, tracker, roi_accumulator) -> StageOutputs:
+    """``dets`` (one frame of a sequence) after each cumulative stage; the sequence's
     ``tracker`` and board-ROI accumulator are updated."""
     from vision.filters import apply_filters
 
-    d = np.asarray(dets, float).reshape(-1, 6)
-    _, reports, _ = apply_filters(d, filter_cfg, roi_accumulator=roi_accumulator)
+    d = dets.rows().astype(np.float64)
+    reports = apply_filters(dets, filter_cfg, roi_accumulator=roi_accumulator).reports
     out = {"raw": d}
     alive = np.ones(len(d), bool)
     for r in reports:
         alive[r.removed_index] = False
         out[r.name] = d[alive]
-    tr = tracker.update(out["shape"].astype(np.float64))
-    t = tr.tracks
+    t = tracker.update(out["shape"]).tracks
     # what a confirmed track reports: its box, the score of its last detection, its class
     out["presence"] = np.column_stack([t[:, :4], t[:, 5], t[:, 6]]) if len(t) else np.zeros((0, 6))
-    out["_tracks"] = t
-    return out
+    return StageOutputs(by_stage=out, tracks=t)
 
 
-def evaluate_level(truths: list[FrameTruth], detections: list[np.ndarray], filter_cfg,
+def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filter_cfg,
                    tracker_factory) -> tuple[dict, dict[int, list[tuple[int, np.ndarray]]]]:
     """Counts per stage for one turbulence level; also the presence-stage tracks per sequence."""
     from vision.filters import RoiAccumulator
@@ -132,8 +139,9 @@ def evaluate_level(truths: list[FrameTruth], detections: list[np.ndarray], filte
             tracker, roi, current = tracker_factory(), RoiAccumulator(filter_cfg), truth.sequence
         outs = stage_outputs(dets, filter_cfg, tracker, roi)
         for s in STAGES:
-            counts[s].add(outs[s], match_frame(outs[s], truth.boxes, truth.cls), truth.cls)
-        tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs["_tracks"]))
+            rows = outs.by_stage[s]
+            counts[s].add(rows, match_frame(rows, truth.boxes, truth.cls), truth.cls)
+        tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs.tracks))
     return {s: c.summary() for s, c in counts.items()}, tracks
 
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vision.filters import FilterConfig, apply_filters, board_roi
+from vision.detections import Detections
+from vision.filters import FilterConfig, apply_filters as _apply_filters, board_roi
+
+
+def apply_filters(rows, **kw):
+    """The filters on (N, 6) rows (the tests' form), through the Detections record."""
+    return _apply_filters(Detections.from_rows(rows), **kw)
 
 
 def _grid_poles(score=0.9):
@@ -60,9 +66,11 @@ def test_too_few_poles_means_no_roi_and_no_area_removal():
 
 def test_empty_and_bad_input():
     kept, reports, roi = apply_filters(np.zeros((0, 6)))
-    assert kept.shape == (0, 6) and all(sum(r.removed.values()) == 0 for r in reports)
-    with pytest.raises(ValueError, match=r"\(N, 6\)"):
-        apply_filters(np.zeros((3, 5)))
+    assert len(kept) == 0 and all(sum(r.removed.values()) == 0 for r in reports)
+    with pytest.raises(ValueError, match="Detections record"):
+        _apply_filters(np.zeros((3, 6)))
+    with pytest.raises(ValueError, match="as many boxes"):
+        Detections(np.zeros((3, 4)), np.zeros(2), np.zeros(3))
     with pytest.raises(ValueError, match="NaN"):
         apply_filters(np.array([[0, 0, 1, np.nan, 0.5, 0]]))
     with pytest.raises(ValueError, match="unknown filter stage"):

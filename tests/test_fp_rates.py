@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from vision.detections import Detections
 from evaluation.fp_rates import STAGES, FrameTruth, evaluate_level, match_frame, write_outputs
 from tracking import Sort
 from vision.filters import FilterConfig
@@ -38,7 +39,7 @@ def _perfect(extra=None):
         d = np.column_stack([boxes, np.full(len(boxes), 0.9), cls])
         if extra is not None and extra(k) is not None:
             d = np.vstack([d, extra(k)])
-        out.append(d)
+        out.append(Detections.from_rows(d))
     return out
 
 

@@ -39,3 +39,21 @@ def test_imports_only_point_down():
                 if there in BELOW and there != here and there not in BELOW[here]:
                     wrong.append(f"{rel}:{node.lineno} ({here}) imports {name} ({there})")
     assert not wrong, "\n".join(wrong)
+
+
+def test_training_code_is_imported_only_by_the_command_line_and_the_tests():
+    """Inference and the loop never load training code (issue 11): ``vision.training`` is
+    imported by ``pipeline.cli`` (``asap train ...``) and by itself only."""
+    wrong = []
+    for pkg in sorted({layer.split(".")[0] for layer in BELOW}):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT)
+            module = ".".join(rel.with_suffix("").parts)
+            if module.startswith(("vision.training", "pipeline.cli")):
+                continue
+            for node in ast.walk(ast.parse(path.read_text(), str(rel))):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module] if isinstance(node, ast.ImportFrom) and node.module else []
+                wrong += [f"{rel}:{node.lineno} imports {n}" for n in names if n.startswith("vision.training")]
+    assert (ROOT / "vision" / "training" / "detector.py").is_file()
+    assert not wrong, "\n".join(wrong)

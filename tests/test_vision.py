@@ -9,7 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.detector import DEFAULT_WEIGHTS, Detector, TrainRequest, WeightsError, train_detector
+from vision.detections import Detections
+from vision.detector import DEFAULT_WEIGHTS, Detector, WeightsError
+from vision.training.detector import TrainRequest, train_detector
 from common.images import ImageError, read_rgb
 
 
@@ -35,17 +37,19 @@ def test_predict_contract(tiny_detector, tiny_dataset):
     det = Detector(tiny_detector / "weights" / "best.pt", imgsz=96, conf=0.0)
     rgb = _first_image(tiny_dataset)
     out = det.predict(rgb)
-    assert out.dtype == np.float32 and out.ndim == 2 and out.shape[1] == 6
+    assert out.boxes.dtype == np.float32 and out.scores.dtype == np.float32 and out.classes.dtype == np.int64
+    assert out.masks is None and out.rows().shape == (len(out), 6) and out.rows().dtype == np.float32
     assert len(out) > 0          # at conf 0 even a barely trained detector returns boxes: the checks below must run
-    assert set(np.unique(out[:, 5])) <= {0.0, 1.0, 2.0}
-    assert np.all(out[:, 2] >= out[:, 0]) and np.all(out[:, 3] >= out[:, 1])
-    assert np.all((out[:, 4] >= 0) & (out[:, 4] <= 1))
+    assert set(np.unique(out.classes)) <= {0, 1, 2}
+    b = out.boxes
+    assert np.all(b[:, 2] >= b[:, 0]) and np.all(b[:, 3] >= b[:, 1])
+    assert np.all((out.scores >= 0) & (out.scores <= 1))
     batch = det.predict_batch([rgb, rgb])
-    assert len(batch) == 2 and batch[0].shape == out.shape
+    assert len(batch) == 2 and np.array_equal(batch[0].rows(), out.rows())
 
 
 def test_installed_weights_predict_at_their_recorded_size(tiny_detector, tmp_path):
-    from vision.detector import install_weights
+    from vision.training.detector import install_weights
 
     target = tmp_path / "weights" / "detector.pt"
     install_weights(tiny_detector, target)
@@ -136,7 +140,8 @@ def test_detect_on_a_folder_skips_a_corrupt_image(tiny_detector, tiny_dataset, t
 def test_segmenter_trains_and_predicts_masks(tiny_dataset, tiny_detector, tmp_path, backbone):
     import shutil
 
-    from vision.segmenter import Segmenter, SegmenterTrainRequest, train_segmenter
+    from vision.segmenter import Segmenter
+    from vision.training.segmenter import SegmenterTrainRequest, train_segmenter
 
     det_weights = None
     if backbone == "detector":     # a copy, removed before loading: the checkpoint must hold its layers
@@ -154,7 +159,7 @@ def test_segmenter_trains_and_predicts_masks(tiny_dataset, tiny_detector, tmp_pa
     r = seg.predict(rgb)
     assert r.masks.dtype == bool and r.masks.shape[1:] == rgb.shape[:2]
     assert r.boxes.shape == (len(r), 4) and r.classes.dtype == np.int64
-    dets = np.array([[10, 10, 30, 30, 0.9, 0]], np.float32)
+    dets = Detections.from_rows([[10, 10, 30, 30, 0.9, 0]])
     rles = seg.masks_for_boxes(rgb, dets)
     assert len(rles) == 1 and set(rles[0]) == {"size", "counts"}
 
@@ -162,7 +167,7 @@ def test_segmenter_trains_and_predicts_masks(tiny_dataset, tiny_detector, tmp_pa
 @pytest.fixture(scope="module")
 def tiny_segmenter(tiny_dataset, tiny_detector, tmp_path_factory) -> Path:
     """A detector-backbone segmenter, 2 steps at a high rate (a backbone that were not frozen would move)."""
-    from vision.segmenter import SegmenterTrainRequest, train_segmenter
+    from vision.training.segmenter import SegmenterTrainRequest, train_segmenter
 
     run = tmp_path_factory.mktemp("seg") / "run"
     train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=run, epochs=1, max_images=4, lr=0.05,
@@ -207,7 +212,7 @@ def test_detect_with_masks_writes_rle_segmentations(tiny_dataset, tiny_detector,
 
 
 def test_segmenter_rejects_detector_weights_for_other_backbones(tiny_dataset, tiny_detector, tmp_path):
-    from vision.segmenter import SegmenterTrainRequest, train_segmenter
+    from vision.training.segmenter import SegmenterTrainRequest, train_segmenter
 
     with pytest.raises(ValueError, match="only used with the 'detector' backbone"):
         train_segmenter(SegmenterTrainRequest(data=tiny_dataset, out=tmp_path / "seg", backbone="mobilenet_v3",
@@ -239,7 +244,7 @@ def test_default_weights_find_the_pegs_on_a_calm_frame(calm_frame):
     found = 0
     for a in pegs:
         x, y, w, h = a["bbox"]
-        for d in dets[dets[:, 5] == 0]:
+        for d in dets.select(dets.classes == 0).rows():
             ix = max(0, min(x + w, d[2]) - max(x, d[0]))
             iy = max(0, min(y + h, d[3]) - max(y, d[1]))
             inter = ix * iy

@@ -11,6 +11,7 @@ import numpy as np
 from common.dataset_format import DatasetError, open_dataset
 from common.files import atomic_write_bytes, atomic_write_json, output_folder_problem
 from common.images import ImageError, read_rgb
+from vision.detections import Detections
 from vision.detector import CLASS_NAMES, Detector, WeightsError, check_weights_file
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -58,7 +59,7 @@ def check_detect_options(*, conf: float, imgsz: int | None, weights: Path | None
             raise DetectError(f"--weights: {exc}") from None
 
 
-def draw_overlay(rgb: np.ndarray, dets: np.ndarray, masks: list[dict] | None = None) -> np.ndarray:
+def draw_overlay(rgb: np.ndarray, dets: Detections, masks: list[dict] | None = None) -> np.ndarray:
     """BGR uint8 image with each detection's box, class and score; with ``masks`` (one COCO RLE
     per detection) each mask tinted in its class colour."""
     import cv2
@@ -68,11 +69,11 @@ def draw_overlay(rgb: np.ndarray, dets: np.ndarray, masks: list[dict] | None = N
         from pycocotools import mask as mask_utils
 
         tint = img.astype(np.float32)
-        for rle, cls in zip(masks, dets[:, 5]):
+        for rle, cls in zip(masks, dets.classes):
             m = mask_utils.decode(rle).astype(bool)
             tint[m] = 0.5 * tint[m] + 0.5 * np.asarray(_COLOURS_BGR[int(cls) % 3], np.float32)
         img = tint.astype(np.uint8)
-    for x1, y1, x2, y2, score, cls in dets:
+    for x1, y1, x2, y2, score, cls in dets.rows():
         c = _COLOURS_BGR[int(cls) % 3]
         cv2.rectangle(img, (int(x1), int(y1)), (int(x2), int(y2)), c, 1)
         cv2.putText(img, f"{CLASS_NAMES[int(cls)]} {score:.2f}", (int(x1), max(8, int(y1) - 3)),
@@ -129,7 +130,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
             continue
         dets = detector.predict(rgb)
         rles = segmenter.masks_for_boxes(rgb, dets) if segmenter is not None else None
-        for j, (x1, y1, x2, y2, score, cls) in enumerate(dets):
+        for j, (x1, y1, x2, y2, score, cls) in enumerate(dets.rows()):
             r = {"image_id": image_id, "category_id": int(cls) + 1, "score": round(float(score), 5),
                  "bbox": [round(float(x1), 2), round(float(y1), 2), round(float(x2 - x1), 2), round(float(y2 - y1), 2)]}
             if rles is not None:

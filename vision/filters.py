@@ -1,7 +1,8 @@
 """False-positive filters of the paper: score threshold, board-ROI area filter, aspect-ratio
 shape filter. Each is configurable per class and reports what it removed.
 
-Detections are float (N, 6) ``[x1, y1, x2, y2, score, class]`` (class 0 peg, 1 pole, 2 tool).
+:func:`apply_filters` takes and returns :class:`~vision.detections.Detections`; the single
+filters work on its (N, 6) rows ``[x1, y1, x2, y2, score, class]`` (class 0 peg, 1 pole, 2 tool).
 The board ROI is the box spanned by the poles: corners [max x, max y], [max x, min y],
 [min x, min y], [min x, max y] of the pole centres, grown by a margin. It is estimated from the
 frame's confident pole detections (isolated "poles" far from the others are ignored, since
@@ -13,10 +14,12 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from common.config import load_yaml
+from vision.detections import Detections
 from vision.detector import CLASS_NAMES
 
 DEFAULT_CONFIG = Path(__file__).with_name("filters.yaml")
@@ -158,22 +161,29 @@ def shape_filter(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray:
 STAGES = ("score", "area", "shape")
 
 
-def apply_filters(dets: np.ndarray, cfg: FilterConfig | None = None, *, roi: np.ndarray | None = None,
+class FilterResult(NamedTuple):
+    """What :func:`apply_filters` returns."""
+
+    kept: Detections                 # the detections every stage kept, in input order
+    reports: list[StageReport]       # one per stage; indices refer to the input's detections
+    roi: np.ndarray | None           # the board ROI (x1, y1, x2, y2) px used, or None
+
+
+def apply_filters(dets: Detections, cfg: FilterConfig | None = None, *, roi: np.ndarray | None = None,
                   roi_accumulator: RoiAccumulator | None = None,
-                  stages: tuple[str, ...] = STAGES) -> tuple[np.ndarray, list[StageReport], np.ndarray | None]:
+                  stages: tuple[str, ...] = STAGES) -> FilterResult:
     """Run the filters in order.
 
     Args:
-        dets: (N, 6) detections.
+        dets: one image's detections.
         roi: board ROI (x1, y1, x2, y2) to use; None estimates it from the score-filtered poles,
             through ``roi_accumulator`` when given (sequences: the union over frames so far).
         stages: which filters, in order (a prefix of ``STAGES`` for the paper's cumulative stages).
-    Returns:
-        (kept detections (M, 6) float64, one StageReport per stage, the ROI used or None).
-        Report indices refer to rows of ``dets``.
     """
+    if not isinstance(dets, Detections):
+        raise ValueError(f"apply_filters takes a Detections record, got {type(dets).__name__}")
     cfg = cfg or _default_config()
-    d = _check(dets)
+    d = _check(dets.rows())
     alive = np.ones(len(d), bool)
     reports = []
     used_roi = roi
@@ -193,4 +203,4 @@ def apply_filters(dets: np.ndarray, cfg: FilterConfig | None = None, *, roi: np.
         full[np.flatnonzero(alive)[drop]] = True
         reports.append(_report(name, d, full))
         alive &= ~full
-    return d[alive], reports, used_roi
+    return FilterResult(dets.select(alive), reports, used_roi)

@@ -342,34 +342,33 @@ class PoseEstimator:
                             camera=camera, b_dirs=b_dirs, all_dirs=all_dirs, pts_world=pts_world, m=m,
                             raw_crop=raw[y0:y1, x0:x1], occluders=occluders, offset=(x0, y0))
             if fit is not None:
-                staged.append((fit["coarse"], name, h, source, model, fit["refine"]))
+                staged.append((fit.coarse, name, h, source, model, fit.refine))
         staged.sort(key=lambda t: t[0])
         best = None
         for coarse, name, h, source, model, refine in staged:
             if coarse > _SHAPE_PRUNE * staged[0][0]:
                 break
             fit = refine()
-            fit.update(height=h, source=source, model=model, name=name)
-            if best is None or fit["score"] < best["score"]:
-                best = fit
+            if best is None or fit.score < best[0].score:
+                best = (fit, h, source, model, name)
         if best is None:
             return _invalid(category, "model fit failed (rays do not reach the top plane)", point_count=n_points,
                             **meta)
-        model = best["model"]
-        centre = np.array([best["x"][0], best["x"][1], best["height"] - model.height / 2])
-        yaw = float(best["x"][2]) if model.sides else 0.0
+        fit, h, source, model, name = best
+        centre = np.array([fit.x[0], fit.x[1], h - model.height / 2])
+        yaw = float(fit.x[2]) if model.sides else 0.0
         rotation = rotation_about_z(yaw) if model.sides else np.eye(3)
         if cfg.axis == "fit" and n_points >= 3 * cfg.min_depth_points:
-            rotation = self._fit_axis(pts_world, best["height"]) @ rotation
+            rotation = self._fit_axis(pts_world, h) @ rotation
         c = cfg.confidence
-        conf = (1 - math.exp(-meta["mask_pixels"] / c.pixels_scale)) * math.exp(-(best["rms"] / c.residual_scale) ** 2)
-        if best["source"] == "prior":
+        conf = (1 - math.exp(-meta["mask_pixels"] / c.pixels_scale)) * math.exp(-(fit.rms / c.residual_scale) ** 2)
+        if source == "prior":
             conf *= c.prior_factor
-        shape = best["name"].split("_")[1] if category == "peg" else ""
+        shape = name.split("_")[1] if category == "peg" else ""
         return ObjectPose(category=category, valid=True, position=centre, rotation=rotation,
                           yaw=wrap_yaw(yaw, model.sides), symmetry=model.sides, shape=shape,
-                          confidence=float(np.clip(conf, 0, 1)), point_count=n_points, residual=float(best["rms"]),
-                          height_source=best["source"], **meta)
+                          confidence=float(np.clip(conf, 0, 1)), point_count=n_points, residual=float(fit.rms),
+                          height_source=source, **meta)
 
     def _clean_points(self, pts: np.ndarray) -> np.ndarray:
         # Mixed pixels along the silhouette read the background far below: drop points more than

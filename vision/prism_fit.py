@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import math
 
+from typing import Callable, NamedTuple
+
 import numpy as np
 
 from calibration.camera import PinholeCamera
@@ -149,8 +151,24 @@ def yaw_error(a: float, b: float, symmetry: int) -> float:
 
 
 # ---------------------------------------------------------------------------- the fit
+class PrismFit(NamedTuple):
+    """A refined fit."""
+
+    x: np.ndarray        # (3,) centre x, y (m, world) and yaw (rad; 0 for a circle)
+    score: float         # mean soft-L1 cost, comparable across shapes
+    rms: float           # residual RMS (m)
+    coarse: float        # the best cost of the yaw starts
+
+
+class StagedFit(NamedTuple):
+    """The coarse stage of :func:`fit_prism`, with the refinement still to run."""
+
+    coarse: float                       # the best cost of the yaw starts, same scale as ``score``
+    refine: Callable[[], PrismFit]      # runs the least-squares refinement
+
+
 def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, *, top_band: float, h: float, origin, R_wc,
-              camera: PinholeCamera, b_dirs, all_dirs, pts_world, m, raw_crop, occluders, offset) -> dict | None:
+              camera: PinholeCamera, b_dirs, all_dirs, pts_world, m, raw_crop, occluders, offset) -> StagedFit | None:
     """Fit centre (x, y) and yaw of ``model`` with its top face at height ``h`` (world, metres).
 
     ``samples`` (S, 2) are the model's top-face samples (:func:`top_face_samples`); ``b_dirs``
@@ -158,11 +176,9 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, *, top_band
     ``pts_world`` (N, 3) its depth points; ``m`` and ``raw_crop`` the mask and raw depth in the
     window whose top-left pixel is ``offset``; ``occluders`` full-window bool or None.
 
-    Two stages, so that a caller comparing shapes refines only the plausible ones: returns
-    ``{"coarse": c, "refine": f}`` (``c`` the best cost of the yaw starts, same scale as
-    ``score``), or None when the geometry does not apply; ``f()`` runs the least-squares
-    refinement and returns ``x`` (x, y, yaw), ``score`` (mean soft-L1 cost, comparable across
-    shapes), ``rms`` (m) and ``coarse``.
+    Two stages, so that a caller comparing shapes refines only the plausible ones: returns a
+    :class:`StagedFit` (the coarse cost, and the refinement to run for a :class:`PrismFit`), or
+    None when the geometry does not apply.
     """
     import cv2
     from scipy.optimize import least_squares
@@ -289,14 +305,14 @@ def fit_prism(model: PrismModel, samples: np.ndarray, fc: FitConfig, *, top_band
         start = np.array([*centre0, yaws[int(np.argmin(costs))]])   # refine from the best yaw start only
         coarse = float(costs.min())
 
-    def refine() -> dict:
+    def refine() -> PrismFit:
         # tolerances: 1e-4 relative on x is ~10 um at board scale, far below the 0.3 mm pixel
         # (measured against 1e-5: positions moved <= 0.04 mm, median 0; 1.2x faster)
         sol = least_squares(lambda q: evaluate(q)[0], start, jac=lambda q: evaluate(q)[1], loss="soft_l1",
                             f_scale=fc.robust_scale, x_scale=np.array([0.001, 0.001, 0.05])[:n_par],
                             max_nfev=fc.max_evaluations, ftol=1e-4, xtol=1e-4, gtol=1e-6)
         r = evaluate(sol.x)[0]
-        return {"x": sol.x if not circle else np.array([*sol.x, 0.0]), "score": score(r),
-                "rms": float(np.sqrt(np.mean(r ** 2))), "coarse": coarse}
+        return PrismFit(x=sol.x if not circle else np.array([*sol.x, 0.0]), score=score(r),
+                        rms=float(np.sqrt(np.mean(r ** 2))), coarse=coarse)
 
-    return {"coarse": coarse, "refine": refine}
+    return StagedFit(coarse=coarse, refine=refine)

@@ -77,7 +77,8 @@ def register(sub) -> None:
 
 
 def run_train_detector(args: argparse.Namespace) -> int:
-    from vision.detector import TrainRequest, check_inference_imgsz, install_weights, train_detector
+    from vision.detector import check_inference_imgsz
+    from vision.training.detector import TrainRequest, install_weights, train_detector
 
     # checked before training, not after hours of it
     if args.inference_imgsz is not None:
@@ -107,7 +108,8 @@ def run_train_detector(args: argparse.Namespace) -> int:
 
 def run_train_segmenter(args: argparse.Namespace) -> int:
     from vision.detector import WeightsError
-    from vision.segmenter import DEFAULT_WEIGHTS, Segmenter, SegmenterTrainRequest, train_segmenter
+    from vision.segmenter import DEFAULT_WEIGHTS, Segmenter
+    from vision.training.segmenter import SegmenterTrainRequest, install_segmenter, train_segmenter
 
     try:
         meta = train_segmenter(SegmenterTrainRequest(data=args.data, out=args.out, backbone=args.backbone,
@@ -122,7 +124,8 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
     print(f"trained Mask R-CNN ({args.backbone}) on {meta['train_images']} images: final loss "
           f"{meta['final_loss']:.3f}; weights {args.out / 'segmenter.pt'}")
     if args.install:
-        Segmenter(args.out / "segmenter.pt").install()
+        Segmenter(args.out / "segmenter.pt")          # the run's weights load (checked) before they are installed
+        install_segmenter(args.out / "segmenter.pt")
         print(f"installed as the default segmenter weights ({DEFAULT_WEIGHTS})")
     return 0
 

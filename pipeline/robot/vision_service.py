@@ -27,6 +27,7 @@ from calibration.frame import RGBDFrame
 from calibration.transforms import invert, make_transform
 from common.classes import CATEGORIES
 from pipeline.link import messages as m
+from vision.detections import Detections
 from vision.pose import ObjectPose
 from vision.pose_store import PoseStore, StoredPose
 
@@ -253,12 +254,11 @@ class VisionService:
         # a seated ring's mask may take in the pole standing through its hole, whose top is
         # 23 mm nearer the camera than the ring's: a ring's top is read outside every pole mask
         poles = np.zeros(frame.depth.shape, bool)
-        for det, mask in zip(dets, masks):
-            if int(det[5]) == CLASS_POLE and mask is not None:
+        for cls, mask in zip(dets.classes, masks):
+            if cls == CLASS_POLE and mask is not None:
                 poles |= mask
         pts, hs = [], []
-        for det, mask in zip(dets, masks):
-            cls = int(det[5])
+        for cls, mask in zip(dets.classes, masks):
             if cls not in (CLASS_PEG, CLASS_POLE) or mask is None:
                 continue
             p = _top_point(mask & ~poles if cls == CLASS_PEG else mask, frame.depth, frame.camera)
@@ -274,11 +274,11 @@ class VisionService:
         return self.T_cam_board
 
     # ---------------------------------------------------------------------------- per frame
-    def _masks(self, rgb: np.ndarray, dets: np.ndarray) -> list[np.ndarray | None]:
+    def _masks(self, rgb: np.ndarray, dets: Detections) -> list[np.ndarray | None]:
         """The segmenter's mask for each detection (same class, best IoU >= mask_min_iou), or None."""
         return self._paired_masks(self.segmenter.predict(rgb), dets)
 
-    def _paired_masks(self, seg, dets: np.ndarray) -> list[np.ndarray | None]:
+    def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
         """:meth:`_masks` on an instance segmentation already made."""
         return [seg.masks[j] if j >= 0 else None for j in seg.owners(dets, self.config.mask_min_iou)]
 
@@ -307,10 +307,10 @@ class VisionService:
         if self.T_cam_board is None:
             raise VisionError("fit the board plane first")
         dets = self.detector.predict(frame.rgb)
-        tools = dets[dets[:, 5] == CLASS_TOOL]
+        tools = dets.select(dets.classes == CLASS_TOOL)
         seg = self.segmenter.predict(frame.rgb) if len(tools) else None
-        for det in tools[np.argsort(-tools[:, 4])]:
-            mask = self._paired_masks(seg, det[None])[0]        # each candidate its own best instance
+        for k in np.argsort(-tools.scores):
+            mask = self._paired_masks(seg, tools.select([k]))[0]        # each candidate its own best instance
             if mask is None:
                 continue
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
@@ -328,11 +328,11 @@ class VisionService:
             raise VisionError("fit the board plane first (fit_board on a frame with the pegs seated)")
         t0 = time.perf_counter()
         raw = self.detector.predict(frame.rgb)
-        kept, _, _ = apply_filters(raw, self.filters, roi_accumulator=self._roi)
-        result = self.tracker.update(kept)
+        kept = apply_filters(raw, self.filters, roi_accumulator=self._roi).kept
+        result = self.tracker.update(kept.rows())
         tracks = result.tracks
         matched = tracks[tracks[:, 7] >= 0]
-        dets = kept[matched[:, 7].astype(int)] if len(matched) else np.zeros((0, 6))
+        dets = kept.select(matched[:, 7].astype(int))
         masks = self._masks(frame.rgb, dets)
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
         T_base_board = self.T_base_board if self.T_base_cam is not None else None
@@ -341,10 +341,10 @@ class VisionService:
             if mk is not None:
                 union |= mk
         poses = []
-        for row, det, mask in zip(matched, dets, masks):
+        for row, cls, mask in zip(matched, dets.classes, masks):
             if mask is None:
                 continue
-            category = CATEGORIES[int(det[5])]
+            category = CATEGORIES[cls]
             if category == "pole" and self.pole_layout is not None:
                 continue        # the poles are the placed layout's now (usable_poses): no pose needed
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
