@@ -231,18 +231,21 @@ def test_teleoperator_sees_the_lag_and_switches_to_move_and_wait(world):
     assert r["bytes_per_s"][1] > 1e6                                        # video down, real frames
 
 
+def _trial_record(mode, delay, ok, t, seed=0):
+    """A trial's result record as the sweep writes it (the fields the summary reads)."""
+    return {"mode": mode, "delay_s": delay, "seed": seed, "success": ok, "completion_time_s": t if ok else None,
+            "seated": 6, "world_s": 100.0, "wall_s": 90.0, "bytes_per_s": [100.0, 5000.0], "rgbd_frame_bytes": 240000,
+            "failure": "" if ok else "timeout",
+            "details": {"table_v": {"recognition_s": 1.0, "robot_s": 2.0, "user_s": 2.0, "wait_s": 1.0},
+                        "named_object": 7, "wrong_object": 1, "surgemes_sent": 7, "wrong_label": 0,
+                        "replica_error_mm": [1.0, 2.0], "observed_lag_s": delay * 2,
+                        "homing": {"continuous": 3, "move_and_wait": 1}}}
+
+
 def test_summary_schema_and_report(tmp_path):
     from evaluation.loop_metrics import summarise, write_report
 
-    def trial(mode, delay, ok, t):
-        return {"mode": mode, "delay_s": delay, "success": ok, "completion_time_s": t if ok else None, "seated": 6,
-                "world_s": 100.0, "wall_s": 90.0, "bytes_per_s": [100.0, 5000.0], "rgbd_frame_bytes": 240000,
-                "failure": "" if ok else "timeout",
-                "details": {"table_v": {"recognition_s": 1.0, "robot_s": 2.0, "user_s": 2.0, "wait_s": 1.0},
-                            "named_object": 7, "wrong_object": 1, "surgemes_sent": 7, "wrong_label": 0,
-                            "replica_error_mm": [1.0, 2.0], "observed_lag_s": delay * 2,
-                            "homing": {"continuous": 3, "move_and_wait": 1}}}
-
+    trial = _trial_record
     results = [trial("asap", 0.0, True, 90.0), trial("asap", 0.0, True, 94.0), trial("teleop", 0.0, True, 150.0),
                trial("teleop", 0.0, False, None), trial("asap", 5.0, True, 97.0), trial("teleop", 5.0, False, None)]
     s = summarise(results)
@@ -258,6 +261,38 @@ def test_summary_schema_and_report(tmp_path):
     write_report(tmp_path, s, {"command": "asap eval loop", "seed": 1, "trials": 2})
     assert (tmp_path / "fig11_success.png").stat().st_size > 0 and (tmp_path / "fig12_time.png").exists()
     assert "| asap | 0 | 2 |" in (tmp_path / "report.md").read_text()
+
+
+def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_together(tmp_path, capsys):
+    import json
+
+    from pipeline.cli.main import main
+
+    def sweep(name, mode, seeds, recogniser="perfect"):
+        d = tmp_path / name
+        d.mkdir()
+        rows = [_trial_record(mode, 0.5, True, 90.0 + s % 7, seed=s) for s in seeds]
+        (d / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (d / "summary.json").write_text(json.dumps({"command": f"asap eval loop --modes {mode}", "seed": seeds[0],
+                                                    "trials": len(seeds), "turbulence": 1.0, "recogniser": recogniser,
+                                                    "perception": "vision service"}))
+        return d
+
+    a, t = sweep("a", "asap", [10, 11]), sweep("t", "teleop", [10, 11])
+    assert main(["eval", "loop", "--merge", str(a), str(t), "--out", str(tmp_path / "m")]) == 0
+    s = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert {(e["mode"], e["trials"]) for e in s["results"]} == {("asap", 2), ("teleop", 2)}
+    assert "--modes asap" in s["command"] and "--modes teleop" in s["command"]
+    assert len((tmp_path / "m" / "trials.jsonl").read_text().splitlines()) == 4
+    capsys.readouterr()
+    assert main(["eval", "loop", "--merge", str(a), str(a), "--out", str(tmp_path / "m2")]) == 2
+    assert "in two sweeps" in capsys.readouterr().err
+    live = sweep("l", "teleop", [12], recogniser="live")
+    assert main(["eval", "loop", "--merge", str(a), str(live), "--out", str(tmp_path / "m3")]) == 2
+    assert "differ in recogniser" in capsys.readouterr().err
+    assert main(["eval", "loop", "--merge", str(tmp_path), "--out", str(tmp_path / "m4")]) == 2
+    assert "not a finished sweep" in capsys.readouterr().err
+    assert not (tmp_path / "m2").exists() and not (tmp_path / "m3").exists()
 
 
 def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, capsys):

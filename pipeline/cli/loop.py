@@ -63,6 +63,10 @@ def register_eval(esub: argparse._SubParsersAction) -> None:
     e.add_argument("--trials", type=int, default=20, help="trials per mode and delay")
     e.add_argument("--workers", type=int, default=1, help="worker processes (each loads the vision models)")
     e.add_argument("--out", type=Path, default=Path("out/eval_loop"), help="output folder")
+    e.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
+                   help="run no trials: combine finished sweeps (their trials.jsonl; same turbulence, recogniser "
+                        "and perception, no trial twice) into one summary and report in --out, e.g. an ASAP "
+                        "and a teleoperation sweep run apart")
     _common(e)
     e.set_defaults(func=_eval_loop)
 
@@ -197,6 +201,8 @@ def _run_loop(args: argparse.Namespace) -> int:
 
 def _eval_loop(args: argparse.Namespace) -> int:
     prog = "asap eval loop"
+    if args.merge:
+        return _merge_sweeps(prog, args)
     problems = []
     try:
         delays = [float(x) for x in args.delays.split(",") if x.strip()]
@@ -231,8 +237,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from common.files import atomic_write_json, atomic_write_text
-    from evaluation.loop_metrics import summarise, write_report
+    from common.files import atomic_write_text
     from pipeline.loop.sweep import run_sweep
     from synthetic.gl import GLBackendError
     from vision.detector import WeightsError
@@ -258,7 +263,6 @@ def _eval_loop(args: argparse.Namespace) -> int:
     bar.close()
     atomic_write_text(args.out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
     partial.unlink(missing_ok=True)
-    summary = summarise(results)
     import mujoco
     import torch
 
@@ -266,13 +270,70 @@ def _eval_loop(args: argparse.Namespace) -> int:
             "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
             "delays": delays, "modes": modes,
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
+    return _write_sweep(prog, args.out, results, meta)
+
+
+_SAME_IN_A_MERGE = ("turbulence", "recogniser", "perception")
+
+
+def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
+    """``--merge``: one summary and report from finished sweeps' trials (no trial runs)."""
+    from common.files import read_json
+
+    problems, results, metas = [], [], []
+    for d in args.merge:
+        try:
+            summary = read_json(d / "summary.json")
+            lines = (d / "trials.jsonl").read_text().splitlines()
+            results += [json.loads(line) for line in lines if line.strip()]
+            metas.append(summary)
+        except FileNotFoundError as exc:
+            problems.append(f"--merge {d}: not a finished sweep (no {Path(exc.filename).name})")
+        except (OSError, ValueError) as exc:
+            problems.append(f"--merge {d}: {exc}")
+    for key in _SAME_IN_A_MERGE:
+        values = {str(mt.get(key)) for mt in metas}
+        if len(values) > 1:
+            problems.append(f"--merge: the sweeps differ in {key} ({', '.join(sorted(values))}): their cells "
+                            "cannot share one report")
+    seen = {}
+    for r in results:
+        cell = (r.get("mode"), r.get("delay_s"), r.get("seed"))
+        if cell in seen:
+            problems.append(f"--merge: the {cell[0]} trial at {cell[1]:g} s with world seed {cell[2]} is in two "
+                            "sweeps; merge sweeps of different trials")
+            break
+        seen[cell] = True
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
+    if bad:
+        problems.append(bad)
+    if problems:
+        return _fail(prog, problems)
+    from common.files import atomic_write_text
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
+    first = metas[0]
+    meta = {"command": _command() + " (of: " + "; ".join(f"`{mt.get('command')}`" for mt in metas) + ")",
+            "seed": sorted({mt.get("seed") for mt in metas}, key=str), "trials": sorted({mt.get("trials") for mt in metas}, key=str),
+            **{k: first.get(k) for k in _SAME_IN_A_MERGE}, "versions": first.get("versions", {}),
+            "delays": sorted({r["delay_s"] for r in results}), "modes": sorted({r["mode"] for r in results})}
+    return _write_sweep(prog, args.out, results, meta)
+
+
+def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
+    """summary.json (written last), report.md and the figures of a sweep's trials; a line per cell."""
+    from common.files import atomic_write_json
+    from evaluation.loop_metrics import summarise, write_report
+
+    summary = summarise(results)
     summary.update({k: meta[k] for k in ("command", "seed", "trials", "turbulence", "recogniser", "perception", "versions")})
-    write_report(args.out, summary, meta)
-    atomic_write_json(args.out / "summary.json", summary)
+    write_report(out, summary, meta)
+    atomic_write_json(out / "summary.json", summary)
     for e in summary["results"]:
         c = e["completion_time_s"]
         print(f"{prog}: {e['mode']:6s} {e['delay_s']:5g} s: success {e['success_rate']:.2f} "
               f"({e['success_ci95'][0]:.2f}-{e['success_ci95'][1]:.2f}), time "
               f"{('%.1f' % c['mean']) if c['mean'] is not None else '-'} s")
-    print(f"{prog}: wrote {args.out}/summary.json, report.md, fig11_success.png, fig12_time.png")
+    print(f"{prog}: wrote {out}/summary.json, report.md, fig11_success.png, fig12_time.png")
     return 0
