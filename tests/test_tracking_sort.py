@@ -52,6 +52,22 @@ def test_constant_velocity_box_keeps_one_id(presence):
     np.testing.assert_allclose(last.boxes[0], box(100 + 5 * 39, 50 + 2 * 39)[:4], atol=0.5)
     assert last.det_index[0] == 0 and not last.coasting[0]
     assert last.presence[0] == 1.0
+    # the score rule confirms a 0.9 detection at once
+    outs = run(Sort(max_age=1, min_hits=3, presence=True, presence_rule="score"),
+               [frame(box(100 + 5 * t, 50 + 2 * t)) for t in range(10)])
+    assert all(len(o) == 1 for o in outs) and outs[-1].presence[0] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_score_rule_confirms_by_evidence_and_reports_the_matched_box():
+    frames = [frame(box(100 + 5 * t, 50, score=s)) for t, s in enumerate([0.5] * 8)]
+    outs = run(Sort(presence_rule="score", report_box="detection"), frames)
+    # -ln(0.5) = 0.69 a frame: 2.3 is reached at the fourth
+    assert [len(o) for o in outs[:5]] == [0, 0, 0, 1, 1]
+    assert outs[3].presence[0] == pytest.approx(1 - 0.5 ** 4)
+    # a matched track carries its detection's box (report_box: detection), not the lagging state
+    np.testing.assert_array_equal(outs[7].boxes[0], box(100 + 5 * 7, 50)[:4])
+    lag = run(Sort(presence_rule="score"), frames)[7].boxes[0]
+    assert not np.array_equal(lag, outs[7].boxes[0])
 
 
 def test_two_crossing_boxes_keep_their_ids():
@@ -98,16 +114,20 @@ def test_coasting_stops_being_reported_when_presence_falls():
     reported = [len(o) for o in outs[12:]]
     # Presence after k misses is (10 - k) / 10; reported while >= 5/10.
     assert reported == [1, 1, 1, 1, 1, 0, 0, 0]
+    # the score rule: after k misses the window holds 10 - k matches of -ln(0.1) and k misses of 2.0
+    outs = run(Sort(max_age=20, presence_rule="score", presence_miss_cost=2.0), frames)
+    expected = [int((10 - k) * -np.log(0.1) - 2.0 * k >= 2.3) for k in range(1, 9)]
+    assert [len(o) for o in outs[12:]] == expected == [1, 1, 1, 1, 0, 0, 0, 0]
 
 
-def _flicker_frames(n: int = 60) -> list[np.ndarray]:
+def _flicker_frames(n: int = 60, score: float = 0.6) -> list[np.ndarray]:
     # A steady object plus a false positive present in frames t % 10 in {2, 3, 4}: three
     # consecutive hits, so exactly 3 of any 10 consecutive frames.
     frames = []
     for t in range(n):
         rows = [box(50 + t, 50)]
         if t >= 10 and t % 10 in (2, 3, 4):
-            rows.append(box(400, 300, score=0.6))
+            rows.append(box(400, 300, score=score))
         frames.append(frame(*rows))
     return frames
 
@@ -116,6 +136,9 @@ def test_flickering_detection_never_becomes_a_track_with_presence():
     outs = run(Sort(max_age=10, min_hits=3, presence=True, presence_window=10, presence_min=5), _flicker_frames())
     assert {i for o in outs for i in o.ids.tolist()} == {1}
     assert all(np.all(o.boxes[:, 0] < 300) for o in outs)
+    # the score rule: a 0.3 flicker in 3 of every 10 frames gathers 3 x 0.36 - 7 x 0.5 < 2.3
+    outs = run(Sort(presence_rule="score"), _flicker_frames(score=0.3))
+    assert {i for o in outs for i in o.ids.tolist()} == {1}
 
 
 def test_flickering_detection_does_become_a_track_without_presence():

@@ -5,14 +5,26 @@ the predicted boxes (IoU, optimal assignment, same class only), correct the matc
 start tentative tracks from unmatched detections, and drop tracks unmatched for more than
 ``max_age`` frames.
 
-Presence confidence (the extension for turbulent scenes): the fraction of the last
-``presence_window`` frames in which the track was matched to a detection; frames before the
-track existed count as misses, so a new track has to earn it. With presence on, a track is
-confirmed (gets an id) only once it has been matched in at least ``presence_min`` of the last
-``presence_window`` frames (on top of SORT's ``min_hits`` consecutive matches); a confirmed
-track keeps its id through misses up to ``max_age`` frames and is reported while coasting as
-long as its presence stays at or above ``presence_min / presence_window``. A detection that
-flickers in fewer than ``presence_min`` of any ``presence_window`` frames never gets an id.
+Presence confidence (the extension for turbulent scenes): the evidence a track has gathered
+over the last ``presence_window`` frames (frames before the track existed count nothing, so a
+new track has to earn it). Two rules (``presence_rule``):
+
+- ``count`` (default): the number of matched frames in the window; a track is confirmed once
+  it has ``min_hits`` consecutive matches and ``presence_min`` matches in the window, and
+  reported while coasting as long as it keeps ``presence_min``. Scores play no part.
+- ``score``: every matched frame adds ``-ln(1 - score)`` (the detection's score read
+  as the probability it is real: 0.9 adds 2.3, 0.5 adds 0.69, 0.3 adds 0.36), every missed
+  frame takes ``presence_miss_cost`` away. A track is confirmed (gets an id) when it is matched
+  and its evidence reaches ``presence_evidence`` (2.3: one 0.9 detection confirms at once, a
+  0.5 one needs four frames in a row, a 0.3 flicker seven), and is reported while coasting as
+  long as its evidence stays there. SORT's ``min_hits`` does not apply: the evidence replaces
+  it, so a confident object costs no frames. Not the default yet: on MOT15 TUD-Campus with
+  the public detections it does not beat the count rule (see docs/tracking.md).
+
+A confirmed track keeps its id through misses up to ``max_age`` frames. A matched track is
+reported with its filtered state (``report_box: filter``, SORT's choice, the default) or its
+matched detection's box (``detection``: the Kalman state lags a carried object by a frame or
+two); a coasting track with the prediction.
 
 With presence off the reporting rule is SORT's: a track is reported in a frame only when it
 was matched in that frame and has ``min_hits`` consecutive matches (or the sequence is still
@@ -40,6 +52,10 @@ TRACK_COLUMNS = ("x1", "y1", "x2", "y2", "track_id", "score", "class", "det_inde
 
 # The presence history is a bit mask per track; 64 frames is the most a uint64 holds.
 _MAX_PRESENCE_WINDOW = 64
+PRESENCE_RULES = ("score", "count")
+REPORT_BOXES = ("detection", "filter")
+# a score of 1 would be infinite evidence: scores are read as at most this
+_MAX_SCORE = 0.999
 
 
 @dataclass(frozen=True)
@@ -51,8 +67,12 @@ class SortConfig:
         min_hits: consecutive matches before a track is reported (>= 0).
         iou_threshold: minimum IoU of an accepted detection-track match (0-1).
         presence: use the presence confidence to confirm and to report coasting tracks.
+        presence_rule: "score" (evidence from the detections' scores) or "count" (matches).
         presence_window: frames the presence confidence looks back over (1-64).
-        presence_min: matches within the window needed to confirm / keep reporting.
+        presence_evidence: score rule: evidence (nats) to confirm / keep reporting (> 0).
+        presence_miss_cost: score rule: evidence a missed frame takes away (>= 0).
+        presence_min: count rule: matches within the window needed to confirm / keep reporting.
+        report_box: "detection" (a matched track's matched box) or "filter" (its Kalman state).
         on_invalid: "raise" (ValueError on any bad detection row) or "drop" (skip and count).
         kalman: "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track).
         solver: assignment solver, "auto" (lap if installed), "lap" or "scipy".
@@ -62,8 +82,12 @@ class SortConfig:
     min_hits: int = 3
     iou_threshold: float = 0.3
     presence: bool = True
+    presence_rule: str = "count"
     presence_window: int = 10
+    presence_evidence: float = 2.3
+    presence_miss_cost: float = 0.5
     presence_min: int = 5
+    report_box: str = "filter"
     on_invalid: str = "raise"
     kalman: str = "vectorised"
     solver: str = "auto"
@@ -86,6 +110,14 @@ class SortConfig:
              f"presence_window must be in [1, {_MAX_PRESENCE_WINDOW}], got {self.presence_window}")
         need(1 <= self.presence_min <= self.presence_window,
              f"presence_min must be in [1, presence_window={self.presence_window}], got {self.presence_min}")
+        need(self.presence_rule in PRESENCE_RULES,
+             f"presence_rule must be one of {', '.join(PRESENCE_RULES)}, got {self.presence_rule!r}")
+        for name, lowest in (("presence_evidence", 0.0), ("presence_miss_cost", 0.0)):
+            value = getattr(self, name)
+            need(isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+                 and (value > lowest if name == "presence_evidence" else value >= lowest),
+                 f"{name} must be a number {'>' if name == 'presence_evidence' else '>='} {lowest:g}, got {value!r}")
+        need(self.report_box in REPORT_BOXES, f"report_box must be one of {', '.join(REPORT_BOXES)}, got {self.report_box!r}")
         need(self.on_invalid in ("raise", "drop"), f"on_invalid must be 'raise' or 'drop', got {self.on_invalid!r}")
         need(self.kalman in KALMAN_BANKS, f"kalman must be one of {sorted(KALMAN_BANKS)}, got {self.kalman!r}")
         need(self.solver == "auto" or self.solver in SOLVERS,
@@ -97,6 +129,11 @@ class SortConfig:
         no longer applies, so that more empty frames change nothing
         (:func:`tracking.mot.detections_by_frame`'s ``quiet_after``)."""
         return max(self.max_age, self.min_hits, self.presence_window) + 2
+
+
+def _score_evidence(scores: np.ndarray) -> np.ndarray:
+    """Evidence (nats) a matched detection of each score gives: ``-ln(1 - score)``."""
+    return -np.log1p(-np.clip(np.asarray(scores, float), 0.0, _MAX_SCORE))
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> SortConfig:
@@ -121,10 +158,12 @@ class TrackResult:
 
     Attributes:
         tracks: float64 (M, 8) ``[x1, y1, x2, y2, track_id, score, class, det_index]``; box in
-            pixels (the filtered state, or the prediction when coasting), score of the last
-            matched detection, det_index the row of this frame's input matched to the track
-            or -1 when coasting.
-        presence: float64 (M,) presence confidence in [0, 1] (see module docstring).
+            pixels (the matched detection's or the filtered state, per ``report_box``; the
+            prediction when coasting), score of the last matched detection, det_index the row
+            of this frame's input matched to the track or -1 when coasting.
+        presence: float64 (M,) presence confidence in [0, 1]: score rule ``1 - exp(-evidence)``
+            (0.9 for the evidence of one 0.9 detection), count rule the fraction of the window's
+            frames matched (see module docstring).
         coasting: bool (M,) true where the track was not matched this frame.
     """
 
@@ -181,6 +220,7 @@ class Sort:
         self._cls = np.zeros(0)
         self._score = np.zeros(0)
         self._history = np.zeros(0, dtype=np.uint64)  # bit i set: matched i frames ago
+        self._evidence = np.zeros((0, self.config.presence_window))  # per-frame evidence, newest last
         self._streak = np.zeros(0, dtype=np.int64)
         self._misses = np.zeros(0, dtype=np.int64)  # frames since the last match
         self._next_id = 1
@@ -248,8 +288,12 @@ class Sort:
         self._misses = np.where(matched, 0, self._misses + 1)
         self._streak = np.where(matched, self._streak + 1, 0)
         self._history = ((self._history << np.uint64(1)) | matched.astype(np.uint64)) & self._window_mask
+        gained = np.where(matched, _score_evidence(self._score), -cfg.presence_miss_cost)
+        self._evidence = np.concatenate([self._evidence[:, 1:], gained[:, None]], axis=1)
         det_index = np.full(len(self._ids), -1, dtype=np.int64)
         det_index[trk_i] = rows[det_i]
+        det_box = np.full((len(self._ids), 4), np.nan)
+        det_box[trk_i] = dets[det_i, :4]
 
         unmatched = np.ones(len(dets), dtype=bool)
         unmatched[det_i] = False
@@ -260,46 +304,58 @@ class Sort:
             self._cls = np.concatenate([self._cls, dets[new, 5]])
             self._score = np.concatenate([self._score, dets[new, 4]])
             self._history = np.concatenate([self._history, np.ones(len(new), dtype=np.uint64)])
+            first = np.zeros((len(new), cfg.presence_window))
+            first[:, -1] = _score_evidence(dets[new, 4])
+            self._evidence = np.concatenate([self._evidence, first])
             self._streak = np.concatenate([self._streak, np.ones(len(new), dtype=np.int64)])
             self._misses = np.concatenate([self._misses, np.zeros(len(new), dtype=np.int64)])
             matched = np.concatenate([matched, np.ones(len(new), dtype=bool)])
             det_index = np.concatenate([det_index, rows[new]])
+            det_box = np.concatenate([det_box, dets[new, :4]])
 
         alive = self._misses <= cfg.max_age
         if not alive.all():
             self._keep(alive)
-            matched, det_index = matched[alive], det_index[alive]
+            matched, det_index, det_box = matched[alive], det_index[alive], det_box[alive]
 
         hits = np.bitwise_count(self._history).astype(np.int64)
         # SORT reports tracks at once during the first min_hits frames of a sequence, so the
         # objects present at the start are not missing from the first frames of the output.
         streak_ok = (self._streak >= cfg.min_hits) | (self._frame_count <= cfg.min_hits)
-        passes = matched & streak_ok
-        if cfg.presence:
-            passes &= hits >= cfg.presence_min
+        if not cfg.presence:
+            present, passes = None, matched & streak_ok
+        elif cfg.presence_rule == "score":
+            present = self._evidence.sum(axis=1) >= cfg.presence_evidence - 1e-9
+            passes = matched & present
+        else:
+            present = hits >= cfg.presence_min
+            passes = matched & streak_ok & present
         newly = np.flatnonzero(passes & (self._ids == 0))
         self._ids[newly] = self._next_id + np.arange(len(newly))
         self._next_id += len(newly)
-        if cfg.presence:
-            report = (self._ids > 0) & (matched | (hits >= cfg.presence_min))
+        report = passes if present is None else (self._ids > 0) & (matched | present)
+        if cfg.presence and cfg.presence_rule == "score":
+            confidence = 1.0 - np.exp(-np.maximum(self._evidence.sum(axis=1), 0.0))
         else:
-            report = passes
-        return self._result(report, matched, det_index, hits)
+            confidence = hits / cfg.presence_window
+        return self._result(report, matched, det_index, confidence, det_box)
 
     def _keep(self, mask: np.ndarray) -> None:
         self._filters.keep(mask)
-        for name in ("_ids", "_cls", "_score", "_history", "_streak", "_misses"):
+        for name in ("_ids", "_cls", "_score", "_history", "_evidence", "_streak", "_misses"):
             setattr(self, name, getattr(self, name)[mask])
 
     def _result(self, report: np.ndarray, matched: np.ndarray, det_index: np.ndarray,
-                hits: np.ndarray) -> TrackResult:
+                confidence: np.ndarray, det_box: np.ndarray) -> TrackResult:
         idx = np.flatnonzero(report)
         idx = idx[np.argsort(self._ids[idx], kind="stable")]
         tracks = np.empty((len(idx), len(TRACK_COLUMNS)))
         tracks[:, :4] = z_to_xyxy(self._filters.x[idx])
+        if self.config.report_box == "detection":
+            use = matched[idx]
+            tracks[use, :4] = det_box[idx[use]]
         tracks[:, 4] = self._ids[idx]
         tracks[:, 5] = self._score[idx]
         tracks[:, 6] = self._cls[idx]
         tracks[:, 7] = det_index[idx]
-        presence = hits[idx] / self.config.presence_window
-        return TrackResult(tracks=tracks, presence=presence, coasting=~matched[idx])
+        return TrackResult(tracks=tracks, presence=confidence[idx], coasting=~matched[idx])

@@ -18,7 +18,9 @@ from tracking.sort import Sort, load_config
 
 # Flag name -> SortConfig field; flags left unset keep the YAML value.
 _OVERRIDES = {"max_age": "max_age", "min_hits": "min_hits", "iou": "iou_threshold",
-              "presence_window": "presence_window", "presence_min": "presence_min",
+              "presence_rule": "presence_rule", "presence_window": "presence_window",
+              "presence_evidence": "presence_evidence", "presence_miss_cost": "presence_miss_cost",
+              "presence_min": "presence_min", "report_box": "report_box",
               "on_invalid": "on_invalid", "kalman": "kalman"}
 
 
@@ -32,8 +34,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-age", type=int, help="frames a track survives unmatched")
     p.add_argument("--min-hits", type=int, help="consecutive matches before a track is reported")
     p.add_argument("--iou", type=float, help="minimum IoU of a detection-track match")
+    p.add_argument("--presence-rule", choices=("score", "count"),
+                   help="presence evidence: the detections' scores (-ln(1 - score) per match) or the match count")
     p.add_argument("--presence-window", type=int, help="frames the presence confidence looks back over")
-    p.add_argument("--presence-min", type=int, help="matches within the window to confirm / keep a track")
+    p.add_argument("--presence-evidence", type=float, help="score rule: evidence (nats) to confirm / keep a track")
+    p.add_argument("--presence-miss-cost", type=float, help="score rule: evidence a missed frame takes away")
+    p.add_argument("--presence-min", type=int, help="count rule: matches within the window to confirm / keep a track")
+    p.add_argument("--report-box", choices=("detection", "filter"),
+                   help="a matched track's box: its matched detection's or its Kalman state")
     p.add_argument("--no-presence", action="store_true", help="plain SORT: no presence gate, no coasting output")
     p.add_argument("--on-invalid", choices=("raise", "drop"), help="bad detection rows: fail, or drop and count")
     p.add_argument("--kalman", choices=("vectorised", "filterpy"), help="Kalman implementation")
