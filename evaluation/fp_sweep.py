@@ -33,6 +33,7 @@ class FpSweepRequest:
     compare: Path | None = None          # a second detector's weights, reported side by side
     data: Path | None = None
     filters: Path | None = None
+    tracker: Path | None = None          # tracker YAML (default tracking/sort.yaml); presence off is it with presence: false
     raw_conf: float = 0.1
     workers: int = 2
     size: tuple[int, int] = (640, 480)
@@ -99,7 +100,7 @@ def detector_label(weights: Path) -> str:
     return Path(weights).name
 
 
-def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool) -> tuple[dict, dict]:
+def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool, tracker_cfg=None) -> tuple[dict, dict]:
     """Stage metrics and tracking scores of one detector: ({level: {stage: metrics}},
     {level: {"on"|"off": HOTA, MOTA, IDF1, IDSW}}). ``levels``: {level: (dataset, paths, truths)}."""
     from tqdm import tqdm
@@ -112,8 +113,8 @@ def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool) -> tuple
     for level, (d, paths, truths) in levels.items():
         dets = [detector.predict(read_rgb(p)) for p in tqdm(paths, desc=f"detect turbulence {level}",
                                                             unit="frame", disable=not progress)]
-        metrics[level], tracks_on = evaluate_level(truths, dets, filter_cfg, lambda: Sort())
-        _, tracks_off = evaluate_level(truths, dets, filter_cfg, lambda: Sort(presence=False))
+        metrics[level], tracks_on = evaluate_level(truths, dets, filter_cfg, lambda: Sort(tracker_cfg))
+        _, tracks_off = evaluate_level(truths, dets, filter_cfg, lambda: Sort(tracker_cfg, presence=False))
         per_mode = {}
         for mode, tracks in (("on", tracks_on), ("off", tracks_off)):
             scores = []
@@ -139,6 +140,9 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     other = Detector(req.compare, conf=req.raw_conf) if req.compare is not None else None
     datasets = ensure_datasets(req)
     filter_cfg = FilterConfig.load(req.filters)
+    from tracking.sort import load_config
+
+    tracker_cfg = load_config(req.tracker) if req.tracker is not None else None
     result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
               "raw_conf": req.raw_conf, "weights": str(detector.weights), "label": detector_label(detector.weights),
               "datasets": {},
@@ -157,9 +161,13 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
                                      "frames_per_sequence": meta["frames_per_sequence"]}
         paths, truths, _ = load_truth(d)
         levels[level] = (d, paths, truths)
-    result["metrics"], result["tracking"] = _sweep_detector(detector, levels, filter_cfg, req.progress)
+    if tracker_cfg is not None:         # only then: a run on the defaults keeps its bytes
+        from common.config import to_dict
+
+        result["tracker"] = {"path": str(req.tracker), "config": to_dict(tracker_cfg)}
+    result["metrics"], result["tracking"] = _sweep_detector(detector, levels, filter_cfg, req.progress, tracker_cfg)
     if other is not None:
-        metrics, tracking = _sweep_detector(other, levels, filter_cfg, req.progress)
+        metrics, tracking = _sweep_detector(other, levels, filter_cfg, req.progress, tracker_cfg)
         result["compare"] = {"weights": str(other.weights), "label": detector_label(other.weights),
                              "metrics": metrics, "tracking": tracking}
     seeds = sorted({v["seed"] for v in result["datasets"].values()})

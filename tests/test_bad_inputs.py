@@ -98,6 +98,7 @@ CASES = [
     (["eval", "fp", "--sequences", "0", "--out", "{missing}"], "--sequences"),
     (["eval", "fp", "--frames", "0", "--out", "{missing}"], "--frames"),
     (["eval", "fp", "--raw-conf", "5", "--out", "{missing}"], "conf"),
+    (["eval", "fp", "--tracker", "{missing}", "--out", "{missing}"], "--tracker"),
     (["eval", "fp", "--workers", "0", "--out", "{missing}"], "--workers"),
     (["eval", "fp", "--weights", "{file}", "--out", "{missing}"], "weights"),
     (["eval", "fp", "--data", "{file}", "--out", "{missing}"], "dataset"),

@@ -193,6 +193,8 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, default=None, help="read datasets (one per level) instead of generating")
     p.add_argument("--raw-conf", type=float, default=None, help="score threshold of the raw detector stage (default 0.1)")
     p.add_argument("--filters", type=Path, default=None, help="filter YAML (default vision/filters.yaml)")
+    p.add_argument("--tracker", type=Path, default=None,
+                   help="tracker YAML for the presence stage (default tracking/sort.yaml; 'off' is it with presence: false)")
     p.add_argument("--workers", type=int, default=None, help="generator workers (default 2)")
     p.add_argument("--out", type=Path, default=Path("out/eval_fp"), help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -216,8 +218,16 @@ def _run_fp(args: argparse.Namespace) -> int:
                 raise ValueError(f"--turbulence {args.turbulence!r} must be comma-separated levels in [0, 1]") from None
             if not given["levels"] or not all(0.0 <= v <= 1.0 for v in given["levels"]):
                 raise ValueError(f"--turbulence {args.turbulence!r} must be comma-separated levels in [0, 1]")
+        if args.tracker is not None:
+            from common.config import ConfigError
+            from tracking.sort import load_config
+
+            try:
+                load_config(args.tracker)
+            except ConfigError as exc:
+                raise ValueError(f"--tracker: {exc}") from None
         req = FpSweepRequest(out=args.out, weights=args.weights, compare=args.compare, data=args.data,
-                             filters=args.filters, progress=not args.quiet,
+                             filters=args.filters, tracker=args.tracker, progress=not args.quiet,
                              command=" ".join(["asap", *sys.argv[1:]]), **given)
         if req.sequences < 1 or req.frames < 2:
             raise ValueError(f"need --sequences >= 1 and --frames >= 2, got {req.sequences} and {req.frames}")

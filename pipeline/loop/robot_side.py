@@ -11,8 +11,9 @@ robot did not move, and each later surgeme is checked against the real state on 
 mislabelled surgeme followed by its correction costs nothing). A RESYNC reset jumps the
 queue: the surgemes queued before it are dropped (the operator re-plans them), the tools let
 go of what they hold and rise, the executor forgets its plan, and once a fresh view has been
-processed the reset is reported as done (``last_seq`` = the reset's seq). Feedback goes out at ``feedback_hz`` from the vision
-service's fresh poses, the tools' own readings and the executor's status.
+processed the reset is reported as done (``last_seq`` = the reset's seq). Feedback goes out
+at ``feedback_hz`` from the vision service's fresh poses, the tools' own readings and the
+executor's status.
 """
 
 from __future__ import annotations
