@@ -121,6 +121,31 @@ def test_sender_never_sends_below_tau_and_sends_each_label_once_per_surgeme(worl
     assert sent == [(m.SurgemeLabel.APPROACH_PEG, 0.71)]
 
 
+def test_sender_names_a_ring_still_to_move_not_one_already_transferred(world):
+    """Early in the last transfer's reach the tool is still beside the target poles, where the
+    nearest ring is one already transferred: the sender must name a ring still to move."""
+    import dataclasses
+
+    from pipeline.operator.scene import scene_of_world
+    from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    source = LEFT_POLES if sum(p.pole in LEFT_POLES for p in scene.pegs) * 2 >= len(scene.pegs) else RIGHT_POLES
+    target = RIGHT_POLES if source is LEFT_POLES else LEFT_POLES
+    done = dataclasses.replace(scene.pegs[0], pole=target[0], centre=scene.pole_tips[target[0]] - scene.up * 0.03)
+    scene = dataclasses.replace(scene, pegs=(done, *scene.pegs[1:]),
+                                tools=np.array([done.centre + scene.up * 0.04, scene.tools[1]]))
+
+    def named(done_poles):
+        sender = SurgemeSender(send=None, done_poles=done_poles)
+        sender.observe(0.0, scene)
+        return sender.params(m.SurgemeLabel.APPROACH_PEG, scene)[2]
+
+    assert named(()) == ("peg", 0)                     # nearest to the tool: the transferred ring
+    assert named(tuple(target)) not in (("peg", 0), None) and named(tuple(target))[0] == "peg"
+
+
 def _trial(world, vision, **kw):
     from pipeline.loop.sweep import run_one
 
@@ -191,6 +216,33 @@ def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world,
     assert st.state is m.ExecutorState.IDLE and (st.last_seq, st.last_outcome) == (6, m.Outcome.SUCCESS)
     robot.step()                                   # after the reset, surgemes run again (this one is refused)
     assert robot.log[7].status == "REFUSED" and robot.status().last_seq == 7
+
+
+@pytest.mark.slow
+def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_vision):
+    """S1 is named early from where the reach was heading and may name a neighbour; S2, named
+    from where the operator's tool descends, wins: the robot grasps that ring."""
+    from pipeline.robot.executor import Executor
+    from pipeline.robot.runtime import RobotRuntime
+
+    world.reset(3, turbulence=0.0)
+    truth_vision.reset()
+    truth_vision.calibrate_from_truth()
+    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
+    ex = Executor(world, rt, truth_vision)
+    rt.advance(0.5)
+    rings = {t.index: world.world_to_base(t.T_world_peg[:3, 3]) for t in world.truth()}
+    a, b = sorted(rings)[:2]
+
+    def surgeme(seq, label, ring):
+        return m.Surgeme(seq=seq, label=label, confidence=0.9, params=m.SurgemeParams(target=tuple(rings[ring]), arm=0),
+                         sent_at=0.0)
+
+    assert ex.execute(surgeme(1, m.SurgemeLabel.APPROACH_PEG, a)).status is m.Outcome.SUCCESS
+    assert ex.execute(surgeme(2, m.SurgemeLabel.ALIGN_GRASP, b)).status is m.Outcome.SUCCESS
+    assert ex.execute(surgeme(3, m.SurgemeLabel.LIFT, b)).status is m.Outcome.SUCCESS
+    held = [t.index for t in world.truth() if 0 in t.held_by]
+    assert held == [b], held
 
 
 def test_a_refusal_is_an_error_unless_a_later_surgeme_of_its_step_corrected_it():

@@ -141,6 +141,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         "surgemes_failed": sum(s.outcome == "FAILED" for s in sent),
         "wrong_label": sum(not s.right_label for s in sent),
         "wrong_object": sum(s.right_object is False for s in sent),
+        "wrong_objects": [[s.seq, s.label.short, list(s.named), list(s.intended)] for s in sent if s.right_object is False],
         "named_object": sum(s.right_object is not None for s in sent),
         "error_recoveries": station.stats.error_recoveries,
         "incomplete_views": station.stats.incomplete_views,

@@ -18,7 +18,10 @@ crosses its tau, ``SURGEME_THRESHOLDS``, and it differs from the last label sent
 parameters from what is observable in the replica at that moment, never from the operator
 model's intention: the arm that is moving or holding, and the object the motion is heading for
 (the ring or free pole nearest where the movement will end, extrapolated from how far it has
-come: a minimum-jerk reach is half done at its peak speed) or the one the tool holds.
+come: a minimum-jerk reach is half done at its peak speed) or the one the tool holds. A ring
+already seated on a target pole is done and is not named for a grasp while another ring is
+left (the task's rule, known to the station: ``SurgemeSender.done_poles``); early in a reach
+that starts beside the target poles, the nearest ring is otherwise one of those.
 """
 
 from __future__ import annotations
@@ -135,10 +138,15 @@ class SentSurgeme:
     segment_start: float
     right_label: bool
     right_object: bool | None    # None: the label names no object the operator meant
+    named: tuple | None = None   # the object the parameters name: ("peg", ring) / ("pole", index)
+    intended: tuple | None = None   # the object the operator meant (scoring only)
     outcome: str = ""
     robot_start: float | None = None
     robot_end: float | None = None
     delivered_at: float | None = None
+
+
+_SEATED_M = 0.006      # a ring centre this near a pole's axis (x-y) is on it or sliding down it
 
 
 @dataclass
@@ -152,6 +160,7 @@ class SurgemeSender:
     _track: list = field(default_factory=list)    # (t, tool tips (2, 3)) of the last 2 s
     _last_held: dict = field(default_factory=dict)   # tool -> the ring it held last
     tool: HumanConfig = field(default_factory=HumanConfig)   # the replica tools' geometry
+    done_poles: tuple = ()                 # the target poles: a ring seated there is transferred
 
     def observe(self, now: float, scene: Scene) -> None:
         self._track.append((now, scene.tools.copy()))
@@ -203,10 +212,18 @@ class SurgemeSender:
                                 grip_depth=self.tool.grip_depth)
         return pivot + up * self.tool.approach_height
 
+    def _transferred(self, peg, scene: Scene) -> bool:
+        """``peg`` sits on a target pole, or is sliding down one (just let go: not yet seated)."""
+        if peg.pole in self.done_poles:
+            return True
+        tips = scene.pole_tips[list(self.done_poles)] if self.done_poles else np.zeros((0, 3))
+        return bool(len(tips)) and float(np.min(np.linalg.norm(tips[:, :2] - peg.centre[:2], axis=1))) < _SEATED_M
+
     def params(self, label: SurgemeLabel, scene: Scene) -> tuple[int, np.ndarray, tuple]:
         """(arm, target (3,), object named ("peg", index) / ("pole", index)) from the replica's view."""
         holders = [k for k in (0, 1) if scene.held_by(k) is not None]
         free_pegs = [p for p in scene.pegs if not p.held_by]
+        free_pegs = [p for p in free_pegs if not self._transferred(p, scene)] or free_pegs
         if label in (L.APPROACH_PEG, L.ALIGN_GRASP):
             arm = self._moving_arm() if label is L.APPROACH_PEG else int(np.argmin(
                 [min((np.linalg.norm(p.centre - scene.tools[k]) for p in free_pegs), default=9.0) for k in (0, 1)]))
@@ -252,6 +269,6 @@ class SurgemeSender:
             right_object = obj == segment.intended
         rec = SentSurgeme(seq=s.seq, label=label, arm=arm, target=tuple(target), sent_at=now, segment=segment.index,
                           true_label=segment.label, segment_start=segment.start, right_label=label is segment.label,
-                          right_object=right_object)
+                          right_object=right_object, named=obj, intended=segment.intended)
         self.sent.append(rec)
         return rec

@@ -117,6 +117,7 @@ class OperatorStation:
         seated = [t.pole for t in self.replica.world.truth() if t.pole >= 0]
         left = sum(p in LEFT_POLES for p in seated)
         targets = RIGHT_POLES if left >= len(seated) - left else LEFT_POLES
+        self.sender.done_poles = tuple(targets)
         self.human = self.make_human(targets)
         self.human.see(scene_of_world(self.replica.world), now)
         self.human.start(tuple(t.azimuth for t in self.replica.world._tools))

@@ -12,8 +12,10 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S1 APPROACH_PEG: the ring at rest nearest the target (usable pose, at its resting height);
   pick the ring vertex and shaft azimuth that put the jaws across the wall; go above the grip
   point.
-- S2 ALIGN_GRASP: the ring's latest pose (a refreshed pose not at rest, or off the planned one
-  by more than 10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
+- S2 ALIGN_GRASP: if its target names another ring at rest than S1's (more than 15 mm apart: S1
+  is named early, from where the operator's reach was heading), approach that one first; then
+  the ring's latest pose (a refreshed pose not at rest, or off the planned one by more than
+  10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
 - S3 LIFT: lift to the safe height; confirm with vision that the peg rose with the jaws; if
   not, open and grasp again from a fresh view (up to ``max_regrasps``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
@@ -235,13 +237,19 @@ class Executor:
         peg = self._find_peg(np.asarray(s.params.target))
         if peg is None:
             return self._refuse(s, "no fresh peg within 15 mm of the target", started)
+        if not self._approach(tool, peg):
+            return self._fail(s, started, "tool did not reach the approach point", "missed_grasp")
+        return self._ok(s, started)
+
+    def _approach(self, tool: int, peg) -> bool:
+        """Plan the grasp of ``peg`` (a stored pose at rest) and bring ``tool`` above it, jaws open."""
         toward = self._tip(tool) - peg.position        # grasp on the side facing the tool
         pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", toward)
         self.plan[tool] = {"track": peg.key, "toward": toward, "where": peg.position.copy(), "seen": peg}
         if not self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az):
-            return self._fail(s, started, "tool did not reach the approach point", "missed_grasp")
+            return False
         self.arm.command(tool, jaw=self.cfg.jaw_open)
-        return self._ok(s, started)
+        return True
 
     def _grasp_once(self, tool: int, views: int = 3, *, look_first: bool = True) -> bool:
         """Refresh the planned peg's pose, descend, close. False if no usable pose of the peg
@@ -276,6 +284,14 @@ class Executor:
         return True
 
     def _align_grasp(self, s: m.Surgeme, started: float) -> Outcome:
+        # S2 is named from where the operator's tool descends, S1 from where its reach was
+        # heading (early, a guess): a descent onto another ring than S1's re-plans onto that one
+        tool, target = s.params.arm, np.asarray(s.params.target)
+        if np.linalg.norm(target[:2] - self.plan[tool]["where"][:2]) > self.cfg.target_match_m:
+            other = self._find_peg(target)
+            if other is not None and other.key != self.plan[tool]["track"]:
+                if not self._approach(tool, other):
+                    return self._fail(s, started, "tool did not reach the approach point", "missed_grasp")
         if not self._grasp_once(s.params.arm, look_first=False):
             return self._fail(s, started, "the peg is no longer seen", "lost_track")
         return self._ok(s, started)
