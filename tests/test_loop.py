@@ -245,6 +245,35 @@ def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_
     assert held == [b], held
 
 
+@pytest.mark.slow
+def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vision):
+    """The same for S6/S7: S7, named from where the held ring descends, wins over S6's guess."""
+    from pipeline.robot.executor import Executor
+    from pipeline.robot.runtime import RobotRuntime
+    from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
+
+    world.reset(3, turbulence=0.0)
+    truth_vision.reset()
+    truth_vision.calibrate_from_truth()
+    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
+    ex = Executor(world, rt, truth_vision)
+    rt.advance(0.5)
+    truth = world.truth()
+    ring = truth[0]
+    empty = [k for k in (RIGHT_POLES if ring.pole in LEFT_POLES else LEFT_POLES) if all(t.pole != k for t in truth)]
+    tips = {k: world.world_to_base(np.array([*xy, 0.035])) for k, xy in enumerate(mjcf.pole_positions(world.config))}
+    a, b = empty[0], empty[1]
+    at = tuple(world.world_to_base(ring.T_world_peg[:3, 3]))
+    steps = [(m.SurgemeLabel.APPROACH_PEG, 0, at), (m.SurgemeLabel.ALIGN_GRASP, 0, at), (m.SurgemeLabel.LIFT, 0, at),
+             (m.SurgemeLabel.BRING_TOGETHER, 0, at), (m.SurgemeLabel.TRANSFER, 0, at),
+             (m.SurgemeLabel.APPROACH_POLE, 1, tuple(tips[a])), (m.SurgemeLabel.DROP, 1, tuple(tips[b]))]
+    for seq, (label, arm, target) in enumerate(steps, start=1):
+        out = ex.execute(m.Surgeme(seq=seq, label=label, confidence=0.9, params=m.SurgemeParams(target=target, arm=arm),
+                                   sent_at=0.0))
+        assert out.status is m.Outcome.SUCCESS, (label, out.reason)
+    assert next(t.pole for t in world.truth() if t.index == ring.index) == b
+
+
 def test_a_refusal_is_an_error_unless_a_later_surgeme_of_its_step_corrected_it():
     import types
 

@@ -21,6 +21,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
+- (S7 first: if its target names another free pole than S6's, more than 15 mm apart, the ring
+  goes above that one: S6 is named early, from where the carry was heading.)
 - S7 DROP: descend until the ring is just above the pole's tip (placement by the in-workspace
   calibration; no visual servo on the held ring yet); release; rise out of it and back off;
   confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views; if unseen,
@@ -405,10 +407,14 @@ class Executor:
         pole = self.vision.free_pole_nearest(np.asarray(s.params.target))
         if pole is None or np.linalg.norm(pole.position[:2] - np.asarray(s.params.target)[:2]) > self.cfg.target_match_m:
             return self._refuse(s, "no fresh free pole within 15 mm of the target", started)
+        self._over_pole(tool, pole)
+        return self._ok(s, started)
+
+    def _over_pole(self, tool: int, pole) -> None:
+        """Plan the drop onto ``pole`` (a stored pose) and bring the held ring above its tip."""
         self.plan[tool] = {"pole": pole.key, "pole_xy": self._board(pole.position)[:2]}
         above = self._base(np.array([*self.plan[tool]["pole_xy"], self.cfg.pole_height + self.cfg.peg_height / 2 + 0.015]))
         self._move(tool, above - self.hold[tool].offset)
-        return self._ok(s, started)
 
     def _seated_seen(self, pole_xy: np.ndarray, views: int = 5) -> bool:
         """Is a ring seen at rest on the pole at ``pole_xy`` (board frame) in one of the next
@@ -424,6 +430,14 @@ class Executor:
         tool = s.params.arm
         if tool not in self.plan or "pole" not in self.plan[tool]:
             return self._refuse(s, "DROP before APPROACH_POLE", started)
+        # S7 is named from where the operator's held ring descends, S6 from where its carry was
+        # heading (early, a guess): a descent onto another free pole than S6's re-plans onto it
+        target = np.asarray(s.params.target)
+        if np.linalg.norm(self._board(target)[:2] - self.plan[tool]["pole_xy"]) > self.cfg.target_match_m:
+            other = self.vision.free_pole_nearest(target)
+            if other is not None and other.key != self.plan[tool]["pole"] and \
+                    np.linalg.norm(other.position[:2] - target[:2]) <= self.cfg.target_match_m:
+                self._over_pole(tool, other)
         pole_xy = self.plan[tool]["pole_xy"]
         for attempt in range(self.cfg.max_redrops + 1):
             h = self.hold[tool]
