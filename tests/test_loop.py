@@ -146,6 +146,22 @@ def test_sender_names_a_ring_still_to_move_not_one_already_transferred(world):
     assert named(tuple(target)) not in (("peg", 0), None) and named(tuple(target))[0] == "peg"
 
 
+def test_a_drop_sent_after_the_release_names_the_tool_that_held_the_ring(world):
+    import dataclasses
+
+    from pipeline.operator.scene import scene_of_world
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    held = dataclasses.replace(scene.pegs[0], held_by=(1,))
+    holding = dataclasses.replace(scene, pegs=(held, *scene.pegs[1:]))
+    sender = SurgemeSender(send=None)
+    sender.observe(0.0, holding)                       # tool 1 holds the ring
+    sender.observe(0.1, scene)                         # ... and has let go
+    arm, _, obj = sender.params(m.SurgemeLabel.DROP, scene)
+    assert arm == 1 and obj[0] == "pole"
+
+
 def _trial(world, vision, **kw):
     from pipeline.loop.sweep import run_one
 

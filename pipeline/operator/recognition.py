@@ -159,6 +159,7 @@ class SurgemeSender:
     _last: tuple | None = None             # (segment index, label) of the last send
     _track: list = field(default_factory=list)    # (t, tool tips (2, 3)) of the last 2 s
     _last_held: dict = field(default_factory=dict)   # tool -> the ring it held last
+    _last_holder: int | None = None        # the tool that held a ring most recently
     tool: HumanConfig = field(default_factory=HumanConfig)   # the replica tools' geometry
     done_poles: tuple = ()                 # the target poles: a ring seated there is transferred
 
@@ -168,6 +169,8 @@ class SurgemeSender:
             held = scene.held_by(k)
             if held is not None:
                 self._last_held[k] = held.index
+                if scene.held_by(1 - k) is None:        # the only holder (a hand-over has two)
+                    self._last_holder = k
         while self._track and self._track[0][0] < now - 2.0:
             self._track.pop(0)
 
@@ -242,7 +245,8 @@ class SurgemeSender:
                 arm = holders[0] if holders else self._moving_arm()
             peg = scene.held_by(arm) or min(scene.pegs, key=lambda p: float(np.linalg.norm(p.centre - scene.tools[arm])))
             return arm, peg.centre, ("peg", peg.index)
-        arm = holders[-1] if holders else self._moving_arm()
+        # the holder; once it has let go (a DROP sent after the release), the tool that held last
+        arm = holders[-1] if holders else (self._last_holder if self._last_holder is not None else self._moving_arm())
         held = scene.held_by(arm)
         if held is None and label is L.DROP and arm in self._last_held:   # just released: the ring it let go
             held = scene.peg(self._last_held[arm])
