@@ -185,6 +185,20 @@ def test_asap_trial_succeeds_at_0_and_5_s_and_pays_the_delay_once(world, truth_v
     assert r5["details"]["table_v"]["wait_s"] > 5.0 > r0["details"]["table_v"]["wait_s"]
 
 
+def _robot_on_truth(world, truth_vision):
+    """(runtime, executor) of a robot on seed 3's calm board, perceiving the truth, 0.5 s in."""
+    from pipeline.robot.executor import Executor
+    from pipeline.robot.runtime import RobotRuntime
+
+    world.reset(3, turbulence=0.0)
+    truth_vision.reset()
+    truth_vision.calibrate_from_truth()
+    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
+    ex = Executor(world, rt, truth_vision)
+    rt.advance(0.5)
+    return rt, ex
+
+
 def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world, truth_vision):
     """Under delay the operator sends the rest of a transfer before it learns a step failed: the
     robot must not execute (or refuse, hiding the failure) what follows, only the reset. A
@@ -193,15 +207,9 @@ def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world,
 
     from pipeline.link.session import CommandDelivered
     from pipeline.loop.robot_side import RobotSide
-    from pipeline.robot.executor import Executor
-    from pipeline.robot.runtime import RobotRuntime
 
-    world.reset(3, turbulence=0.0)
-    truth_vision.reset()
-    truth_vision.calibrate_from_truth()
-    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
-    robot = RobotSide(world, rt, truth_vision, Executor(world, rt, truth_vision))
-    rt.advance(0.5)
+    rt, ex = _robot_on_truth(world, truth_vision)
+    robot = RobotSide(world, rt, truth_vision, ex)
     params = m.SurgemeParams(target=(0.2, 0.0, 0.0), arm=0)
 
     def deliver(*cmds):
@@ -238,15 +246,7 @@ def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world,
 def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_vision):
     """S1 is named early from where the reach was heading and may name a neighbour; S2, named
     from where the operator's tool descends, wins: the robot grasps that ring."""
-    from pipeline.robot.executor import Executor
-    from pipeline.robot.runtime import RobotRuntime
-
-    world.reset(3, turbulence=0.0)
-    truth_vision.reset()
-    truth_vision.calibrate_from_truth()
-    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
-    ex = Executor(world, rt, truth_vision)
-    rt.advance(0.5)
+    rt, ex = _robot_on_truth(world, truth_vision)
     rings = {t.index: world.world_to_base(t.T_world_peg[:3, 3]) for t in world.truth()}
     a, b = sorted(rings)[:2]
 
@@ -264,16 +264,9 @@ def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_
 @pytest.mark.slow
 def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vision):
     """The same for S6/S7: S7, named from where the held ring descends, wins over S6's guess."""
-    from pipeline.robot.executor import Executor
-    from pipeline.robot.runtime import RobotRuntime
     from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
-    world.reset(3, turbulence=0.0)
-    truth_vision.reset()
-    truth_vision.calibrate_from_truth()
-    rt = RobotRuntime(world, truth_vision, latency_s=0.0)
-    ex = Executor(world, rt, truth_vision)
-    rt.advance(0.5)
+    rt, ex = _robot_on_truth(world, truth_vision)
     truth = world.truth()
     ring = truth[0]
     empty = [k for k in (RIGHT_POLES if ring.pole in LEFT_POLES else LEFT_POLES) if all(t.pole != k for t in truth)]

@@ -228,16 +228,13 @@ def _eval_loop(args: argparse.Namespace) -> int:
             tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
         except ValueError as exc:
             problems.append(flag_names(str(exc), delay_s="--delays"))
-    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
-    if bad:
-        problems.append(bad)
+    problems += _sweep_out_problems(args)
     if problems:
         return _fail(prog, problems)
     import platform
 
     from tqdm import tqdm
 
-    from common.files import atomic_write_text
     from pipeline.loop.sweep import run_sweep
     from synthetic.gl import GLBackendError
     from vision.detector import WeightsError
@@ -261,8 +258,6 @@ def _eval_loop(args: argparse.Namespace) -> int:
         bar.close()
         return _fail(prog, [str(exc)])
     bar.close()
-    atomic_write_text(args.out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
-    partial.unlink(missing_ok=True)
     import mujoco
     import torch
 
@@ -270,7 +265,14 @@ def _eval_loop(args: argparse.Namespace) -> int:
             "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
             "delays": delays, "modes": modes,
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
-    return _write_sweep(prog, args.out, results, meta)
+    code = _write_sweep(prog, args.out, results, meta)
+    partial.unlink(missing_ok=True)
+    return code
+
+
+def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
+    return [bad] if bad else []
 
 
 _SAME_IN_A_MERGE = ("turbulence", "recogniser", "perception")
@@ -296,23 +298,18 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
         if len(values) > 1:
             problems.append(f"--merge: the sweeps differ in {key} ({', '.join(sorted(values))}): their cells "
                             "cannot share one report")
-    seen = {}
+    seen = set()
     for r in results:
         cell = (r.get("mode"), r.get("delay_s"), r.get("seed"))
         if cell in seen:
             problems.append(f"--merge: the {cell[0]} trial at {cell[1]:g} s with world seed {cell[2]} is in two "
                             "sweeps; merge sweeps of different trials")
             break
-        seen[cell] = True
-    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
-    if bad:
-        problems.append(bad)
+        seen.add(cell)
+    problems += _sweep_out_problems(args)
     if problems:
         return _fail(prog, problems)
-    from common.files import atomic_write_text
-
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
     first = metas[0]
     meta = {"command": _command() + " (of: " + "; ".join(f"`{mt.get('command')}`" for mt in metas) + ")",
             "seed": sorted({mt.get("seed") for mt in metas}, key=str), "trials": sorted({mt.get("trials") for mt in metas}, key=str),
@@ -322,9 +319,12 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
 
 
 def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
-    """summary.json (written last), report.md and the figures of a sweep's trials; a line per cell."""
-    from common.files import atomic_write_json
+    """trials.jsonl, report.md, the figures and summary.json (written last) of a sweep's trials;
+    a line per cell."""
+    from common.files import atomic_write_json, atomic_write_text
     from evaluation.loop_metrics import summarise, write_report
+
+    atomic_write_text(out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
 
     summary = summarise(results)
     summary.update({k: meta[k] for k in ("command", "seed", "trials", "turbulence", "recogniser", "perception", "versions")})
