@@ -217,10 +217,10 @@ class SurgemeSender:
 
     def _transferred(self, peg, scene: Scene) -> bool:
         """``peg`` sits on a target pole, or is sliding down one (just let go: not yet seated)."""
-        if peg.pole in self.done_poles:
-            return True
-        tips = scene.pole_tips[list(self.done_poles)] if self.done_poles else np.zeros((0, 3))
-        return bool(len(tips)) and float(np.min(np.linalg.norm(tips[:, :2] - peg.centre[:2], axis=1))) < _SEATED_M
+        if not self.done_poles:
+            return False
+        tips = scene.pole_tips[list(self.done_poles)]
+        return peg.pole in self.done_poles or float(np.min(np.linalg.norm(tips[:, :2] - peg.centre[:2], axis=1))) < _SEATED_M
 
     def params(self, label: SurgemeLabel, scene: Scene) -> tuple[int, np.ndarray, tuple]:
         """(arm, target (3,), object named ("peg", index) / ("pole", index)) from the replica's view."""

@@ -404,11 +404,18 @@ class Executor:
     # ---------------------------------------------------------------------------- S6-S7
     def _approach_pole(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
-        pole = self.vision.free_pole_nearest(np.asarray(s.params.target))
-        if pole is None or np.linalg.norm(pole.position[:2] - np.asarray(s.params.target)[:2]) > self.cfg.target_match_m:
+        pole = self._free_pole_at(np.asarray(s.params.target))
+        if pole is None:
             return self._refuse(s, "no fresh free pole within 15 mm of the target", started)
         self._over_pole(tool, pole)
         return self._ok(s, started)
+
+    def _free_pole_at(self, target: np.ndarray):
+        """The free pole nearest ``target`` if it lies within ``target_match_m`` (x-y), else None."""
+        pole = self.vision.free_pole_nearest(target)
+        if pole is None or np.linalg.norm(pole.position[:2] - target[:2]) > self.cfg.target_match_m:
+            return None
+        return pole
 
     def _over_pole(self, tool: int, pole) -> None:
         """Plan the drop onto ``pole`` (a stored pose) and bring the held ring above its tip."""
@@ -434,9 +441,8 @@ class Executor:
         # heading (early, a guess): a descent onto another free pole than S6's re-plans onto it
         target = np.asarray(s.params.target)
         if np.linalg.norm(self._board(target)[:2] - self.plan[tool]["pole_xy"]) > self.cfg.target_match_m:
-            other = self.vision.free_pole_nearest(target)
-            if other is not None and other.key != self.plan[tool]["pole"] and \
-                    np.linalg.norm(other.position[:2] - target[:2]) <= self.cfg.target_match_m:
+            other = self._free_pole_at(target)
+            if other is not None and other.key != self.plan[tool]["pole"]:
                 self._over_pole(tool, other)
         pole_xy = self.plan[tool]["pole_xy"]
         for attempt in range(self.cfg.max_redrops + 1):
