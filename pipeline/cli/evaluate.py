@@ -286,3 +286,5 @@ def register(sub: argparse._SubParsersAction) -> None:
         add(eval_sub)
     loop.register_eval(eval_sub)
     recognition.register_eval(eval_sub)
+    recognition.register_eval_cross_robot(eval_sub)
+    recognition.register_eval_task_transfer(eval_sub)

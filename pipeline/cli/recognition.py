@@ -20,9 +20,16 @@ def register_generate(scenes) -> None:
         "no rendering, no robot); their two-arm master kinematics (14 features per frame at 50 Hz) "
         "are recorded with the surgeme label of every frame. Writes trials/*.npz and index.json (last).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--task", choices=("peg",), default="peg", help="the task performed")
-    p.add_argument("--subjects", type=int, required=True, help="number of simulated subjects")
-    p.add_argument("--trials", type=int, required=True, help="trials per subject")
+    p.add_argument("--task", choices=("peg", "peg-unilateral"), default="peg",
+                   help="peg: the FLS transfer with its mid-air hand-over (S1-S7); peg-unilateral: one tool picks "
+                   "and places (S1-S3, S6-S7), the second task of transfer learning")
+    p.add_argument("--subjects", type=int, help="number of simulated subjects (required unless --from)")
+    p.add_argument("--trials", type=int, help="trials per subject (required unless --from)")
+    p.add_argument("--robot", choices=("tool", "arm6"), default="tool",
+                   help="tool: the peg world's instrument (the operator's master); arm6: the same master "
+                   "paths replayed on a second robot, two 6-DOF serial arms with their own IK and limits")
+    p.add_argument("--from", dest="source", type=Path, metavar="DIR",
+                   help="with --robot arm6: replay this existing tool dataset instead of recording anew")
     p.add_argument("--split", choices=("train", "eval"), default="train",
                    help="subject style range (eval subjects are disjoint from train subjects)")
     p.add_argument("--seed", type=int, default=0, help="seed of the subjects and layouts")
@@ -65,18 +72,74 @@ def register_eval(eval_sub) -> None:
     p.set_defaults(func=run_eval)
 
 
+def register_eval_cross_robot(eval_sub) -> None:
+    p = eval_sub.add_parser(
+        "cross-robot", help="surgeme classification across robots: FFT features, random forest / SVM / MLP",
+        description="Classify surgemes from the FFT magnitude features of the kinematics (segment-wise and "
+        "frame-wise) with a random forest, an SVM and an MLP (scikit-learn): trained and tested on each robot, "
+        "and trained on the source robot plus a growing share of target-robot trials, tested on the target "
+        "robot (held-out subjects). Writes summary.json, report.md and cross_robot.png.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--source-train", type=Path, required=True, help="source robot (tool) training kinematics")
+    p.add_argument("--target-train", type=Path, required=True,
+                   help="target robot (arm6) training kinematics (e.g. `asap generate kinematics --robot arm6 --from ...`)")
+    p.add_argument("--source-eval", type=Path, required=True, help="source robot kinematics of held-out subjects")
+    p.add_argument("--target-eval", type=Path, required=True, help="target robot kinematics of held-out subjects")
+    p.add_argument("--ratios", default=",".join(str(r) for r in (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)),
+                   help="target / source training-trial ratios of the transfer curve, comma-separated")
+    p.add_argument("--classifiers", default="rf,svm,mlp", help="comma-separated: rf, svm, mlp")
+    p.add_argument("--frame-stride", type=int, default=5, help="frame-wise samples every this many frames")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier report in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_eval_cross_robot)
+
+
+def register_eval_task_transfer(eval_sub) -> None:
+    p = eval_sub.add_parser(
+        "task-transfer", help="surgeme recognition transferred between tasks: fine-tune vs from scratch",
+        description="Fine-tune the source task's recogniser (dense head, LSTM or all) on 10-70 %% of a target "
+        "task's training trials and compare with training from scratch on the same share (same optimiser "
+        "steps), scored on the target task's held-out subjects; and DTW distances within and across the tasks. "
+        "Writes summary.json, report.md and task_transfer.png.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--source", type=Path, required=True, help="source task kinematics (for the task distances)")
+    p.add_argument("--source-weights", type=Path, default=DEFAULT_WEIGHTS,
+                   help="the source task's recogniser (default: the shipped one, trained on the peg transfer)")
+    p.add_argument("--target-train", type=Path, required=True,
+                   help="target task training kinematics (e.g. `asap generate kinematics --task peg-unilateral`)")
+    p.add_argument("--target-eval", type=Path, required=True, help="target task kinematics of held-out subjects")
+    p.add_argument("--fractions", default="0.1,0.2,0.3,0.4,0.5,0.6,0.7",
+                   help="shares of the target training trials, comma-separated, in (0, 1]")
+    p.add_argument("--modes", default="scratch,dense,lstm,all", help="comma-separated: scratch, dense, lstm, all")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--steps-per-epoch", type=int, default=8, help="optimiser steps per epoch (the same for every model)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier report in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_eval_task_transfer)
+
+
 def run_generate(args: argparse.Namespace) -> int:
     prog = "asap generate kinematics"
     problems = []
-    if args.subjects < 1:
-        problems.append(f"--subjects must be >= 1, got {args.subjects}")
-    if args.trials < 1:
-        problems.append(f"--trials must be >= 1, got {args.trials}")
+    if args.source is not None:
+        if args.robot != "arm6":
+            problems.append("--from replays a recorded dataset on another robot: give --robot arm6")
+        if args.subjects is not None or args.trials is not None:
+            problems.append("--from takes its subjects and trials from the source; leave out --subjects/--trials")
+    else:
+        if args.subjects is None or args.subjects < 1:
+            problems.append(f"--subjects must be >= 1, got {args.subjects} (required unless --from)")
+        if args.trials is None or args.trials < 1:
+            problems.append(f"--trials must be >= 1, got {args.trials} (required unless --from)")
     if not 10.0 <= args.cap <= 3600.0:
         problems.append(f"--cap must be in [10, 3600] s, got {args.cap}")
     if not 1 <= args.workers <= 64:
         problems.append(f"--workers must be in 1..64, got {args.workers}")
-    if args.subjects * args.trials > 100_000:
+    if args.source is None and not problems and args.subjects * args.trials > 100_000:
         problems.append(f"--subjects x --trials = {args.subjects * args.trials} trials; at most 100000 per run")
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="index.json", what="kinematics dataset")
     if bad:
@@ -89,12 +152,36 @@ def run_generate(args: argparse.Namespace) -> int:
 
     from pipeline.recognition.kinematics import generate_dataset
 
+    if args.source is not None:
+        from pipeline.recognition.kinematics import KinematicsDatasetError, load_index
+
+        try:
+            source_index = load_index(args.source)
+        except KinematicsDatasetError as exc:
+            return _fail(prog, [f"--from: {exc}"])
+        if source_index.get("robot", "tool") != "tool":
+            return _fail(prog, [f"--from {args.source} holds {source_index['robot']!r} kinematics; replay a tool dataset"])
+        if args.source.resolve() == args.out.resolve():
+            return _fail(prog, ["--from and --out are the same folder"])
+        total = len(source_index["trials"])
+    else:
+        total = args.subjects * args.trials
     if args.overwrite and (args.out / "index.json").exists():
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(total=args.subjects * args.trials, desc="trials", unit="trial", disable=args.quiet)
-    index = generate_dataset(args.out, subjects=args.subjects, trials=args.trials, split=args.split, seed=args.seed,
-                             cap_s=args.cap, workers=args.workers, progress=lambda done, total: bar.update(1))
+    bar = tqdm(total=total, desc="trials", unit="trial", disable=args.quiet)
+    tick = lambda done, total: bar.update(1)  # noqa: E731
+    if args.source is not None:
+        from pipeline.recognition.arm6 import realise_dataset
+
+        try:
+            index = realise_dataset(args.source, args.out, workers=args.workers, progress=tick)
+        except KinematicsDatasetError as exc:
+            return _fail(prog, [f"--from: {exc}"])
+    else:
+        index = generate_dataset(args.out, subjects=args.subjects, trials=args.trials, split=args.split,
+                                 seed=args.seed, cap_s=args.cap, workers=args.workers, progress=tick, robot=args.robot,
+                                 task=args.task)
     bar.close()
     frames = sum(e["frames"] for e in index["trials"])
     done = sum(e["completed"] for e in index["trials"])
@@ -227,3 +314,144 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+
+
+def run_eval_cross_robot(args: argparse.Namespace) -> int:
+    prog = "asap eval cross-robot"
+    from pipeline.recognition.fft_features import CLASSIFIERS
+
+    problems = []
+    try:
+        ratios = [float(r) for r in args.ratios.split(",") if r.strip()]
+    except ValueError:
+        ratios = []
+    if not ratios or any(not 0.0 <= r <= 10.0 for r in ratios):
+        problems.append(f"--ratios must be comma-separated numbers in [0, 10], got {args.ratios!r}")
+    classifiers = [c.strip() for c in args.classifiers.split(",") if c.strip()]
+    unknown = [c for c in classifiers if c not in CLASSIFIERS]
+    if not classifiers or unknown:
+        problems.append(f"--classifiers: unknown {unknown or 'none given'}; choose from {', '.join(CLASSIFIERS)}")
+    if not 1 <= args.frame_stride <= 1000:
+        problems.append(f"--frame-stride must be in 1..1000, got {args.frame_stride}")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="cross-robot report")
+    if bad:
+        problems.append(bad)
+    if problems:
+        return _fail(prog, problems)
+    data = {}
+    for key in ("source_train", "target_train", "source_eval", "target_eval"):
+        indices, trials = _load(prog, [getattr(args, key)])
+        if trials is None:
+            return 2
+        data[key] = (indices[0], trials)
+    want = {"source_train": "tool", "source_eval": "tool", "target_train": "arm6", "target_eval": "arm6"}
+    wrong = [f"--{k.replace('_', '-')} {getattr(args, k)} holds {data[k][0].get('robot', 'tool')!r} kinematics, expected {r!r}"
+             for k, r in want.items() if data[k][0].get("robot", "tool") != r]
+    if wrong:
+        return _fail(prog, wrong)
+    shared = {t.subject for t in data["source_train"][1]} & {t.subject for t in data["target_eval"][1]}
+    if shared:
+        return _fail(prog, [f"{len(shared)} evaluation subjects are also training subjects: {sorted(shared)[:3]}"])
+    from tqdm import tqdm
+
+    from common.files import atomic_write_json, atomic_write_text
+    from evaluation import cross_robot
+
+    bar = tqdm(desc="classifiers", unit="fit", disable=args.quiet)
+
+    def tick(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        result = cross_robot.run(data["source_train"][1], data["target_train"][1], data["source_eval"][1],
+                                 data["target_eval"][1], ratios=ratios, classifiers=classifiers, seed=args.seed,
+                                 frame_stride=args.frame_stride, progress=tick)
+    except ValueError as exc:
+        bar.close()
+        return _fail(prog, [str(exc)])
+    bar.close()
+    result.update({"command": _command(), "data": {k: str(getattr(args, k)) for k in want}})
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").unlink(missing_ok=True)
+    cross_robot.plot_curves(result, args.out / "cross_robot.png")
+    atomic_write_text(args.out / "report.md", "\n".join(cross_robot.report_lines(result, result["command"])) + "\n")
+    atomic_write_json(args.out / "summary.json", result)
+    seg = result["modes"]["segment"]
+    best = max(seg["source->source"], key=seg["source->source"].get)
+    curve = " ".join(f"{p['ratio']:.2f}:{p['accuracy']:.3f}" for p in seg["curve"][best])
+    print(f"{prog}: segment-wise {best.upper()} source->source {seg['source->source'][best]:.3f}, target->target "
+          f"{seg['target->target'][best]:.3f}, source + target ratio -> target {curve}; wrote {args.out}/summary.json")
+    return 0
+
+
+def run_eval_task_transfer(args: argparse.Namespace) -> int:
+    prog = "asap eval task-transfer"
+    from evaluation import task_transfer
+
+    problems = []
+    try:
+        fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
+    except ValueError:
+        fractions = []
+    if not fractions or any(not 0.0 < f <= 1.0 for f in fractions):
+        problems.append(f"--fractions must be comma-separated numbers in (0, 1], got {args.fractions!r}")
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in task_transfer.MODES]
+    if not modes or unknown:
+        problems.append(f"--modes: unknown {unknown or 'none given'}; choose from {', '.join(task_transfer.MODES)}")
+    if args.epochs < 1 or args.steps_per_epoch < 1:
+        problems.append(f"--epochs and --steps-per-epoch must be >= 1, got {args.epochs} and {args.steps_per_epoch}")
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="task-transfer report")
+    if bad:
+        problems.append(bad)
+    if problems:
+        return _fail(prog, problems)
+    from pipeline.recognition.model import Recogniser, TrainConfig
+
+    try:
+        source_rec = Recogniser.load(args.source_weights)
+    except (OSError, ValueError) as exc:
+        return _fail(prog, [f"--source-weights: {exc}"])
+    data = {}
+    for key in ("source", "target_train", "target_eval"):
+        indices, trials = _load(prog, [getattr(args, key)])
+        if trials is None:
+            return 2
+        data[key] = (indices[0], trials)
+    tasks = {k: data[k][0].get("task", "peg") for k in data}
+    if tasks["target_train"] != tasks["target_eval"]:
+        return _fail(prog, [f"--target-train is task {tasks['target_train']!r} but --target-eval is {tasks['target_eval']!r}"])
+    if tasks["source"] == tasks["target_train"]:
+        print(f"{prog}: warning: source and target are the same task ({tasks['source']!r})", file=sys.stderr)
+    shared = {t.subject for t in data["target_train"][1]} & {t.subject for t in data["target_eval"][1]}
+    if shared:
+        return _fail(prog, [f"{len(shared)} target evaluation subjects are also target training subjects"])
+    from tqdm import tqdm
+
+    from common.files import atomic_write_json, atomic_write_text
+
+    config = TrainConfig(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch, seed=args.seed, threads=args.threads)
+    bar = tqdm(desc="models", unit="model", disable=args.quiet)
+
+    def tick(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    result = task_transfer.run(source_rec, data["target_train"][1], data["target_eval"][1], fractions=fractions,
+                               modes=modes, config=config, progress=tick)
+    bar.close()
+    result["distances"] = task_transfer.task_distances(data["source"][1], data["target_train"][1], seed=args.seed)
+    result.update({"tasks": {"source": tasks["source"], "target": tasks["target_train"]}, "command": _command(),
+                   "steps": args.epochs * args.steps_per_epoch, "seed": args.seed,
+                   "source_weights": str(args.source_weights),
+                   "data": {k: str(getattr(args, k)) for k in ("source", "target_train", "target_eval")}})
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").unlink(missing_ok=True)
+    task_transfer.plot_curves(result, args.out / "task_transfer.png")
+    atomic_write_text(args.out / "report.md", "\n".join(task_transfer.report_lines(result, result["command"])) + "\n")
+    atomic_write_json(args.out / "summary.json", result)
+    first = {m: pts[0]["sent_label_accuracy"] for m, pts in result["curve"].items()}
+    print(f"{prog}: at {result['curve'][modes[0]][0]['fraction']:.2f} of the target data, sent-label accuracy "
+          + ", ".join(f"{m} {a:.3f}" for m, a in first.items()) + f"; wrote {args.out}/summary.json")
+    return 0

@@ -108,11 +108,14 @@ class HumanOperator:
         rng: the one generator of this person's noise (tremor phases, scatter, pauses).
         target_poles: indices of the poles the rings go to (the group they do not start on).
         config: :class:`HumanConfig`.
+        handover: True: the FLS transfer (S1-S7, handed over mid-air); False: the unilateral
+            variant (Hwang et al. 2020's one-arm peg transfer), S1-S3 then S6-S7 by one tool.
     """
 
     def __init__(self, subject: Subject, rng: np.random.Generator, target_poles: tuple[int, ...], *,
-                 goal: int = 6, config: HumanConfig | None = None) -> None:
+                 goal: int = 6, config: HumanConfig | None = None, handover: bool = True) -> None:
         self.subject, self.rng, self.cfg = subject, rng, config or HumanConfig()
+        self.handover = bool(handover)   # False: the unilateral variant (one tool picks and places)
         self.goal = int(goal)            # the task ends when this many rings sit on target poles
         self.targets = tuple(int(p) for p in target_poles)
         self.hands: list[_Hand] = []
@@ -382,7 +385,8 @@ class HumanOperator:
             return None
         hand = self.subject.hand
         peg = min(todo, key=lambda p: float(np.linalg.norm(p.centre - v.tools[hand])))
-        pole = min(free, key=lambda k: float(np.linalg.norm(v.pole_tips[k] - v.tools[1 - hand])))
+        placer = 1 - hand if self.handover else hand
+        pole = min(free, key=lambda k: float(np.linalg.norm(v.pole_tips[k] - v.tools[placer])))
         return peg.index, pole
 
     def _task(self):
@@ -398,6 +402,33 @@ class HumanOperator:
                 return
             yield from self._transfer(*job)
             self._transfers += 1
+
+    def _hand_over(self, ring: int, p: int, q: int):
+        """S4 and S5: tool ``p`` holding ``ring`` meets tool ``q``, which takes it; False: re-plan."""
+        c, S = self.cfg, self.subject
+        # S4 bring the tools together: the ring to the meeting point, the partner above its far vertex
+        v = self._view()
+        offset = v.held_by(p).centre - v.tools[p]
+        meet = v.pole_tips.mean(axis=0) + v.up * (c.safe_height - POLE_HEIGHT)   # above the board's centre
+        self._begin(L.BRING_TOGETHER, p, ("peg", ring), 2 * S.reaction_s + S.movement_time(
+            float(np.linalg.norm(meet - v.held_by(p).centre)), c.reach_width) + S.movement_time(0.05, c.reach_width))
+        yield from self._reach(p, lambda w: meet - offset, c.reach_width)
+        v = self._view()
+        side_q = v.tools[q] - v.peg(ring).centre
+        partner_above = lambda w: self._grip(w, ring, side_q)[0] + w.up * c.approach_height  # noqa: E731
+        self.hands[q].jaw_target = JAW_OPEN
+        yield from self._reach(q, partner_above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, side_q)[1])
+        # S5 transfer: the partner grasps, the holder lets go and backs off
+        self._begin(L.TRANSFER, p, ("peg", ring), 3 * S.reaction_s + S.movement_time(c.approach_height, c.grasp_width) + 1.2)
+        if not (yield from self._grasp(q, lambda w: self._grip(w, ring, side_q)[0], partner_above,
+                                       lambda: q in self._view().peg(ring).held_by)):
+            return False
+        yield from self._set_jaw(p, JAW_OPEN)
+        v = self._view()
+        away = v.tools[p] - v.peg(ring).centre
+        away = v.tools[p] + away / max(float(np.linalg.norm(away)), 1e-6) * 0.03
+        yield from self._reach(p, lambda w: away, c.reach_width)
+        return self._view().held_by(q) is not None
 
     def _transfer(self, ring: int, pole: int):
         c, S = self.cfg, self.subject
@@ -427,30 +458,9 @@ class HumanOperator:
         yield from self._reach(p, lambda w: lift, c.reach_width)
         if self._view().held_by(p) is None:
             return                                    # it slipped: re-plan from the view
-        # S4 bring the tools together: the ring to the meeting point, the partner above its far vertex
-        v = self._view()
-        offset = v.held_by(p).centre - v.tools[p]
-        meet = v.pole_tips.mean(axis=0) + v.up * (c.safe_height - POLE_HEIGHT)   # above the board's centre
-        self._begin(L.BRING_TOGETHER, p, ("peg", ring), 2 * S.reaction_s + S.movement_time(
-            float(np.linalg.norm(meet - v.held_by(p).centre)), c.reach_width) + S.movement_time(0.05, c.reach_width))
-        yield from self._reach(p, lambda w: meet - offset, c.reach_width)
-        v = self._view()
-        side_q = v.tools[q] - v.peg(ring).centre
-        partner_above = lambda w: self._grip(w, ring, side_q)[0] + w.up * c.approach_height  # noqa: E731
-        self.hands[q].jaw_target = JAW_OPEN
-        yield from self._reach(q, partner_above, c.reach_width, azimuth_fn=lambda w: self._grip(w, ring, side_q)[1])
-        # S5 transfer: the partner grasps, the holder lets go and backs off
-        self._begin(L.TRANSFER, p, ("peg", ring), 3 * S.reaction_s + S.movement_time(c.approach_height, c.grasp_width) + 1.2)
-        if not (yield from self._grasp(q, lambda w: self._grip(w, ring, side_q)[0], partner_above,
-                                       lambda: q in self._view().peg(ring).held_by)):
+        if self.handover and not (yield from self._hand_over(ring, p, q)):
             return
-        yield from self._set_jaw(p, JAW_OPEN)
-        v = self._view()
-        away = v.tools[p] - v.peg(ring).centre
-        away = v.tools[p] + away / max(float(np.linalg.norm(away)), 1e-6) * 0.03
-        yield from self._reach(p, lambda w: away, c.reach_width)
-        if self._view().held_by(q) is None:
-            return
+        q = q if self.handover else p                 # unilateral: the picking tool places it
         # S6 approach the pole: the ring above the pole tip
         v = self._view()
         offset = v.held_by(q).centre - v.tools[q]

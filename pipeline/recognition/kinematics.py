@@ -7,8 +7,10 @@ side), and its master is sampled at 50 Hz with the label of the surgeme being pe
 Per frame, 14 features (float32), per arm k = 0, 1 in this order:
 ``x, y, z`` of the jaw pivot (m, robot base frame), the shaft's orientation as a rotation
 vector ``rx, ry, rz`` (rad; the shaft at ``azimuth`` about the base z, tilted down by the
-tool's elevation), and the jaw half-angle (rad). Labels: the surgeme (1-7, ``SurgemeLabel``)
-or 0 between surgemes.
+tool's elevation), and the jaw half-angle (rad). That is the peg world's tool (``robot:
+tool`` in the index); :mod:`pipeline.recognition.arm6` replays a dataset on a second robot
+(``robot: arm6``) whose 14 columns mean the same things in its own terms. Labels: the surgeme
+(1-7, ``SurgemeLabel``) or 0 between surgemes.
 
 On disk (``write_dataset``): ``trials/NNNNN.npz`` (``t`` (T,) float64 s, ``x`` (T, 14)
 float32, ``y`` (T,) int8, ``subject`` JSON, ``seed``), and ``index.json`` (format, features,
@@ -65,8 +67,18 @@ def features_of(rows: list[tuple], elevation: float) -> tuple[np.ndarray, np.nda
     return t, np.concatenate(cols, axis=1).astype(np.float32), a[:, -1].astype(np.int8)
 
 
-def record_trial(seed: int, subject: Subject, *, cap_s: float = 300.0) -> KinematicsTrial:
-    """``subject`` performs the peg transfer in a replica world laid out from ``seed``."""
+TASKS = ("peg", "peg-unilateral")
+
+
+def record_trial(seed: int, subject: Subject, *, cap_s: float = 300.0, task: str = "peg") -> KinematicsTrial:
+    """``subject`` performs the peg transfer in a replica world laid out from ``seed``.
+
+    ``task``: ``peg`` (the FLS transfer, handed over mid-air: S1-S7) or ``peg-unilateral`` (the
+    one-arm variant: the picking tool carries the ring to the pole, S1-S3 then S6-S7), the
+    second task of the transfer-learning experiment.
+    """
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
     from pipeline.operator.human import HumanOperator
     from pipeline.operator.replica import Replica
     from pipeline.operator.scene import scene_of_world
@@ -78,7 +90,7 @@ def record_trial(seed: int, subject: Subject, *, cap_s: float = 300.0) -> Kinema
     left_start = bool(rng.random() < 0.5)
     if not left_start:
         w.reset(int(seed), turbulence=0.0, source=RIGHT_POLES)
-    human = HumanOperator(subject, rng, RIGHT_POLES if left_start else LEFT_POLES)
+    human = HumanOperator(subject, rng, RIGHT_POLES if left_start else LEFT_POLES, handover=task == "peg")
     human.see(scene_of_world(w), 0.0)
     human.start(tuple(t.azimuth for t in w._tools))
     now = 0.0
@@ -140,12 +152,11 @@ class LoadedTrial:
     segments: np.ndarray      # (S, 4): label, arm, start s, end s
 
 
-def load_dataset(folder: Path) -> tuple[dict, list[LoadedTrial]]:
-    """(index, trials) of a kinematics folder written by ``asap generate kinematics``.
+def load_index(folder: Path) -> dict:
+    """The ``index.json`` of a kinematics folder (format checked, trial files not read).
 
     Raises:
-        KinematicsDatasetError: no ``index.json`` (absent or incomplete), another format, or a
-            trial file missing or malformed.
+        KinematicsDatasetError: no ``index.json`` (absent or incomplete) or another format.
     """
     folder = Path(folder)
     path = folder / "index.json"
@@ -157,6 +168,18 @@ def load_dataset(folder: Path) -> tuple[dict, list[LoadedTrial]]:
         raise KinematicsDatasetError(f"{path} is not readable JSON: {exc}") from None
     if index.get("format") != FORMAT:
         raise KinematicsDatasetError(f"{path}: format {index.get('format')!r}, expected {FORMAT!r}")
+    return index
+
+
+def load_dataset(folder: Path) -> tuple[dict, list[LoadedTrial]]:
+    """(index, trials) of a kinematics folder written by ``asap generate kinematics``.
+
+    Raises:
+        KinematicsDatasetError: no ``index.json`` (absent or incomplete), another format, or a
+            trial file missing or malformed.
+    """
+    folder = Path(folder)
+    index = load_index(folder)
     trials = []
     for e in index.get("trials", []):
         f = folder / e["file"]
@@ -170,15 +193,19 @@ def load_dataset(folder: Path) -> tuple[dict, list[LoadedTrial]]:
         trials.append(LoadedTrial(name=Path(e["file"]).stem, subject=e["subject"], split=e["split"], t=t, x=x, y=y,
                                   segments=segs))
     if not trials:
-        raise KinematicsDatasetError(f"{path} lists no trials")
+        raise KinematicsDatasetError(f"{folder / 'index.json'} lists no trials")
     return index, trials
 
 
 def _record_and_write(job: tuple) -> dict:
-    out, seed, split, s, k, cap_s = job
+    out, seed, split, s, k, cap_s, robot, task = job
     subject = draw_subject(seed, s, split)
     ts = trial_seed(seed, split, s, k)
-    trial = record_trial(ts, subject, cap_s=cap_s)
+    trial = record_trial(ts, subject, cap_s=cap_s, task=task)
+    if robot == "arm6":
+        from pipeline.recognition.arm6 import realise
+
+        trial.x = realise(trial.x, TICK_S)
     name = f"{split}-s{s:02d}-t{k:03d}"
     write_trial(out, name, trial)
     return {"file": f"trials/{name}.npz", "subject": subject.name, "subject_index": s, "split": split, "seed": ts,
@@ -187,14 +214,21 @@ def _record_and_write(job: tuple) -> dict:
 
 
 def generate_dataset(out: Path, *, subjects: int, trials: int, split: str, seed: int, cap_s: float = 300.0,
-                     workers: int = 1, progress=None) -> dict:
+                     workers: int = 1, progress=None, robot: str = "tool", task: str = "peg") -> dict:
     """Record ``trials`` trials of each of ``subjects`` subjects of ``split``; returns the index.
+
+    ``robot``: ``tool`` (the master's own kinematics) or ``arm6`` (the same trials replayed on
+    the second robot, :func:`pipeline.recognition.arm6.realise`); ``task``: see :func:`record_trial`.
 
     Trial files are written as they finish; ``index.json`` last (the folder is a dataset only
     once it exists). Every trial depends only on (seed, split, subject, trial): ``workers``
     processes give the same files. ``progress``: optional callable(done, total) per trial.
     """
-    jobs = [(Path(out), int(seed), split, s, k, float(cap_s)) for s in range(subjects) for k in range(trials)]
+    if robot not in ("tool", "arm6"):
+        raise ValueError(f"robot must be 'tool' or 'arm6', got {robot!r}")
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+    jobs = [(Path(out), int(seed), split, s, k, float(cap_s), robot, task) for s in range(subjects) for k in range(trials)]
     entries: list[dict] = []
     if workers <= 1:
         for job in jobs:
@@ -209,7 +243,7 @@ def generate_dataset(out: Path, *, subjects: int, trials: int, split: str, seed:
                 entries.append(e)
                 if progress is not None:
                     progress(len(entries), len(jobs))
-    meta = {"task": "peg", "seed": int(seed), "split": split, "subjects": int(subjects), "trials_per_subject": int(trials),
-            "cap_s": float(cap_s)}
+    meta = {"task": task, "robot": robot, "seed": int(seed), "split": split, "subjects": int(subjects),
+            "trials_per_subject": int(trials), "cap_s": float(cap_s)}
     write_index(out, entries, meta)
     return {**meta, "trials": entries}

@@ -43,6 +43,7 @@ class TrainConfig:
     lr: float = 3e-3
     seed: int = 0
     threads: int = 2
+    steps_per_epoch: int | None = None   # None: one pass over the frames (frames / (window * batch))
 
 
 def _module(n_in: int, hidden: int):
@@ -140,35 +141,58 @@ class StreamingRecogniser:
             return torch.softmax(logits[0, 0], dim=-1).numpy()
 
 
+RETRAIN = ("all", "lstm", "dense")
+
+
 def train(trials_x: list[np.ndarray], trials_y: list[np.ndarray], config: TrainConfig = TrainConfig(), *,
-          progress=None, meta: dict | None = None) -> Recogniser:
+          progress=None, meta: dict | None = None, init: "Recogniser | None" = None,
+          retrain: str = "all") -> Recogniser:
     """Train a recogniser on whole trials ((T_i, 14) kinematics, (T_i,) labels 0-7).
 
     Random windows of ``config.window`` frames (the LSTM starts each from a zero state, so it
     learns to recognise from any point of a trial, as it must after a reset), cross-entropy
     per frame with inverse-frequency class weights, Adam. Deterministic for a seed and thread
     count. ``progress``: optional callable(epoch, loss).
+
+    Fine-tuning (transfer learning): ``init`` starts from a trained recogniser's weights and
+    input normalisation (its hidden size wins over ``config.hidden``); ``retrain`` names what
+    is updated: ``all``, ``lstm`` (the recurrent layer; the head frozen) or ``dense`` (the
+    head only, the paper's "retrain the dense layers").
     """
     import torch
     from torch import nn
 
     if not trials_x or len(trials_x) != len(trials_y):
         raise ValueError(f"need matching, non-empty trial lists, got {len(trials_x)} and {len(trials_y)}")
+    if retrain not in RETRAIN:
+        raise ValueError(f"retrain must be one of {RETRAIN}, got {retrain!r}")
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     inputs = [frame_inputs(x) for x in trials_x]
-    cat = np.concatenate(inputs)
-    mean, std = cat.mean(axis=0), cat.std(axis=0) + 1e-6
+    if init is None:
+        cat = np.concatenate(inputs)
+        mean, std = cat.mean(axis=0), cat.std(axis=0) + 1e-6
+    else:
+        mean, std = init.mean, init.std
     inputs = [((a - mean) / std).astype(np.float32) for a in inputs]
     labels = [np.asarray(y, np.int64) for y in trials_y]
     counts = np.bincount(np.concatenate(labels), minlength=N_CLASSES).astype(np.float64)
     weights = torch.tensor(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / N_CLASSES, 0.0), dtype=torch.float32)
-    module = _module(inputs[0].shape[1], config.hidden)
-    opt = torch.optim.Adam(module.parameters(), lr=config.lr)
+    if init is None:
+        module = _module(inputs[0].shape[1], config.hidden)
+    else:
+        module = _module(init.module.lstm.input_size, init.module.lstm.hidden_size)
+        module.load_state_dict(init.module.state_dict())
+    trainable = {"all": module, "lstm": module.lstm, "dense": module.head}[retrain if init is not None else "all"]
+    for prm in module.parameters():
+        prm.requires_grad_(False)
+    for prm in trainable.parameters():
+        prm.requires_grad_(True)
+    opt = torch.optim.Adam([prm for prm in module.parameters() if prm.requires_grad], lr=config.lr)
     loss_fn = nn.CrossEntropyLoss(weight=weights)
     frames = sum(len(a) for a in inputs)
-    steps = max(1, frames // (config.window * config.batch))
+    steps = config.steps_per_epoch or max(1, frames // (config.window * config.batch))
     history = []
     t0 = time.perf_counter()
     for epoch in range(config.epochs):
@@ -197,7 +221,8 @@ def train(trials_x: list[np.ndarray], trials_y: list[np.ndarray], config: TrainC
         if progress is not None:
             progress(epoch + 1, history[-1])
     info = {"config": asdict(config), "loss": history, "train_s": time.perf_counter() - t0,
-            "train_trials": len(inputs), "train_frames": int(frames), **(meta or {})}
+            "train_trials": len(inputs), "train_frames": int(frames),
+            "fine_tuned": None if init is None else {"from": init.meta.get("command"), "retrain": retrain}, **(meta or {})}
     return Recogniser(module, mean, std, info)
 
 
