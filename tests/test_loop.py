@@ -121,6 +121,47 @@ def test_sender_never_sends_below_tau_and_sends_each_label_once_per_surgeme(worl
     assert sent == [(m.SurgemeLabel.APPROACH_PEG, 0.71)]
 
 
+def test_a_learned_recognisers_sends_never_read_the_truth_and_start_afresh_after_a_reset(world):
+    from pipeline.operator.human import Segment
+    from pipeline.operator.scene import scene_of_world
+
+    world.reset(5, turbulence=0.0)
+    sent = []
+
+    def send(label, conf, params):
+        sent.append(label)
+        return m.Surgeme(seq=len(sent), label=label, confidence=conf, params=params, sent_at=0.0)
+
+    sender = SurgemeSender(send=send, by_truth=False)
+    scene = scene_of_world(world)
+    sender.observe(0.0, scene)
+    L = m.SurgemeLabel
+    seg = [Segment(index=i, label=L.APPROACH_PEG, arm=0, start=float(i), expected_s=1.0, intended=("peg", 0), transfer=0)
+           for i in range(2)]
+    assert sender.update(0.1, L.APPROACH_PEG, 0.8, None, scene) is not None      # between true surgemes: sent all the same
+    assert sender.update(1.1, L.APPROACH_PEG, 0.8, seg[1], scene) is None        # a new true surgeme does not re-arm it
+    rec = sender.update(1.2, L.ALIGN_GRASP, 0.8, seg[1], scene)
+    assert rec is not None and not rec.right_label
+    sender.restart()                                                              # a reset: the next label is new
+    assert sender.update(2.0, L.ALIGN_GRASP, 0.8, seg[1], scene) is not None
+    assert sent == [L.APPROACH_PEG, L.ALIGN_GRASP, L.ALIGN_GRASP]
+    assert sender.sent[0].segment is None and sender.sent[0].true_label is None
+
+
+def test_the_learned_recogniser_restarts_from_a_fresh_state():
+    from pipeline.operator.recognition import LearnedRecogniser
+    from pipeline.recognition.paths import DEFAULT_WEIGHTS
+
+    rec = LearnedRecogniser(DEFAULT_WEIGHTS, elevation=math.radians(60))
+    row = (0.0, 0.2, 0.05, 0.03, 0.3, 0.4, 0.2, -0.05, 0.03, -0.3, 0.4, 0)
+    first = rec.update(0.0, None, row)
+    moved = (0.02, 0.21, 0.05, 0.02, 0.3, 0.1, 0.2, -0.05, 0.03, -0.3, 0.4, 0)
+    for _ in range(20):
+        rec.update(0.0, None, moved)
+    rec.restart()
+    assert rec.update(0.0, None, row) == first
+
+
 def test_sender_names_a_ring_still_to_move_not_one_already_transferred(world):
     """Early in the last transfer's reach the tool is still beside the target poles, where the
     nearest ring is one already transferred: the sender must name a ring still to move."""

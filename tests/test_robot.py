@@ -96,7 +96,7 @@ def _s(label, *, conf=0.9, target=(0.2, 0.0, 0.0), arm=0, seq=1):
     (_s(m.SurgemeLabel.APPROACH_PEG, target=(0.0, 0.0, 0.0)), "outside the workspace"),
     (_s(m.SurgemeLabel.DROP), "DROP with nothing held"),
     (_s(m.SurgemeLabel.LIFT), "LIFT with nothing grasped"),
-    (_s(m.SurgemeLabel.ALIGN_GRASP), "ALIGN_GRASP before APPROACH_PEG"),
+    (_s(m.SurgemeLabel.ALIGN_GRASP), "no fresh peg within 15 mm of the target (ALIGN_GRASP with no APPROACH_PEG)"),
     (_s(m.SurgemeLabel.TRANSFER), "TRANSFER needs"),
     (_s(m.SurgemeLabel.APPROACH_POLE, arm=1), "nothing held by tool 1"),
 ])

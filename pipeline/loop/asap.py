@@ -179,7 +179,7 @@ def _table_v(sent, segments) -> dict:
         return float(np.mean(xs)) if xs else None
 
     return {"surgemes": len(rows),
-            "recognition_s": mean([s.sent_at - s.segment_start for s in rows]),
+            "recognition_s": mean([None if s.segment_start is None else s.sent_at - s.segment_start for s in rows]),
             "robot_s": mean([s.robot_end - s.robot_start for s in rows]),
             "user_s": mean([(by_index[s.segment].end - by_index[s.segment].start)
                             if s.segment in by_index and by_index[s.segment].end is not None else None for s in rows]),

@@ -90,6 +90,6 @@ class Recording:
             sent = []
             for s in station.sender.sent:
                 d = asdict(s)
-                d["label"], d["true_label"] = s.label.short, s.true_label.short
+                d["label"], d["true_label"] = s.label.short, None if s.true_label is None else s.true_label.short
                 sent.append({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()})
             atomic_write_text(self.dir / "surgemes.jsonl", "".join(json.dumps(s, default=str) + "\n" for s in sent))

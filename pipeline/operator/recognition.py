@@ -14,7 +14,11 @@ exists (the recognition issue), :class:`ScriptedRecogniser` plays one from the t
   the motion is seen. The correction is sent too, as a new surgeme.
 
 :class:`SurgemeSender` applies the send rule (a label is sent when its confidence first
-crosses its tau, ``SURGEME_THRESHOLDS``, and it differs from the last label sent) and fills the
+crosses its tau, ``SURGEME_THRESHOLDS``, and it differs from the last label sent; for a
+scripted recogniser, whose labels are the truth's by design, "last" is per true surgeme; for a
+learned one it is the recogniser's own last send, the rule ``asap eval recognition`` scores,
+so nothing of the operator's hidden state gates a send; after a reset both start afresh:
+``restart``) and fills the
 parameters from what is observable in the replica at that moment, never from the operator
 model's intention: the arm that is moving or holding, and the object the motion is heading for
 (the ring or free pole nearest where the movement will end, extrapolated from how far it has
@@ -59,6 +63,9 @@ class Recogniser(Protocol):
         ``kinematics`` the master's latest sample (``HumanOperator.kinematics`` row: t, per arm
         x y z azimuth jaw, label; a learned recogniser reads it, never the label)."""
 
+    def restart(self) -> None:
+        """The replica was reset to the remote state: what came before is no longer the motion."""
+
 
 class LearnedRecogniser:
     """The frame-wise LSTM (:mod:`pipeline.recognition.model`) on the master's samples, live:
@@ -70,11 +77,19 @@ class LearnedRecogniser:
         elevation: the tools' shaft elevation (rad), for the orientation features.
     """
 
+    by_truth = False          # the sender must not read the truth's segments for it
+
     def __init__(self, weights, *, elevation: float) -> None:
         from pipeline.recognition.model import Recogniser as Model
 
-        self.stream = Model.load(weights).stream()
+        self.model = Model.load(weights)
+        self.stream = self.model.stream()
         self.elevation = float(elevation)
+
+    def restart(self) -> None:
+        """A fresh LSTM state (training windows start from one too): after a reset the tools
+        jump to the remote state, and the motion before it says nothing of what comes next."""
+        self.stream = self.model.stream()
 
     def update(self, now: float, segment: Segment | None, kinematics: tuple | None = None) -> tuple[SurgemeLabel | None, float]:
         if kinematics is None:
@@ -92,6 +107,11 @@ class ScriptedRecogniser:
         correct_at: fraction at which a wrong label gives way to the right one (None: never).
         rng: the one generator of its draws.
     """
+
+    by_truth = True           # its labels come from the truth's segments by design
+
+    def restart(self) -> None:
+        """Nothing to forget: its plan is per true surgeme."""
 
     def __init__(self, rng: np.random.Generator, *, accuracy: float = 1.0, history_fraction: float = 0.49,
                  correct_at: float | None = None, tau: float = 0.7) -> None:
@@ -133,9 +153,9 @@ class SentSurgeme:
     arm: int
     target: tuple
     sent_at: float
-    segment: int                 # the operator's segment it was sent during
-    true_label: SurgemeLabel
-    segment_start: float
+    segment: int | None          # the operator's segment it was sent during (None: between surgemes)
+    true_label: SurgemeLabel | None
+    segment_start: float | None
     right_label: bool
     right_object: bool | None    # None: the label names no object the operator meant
     named: tuple | None = None   # the object the parameters name: ("peg", ring) / ("pole", index)
@@ -162,6 +182,11 @@ class SurgemeSender:
     _last_holder: int | None = None        # the tool that held a ring most recently
     tool: HumanConfig = field(default_factory=HumanConfig)   # the replica tools' geometry
     done_poles: tuple = ()                 # the target poles: a ring seated there is transferred
+    by_truth: bool = True                  # dedup per true surgeme (scripted) or by label alone (learned)
+
+    def restart(self) -> None:
+        """After a reset: the next label is new whatever was sent before."""
+        self._last = None
 
     def observe(self, now: float, scene: Scene) -> None:
         self._track.append((now, scene.tools.copy()))
@@ -260,19 +285,28 @@ class SurgemeSender:
 
     def update(self, now: float, label: SurgemeLabel | None, confidence: float, segment: Segment | None,
                scene: Scene) -> SentSurgeme | None:
-        """Send ``label`` if its confidence has just crossed its tau (and it is new)."""
-        if label is None or segment is None or confidence < SURGEME_THRESHOLDS[label]:
+        """Send ``label`` if its confidence has just crossed its tau (and it is new).
+
+        ``segment`` (the truth) gates and keys the send only when ``by_truth``; otherwise it is
+        read for scoring alone (right label, right object)."""
+        if label is None or confidence < SURGEME_THRESHOLDS[label]:
             return None
-        if self._last == (segment.index, label):
+        if self.by_truth and segment is None:
+            return None
+        key = (segment.index, label) if self.by_truth else label
+        if self._last == key:
             return None
         arm, target, obj = self.params(label, scene)
         s = self.send(label, float(confidence), m.SurgemeParams(target=tuple(float(v) for v in target), arm=arm))
-        self._last = (segment.index, label)
+        self._last = key
         right_object = None
-        if label is segment.label and segment.intended:
+        if segment is not None and label is segment.label and segment.intended:
             right_object = obj == segment.intended
-        rec = SentSurgeme(seq=s.seq, label=label, arm=arm, target=tuple(target), sent_at=now, segment=segment.index,
-                          true_label=segment.label, segment_start=segment.start, right_label=label is segment.label,
-                          right_object=right_object, named=obj, intended=segment.intended)
+        rec = SentSurgeme(seq=s.seq, label=label, arm=arm, target=tuple(target), sent_at=now,
+                          segment=None if segment is None else segment.index,
+                          true_label=None if segment is None else segment.label,
+                          segment_start=None if segment is None else segment.start,
+                          right_label=segment is not None and label is segment.label,
+                          right_object=right_object, named=obj, intended=None if segment is None else segment.intended)
         self.sent.append(rec)
         return rec

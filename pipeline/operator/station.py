@@ -59,7 +59,7 @@ class OperatorStation:
     def __init__(self, replica: Replica, make_human, recogniser, *, send_surgeme, send_reset,
                  divergence_m: float = 0.005, tick_s: float = 0.02) -> None:
         self.replica, self.make_human, self.recogniser = replica, make_human, recogniser
-        self.sender = SurgemeSender(send=send_surgeme)
+        self.sender = SurgemeSender(send=send_surgeme, by_truth=getattr(recogniser, "by_truth", True))
         self.send_reset = send_reset
         self.divergence_m, self.tick_s = divergence_m, tick_s
         self.human: HumanOperator | None = None
@@ -168,6 +168,8 @@ class OperatorStation:
                 self.on_sync(now, self._reset_reason)
             self.handled_seq = e.last_seq
             self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
+            self.recogniser.restart()
+            self.sender.restart()
             self.state = "working"
 
     def _refusal_stands(self) -> bool:
@@ -175,7 +177,9 @@ class OperatorStation:
         (a corrected mislabel is no error; while the step goes on, a correction may still come)."""
         for seq in sorted(self._refused):
             step = next((s.segment for s in self.sender.sent if s.seq == seq), None)
-            if seq <= self.handled_seq:
+            if seq <= self.handled_seq or step is None:
+                # handled, or sent while the surgeon was between steps: a refusal of nothing they
+                # did (the robot did nothing either), so nothing to redo
                 self._refused.discard(seq)
             elif self.human.current is None or self.human.current.index != step:
                 self._refused.discard(seq)

@@ -188,8 +188,6 @@ class Executor:
         L = SurgemeLabel
         if s.label in (L.APPROACH_PEG, L.ALIGN_GRASP) and tool in self.hold:
             return f"tool {tool} already holds a peg"
-        if s.label is L.ALIGN_GRASP and tool not in self.plan:
-            return "ALIGN_GRASP before APPROACH_PEG"
         if s.label is L.LIFT and "offset" not in self.plan.get(tool, {}):
             return "LIFT with nothing grasped" if tool not in self.hold else f"tool {tool} has already lifted its peg"
         if s.label in (L.BRING_TOGETHER, L.APPROACH_POLE, L.DROP) and tool not in self.hold:
@@ -287,9 +285,18 @@ class Executor:
 
     def _align_grasp(self, s: m.Surgeme, started: float) -> Outcome:
         # S2 is named from where the operator's tool descends, S1 from where its reach was
-        # heading (early, a guess): a descent onto another ring than S1's re-plans onto that one
+        # heading (early, a guess): a descent onto another ring than S1's re-plans onto that one.
+        # An S2 with no S1 before it (a recogniser that missed a short approach, as after a reset
+        # when the tool is already over the ring) makes the approach itself: the descent names
+        # the ring, and refusing it would only make the surgeon redo the step, unrecognised again
         tool, target = s.params.arm, np.asarray(s.params.target)
-        if np.linalg.norm(target[:2] - self.plan[tool]["where"][:2]) > self.cfg.target_match_m:
+        if "where" not in self.plan.get(tool, {}):
+            peg = self._find_peg(target)
+            if peg is None:
+                return self._refuse(s, "no fresh peg within 15 mm of the target (ALIGN_GRASP with no APPROACH_PEG)", started)
+            if not self._approach(tool, peg):
+                return self._fail(s, started, "tool did not reach the approach point", "missed_grasp")
+        elif np.linalg.norm(target[:2] - self.plan[tool]["where"][:2]) > self.cfg.target_match_m:
             other = self._find_peg(target)
             if other is not None and other.key != self.plan[tool]["track"]:
                 if not self._approach(tool, other):
