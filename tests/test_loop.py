@@ -341,6 +341,20 @@ def test_a_refusal_is_an_error_unless_a_later_surgeme_of_its_step_corrected_it()
     assert station._refusal_stands()       # step 1 is over and nothing replaced 3
 
 
+def test_a_remote_jaw_still_closed_is_a_divergence(world):
+    import types
+
+    from pipeline.operator.scene import scene_of_world
+    from pipeline.operator.station import OperatorStation
+
+    world.reset(5, turbulence=0.0)
+    station = OperatorStation(types.SimpleNamespace(world=world), None, None, send_surgeme=None, send_reset=None)
+    jaws = scene_of_world(world).jaws
+    tools = lambda j1: tuple(m.ToolState(tip=(0.2, 0.0, 0.05), jaw=j) for j in (float(jaws[0]), j1))  # noqa: E731
+    assert not station._jaw_mismatch(m.Feedback(seq=1, stamp=0.0, tools=tools(float(jaws[1]) + 0.1)))
+    assert station._jaw_mismatch(m.Feedback(seq=2, stamp=0.0, tools=tools(abs(float(jaws[1]) - 0.4))))
+
+
 @pytest.mark.slow
 def test_an_outage_mid_trial_loses_no_surgeme(world, truth_vision):
     r, art = _trial(world, truth_vision, delay_s=0.5, outages=((4.0, 3.0),))

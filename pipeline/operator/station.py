@@ -15,7 +15,8 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
   the surgeon waits;
 - **reset-to-sync**: whenever the robot has caught up (idle, every sent command finished) the
   replica is compared with the remote view; a ring more than ``divergence_m`` away from where
-  the robot sees it triggers the same reset. When they agree and every ring is on a target
+  the robot sees it, or a jaw closed in one and open in the other (a ring still held that the
+  robot does not see), triggers the same reset. When they agree and every ring is on a target
   pole in the replica, the task is done (after waiting up to 10 s for a view that shows all six
   rings: a ring the robot does not see would otherwise keep its replica place unchecked).
 
@@ -35,6 +36,8 @@ from pipeline.operator.recognition import SurgemeSender
 from pipeline.operator.replica import Replica, ReplicaError
 from pipeline.operator.scene import scene_of_world
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
+
+JAW_MISMATCH_RAD = 0.175        # 10 deg: a jaw open in one view and closed in the other
 
 
 @dataclass
@@ -155,7 +158,7 @@ class OperatorStation:
                     return
                 div = self.replica.divergence(fb)
                 worst = float(div.max()) if len(div) else 0.0
-                if worst > self.divergence_m:
+                if worst > self.divergence_m or self._jaw_mismatch(fb):
                     self.stats.resyncs += 1
                     self._reset(now, "diverged")
                 else:
@@ -171,6 +174,12 @@ class OperatorStation:
             self.recogniser.restart()
             self.sender.restart()
             self.state = "working"
+
+    def _jaw_mismatch(self, fb: m.Feedback) -> bool:
+        """A remote jaw closed where the replica's is open, or the reverse (by more than 10 deg):
+        e.g. the robot still holds a ring it does not see, which the surgeon has put down."""
+        replica_jaws = scene_of_world(self.replica.world).jaws
+        return any(abs(t.jaw - float(j)) > JAW_MISMATCH_RAD for t, j in zip(fb.tools, replica_jaws))
 
     def _refusal_stands(self) -> bool:
         """A refused surgeme whose step is over and that no later surgeme of that step replaced
