@@ -284,9 +284,11 @@ def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world,
 
 
 @pytest.mark.slow
-def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_vision):
+@pytest.mark.parametrize("with_s1", [True, False])
+def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_vision, with_s1):
     """S1 is named early from where the reach was heading and may name a neighbour; S2, named
-    from where the operator's tool descends, wins: the robot grasps that ring."""
+    from where the operator's tool descends, wins: the robot grasps that ring. With no S1 at
+    all (a recogniser that missed it), S2 makes the approach itself."""
     rt, ex = _robot_on_truth(world, truth_vision)
     rings = {t.index: world.world_to_base(t.T_world_peg[:3, 3]) for t in world.truth()}
     a, b = sorted(rings)[:2]
@@ -295,7 +297,8 @@ def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_
         return m.Surgeme(seq=seq, label=label, confidence=0.9, params=m.SurgemeParams(target=tuple(rings[ring]), arm=0),
                          sent_at=0.0)
 
-    assert ex.execute(surgeme(1, m.SurgemeLabel.APPROACH_PEG, a)).status is m.Outcome.SUCCESS
+    if with_s1:
+        assert ex.execute(surgeme(1, m.SurgemeLabel.APPROACH_PEG, a)).status is m.Outcome.SUCCESS
     assert ex.execute(surgeme(2, m.SurgemeLabel.ALIGN_GRASP, b)).status is m.Outcome.SUCCESS
     assert ex.execute(surgeme(3, m.SurgemeLabel.LIFT, b)).status is m.Outcome.SUCCESS
     held = [t.index for t in world.truth() if 0 in t.held_by]
@@ -303,8 +306,10 @@ def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_
 
 
 @pytest.mark.slow
-def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vision):
-    """The same for S6/S7: S7, named from where the held ring descends, wins over S6's guess."""
+@pytest.mark.parametrize("with_s6", [True, False])
+def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vision, with_s6):
+    """The same for S6/S7: S7, named from where the held ring descends, wins over S6's guess;
+    with no S6, S7 makes the approach itself."""
     from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
     rt, ex = _robot_on_truth(world, truth_vision)
@@ -317,6 +322,8 @@ def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vis
     steps = [(m.SurgemeLabel.APPROACH_PEG, 0, at), (m.SurgemeLabel.ALIGN_GRASP, 0, at), (m.SurgemeLabel.LIFT, 0, at),
              (m.SurgemeLabel.BRING_TOGETHER, 0, at), (m.SurgemeLabel.TRANSFER, 0, at),
              (m.SurgemeLabel.APPROACH_POLE, 1, tuple(tips[a])), (m.SurgemeLabel.DROP, 1, tuple(tips[b]))]
+    if not with_s6:
+        del steps[5]
     for seq, (label, arm, target) in enumerate(steps, start=1):
         out = ex.execute(m.Surgeme(seq=seq, label=label, confidence=0.9, params=m.SurgemeParams(target=target, arm=arm),
                                    sent_at=0.0))

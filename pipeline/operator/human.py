@@ -146,8 +146,16 @@ class HumanOperator:
             self.hands = [_Hand(pos=scene.tools[k].copy(), azimuth=0.0, jaw=float(scene.jaws[k]),
                                 jaw_target=float(scene.jaws[k])) for k in range(2)]
 
-    def start(self, tool_azimuths: tuple[float, float]) -> None:
-        """Begin (or begin again after a reset) from the current view; the hands are where they are."""
+    def start(self, tool_azimuths: tuple[float, float], *, view: Scene | None = None, now: float | None = None) -> None:
+        """Begin (or begin again after a reset) from the current view; the hands are where they are.
+
+        ``view`` (with ``now``): the scene as it is now (after a reset: the replica just set to the
+        remote state); what was seen before it is forgotten, so the person plans from this view,
+        one reaction time later, not from the world as it was before the reset."""
+        if view is not None:
+            self._views.clear()
+            self._seen.clear()
+            self.see(view, self.now if now is None else now)
         for h, az in zip(self.hands, tool_azimuths):
             h.azimuth = float(az)
         self._end_segment()

@@ -161,6 +161,12 @@ class OperatorStation:
                 if worst > self.divergence_m or self._jaw_mismatch(fb):
                     self.stats.resyncs += 1
                     self._reset(now, "diverged")
+                elif not self._all_on_targets():
+                    # the surgeon stopped, yet a ring is off the target poles in the replica: they
+                    # look again (a plan made from a view of before the last reset)
+                    self._caught_up_since = None
+                    self.human.start(tuple(t.azimuth for t in self.replica.world._tools),
+                                     view=scene_of_world(self.replica.world), now=now)
                 else:
                     self.state, self.done_at = "done", now
         elif self.state == "resetting" and e.last_seq >= self.reset_seq and e.state is m.ExecutorState.IDLE:
@@ -170,10 +176,16 @@ class OperatorStation:
             if self.on_sync is not None:
                 self.on_sync(now, self._reset_reason)
             self.handled_seq = e.last_seq
-            self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
+            self.human.start(tuple(t.azimuth for t in self.replica.world._tools), view=scene_of_world(self.replica.world),
+                             now=now)
             self.recogniser.restart()
             self.sender.restart()
             self.state = "working"
+
+    def _all_on_targets(self) -> bool:
+        """As many replica rings seated on target poles as the task asks (``human.goal``: six for
+        the FLS task): its end as the surgeon sees it."""
+        return sum(t.pole in self.sender.done_poles for t in self.replica.world.truth()) >= self.human.goal
 
     def _jaw_mismatch(self, fb: m.Feedback) -> bool:
         """A remote jaw closed where the replica's is open, or the reverse (by more than 10 deg):

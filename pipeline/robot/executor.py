@@ -442,12 +442,17 @@ class Executor:
 
     def _drop(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
-        if tool not in self.plan or "pole" not in self.plan[tool]:
-            return self._refuse(s, "DROP before APPROACH_POLE", started)
         # S7 is named from where the operator's held ring descends, S6 from where its carry was
-        # heading (early, a guess): a descent onto another free pole than S6's re-plans onto it
+        # heading (early, a guess): a descent onto another free pole than S6's re-plans onto it.
+        # A DROP with no APPROACH_POLE before it (S6 refused for a pole guessed too early, or not
+        # recognised) makes the approach itself, as S2 does for S1
         target = np.asarray(s.params.target)
-        if np.linalg.norm(self._board(target)[:2] - self.plan[tool]["pole_xy"]) > self.cfg.target_match_m:
+        if "pole" not in self.plan.get(tool, {}):
+            pole = self._free_pole_at(target)
+            if pole is None:
+                return self._refuse(s, "no fresh free pole within 15 mm of the target (DROP with no APPROACH_POLE)", started)
+            self._over_pole(tool, pole)
+        elif np.linalg.norm(self._board(target)[:2] - self.plan[tool]["pole_xy"]) > self.cfg.target_match_m:
             other = self._free_pole_at(target)
             if other is not None and other.key != self.plan[tool]["pole"]:
                 self._over_pole(tool, other)
