@@ -1,8 +1,9 @@
 """Surgeme recognition scored as the loop uses it: what is sent, how early, how often right.
 
 The send rule is the operator station's (:class:`pipeline.operator.recognition.SurgemeSender`):
-a label is sent when its probability first crosses its tau (``SURGEME_THRESHOLDS``) while it
-is the most probable surgeme, and it differs from the last label sent. Per true surgeme
+a label is sent once it has been the most probable surgeme at or above its tau
+(``SURGEME_THRESHOLDS``) for ``LEARNED_SEND_HOLD`` consecutive frames (5: 0.1 s at 50 Hz; a
+one-frame flicker at a surgeme's boundary is not a send), and it differs from the last label sent. Per true surgeme
 segment ``[start, end)``:
 
 - the **sent label** is the first label sent inside it, or, when none is, the label sent last
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
+from pipeline.operator.recognition import LEARNED_SEND_HOLD
 
 N_CLASSES = 8
 
@@ -33,16 +35,20 @@ def taus() -> np.ndarray:
     return out
 
 
-def send_events(probs: np.ndarray, *, tau: np.ndarray | None = None) -> list[tuple[int, int, float]]:
-    """(frame, label, confidence) of every send for one trial's (T, 8) probabilities."""
+def send_events(probs: np.ndarray, *, tau: np.ndarray | None = None, hold: int = LEARNED_SEND_HOLD) -> list[tuple[int, int, float]]:
+    """(frame, label, confidence) of every send for one trial's (T, 8) probabilities: a label is
+    sent at the ``hold``-th consecutive frame in which it is the most probable at or above its
+    tau, if it differs from the last label sent (``hold`` = 1: the first crossing)."""
     tau = taus() if tau is None else np.asarray(tau, float)
     p = np.asarray(probs, float)
     best = p.argmax(axis=1)
     conf = p[np.arange(len(p)), best]
-    sends, last = [], None
-    for i in np.nonzero(conf >= tau[best])[0]:
+    ok = conf >= tau[best]
+    sends, last, run = [], None, 0
+    for i in range(len(p)):
+        run = (run + 1 if i and ok[i - 1] and best[i] == best[i - 1] else 1) if ok[i] else 0
         c = int(best[i])
-        if c != last:
+        if run == hold and c != last:
             sends.append((int(i), c, float(conf[i])))
             last = c
     return sends

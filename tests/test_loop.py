@@ -146,6 +146,11 @@ def test_a_learned_recognisers_sends_never_read_the_truth_and_start_afresh_after
     assert sender.update(2.0, L.ALIGN_GRASP, 0.8, seg[1], scene) is not None
     assert sent == [L.APPROACH_PEG, L.ALIGN_GRASP, L.ALIGN_GRASP]
     assert sender.sent[0].segment is None and sender.sent[0].true_label is None
+    held = SurgemeSender(send=send, by_truth=False, hold=3)                      # a label must lead 3 samples
+    held.observe(0.0, scene)
+    assert [held.update(0.1 * i, lab, 0.8, None, scene) is not None
+            for i, lab in enumerate([L.LIFT, L.LIFT, L.DROP, L.LIFT, L.LIFT, L.LIFT, L.LIFT])] == [
+                False, False, False, False, False, True, False]
 
 
 def test_the_learned_recogniser_restarts_from_a_fresh_state():

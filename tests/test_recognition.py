@@ -47,8 +47,14 @@ def test_send_rule_fires_once_per_label_change_at_the_first_crossing():
     p[6:8, 2] = 0.5          # S2 the most probable, below tau until frame 8
     p[6:8, 0] = 0.43
     p[8:, 2] = 0.93
-    sends = rm.send_events(p)
+    sends = rm.send_events(p, hold=1)
     assert [(f, c) for f, c, _ in sends] == [(3, 1), (8, 2)]
+    assert [(f, c) for f, c, _ in rm.send_events(p, hold=2)] == [(4, 1), (9, 2)]
+    flicker = p.copy()
+    flicker[5] = 0.01
+    flicker[5, 3] = 0.93                     # one frame of S3 inside S1: sent at hold 1 only
+    assert (5, 3) in [(f, c) for f, c, _ in rm.send_events(flicker, hold=1)]
+    assert [c for _, c, _ in rm.send_events(flicker, hold=2)] == [1, 2]
     t = np.arange(T) * 0.5
     segs = np.array([[1, 0, 1.0, 3.0], [2, 0, 3.0, 5.0], [3, 0, 5.0, 5.5]])
     scores = rm.score_segments(t, segs, sends)

@@ -32,7 +32,7 @@ import numpy as np
 from pipeline.link import messages as m
 from pipeline.link.session import FeedbackReceived
 from pipeline.operator.human import HumanOperator
-from pipeline.operator.recognition import SurgemeSender
+from pipeline.operator.recognition import LEARNED_SEND_HOLD, SurgemeSender
 from pipeline.operator.replica import Replica, ReplicaError
 from pipeline.operator.scene import scene_of_world
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
@@ -62,7 +62,8 @@ class OperatorStation:
     def __init__(self, replica: Replica, make_human, recogniser, *, send_surgeme, send_reset,
                  divergence_m: float = 0.005, tick_s: float = 0.02) -> None:
         self.replica, self.make_human, self.recogniser = replica, make_human, recogniser
-        self.sender = SurgemeSender(send=send_surgeme, by_truth=getattr(recogniser, "by_truth", True))
+        by_truth = getattr(recogniser, "by_truth", True)
+        self.sender = SurgemeSender(send=send_surgeme, by_truth=by_truth, hold=1 if by_truth else LEARNED_SEND_HOLD)
         self.send_reset = send_reset
         self.divergence_m, self.tick_s = divergence_m, tick_s
         self.human: HumanOperator | None = None
