@@ -59,7 +59,7 @@ def _fit_score(name: str, seed: int, train: tuple, test: tuple) -> float:
 
 
 def run(source_train, target_train, source_eval, target_eval, *, ratios=DEFAULT_RATIOS, classifiers=CLASSIFIERS,
-        seed: int = 0, frame_stride: int = 5, progress=None) -> dict:
+        seed: int = 0, frame_stride: int = 25, progress=None) -> dict:
     """The whole experiment; lists of :class:`pipeline.recognition.kinematics.LoadedTrial`.
 
     ``progress``: optional callable(done, total) per fitted classifier. Returns a JSON-able dict

@@ -88,7 +88,8 @@ def register_eval_cross_robot(eval_sub) -> None:
     p.add_argument("--ratios", default=",".join(str(r) for r in (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)),
                    help="target / source training-trial ratios of the transfer curve, comma-separated")
     p.add_argument("--classifiers", default="rf,svm,mlp", help="comma-separated: rf, svm, mlp")
-    p.add_argument("--frame-stride", type=int, default=5, help="frame-wise samples every this many frames")
+    p.add_argument("--frame-stride", type=int, default=25,
+                   help="frame-wise samples every this many frames (5 makes the SVM fits hours on 2 cores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="report folder")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier report in --out")
