@@ -85,6 +85,22 @@ def score_segments(t: np.ndarray, segments: np.ndarray, sends: list[tuple[int, i
     return out
 
 
+def recognise(rec, trials, *, baseline=None) -> tuple[list, list, list, list]:
+    """Run ``rec`` (``predict``: (T, 14) -> (T, 8)) over each trial (``x``, ``y``, ``t``,
+    ``segments``) and apply the send rule: (true labels, predicted labels, ``baseline(x)``
+    labels (empty without one), per-segment :class:`SegmentScore`), the arguments of
+    :func:`summarise`."""
+    true, pred, base, scores = [], [], [], []
+    for tr in trials:
+        probs = rec.predict(tr.x)
+        true.append(tr.y)
+        pred.append(probs.argmax(axis=1))
+        if baseline is not None:
+            base.append(baseline(tr.x))
+        scores += score_segments(tr.t, tr.segments, send_events(probs))
+    return true, pred, base, scores
+
+
 def summarise(frame_true: list[np.ndarray], frame_pred: list[np.ndarray], scores: list[SegmentScore],
               baseline_pred: list[np.ndarray] | None = None) -> dict:
     """Frame accuracy, sent-label accuracy, history fraction, latency, per surgeme and overall."""

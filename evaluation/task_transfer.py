@@ -69,12 +69,7 @@ def task_distances(source, target, *, per_task: int = 8, hz: float = 2.0, seed: 
 
 def score(rec, trials) -> dict:
     """Frame accuracy and the send rule's sent-label accuracy / history fraction on ``trials``."""
-    true, pred, scores = [], [], []
-    for tr in trials:
-        probs = rec.predict(tr.x)
-        true.append(tr.y)
-        pred.append(probs.argmax(axis=1))
-        scores += rm.score_segments(tr.t, tr.segments, rm.send_events(probs))
+    true, pred, _, scores = rm.recognise(rec, trials)
     s = rm.summarise(true, pred, scores)
     return {k: s[k] for k in ("frame_accuracy", "sent_label_accuracy", "history_fraction", "segments")}
 

@@ -206,6 +206,62 @@ def _load(prog: str, folders: list[Path]):
     return indices, trials
 
 
+def _number_list(flag: str, text: str, ok, allowed: str) -> tuple[list[float], list[str]]:
+    """``text`` as comma-separated numbers each passing ``ok``; (numbers, problems)."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values or not all(ok(v) for v in values):
+        return values, [f"{flag} must be comma-separated numbers in {allowed}, got {text!r}"]
+    return values, []
+
+
+def _name_list(flag: str, text: str, allowed: tuple) -> tuple[list[str], list[str]]:
+    """``text`` as comma-separated names from ``allowed``; (names, problems)."""
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    unknown = [v for v in names if v not in allowed]
+    if not names or unknown:
+        return names, [f"{flag}: unknown {unknown or 'none given'}; choose from {', '.join(allowed)}"]
+    return names, []
+
+
+def _load_each(prog: str, args: argparse.Namespace, keys: tuple) -> dict | None:
+    """{key: (index, trials)} of the kinematics folder in each ``args.<key>``; None (reported) if one fails."""
+    data = {}
+    for key in keys:
+        indices, trials = _load(prog, [getattr(args, key)])
+        if trials is None:
+            return None
+        data[key] = (indices[0], trials)
+    return data
+
+
+def _progress_bar(desc: str, unit: str, quiet: bool):
+    """(tqdm bar, progress(done, total) callable that moves it)."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, unit=unit, disable=quiet)
+
+    def tick(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    return bar, tick
+
+
+def _write_report(out: Path, summary: dict, report: str, plot) -> None:
+    """``out``/: the figures (``plot(out)``), report.md, and summary.json last (the folder's
+    marker: a report without it is not finished)."""
+    from common.files import atomic_write_json, atomic_write_text
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").unlink(missing_ok=True)
+    plot(out)
+    atomic_write_text(out / "report.md", report)
+    atomic_write_json(out / "summary.json", summary)
+
+
 def run_train(args: argparse.Namespace) -> int:
     prog = "asap train recogniser"
     problems = []
@@ -268,30 +324,20 @@ def run_eval(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from common.files import atomic_write_json, atomic_write_text
     from evaluation import recognition_metrics as rm
     from pipeline.recognition.model import rule_baseline
 
     overlap = sorted(set(rec.meta.get("subjects", [])) & {t.subject for t in trials})
     if overlap:
         print(f"{prog}: warning: {len(overlap)} subjects were also trained on: {overlap[:3]}...", file=sys.stderr)
-    true, pred, base, scores = [], [], [], []
     t0 = time.perf_counter()
-    for tr in trials:
-        probs = rec.predict(tr.x)
-        true.append(tr.y)
-        pred.append(probs.argmax(axis=1))
-        base.append(rule_baseline(tr.x))
-        scores += rm.score_segments(tr.t, tr.segments, rm.send_events(probs))
+    true, pred, base, scores = rm.recognise(rec, trials, baseline=rule_baseline)
     infer_ms = 1000 * (time.perf_counter() - t0) / max(sum(len(t.y) for t in trials), 1)
     summary = rm.summarise(true, pred, scores, baseline_pred=base)
     summary.update({"trials": len(trials), "subjects": len({t.subject for t in trials}), "weights": str(args.weights),
                     "data": str(args.data), "data_seed": indices[0].get("seed"), "split": indices[0].get("split"),
                     "inference_ms_per_frame_batch": infer_ms, "command": _command(),
                     "recogniser": {k: rec.meta.get(k) for k in ("command", "config", "train_s", "train_trials")}})
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").unlink(missing_ok=True)
-    rm.plot_confusion(np.array(summary["confusion_sent"]), args.out / "confusion.png")
     lines = ["# asap eval recognition", "", f"Command: `{summary['command']}`", "",
              f"- {summary['trials']} trials of {summary['subjects']} subjects ({summary['split']} split, "
              f"seed {summary['data_seed']}), {summary['segments']} surgemes, {summary['frames']} frames",
@@ -307,8 +353,8 @@ def run_eval(args: argparse.Namespace) -> int:
         hf = "-" if v["history_fraction"] is None else f"{v['history_fraction']:.2f}"
         fa = "-" if v["frame_accuracy"] is None else f"{v['frame_accuracy']:.3f}"
         lines.append(f"| {k} | {v['segments']} | {v['sent_label_accuracy']:.3f} | {hf} | {fa} |")
-    atomic_write_text(args.out / "report.md", "\n".join(lines) + "\n\n![confusion](confusion.png)\n")
-    atomic_write_json(args.out / "summary.json", summary)
+    _write_report(args.out, summary, "\n".join(lines) + "\n\n![confusion](confusion.png)\n",
+                  lambda out: rm.plot_confusion(np.array(summary["confusion_sent"]), out / "confusion.png"))
     print(f"{prog}: sent-label accuracy {summary['sent_label_accuracy']:.3f}, history {summary['history_fraction']:.3f}, "
           f"latency {summary['send_latency_s'] or float('nan'):.2f} s, frame accuracy {summary['frame_accuracy']:.3f} "
           f"(baseline {summary['baseline_frame_accuracy']:.3f}); wrote {args.out}/summary.json")
@@ -321,17 +367,9 @@ def run_eval_cross_robot(args: argparse.Namespace) -> int:
     prog = "asap eval cross-robot"
     from pipeline.recognition.fft_features import CLASSIFIERS
 
-    problems = []
-    try:
-        ratios = [float(r) for r in args.ratios.split(",") if r.strip()]
-    except ValueError:
-        ratios = []
-    if not ratios or any(not 0.0 <= r <= 10.0 for r in ratios):
-        problems.append(f"--ratios must be comma-separated numbers in [0, 10], got {args.ratios!r}")
-    classifiers = [c.strip() for c in args.classifiers.split(",") if c.strip()]
-    unknown = [c for c in classifiers if c not in CLASSIFIERS]
-    if not classifiers or unknown:
-        problems.append(f"--classifiers: unknown {unknown or 'none given'}; choose from {', '.join(CLASSIFIERS)}")
+    ratios, problems = _number_list("--ratios", args.ratios, lambda r: 0.0 <= r <= 10.0, "[0, 10]")
+    classifiers, bad_names = _name_list("--classifiers", args.classifiers, CLASSIFIERS)
+    problems += bad_names
     if not 1 <= args.frame_stride <= 1000:
         problems.append(f"--frame-stride must be in 1..1000, got {args.frame_stride}")
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="cross-robot report")
@@ -339,12 +377,9 @@ def run_eval_cross_robot(args: argparse.Namespace) -> int:
         problems.append(bad)
     if problems:
         return _fail(prog, problems)
-    data = {}
-    for key in ("source_train", "target_train", "source_eval", "target_eval"):
-        indices, trials = _load(prog, [getattr(args, key)])
-        if trials is None:
-            return 2
-        data[key] = (indices[0], trials)
+    data = _load_each(prog, args, ("source_train", "target_train", "source_eval", "target_eval"))
+    if data is None:
+        return 2
     want = {"source_train": "tool", "source_eval": "tool", "target_train": "arm6", "target_eval": "arm6"}
     wrong = [f"--{k.replace('_', '-')} {getattr(args, k)} holds {data[k][0].get('robot', 'tool')!r} kinematics, expected {r!r}"
              for k, r in want.items() if data[k][0].get("robot", "tool") != r]
@@ -353,17 +388,9 @@ def run_eval_cross_robot(args: argparse.Namespace) -> int:
     shared = {t.subject for t in data["source_train"][1]} & {t.subject for t in data["target_eval"][1]}
     if shared:
         return _fail(prog, [f"{len(shared)} evaluation subjects are also training subjects: {sorted(shared)[:3]}"])
-    from tqdm import tqdm
-
-    from common.files import atomic_write_json, atomic_write_text
     from evaluation import cross_robot
 
-    bar = tqdm(desc="classifiers", unit="fit", disable=args.quiet)
-
-    def tick(done, total):
-        bar.total = total
-        bar.update(done - bar.n)
-
+    bar, tick = _progress_bar("classifiers", "fit", args.quiet)
     try:
         result = cross_robot.run(data["source_train"][1], data["target_train"][1], data["source_eval"][1],
                                  data["target_eval"][1], ratios=ratios, classifiers=classifiers, seed=args.seed,
@@ -373,11 +400,8 @@ def run_eval_cross_robot(args: argparse.Namespace) -> int:
         return _fail(prog, [str(exc)])
     bar.close()
     result.update({"command": _command(), "data": {k: str(getattr(args, k)) for k in want}})
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").unlink(missing_ok=True)
-    cross_robot.plot_curves(result, args.out / "cross_robot.png")
-    atomic_write_text(args.out / "report.md", "\n".join(cross_robot.report_lines(result, result["command"])) + "\n")
-    atomic_write_json(args.out / "summary.json", result)
+    _write_report(args.out, result, "\n".join(cross_robot.report_lines(result, result["command"])) + "\n",
+                  lambda out: cross_robot.plot_curves(result, out / "cross_robot.png"))
     seg = result["modes"]["segment"]
     best = max(seg["source->source"], key=seg["source->source"].get)
     curve = " ".join(f"{p['ratio']:.2f}:{p['accuracy']:.3f}" for p in seg["curve"][best])
@@ -390,17 +414,9 @@ def run_eval_task_transfer(args: argparse.Namespace) -> int:
     prog = "asap eval task-transfer"
     from evaluation import task_transfer
 
-    problems = []
-    try:
-        fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
-    except ValueError:
-        fractions = []
-    if not fractions or any(not 0.0 < f <= 1.0 for f in fractions):
-        problems.append(f"--fractions must be comma-separated numbers in (0, 1], got {args.fractions!r}")
-    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    unknown = [m for m in modes if m not in task_transfer.MODES]
-    if not modes or unknown:
-        problems.append(f"--modes: unknown {unknown or 'none given'}; choose from {', '.join(task_transfer.MODES)}")
+    fractions, problems = _number_list("--fractions", args.fractions, lambda f: 0.0 < f <= 1.0, "(0, 1]")
+    modes, bad_names = _name_list("--modes", args.modes, task_transfer.MODES)
+    problems += bad_names
     if args.epochs < 1 or args.steps_per_epoch < 1:
         problems.append(f"--epochs and --steps-per-epoch must be >= 1, got {args.epochs} and {args.steps_per_epoch}")
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="task-transfer report")
@@ -414,12 +430,9 @@ def run_eval_task_transfer(args: argparse.Namespace) -> int:
         source_rec = Recogniser.load(args.source_weights)
     except (OSError, ValueError) as exc:
         return _fail(prog, [f"--source-weights: {exc}"])
-    data = {}
-    for key in ("source", "target_train", "target_eval"):
-        indices, trials = _load(prog, [getattr(args, key)])
-        if trials is None:
-            return 2
-        data[key] = (indices[0], trials)
+    data = _load_each(prog, args, ("source", "target_train", "target_eval"))
+    if data is None:
+        return 2
     tasks = {k: data[k][0].get("task", "peg") for k in data}
     if tasks["target_train"] != tasks["target_eval"]:
         return _fail(prog, [f"--target-train is task {tasks['target_train']!r} but --target-eval is {tasks['target_eval']!r}"])
@@ -428,17 +441,8 @@ def run_eval_task_transfer(args: argparse.Namespace) -> int:
     shared = {t.subject for t in data["target_train"][1]} & {t.subject for t in data["target_eval"][1]}
     if shared:
         return _fail(prog, [f"{len(shared)} target evaluation subjects are also target training subjects"])
-    from tqdm import tqdm
-
-    from common.files import atomic_write_json, atomic_write_text
-
     config = TrainConfig(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch, seed=args.seed, threads=args.threads)
-    bar = tqdm(desc="models", unit="model", disable=args.quiet)
-
-    def tick(done, total):
-        bar.total = total
-        bar.update(done - bar.n)
-
+    bar, tick = _progress_bar("models", "model", args.quiet)
     result = task_transfer.run(source_rec, data["target_train"][1], data["target_eval"][1], fractions=fractions,
                                modes=modes, config=config, progress=tick)
     bar.close()
@@ -447,11 +451,8 @@ def run_eval_task_transfer(args: argparse.Namespace) -> int:
                    "steps": args.epochs * args.steps_per_epoch, "seed": args.seed,
                    "source_weights": str(args.source_weights),
                    "data": {k: str(getattr(args, k)) for k in ("source", "target_train", "target_eval")}})
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").unlink(missing_ok=True)
-    task_transfer.plot_curves(result, args.out / "task_transfer.png")
-    atomic_write_text(args.out / "report.md", "\n".join(task_transfer.report_lines(result, result["command"])) + "\n")
-    atomic_write_json(args.out / "summary.json", result)
+    _write_report(args.out, result, "\n".join(task_transfer.report_lines(result, result["command"])) + "\n",
+                  lambda out: task_transfer.plot_curves(result, out / "task_transfer.png"))
     first = {m: pts[0]["sent_label_accuracy"] for m, pts in result["curve"].items()}
     print(f"{prog}: at {result['curve'][modes[0]][0]['fraction']:.2f} of the target data, sent-label accuracy "
           + ", ".join(f"{m} {a:.3f}" for m, a in first.items()) + f"; wrote {args.out}/summary.json")

@@ -123,8 +123,7 @@ class OperatorStation:
         targets = RIGHT_POLES if left >= len(seated) - left else LEFT_POLES
         self.sender.done_poles = tuple(targets)
         self.human = self.make_human(targets)
-        self.human.see(scene_of_world(self.replica.world), now)
-        self.human.start(tuple(t.azimuth for t in self.replica.world._tools))
+        self._start_human(now)
         self.state = "working"
         self.stats.syncs.append((now, "first", 0.0))
         if self.on_sync is not None:
@@ -166,8 +165,7 @@ class OperatorStation:
                     # the surgeon stopped, yet a ring is off the target poles in the replica: they
                     # look again (a plan made from a view of before the last reset)
                     self._caught_up_since = None
-                    self.human.start(tuple(t.azimuth for t in self.replica.world._tools),
-                                     view=scene_of_world(self.replica.world), now=now)
+                    self._start_human(now)
                 else:
                     self.state, self.done_at = "done", now
         elif self.state == "resetting" and e.last_seq >= self.reset_seq and e.state is m.ExecutorState.IDLE:
@@ -177,11 +175,15 @@ class OperatorStation:
             if self.on_sync is not None:
                 self.on_sync(now, self._reset_reason)
             self.handled_seq = e.last_seq
-            self.human.start(tuple(t.azimuth for t in self.replica.world._tools), view=scene_of_world(self.replica.world),
-                             now=now)
+            self._start_human(now)
             self.recogniser.restart()
             self.sender.restart()
             self.state = "working"
+
+    def _start_human(self, now: float) -> None:
+        """The surgeon (re)starts from the replica as it is now, forgetting earlier views."""
+        self.human.start(tuple(t.azimuth for t in self.replica.world._tools), view=scene_of_world(self.replica.world),
+                         now=now)
 
     def _all_on_targets(self) -> bool:
         """As many replica rings seated on target poles as the task asks (``human.goal``: six for

@@ -193,14 +193,13 @@ def realise(x: np.ndarray, tick_s: float) -> np.ndarray:
 
 
 def _realise_file(job: tuple) -> str:
+    from pipeline.recognition.kinematics import save_npz
+
     src_file, out_file, tick_s = job
     with np.load(src_file) as z:
         fields = {k: z[k] for k in z.files}
     fields["x"] = realise(fields["x"], tick_s)
-    out_file.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_file.with_name(f".{out_file.stem}.tmp.npz")
-    np.savez_compressed(tmp, **fields)
-    tmp.replace(out_file)
+    save_npz(out_file, **fields)
     return out_file.name
 
 
@@ -216,28 +215,14 @@ def realise_dataset(src, out, *, workers: int = 1, progress=None) -> dict:
     import json
     from pathlib import Path
 
-    from pipeline.recognition.kinematics import KinematicsDatasetError, load_index, write_index
+    from pipeline.recognition.kinematics import KinematicsDatasetError, load_index, map_jobs, write_index
 
     src, out = Path(src), Path(out)
     index = load_index(src)
     if index.get("robot", "tool") != "tool":
         raise KinematicsDatasetError(f"{src} holds robot {index['robot']!r} kinematics; replay the first robot's")
     jobs = [(src / e["file"], out / e["file"], float(index["tick_s"])) for e in index["trials"]]
-    done = 0
-    if workers <= 1:
-        for job in jobs:
-            _realise_file(job)
-            done += 1
-            if progress is not None:
-                progress(done, len(jobs))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for _ in pool.imap(_realise_file, jobs):
-                done += 1
-                if progress is not None:
-                    progress(done, len(jobs))
+    map_jobs(_realise_file, jobs, workers=workers, progress=progress)
     meta = {k: v for k, v in index.items() if k not in ("format", "features", "labels", "tick_s", "trials")}
     meta.update(robot=ROBOT, source=str(src), robot_model=json.loads(json.dumps({
         "joint_speed_rad_s": JOINT_SPEED, "joint_accel_rad_s2": JOINT_ACCEL, "mounts": MOUNTS})))

@@ -120,13 +120,9 @@ def trial_seed(seed: int, split: str, subject: int, trial: int) -> int:
 
 def write_trial(folder: Path, name: str, trial: KinematicsTrial) -> None:
     """``folder/trials/name.npz`` (written under a temporary name, then renamed)."""
-    d = Path(folder) / "trials"
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{name}.tmp.npz"
-    np.savez_compressed(tmp, t=trial.t, x=trial.x, y=trial.y, seed=np.int64(trial.seed),
-                        subject=np.array(json.dumps(trial.subject.to_dict())),
-                        segments=np.array(trial.segments, dtype=np.float64).reshape(-1, 4))
-    tmp.replace(d / f"{name}.npz")
+    save_npz(Path(folder) / "trials" / f"{name}.npz", t=trial.t, x=trial.x, y=trial.y, seed=np.int64(trial.seed),
+             subject=np.array(json.dumps(trial.subject.to_dict())),
+             segments=np.array(trial.segments, dtype=np.float64).reshape(-1, 4))
 
 
 def write_index(folder: Path, entries: list[dict], meta: dict) -> None:
@@ -197,6 +193,38 @@ def load_dataset(folder: Path) -> tuple[dict, list[LoadedTrial]]:
     return index, trials
 
 
+def map_jobs(fn, jobs: list, *, workers: int = 1, progress=None) -> list:
+    """``[fn(job) for job in jobs]`` in order, in ``workers`` spawned processes when > 1;
+    ``progress(done, total)`` after each job."""
+    out: list = []
+    if workers <= 1:
+        results = map(fn, jobs)
+    else:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(workers)
+        results = pool.imap(fn, jobs)
+    try:
+        for r in results:
+            out.append(r)
+            if progress is not None:
+                progress(len(out), len(jobs))
+    finally:
+        if workers > 1:
+            pool.terminate()
+            pool.join()
+    return out
+
+
+def save_npz(path: Path, **fields) -> None:
+    """``fields`` into the compressed ``path`` (.npz), written under a temporary name, then renamed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez_compressed(tmp, **fields)
+    tmp.replace(path)
+
+
 def _record_and_write(job: tuple) -> dict:
     out, seed, split, s, k, cap_s, robot, task = job
     subject = draw_subject(seed, s, split)
@@ -229,20 +257,7 @@ def generate_dataset(out: Path, *, subjects: int, trials: int, split: str, seed:
     if task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, got {task!r}")
     jobs = [(Path(out), int(seed), split, s, k, float(cap_s), robot, task) for s in range(subjects) for k in range(trials)]
-    entries: list[dict] = []
-    if workers <= 1:
-        for job in jobs:
-            entries.append(_record_and_write(job))
-            if progress is not None:
-                progress(len(entries), len(jobs))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for e in pool.imap(_record_and_write, jobs):
-                entries.append(e)
-                if progress is not None:
-                    progress(len(entries), len(jobs))
+    entries = map_jobs(_record_and_write, jobs, workers=workers, progress=progress)
     meta = {"task": task, "robot": robot, "seed": int(seed), "split": split, "subjects": int(subjects),
             "trials_per_subject": int(trials), "cap_s": float(cap_s)}
     write_index(out, entries, meta)
