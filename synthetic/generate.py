@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import math
-import multiprocessing
 import os
 import platform
 import shutil
@@ -27,6 +26,7 @@ import numpy as np
 from common.config import to_dict
 from common.dataset_format import FORMAT_NAME, FORMAT_VERSION, SPLITS, dataset_problem
 from common.files import atomic_write_json, output_folder_problem, remove_stale_partials
+from common.parallel import BACKENDS, run_tasks
 from synthetic.config import CATEGORIES, GeneratorConfig
 from synthetic.dataset import FrameRecord, make_dirs, write_coco, write_data_yaml, write_frame, write_mot
 from synthetic.randomization import FRAME, SEQUENCE, SPLIT, unit_rng
@@ -53,7 +53,9 @@ class GenerateRequest:
     split: str | None = None                       # every frame in this split; None = by ratio
     sequence: bool = False
     sequences: int = 1
-    workers: int = 1
+    workers: int = 1                               # local processes, or Ray CPUs when starting a local Ray
+    backend: str = "local"                         # "local" or "ray" (common.parallel)
+    ray_address: str | None = None                 # a running Ray cluster (shared filesystem for out)
     preview: bool = False
     overwrite: bool = False
     progress: bool = True
@@ -108,6 +110,10 @@ def validate(req: GenerateRequest) -> None:
         raise GenerateError(f"turbulence range is reversed: {lo:g}..{hi:g}")
     if req.workers < 1:
         raise GenerateError(f"--workers must be at least 1, got {req.workers}")
+    if req.backend not in BACKENDS:
+        raise GenerateError(f"--backend must be one of {', '.join(BACKENDS)}, got {req.backend!r}")
+    if req.ray_address and req.backend != "ray":
+        raise GenerateError("--ray-address needs --backend ray")
     if req.split is not None and req.split not in SPLITS:
         raise GenerateError(f"--split must be one of {', '.join(SPLITS)}, got {req.split!r}")
     if req.seed < 0:
@@ -247,12 +253,6 @@ def render_shard(shard: Shard) -> list[FrameRecord]:
     return records
 
 
-def _init_worker() -> None:
-    """Pool initializer: one llvmpipe raster thread per worker, since the workers already fill
-    the cores (measured: 1.6x instead of 1.4x speed-up on 2 cores). Set before any GL start."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-
-
 def check_gl() -> None:
     """Fail early, in the parent, if no headless GL backend works (GLBackendError)."""
     from synthetic.gl import make_gl_context
@@ -349,18 +349,14 @@ def generate(req: GenerateRequest) -> dict:
         shards = plan_shards(req, tmp, units)
         total = len(units) * (req.frames if req.sequence else 1)
         records: list[FrameRecord] = []
+        # one worker in this process keeps llvmpipe's own threads; worker processes get one each
+        # (measured: 1.6x instead of 1.4x speed-up on 2 cores), as does a Ray task (1 CPU)
+        serial = req.backend == "local" and (req.workers == 1 or len(shards) == 1)
         with tqdm(total=total, unit="frame", desc="generate", disable=not req.progress) as bar:
-            if req.workers == 1:
-                for shard in shards:
-                    got = render_shard(shard)
-                    records += got
-                    bar.update(len(got))
-            else:
-                ctx = multiprocessing.get_context("spawn")
-                with ctx.Pool(min(req.workers, len(shards)), initializer=_init_worker) as pool:
-                    for got in pool.imap_unordered(render_shard, shards):
-                        records += got
-                        bar.update(len(got))
+            for _, got in run_tasks(render_shard, shards, backend=req.backend, workers=min(req.workers, len(shards)),
+                                    ray_address=req.ray_address, threads=None if serial else 1):
+                records += got
+                bar.update(len(got))
         meta = assemble(req, tmp, records)
         _publish(tmp, out)
         return meta

@@ -192,6 +192,57 @@ def test_sender_names_a_ring_still_to_move_not_one_already_transferred(world):
     assert named(tuple(target)) not in (("peg", 0), None) and named(tuple(target))[0] == "peg"
 
 
+def test_a_carry_is_aimed_at_a_free_target_pole_even_from_beside_an_emptied_start_pole(world):
+    import dataclasses
+
+    from pipeline.operator.scene import scene_of_world
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    start = sorted({p.pole for p in scene.pegs if p.pole >= 0})
+    targets = tuple(k for k in range(len(scene.pole_tips)) if k not in start)
+    ring = scene.pegs[0]
+    # tool 1 holds ring 0 right above its own (now free) start pole, not moving yet: the pole
+    # nearest the carry's start is a start-group one
+    above = scene.pole_tips[ring.pole] + scene.up * 0.03
+    held = dataclasses.replace(ring, held_by=(1,), pole=-1, centre=above)
+    tools = scene.tools.copy()
+    tools[1] = above
+    carrying = dataclasses.replace(scene, pegs=(held, *scene.pegs[1:]), tools=tools)
+    for done, want in (((), ring.pole), (targets, None)):
+        sender = SurgemeSender(send=None, done_poles=done)
+        sender.observe(0.0, carrying)
+        arm, _, (kind, pole) = sender.params(m.SurgemeLabel.APPROACH_POLE, carrying)
+        assert arm == 1 and kind == "pole"
+        if want is not None:
+            assert pole == want                         # no task rule: the nearest free pole
+        else:
+            assert pole in targets                      # the task's rule: a target pole
+
+
+def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
+    import dataclasses
+
+    from pipeline.operator.human import HumanOperator
+    from pipeline.operator.scene import scene_of_world
+    from pipeline.operator.subjects import draw_subject
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    start = {p.pole for p in scene.pegs}
+    targets = tuple(k for k in range(len(scene.pole_tips)) if k not in start)
+    h = HumanOperator(draw_subject(0, 0, "eval"), np.random.default_rng(0), targets)
+    first, _ = h._plan(scene)
+    ring = scene.peg(first)
+    h.refused_at.append(tuple(ring.centre[:2]))                 # the robot would not take it
+    assert h._plan(scene)[0] != first                           # another ring first
+    alone = dataclasses.replace(scene, pegs=(ring,))            # only that ring left to move
+    assert h._plan(alone)[0] == first and not h.gave_up         # tried again, while refusals are few
+    h.refused_at += [tuple(ring.centre[:2])] * (h.cfg.give_up_refusals - 1)
+    assert h._plan(alone) is None and h.gave_up                 # then left where it is: the task ends
+    assert h._plan(scene)[0] != first and not h.gave_up
+
+
 def test_a_drop_sent_after_the_release_names_the_tool_that_held_the_ring(world):
     import dataclasses
 

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from pipeline.cli import recognition
+from pipeline.cli.backend import add_backend_arguments, backend_problems
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -50,6 +51,7 @@ def register(sub) -> None:
                    help="render pick-and-place sequences (with MOTChallenge gt.txt) instead of independent frames")
     p.add_argument("--sequences", type=int, default=1, help="number of sequences with --sequence")
     p.add_argument("--workers", type=int, default=1, help="worker processes (output bytes do not depend on it)")
+    add_backend_arguments(p, what="shards of frames")
     p.add_argument("--preview", action="store_true", help="write preview.png, a contact sheet to look at")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     p.add_argument("--config", type=Path, default=None, help="generator YAML (default synthetic/peg.yaml); keys left out keep the built-in defaults")
@@ -62,20 +64,28 @@ def run(args: argparse.Namespace) -> int:
     from common.config import ConfigError, load_yaml
     from synthetic.config import DEFAULT_CONFIG, GeneratorConfig
     from synthetic.generate import GenerateError, GenerateRequest, generate
+    from common.parallel import BackendUnavailable, TaskFailed
     from synthetic.gl import GLBackendError
 
+    problems = backend_problems(args)
+    if problems:
+        print(f"asap generate: error: {problems[0]}", file=sys.stderr)
+        return 2
     try:
         config = load_yaml(GeneratorConfig, args.config or DEFAULT_CONFIG)
         req = GenerateRequest(out=args.out, frames=args.frames, seed=args.seed, turbulence=args.turbulence,
                               size=args.size, split=args.split, sequence=args.sequence,
-                              sequences=args.sequences, workers=args.workers, preview=args.preview,
-                              overwrite=args.overwrite, progress=not args.quiet, config=config)
+                              sequences=args.sequences, workers=args.workers, backend=args.backend,
+                              ray_address=args.ray_address, preview=args.preview, overwrite=args.overwrite, progress=not args.quiet, config=config)
         meta = generate(req)
-    except (GenerateError, ConfigError, GLBackendError) as exc:
+    except (GenerateError, ConfigError, GLBackendError, BackendUnavailable) as exc:
         print(f"asap generate: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # e.g. the disk filled up; the partial folder was removed
         print(f"asap generate: error while writing: {exc}", file=sys.stderr)
+        return 1
+    except TaskFailed as exc:  # a worker's shard failed for good; the partial folder was removed
+        print(f"asap generate: error: {exc} (nothing was written to {args.out})", file=sys.stderr)
         return 1
     splits = ", ".join(f"{k} {v['images']}" for k, v in meta["splits"].items())
     print(f"wrote {meta['frames']} frames to {args.out} ({splits}); seed {meta['seed']}")

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from common.files import output_folder_problem
+from pipeline.cli.backend import add_backend_arguments, backend_problems
 
 DELAYS = "0,0.25,0.5,1,5"
 
@@ -62,6 +63,7 @@ def register_eval(esub: argparse._SubParsersAction) -> None:
     e.add_argument("--modes", default="asap,teleop", help="modes, comma-separated (asap, teleop)")
     e.add_argument("--trials", type=int, default=20, help="trials per mode and delay")
     e.add_argument("--workers", type=int, default=1, help="worker processes (each loads the vision models)")
+    add_backend_arguments(e, what="trials")
     e.add_argument("--out", type=Path, default=Path("out/eval_loop"), help="output folder")
     e.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
                    help="run no trials: combine finished sweeps (their trials.jsonl; same turbulence, recogniser "
@@ -219,6 +221,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
     if not 1 <= args.workers <= 64:
         problems.append(f"--workers must be in 1..64, got {args.workers}")
     problems += _recogniser_weights_problems(args)
+    problems += backend_problems(args)
     tasks = []
     if not problems:
         try:
@@ -235,6 +238,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from common.parallel import BackendUnavailable, TaskFailed
     from pipeline.loop.sweep import run_sweep
     from synthetic.gl import GLBackendError
     from vision.detector import WeightsError
@@ -253,10 +257,14 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     try:
         results = run_sweep(tasks, workers=args.workers, perception="truth" if args.truth_poses else "vision",
-                            on_result=on_result)
-    except (WeightsError, GLBackendError) as exc:
+                            on_result=on_result, backend=args.backend, ray_address=args.ray_address)
+    except (WeightsError, GLBackendError, BackendUnavailable) as exc:
         bar.close()
         return _fail(prog, [str(exc)])
+    except TaskFailed as exc:
+        bar.close()
+        print(f"{prog}: error: {exc}; the trials that finished are in {partial} (no summary written)", file=sys.stderr)
+        return 1
     bar.close()
     import mujoco
     import torch

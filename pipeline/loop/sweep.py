@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 from dataclasses import replace
 
+from common.parallel import run_tasks
 from pipeline.loop.trial import LoopConfig
 
 _WORKER: dict = {}
@@ -56,10 +57,7 @@ def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, 
     return (out, art) if want_artefacts else out
 
 
-def _init(perception: str, threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
+def _init(perception: str) -> None:
     _WORKER["world"], _WORKER["vision"] = _load(perception)
 
 
@@ -72,27 +70,17 @@ def sweep_tasks(base: LoopConfig, *, modes, delays, trials: int, seed: int) -> l
     return [(replace(base, mode=mode, delay_s=float(d)), seed, k) for d in delays for mode in modes for k in range(trials)]
 
 
-def run_sweep(tasks, *, workers: int = 1, perception: str = "vision", on_result=None) -> list[dict]:
-    """Every task ``(cfg, seed, trial)``; results in task order. ``on_result(i, result)`` as each ends."""
+def run_sweep(tasks, *, workers: int = 1, perception: str = "vision", on_result=None, backend: str = "local",
+              ray_address: str | None = None) -> list[dict]:
+    """Every task ``(cfg, seed, trial)``; results in task order. ``on_result(i, result)`` as each ends.
+
+    ``backend``: ``local`` (``workers`` processes, each with its world and vision) or ``ray``
+    (one Ray task per trial, 1 CPU and one torch thread each; see :mod:`common.parallel`)."""
     results: list[dict | None] = [None] * len(tasks)
-    if workers <= 1:
-        _init(perception, max(1, os.cpu_count() or 1))
-        for i, t in enumerate(tasks):
-            results[i] = _task(t)
-            if on_result is not None:
-                on_result(i, results[i])
-        return results
-    import multiprocessing as mp
-
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(perception, threads)) as pool:
-        for i, r in pool.imap_unordered(_indexed, list(enumerate(tasks))):
-            results[i] = r
-            if on_result is not None:
-                on_result(i, r)
+    threads = 1 if backend == "ray" else (None if workers <= 1 else max(1, (os.cpu_count() or 1) // workers))
+    for i, r in run_tasks(_task, tasks, backend=backend, workers=workers, ray_address=ray_address,
+                          initializer=_init, initargs=(perception,), threads=threads):
+        results[i] = r
+        if on_result is not None:
+            on_result(i, r)
     return results
-
-
-def _indexed(item):
-    i, t = item
-    return i, _task(t)

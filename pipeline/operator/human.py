@@ -66,6 +66,8 @@ class HumanConfig:
     grasp_width: float = 0.003        # m: the jaws must land on the wall (6 mm wide) with margin
     drop_width: float = 0.002         # m: the ring over the pole (1.5-1.8 mm radial clearance)
     max_tries: int = 3                # grasps / drops a person attempts before re-planning
+    refused_m: float = 0.015          # a ring this near (x-y) a spot where the robot refused a grasp is that ring
+    give_up_refusals: int = 3         # a ring the robot refused this often is left where it is
     give_up_s: float = 60.0           # a look that never comes (a frozen view) ends the step
 
 
@@ -132,6 +134,8 @@ class HumanOperator:
         self.stats = HumanStats()
         self.kinematics: list[tuple] = []    # (t, x0, y0, z0, az0, jaw0, x1, y1, z1, az1, jaw1, label)
         self.done = False
+        self.gave_up = False             # the task ended with rings left that the robot would not take
+        self.refused_at: list = []       # (x, y) where the robot refused a grasp, once per refusal (station)
         self.waiting = False             # paused by its station (a reset in progress)
         self.first_motion: float | None = None
         self._transfers = 0
@@ -160,7 +164,7 @@ class HumanOperator:
             h.azimuth = float(az)
         self._end_segment()
         self._script = self._task()
-        self.done, self.waiting = False, False
+        self.done, self.waiting, self.gave_up = False, False, False
 
     def pause(self) -> None:
         """Stop whatever the person is doing (its station resets the replica); hands stay put."""
@@ -386,13 +390,23 @@ class HumanOperator:
         return ring_grip(p.centre, p.R, p.shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth)
 
     # ---------------------------------------------------------------------------- the task
+    def refusals(self, peg) -> int:
+        """How often the robot refused to grasp the ring ``peg`` is (by where it lies)."""
+        return sum(float(np.linalg.norm(peg.centre[:2] - np.asarray(xy))) < self.cfg.refused_m for xy in self.refused_at)
+
     def _plan(self, v: Scene):
+        # a ring the robot has refused to grasp (it cannot see it at rest: fallen against a pole,
+        # tilted) is left for last, and left alone after give_up_refusals, as an FLS trainee
+        # leaves a ring dropped out of reach: trying it again and again only repeats the refusal
+        self.gave_up = False
         todo = [p for p in v.pegs if p.pole not in self.targets]
+        reachable = [p for p in todo if self.refusals(p) < self.cfg.give_up_refusals]
         free = [k for k in self.targets if v.free_pole(k)]
-        if not todo or not free or len(v.pegs) - len(todo) >= self.goal:
+        if not reachable or not free or len(v.pegs) - len(todo) >= self.goal:
+            self.gave_up = bool(free) and len(reachable) < len(todo) and len(v.pegs) - len(todo) < self.goal
             return None
         hand = self.subject.hand
-        peg = min(todo, key=lambda p: float(np.linalg.norm(p.centre - v.tools[hand])))
+        peg = min(reachable, key=lambda p: (self.refusals(p), float(np.linalg.norm(p.centre - v.tools[hand]))))
         placer = 1 - hand if self.handover else hand
         pole = min(free, key=lambda k: float(np.linalg.norm(v.pole_tips[k] - v.tools[placer])))
         return peg.index, pole

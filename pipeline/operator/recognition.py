@@ -25,8 +25,10 @@ model's intention: the arm that is moving or holding, and the object the motion 
 (the ring or free pole nearest where the movement will end, extrapolated from how far it has
 come: a minimum-jerk reach is half done at its peak speed) or the one the tool holds. A ring
 already seated on a target pole is done and is not named for a grasp while another ring is
-left (the task's rule, known to the station: ``SurgemeSender.done_poles``); early in a reach
-that starts beside the target poles, the nearest ring is otherwise one of those.
+left, and a ring is carried only to a free pole of that group (the task's rule, known to the
+station: ``SurgemeSender.done_poles``); early in a reach that starts beside the target poles,
+the nearest ring is otherwise one of those, and early in a carry from the board's centre, the
+nearest free pole one of the start group's.
 """
 
 from __future__ import annotations
@@ -288,6 +290,11 @@ class SurgemeSender:
             held = scene.peg(self._last_held[arm])
         origin = held.centre if held is not None else scene.tools[arm]
         free = [k for k in range(len(scene.pole_tips)) if scene.free_pole(k, ignore=held.index if held else None)]
+        # rings go to the target group (the task's rule): a free pole of the start group, emptied
+        # by an earlier pick, is never where a ring is carried, however near the tool is to it as
+        # an early send's movement begins (seen: a learned recogniser's S6 sent as the holder
+        # starts from the board's centre named start-group pole 1 four times in one trial)
+        free = [k for k in free if k in self.done_poles] or free
         pts = scene.pole_tips[free]
         aim = self._landing(arm, origin) if label is L.APPROACH_POLE else origin
         i = int(np.argmin(np.linalg.norm(pts[:, :2] - aim[:2], axis=1)))

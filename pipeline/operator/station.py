@@ -146,7 +146,10 @@ class OperatorStation:
                 return
             if e.last_outcome is m.Outcome.REFUSED and e.last_seq > self.handled_seq:
                 self._refused.add(e.last_seq)
-            if self._refusal_stands():
+            refused = self._refusal_stands()
+            if refused is not None:
+                if refused.label in (m.SurgemeLabel.APPROACH_PEG, m.SurgemeLabel.ALIGN_GRASP):
+                    self.human.refused_at.append(tuple(float(v) for v in refused.target[:2]))
                 self.stats.error_recoveries += 1
                 self._reset(now, "error")
                 return
@@ -161,7 +164,7 @@ class OperatorStation:
                 if worst > self.divergence_m or self._jaw_mismatch(fb):
                     self.stats.resyncs += 1
                     self._reset(now, "diverged")
-                elif not self._all_on_targets():
+                elif not self._all_on_targets() and not self.human.gave_up:
                     # the surgeon stopped, yet a ring is off the target poles in the replica: they
                     # look again (a plan made from a view of before the last reset)
                     self._caught_up_since = None
@@ -196,11 +199,13 @@ class OperatorStation:
         replica_jaws = scene_of_world(self.replica.world).jaws
         return any(abs(t.jaw - float(j)) > JAW_MISMATCH_RAD for t, j in zip(fb.tools, replica_jaws))
 
-    def _refusal_stands(self) -> bool:
-        """A refused surgeme whose step is over and that no later surgeme of that step replaced
-        (a corrected mislabel is no error; while the step goes on, a correction may still come)."""
+    def _refusal_stands(self):
+        """A refused surgeme (its :class:`SentSurgeme`) whose step is over and that no later
+        surgeme of that step replaced (a corrected mislabel is no error; while the step goes on,
+        a correction may still come), or None."""
         for seq in sorted(self._refused):
-            step = next((s.segment for s in self.sender.sent if s.seq == seq), None)
+            rec = next((s for s in self.sender.sent if s.seq == seq), None)
+            step = None if rec is None else rec.segment
             if seq <= self.handled_seq or step is None:
                 # handled, or sent while the surgeon was between steps: a refusal of nothing they
                 # did (the robot did nothing either), so nothing to redo
@@ -208,8 +213,8 @@ class OperatorStation:
             elif self.human.current is None or self.human.current.index != step:
                 self._refused.discard(seq)
                 if not any(s.seq > seq and s.segment == step for s in self.sender.sent):
-                    return True
-        return False
+                    return rec
+        return None
 
     def _reset(self, now: float, reason: str) -> None:
         self._caught_up_since = None

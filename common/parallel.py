@@ -1,0 +1,192 @@
+"""Run independent tasks here or on a Ray cluster, behind one call.
+
+``run_tasks(fn, items, backend=...)`` yields ``(index, fn(items[index]))`` as each task ends
+(any order); callers that write files sort by index, so the bytes never depend on the backend
+or the worker count. Backends:
+
+- ``local``: ``workers`` spawned processes (serially in this process when ``workers`` is 1);
+- ``ray``: one Ray task per item on a local Ray instance started here with ``workers`` CPUs,
+  or on a running cluster (``ray_address``, e.g. ``auto`` or ``10.0.0.5:6379``). A task whose
+  worker dies (a crash, a lost node) or that raises is retried ``max_retries`` times; one that
+  fails for good fails the run with its error (:class:`TaskFailed`), the others cancelled.
+
+Ray stays optional: it is imported only for ``backend="ray"``; without it that backend raises
+:class:`BackendUnavailable` saying how to install it. Its usage statistics are switched off
+(no network at run time). Results travel back to the driver, so tasks return small records
+and write large arrays themselves (to a filesystem every node shares).
+
+``initializer(*initargs)`` runs once per worker process before its first task (a model load,
+a thread count): a pool initializer locally, a per-process cache on Ray. ``threads`` (Ray:
+per task; local: per worker) pins OpenMP/torch threads and ``LP_NUM_THREADS`` (Mesa's
+llvmpipe raster threads), so that tasks do not oversubscribe the cores they were given.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Iterator, Sequence
+
+BACKENDS = ("local", "ray")
+RAY_INSTALL_HINT = "pip install 'asap-vision[ray]' (or: pip install 'ray[default]'); `make setup` installs it"
+
+
+class BackendUnavailable(RuntimeError):
+    """The backend asked for cannot run here (Ray not installed, no cluster at the address)."""
+
+
+class TaskFailed(RuntimeError):
+    """A task failed for good (after its retries); ``index`` is its position in ``items``."""
+
+    def __init__(self, index: int, cause: BaseException) -> None:
+        super().__init__(f"task {index} failed: {type(cause).__name__}: {cause}")
+        self.index, self.cause = index, cause
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """Environment variables that pin a process to ``threads`` compute threads."""
+    n = str(max(1, int(threads)))
+    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "LP_NUM_THREADS": n,
+            "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def _pin_threads(threads: int) -> None:
+    os.environ.update(thread_env(threads))
+    # torch reads OMP_NUM_THREADS when imported; one imported already is told (the generator's
+    # workers never import it, and should not pay for it here)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(max(1, int(threads)))
+
+
+def _local_init(threads: int, initializer, initargs) -> None:
+    _pin_threads(threads)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def _indexed_call(payload):
+    fn, i, item = payload
+    try:
+        return i, True, fn(item)
+    except Exception as exc:         # back to the parent, which names the task
+        return i, False, exc
+
+
+def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers: int = 1,
+              ray_address: str | None = None, initializer: Callable | None = None, initargs: tuple = (),
+              threads: int | None = None, max_retries: int = 2) -> Iterator[tuple[int, object]]:
+    """``(i, fn(items[i]))`` for every item, as each ends. ``fn``, ``items``, ``initializer``
+    and ``initargs`` must pickle (module-level functions, plain data).
+
+    Raises:
+        ValueError: unknown backend or a worker count below 1.
+        BackendUnavailable: ``ray`` without Ray installed, or no cluster at ``ray_address``.
+        TaskFailed: a task that failed for good (worker processes: at once; Ray: after
+            ``max_retries``). In this process (``local``, one worker) a task's own exception
+            propagates as it is.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    items = list(items)
+    if backend == "ray":
+        yield from _run_ray(fn, items, workers=workers, address=ray_address, initializer=initializer,
+                            initargs=initargs, threads=threads or 1, max_retries=max_retries)
+        return
+    if workers == 1 or len(items) <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        for i, item in enumerate(items):
+            yield i, fn(item)
+        return
+    import multiprocessing as mp
+
+    per_worker = threads or max(1, (os.cpu_count() or 1) // workers)
+    pool = mp.get_context("spawn").Pool(min(workers, len(items)), initializer=_local_init,
+                                        initargs=(per_worker, initializer, initargs))
+    try:
+        for i, ok, out in pool.imap_unordered(_indexed_call, [(fn, i, item) for i, item in enumerate(items)]):
+            if not ok:
+                raise TaskFailed(i, out) from out
+            yield i, out
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+# ---------------------------------------------------------------------------- Ray
+_RAY_INITIALISED: set = set()      # per Ray worker process: initializers already run
+
+
+def _ray_call(fn, item, threads: int, initializer, initargs):
+    """Body of one Ray task: pin the threads, run the process's initializer once, call ``fn``."""
+    key = (initializer, tuple(initargs)) if initializer is not None else None
+    if ("threads", threads) not in _RAY_INITIALISED:
+        _pin_threads(threads)
+        _RAY_INITIALISED.add(("threads", threads))
+    if key is not None and key not in _RAY_INITIALISED:
+        initializer(*initargs)
+        _RAY_INITIALISED.add(key)
+    return fn(item)
+
+
+def import_ray():
+    """The ``ray`` module, usage statistics off; :class:`BackendUnavailable` if not installed."""
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    try:
+        import ray
+    except ImportError as exc:
+        raise BackendUnavailable(f"--backend ray needs Ray, which is not installed: {RAY_INSTALL_HINT}") from exc
+    return ray
+
+
+def start_ray(*, workers: int, address: str | None, threads: int = 1):
+    """Connect to the cluster at ``address``, or start a local instance with ``workers`` CPUs.
+    Returns (ray, started_here)."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return ray, False
+    env = {"env_vars": {**thread_env(threads), **{k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM",
+                                                                                 "YOLO_OFFLINE", "YOLO_CONFIG_DIR")
+                                                 if k in os.environ}}}
+    kwargs = dict(include_dashboard=False, log_to_driver=True, runtime_env=env, logging_level="ERROR")
+    try:
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(num_cpus=workers, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+        raise BackendUnavailable(f"cannot start or reach {where}: {exc}") from exc
+    return ray, True
+
+
+def _run_ray(fn, items, *, workers, address, initializer, initargs, threads, max_retries):
+    ray, started_here = start_ray(workers=workers, address=address, threads=threads)
+    remote = ray.remote(num_cpus=threads, max_retries=max_retries, retry_exceptions=True)(_ray_call)
+    refs: dict = {}
+    pending: list = []
+    try:
+        for i, item in enumerate(items):
+            refs[remote.remote(fn, item, threads, initializer, tuple(initargs))] = i
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            ref = done[0]
+            try:
+                out = ray.get(ref)
+            except Exception as exc:
+                cause = getattr(exc, "cause", None) or exc
+                raise TaskFailed(refs[ref], cause) from exc
+            yield refs[ref], out
+    finally:
+        for ref in pending:           # a failure or an interrupt: the rest are not wanted
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:         # already finished or gone: nothing to cancel
+                pass
+        if started_here:
+            ray.shutdown()

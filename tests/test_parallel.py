@@ -1,0 +1,142 @@
+"""The scale-out backends (common.parallel): local processes and Ray give the same results and
+the same bytes; Ray retries a task whose worker died and fails the run, naming the task, when a
+task fails for good; the core never imports Ray."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from common.parallel import BackendUnavailable, TaskFailed, run_tasks
+
+ray = pytest.importorskip("ray", reason="the [ray] extra is part of `make setup`; without it these tests cannot run")
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _fails_on_three(x: int) -> int:
+    if x == 3:
+        raise ValueError(f"item {x} is bad")
+    return x
+
+
+def _dies_once(marker: str) -> str:
+    """Kills its worker process the first time (a crash, not an exception), then succeeds."""
+    m = Path(marker)
+    if not m.exists():
+        m.write_text("died once")
+        os._exit(1)
+    return "survived"
+
+
+def _threads(_) -> tuple[str, int]:
+    import torch
+
+    return os.environ.get("OMP_NUM_THREADS", ""), torch.get_num_threads()
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray instance (2 CPUs) for the module; run_tasks finds it and leaves it running."""
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    yield ray
+    ray.shutdown()
+
+
+def test_local_and_ray_backends_return_every_result_with_its_index(local_ray):
+    want = {i: i * i for i in range(7)}
+    assert dict(run_tasks(_square, range(7))) == want
+    assert dict(run_tasks(_square, range(7), workers=2)) == want
+    assert dict(run_tasks(_square, range(7), backend="ray", workers=2)) == want
+
+
+def test_a_failing_task_fails_the_run_and_names_itself(local_ray):
+    with pytest.raises(TaskFailed, match=r"task 3 failed: ValueError: item 3 is bad") as info:
+        list(run_tasks(_fails_on_three, range(6), workers=2))
+    assert info.value.index == 3
+    with pytest.raises(TaskFailed, match=r"task 3 failed.*item 3 is bad") as info:
+        list(run_tasks(_fails_on_three, range(6), backend="ray", max_retries=1))
+    assert info.value.index == 3
+    with pytest.raises(ValueError, match="item 3 is bad"):           # in this process: the task's own error
+        list(run_tasks(_fails_on_three, range(6)))
+
+
+def test_ray_retries_a_task_whose_worker_died(local_ray, tmp_path):
+    marker = tmp_path / "died"
+    assert list(run_tasks(_dies_once, [str(marker)], backend="ray", max_retries=2)) == [(0, "survived")]
+    assert marker.read_text() == "died once"
+    marker.unlink()
+    with pytest.raises(TaskFailed, match="task 0 failed"):           # no retries left: the crash fails the run
+        list(run_tasks(_dies_once, [str(marker)], backend="ray", max_retries=0))
+
+
+def test_ray_tasks_get_the_threads_they_were_given(local_ray):
+    got = [r for _, r in run_tasks(_threads, range(2), backend="ray", threads=1)]
+    assert got == [("1", 1), ("1", 1)]
+
+
+def test_bad_backend_arguments_are_named():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        list(run_tasks(_square, [1], backend="dask"))
+    with pytest.raises(ValueError, match="workers must be at least 1"):
+        list(run_tasks(_square, [1], workers=0))
+
+
+def test_an_unreachable_cluster_is_a_clear_error():
+    if ray.is_initialized():
+        ray.shutdown()
+    with pytest.raises(BackendUnavailable, match="10.255.255.1:1"):
+        list(run_tasks(_square, [1], backend="ray", ray_address="10.255.255.1:1"))
+
+
+def test_the_core_does_not_import_ray():
+    code = ("import sys; import synthetic.generate, pipeline.loop.sweep, pipeline.cli.main, common.parallel; "
+            "print('ray' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.slow
+def test_a_dataset_is_the_same_bytes_locally_and_on_ray_with_1_or_4_workers(tmp_path):
+    """Each run starts (and stops) its own local Ray instance, with 1 and 4 CPUs."""
+    from synthetic.generate import GenerateRequest, generate
+
+    if ray.is_initialized():
+        ray.shutdown()
+    base = GenerateRequest(out=tmp_path / "local", frames=9, seed=11, size=(128, 96), workers=2, progress=False)
+    generate(base)
+    for name, workers in (("ray1", 1), ("ray4", 4)):
+        generate(replace(base, out=tmp_path / name, backend="ray", workers=workers))
+        assert not ray.is_initialized()                       # an instance started here is stopped
+    files = sorted(p.relative_to(tmp_path / "local") for p in (tmp_path / "local").rglob("*") if p.is_file())
+    assert len(files) > 9 * 3
+    for name in ("ray1", "ray4"):
+        other = sorted(p.relative_to(tmp_path / name) for p in (tmp_path / name).rglob("*") if p.is_file())
+        assert other == files
+        for f in files:
+            assert (tmp_path / name / f).read_bytes() == (tmp_path / "local" / f).read_bytes(), f
+
+
+@pytest.mark.slow
+def test_loop_trials_on_ray_give_the_local_results(local_ray):
+    from pipeline.loop.sweep import run_sweep, sweep_tasks
+    from pipeline.loop.trial import LoopConfig
+
+    base = LoopConfig(transfers=1, cap_s=60.0, vision_latency_s=0.5, turbulence=0.0)
+    tasks = sweep_tasks(base, modes=("asap",), delays=(0.0, 0.5), trials=1, seed=41)
+    local = run_sweep(tasks, perception="truth")
+    on_ray = run_sweep(tasks, perception="truth", backend="ray")
+
+    def same(r):
+        return {k: v for k, v in r.items() if k != "wall_s"}
+
+    assert [same(r) for r in on_ray] == [same(r) for r in local]
+    assert all(r["success"] for r in local), [r["failure"] for r in local]
