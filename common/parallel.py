@@ -153,6 +153,8 @@ def start_ray(*, workers: int, address: str | None, threads: int = 1):
                                                                                  "YOLO_OFFLINE", "YOLO_CONFIG_DIR")
                                                  if k in os.environ}}}
     kwargs = dict(include_dashboard=False, log_to_driver=True, runtime_env=env, logging_level="ERROR")
+    if address:
+        _check_reachable(address)
     try:
         if address:
             ray.init(address=address, **kwargs)
@@ -162,6 +164,23 @@ def start_ray(*, workers: int, address: str | None, threads: int = 1):
         where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
         raise BackendUnavailable(f"cannot start or reach {where}: {exc}") from exc
     return ray, True
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast on a ``HOST:PORT`` (or ``ray://HOST:PORT``) nobody listens on: Ray itself keeps
+    retrying such an address for minutes. ``auto`` is left to Ray (it fails at once)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    if ":" not in hostport:
+        return
+    host, _, port = hostport.rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except (OSError, ValueError) as exc:
+        raise BackendUnavailable(f"no Ray cluster answers at {address!r} ({exc}); start one with "
+                                 "`ray start --head` and pass the address it prints") from exc
 
 
 def _run_ray(fn, items, *, workers, address, initializer, initargs, threads, max_retries):

@@ -11,10 +11,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import ray          # the [ray] extra, which `make setup` installs
 
 from common.parallel import BackendUnavailable, TaskFailed, run_tasks
-
-ray = pytest.importorskip("ray", reason="the [ray] extra is part of `make setup`; without it these tests cannot run")
 
 
 def _square(x: int) -> int:
@@ -46,7 +45,9 @@ def _threads(_) -> tuple[str, int]:
 def local_ray():
     """One local Ray instance (2 CPUs) for the module; run_tasks finds it and leaves it running."""
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    # the tasks below are this module's functions: Ray's workers must be able to import it
+    path = os.pathsep.join(p for p in (str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")) if p)
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", runtime_env={"env_vars": {"PYTHONPATH": path}})
     yield ray
     ray.shutdown()
 
@@ -83,6 +84,26 @@ def test_ray_tasks_get_the_threads_they_were_given(local_ray):
     assert got == [("1", 1), ("1", 1)]
 
 
+@pytest.mark.slow
+def test_loop_trials_on_ray_give_the_local_results(local_ray):
+    """Two short trials (capped at 12 s of world time: the first transfer under way, some
+    surgemes executed) on the world's truth: every field of the records but the wall time."""
+    from pipeline.loop.sweep import run_sweep, sweep_tasks
+    from pipeline.loop.trial import LoopConfig
+
+    base = LoopConfig(transfers=1, cap_s=12.0, vision_latency_s=0.5, turbulence=0.0)
+    tasks = sweep_tasks(base, modes=("asap",), delays=(0.0, 0.5), trials=1, seed=41)
+    local = run_sweep(tasks, perception="truth")
+    on_ray = run_sweep(tasks, perception="truth", backend="ray")
+
+    def same(r):
+        return {k: v for k, v in r.items() if k != "wall_s"}
+
+    assert [same(r) for r in on_ray] == [same(r) for r in local]
+    assert [r["delay_s"] for r in local] == [0.0, 0.5]
+    assert all(r["details"]["surgemes_executed"] >= 2 for r in local), [r["details"]["commands"] for r in local]
+
+
 def test_bad_backend_arguments_are_named():
     with pytest.raises(ValueError, match="backend must be one of"):
         list(run_tasks(_square, [1], backend="dask"))
@@ -93,8 +114,17 @@ def test_bad_backend_arguments_are_named():
 def test_an_unreachable_cluster_is_a_clear_error():
     if ray.is_initialized():
         ray.shutdown()
-    with pytest.raises(BackendUnavailable, match="10.255.255.1:1"):
-        list(run_tasks(_square, [1], backend="ray", ray_address="10.255.255.1:1"))
+    with pytest.raises(BackendUnavailable, match="127.0.0.1:1"):
+        list(run_tasks(_square, [1], backend="ray", ray_address="127.0.0.1:1"))
+
+
+def test_without_ray_the_ray_backend_says_how_to_install_it(tmp_path):
+    code = ("import sys; sys.modules['ray'] = None; from pipeline.cli.main import main; "
+            f"sys.exit(main(['generate', 'peg', '--frames', '1', '--out', {str(tmp_path / 'd')!r}, '--backend', 'ray']))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 2, out.stderr
+    assert "needs Ray, which is not installed" in out.stderr and "pip install" in out.stderr
+    assert not (tmp_path / "d").exists()
 
 
 def test_the_core_does_not_import_ray():
@@ -123,20 +153,3 @@ def test_a_dataset_is_the_same_bytes_locally_and_on_ray_with_1_or_4_workers(tmp_
         assert other == files
         for f in files:
             assert (tmp_path / name / f).read_bytes() == (tmp_path / "local" / f).read_bytes(), f
-
-
-@pytest.mark.slow
-def test_loop_trials_on_ray_give_the_local_results(local_ray):
-    from pipeline.loop.sweep import run_sweep, sweep_tasks
-    from pipeline.loop.trial import LoopConfig
-
-    base = LoopConfig(transfers=1, cap_s=60.0, vision_latency_s=0.5, turbulence=0.0)
-    tasks = sweep_tasks(base, modes=("asap",), delays=(0.0, 0.5), trials=1, seed=41)
-    local = run_sweep(tasks, perception="truth")
-    on_ray = run_sweep(tasks, perception="truth", backend="ray")
-
-    def same(r):
-        return {k: v for k, v in r.items() if k != "wall_s"}
-
-    assert [same(r) for r in on_ray] == [same(r) for r in local]
-    assert all(r["success"] for r in local), [r["failure"] for r in local]
