@@ -6,7 +6,7 @@ ASAP := $(VENV)/bin/asap
 export MUJOCO_GL ?= egl
 DEMO_OUT ?= out/demo
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test demo bench bench-ray-loop clean
 
 setup:
 	@bash scripts/setup.sh
@@ -32,6 +32,10 @@ bench: setup
 	$(PY) benchmarks/bench_vision.py --json bench/vision.json
 	$(PY) benchmarks/bench_pose.py --json bench/pose.json
 	$(ASAP) link bench --fuzz 100000 --json bench/link.json
+
+# 40 short loop trials on local workers and through a local Ray instance: identical records? (~15 min)
+bench-ray-loop: setup
+	$(PY) benchmarks/bench_ray_loop.py --json bench/ray_loop.json
 
 clean:
 	rm -rf out bench .pytest_cache
