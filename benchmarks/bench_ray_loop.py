@@ -30,6 +30,14 @@ def _record(r: dict) -> dict:
     return {k: v for k, v in r.items() if k != "wall_s"}
 
 
+def _differing_fields(a, b, path: str = "") -> list[str]:
+    """Dotted paths of the fields where records ``a`` and ``b`` differ (wall time aside)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [p for k in sorted(set(a) | set(b)) if k != "wall_s"
+                for p in _differing_fields(a.get(k), b.get(k), f"{path}.{k}" if path else k)]
+    return [] if a == b else [path]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--delays", default="0,0.25,0.5,1,5")
@@ -58,6 +66,8 @@ def main(argv=None) -> int:
     finally:
         ray.shutdown()
     differ = [i for i, (a, b) in enumerate(zip(local, on_ray)) if _record(a) != _record(b)]
+    for i in differ:
+        print(f"trial {i} differs in: {', '.join(_differing_fields(local[i], on_ray[i])[:8])}")
     ok = sum(r["success"] for r in local)
     print(f"{len(tasks)} ASAP trials ({len(delays)} delays x {args.trials}; {args.transfers} transfer(s), cap "
           f"{args.cap:g} s, perception {args.perception}), seed {args.seed}, {args.workers} workers/CPUs")

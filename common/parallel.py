@@ -104,8 +104,20 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
     import multiprocessing as mp
 
     per_worker = threads or max(1, (os.cpu_count() or 1) // workers)
-    pool = mp.get_context("spawn").Pool(min(workers, len(items)), initializer=_local_init,
-                                        initargs=(per_worker, initializer, initargs))
+    # the thread variables must be in a worker's environment when it starts: OpenBLAS and
+    # OpenMP read them once, when numpy or torch loads, which unpickling the initializer
+    # already does (a Ray worker gets them from its runtime_env the same way)
+    saved = {k: os.environ.get(k) for k in thread_env(per_worker)}
+    os.environ.update(thread_env(per_worker))
+    try:
+        pool = mp.get_context("spawn").Pool(min(workers, len(items)), initializer=_local_init,
+                                            initargs=(per_worker, initializer, initargs))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     try:
         for i, ok, out in pool.imap_unordered(_indexed_call, [(fn, i, item) for i, item in enumerate(items)]):
             if not ok:

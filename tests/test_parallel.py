@@ -10,6 +10,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np  # noqa: F401  (loaded by unpickling _ready, as the sweep's initializer loads it)
 import pytest
 import ray          # the [ray] extra, which `make setup` installs
 
@@ -35,10 +36,18 @@ def _dies_once(marker: str) -> str:
     return "survived"
 
 
-def _threads(_) -> tuple[str, int]:
+def _ready() -> None:
+    """A worker initializer from a module that imports numpy (as ``pipeline.loop.sweep._init``)."""
+
+
+def _threads(_) -> tuple[str, int, int]:
+    """(OMP_NUM_THREADS, torch's threads, numpy's BLAS threads) in the worker running the task."""
+    import numpy  # noqa: F401  (loaded before the check, as any task's imports would)
+    import threadpoolctl
     import torch
 
-    return os.environ.get("OMP_NUM_THREADS", ""), torch.get_num_threads()
+    blas = max(i["num_threads"] for i in threadpoolctl.threadpool_info())
+    return os.environ.get("OMP_NUM_THREADS", ""), torch.get_num_threads(), blas
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +88,12 @@ def test_ray_retries_a_task_whose_worker_died(local_ray, tmp_path):
         list(run_tasks(_dies_once, [str(marker)], backend="ray", max_retries=0))
 
 
-def test_ray_tasks_get_the_threads_they_were_given(local_ray):
-    got = [r for _, r in run_tasks(_threads, range(2), backend="ray", threads=1)]
-    assert got == [("1", 1), ("1", 1)]
+def test_workers_and_ray_tasks_get_the_threads_they_were_given(local_ray):
+    # numpy's BLAS reads its thread count once, at import: a worker that imported numpy before
+    # being told (unpickling its task) would keep all cores and round differently from Ray's
+    for backend in ("local", "ray"):
+        got = [r for _, r in run_tasks(_threads, range(2), backend=backend, workers=2, threads=1, initializer=_ready)]
+        assert got == [("1", 1, 1), ("1", 1, 1)], backend
 
 
 @pytest.mark.slow
