@@ -252,18 +252,31 @@ class PegWorld:
         self._mj.mj_forward(m, d)
 
     def _build(self, shapes: tuple[int, ...]) -> None:
-        from synthetic.render import SceneRenderer
-
         if self._renderer is not None:
             self._renderer.close()
+            self._renderer = None
         w = self.world
         self.scene = PhysicalPegScene(self.config, w.width, w.height, shapes, w.physics_dt)
         self._mj = self.scene._mj
-        self._renderer = SceneRenderer(self.scene)
         self._shapes = shapes
         self._normals = {s: _regular_polygon_normals(self.scene._ring(s)[0]) for s in set(shapes)}
 
+    @property
+    def renderer(self):
+        """The scene's :class:`~synthetic.render.SceneRenderer`, made on first use: a world that
+        is never rendered (the operator's replica in a sweep) holds no GL context. Call
+        :meth:`close` when done with a world that was rendered: a GL context left to the garbage
+        collector is freed in whichever context is current then, and takes that one's buffers
+        with it (seen: a sweep worker's robot camera rendering a wrong first frame after the
+        previous trial's replica was collected)."""
+        if self._renderer is None:
+            from synthetic.render import SceneRenderer
+
+            self._renderer = SceneRenderer(self.scene)
+        return self._renderer
+
     def close(self) -> None:
+        """Free the GL context (if any); the world stays usable and renders again on demand."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -422,7 +435,7 @@ class PegWorld:
         s = self._state
         s.blood = blood_at(self._blood_params, self._blood_t0 + self.time, self.config.blood.hfield_resolution)
         self.scene.apply(s)
-        layers = self._renderer.render(amodal=False)
+        layers = self.renderer.render(amodal=False)
         from synthetic.generate import add_sensor_noise
 
         rng = self._render_rng

@@ -153,3 +153,22 @@ def test_bad_commands_are_refused(world):
         world.command(0, jaw=2.0)
     with pytest.raises(ValueError, match="turbulence"):
         world.reset(3, turbulence=2.0)
+
+
+def test_a_world_never_rendered_holds_no_gl_context_and_a_closed_one_renders_again(world):
+    # the operator's replica is a world of its own, one per trial: were it to hold a GL context
+    # left to the garbage collector, that context would be freed in the robot camera's and take
+    # its buffers (a sweep worker's next trial then rendered a wrong first frame)
+    replica = PegWorld(world=WorldConfig(width=160, height=120))
+    replica.reset(3, turbulence=0.0)
+    replica.step(0.1)
+    assert replica._renderer is None
+    world.reset(5, turbulence=0.5)
+    before = world.render().rgb
+    replica.render()                                   # made on demand ...
+    replica.close()                                    # ... and freed in its own context
+    assert replica._renderer is None
+    world.reset(5, turbulence=0.5)
+    assert np.array_equal(world.render().rgb, before)
+    assert replica.render().rgb.shape == (120, 160, 3)  # closed, it renders again on demand
+    replica.close()

@@ -75,6 +75,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
     key = LinkKey(bytes(rng.integers(0, 256, 32, dtype=np.uint8)))
     t_start = world.time
     link = SimulatedLink(OperatorSession(key), RobotSession(key), cfg.link_model(t_start), link_rng, start=t_start)
+    own_replica = replica is None
     replica = replica or Replica()
     if cfg.recogniser == "lstm":
         recogniser = LearnedRecogniser(cfg.recogniser_weights or DEFAULT_WEIGHTS, elevation=world.world.limits.elevation)
@@ -115,6 +116,8 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
                 progress(world.time - t_start)
     finally:
         rt.hooks.remove(hook)
+        if own_replica:           # its GL context (if the display made one) freed now, in its own context
+            replica.world.close()
     if station.human is None:
         return failed("replica", {"error": station.last_error or "no feedback reached the operator",
                                   "calibration_rms_mm": calib.get("residual_rms_mm")})

@@ -47,7 +47,7 @@ class Recording:
         import cv2
 
         w = station.replica.world
-        rgb = w._renderer.render(amodal=False, liquid=False).rgb
+        rgb = w.renderer.render(amodal=False, liquid=False).rgb
         base = np.ascontiguousarray(rgb[:, :, ::-1])
         overlay = base.copy()
         fb = station.feedback
