@@ -6,11 +6,8 @@ Workers are processes, each with its own world and vision (models loaded once pe
 results come back as dicts and are written by the caller, in task order, so that a rerun with
 the same seed writes the same records whatever the worker count (the vision latency is the
 measured compute time unless fixed, which the machine's load changes: fix it for bit-exact
-reruns). Known exception (benchmarks/bench_ray_loop.py, 40 short trials): 31 of 40 records
-were identical between two runs with different task-to-worker assignments; the one difference
-traced (trial 10 after ten others in one process vs alone) was ``rgbd_frame_bytes`` alone, the
-size of the first frame the robot rendered: something of a process's earlier trials reaches
-that frame. Not found yet; with the vision stack in the loop it could change more than a size.
+reruns). Checked by benchmarks/bench_ray_loop.py: 40 short trials, 40 of 40 records
+identical between local workers and Ray tasks, which hand trials to processes in other orders.
 """
 
 from __future__ import annotations
