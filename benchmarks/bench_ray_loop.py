@@ -26,10 +26,6 @@ from pipeline.loop.sweep import run_sweep, sweep_tasks
 from pipeline.loop.trial import LoopConfig
 
 
-def _record(r: dict) -> dict:
-    return {k: v for k, v in r.items() if k != "wall_s"}
-
-
 def _differing_fields(a, b, path: str = "") -> list[str]:
     """Dotted paths of the fields where records ``a`` and ``b`` differ (wall time aside)."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -65,9 +61,10 @@ def main(argv=None) -> int:
         ray_s = time.perf_counter() - t0
     finally:
         ray.shutdown()
-    differ = [i for i, (a, b) in enumerate(zip(local, on_ray)) if _record(a) != _record(b)]
+    fields = [_differing_fields(a, b) for a, b in zip(local, on_ray)]
+    differ = [i for i, f in enumerate(fields) if f]
     for i in differ:
-        print(f"trial {i} differs in: {', '.join(_differing_fields(local[i], on_ray[i])[:8])}")
+        print(f"trial {i} differs in: {', '.join(fields[i][:8])}")
     ok = sum(r["success"] for r in local)
     print(f"{len(tasks)} ASAP trials ({len(delays)} delays x {args.trials}; {args.transfers} transfer(s), cap "
           f"{args.cap:g} s, perception {args.perception}), seed {args.seed}, {args.workers} workers/CPUs")

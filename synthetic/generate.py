@@ -349,12 +349,11 @@ def generate(req: GenerateRequest) -> dict:
         shards = plan_shards(req, tmp, units)
         total = len(units) * (req.frames if req.sequence else 1)
         records: list[FrameRecord] = []
-        # one worker in this process keeps llvmpipe's own threads; worker processes get one each
-        # (measured: 1.6x instead of 1.4x speed-up on 2 cores), as does a Ray task (1 CPU)
-        serial = req.backend == "local" and (req.workers == 1 or len(shards) == 1)
+        # worker processes and Ray tasks get one llvmpipe thread each (measured: 1.6x instead of
+        # 1.4x speed-up on 2 cores); one worker in this process keeps llvmpipe's own threads
         with tqdm(total=total, unit="frame", desc="generate", disable=not req.progress) as bar:
             for _, got in run_tasks(render_shard, shards, backend=req.backend, workers=min(req.workers, len(shards)),
-                                    ray_address=req.ray_address, threads=None if serial else 1):
+                                    ray_address=req.ray_address, threads=1):
                 records += got
                 bar.update(len(got))
         meta = assemble(req, tmp, records)

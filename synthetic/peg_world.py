@@ -252,9 +252,7 @@ class PegWorld:
         self._mj.mj_forward(m, d)
 
     def _build(self, shapes: tuple[int, ...]) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self.close()
         w = self.world
         self.scene = PhysicalPegScene(self.config, w.width, w.height, shapes, w.physics_dt)
         self._mj = self.scene._mj

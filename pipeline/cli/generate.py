@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
         req = GenerateRequest(out=args.out, frames=args.frames, seed=args.seed, turbulence=args.turbulence,
                               size=args.size, split=args.split, sequence=args.sequence,
                               sequences=args.sequences, workers=args.workers, backend=args.backend,
-                              ray_address=args.ray_address, preview=args.preview, overwrite=args.overwrite, progress=not args.quiet, config=config)
+                              ray_address=args.ray_address, preview=args.preview, overwrite=args.overwrite,
+                              progress=not args.quiet, config=config)
         meta = generate(req)
     except (GenerateError, ConfigError, GLBackendError, BackendUnavailable) as exc:
         print(f"asap generate: error: {exc}", file=sys.stderr)

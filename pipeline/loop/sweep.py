@@ -12,7 +12,6 @@ identical between local workers and Ray tasks, which hand trials to processes in
 
 from __future__ import annotations
 
-import os
 from dataclasses import replace
 
 from common.parallel import run_tasks
@@ -78,9 +77,9 @@ def run_sweep(tasks, *, workers: int = 1, perception: str = "vision", on_result=
     ``backend``: ``local`` (``workers`` processes, each with its world and vision) or ``ray``
     (one Ray task per trial, 1 CPU and one torch thread each; see :mod:`common.parallel`)."""
     results: list[dict | None] = [None] * len(tasks)
-    threads = 1 if backend == "ray" else (None if workers <= 1 else max(1, (os.cpu_count() or 1) // workers))
+    # run_tasks' thread defaults are the sweep's: a Ray task 1, a local worker cores / workers
     for i, r in run_tasks(_task, tasks, backend=backend, workers=workers, ray_address=ray_address,
-                          initializer=_init, initargs=(perception,), threads=threads):
+                          initializer=_init, initargs=(perception,)):
         results[i] = r
         if on_result is not None:
             on_result(i, r)

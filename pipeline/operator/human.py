@@ -134,7 +134,7 @@ class HumanOperator:
         self.stats = HumanStats()
         self.kinematics: list[tuple] = []    # (t, x0, y0, z0, az0, jaw0, x1, y1, z1, az1, jaw1, label)
         self.done = False
-        self.gave_up = False             # the task ended with rings left that the robot would not take
+        self.gave_up = False             # the last plan found only rings the robot would not take (set by _plan)
         self.refused_at: list = []       # (x, y) where the robot refused a grasp, once per refusal (station)
         self.waiting = False             # paused by its station (a reset in progress)
         self.first_motion: float | None = None
@@ -164,7 +164,7 @@ class HumanOperator:
             h.azimuth = float(az)
         self._end_segment()
         self._script = self._task()
-        self.done, self.waiting, self.gave_up = False, False, False
+        self.done, self.waiting = False, False
 
     def pause(self) -> None:
         """Stop whatever the person is doing (its station resets the replica); hands stay put."""
