@@ -465,11 +465,15 @@ class PegWorld:
 
     def _seated_on(self, i: int, pole_xy: np.ndarray, b) -> int:
         """The pole whose axis passes inside the ring's inner polygon, with the ring's bottom no
-        more than 3 mm above the board; -1 if none."""
+        more than 3 mm above the board; -1 if none.
+
+        A ring is a prism, the same either way up: one lying upside down (its axis down, after a
+        fall or a bad grasp flipped it) is as seated as one the right way up (seed 36000 trial 0
+        at 0.5 s: a flipped ring on its pole was scored "not on the pole")."""
         d = self.scene.data
         body = self.scene.peg_bodies[i]
         R, p = d.xmat[body].reshape(3, 3), d.xpos[body]
-        if p[2] - b.peg_height / 2 > 0.003 or R[2, 2] < math.cos(math.radians(10)):
+        if p[2] - b.peg_height / 2 > 0.003 or abs(R[2, 2]) < math.cos(math.radians(10)):
             return -1
         sides, _, inner = self.scene._ring(self._shapes[i])
         for k, xy in enumerate(pole_xy):

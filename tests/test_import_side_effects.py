@@ -43,3 +43,13 @@ def test_importing_every_module_changes_nothing_process_wide():
     assert res["env"] == {}, res["env"]
     assert res["triton"][1] == res["triton"][0], "an import touched sys.modules['triton']"
     assert res["threads"][1] == res["threads"][0]
+
+
+def test_the_command_line_starts_without_the_heavy_libraries():
+    # every `asap` command pays for what the CLI imports at start-up: scipy and filterpy (the
+    # tracker) took ~1.5 s of it, torch and mujoco more; each command imports its own
+    code = ("import sys; import pipeline.cli.main as m; m.build_parser(); "
+            "print(' '.join(k for k in ('scipy', 'filterpy', 'torch', 'mujoco', 'open3d', 'ultralytics') if k in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "", f"imported at start-up: {out.stdout.strip()}"

@@ -99,6 +99,20 @@ def test_ring_released_5mm_off_the_pole_does_not_seat(world):
     assert world.truth()[1].pole == -1
 
 
+def test_a_ring_lying_upside_down_on_its_pole_is_seated(world):
+    # a prism ring is the same either way up; a fall or a bad grasp can flip one
+    world.reset(3, turbulence=0.0)
+    world.step(0.5)
+    poses = [t.T_world_peg.copy() for t in world.truth()]
+    flip = np.diag([1.0, -1.0, -1.0])                       # half a turn about the ring's x axis
+    poses[0][:3, :3] = poses[0][:3, :3] @ flip
+    world.place_pegs(tuple(world.shapes), poses)
+    world.step(0.5)
+    ring = world.truth()[0]
+    assert ring.T_world_peg[2, 2] < -0.99                   # it stayed upside down
+    assert ring.pole == world.pegs_initial[0]
+
+
 @pytest.mark.parametrize("where", ["hole", "outside"])
 def test_closing_the_jaws_off_the_wall_grasps_nothing(world, where):
     world.reset(3, turbulence=0.0)

@@ -13,7 +13,6 @@ from pathlib import Path
 from common.dataset_format import dataset_problem, open_dataset
 from common.files import atomic_write_json, output_file_problem, output_folder_problem, read_json
 from pipeline.cli import loop, recognition
-from tracking.mot import MotFormatError, read_mot
 
 
 def _register_tracking(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +28,7 @@ def _register_tracking(sub: argparse._SubParsersAction) -> None:
 
 def _run_tracking(args: argparse.Namespace) -> int:
     from evaluation.tracking_metrics import evaluate_tracking, format_table
+    from tracking.mot import MotFormatError, read_mot   # here: the tracking package imports scipy (~1 s)
 
     try:
         gt = read_mot(args.gt)

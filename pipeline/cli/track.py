@@ -13,8 +13,6 @@ from pathlib import Path
 
 from common.config import ConfigError
 from common.files import output_file_problem
-from tracking.mot import MotFormatError, MotTable, detections_by_frame, read_mot, write_mot
-from tracking.sort import Sort, load_config
 
 # Flag name -> SortConfig field; flags left unset keep the YAML value.
 _OVERRIDES = {"max_age": "max_age", "min_hits": "min_hits", "iou": "iou_threshold",
@@ -51,6 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Track; 0 on success, 2 on bad input (message on stderr)."""
+    # imported here: the tracking package imports filterpy and scipy (~1 s), which every other
+    # asap command would pay for at start-up
+    from tracking.mot import MotFormatError, MotTable, detections_by_frame, read_mot, write_mot
+    from tracking.sort import Sort, load_config
+
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     if args.no_presence:
         overrides["presence"] = False

@@ -23,7 +23,7 @@ from pipeline.link.keys import LinkKey
 from pipeline.link.session import OperatorSession, RobotSession
 from pipeline.link.simlink import SimulatedLink
 from pipeline.loop.robot_side import RobotSide
-from pipeline.loop.trial import LoopConfig, TrialResult, encoded_rgbd_bytes, seated_on_targets
+from pipeline.loop.trial import LoopConfig, TrialResult, encoded_rgbd_bytes, rings_at_end, seated_on_targets
 from pipeline.operator.human import HumanOperator
 from pipeline.operator.recognition import LearnedRecogniser, ScriptedRecogniser
 from pipeline.operator.replica import Replica
@@ -155,6 +155,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         "table_v": _table_v(sent, h.segments if h else []),
         "commands": [[r.seq, r.label, r.status, round(r.end - r.start, 2) if r.end is not None else None, r.reason]
                      for r in sorted(robot.log.values(), key=lambda r: r.seq)],
+        "rings_at_end": rings_at_end(world),
         "pegs_reported_at_end": sum(o.category == "peg" for o in station.feedback.objects) if station.feedback else 0,
         "link_up": link.operator.stats.as_dict(),
         "link_down": link.robot.stats.as_dict(),

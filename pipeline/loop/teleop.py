@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 from pipeline.link.emulator import Impairment
-from pipeline.loop.trial import LoopConfig, TrialResult, encoded_rgbd_bytes, seated_on_targets
+from pipeline.loop.trial import LoopConfig, TrialResult, encoded_rgbd_bytes, rings_at_end, seated_on_targets
 from pipeline.operator.human import HumanOperator
 from pipeline.operator.scene import scene_of_world
 from pipeline.operator.subjects import Subject
@@ -113,7 +113,8 @@ def run_teleop_trial(world, cfg: LoopConfig, *, seed: int, subject: Subject, on_
     details = {"frames_rendered": frames, "video_hz": cfg.video_hz, "command_hz": cfg.command_hz,
                "observed_lag_s": float(np.median(hs.lag_samples)) if hs.lag_samples else None,
                "homing": dict(hs.modes), "submovements": hs.submovements, "corrections": hs.corrections,
-               "regrasps": hs.regrasps, "redrops": hs.redrops, "operator_done_s": None}
+               "regrasps": hs.regrasps, "redrops": hs.redrops, "operator_done_s": None,
+               "rings_at_end": rings_at_end(world)}
     failure = "" if success else ("timeout" if not human.done else f"{cfg.transfers - seated} rings not on target poles")
     result = TrialResult(mode="teleop", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,
                          completion_time_s=completion, seated=seated, world_s=world.time,

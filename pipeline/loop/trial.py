@@ -115,6 +115,23 @@ def seated_on_targets(world) -> tuple[int, tuple[int, ...]]:
     return len(poles), targets
 
 
+def rings_at_end(world) -> list[dict]:
+    """Scoring truth of every ring when the trial ends (for diagnosing a failure; never shown
+    to the robot or the operator): the pole it is seated on (-1: none), its bottom's height
+    above the board (mm), its tilt from the board normal (deg, either way up), whether it lies
+    upside down, its speed, the tools holding it."""
+    half_height = world.config.board.peg_height / 2
+    out = []
+    for t in world.truth():
+        R, p = t.T_world_peg[:3, :3], t.T_world_peg[:3, 3]
+        out.append({"ring": t.index, "pole": t.pole, "xy_mm": [round(1000 * float(v), 1) for v in p[:2]],
+                    "bottom_mm": round(1000 * float(p[2] - half_height), 1),
+                    "tilt_deg": round(math.degrees(math.acos(min(1.0, abs(float(R[2, 2]))))), 1),
+                    "upside_down": bool(R[2, 2] < 0),
+                    "speed_mm_s": round(1000 * t.speed, 1), "held_by": list(t.held_by)})
+    return out
+
+
 def encoded_rgbd_bytes(frame) -> int:
     """Bytes of one RGB-D frame as a video link would send it: JPEG quality 90 RGB + 16-bit PNG depth (mm)."""
     import cv2
