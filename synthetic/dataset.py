@@ -17,9 +17,10 @@ import numpy as np
 
 from common.dataset_format import CLOT_ID, FORMAT_VERSION, LIQUID_ID, SHAFT_ID, SPLITS, depth_to_png16, frame_name
 from common.files import atomic_write_json, atomic_write_text
+from common.mask_boxes import box_to_coco
 from common.rle import encode_rle
 from synthetic.config import CATEGORIES
-from synthetic.ground_truth import InstanceTruth, mask_box
+from synthetic.ground_truth import InstanceTruth
 
 
 @dataclass
@@ -49,6 +50,11 @@ def _imwrite(path: Path, image: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
+def _columns(box: tuple[slice, slice] | None) -> tuple[int, int] | None:
+    """The column band of a tight box, for :func:`encode_rle` (None: the whole mask)."""
+    return None if box is None else (box[1].start, box[1].stop)
+
+
 def write_frame(root: Path, record: FrameRecord, *, rgb: np.ndarray, depth: np.ndarray,
                 depth_clean: np.ndarray, labels: np.ndarray, truths: list[InstanceTruth],
                 camera_dict: dict, T_world_cam: np.ndarray, min_visible_pixels: int,
@@ -73,7 +79,7 @@ def write_frame(root: Path, record: FrameRecord, *, rgb: np.ndarray, depth: np.n
     for t in truths:
         n_vis = t.visible_pixels
         annotated = n_vis >= min_visible_pixels
-        bbox = mask_box(t.visible_mask)
+        bbox = box_to_coco(t.visible_box)
         objects.append({
             "instance_id": t.instance_id, "category": t.category, "name": t.name, "shape": t.shape,
             "symmetry": t.symmetry, "annotated": annotated, "visible_pixels": n_vis,
@@ -86,8 +92,9 @@ def write_frame(root: Path, record: FrameRecord, *, rgb: np.ndarray, depth: np.n
         yolo_lines.append(f"{t.category_index} {(x + w / 2) / W:.6f} {(y + h / 2) / H:.6f} {w / W:.6f} {h / H:.6f}")
         anns.append({
             "instance_id": t.instance_id, "category_id": t.category_index + 1, "bbox": bbox,
-            "area": float(n_vis), "iscrowd": 0, "segmentation": encode_rle(t.visible_mask),
-            "amodal_segmentation": encode_rle(t.amodal_mask), "amodal_bbox": mask_box(t.amodal_mask),
+            "area": float(n_vis), "iscrowd": 0, "segmentation": encode_rle(t.visible_mask, _columns(t.visible_box)),
+            "amodal_segmentation": encode_rle(t.amodal_mask, _columns(t.amodal_box)),
+            "amodal_bbox": box_to_coco(t.amodal_box),
             "visible_fraction": round(t.visible_fraction, 6),
             "submerged_fraction": round(t.submerged_fraction, 6)})
     (root / "labels" / split / f"{name}.txt").write_text("".join(line + "\n" for line in yolo_lines))

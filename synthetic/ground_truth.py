@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.transforms import invert
+from common.mask_boxes import label_boxes, masks_in_boxes
 from synthetic.blood import surface_height_at
 from synthetic.config import CATEGORIES
 from synthetic.mjcf import PEG_SHAPES
@@ -28,6 +29,9 @@ class InstanceTruth:
         submerged_fraction: share of the object's height below the local liquid surface.
         symmetry: rotational symmetry order about the object z (0 = continuous).
         shape: "tri"/"hex" for pegs, "" otherwise.
+        visible_box, amodal_box: the masks' tight boxes, (rows, columns) slices; None for an
+            empty mask (scanning a small box instead of the whole image is what makes the
+            counts, COCO boxes and RLE cheap).
     """
 
     instance_id: int
@@ -41,12 +45,15 @@ class InstanceTruth:
     symmetry: int
     shape: str
 
+    visible_box: tuple[slice, slice] | None
+    amodal_box: tuple[slice, slice] | None
+
     visible_pixels: int = 0
     amodal_pixels: int = 0
 
     def __post_init__(self) -> None:
-        self.visible_pixels = int(np.count_nonzero(self.visible_mask))
-        self.amodal_pixels = int(np.count_nonzero(self.amodal_mask))
+        self.visible_pixels = _count(self.visible_mask, self.visible_box)
+        self.amodal_pixels = _count(self.amodal_mask, self.amodal_box)
 
     @property
     def category_index(self) -> int:
@@ -58,13 +65,8 @@ class InstanceTruth:
         return float(min(1.0, self.visible_pixels / a)) if a else 0.0
 
 
-def mask_box(mask: np.ndarray) -> list[float]:
-    """COCO box [x, y, w, h] in pixels of a bool mask (pixel edges; [0, 0, 0, 0] if empty)."""
-    ys = np.flatnonzero(mask.any(axis=1))
-    xs = np.flatnonzero(mask.any(axis=0))
-    if len(xs) == 0:
-        return [0.0, 0.0, 0.0, 0.0]
-    return [float(xs[0]), float(ys[0]), float(xs[-1] - xs[0] + 1), float(ys[-1] - ys[0] + 1)]
+def _count(mask: np.ndarray, box: tuple[slice, slice] | None) -> int:
+    return 0 if box is None else int(np.count_nonzero(mask[box]))
 
 
 def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
@@ -72,13 +74,13 @@ def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
     state = scene.state
     T_cam_world = invert(state.T_world_cam)
     half = np.array(scene.config.board.size) / 2
-    # Fortran order, so masks compared out of it are ready for pycocotools' RLE encoder
-    labels = np.asfortranarray(layers.labels)
+    labels = layers.labels
     empty = np.zeros(labels.shape, dtype=bool, order="F")
+    present = [spec for spec in scene.instances if scene.instance_present(spec)]
+    boxes = label_boxes(labels)
+    visible = masks_in_boxes(labels, [spec.instance_id for spec in present], boxes)
     out = []
-    for spec in scene.instances:
-        if not scene.instance_present(spec):
-            continue
+    for spec in present:
         T_world_obj = scene.instance_pose(spec)
         corners = scene.instance_box_corners(spec)
         zmin, zmax = corners[:, 2].min(), corners[:, 2].max()
@@ -90,8 +92,9 @@ def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
         symmetry = {"tri": 3, "hex": 6}.get(shape, spec.symmetry)
         out.append(InstanceTruth(
             instance_id=spec.instance_id, category=spec.category, name=spec.name,
-            visible_mask=labels == spec.instance_id,
+            visible_mask=visible[spec.instance_id], visible_box=boxes.get(spec.instance_id),
             amodal_mask=layers.amodal.get(spec.instance_id, empty),
+            amodal_box=layers.amodal_boxes.get(spec.instance_id),
             T_world_obj=T_world_obj, T_cam_obj=T_cam_world @ T_world_obj,
             submerged_fraction=submerged, symmetry=symmetry, shape=shape))
     return out

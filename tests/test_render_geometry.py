@@ -91,3 +91,45 @@ def test_liquid_shows_its_surface_in_depth(world):
         vis = wet.labels == spec.instance_id
         if vis.any():
             assert not np.any(vis & ~wet.amodal[spec.instance_id])
+
+
+@pytest.mark.parametrize("index", [0, 3])
+def test_layered_amodal_masks_and_boxed_ground_truth_match_the_whole_image_computation(world, index):
+    """The amodal masks of a layered pass equal each instance rendered alone, and the ground
+    truth computed inside each mask's box (counts, COCO boxes, RLE) equals the whole-image one."""
+    from common.rle import encode_rle
+    from synthetic import mjcf
+    from synthetic.ground_truth import annotate
+
+    cfg, scene, renderer = world
+    _frame(world, index)
+    layers = renderer.render()
+    m = scene.model
+    saved = m.geom_group.copy()
+    alone = {}
+    try:
+        for spec in scene.instances:
+            if spec.instance_id not in layers.amodal:
+                continue
+            m.geom_group[:] = mjcf.GROUP_HIDDEN
+            for g in spec.geom_ids:
+                if saved[g] == mjcf.GROUP_SCENE:
+                    m.geom_group[g] = mjcf.GROUP_LAYER
+            renderer._update((mjcf.GROUP_LAYER,))
+            ids, _ = renderer._draw(segment=True, want_depth=False)
+            alone[spec.instance_id] = renderer._segment_labels(ids) == spec.instance_id
+    finally:
+        m.geom_group[:] = saved
+    assert len(alone) > 15
+    for iid, mask in alone.items():
+        assert np.array_equal(layers.amodal[iid], mask), f"instance {iid}"
+    for t in annotate(scene, layers):
+        for got, box, n in ((t.visible_mask, t.visible_box, t.visible_pixels), (t.amodal_mask, t.amodal_box, t.amodal_pixels)):
+            assert n == int(got.sum())
+            ys, xs = np.nonzero(got)
+            if n:
+                assert box == (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+                assert encode_rle(got, (box[1].start, box[1].stop)) == encode_rle(got)
+            else:
+                assert box is None
+        assert np.array_equal(t.visible_mask, layers.labels == t.instance_id)
