@@ -8,8 +8,10 @@ act): the ring on the commanded pole, at most 3 mm above the board, at rest 1 s 
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 from common.files import output_folder_problem
@@ -82,6 +84,9 @@ def _robot(args: argparse.Namespace) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").unlink(missing_ok=True)     # an interrupted run never looks complete
+    # each finished trial's transfers, as they come: an interrupted run keeps them (no summary)
+    partial = args.out / "transfers.partial.jsonl"
+    partial.write_text("")
     records, infos = [], []
     bar = tqdm(range(args.trials), desc="trials", unit="trial")
     for k in bar:
@@ -94,12 +99,15 @@ def _robot(args: argparse.Namespace) -> int:
                 rec.close()
         records += r
         infos.append(info)
+        with partial.open("a") as fh:
+            fh.write("".join(json.dumps(asdict(x)) + "\n" for x in r))
         bar.set_postfix(success=f"{sum(x.success for x in records)}/{len(records)}")
     world.close()
     summary = summarise(records, infos, seed=args.seed, turbulence=args.turbulence)
     summary["perception"] = "ground truth (diagnosis)" if args.truth_poses else "vision service"
     command = "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap run robot"
     write_outputs(args.out, records, infos, summary, command)
+    partial.unlink(missing_ok=True)
     print(f"asap run robot: {summary['transfers']} transfers, success {summary['success_rate']:.3f} "
           f"(95 % CI {summary['success_ci95'][0]:.3f}-{summary['success_ci95'][1]:.3f}), "
           f"{summary['time_per_transfer_s'] or float('nan'):.1f} s per successful transfer, failures "
