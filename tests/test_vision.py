@@ -281,3 +281,26 @@ def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector
     assert result["imgsz"] == 64 and result["split"] == "train"
     assert (out / "tiny" / "detections.json").is_file()
     assert main(["eval", "detection", "--data", str(tmp_path / "missing"), "--out", str(out), "--quiet"]) == 2
+
+
+def test_default_segmenter_masks_the_ground_truth_boxes_of_the_pegs(calm_frame):
+    """The mask head run on given boxes (the robot's path): each peg's true box gets a mask that
+    lies inside it and matches the true mask."""
+    from pycocotools import mask as mask_utils
+
+    from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter
+
+    if not SEG_WEIGHTS.is_file():
+        pytest.skip("no default segmenter weights shipped")
+    pegs = _visible_pegs(calm_frame)
+    boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in (a["bbox"] for a in pegs)], np.float32)
+    dets = Detections(boxes=boxes, scores=np.ones(len(pegs), np.float32), classes=np.zeros(len(pegs), np.int64))
+    masks = Segmenter().masks_in_boxes(_first_image(calm_frame), dets)
+    assert len(masks) == len(pegs) >= 3
+    ious = []
+    for a, m, (x1, y1, x2, y2) in zip(pegs, masks, boxes):
+        ys, xs = np.nonzero(m)
+        assert len(xs) and xs.min() >= x1 - 1 and xs.max() <= x2 + 1 and ys.min() >= y1 - 1 and ys.max() <= y2 + 1
+        ious.append(mask_utils.iou([a["segmentation"]], [mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))], [0])[0, 0])
+    assert np.mean(np.array(ious) >= 0.5) >= 0.8, ious
+    assert Segmenter().masks_in_boxes(_first_image(calm_frame), dets.select([])) == []

@@ -138,6 +138,36 @@ class Segmenter:
         return Detections(boxes=out["boxes"].numpy()[keep], scores=out["scores"].numpy()[keep],
                           classes=out["labels"].numpy()[keep] - 1, masks=masks)
 
+    def masks_in_boxes(self, image: np.ndarray, dets: Detections) -> list[np.ndarray]:
+        """bool (H, W) mask of each detection of ``dets`` (boxes xyxy in pixels, our class ids)
+        from the mask head alone, the boxes standing in for the proposals (Mask R-CNN's own
+        inference feeds its box head's detections to the mask head the same way).
+
+        Skips the RPN and the box head, and gives every box a mask (the pairing of
+        :meth:`predict`'s instances with the detector's boxes leaves some without one)."""
+        import torch
+        from torchvision.models.detection.roi_heads import maskrcnn_inference
+
+        rgb = check_rgb(image)
+        n = len(dets.boxes)
+        if n == 0:
+            return []
+        model = self.model
+        x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+        with torch.inference_mode():
+            images, _ = model.transform([x])
+            features = model.backbone(images.tensors)
+            (h0, w0), (h1, w1) = rgb.shape[:2], images.image_sizes[0]
+            scale = torch.tensor([w1 / w0, h1 / h0, w1 / w0, h1 / h0])
+            boxes = torch.as_tensor(np.asarray(dets.boxes, np.float32)) * scale
+            labels = torch.as_tensor(np.asarray(dets.classes, np.int64) + 1)
+            heads = model.roi_heads
+            pooled = heads.mask_roi_pool(features, [boxes], images.image_sizes)
+            probs = maskrcnn_inference(heads.mask_predictor(heads.mask_head(pooled)), [labels])[0]
+            out = model.transform.postprocess([{"boxes": boxes, "labels": labels, "masks": probs,
+                                                "scores": torch.ones(n)}], images.image_sizes, [(h0, w0)])[0]
+        return list(out["masks"][:, 0].numpy() >= self.mask_threshold)
+
     def masks_for_boxes(self, image: np.ndarray, dets: Detections, min_iou: float = 0.3) -> list[dict]:
         """COCO RLE mask for each detection of ``dets`` (the detector's): its same-class Mask R-CNN instance.
 

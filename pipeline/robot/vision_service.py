@@ -1,7 +1,7 @@
 """The robot's eyes: RGB-D frames in, tracked object poses in the robot base frame out.
 
 Per processed frame: detector -> false-positive filters -> tracker (SORT + presence) -> masks
-(the segmenter's instance of best IoU for each tracked detection) -> pose per tracked peg, pole
+(the segmenter's mask head on each tracked detection's box) -> pose per tracked peg, pole
 and tool -> a :class:`~vision.pose_store.PoseStore` keyed by track id, in the base frame. The
 service processes the newest frame it is given and never queues: a frame offered while the
 last one is still "being computed" on the world clock is dropped (see ``pipeline/robot/run.py``).
@@ -56,13 +56,22 @@ class VisionConfig:
     duplicate_m: float = 0.008               # two rings' centres are 22 mm apart or more (side by side)
     submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
-    mask_min_iou: float = 0.3        # detector box vs segmenter instance, same class
+    # "boxes": the segmenter's mask head run on the detector's boxes (every box gets a mask; the
+    # RPN and box head are skipped: ~0.5x the segmenter's time, the same mask IoU with the truth,
+    # 0.763 vs 0.756 on 446 detections of 24 fresh frames at turbulence 1); "instances": Mask
+    # R-CNN's own instances, each paired with the detector box of best IoU (before session 11)
+    masks: str = "boxes"
+    mask_min_iou: float = 0.3        # "instances": detector box vs segmenter instance, same class
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     min_plane_points: int = 6
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     pole_height_tolerance_m: float = 0.005
     tool_max_height_m: float = 0.15          # the working volume's top above the board (calibration stations 3-10 cm)
+
+    def __post_init__(self) -> None:
+        if self.masks not in ("boxes", "instances"):
+            raise ValueError(f"VisionConfig.masks must be 'boxes' or 'instances', got {self.masks!r}")
 
 
 @dataclass
@@ -275,7 +284,11 @@ class VisionService:
 
     # ---------------------------------------------------------------------------- per frame
     def _masks(self, rgb: np.ndarray, dets: Detections) -> list[np.ndarray | None]:
-        """The segmenter's mask for each detection (same class, best IoU >= mask_min_iou), or None."""
+        """The segmenter's mask for each detection, or None (``config.masks``: the mask head on
+        the box, None if it finds nothing there; or the same-class instance of best IoU >=
+        ``mask_min_iou``)."""
+        if self.config.masks == "boxes":
+            return [m if m.any() else None for m in self.segmenter.masks_in_boxes(rgb, dets)]
         return self._paired_masks(self.segmenter.predict(rgb), dets)
 
     def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
@@ -308,9 +321,14 @@ class VisionService:
             raise VisionError("fit the board plane first")
         dets = self.detector.predict(frame.rgb)
         tools = dets.select(dets.classes == CLASS_TOOL)
-        seg = self.segmenter.predict(frame.rgb) if len(tools) else None
+        if self.config.masks == "boxes":
+            masks = self._masks(frame.rgb, tools) if len(tools) else []
+        else:
+            seg = self.segmenter.predict(frame.rgb) if len(tools) else None
+            # each candidate its own best instance
+            masks = [self._paired_masks(seg, tools.select([k]))[0] for k in range(len(tools))]
         for k in np.argsort(-tools.scores):
-            mask = self._paired_masks(seg, tools.select([k]))[0]        # each candidate its own best instance
+            mask = masks[k]
             if mask is None:
                 continue
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
