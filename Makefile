@@ -32,6 +32,7 @@ bench: setup
 	$(PY) benchmarks/bench_tracking.py --json bench/tracking.json
 	$(PY) benchmarks/bench_vision.py --json bench/vision.json
 	$(PY) benchmarks/bench_pose.py --json bench/pose.json
+	$(PY) benchmarks/bench_masks.py --json bench/masks.json
 	$(ASAP) link bench --fuzz 100000 --json bench/link.json
 
 # 40 short loop trials on local workers and through a local Ray instance: identical records? (~15 min)

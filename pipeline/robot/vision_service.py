@@ -57,8 +57,9 @@ class VisionConfig:
     submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
     # "boxes": the segmenter's mask head run on the detector's boxes (every box gets a mask; the
-    # RPN and box head are skipped: ~0.5x the segmenter's time, the same mask IoU with the truth,
-    # 0.763 vs 0.756 on 446 detections of 24 fresh frames at turbulence 1); "instances": Mask
+    # RPN and box head are skipped: 0.53-0.63x the segmenter's time, the same mask IoU with the
+    # truth, 0.763 vs 0.756 on 446 detections of 24 fresh frames at turbulence 1,
+    # benchmarks/bench_masks.py); "instances": Mask
     # R-CNN's own instances, each paired with the detector box of best IoU (before session 11)
     masks: str = "boxes"
     mask_min_iou: float = 0.3        # "instances": detector box vs segmenter instance, same class
