@@ -263,3 +263,11 @@ def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch)
     assert not ex._held_peg_seen(1, grip)
     vision.store.update(dataclasses.replace(fallen, position=grip.copy(), timestamp=50.4))
     assert ex._held_peg_seen(1, grip)
+
+
+def test_the_vision_mask_path_is_checked():
+    from pipeline.robot.vision_service import VisionConfig
+
+    assert VisionConfig().masks == "boxes" and VisionConfig(masks="instances").masks == "instances"
+    with pytest.raises(ValueError, match="masks must be 'boxes' or 'instances'"):
+        VisionConfig(masks="box")
