@@ -15,7 +15,11 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     d = 1 + z * z / n
     c = (p + z * z / (2 * n)) / d
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
+    # exact ends at k = 0 and k = n, and the interval always holds p (in floating point the
+    # formula's upper end for 6/6 is 0.9999999999999999, which a plot's error bar rejects)
+    lo = 0.0 if k == 0 else min(p, max(0.0, c - h))
+    hi = 1.0 if k == n else max(p, min(1.0, c + h))
+    return lo, hi
 
 
 def unpaired_t_test(a, b) -> dict:

@@ -106,7 +106,8 @@ def plot(summary: dict, out: Path) -> list[Path]:
             continue
         x = [e["delay_s"] for e in es]
         y = [e["success_rate"] for e in es]
-        err = [[yy - e["success_ci95"][0] for yy, e in zip(y, es)], [e["success_ci95"][1] - yy for yy, e in zip(y, es)]]
+        err = [[max(0.0, yy - e["success_ci95"][0]) for yy, e in zip(y, es)],
+               [max(0.0, e["success_ci95"][1] - yy) for yy, e in zip(y, es)]]
         ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=mode, color=colours[mode])
     ax.set_xlabel("one-way delay (s)")
     ax.set_ylabel("task success (6 of 6 rings)")

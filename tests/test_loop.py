@@ -510,3 +510,17 @@ def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, caps
     assert main(["run", "loop", "--out", str(tmp_path)]) == 2
     assert "not empty" in capsys.readouterr().err
     assert (tmp_path / "mine.txt").read_text() == "keep me"
+
+
+def test_wilson_intervals_hold_the_proportion_with_exact_ends():
+    # 6/6 once gave an upper end of 0.9999999999999999, and the sweep's plot rejected the
+    # negative error bar after a 78-minute sweep
+    from common.stats import wilson_interval
+
+    for n in range(1, 61):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+    lo, hi = wilson_interval(6, 6)
+    assert hi == 1.0 and abs(lo - 0.6097) < 1e-3
