@@ -398,10 +398,21 @@ class Executor:
         self._jaw(other, self.cfg.jaw_closed)
         self._jaw(tool, self.cfg.jaw_open)
         centre = self._tip(tool) + h.offset
-        self._move(tool, self._tip(tool) + (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6) * self.cfg.back_off_m)
+        away = (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6)
+        self._move(tool, self._tip(tool) + away * self.cfg.back_off_m)
         del self.hold[tool]
         self.together = False
-        if not self._held_peg_seen(other, centre):
+        seen = self._held_peg_seen(other, centre)
+        if not seen:
+            # the two shafts over the hand-over point can hide the ring (seed 38200: in the
+            # partner's jaws, no box over it in 3 views, the check failed again at each redo):
+            # the free tool clears out of the view, the partner lifts the ring 2 cm, look again
+            self._move(tool, self._tip(tool) + self.up * 0.04 + away * self.cfg.back_off_m)
+            lift = self.up * 0.02
+            self._move(other, self._tip(other) + lift)
+            centre = centre + lift
+            seen = self._held_peg_seen(other, centre)
+        if not seen:
             # it fell from the hand-over point: whatever it landed on may have moved
             self.vision.disturb(centre, self.rt.now, radius_m=self.cfg.fall_radius_m)
             return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped")
