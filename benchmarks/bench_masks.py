@@ -22,14 +22,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _box_iou(b, coco_box) -> float:
-    x1, y1, x2, y2 = b
-    gx, gy, gw, gh = coco_box
-    inter = max(0.0, min(x2, gx + gw) - max(x1, gx)) * max(0.0, min(y2, gy + gh) - max(y1, gy))
-    union = (x2 - x1) * (y2 - y1) + gw * gh - inter
-    return inter / union if union > 0 else 0.0
-
-
 def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 0.0
@@ -45,6 +37,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from pycocotools import mask as mask_utils
 
+    from common.boxes import iou_matrix
     from common.images import read_rgb
     from synthetic.generate import GenerateRequest, generate
     from vision.detector import Detector
@@ -75,12 +68,17 @@ def main(argv=None) -> int:
             spent["instances"] += t1 - t0
             spent["boxes"] += time.perf_counter() - t1
             gts = truth.get(img["id"], [])
-            for k, box in enumerate(dets.boxes):
-                cands = [(a, _box_iou(box, a["bbox"])) for a in gts if a["category_id"] - 1 == dets.classes[k]]
-                best = max(cands, key=lambda c: c[1], default=(None, 0.0))
-                if best[1] <= 0.3:
+            if not gts or not len(dets.boxes):
+                continue
+            # the true instance of each detection: same class, best box IoU (> 0.3)
+            gt_xyxy = np.array([[x, y, x + w, y + h] for x, y, w, h in (a["bbox"] for a in gts)], np.float64)
+            iou = iou_matrix(np.asarray(dets.boxes, np.float64), gt_xyxy)
+            iou[dets.classes[:, None] != np.array([a["category_id"] - 1 for a in gts])[None, :]] = 0.0
+            for k in range(len(dets.boxes)):
+                j = int(np.argmax(iou[k]))
+                if iou[k, j] <= 0.3:
                     continue
-                gt = mask_utils.decode(best[0]["segmentation"]).astype(bool)
+                gt = mask_utils.decode(gts[j]["segmentation"]).astype(bool)
                 without += paired[k] is None
                 ious["instances"].append(0.0 if paired[k] is None else _mask_iou(paired[k], gt))
                 ious["boxes"].append(_mask_iou(boxed[k], gt))

@@ -374,6 +374,11 @@ class Executor:
         self.vision.forget_ring(track, where, self.rt.now)
 
     # ---------------------------------------------------------------------------- S4-S5
+    def _clear_view(self, tool: int, away: np.ndarray) -> None:
+        """Move the free ``tool`` 4 cm up and by ``away`` (base frame, m), out of the camera's
+        way, before a second look at a ring its jaws and shaft may have hidden."""
+        self._move(tool, self._tip(tool) + self.up * 0.04 + away)
+
     def _handover_point(self) -> np.ndarray:
         x, y = self.cfg.handover_xy_board
         return self._base(np.array([x, y, self.cfg.safe_height]))
@@ -407,7 +412,7 @@ class Executor:
             # the two shafts over the hand-over point can hide the ring (seed 38200: in the
             # partner's jaws, no box over it in 3 views, the check failed again at each redo):
             # the free tool clears out of the view, the partner lifts the ring 2 cm, look again
-            self._move(tool, self._tip(tool) + self.up * 0.04 + away * self.cfg.back_off_m)
+            self._clear_view(tool, away * self.cfg.back_off_m)
             lift = self.up * 0.02
             self._move(other, self._tip(other) + lift)
             centre = centre + lift
@@ -490,7 +495,7 @@ class Executor:
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
                 # 32022: seated, yet no box over it in 5 views): clear out of the view and look again
-                self._move(tool, self._tip(tool) + self.up * 0.04 + away)
+                self._clear_view(tool, away)
                 seated = self._seated_seen(pole_xy, views=4)
             if seated:
                 self.plan.pop(tool, None)

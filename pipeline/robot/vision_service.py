@@ -323,7 +323,7 @@ class VisionService:
         dets = self.detector.predict(frame.rgb)
         tools = dets.select(dets.classes == CLASS_TOOL)
         if self.config.masks == "boxes":
-            masks = self._masks(frame.rgb, tools) if len(tools) else []
+            masks = self._masks(frame.rgb, tools)
         else:
             seg = self.segmenter.predict(frame.rgb) if len(tools) else None
             # each candidate its own best instance
