@@ -213,6 +213,11 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
     rec = records[0]
     assert rec.success, rec
     assert [s[0] for s in rec.surgemes] == [f"S{i}" for i in range(1, 8)] and rec.time_s < 30
+    # the drop's truth probe: one release, within the clearance, its estimates' errors recorded
+    (release,) = rec.releases
+    (handover,) = rec.handovers
+    assert handover["held"] and len(handover["grip_local"]) == 3
+    assert math.hypot(*release["miss"]) < 2.5 and math.hypot(*release["pole"]) < 3 and math.hypot(*release["ring"]) < 3
 
 
 def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
@@ -271,3 +276,4 @@ def test_the_vision_mask_path_is_checked():
     assert VisionConfig().masks == "boxes" and VisionConfig(masks="instances").masks == "instances"
     with pytest.raises(ValueError, match="masks must be 'boxes' or 'instances'"):
         VisionConfig(masks="box")
+

@@ -120,6 +120,10 @@ class Executor:
         self.state = m.ExecutorState.IDLE
         self.current: m.Surgeme | None = None
         self.outcomes: list[Outcome] = []
+        # diagnosis only: called as on_event(name, fields) just before the jaws open over a pole
+        # ("release") and when the partner's jaws have closed at the hand-over ("handover"), so
+        # that a harness can read the world's truth at that instant
+        self.on_event = None
 
     # ---------------------------------------------------------------------------- frames and geometry
     @property
@@ -401,6 +405,8 @@ class Executor:
         plan = self.plan.pop(other)
         self._move(other, plan["pivot"], azimuth=plan["az"])
         self._jaw(other, self.cfg.jaw_closed)
+        if self.on_event is not None:
+            self.on_event("handover", {"tool": tool, "partner": other})
         self._jaw(tool, self.cfg.jaw_open)
         centre = self._tip(tool) + h.offset
         away = (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6)
@@ -482,6 +488,9 @@ class Executor:
             target = self._base(np.array([*pole_xy, release_z]))
             self.vision.disturb(target, self.rt.now)
             self._move(tool, target - h.offset)
+            if self.on_event is not None:
+                self.on_event("release", {"tool": tool, "pole": target.copy(), "ring": self._tip(tool) + h.offset,
+                                          "attempt": attempt})
             self._jaw(tool, self.cfg.jaw_open)
             # straight up out of the ring (moving sideways, the open jaws would drag it off the
             # pole), then back along the shaft: from above, the jaws would hide it from the camera

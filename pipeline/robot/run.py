@@ -43,6 +43,13 @@ class TransferRecord:
     surgemes: list = field(default_factory=list)      # (label, status, duration, recoveries, reason)
     recovered: bool = False
     target_pole_world: int = -1
+    # diagnosis, per release over a pole, from the world's truth at that instant (mm, world x-y):
+    # the errors of the robot's pole and ring estimates, and the true ring centre minus the true
+    # pole axis (DropProbe)
+    releases: list = field(default_factory=list)      # {pole, ring, miss: [dx, dy]}
+    # per hand-over, when the partner's jaws closed: do they hold the ring, and where the grip
+    # point lay in the ring's frame (mm; the wall runs 4.3-9.5 mm from a hexagon's axis)
+    handovers: list = field(default_factory=list)     # {held, grip_local}
 
 
 def _board_sides(vision) -> tuple[np.ndarray, np.ndarray, bool] | None:
@@ -71,6 +78,55 @@ def _true_pole(world, p_base: np.ndarray) -> int:
 
     xy = world.base_to_world(p_base)[:2]
     return int(np.argmin(np.linalg.norm(mjcf.pole_positions(world.config) - xy, axis=1)))
+
+
+def _held_ring_world(world, tool: int) -> np.ndarray | None:
+    """The true centre (world, m) of the ring ``tool`` holds, or None (diagnosis only)."""
+    for p in world.truth():
+        if tool in p.held_by:
+            return p.T_world_peg[:3, 3].copy()
+    return None
+
+
+class DropProbe:
+    """Records the truth at each release over a pole (``Executor.on_event``) into the current
+    transfer's record: where the ring really was against the pole, and why.
+
+    The robot's estimates are compared with the truth as its calibration sees it: the hand-eye
+    calibration absorbs the arm's actuation bias, so a base-frame estimate ``p`` means the world
+    point ``base_to_world(p) + bias``. The release misses by (pole error - ring error) plus what
+    the release itself does."""
+
+    def __init__(self, world) -> None:
+        self.world, self.record = world, None
+
+    def _error_mm(self, p_base: np.ndarray, truth_world: np.ndarray) -> list[float]:
+        e = self.world.base_to_world(p_base) + self.world.bias_world - truth_world
+        return [round(1000 * float(v), 2) for v in e[:2]]
+
+    def __call__(self, name: str, fields: dict) -> None:
+        from synthetic import mjcf
+
+        if self.record is not None and name == "handover":
+            self._handover(fields["tool"], fields["partner"])
+        ring = _held_ring_world(self.world, fields["tool"])
+        if self.record is None or ring is None or name != "release":
+            return
+        pole = np.array([*mjcf.pole_positions(self.world.config)[_true_pole(self.world, fields["pole"])], ring[2]])
+        self.record.releases.append({"pole": self._error_mm(fields["pole"], pole),
+                                     "ring": self._error_mm(fields["ring"], ring),
+                                     "miss": [round(1000 * float(v), 2) for v in (ring - pole)[:2]]})
+
+
+    def _handover(self, holder: int, partner: int) -> None:
+        for p in self.world.truth():
+            if holder in p.held_by:
+                T = p.T_world_peg
+                local = T[:3, :3].T @ (self.world.grip_point(partner) - T[:3, 3])
+                self.record.handovers.append({"held": partner in p.held_by,
+                                              "grip_local": [round(1000 * float(v), 2) for v in local]})
+                return
+        self.record.handovers.append({"held": False, "grip_local": None})   # the holder had lost it already
 
 
 def calibrate_for_trial(world, vision) -> dict:
@@ -111,6 +167,8 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
                 for k in range(transfers)], info
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
+    probe = DropProbe(world)
+    ex.on_event = probe
     rt.advance(3.0)                                     # the tracker confirms every object
     layout = place_pole_layout(world, vision)
     sides = _board_sides(vision)         # once, at the start: which group the rings leave
@@ -122,6 +180,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     for k in range(transfers):
         t0 = world.time
         rec = TransferRecord(trial=trial, index=k, success=False, time_s=0.0)
+        probe.record = rec
         rt.wait_for_view(newer_than=world.time - 0.5)
         tip0, tip1 = world.tool_reading(0)[0], world.tool_reading(1)[0]
         src_pegs, dst = [], []
@@ -188,6 +247,20 @@ def _reset_tools(world, rt, ex) -> None:
     rt.advance(0.3)
 
 
+def _quantiles(values: list[float]) -> dict | None:
+    """{n, median, p90, max} of ``values`` (mm), None if empty."""
+    if not values:
+        return None
+    v = np.asarray(values, float)
+    return {"n": int(len(v)), "median": round(float(np.median(v)), 2), "p90": round(float(np.percentile(v, 90)), 2),
+            "max": round(float(v.max()), 2)}
+
+
+def _norms(records: list[TransferRecord], key: str) -> dict | None:
+    """Quantiles of the x-y norms (mm) of every release's ``key`` vector in ``records``."""
+    return _quantiles([math.hypot(*x[key]) for r in records for x in r.releases])
+
+
 def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, turbulence: float) -> dict:
     n = len(records)
     ok = [r for r in records if r.success]
@@ -202,6 +275,10 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
             "seed": seed, "turbulence": turbulence, "trials": len(infos),
             "world_s": float(sum(i["world_s"] for i in infos)), "wall_s": float(sum(i["wall_s"] for i in infos)),
             "speed_x_real_time": float(sum(i["world_s"] for i in infos) / max(sum(i["wall_s"] for i in infos), 1e-9)),
+            "release_miss_mm": _norms(records, "miss"), "release_pole_error_mm": _norms(records, "pole"),
+            "release_ring_error_mm": _norms(records, "ring"),
+            "release_miss_of_misplaced_mm": _norms([r for r in records if r.failure == "misplaced"], "miss"),
+            "handovers_held": [sum(h["held"] for r in records for h in r.handovers), sum(len(r.handovers) for r in records)],
             "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
             "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
 
@@ -243,6 +320,11 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
              f"- failures: {summary['failures']}",
              f"- recovered by re-grasp/re-drop: {summary['recovered']} of {summary['first_attempt_failures']} "
              "transfers with a first-attempt failure",
+             f"- releases over a pole, true ring centre to true pole axis (mm): {summary['release_miss_mm']}; "
+             f"of the misplaced transfers: {summary['release_miss_of_misplaced_mm']}; error of the robot's pole "
+             f"estimate {summary['release_pole_error_mm']}, of its held-ring estimate {summary['release_ring_error_mm']}",
+             f"- hand-overs where the partner's closed jaws held the ring (truth): {summary['handovers_held'][0]} of "
+             f"{summary['handovers_held'][1]}",
              f"- speed: {summary['speed_x_real_time']:.2f}x real time (world s per wall s); vision latency "
              f"{summary['vision_latency_s']:.2f} s per frame", "",
              "| trial | transfer | success | time s | failure | surgemes (label status duration recoveries) |",
