@@ -160,8 +160,11 @@ def test_segmenter_trains_and_predicts_masks(tiny_dataset, tiny_detector, tmp_pa
     assert r.masks.dtype == bool and r.masks.shape[1:] == rgb.shape[:2]
     assert r.boxes.shape == (len(r), 4) and r.classes.dtype == np.int64
     dets = Detections.from_rows([[10, 10, 30, 30, 0.9, 0]])
-    rles = seg.masks_for_boxes(rgb, dets)
-    assert len(rles) == 1 and set(rles[0]) == {"size", "counts"}
+    for source in ("boxes", "instances"):
+        rles = seg.masks_for_boxes(rgb, dets, source=source)
+        assert len(rles) == 1 and set(rles[0]) == {"size", "counts"} and rles[0]["size"] == list(rgb.shape[:2])
+    with pytest.raises(ValueError, match="mask source"):
+        seg.masks_for_boxes(rgb, dets, source="box")
 
 
 @pytest.fixture(scope="module")

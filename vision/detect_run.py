@@ -82,12 +82,13 @@ def draw_overlay(rgb: np.ndarray, dets: Detections, masks: list[dict] | None = N
 
 
 def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
-                  masks: bool = False, segmenter_weights: Path | None = None, conf: float = 0.25,
-                  imgsz: int | None = None, max_overlays: int = 50, progress: bool = True) -> dict:
+                  masks: bool = False, segmenter_weights: Path | None = None, mask_source: str = "boxes",
+                  conf: float = 0.25, imgsz: int | None = None, max_overlays: int = 50, progress: bool = True) -> dict:
     """Detect in every image of ``source``; returns a summary (also written to summary.json).
 
-    With ``masks``, each detection gets the mask of the segmenter (``segmenter_weights``, default
-    the shipped ones) that best matches its box."""
+    With ``masks``, each detection gets a mask from the segmenter (``segmenter_weights``, default
+    the shipped ones): its mask head on the detection's box (``mask_source="boxes"``) or the
+    segmenter's own instance that best matches the box (``"instances"``)."""
     import cv2
     from tqdm import tqdm
 
@@ -105,6 +106,8 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     except WeightsError as exc:
         raise DetectError(str(exc)) from exc
     segmenter = None
+    if masks and mask_source not in ("boxes", "instances"):
+        raise DetectError(f"mask source must be 'boxes' or 'instances', got {mask_source!r}")
     if masks:
         try:
             from vision.segmenter import Segmenter
@@ -129,7 +132,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
             skipped.append({"file": str(path), "error": str(exc)})
             continue
         dets = detector.predict(rgb)
-        rles = segmenter.masks_for_boxes(rgb, dets) if segmenter is not None else None
+        rles = segmenter.masks_for_boxes(rgb, dets, source=mask_source) if segmenter is not None else None
         for j, (x1, y1, x2, y2, score, cls) in enumerate(dets.rows()):
             r = {"image_id": image_id, "category_id": int(cls) + 1, "score": round(float(score), 5),
                  "bbox": [round(float(x1), 2), round(float(y1), 2), round(float(x2 - x1), 2), round(float(y2 - y1), 2)]}
@@ -152,6 +155,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
                "weights": str(detector.weights), "imgsz": detector.imgsz,
+               **({"mask_source": mask_source} if masks else {}),
                "detections_json": str(out / "detections.json")}
     atomic_write_json(out / "summary.json", summary)   # no timings in files: same input, same bytes
     return {**summary, "seconds": round(seconds, 2)}

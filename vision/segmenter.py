@@ -8,8 +8,9 @@ RoI budgets (``PROPOSALS``) are sized to a frame of ~30 instances; the measureme
 these choices are in docs/segmenter.md. Training lives in ``vision/training/segmenter.py``.
 
 The service runs it on demand (``--masks``, pose estimation), not on every frame: the detector
-is the per-frame model; ``masks_for_boxes`` gives each detector box the mask of its best-IoU
-Mask R-CNN instance.
+is the per-frame model; ``masks_for_boxes`` gives each detector box a mask, by default from the
+mask head run on the detector's boxes (``masks_in_boxes``), or (``source="instances"``) that of
+its best-IoU Mask R-CNN instance.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from common.images import check_rgb
 
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "segmenter.pt"
 BACKBONES = ("detector", "mobilenet_v3", "resnet50")
+MASK_SOURCES = ("boxes", "instances")      # where a detector box's mask comes from (masks_for_boxes)
 TRAIN_HINT = "train them with `asap train segmenter --data DATASET --out RUN --install`"
 
 
@@ -168,12 +170,19 @@ class Segmenter:
                                                 "scores": torch.ones(n)}], images.image_sizes, [(h0, w0)])[0]
         return list(out["masks"][:, 0].numpy() >= self.mask_threshold)
 
-    def masks_for_boxes(self, image: np.ndarray, dets: Detections, min_iou: float = 0.3) -> list[dict]:
-        """COCO RLE mask for each detection of ``dets`` (the detector's): its same-class Mask R-CNN instance.
+    def masks_for_boxes(self, image: np.ndarray, dets: Detections, *, source: str = "boxes",
+                        min_iou: float = 0.3) -> list[dict]:
+        """COCO RLE mask for each detection of ``dets`` (the detector's).
 
-        Detections and instances are paired one to one, best box IoU first; a detection left
-        without an instance of IoU >= ``min_iou`` gets an empty mask.
+        ``source="boxes"``: the mask head on the detection's box (:meth:`masks_in_boxes`).
+        ``source="instances"``: its same-class Mask R-CNN instance; detections and instances are
+        paired one to one, best box IoU first, and a detection left without an instance of IoU
+        >= ``min_iou`` gets an empty mask.
         """
+        if source not in MASK_SOURCES:
+            raise ValueError(f"mask source must be one of {', '.join(MASK_SOURCES)}, got {source!r}")
+        if source == "boxes":
+            return [encode_rle(m) for m in self.masks_in_boxes(image, dets)]
         seg = self.predict(image)
         empty = np.zeros(image.shape[:2], bool)
         return [encode_rle(seg.masks[j] if j >= 0 else empty) for j in seg.owners(dets, min_iou)]

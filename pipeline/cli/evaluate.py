@@ -63,6 +63,9 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
     p.add_argument("--masks", action="store_true", help="also score masks from the segmenter")
     p.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
+    p.add_argument("--mask-source", choices=("boxes", "instances"), default="boxes",
+                   help="with --masks: the segmenter's mask head on each detector box, or its own instances paired "
+                        "with the boxes by IoU (before the twelfth session)")
     p.add_argument("--conf", type=float, default=0.001, help="score threshold (low, as for AP)")
     p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     p.add_argument("--out", type=Path, default=Path("out/eval_detection"), help="output folder")
@@ -83,8 +86,8 @@ def _run_detection(args: argparse.Namespace) -> int:
             gt = open_dataset(data, split=args.split).coco(args.split)
             out = args.out / data.name
             run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
-                                segmenter_weights=args.segmenter, conf=args.conf, imgsz=args.imgsz,
-                                max_overlays=8, progress=not args.quiet)
+                                segmenter_weights=args.segmenter, mask_source=args.mask_source, conf=args.conf,
+                                imgsz=args.imgsz, max_overlays=8, progress=not args.quiet)
             if run["skipped"]:
                 # an image left out would count as all its objects missed: a wrong AP, not a smaller test
                 names = ", ".join(s["file"] for s in run["skipped"][:5])
@@ -102,6 +105,7 @@ def _run_detection(args: argparse.Namespace) -> int:
     result["imgsz"] = run["imgsz"]     # the size used (the weights' default when --imgsz is left out)
     if args.masks:
         result["segmenter"] = str(args.segmenter) if args.segmenter else "default"
+        result["mask_source"] = args.mask_source
     write_reports(result, args.out, json_path=args.json)
     print(format_table(result, title=f"detection AP ({args.split}): {', '.join(map(str, args.data))}"))
     return 0

@@ -69,6 +69,9 @@ def register(sub) -> None:
     d.add_argument("--out", type=Path, default=Path("out/detect"), help="output folder")
     d.add_argument("--masks", action="store_true", help="add instance masks (RLE) from the segmenter")
     d.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
+    d.add_argument("--mask-source", choices=("boxes", "instances"), default="boxes",
+                   help="with --masks: the segmenter's mask head on each detector box, or its own instances paired "
+                        "with the boxes by IoU")
     d.add_argument("--conf", type=float, default=0.25, help="score threshold")
     d.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     d.add_argument("--max-overlays", type=int, default=50, help="overlay PNGs to write (0 = none)")
@@ -135,7 +138,8 @@ def run_detect(args: argparse.Namespace) -> int:
 
     try:
         summary = detect_source(args.source, out=args.out, weights=args.weights, split=args.split,
-                                masks=args.masks, segmenter_weights=args.segmenter, conf=args.conf, imgsz=args.imgsz,
+                                masks=args.masks, segmenter_weights=args.segmenter, mask_source=args.mask_source,
+                                conf=args.conf, imgsz=args.imgsz,
                                 max_overlays=args.max_overlays, progress=not args.quiet)
     except DetectError as exc:
         print(f"asap detect: error: {exc}", file=sys.stderr)
