@@ -4,6 +4,12 @@ Inputs are our COCO ground-truth files (images carry a ``turbulence`` field) and
 the COCO results format (``asap detect`` writes them). AP50 is COCOeval's AP at IoU 0.5,
 AP50-95 the mean over IoU 0.50:0.05:0.95, both with 101-point interpolation and up to 100
 detections per image.
+
+95 % intervals on AP50 (``bootstrap``): the images are resampled with replacement, by
+sequence where they carry one (the frames of a sequence are not independent); COCOeval
+matches every image once, and each resample's AP is COCOeval's accumulation of those matches
+with every image weighted by how often it was drawn (``weighted_ap50``); the interval is the
+2.5 and 97.5 percentiles.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import copy
 import io
 from collections import defaultdict
 
+import numpy as np
 
 from vision.detector import CLASS_NAMES
 
@@ -34,7 +41,10 @@ def turbulence_groups(images: list[dict], max_levels: int = 8) -> dict[str, list
     return dict(sorted(bins.items()))
 
 
-def _coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) -> tuple[float, float]:
+def _coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) -> dict:
+    """{category id or "all": (AP50, AP50-95)} from one COCOeval run over ``cat_ids``: a class's
+    figures are its slice of COCOeval's precision array, "all" the mean over the classes with
+    ground truth (``summarize``'s numbers; NaN where COCOeval has -1, no ground truth)."""
     from pycocotools.cocoeval import COCOeval
 
     ev = COCOeval(gt, dt, iou_type)
@@ -43,10 +53,105 @@ def _coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) ->
     with contextlib.redirect_stdout(io.StringIO()):
         ev.evaluate()
         ev.accumulate()
-        ev.summarize()
-    ap, ap50 = float(ev.stats[0]), float(ev.stats[1])
-    # COCOeval reports -1 where there is no ground truth of the category
-    return (ap50 if ap50 >= 0 else float("nan")), (ap if ap >= 0 else float("nan"))
+    # precision (T iou thresholds, R recall thresholds, K classes, A areas, M max dets): area
+    # "all" and 100 detections, as summarize's AP and AP50
+    prec = ev.eval["precision"][:, :, :, 0, -1]
+    i50 = int(np.argmin(np.abs(ev.params.iouThrs - 0.5)))
+
+    def mean(a: np.ndarray) -> float:
+        valid = a[a > -1]
+        return float(valid.mean()) if valid.size else float("nan")
+
+    out = {cid: (mean(prec[i50, :, k]), mean(prec[:, :, k])) for k, cid in enumerate(cat_ids)}
+    out["all"] = (mean(prec[i50]), mean(prec))
+    return out
+
+
+def sampling_units(images: list[dict], img_ids: list[int]) -> list[list[int]]:
+    """Positions in ``img_ids`` grouped into the bootstrap's resampling units: one unit per
+    sequence (images with the same ``sequence``), every image without one its own unit."""
+    by_id = {im["id"]: im for im in images}
+    units: dict = {}
+    for pos, i in enumerate(img_ids):
+        seq = by_id[i].get("sequence")
+        units.setdefault(("seq", seq) if seq is not None else ("img", i), []).append(pos)
+    return list(units.values())
+
+
+def _match_tables(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) -> tuple[list[dict], np.ndarray]:
+    """COCOeval's matches at IoU 0.5 (all areas, 100 detections per image), per category: the
+    detections of all images in descending score order as (image position, true positive,
+    false positive) and each image's count of ground truth that is not ignored. Recall
+    thresholds: COCOeval's 101."""
+    from pycocotools.cocoeval import COCOeval
+
+    ev = COCOeval(gt, dt, iou_type)
+    p = ev.params
+    p.imgIds, p.catIds, p.iouThrs = list(img_ids), list(cat_ids), np.array([0.5])
+    p.areaRng, p.areaRngLbl, p.maxDets = [[0, 1e10]], ["all"], [100]
+    with contextlib.redirect_stdout(io.StringIO()):
+        ev.evaluate()
+    n_img, tables = len(img_ids), []
+    for k in range(len(cat_ids)):
+        scores, tp, fp, pos_of, n_gt = [], [], [], [], np.zeros(n_img)
+        for pos in range(n_img):
+            e = ev.evalImgs[k * n_img + pos]
+            if e is None:
+                continue
+            matched = e["dtMatches"][0, :100] > 0
+            ignored = e["dtIgnore"][0, :100].astype(bool)
+            scores.append(np.asarray(e["dtScores"][:100], float))
+            tp.append(matched & ~ignored)
+            fp.append(~matched & ~ignored)
+            pos_of.append(np.full(len(matched), pos))
+            n_gt[pos] = np.count_nonzero(np.asarray(e["gtIgnore"]) == 0)
+        cat = lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)   # noqa: E731
+        order = np.argsort(-cat(scores, float), kind="mergesort")
+        tables.append({"tp": cat(tp, float)[order], "fp": cat(fp, float)[order], "pos": cat(pos_of, int)[order],
+                       "n_gt": n_gt})
+    return tables, p.recThrs
+
+
+def weighted_ap50(table: dict, weights: np.ndarray, rec_thrs: np.ndarray) -> float:
+    """COCOeval's AP50 of one category (its ``accumulate``: precision made monotone, read at the
+    recall thresholds) with every image counted ``weights[position]`` times (a bootstrap
+    resample; all ones: the AP itself, up to the order of equal scores). NaN without ground truth."""
+    n_gt = float(table["n_gt"] @ weights)
+    if n_gt == 0:
+        return float("nan")
+    w = weights[table["pos"]]
+    tps, fps = np.cumsum(table["tp"] * w), np.cumsum(table["fp"] * w)
+    if len(tps) == 0:
+        return 0.0
+    recall = tps / n_gt
+    precision = np.maximum.accumulate((tps / (tps + fps + np.spacing(1)))[::-1])[::-1]
+    idx = np.searchsorted(recall, rec_thrs, side="left")
+    return float(np.where(idx < len(precision), precision[np.minimum(idx, len(precision) - 1)], 0.0).mean())
+
+
+def ap50_intervals(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int], units: list[list[int]],
+                   *, resamples: int, rng: np.random.Generator) -> dict:
+    """Bootstrap 95 % intervals of AP50, {category id or "all": [lo, hi]}. A resample draws
+    ``len(units)`` units with replacement; a class without ground truth in a resample's images
+    is left out of that resample (its interval: NaN if it never has any); "all" is the mean
+    over the classes, as COCOeval's."""
+    tables, rec_thrs = _match_tables(gt, dt, iou_type, img_ids, cat_ids)
+    unit_of = np.zeros(len(img_ids), int)
+    for u, positions in enumerate(units):
+        unit_of[positions] = u
+    draws: dict = {c: [] for c in [*cat_ids, "all"]}
+    for _ in range(resamples):
+        weights = np.bincount(rng.integers(0, len(units), len(units)), minlength=len(units))[unit_of].astype(float)
+        aps = [weighted_ap50(t, weights, rec_thrs) for t in tables]
+        for c, v in zip(cat_ids, aps):
+            draws[c].append(v)
+        valid = [v for v in aps if v == v]
+        draws["all"].append(float(np.mean(valid)) if valid else float("nan"))
+    out = {}
+    for c, vals in draws.items():
+        v = np.array([x for x in vals if x == x])
+        out[c] = [float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5))] if len(v) else [float("nan")] * 2
+    return out
 
 
 def merge_coco(parts: list[tuple[dict, list[dict]]]) -> tuple[dict, list[dict]]:
@@ -71,16 +176,19 @@ def merge_coco(parts: list[tuple[dict, list[dict]]]) -> tuple[dict, list[dict]]:
     return merged, dets
 
 
-def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = False) -> dict:
+def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = False, bootstrap: int = 0,
+                        seed: int = 0) -> dict:
     """AP per turbulence level and class.
 
     Args:
         gt_dict: a COCO ground-truth dict (one of our ``annotations/<split>.json``).
         detections: COCO results (image_id, category_id, bbox xywh, score[, segmentation]).
         masks: also compute mask AP (needs ``segmentation`` in every detection).
+        bootstrap: resamples for 95 % intervals on AP50 (0: none); ``seed`` seeds them.
     Returns:
-        ``{"levels": {level: {"images": n, "bbox": {"all"|class: {"AP50", "AP50_95"}},
-        "segm": ...}}, "overall": {...}}`` with NaN where a class has no ground truth.
+        ``{"levels": {level: {"images": n, "units": resampling units, "bbox": {"all"|class:
+        {"AP50", "AP50_95"[, "AP50_ci95": [lo, hi]]}}, "segm": ...}}, "overall": {...}}`` with
+        NaN where a class has no ground truth.
     """
     from pycocotools.coco import COCO
 
@@ -111,38 +219,62 @@ def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = 
         return result
     with contextlib.redirect_stdout(io.StringIO()):
         dt = gt.loadRes(copy.deepcopy(dets))
+    rng = np.random.default_rng(seed)
     for level, ids in groups.items():
-        entry = {"images": len(ids)}
+        same = next((e for lv, e in result["levels"].items() if groups[lv] == ids), None)
+        if same is not None:            # one turbulence level: "all" is that level's images
+            result["levels"][level] = copy.deepcopy(same)
+            continue
+        units = sampling_units(gt_dict["images"], ids)
+        entry = {"images": len(ids), "units": len(units)}
         for iou_type in (["bbox", "segm"] if masks else ["bbox"]):
-            per = {}
-            ap50, ap = _coco_eval(gt, dt, iou_type, ids, cat_ids)
-            per["all"] = {"AP50": ap50, "AP50_95": ap}
+            aps = _coco_eval(gt, dt, iou_type, ids, cat_ids)
+            per = {"all": dict(zip(("AP50", "AP50_95"), aps["all"]))}
             for cid in cat_ids:
-                ap50, ap = _coco_eval(gt, dt, iou_type, ids, [cid])
-                per[CATEGORY_NAMES[cid]] = {"AP50": ap50, "AP50_95": ap}
+                per[CATEGORY_NAMES[cid]] = dict(zip(("AP50", "AP50_95"), aps[cid]))
+            if bootstrap > 0:
+                ci = ap50_intervals(gt, dt, iou_type, ids, cat_ids, units, resamples=bootstrap, rng=rng)
+                per["all"]["AP50_ci95"] = ci["all"]
+                for cid in cat_ids:
+                    per[CATEGORY_NAMES[cid]]["AP50_ci95"] = ci[cid]
             entry[iou_type] = per
         result["levels"][level] = entry
+    if bootstrap > 0:
+        result["bootstrap"] = {"resamples": bootstrap, "seed": seed, "unit": "sequence, else image"}
     result["overall"] = result["levels"].pop("all")
     return result
 
 
+def _ci(entry: dict) -> str:
+    lo, hi = entry.get("AP50_ci95", (None, None))
+    return f"{lo:.3f}-{hi:.3f}" if lo is not None and lo == lo else "-"
+
+
 def format_table(result: dict, title: str = "detection") -> str:
-    """A plain-text table: one row per level and class."""
-    rows = [title, f"{'level':>10} {'class':>6} {'images':>6} {'AP50':>7} {'AP50-95':>8}" +
-            (f" {'maskAP50':>9}" if any("segm" in e for e in result["levels"].values()) else "")]
+    """A plain-text table: one row per level and class (with the AP50 intervals if bootstrapped)."""
+    segm = any("segm" in e for e in result["levels"].values())
+    cis = "bootstrap" in result
+    rows = [title, f"{'level':>10} {'class':>6} {'images':>6} {'AP50':>7}" + (f" {'95% CI':>11}" if cis else "")
+            + f" {'AP50-95':>8}" + (f" {'maskAP50':>9}" if segm else "") + (f" {'95% CI':>11}" if segm and cis else "")]
     entries = list(result["levels"].items()) + [("overall", result["overall"])]
     for level, e in entries:
         for name in ["all", *CATEGORY_NAMES.values()]:
             b = e["bbox"][name]
-            line = f"{level:>10} {name:>6} {e['images']:>6} {b['AP50']:>7.3f} {b['AP50_95']:>8.3f}"
+            line = f"{level:>10} {name:>6} {e['images']:>6} {b['AP50']:>7.3f}" + (f" {_ci(b):>11}" if cis else "")
+            line += f" {b['AP50_95']:>8.3f}"
             if "segm" in e:
-                line += f" {e['segm'][name]['AP50']:>9.3f}"
+                line += f" {e['segm'][name]['AP50']:>9.3f}" + (f" {_ci(e['segm'][name]):>11}" if cis else "")
             rows.append(line)
+    if cis:
+        b = result["bootstrap"]
+        rows.append(f"95 % intervals: {b['resamples']} bootstrap resamples of the images (by sequence where "
+                    f"they have one), seed {b['seed']}")
     return "\n".join(rows)
 
 
 def write_reports(result: dict, out_dir, json_path=None) -> None:
-    """detection.json, detection.csv (level, class, images, AP50, AP50_95[, mask_AP50]) and detection.md."""
+    """detection.json, detection.csv (level, class, images, AP50, AP50_95[, mask_AP50][, the AP50
+    intervals' ends]) and detection.md."""
     from pathlib import Path
 
     from common.files import atomic_write_json, atomic_write_text, json_safe
@@ -151,13 +283,18 @@ def write_reports(result: dict, out_dir, json_path=None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(json_path) if json_path else out_dir / "detection.json", json_safe(result))
     has_segm = "segm" in result["overall"]
-    lines = ["level,class,images,AP50,AP50_95" + (",mask_AP50" if has_segm else "")]
+    cis = "bootstrap" in result
+    lines = ["level,class,images,AP50,AP50_95" + (",mask_AP50" if has_segm else "")
+             + (",AP50_lo,AP50_hi" + (",mask_AP50_lo,mask_AP50_hi" if has_segm else "") if cis else "")]
     for level, e in list(result["levels"].items()) + [("overall", result["overall"])]:
         for name in ["all", *CATEGORY_NAMES.values()]:
             b = e["bbox"][name]
             row = f"{level},{name},{e['images']},{b['AP50']:.4f},{b['AP50_95']:.4f}"
             if has_segm:
                 row += f",{e['segm'][name]['AP50']:.4f}"
+            if cis:
+                for part in ([b, e["segm"][name]] if has_segm else [b]):
+                    row += ",{:.4f},{:.4f}".format(*part["AP50_ci95"])
             lines.append(row)
     atomic_write_text(out_dir / "detection.csv", "\n".join(lines) + "\n")
     atomic_write_text(out_dir / "detection.md", "```\n" + format_table(result) + "\n```\n")

@@ -216,7 +216,7 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
     # the drop's truth probe: one release, within the clearance, its estimates' errors recorded
     (release,) = rec.releases
     (handover,) = rec.handovers
-    assert handover["held"] and len(handover["grip_local"]) == 3
+    assert handover["held"] and len(handover["grip_local"]) == 3 and rec.lifts == [True]
     assert math.hypot(*release["miss"]) < 2.5 and math.hypot(*release["pole"]) < 3 and math.hypot(*release["ring"]) < 3
 
 

@@ -70,6 +70,9 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     p.add_argument("--out", type=Path, default=Path("out/eval_detection"), help="output folder")
     p.add_argument("--json", type=Path, default=None, help="JSON path (default OUT/detection.json)")
+    p.add_argument("--bootstrap", type=int, default=200,
+                   help="bootstrap resamples (by sequence, else by image) for 95 %% intervals on AP50; 0 = none")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's resampling")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_detection)
 
@@ -81,6 +84,8 @@ def _run_detection(args: argparse.Namespace) -> int:
     try:
         # the flags first: a typo must not cost a dataset's worth of detection
         check_detect_options(conf=args.conf, imgsz=args.imgsz, weights=args.weights)
+        if args.bootstrap < 0:
+            raise ValueError(f"--bootstrap must be >= 0, got {args.bootstrap}")
         parts = []
         for data in args.data:
             gt = open_dataset(data, split=args.split).coco(args.split)
@@ -95,7 +100,7 @@ def _run_detection(args: argparse.Namespace) -> int:
                                   f"read ({names}): {run['skipped'][0]['error']}")
             parts.append((gt, read_json(out / "detections.json")))
         merged, dets = merge_coco(parts)
-        result = evaluate_detections(merged, dets, masks=args.masks)
+        result = evaluate_detections(merged, dets, masks=args.masks, bootstrap=args.bootstrap, seed=args.seed)
     except (DetectError, ValueError) as exc:
         print(f"asap eval detection: error: {exc}", file=sys.stderr)
         return 2

@@ -120,9 +120,9 @@ class Executor:
         self.state = m.ExecutorState.IDLE
         self.current: m.Surgeme | None = None
         self.outcomes: list[Outcome] = []
-        # diagnosis only: called as on_event(name, fields) just before the jaws open over a pole
-        # ("release") and when the partner's jaws have closed at the hand-over ("handover"), so
-        # that a harness can read the world's truth at that instant
+        # diagnosis only: called as on_event(name, fields) before the lift's hold check ("lift"),
+        # when the partner's jaws have closed at the hand-over ("handover") and just before the
+        # jaws open over a pole ("release"), so that a harness can read the world's truth then
         self.on_event = None
 
     # ---------------------------------------------------------------------------- frames and geometry
@@ -348,6 +348,8 @@ class Executor:
             aside = self._handover_point() - (self._tip(tool) + plan["offset"])
             aside -= self.up * np.dot(aside, self.up)
             self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
+            if self.on_event is not None:
+                self.on_event("lift", {"tool": tool, "attempt": attempt})
             if self._take_hold(tool):
                 self.plan.pop(tool, None)
                 return self._ok(s, started, recoveries=attempt)

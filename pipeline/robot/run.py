@@ -45,11 +45,12 @@ class TransferRecord:
     target_pole_world: int = -1
     # diagnosis, per release over a pole, from the world's truth at that instant (mm, world x-y):
     # the errors of the robot's pole and ring estimates, and the true ring centre minus the true
-    # pole axis (DropProbe)
+    # pole axis (TruthProbe)
     releases: list = field(default_factory=list)      # {pole, ring, miss: [dx, dy]}
     # per hand-over, when the partner's jaws closed: do they hold the ring, and where the grip
     # point lay in the ring's frame (mm; the wall runs 4.3-9.5 mm from a hexagon's axis)
     handovers: list = field(default_factory=list)     # {held, grip_local}
+    lifts: list = field(default_factory=list)         # per lift's hold check: is the ring in the jaws (truth)
 
 
 def _board_sides(vision) -> tuple[np.ndarray, np.ndarray, bool] | None:
@@ -88,9 +89,11 @@ def _held_ring_world(world, tool: int) -> np.ndarray | None:
     return None
 
 
-class DropProbe:
-    """Records the truth at each release over a pole (``Executor.on_event``) into the current
-    transfer's record: where the ring really was against the pole, and why.
+class TruthProbe:
+    """Records the truth at the executor's events (``Executor.on_event``) into the current
+    transfer's record: at each lift check, whether the ring is in the jaws; at each hand-over,
+    whether the partner's jaws hold it and where they grip; at each release over a pole, where
+    the ring really was against the pole, and why.
 
     The robot's estimates are compared with the truth as its calibration sees it: the hand-eye
     calibration absorbs the arm's actuation bias, so a base-frame estimate ``p`` means the world
@@ -110,6 +113,8 @@ class DropProbe:
         if self.record is not None and name == "handover":
             self._handover(fields["tool"], fields["partner"])
         ring = _held_ring_world(self.world, fields["tool"])
+        if self.record is not None and name == "lift":
+            self.record.lifts.append(ring is not None)
         if self.record is None or ring is None or name != "release":
             return
         pole = np.array([*mjcf.pole_positions(self.world.config)[_true_pole(self.world, fields["pole"])], ring[2]])
@@ -167,7 +172,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
                 for k in range(transfers)], info
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
     ex = Executor(world, rt, vision)
-    probe = DropProbe(world)
+    probe = TruthProbe(world)
     ex.on_event = probe
     rt.advance(3.0)                                     # the tracker confirms every object
     layout = place_pole_layout(world, vision)
@@ -279,6 +284,7 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
             "release_ring_error_mm": _norms(records, "ring"),
             "release_miss_of_misplaced_mm": _norms([r for r in records if r.failure == "misplaced"], "miss"),
             "handovers_held": [sum(h["held"] for r in records for h in r.handovers), sum(len(r.handovers) for r in records)],
+            "lifts_held": [sum(sum(r.lifts) for r in records), sum(len(r.lifts) for r in records)],
             "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
             "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
 
@@ -324,7 +330,8 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
              f"of the misplaced transfers: {summary['release_miss_of_misplaced_mm']}; error of the robot's pole "
              f"estimate {summary['release_pole_error_mm']}, of its held-ring estimate {summary['release_ring_error_mm']}",
              f"- hand-overs where the partner's closed jaws held the ring (truth): {summary['handovers_held'][0]} of "
-             f"{summary['handovers_held'][1]}",
+             f"{summary['handovers_held'][1]}; lift checks with the ring in the jaws (truth): "
+             f"{summary['lifts_held'][0]} of {summary['lifts_held'][1]}",
              f"- speed: {summary['speed_x_real_time']:.2f}x real time (world s per wall s); vision latency "
              f"{summary['vision_latency_s']:.2f} s per frame", "",
              "| trial | transfer | success | time s | failure | surgemes (label status duration recoveries) |",
