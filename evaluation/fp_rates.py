@@ -8,7 +8,9 @@ presence confidence: what confirmed tracks report). Definitions, per level, stag
 * a detection is a true positive if it matches a visible ground-truth instance of its class with
   IoU >= 0.5, one to one (greedy in order of decreasing score); otherwise a false positive;
 * ``fp_ratio`` = FP / all detections (0 when there are none); ``fp_per_frame`` = FP / frames;
-* ``recall`` = TP / ground-truth instances; ``precision`` = TP / detections (1 when none).
+* ``recall`` = TP / ground-truth instances; ``precision`` = TP / detections (1 when none);
+* ``fp_ratio_ci95``, ``recall_ci95``: 95 % bootstrap intervals, the sequences resampled with
+  replacement (the frames of one sequence are not independent); None with fewer than 2.
 
 The board ROI of the area stage is the union of the per-frame pole ROIs seen so far in the
 sequence (the camera is fixed): one frame's poles may be partly missed.
@@ -48,21 +50,47 @@ def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_
     return tp
 
 
+BOOTSTRAP_RESAMPLES = 2000
+
+
 @dataclass
 class Counts:
-    """Running totals per class (index = class)."""
+    """Running totals per class (index = class), kept per sequence for the bootstrap."""
 
     dets: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
     tp: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
     gt: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
     frames: int = 0
+    units: dict = field(default_factory=dict)     # sequence -> (3, 3) int64 rows dets, tp, gt
 
-    def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray) -> None:
+    def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray, unit: int = 0) -> None:
         cls = dets[:, 5].astype(int) if len(dets) else np.zeros(0, int)
-        self.dets += np.bincount(cls, minlength=3)[:3]
-        self.tp += np.bincount(cls[tp], minlength=3)[:3]
-        self.gt += np.bincount(gt_cls.astype(int), minlength=3)[:3]
+        row = np.stack([np.bincount(cls, minlength=3)[:3], np.bincount(cls[tp], minlength=3)[:3],
+                        np.bincount(gt_cls.astype(int), minlength=3)[:3]])
+        self.dets += row[0]
+        self.tp += row[1]
+        self.gt += row[2]
         self.frames += 1
+        self.units[unit] = self.units.get(unit, np.zeros((3, 3), np.int64)) + row
+
+    def intervals(self, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES) -> dict | None:
+        """95 % bootstrap intervals over the sequences: {"all"|class: {"fp_ratio": [lo, hi],
+        "recall": [lo, hi] or None}}; None with fewer than 2 sequences."""
+        if len(self.units) < 2:
+            return None
+        table = np.stack([self.units[u] for u in sorted(self.units)]).astype(float)      # (U, 3 rows, 3 classes)
+        n = len(table)
+        draws = np.stack([np.bincount(rng.integers(0, n, n), minlength=n) for _ in range(resamples)]).astype(float)
+        sums = np.einsum("ru,uqc->rqc", draws, table)                                     # (R, 3 rows, 3 classes)
+        sums = np.concatenate([sums.sum(axis=2, keepdims=True), sums], axis=2)            # "all" first
+        out = {}
+        for c, name in enumerate(["all", *CLASS_NAMES]):
+            dets, tp, gt = sums[:, 0, c], sums[:, 1, c], sums[:, 2, c]
+            fp_ratio = np.where(dets > 0, (dets - tp) / np.maximum(dets, 1), 0.0)
+            recall = tp[gt > 0] / gt[gt > 0]
+            out[name] = {"fp_ratio": [float(v) for v in np.percentile(fp_ratio, [2.5, 97.5])],
+                         "recall": [float(v) for v in np.percentile(recall, [2.5, 97.5])] if len(recall) else None}
+        return out
 
     @staticmethod
     def _metrics(dets: int, tp: int, gt: int, frames: int) -> dict:
@@ -71,10 +99,17 @@ class Counts:
                 "fp_ratio": fp / dets if dets else 0.0, "fp_per_frame": fp / frames if frames else 0.0,
                 "recall": tp / gt if gt else float("nan"), "precision": tp / dets if dets else 1.0}
 
-    def summary(self) -> dict:
+    def summary(self, rng: np.random.Generator | None = None) -> dict:
+        """Totals and rates, overall and per class; with ``rng``, their 95 % intervals too."""
         out = self._metrics(self.dets.sum(), self.tp.sum(), self.gt.sum(), self.frames)
         out["per_class"] = {n: self._metrics(self.dets[i], self.tp[i], self.gt[i], self.frames)
                             for i, n in enumerate(CLASS_NAMES)}
+        if rng is not None:
+            ci = self.intervals(rng)
+            out["sequences"] = len(self.units)
+            for name, x in [("all", out), *out["per_class"].items()]:
+                x["fp_ratio_ci95"] = ci[name]["fp_ratio"] if ci else None
+                x["recall_ci95"] = ci[name]["recall"] if ci else None
         return out
 
 
@@ -127,8 +162,9 @@ def stage_outputs(dets: Detections, filter_cfg, tracker, roi_accumulator) -> Sta
 
 
 def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filter_cfg,
-                   tracker_factory) -> tuple[dict, dict[int, list[tuple[int, np.ndarray]]]]:
-    """Counts per stage for one turbulence level; also the presence-stage tracks per sequence."""
+                   tracker_factory, *, seed: int = 0) -> tuple[dict, dict[int, list[tuple[int, np.ndarray]]]]:
+    """Counts per stage for one turbulence level, with bootstrap intervals over its sequences
+    (``seed``); also the presence-stage tracks per sequence."""
     from vision.filters import RoiAccumulator
 
     counts = {s: Counts() for s in STAGES}
@@ -140,9 +176,10 @@ def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filte
         outs = stage_outputs(dets, filter_cfg, tracker, roi)
         for s in STAGES:
             rows = outs.by_stage[s]
-            counts[s].add(rows, match_frame(rows, truth.boxes, truth.cls), truth.cls)
+            counts[s].add(rows, match_frame(rows, truth.boxes, truth.cls), truth.cls, unit=truth.sequence)
         tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs.tracks))
-    return {s: c.summary() for s, c in counts.items()}, tracks
+    rng = np.random.default_rng(seed)
+    return {s: c.summary(rng) for s, c in counts.items()}, tracks
 
 
 def plot(result: dict, path: Path) -> None:
@@ -219,20 +256,27 @@ def write_outputs(result: dict, out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "fp.json", json_safe(result))
-    rows = ["detector,level,stage,class,detections,tp,fp,gt,frames,fp_ratio,fp_per_frame,recall,precision"]
+    rows = ["detector,level,stage,class,detections,tp,fp,gt,frames,fp_ratio,fp_per_frame,recall,precision,"
+            "fp_ratio_lo,fp_ratio_hi,recall_lo,recall_hi"]
     for which, (_, metrics) in zip(("main", "compare"), _detectors(result)):
         for lv in result["levels"]:
             for s in result["stages"]:
                 m = metrics[lv][s]
                 for name, x in [("all", m), *m["per_class"].items()]:
+                    ends = [f"{v:.4f}" for key in ("fp_ratio_ci95", "recall_ci95")
+                            for v in (x.get(key) or (float("nan"),) * 2)]
                     rows.append(f"{which},{lv},{s},{name},{x['detections']},{x['tp']},{x['fp']},{x['gt']},"
                                 f"{x['frames']},{x['fp_ratio']:.4f},{x['fp_per_frame']:.4f},{x['recall']:.4f},"
-                                f"{x['precision']:.4f}")
+                                f"{x['precision']:.4f}," + ",".join(ends))
     atomic_write_text(out / "fp.csv", "\n".join(rows) + "\n")
     plot(result, out / "fp.png")
     if result.get("compare"):
         plot_comparison(result, out / "fp_compare.png")
     atomic_write_text(out / "report.md", report_markdown(result))
+
+
+def _ends(ci) -> str:
+    return f"{ci[0]:.3f}-{ci[1]:.3f}" if ci else "-"
 
 
 def report_markdown(result: dict) -> str:
@@ -247,11 +291,16 @@ def report_markdown(result: dict) -> str:
         cells = [f"{result['metrics'][lv][s]['fp_ratio']:.3f} / {result['metrics'][lv][s]['recall']:.3f}"
                  for s in result["stages"]]
         lines.append(f"| {lv} | " + " | ".join(cells) + " |")
-    lines += ["", "Per class (full stack = presence stage):", "",
-              "| turbulence | class | FP ratio | FP/frame | recall | precision |", "|---|---|---|---|---|---|"]
+    last = result["stages"][-1]
+    lines += ["", f"Full stack ({last} stage) with 95 % intervals (bootstrap over the level's sequences; "
+              "- with fewer than 2), overall and per class:", "",
+              "| turbulence | class | FP ratio (95 % CI) | FP/frame | recall (95 % CI) | precision |",
+              "|---|---|---|---|---|---|"]
     for lv in result["levels"]:
-        for name, x in result["metrics"][lv]["presence"]["per_class"].items():
-            lines.append(f"| {lv} | {name} | {x['fp_ratio']:.3f} | {x['fp_per_frame']:.3f} | {x['recall']:.3f} | "
+        m = result["metrics"][lv][last]
+        for name, x in [("all", m), *m["per_class"].items()]:
+            lines.append(f"| {lv} | {name} | {x['fp_ratio']:.3f} ({_ends(x.get('fp_ratio_ci95'))}) | "
+                         f"{x['fp_per_frame']:.3f} | {x['recall']:.3f} ({_ends(x.get('recall_ci95'))}) | "
                          f"{x['precision']:.3f} |")
     if result.get("tracking"):
         lines += ["", "Tracking (all classes, trackeval):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",

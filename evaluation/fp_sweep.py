@@ -2,7 +2,8 @@
 
 Generates (or reads) test sequences per turbulence level with a seed disjoint from training
 (the same seed at every level, so the scenes differ only in the blood's turbulence), runs the
-detector, every stage and the tracker, and writes fp.json, fp.csv, fp.png and report.md.
+detector, every stage and the tracker, and writes fp.json, fp.csv, fp.png and report.md, with
+95 % intervals from a bootstrap over each level's sequences.
 With ``compare``, a second detector (e.g. one trained on calm blood only) runs on the same
 frames and the report sets the two side by side (fp_compare.png).
 """
@@ -26,8 +27,10 @@ from evaluation.fp_rates import STAGES, evaluate_level, load_truth, write_output
 class FpSweepRequest:
     out: Path
     levels: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
-    sequences: int = 2
-    frames: int = 60
+    # 10 x 30 = 300 frames per level: enough sequences for the bootstrap intervals over them
+    # (2 x 60 before the twelfth session)
+    sequences: int = 10
+    frames: int = 30
     seed: int = 9000
     weights: Path | None = None
     compare: Path | None = None          # a second detector's weights, reported side by side

@@ -127,3 +127,27 @@ def test_detector_label_reads_the_training_turbulence(tmp_path):
     assert detector_label(run / "weights" / "best.pt") == "trained on turbulence 0-0.2"
     (tmp_path / "other.pt").write_bytes(b"x")
     assert detector_label(tmp_path / "other.pt") == "other.pt"
+
+
+def test_intervals_come_from_resampling_the_sequences():
+    boxes, cls, _ = _scene()
+    truths = [FrameTruth(seq, k, boxes, cls) for seq in range(4) for k in range(10)]
+    dets = []
+    for seq in range(4):
+        for k in range(10):
+            d = np.column_stack([boxes, np.full(len(boxes), 0.9), cls])
+            if seq >= 2:        # half the sequences: a false pole and a missed peg per frame
+                d = np.vstack([d[:-1], [300, 300, 308, 316, 0.9, 1]])
+            dets.append(Detections.from_rows(d))
+    m, _ = evaluate_level(truths, dets, FilterConfig(), lambda: Sort())
+    raw = m["raw"]
+    assert raw["sequences"] == 4
+    lo, hi = raw["fp_ratio_ci95"]
+    assert lo < raw["fp_ratio"] < hi and lo >= 0.0 and hi <= 1 / 14 + 1e-9   # 1 FP of 14 at worst
+    assert raw["per_class"]["peg"]["recall_ci95"][0] < raw["per_class"]["peg"]["recall"] == 0.75
+    assert raw["per_class"]["tool"]["recall_ci95"] is None                      # no tool in the truth
+    assert raw["per_class"]["pole"]["recall_ci95"] == [1.0, 1.0]
+    again, _ = evaluate_level(truths, dets, FilterConfig(), lambda: Sort())
+    assert again["raw"]["fp_ratio_ci95"] == raw["fp_ratio_ci95"]                  # seeded
+    one = _run(_perfect())                                                        # one sequence: no interval
+    assert one["raw"]["fp_ratio_ci95"] is None and one["raw"]["sequences"] == 1
