@@ -280,6 +280,10 @@ def test_asap_trial_succeeds_at_0_and_5_s_and_pays_the_delay_once(world, truth_v
         assert all(s.outcome == "SUCCESS" for s in sent)
         assert [s.label.short for s in sent] == ["S1", "S2", "S3", "S4", "S5", "S6", "S7"]
     assert r5["details"]["table_v"]["wait_s"] > 5.0 > r0["details"]["table_v"]["wait_s"]
+    # the robot's truth probe saw the one transfer: the lift held, the hand-over held, one release
+    probe = r0["details"]["truth_probe"]
+    assert probe["lifts"] == [True] and [h["held"] for h in probe["handovers"]] == [True]
+    assert len(probe["releases"]) == 1 and math.hypot(*probe["releases"][0]["miss"]) < 2.5
 
 
 def _robot_on_truth(world, truth_vision):

@@ -16,6 +16,7 @@ target pole) or the cap.
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 
 import numpy as np
 
@@ -31,7 +32,7 @@ from pipeline.operator.station import OperatorStation
 from pipeline.operator.subjects import Subject
 from pipeline.robot.calibrate import CalibrationError
 from pipeline.robot.executor import Executor
-from pipeline.robot.run import calibrate_for_trial, place_pole_layout
+from pipeline.robot.run import ProbeLog, TruthProbe, calibrate_for_trial, place_pole_layout
 from pipeline.robot.runtime import RobotRuntime
 from pipeline.robot.vision_service import VisionError
 from pipeline.recognition.paths import DEFAULT_WEIGHTS
@@ -69,6 +70,9 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         return failed("calibration", {"error": str(exc)})
     rt = RobotRuntime(world, vision, latency_s=cfg.vision_latency_s, on_frame=first_frame)
     ex = Executor(world, rt, vision)
+    probe_log = ProbeLog()              # the truth at the executor's lifts, hand-overs, releases (diagnosis)
+    ex.on_event = TruthProbe(world)
+    ex.on_event.record = probe_log
     rt.advance(3.0)
     place_pole_layout(world, vision)
     robot = RobotSide(world, rt, vision, ex)
@@ -161,6 +165,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         "link_down": link.robot.stats.as_dict(),
         "frames_processed": rt.stats.frames_processed,
         "vision_latency_s": float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
+        "truth_probe": asdict(probe_log),
     }
     up = int(sum(link.operator.stats.bytes_sent.values()))
     down = int(sum(link.robot.stats.bytes_sent.values()))

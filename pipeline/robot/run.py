@@ -53,6 +53,16 @@ class TransferRecord:
     lifts: list = field(default_factory=list)         # per lift's hold check: is the ring in the jaws (truth)
 
 
+@dataclass
+class ProbeLog:
+    """What a :class:`TruthProbe` records, for a harness without transfer records (the loop's
+    trials): the same three lists as :class:`TransferRecord`'s, over a whole trial."""
+
+    releases: list = field(default_factory=list)
+    handovers: list = field(default_factory=list)
+    lifts: list = field(default_factory=list)
+
+
 def _board_sides(vision) -> tuple[np.ndarray, np.ndarray, bool] | None:
     """(centre (2,), axis (2,), source side) splitting the FLS board's two groups of six poles
     along the pole cloud's long axis (base x-y); the source side (``(xy - centre) @ axis > 0``
@@ -101,7 +111,8 @@ class TruthProbe:
     the release itself does."""
 
     def __init__(self, world) -> None:
-        self.world, self.record = world, None
+        self.world = world
+        self.record = None      # where to record: a TransferRecord or a ProbeLog
 
     def _error_mm(self, p_base: np.ndarray, truth_world: np.ndarray) -> list[float]:
         e = self.world.base_to_world(p_base) + self.world.bias_world - truth_world
