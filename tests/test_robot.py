@@ -217,6 +217,7 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
     (release,) = rec.releases
     (handover,) = rec.handovers
     assert handover["held"] and len(handover["grip_local"]) == 3 and rec.lifts == [True]
+    assert [g["held"] for g in rec.grasps] == [True]
     assert math.hypot(*release["miss"]) < 2.5 and math.hypot(*release["pole"]) < 3 and math.hypot(*release["ring"]) < 3
 
 

@@ -120,7 +120,8 @@ class Executor:
         self.state = m.ExecutorState.IDLE
         self.current: m.Surgeme | None = None
         self.outcomes: list[Outcome] = []
-        # diagnosis only: called as on_event(name, fields) before the lift's hold check ("lift"),
+        # diagnosis only: called as on_event(name, fields) when the jaws have closed on a ring at
+        # rest ("grasp"), before the lift's hold check ("lift"),
         # when the partner's jaws have closed at the hand-over ("handover") and just before the
         # jaws open over a pole ("release"), so that a harness can read the world's truth then
         self.on_event = None
@@ -283,6 +284,8 @@ class Executor:
         self.vision.disturb(peg.position, self.rt.now)      # the jaws may push the ring from here on
         self._move(tool, pivot, azimuth=az)
         self._jaw(tool, self.cfg.jaw_closed)
+        if self.on_event is not None:
+            self.on_event("grasp", {"tool": tool})
         self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
                                R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool), seen=None)
         return True

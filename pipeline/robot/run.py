@@ -51,6 +51,7 @@ class TransferRecord:
     # point lay in the ring's frame (mm; the wall runs 4.3-9.5 mm from a hexagon's axis)
     handovers: list = field(default_factory=list)     # {held, grip_local}
     lifts: list = field(default_factory=list)         # per lift's hold check: is the ring in the jaws (truth)
+    grasps: list = field(default_factory=list)        # per closing on a ring at rest: {held, grip_local} of the nearest ring
 
 
 @dataclass
@@ -61,6 +62,7 @@ class ProbeLog:
     releases: list = field(default_factory=list)
     handovers: list = field(default_factory=list)
     lifts: list = field(default_factory=list)
+    grasps: list = field(default_factory=list)
 
 
 def _board_sides(vision) -> tuple[np.ndarray, np.ndarray, bool] | None:
@@ -101,7 +103,8 @@ def _held_ring_world(world, tool: int) -> np.ndarray | None:
 
 class TruthProbe:
     """Records the truth at the executor's events (``Executor.on_event``) into the current
-    transfer's record: at each lift check, whether the ring is in the jaws; at each hand-over,
+    transfer's record: at each grasp, whether the jaws closed on the wall and where they gripped
+    in the nearest ring's frame; at each lift check, whether the ring is in the jaws; at each hand-over,
     whether the partner's jaws hold it and where they grip; at each release over a pole, where
     the ring really was against the pole, and why.
 
@@ -119,30 +122,41 @@ class TruthProbe:
         return [round(1000 * float(v), 2) for v in e[:2]]
 
     def __call__(self, name: str, fields: dict) -> None:
+        if self.record is not None:
+            getattr(self, f"_{name}")(fields)
+
+    def _local_mm(self, ring, p_world: np.ndarray) -> list[float]:
+        T = ring.T_world_peg
+        return [round(1000 * float(v), 2) for v in T[:3, :3].T @ (p_world - T[:3, 3])]
+
+    def _grasp(self, fields: dict) -> None:
+        tool = fields["tool"]
+        g = self.world.grip_point(tool)
+        ring = min(self.world.truth(), key=lambda p: float(np.linalg.norm(p.T_world_peg[:3, 3] - g)))
+        self.record.grasps.append({"held": tool in ring.held_by, "grip_local": self._local_mm(ring, g)})
+
+    def _lift(self, fields: dict) -> None:
+        self.record.lifts.append(_held_ring_world(self.world, fields["tool"]) is not None)
+
+    def _handover(self, fields: dict) -> None:
+        holder, partner = fields["tool"], fields["partner"]
+        ring = next((p for p in self.world.truth() if holder in p.held_by), None)
+        if ring is None:                    # the holder had lost it already
+            self.record.handovers.append({"held": False, "grip_local": None})
+            return
+        self.record.handovers.append({"held": partner in ring.held_by,
+                                      "grip_local": self._local_mm(ring, self.world.grip_point(partner))})
+
+    def _release(self, fields: dict) -> None:
         from synthetic import mjcf
 
-        if self.record is not None and name == "handover":
-            self._handover(fields["tool"], fields["partner"])
         ring = _held_ring_world(self.world, fields["tool"])
-        if self.record is not None and name == "lift":
-            self.record.lifts.append(ring is not None)
-        if self.record is None or ring is None or name != "release":
+        if ring is None:
             return
         pole = np.array([*mjcf.pole_positions(self.world.config)[_true_pole(self.world, fields["pole"])], ring[2]])
         self.record.releases.append({"pole": self._error_mm(fields["pole"], pole),
                                      "ring": self._error_mm(fields["ring"], ring),
                                      "miss": [round(1000 * float(v), 2) for v in (ring - pole)[:2]]})
-
-
-    def _handover(self, holder: int, partner: int) -> None:
-        for p in self.world.truth():
-            if holder in p.held_by:
-                T = p.T_world_peg
-                local = T[:3, :3].T @ (self.world.grip_point(partner) - T[:3, 3])
-                self.record.handovers.append({"held": partner in p.held_by,
-                                              "grip_local": [round(1000 * float(v), 2) for v in local]})
-                return
-        self.record.handovers.append({"held": False, "grip_local": None})   # the holder had lost it already
 
 
 def calibrate_for_trial(world, vision) -> dict:
@@ -296,6 +310,7 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
             "release_miss_of_misplaced_mm": _norms([r for r in records if r.failure == "misplaced"], "miss"),
             "handovers_held": [sum(h["held"] for r in records for h in r.handovers), sum(len(r.handovers) for r in records)],
             "lifts_held": [sum(sum(r.lifts) for r in records), sum(len(r.lifts) for r in records)],
+            "grasps_held": [sum(g["held"] for r in records for g in r.grasps), sum(len(r.grasps) for r in records)],
             "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
             "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
 
@@ -342,7 +357,8 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
              f"estimate {summary['release_pole_error_mm']}, of its held-ring estimate {summary['release_ring_error_mm']}",
              f"- hand-overs where the partner's closed jaws held the ring (truth): {summary['handovers_held'][0]} of "
              f"{summary['handovers_held'][1]}; lift checks with the ring in the jaws (truth): "
-             f"{summary['lifts_held'][0]} of {summary['lifts_held'][1]}",
+             f"{summary['lifts_held'][0]} of {summary['lifts_held'][1]}; grasps that closed on the wall: "
+             f"{summary['grasps_held'][0]} of {summary['grasps_held'][1]}",
              f"- speed: {summary['speed_x_real_time']:.2f}x real time (world s per wall s); vision latency "
              f"{summary['vision_latency_s']:.2f} s per frame", "",
              "| trial | transfer | success | time s | failure | surgemes (label status duration recoveries) |",
