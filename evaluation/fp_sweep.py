@@ -27,10 +27,11 @@ from evaluation.fp_rates import STAGES, evaluate_level, load_truth, write_output
 class FpSweepRequest:
     out: Path
     levels: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
-    # 10 x 30 = 300 frames per level: enough sequences for the bootstrap intervals over them
-    # (2 x 60 before the twelfth session)
+    # 10 sequences per level, enough for the bootstrap intervals over them (2 before the twelfth
+    # session); 60 frames each: in 30-frame sequences the presence stage's 4-frame confirmation
+    # is an eighth of every track (seed 9000, turbulence 1: recall 0.77 at 30 frames, 0.84 at 60)
     sequences: int = 10
-    frames: int = 30
+    frames: int = 60
     seed: int = 9000
     weights: Path | None = None
     compare: Path | None = None          # a second detector's weights, reported side by side

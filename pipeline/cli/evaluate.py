@@ -197,7 +197,7 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
                    "sequences and reported side by side")
     p.add_argument("--turbulence", default=None, help="comma-separated levels in [0, 1] (default 0,0.25,0.5,0.75,1)")
     p.add_argument("--sequences", type=int, default=None, help="sequences per level (default 10; the intervals resample them)")
-    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 30)")
+    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 60)")
     p.add_argument("--seed", type=int, default=None, help="test seed, training used others (default 9000)")
     p.add_argument("--data", type=Path, default=None, help="read datasets (one per level) instead of generating")
     p.add_argument("--raw-conf", type=float, default=None, help="score threshold of the raw detector stage (default 0.1)")
