@@ -71,8 +71,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
     rt = RobotRuntime(world, vision, latency_s=cfg.vision_latency_s, on_frame=first_frame)
     ex = Executor(world, rt, vision)
     probe_log = ProbeLog()              # the truth at the executor's lifts, hand-overs, releases (diagnosis)
-    ex.on_event = TruthProbe(world)
-    ex.on_event.record = probe_log
+    ex.on_event = TruthProbe(world, probe_log)
     rt.advance(3.0)
     place_pole_layout(world, vision)
     robot = RobotSide(world, rt, vision, ex)

@@ -121,9 +121,9 @@ class Executor:
         self.current: m.Surgeme | None = None
         self.outcomes: list[Outcome] = []
         # diagnosis only: called as on_event(name, fields) when the jaws have closed on a ring at
-        # rest ("grasp"), before the lift's hold check ("lift"),
-        # when the partner's jaws have closed at the hand-over ("handover") and just before the
-        # jaws open over a pole ("release"), so that a harness can read the world's truth then
+        # rest ("grasp"), before the lift's hold check ("lift"), when the partner's jaws have
+        # closed at the hand-over ("handover") and just before the jaws open over a pole
+        # ("release"), so that a harness can read the world's truth then (``run.TruthProbe``)
         self.on_event = None
 
     # ---------------------------------------------------------------------------- frames and geometry
@@ -169,6 +169,11 @@ class Executor:
 
     def _fresh_view(self) -> bool:
         return self.rt.wait_for_view(newer_than=self.rt.now, timeout_s=4.0)
+
+    def _tell(self, event: str, **fields) -> None:
+        """Report ``event`` to ``on_event`` (diagnosis), if a harness listens."""
+        if self.on_event is not None:
+            self.on_event(event, fields)
 
     def _tip(self, tool: int) -> np.ndarray:
         return self.arm.tool_reading(tool)[0]
@@ -284,8 +289,7 @@ class Executor:
         self.vision.disturb(peg.position, self.rt.now)      # the jaws may push the ring from here on
         self._move(tool, pivot, azimuth=az)
         self._jaw(tool, self.cfg.jaw_closed)
-        if self.on_event is not None:
-            self.on_event("grasp", {"tool": tool})
+        self._tell("grasp", tool=tool)
         self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
                                R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool), seen=None)
         return True
@@ -351,8 +355,7 @@ class Executor:
             aside = self._handover_point() - (self._tip(tool) + plan["offset"])
             aside -= self.up * np.dot(aside, self.up)
             self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
-            if self.on_event is not None:
-                self.on_event("lift", {"tool": tool, "attempt": attempt})
+            self._tell("lift", tool=tool, attempt=attempt)
             if self._take_hold(tool):
                 self.plan.pop(tool, None)
                 return self._ok(s, started, recoveries=attempt)
@@ -410,8 +413,7 @@ class Executor:
         plan = self.plan.pop(other)
         self._move(other, plan["pivot"], azimuth=plan["az"])
         self._jaw(other, self.cfg.jaw_closed)
-        if self.on_event is not None:
-            self.on_event("handover", {"tool": tool, "partner": other})
+        self._tell("handover", tool=tool, partner=other)
         self._jaw(tool, self.cfg.jaw_open)
         centre = self._tip(tool) + h.offset
         away = (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6)
@@ -493,9 +495,7 @@ class Executor:
             target = self._base(np.array([*pole_xy, release_z]))
             self.vision.disturb(target, self.rt.now)
             self._move(tool, target - h.offset)
-            if self.on_event is not None:
-                self.on_event("release", {"tool": tool, "pole": target.copy(), "ring": self._tip(tool) + h.offset,
-                                          "attempt": attempt})
+            self._tell("release", tool=tool, pole=target.copy(), ring=self._tip(tool) + h.offset, attempt=attempt)
             self._jaw(tool, self.cfg.jaw_open)
             # straight up out of the ring (moving sideways, the open jaws would drag it off the
             # pole), then back along the shaft: from above, the jaws would hide it from the camera

@@ -113,9 +113,9 @@ class TruthProbe:
     point ``base_to_world(p) + bias``. The release misses by (pole error - ring error) plus what
     the release itself does."""
 
-    def __init__(self, world) -> None:
+    def __init__(self, world, record=None) -> None:
         self.world = world
-        self.record = None      # where to record: a TransferRecord or a ProbeLog
+        self.record = record    # where to record: a TransferRecord or a ProbeLog (None: nowhere)
 
     def _error_mm(self, p_base: np.ndarray, truth_world: np.ndarray) -> list[float]:
         e = self.world.base_to_world(p_base) + self.world.bias_world - truth_world
