@@ -48,7 +48,7 @@ class TransferRecord:
     # pole axis (TruthProbe)
     releases: list = field(default_factory=list)      # {pole, ring, miss: [dx, dy]}
     # per hand-over, when the partner's jaws closed: do they hold the ring, and where the grip
-    # point lay in the ring's frame (mm; the wall runs 4.3-9.5 mm from a hexagon's axis)
+    # point lay in the ring's frame (mm; the wall spans apothems 4.3-9.5 mm of a hexagon, 4-6.9 of a triangle)
     handovers: list = field(default_factory=list)     # {held, grip_local}
     lifts: list = field(default_factory=list)         # per lift's hold check: is the ring in the jaws (truth)
     grasps: list = field(default_factory=list)        # per closing on a ring at rest: {held, grip_local} of the nearest ring
@@ -57,7 +57,7 @@ class TransferRecord:
 @dataclass
 class ProbeLog:
     """What a :class:`TruthProbe` records, for a harness without transfer records (the loop's
-    trials): the same three lists as :class:`TransferRecord`'s, over a whole trial."""
+    trials): the same four lists as :class:`TransferRecord`'s, over a whole trial."""
 
     releases: list = field(default_factory=list)
     handovers: list = field(default_factory=list)
