@@ -6,10 +6,10 @@ AP50-95 the mean over IoU 0.50:0.05:0.95, both with 101-point interpolation and 
 detections per image.
 
 95 % intervals on AP50 (``bootstrap``): the images are resampled with replacement, by
-sequence where they carry one (the frames of a sequence are not independent); COCOeval
-matches every image once, and each resample's AP is COCOeval's accumulation of those matches
-with every image weighted by how often it was drawn (``weighted_ap50``); the interval is the
-2.5 and 97.5 percentiles.
+sequence where they carry one (the frames of a sequence are not independent); the matches of
+the COCOeval that gave the AP are reused, and each resample's AP is COCOeval's accumulation
+of those matches with every image weighted by how often it was drawn (``weighted_ap50``); the
+interval is the 2.5 and 97.5 percentiles.
 """
 
 from __future__ import annotations
@@ -41,10 +41,9 @@ def turbulence_groups(images: list[dict], max_levels: int = 8) -> dict[str, list
     return dict(sorted(bins.items()))
 
 
-def _coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) -> dict:
-    """{category id or "all": (AP50, AP50-95)} from one COCOeval run over ``cat_ids``: a class's
-    figures are its slice of COCOeval's precision array, "all" the mean over the classes with
-    ground truth (``summarize``'s numbers; NaN where COCOeval has -1, no ground truth)."""
+def coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]):
+    """A COCOeval over ``img_ids`` and ``cat_ids``, evaluated and accumulated (its standard
+    parameters: IoU 0.50:0.05:0.95, four area ranges, up to 100 detections per image)."""
     from pycocotools.cocoeval import COCOeval
 
     ev = COCOeval(gt, dt, iou_type)
@@ -53,16 +52,27 @@ def _coco_eval(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) ->
     with contextlib.redirect_stdout(io.StringIO()):
         ev.evaluate()
         ev.accumulate()
+    return ev
+
+
+def _i50(ev) -> int:
+    return int(np.argmin(np.abs(ev.params.iouThrs - 0.5)))
+
+
+def _aps(ev) -> dict:
+    """{category id or "all": (AP50, AP50-95)} of an accumulated COCOeval: a class's figures are
+    its slice of the precision array, "all" the mean over the classes with ground truth
+    (``summarize``'s numbers; NaN where COCOeval has -1, no ground truth)."""
     # precision (T iou thresholds, R recall thresholds, K classes, A areas, M max dets): area
     # "all" and 100 detections, as summarize's AP and AP50
     prec = ev.eval["precision"][:, :, :, 0, -1]
-    i50 = int(np.argmin(np.abs(ev.params.iouThrs - 0.5)))
+    i50 = _i50(ev)
 
     def mean(a: np.ndarray) -> float:
         valid = a[a > -1]
         return float(valid.mean()) if valid.size else float("nan")
 
-    out = {cid: (mean(prec[i50, :, k]), mean(prec[:, :, k])) for k, cid in enumerate(cat_ids)}
+    out = {cid: (mean(prec[i50, :, k]), mean(prec[:, :, k])) for k, cid in enumerate(ev.params.catIds)}
     out["all"] = (mean(prec[i50]), mean(prec))
     return out
 
@@ -78,29 +88,23 @@ def sampling_units(images: list[dict], img_ids: list[int]) -> list[list[int]]:
     return list(units.values())
 
 
-def _match_tables(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int]) -> tuple[list[dict], np.ndarray]:
-    """COCOeval's matches at IoU 0.5 (all areas, 100 detections per image), per category: the
-    detections of all images in descending score order as (image position, true positive,
-    false positive) and each image's count of ground truth that is not ignored. Recall
-    thresholds: COCOeval's 101."""
-    from pycocotools.cocoeval import COCOeval
-
-    ev = COCOeval(gt, dt, iou_type)
+def _match_tables(ev) -> tuple[list[dict], np.ndarray]:
+    """The matches of an evaluated COCOeval at IoU 0.5 (area "all", 100 detections per image),
+    per category: the detections of all images in descending score order as (image position,
+    true positive, false positive) and each image's count of ground truth that is not ignored;
+    and the recall thresholds (COCOeval's 101)."""
     p = ev.params
-    p.imgIds, p.catIds, p.iouThrs = list(img_ids), list(cat_ids), np.array([0.5])
-    p.areaRng, p.areaRngLbl, p.maxDets = [[0, 1e10]], ["all"], [100]
-    with contextlib.redirect_stdout(io.StringIO()):
-        ev.evaluate()
-    n_img, tables = len(img_ids), []
-    for k in range(len(cat_ids)):
+    n_img, n_area, i50 = len(p.imgIds), len(p.areaRng), _i50(ev)
+    tables = []
+    for k in range(len(p.catIds)):
         scores, tp, fp, pos_of, n_gt = [], [], [], [], np.zeros(n_img)
         for pos in range(n_img):
-            e = ev.evalImgs[k * n_img + pos]
+            e = ev.evalImgs[k * n_area * n_img + pos]       # evaluate's layout: class, area, image; area 0 is "all"
             if e is None:
                 continue
-            matched = e["dtMatches"][0, :100] > 0
-            ignored = e["dtIgnore"][0, :100].astype(bool)
-            scores.append(np.asarray(e["dtScores"][:100], float))
+            matched = e["dtMatches"][i50] > 0
+            ignored = e["dtIgnore"][i50].astype(bool)
+            scores.append(np.asarray(e["dtScores"], float))
             tp.append(matched & ~ignored)
             fp.append(~matched & ~ignored)
             pos_of.append(np.full(len(matched), pos))
@@ -129,14 +133,15 @@ def weighted_ap50(table: dict, weights: np.ndarray, rec_thrs: np.ndarray) -> flo
     return float(np.where(idx < len(precision), precision[np.minimum(idx, len(precision) - 1)], 0.0).mean())
 
 
-def ap50_intervals(gt, dt, iou_type: str, img_ids: list[int], cat_ids: list[int], units: list[list[int]],
-                   *, resamples: int, rng: np.random.Generator) -> dict:
-    """Bootstrap 95 % intervals of AP50, {category id or "all": [lo, hi]}. A resample draws
-    ``len(units)`` units with replacement; a class without ground truth in a resample's images
-    is left out of that resample (its interval: NaN if it never has any); "all" is the mean
-    over the classes, as COCOeval's."""
-    tables, rec_thrs = _match_tables(gt, dt, iou_type, img_ids, cat_ids)
-    unit_of = np.zeros(len(img_ids), int)
+def ap50_intervals(ev, units: list[list[int]], *, resamples: int, rng: np.random.Generator) -> dict:
+    """Bootstrap 95 % intervals of AP50 from an evaluated COCOeval (its matches are reused),
+    {category id or "all": [lo, hi]}. ``units``: positions in its image ids (``sampling_units``).
+    A resample draws ``len(units)`` units with replacement; a class without ground truth in a
+    resample's images is left out of that resample (its interval: NaN if it never has any);
+    "all" is the mean over the classes, as COCOeval's."""
+    tables, rec_thrs = _match_tables(ev)
+    cat_ids = ev.params.catIds
+    unit_of = np.zeros(len(ev.params.imgIds), int)
     for u, positions in enumerate(units):
         unit_of[positions] = u
     draws: dict = {c: [] for c in [*cat_ids, "all"]}
@@ -228,12 +233,13 @@ def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = 
         units = sampling_units(gt_dict["images"], ids)
         entry = {"images": len(ids), "units": len(units)}
         for iou_type in (["bbox", "segm"] if masks else ["bbox"]):
-            aps = _coco_eval(gt, dt, iou_type, ids, cat_ids)
+            ev = coco_eval(gt, dt, iou_type, ids, cat_ids)
+            aps = _aps(ev)
             per = {"all": dict(zip(("AP50", "AP50_95"), aps["all"]))}
             for cid in cat_ids:
                 per[CATEGORY_NAMES[cid]] = dict(zip(("AP50", "AP50_95"), aps[cid]))
             if bootstrap > 0:
-                ci = ap50_intervals(gt, dt, iou_type, ids, cat_ids, units, resamples=bootstrap, rng=rng)
+                ci = ap50_intervals(ev, units, resamples=bootstrap, rng=rng)
                 per["all"]["AP50_ci95"] = ci["all"]
                 for cid in cat_ids:
                     per[CATEGORY_NAMES[cid]]["AP50_ci95"] = ci[cid]

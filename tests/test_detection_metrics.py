@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from evaluation.detection_metrics import (_match_tables, evaluate_detections, format_table, sampling_units,
-                                          weighted_ap50)
+from evaluation.detection_metrics import (_match_tables, coco_eval, evaluate_detections, format_table,
+                                          sampling_units, weighted_ap50)
 
 
 def _scene(n_images: int = 24, seed: int = 0, sequences: int | None = None) -> tuple[dict, list[dict]]:
@@ -80,7 +80,7 @@ def test_weighted_ap_is_cocoevals_accumulation():
         gt.createIndex()
         dt = gt.loadRes(dets)
     ids = [im["id"] for im in gt_dict["images"]]
-    tables, rec_thrs = _match_tables(gt, dt, "bbox", ids, [1, 2])
+    tables, rec_thrs = _match_tables(coco_eval(gt, dt, "bbox", ids, [1, 2]))
     ones = np.ones(len(ids))
     assert weighted_ap50(tables[1], ones, rec_thrs) == pytest.approx(_coco_ap50(gt_dict, dets, 2))
     # each image twice is the same test set twice: the same AP
