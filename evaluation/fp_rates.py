@@ -55,23 +55,22 @@ BOOTSTRAP_RESAMPLES = 2000
 
 @dataclass
 class Counts:
-    """Running totals per class (index = class), kept per sequence for the bootstrap."""
+    """Running counts of detections, true positives and ground truth per sequence (for the
+    bootstrap) and class; the totals are their sums (``_totals``)."""
 
-    dets: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
-    tp: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
-    gt: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
     frames: int = 0
-    units: dict = field(default_factory=dict)     # sequence -> (3, 3) int64 rows dets, tp, gt
+    units: dict = field(default_factory=dict)     # sequence -> (3, 3) int64 rows dets, tp, gt; columns classes
 
     def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray, unit: int = 0) -> None:
         cls = dets[:, 5].astype(int) if len(dets) else np.zeros(0, int)
         row = np.stack([np.bincount(cls, minlength=3)[:3], np.bincount(cls[tp], minlength=3)[:3],
                         np.bincount(gt_cls.astype(int), minlength=3)[:3]])
-        self.dets += row[0]
-        self.tp += row[1]
-        self.gt += row[2]
         self.frames += 1
         self.units[unit] = self.units.get(unit, np.zeros((3, 3), np.int64)) + row
+
+    def _totals(self) -> np.ndarray:
+        """(3 rows dets, tp, gt; 3 classes) summed over the sequences."""
+        return sum(self.units.values(), np.zeros((3, 3), np.int64))
 
     def intervals(self, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES) -> dict | None:
         """95 % bootstrap intervals over the sequences: {"all"|class: {"fp_ratio": [lo, hi],
@@ -101,9 +100,9 @@ class Counts:
 
     def summary(self, rng: np.random.Generator | None = None) -> dict:
         """Totals and rates, overall and per class; with ``rng``, their 95 % intervals too."""
-        out = self._metrics(self.dets.sum(), self.tp.sum(), self.gt.sum(), self.frames)
-        out["per_class"] = {n: self._metrics(self.dets[i], self.tp[i], self.gt[i], self.frames)
-                            for i, n in enumerate(CLASS_NAMES)}
+        dets, tp, gt = self._totals()
+        out = self._metrics(dets.sum(), tp.sum(), gt.sum(), self.frames)
+        out["per_class"] = {n: self._metrics(dets[i], tp[i], gt[i], self.frames) for i, n in enumerate(CLASS_NAMES)}
         if rng is not None:
             ci = self.intervals(rng)
             out["sequences"] = len(self.units)
