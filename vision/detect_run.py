@@ -13,6 +13,7 @@ from common.files import atomic_write_bytes, atomic_write_json, output_folder_pr
 from common.images import ImageError, read_rgb
 from vision.detections import Detections
 from vision.detector import CLASS_NAMES, Detector, WeightsError, check_weights_file
+from vision.segmenter import MASK_SOURCES
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DETECT_OUTPUTS = ("detections.json", "summary.json", "overlays")
@@ -106,8 +107,8 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     except WeightsError as exc:
         raise DetectError(str(exc)) from exc
     segmenter = None
-    if masks and mask_source not in ("boxes", "instances"):
-        raise DetectError(f"mask source must be 'boxes' or 'instances', got {mask_source!r}")
+    if masks and mask_source not in MASK_SOURCES:
+        raise DetectError(f"mask source must be one of {', '.join(MASK_SOURCES)}, got {mask_source!r}")
     if masks:
         try:
             from vision.segmenter import Segmenter

@@ -70,7 +70,7 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         return failed("calibration", {"error": str(exc)})
     rt = RobotRuntime(world, vision, latency_s=cfg.vision_latency_s, on_frame=first_frame)
     ex = Executor(world, rt, vision)
-    probe_log = ProbeLog()              # the truth at the executor's lifts, hand-overs, releases (diagnosis)
+    probe_log = ProbeLog()              # the truth at the executor's grasps, lifts, hand-overs, releases (diagnosis)
     ex.on_event = TruthProbe(world, probe_log)
     rt.advance(3.0)
     place_pole_layout(world, vision)

@@ -93,12 +93,9 @@ def _true_pole(world, p_base: np.ndarray) -> int:
     return int(np.argmin(np.linalg.norm(mjcf.pole_positions(world.config) - xy, axis=1)))
 
 
-def _held_ring_world(world, tool: int) -> np.ndarray | None:
-    """The true centre (world, m) of the ring ``tool`` holds, or None (diagnosis only)."""
-    for p in world.truth():
-        if tool in p.held_by:
-            return p.T_world_peg[:3, 3].copy()
-    return None
+def _held_ring(world, tool: int):
+    """The world's truth (``PegTruth``) of the ring ``tool`` holds, or None (diagnosis only)."""
+    return next((p for p in world.truth() if tool in p.held_by), None)
 
 
 class TruthProbe:
@@ -136,11 +133,11 @@ class TruthProbe:
         self.record.grasps.append({"held": tool in ring.held_by, "grip_local": self._local_mm(ring, g)})
 
     def _lift(self, fields: dict) -> None:
-        self.record.lifts.append(_held_ring_world(self.world, fields["tool"]) is not None)
+        self.record.lifts.append(_held_ring(self.world, fields["tool"]) is not None)
 
     def _handover(self, fields: dict) -> None:
         holder, partner = fields["tool"], fields["partner"]
-        ring = next((p for p in self.world.truth() if holder in p.held_by), None)
+        ring = _held_ring(self.world, holder)
         if ring is None:                    # the holder had lost it already
             self.record.handovers.append({"held": False, "grip_local": None})
             return
@@ -150,9 +147,10 @@ class TruthProbe:
     def _release(self, fields: dict) -> None:
         from synthetic import mjcf
 
-        ring = _held_ring_world(self.world, fields["tool"])
-        if ring is None:
+        held = _held_ring(self.world, fields["tool"])
+        if held is None:
             return
+        ring = held.T_world_peg[:3, 3]
         pole = np.array([*mjcf.pole_positions(self.world.config)[_true_pole(self.world, fields["pole"])], ring[2]])
         self.record.releases.append({"pole": self._error_mm(fields["pole"], pole),
                                      "ring": self._error_mm(fields["ring"], ring),

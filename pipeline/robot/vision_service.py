@@ -30,6 +30,7 @@ from pipeline.link import messages as m
 from vision.detections import Detections
 from vision.pose import ObjectPose
 from vision.pose_store import PoseStore, StoredPose
+from vision.segmenter import MASK_SOURCES
 
 CLASS_PEG, CLASS_POLE, CLASS_TOOL = 0, 1, 2
 LAYOUT_ID = 1000        # track ids of the fitted pole layout's poles (1000 + pole index)
@@ -71,7 +72,7 @@ class VisionConfig:
     tool_max_height_m: float = 0.15          # the working volume's top above the board (calibration stations 3-10 cm)
 
     def __post_init__(self) -> None:
-        if self.masks not in ("boxes", "instances"):
+        if self.masks not in MASK_SOURCES:
             raise ValueError(f"VisionConfig.masks must be 'boxes' or 'instances', got {self.masks!r}")
 
 
