@@ -43,9 +43,9 @@ def _perfect(extra=None):
     return out
 
 
-def _run(dets):
+def _run(dets, **tracker):
     truths = _truths()
-    metrics, _ = evaluate_level(truths, dets, FilterConfig(), lambda: Sort())
+    metrics, _ = evaluate_level(truths, dets, FilterConfig(), lambda: Sort(**tracker))
     return metrics
 
 
@@ -53,7 +53,10 @@ def test_perfect_detector_has_no_false_positives_and_full_recall():
     m = _run(_perfect())
     for s in ("raw", "score", "area", "shape"):
         assert m[s]["fp_ratio"] == 0.0 and m[s]["recall"] == 1.0 and m[s]["precision"] == 1.0
-    # the presence stage reports an object from its 5th frame on (confirmation latency)
+    # the score rule (default) confirms 0.9 detections at once; the count rule reports an
+    # object from its 5th frame on (confirmation latency)
+    assert m["presence"]["fp_ratio"] == 0.0 and m["presence"]["recall"] == 1.0
+    m = _run(_perfect(), presence_rule="count")
     assert m["presence"]["fp_ratio"] == 0.0
     assert m["presence"]["recall"] == pytest.approx((N_FRAMES - 4) / N_FRAMES)
 
@@ -70,9 +73,13 @@ def test_sliver_is_removed_by_the_shape_stage():
 
 
 def test_two_frame_flicker_is_removed_by_the_presence_stage():
-    flicker = lambda k: np.array([[250, 140, 270, 160, 0.9, 0]]) if k in (6, 7) else None  # noqa: E731
-    m = _run(_perfect(flicker))
+    def flicker(score):
+        return lambda k: np.array([[250, 140, 270, 160, score, 0]]) if k in (6, 7) else None
+    m = _run(_perfect(flicker(0.5)))          # 2 x -ln(0.5) = 1.39 < 1.6: never confirmed
     assert m["shape"]["fp"] == 2 and m["presence"]["fp"] == 0
+    # a 0.9 one is taken at its word by the score rule; the count rule removes it
+    assert _run(_perfect(flicker(0.9)))["presence"]["fp"] == 2
+    assert _run(_perfect(flicker(0.9)), presence_rule="count")["presence"]["fp"] == 0
 
 
 def test_low_scores_are_removed_by_the_score_stage():

@@ -40,11 +40,11 @@ def test_result_contract():
 
 @pytest.mark.parametrize("presence", [False, True])
 def test_constant_velocity_box_keeps_one_id(presence):
-    tracker = Sort(max_age=1, min_hits=3, presence=presence)
+    tracker = Sort(max_age=1, min_hits=3, presence=presence, presence_rule="count")
     outs = run(tracker, [frame(box(100 + 5 * t, 50 + 2 * t)) for t in range(40)])
     ids = np.concatenate([o.ids for o in outs])
     assert set(ids.tolist()) == {1}
-    # SORT reports from the first frame (warm-up); presence needs presence_min matches first.
+    # SORT reports from the first frame (warm-up); the count rule needs presence_min matches first.
     first = next(t for t, o in enumerate(outs) if len(o))
     assert first == (4 if presence else 0)
     assert all(len(o) == 1 for o in outs[first:])
@@ -52,21 +52,22 @@ def test_constant_velocity_box_keeps_one_id(presence):
     np.testing.assert_allclose(last.boxes[0], box(100 + 5 * 39, 50 + 2 * 39)[:4], atol=0.5)
     assert last.det_index[0] == 0 and not last.coasting[0]
     assert last.presence[0] == 1.0
-    # the score rule confirms a 0.9 detection at once
-    outs = run(Sort(max_age=1, min_hits=3, presence=True, presence_rule="score"),
-               [frame(box(100 + 5 * t, 50 + 2 * t)) for t in range(10)])
+    # the score rule (the default) confirms a 0.9 detection at once
+    outs = run(Sort(max_age=1), [frame(box(100 + 5 * t, 50 + 2 * t)) for t in range(10)])
     assert all(len(o) == 1 for o in outs) and outs[-1].presence[0] == pytest.approx(1.0, abs=1e-6)
 
 
 def test_score_rule_confirms_by_evidence_and_reports_the_matched_box():
     frames = [frame(box(100 + 5 * t, 50, score=s)) for t, s in enumerate([0.5] * 8)]
-    outs = run(Sort(presence_rule="score", report_box="detection"), frames)
+    outs = run(Sort(presence_rule="score", presence_evidence=2.3, report_box="detection"), frames)
     # -ln(0.5) = 0.69 a frame: 2.3 is reached at the fourth
     assert [len(o) for o in outs[:5]] == [0, 0, 0, 1, 1]
     assert outs[3].presence[0] == pytest.approx(1 - 0.5 ** 4)
+    # the default 1.6 at the third
+    assert [len(o) for o in run(Sort(), frames)[:4]] == [0, 0, 1, 1]
     # a matched track carries its detection's box (report_box: detection), not the lagging state
     np.testing.assert_array_equal(outs[7].boxes[0], box(100 + 5 * 7, 50)[:4])
-    lag = run(Sort(presence_rule="score"), frames)[7].boxes[0]
+    lag = run(Sort(presence_rule="score", report_box="filter"), frames)[7].boxes[0]
     assert not np.array_equal(lag, outs[7].boxes[0])
 
 
@@ -88,7 +89,8 @@ def test_gap_shorter_than_max_age_keeps_id(gap):
     frames = [frame(box(100 + 4 * t, 80)) for t in range(10)] + [EMPTY] * gap
     frames += [frame(box(100 + 4 * t, 80)) for t in range(10 + gap, 25)]
     for presence in (False, True):
-        outs = run(Sort(max_age=max_age, min_hits=3, presence=presence), frames)
+        outs = run(Sort(max_age=max_age, min_hits=3, presence=presence, presence_rule="count", coast_report=max_age),
+                   frames)
         ids = {i for o in outs for i in o.ids.tolist()}
         assert ids == {1}, (presence, ids)
         assert len(outs[-1]) == 1
@@ -100,6 +102,22 @@ def test_gap_shorter_than_max_age_keeps_id(gap):
             assert not outs[10 + gap].coasting[0]  # re-found: reported at once with its id
         else:
             assert all(len(o) == 0 for o in gap_outs)  # SORT never reports coasting tracks
+    # the defaults keep the id through the gap without reporting the coasting track
+    outs = run(Sort(max_age=max_age), frames)
+    assert {i for o in outs for i in o.ids.tolist()} == {1}
+    assert all(len(o) == 0 for o in outs[10:10 + gap]) and len(outs[10 + gap]) == 1
+
+
+def test_coast_report_limits_how_long_a_coasting_track_is_reported():
+    frames = [frame(box(100, 80)) for _ in range(10)] + [EMPTY] * 6 + [frame(box(100, 80))]
+    # after 6 misses the window still holds 4 x 2.3 - 6 x 0.5 >= 1.6: only coast_report limits
+    for coast_report, shown in ((0, 0), (2, 2), (4, 4), (20, 6)):
+        outs = run(Sort(max_age=10, coast_report=coast_report), frames)
+        assert [len(o) for o in outs[10:16]] == [1] * shown + [0] * (6 - shown), coast_report
+        assert all(o.coasting.all() and (o.det_index == -1).all() for o in outs[10:16])
+        assert outs[-1].ids.tolist() == [1] and not outs[-1].coasting[0]
+    with pytest.raises(ConfigError, match="coast_report must be >= 0"):
+        Sort(coast_report=-1)
 
 
 def test_gap_longer_than_max_age_loses_id():
@@ -110,12 +128,14 @@ def test_gap_longer_than_max_age_loses_id():
 
 def test_coasting_stops_being_reported_when_presence_falls():
     frames = [frame(box(100, 80)) for _ in range(12)] + [EMPTY] * 8
-    outs = run(Sort(max_age=20, presence=True, presence_window=10, presence_min=5), frames)
+    outs = run(Sort(max_age=20, presence=True, presence_rule="count", presence_window=10, presence_min=5,
+                    coast_report=20), frames)
     reported = [len(o) for o in outs[12:]]
     # Presence after k misses is (10 - k) / 10; reported while >= 5/10.
     assert reported == [1, 1, 1, 1, 1, 0, 0, 0]
     # the score rule: after k misses the window holds 10 - k matches of -ln(0.1) and k misses of 2.0
-    outs = run(Sort(max_age=20, presence_rule="score", presence_miss_cost=2.0), frames)
+    outs = run(Sort(max_age=20, presence_rule="score", presence_evidence=2.3, presence_miss_cost=2.0, coast_report=20),
+               frames)
     expected = [int((10 - k) * -np.log(0.1) - 2.0 * k >= 2.3) for k in range(1, 9)]
     assert [len(o) for o in outs[12:]] == expected == [1, 1, 1, 1, 0, 0, 0, 0]
 
@@ -133,10 +153,11 @@ def _flicker_frames(n: int = 60, score: float = 0.6) -> list[np.ndarray]:
 
 
 def test_flickering_detection_never_becomes_a_track_with_presence():
-    outs = run(Sort(max_age=10, min_hits=3, presence=True, presence_window=10, presence_min=5), _flicker_frames())
+    outs = run(Sort(max_age=10, min_hits=3, presence=True, presence_rule="count", presence_window=10, presence_min=5),
+               _flicker_frames())
     assert {i for o in outs for i in o.ids.tolist()} == {1}
     assert all(np.all(o.boxes[:, 0] < 300) for o in outs)
-    # the score rule: a 0.3 flicker in 3 of every 10 frames gathers 3 x 0.36 - 7 x 0.5 < 2.3
+    # the score rule: a 0.3 flicker in 3 of every 10 frames gathers 3 x 0.36 - 7 x 0.5 < 1.6
     outs = run(Sort(presence_rule="score"), _flicker_frames(score=0.3))
     assert {i for o in outs for i in o.ids.tolist()} == {1}
 

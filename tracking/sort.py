@@ -9,22 +9,24 @@ Presence confidence (the extension for turbulent scenes): the evidence a track h
 over the last ``presence_window`` frames (frames before the track existed count nothing, so a
 new track has to earn it). Two rules (``presence_rule``):
 
-- ``count`` (default): the number of matched frames in the window; a track is confirmed once
-  it has ``min_hits`` consecutive matches and ``presence_min`` matches in the window, and
-  reported while coasting as long as it keeps ``presence_min``. Scores play no part.
-- ``score``: every matched frame adds ``-ln(1 - score)`` (the detection's score read
+- ``score`` (default): every matched frame adds ``-ln(1 - score)`` (the detection's score read
   as the probability it is real: 0.9 adds 2.3, 0.5 adds 0.69, 0.3 adds 0.36), every missed
   frame takes ``presence_miss_cost`` away. A track is confirmed (gets an id) when it is matched
-  and its evidence reaches ``presence_evidence`` (2.3: one 0.9 detection confirms at once, a
-  0.5 one needs four frames in a row, a 0.3 flicker seven), and is reported while coasting as
-  long as its evidence stays there. SORT's ``min_hits`` does not apply: the evidence replaces
-  it, so a confident object costs no frames. Not the default yet: on MOT15 TUD-Campus with
-  the public detections it does not beat the count rule (see docs/tracking.md).
+  and its evidence reaches ``presence_evidence`` (1.6: a detection of 0.8 or more confirms at
+  once, a 0.5 one needs three frames in a row, a 0.3 flicker five). SORT's ``min_hits`` does
+  not apply: the evidence replaces it, so a confident object costs no frames.
+- ``count``: the number of matched frames in the window; a track is confirmed once it has
+  ``min_hits`` consecutive matches and ``presence_min`` matches in the window. Scores play no
+  part; every new object costs ``presence_min - 1`` frames.
 
-A confirmed track keeps its id through misses up to ``max_age`` frames. A matched track is
-reported with its filtered state (``report_box: filter``, SORT's choice, the default) or its
-matched detection's box (``detection``: the Kalman state lags a carried object by a frame or
-two); a coasting track with the prediction.
+A confirmed track keeps its id through misses up to ``max_age`` frames (coasting). It is
+reported in a frame when it is matched, and while coasting only for its first
+``coast_report`` misses and while its presence holds (default 0: a coasting track is not
+reported, as in SORT; in our scenes an object the detector misses is mostly one hidden by
+blood or a tool, and a predicted box there is a false positive). A matched track is reported
+with its matched detection's box (``report_box: detection``, the default: the Kalman state
+lags a carried object by a frame or two) or its filtered state (``filter``, SORT's choice); a
+coasting one with the prediction. Measurements behind these defaults: docs/tracking.md.
 
 With presence off the reporting rule is SORT's: a track is reported in a frame only when it
 was matched in that frame and has ``min_hits`` consecutive matches (or the sequence is still
@@ -66,13 +68,15 @@ class SortConfig:
         max_age: frames a track survives without a matched detection (>= 0).
         min_hits: consecutive matches before a track is reported (>= 0).
         iou_threshold: minimum IoU of an accepted detection-track match (0-1).
-        presence: use the presence confidence to confirm and to report coasting tracks.
+        presence: use the presence confidence to confirm tracks (and to report coasting ones).
         presence_rule: "score" (evidence from the detections' scores) or "count" (matches).
         presence_window: frames the presence confidence looks back over (1-64).
         presence_evidence: score rule: evidence (nats) to confirm / keep reporting (> 0).
         presence_miss_cost: score rule: evidence a missed frame takes away (>= 0).
         presence_min: count rule: matches within the window needed to confirm / keep reporting.
         report_box: "detection" (a matched track's matched box) or "filter" (its Kalman state).
+        coast_report: presence on: a confirmed coasting track is reported for its first
+            ``coast_report`` missed frames while its presence holds (>= 0; 0: never, as SORT).
         on_invalid: "raise" (ValueError on any bad detection row) or "drop" (skip and count).
         kalman: "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track).
         solver: assignment solver, "auto" (lap if installed), "lap" or "scipy".
@@ -82,12 +86,13 @@ class SortConfig:
     min_hits: int = 3
     iou_threshold: float = 0.3
     presence: bool = True
-    presence_rule: str = "count"
+    presence_rule: str = "score"
     presence_window: int = 10
-    presence_evidence: float = 2.3
+    presence_evidence: float = 1.6
     presence_miss_cost: float = 0.5
     presence_min: int = 5
-    report_box: str = "filter"
+    report_box: str = "detection"
+    coast_report: int = 0
     on_invalid: str = "raise"
     kalman: str = "vectorised"
     solver: str = "auto"
@@ -97,13 +102,14 @@ class SortConfig:
             if not ok:
                 raise ConfigError(message)
 
-        for name in ("max_age", "min_hits", "presence_window", "presence_min"):
+        for name in ("max_age", "min_hits", "presence_window", "presence_min", "coast_report"):
             value = getattr(self, name)
             need(isinstance(value, (int, np.integer)) and not isinstance(value, bool),
                  f"{name} must be an integer, got {value!r}")
         need(isinstance(self.presence, bool), f"presence must be true or false, got {self.presence!r}")
         need(self.max_age >= 0, f"max_age must be >= 0, got {self.max_age}")
         need(self.min_hits >= 0, f"min_hits must be >= 0, got {self.min_hits}")
+        need(self.coast_report >= 0, f"coast_report must be >= 0, got {self.coast_report}")
         need(isinstance(self.iou_threshold, (int, float)) and 0.0 <= self.iou_threshold <= 1.0,
              f"iou_threshold must be in [0, 1], got {self.iou_threshold!r}")
         need(1 <= self.presence_window <= _MAX_PRESENCE_WINDOW,
@@ -333,7 +339,11 @@ class Sort:
         newly = np.flatnonzero(passes & (self._ids == 0))
         self._ids[newly] = self._next_id + np.arange(len(newly))
         self._next_id += len(newly)
-        report = passes if present is None else (self._ids > 0) & (matched | present)
+        # a coasting track keeps its id up to max_age frames, but is reported only for its first
+        # coast_report misses: in our scenes a missed object is mostly a hidden one (blood, a
+        # tool), and a predicted box there is a false positive (docs/tracking.md)
+        coasting_shown = present & (self._misses <= cfg.coast_report) if present is not None else None
+        report = passes if present is None else (self._ids > 0) & (matched | coasting_shown)
         if cfg.presence and cfg.presence_rule == "score":
             confidence = 1.0 - np.exp(-np.maximum(self._evidence.sum(axis=1), 0.0))
         else:

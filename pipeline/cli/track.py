@@ -18,7 +18,7 @@ from common.files import output_file_problem
 _OVERRIDES = {"max_age": "max_age", "min_hits": "min_hits", "iou": "iou_threshold",
               "presence_rule": "presence_rule", "presence_window": "presence_window",
               "presence_evidence": "presence_evidence", "presence_miss_cost": "presence_miss_cost",
-              "presence_min": "presence_min", "report_box": "report_box",
+              "presence_min": "presence_min", "report_box": "report_box", "coast_report": "coast_report",
               "on_invalid": "on_invalid", "kalman": "kalman"}
 
 
@@ -40,6 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--presence-min", type=int, help="count rule: matches within the window to confirm / keep a track")
     p.add_argument("--report-box", choices=("detection", "filter"),
                    help="a matched track's box: its matched detection's or its Kalman state")
+    p.add_argument("--coast-report", type=int,
+                   help="frames a confirmed track is still reported while unmatched (0: never, as SORT)")
     p.add_argument("--no-presence", action="store_true", help="plain SORT: no presence gate, no coasting output")
     p.add_argument("--on-invalid", choices=("raise", "drop"), help="bad detection rows: fail, or drop and count")
     p.add_argument("--kalman", choices=("vectorised", "filterpy"), help="Kalman implementation")

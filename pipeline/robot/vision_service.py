@@ -33,6 +33,9 @@ from vision.pose_store import PoseStore, StoredPose
 from vision.segmenter import MASK_SOURCES
 
 CLASS_PEG, CLASS_POLE, CLASS_TOOL = 0, 1, 2
+#: The service's tracker (``tracking.sort.SortConfig`` fields over sort.yaml's; see VisionService).
+ROBOT_TRACKER = dict(min_hits=2, presence_window=4, presence_min=2, max_age=4, presence_rule="count",
+                     report_box="filter", coast_report=4)
 LAYOUT_ID = 1000        # track ids of the fitted pole layout's poles (1000 + pole index)
 
 
@@ -210,10 +213,12 @@ class VisionService:
 
         self.detector, self.segmenter = detector, segmenter
         self.estimator = estimator or PoseEstimator()
-        # The service sees ~2 frames/s of world time (its own compute is its latency), so the
-        # tracker's defaults (confirm after 3 hits, presence 5 of 10 frames) would hide a peg
-        # that just moved for ~3 s: confirm after 2 hits, presence 2 of the last 4 frames.
-        self.tracker = tracker or Sort(min_hits=2, presence_window=4, presence_min=2, max_age=4)
+        # The service sees ~2 frames/s of world time (its own compute is its latency), so a
+        # tracker that confirms after 3 hits and presence 5 of 10 frames would hide a peg that
+        # just moved for ~3 s: confirm after 2 hits, presence 2 of the last 4 frames (count
+        # rule). Pinned here, not taken from sort.yaml: the robot's figures (docs/robot.md)
+        # were measured with this tracker; the score rule of sort.yaml is not yet tried here.
+        self.tracker = tracker or Sort(**ROBOT_TRACKER)
         self.filters = filters or FilterConfig.load()
         self._roi = RoiAccumulator(self.filters)
         self.config = config or VisionConfig()
