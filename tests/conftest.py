@@ -31,3 +31,13 @@ def tiny_sequence(tmp_path_factory) -> Path:
     generate(GenerateRequest(out=out, frames=12, seed=5, size=(128, 96), turbulence=(0.5, 0.5),
                              sequence=True, sequences=1, split="test", progress=False))
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_detector(tiny_dataset, tmp_path_factory) -> Path:
+    """A detector run trained 1 epoch at 96 px on ``tiny_dataset`` (RUN/weights/best.pt)."""
+    from vision.training.detector import TrainRequest, train_detector
+
+    run = tmp_path_factory.mktemp("det") / "run"
+    train_detector(TrainRequest(data=tiny_dataset, out=run, epochs=1, imgsz=96, batch=2, workers=0))
+    return run

@@ -11,15 +11,7 @@ import pytest
 
 from vision.detections import Detections
 from vision.detector import DEFAULT_WEIGHTS, Detector, WeightsError
-from vision.training.detector import TrainRequest, train_detector
 from common.images import ImageError, read_rgb
-
-
-@pytest.fixture(scope="module")
-def tiny_detector(tiny_dataset, tmp_path_factory) -> Path:
-    run = tmp_path_factory.mktemp("det") / "run"
-    train_detector(TrainRequest(data=tiny_dataset, out=run, epochs=1, imgsz=96, batch=2, workers=0))
-    return run
 
 
 def _first_image(ds: Path) -> np.ndarray:

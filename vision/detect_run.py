@@ -84,7 +84,8 @@ def draw_overlay(rgb: np.ndarray, dets: Detections, masks: list[dict] | None = N
 
 def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
                   masks: bool = False, segmenter_weights: Path | None = None, mask_source: str = "boxes",
-                  conf: float = 0.25, imgsz: int | None = None, max_overlays: int = 50, progress: bool = True) -> dict:
+                  conf: float = 0.25, imgsz: int | None = None, max_overlays: int = 50, progress: bool = True,
+                  backend: str = "auto") -> dict:
     """Detect in every image of ``source``; returns a summary (also written to summary.json).
 
     With ``masks``, each detection gets a mask from the segmenter (``segmenter_weights``, default
@@ -103,8 +104,8 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
         raise DetectError(bad)
     items = list_images(Path(source), split)
     try:
-        detector = Detector(weights, conf=conf, imgsz=imgsz)
-    except WeightsError as exc:
+        detector = Detector(weights, conf=conf, imgsz=imgsz, backend=backend)
+    except (WeightsError, ValueError) as exc:
         raise DetectError(str(exc)) from exc
     segmenter = None
     if masks and mask_source not in MASK_SOURCES:
@@ -155,7 +156,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
         raise DetectError(f"none of the {len(items)} images could be read ({names}): {skipped[0]['error']}")
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
-               "weights": str(detector.weights), "imgsz": detector.imgsz,
+               "weights": str(detector.weights), "imgsz": detector.imgsz, "backend": detector.backend,
                **({"mask_source": mask_source} if masks else {}),
                "detections_json": str(out / "detections.json")}
     atomic_write_json(out / "summary.json", summary)   # no timings in files: same input, same bytes

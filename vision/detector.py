@@ -23,6 +23,8 @@ MODELS_DIR = Path(__file__).parent / "models"
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "detector.pt"
 MODEL_YAMLS = {"yolov3-tiny": str(MODELS_DIR / "yolov3-tiny-asap.yaml"), "yolov3": "yolov3u.yaml"}
+#: ``Detector(backend=...)``: "auto" is onnxruntime when installed, else torch.
+BACKENDS = ("auto", "torch", "onnxruntime")
 TRAIN_HINT = ("train them with `asap train detector --data DATASET --out RUN --install` "
               "(see README, 'Default weights')")
 
@@ -71,15 +73,28 @@ class Detector:
         conf: score threshold of the raw detector (the false-positive filters come after).
         iou: NMS IoU threshold.
         max_det: at most this many detections per image.
+        backend: who runs the network (:data:`BACKENDS`): "torch" (ultralytics' PyTorch model),
+            "onnxruntime" (the weights' ONNX twin, :mod:`vision.onnx_backend`: ~2x faster on
+            CPU, the same detections) or "auto" (onnxruntime when installed, else torch).
+            Pre- and post-processing are ultralytics' either way.
     """
 
     def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = 0.25,
-                 iou: float = 0.6, max_det: int = 100) -> None:
+                 iou: float = 0.6, max_det: int = 100, backend: str = "auto") -> None:
+        from vision import onnx_backend
+
+        if backend not in BACKENDS:
+            raise ValueError(f"detector backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if backend == "onnxruntime" and not onnx_backend.available():
+            raise ValueError("detector backend onnxruntime needs the onnx and onnxruntime packages "
+                             "(pip install onnx onnxruntime; `make setup` installs them)")
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
         self.model = load_yolo(self.weights)
         trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
         self.imgsz = int(imgsz or (provenance(self.weights) or {}).get("inference_imgsz") or trained_at)
         self.conf, self.iou, self.max_det = conf, iou, max_det
+        self.backend = backend if backend != "auto" else ("onnxruntime" if onnx_backend.available() else "torch")
+        self._onnx = onnx_backend.OnnxRunner(self.weights) if self.backend == "onnxruntime" else None
 
     def predict(self, image: np.ndarray) -> Detections:
         """Detect objects in one RGB uint8 (H, W, 3) image (:class:`~vision.detections.Detections`,
@@ -90,8 +105,13 @@ class Detector:
         """:meth:`predict` over several images at once; one record each."""
         import torch
 
-        bgr = [np.ascontiguousarray(check_rgb(im, f"image {i}")[..., ::-1]) for i, im in enumerate(images)]
+        for i, im in enumerate(images):
+            check_rgb(im, f"image {i}")
         threads = torch.get_num_threads()
+        if self._onnx is not None:
+            return [Detections(*self._onnx(im, self.imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+                                           threads=threads)) for im in images]
+        bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
         try:
             with torch.inference_mode():
                 results = self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou,

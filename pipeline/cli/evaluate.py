@@ -13,6 +13,7 @@ from pathlib import Path
 from common.dataset_format import dataset_problem, open_dataset
 from common.files import atomic_write_json, output_file_problem, output_folder_problem, read_json
 from pipeline.cli import loop, recognition
+from pipeline.cli.vision import add_detector_run_options
 
 
 def _register_tracking(sub: argparse._SubParsersAction) -> None:
@@ -63,9 +64,7 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
     p.add_argument("--masks", action="store_true", help="also score masks from the segmenter")
     p.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
-    p.add_argument("--mask-source", choices=("boxes", "instances"), default="boxes",
-                   help="with --masks: the segmenter's mask head on each detector box, or its own instances paired "
-                        "with the boxes by IoU (before the twelfth session)")
+    add_detector_run_options(p)
     p.add_argument("--conf", type=float, default=0.001, help="score threshold (low, as for AP)")
     p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     p.add_argument("--out", type=Path, default=Path("out/eval_detection"), help="output folder")
@@ -92,7 +91,7 @@ def _run_detection(args: argparse.Namespace) -> int:
             out = args.out / data.name
             run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
                                 segmenter_weights=args.segmenter, mask_source=args.mask_source, conf=args.conf,
-                                imgsz=args.imgsz, max_overlays=8, progress=not args.quiet)
+                                imgsz=args.imgsz, max_overlays=8, progress=not args.quiet, backend=args.backend)
             if run["skipped"]:
                 # an image left out would count as all its objects missed: a wrong AP, not a smaller test
                 names = ", ".join(s["file"] for s in run["skipped"][:5])
@@ -108,6 +107,7 @@ def _run_detection(args: argparse.Namespace) -> int:
     result["split"] = args.split
     result["weights"] = str(args.weights) if args.weights else "default"
     result["imgsz"] = run["imgsz"]     # the size used (the weights' default when --imgsz is left out)
+    result["backend"] = run["backend"]
     if args.masks:
         result["segmenter"] = str(args.segmenter) if args.segmenter else "default"
         result["mask_source"] = args.mask_source

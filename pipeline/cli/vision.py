@@ -10,6 +10,18 @@ from pathlib import Path
 from pipeline.cli import recognition
 
 
+def add_detector_run_options(p: argparse.ArgumentParser) -> None:
+    """The options ``asap detect`` and ``asap eval detection`` share: where masks come from and
+    who runs the detector's network (choices spelled here, not imported: importing the vision
+    modules at every ``asap`` start is not worth it; the run functions check them again)."""
+    p.add_argument("--mask-source", choices=("boxes", "instances"), default="boxes",
+                   help="with --masks: the segmenter's mask head on each detector box, or its own instances paired "
+                        "with the boxes by IoU")
+    p.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
+                   help="who runs the detector network: auto = onnxruntime when installed (same detections, "
+                        "faster), else torch")
+
+
 def register(sub) -> None:
     train = sub.add_parser("train", help="train the vision models on a generated dataset",
                            description="Train the vision models from scratch on our synthetic data.")
@@ -69,9 +81,7 @@ def register(sub) -> None:
     d.add_argument("--out", type=Path, default=Path("out/detect"), help="output folder")
     d.add_argument("--masks", action="store_true", help="add instance masks (RLE) from the segmenter")
     d.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
-    d.add_argument("--mask-source", choices=("boxes", "instances"), default="boxes",
-                   help="with --masks: the segmenter's mask head on each detector box, or its own instances paired "
-                        "with the boxes by IoU")
+    add_detector_run_options(d)
     d.add_argument("--conf", type=float, default=0.25, help="score threshold")
     d.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     d.add_argument("--max-overlays", type=int, default=50, help="overlay PNGs to write (0 = none)")
@@ -139,7 +149,7 @@ def run_detect(args: argparse.Namespace) -> int:
     try:
         summary = detect_source(args.source, out=args.out, weights=args.weights, split=args.split,
                                 masks=args.masks, segmenter_weights=args.segmenter, mask_source=args.mask_source,
-                                conf=args.conf, imgsz=args.imgsz,
+                                conf=args.conf, imgsz=args.imgsz, backend=args.backend,
                                 max_overlays=args.max_overlays, progress=not args.quiet)
     except DetectError as exc:
         print(f"asap detect: error: {exc}", file=sys.stderr)

@@ -1,0 +1,91 @@
+"""vision/onnx_backend: the detector's ONNX Runtime twin sees what torch sees and finds the same objects."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vision import onnx_backend
+from vision.detector import DEFAULT_WEIGHTS, Detector
+
+pytestmark = pytest.mark.skipif(not onnx_backend.available(), reason="onnx / onnxruntime not installed")
+
+
+@pytest.mark.parametrize("hw", [(480, 640), (720, 1280), (96, 128), (600, 400), (300, 300)])
+@pytest.mark.parametrize("imgsz", [96, 608, 640])
+def test_letterbox_shape_is_the_torch_paths_rectangular_letterbox(hw, imgsz):
+    from vision.ultralytics_env import import_ultralytics
+
+    import_ultralytics()
+    from ultralytics.data.augment import LetterBox
+
+    boxed = LetterBox((imgsz, imgsz), auto=True, stride=onnx_backend.STRIDE)(image=np.zeros((*hw, 3), np.uint8))
+    assert onnx_backend.letterbox_shape(*hw, imgsz) == boxed.shape[:2]
+
+
+def test_twin_is_named_by_the_weights_content(tmp_path, monkeypatch):
+    monkeypatch.setenv("ASAP_CACHE", str(tmp_path / "cache"))
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    a.write_bytes(b"one")
+    b.write_bytes(b"two")
+    assert onnx_backend.twin_path(a, (480, 608)) != onnx_backend.twin_path(b, (480, 608))
+    assert onnx_backend.twin_path(a, (480, 608)) != onnx_backend.twin_path(a, (352, 608))
+    assert onnx_backend.twin_path(a, (480, 608)).parent == tmp_path / "cache" / "onnx"
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default detector weights shipped")
+def test_onnxruntime_finds_what_torch_finds_on_a_real_frame(tmp_path, monkeypatch):
+    from synthetic.generate import GenerateRequest, generate
+    from common.images import read_rgb
+
+    monkeypatch.setenv("ASAP_CACHE", str(tmp_path / "cache"))
+    generate(GenerateRequest(out=tmp_path / "ds", frames=1, seed=424243, turbulence=(1.0, 1.0), split="test",
+                             progress=False))
+    rgb = read_rgb(sorted((tmp_path / "ds" / "images").rglob("*.png"))[0])
+    torch_dets = Detector(conf=0.05, backend="torch").predict(rgb)
+    onnx = Detector(conf=0.05, backend="onnxruntime")
+    assert onnx.backend == "onnxruntime"
+    onnx_dets = onnx.predict(rgb)
+    assert len(torch_dets) >= 10 and len(onnx_dets) == len(torch_dets)
+    # the same detections, in the same order, to float rounding
+    np.testing.assert_allclose(onnx_dets.boxes, torch_dets.boxes, atol=0.05)
+    np.testing.assert_allclose(onnx_dets.scores, torch_dets.scores, atol=1e-3)
+    np.testing.assert_array_equal(onnx_dets.classes, torch_dets.classes)
+    # exported once, renamed into place whole: one .onnx, no temporary folder left behind
+    cached = sorted(p.name for p in (tmp_path / "cache" / "onnx").iterdir())
+    assert len(cached) == 1 and cached[0].endswith("-480x608.onnx")
+    # a second detector reuses the twin
+    mtime = (tmp_path / "cache" / "onnx" / cached[0]).stat().st_mtime_ns
+    Detector(conf=0.05, backend="onnxruntime").predict(rgb)
+    assert (tmp_path / "cache" / "onnx" / cached[0]).stat().st_mtime_ns == mtime
+
+
+def test_bad_backend_and_missing_runtime_are_named(monkeypatch):
+    with pytest.raises(ValueError, match="backend must be one of auto, torch, onnxruntime"):
+        Detector(backend="tensorrt")
+    monkeypatch.setattr(onnx_backend, "available", lambda: False)
+    with pytest.raises(ValueError, match="pip install onnx onnxruntime"):
+        Detector(backend="onnxruntime")
+    assert Detector(backend="auto").backend == "torch"       # the fallback when the runtime is missing
+
+
+def test_tiny_detector_predicts_on_both_backends(tiny_detector, tiny_dataset, tmp_path, monkeypatch):
+    from common.images import read_rgb
+
+    monkeypatch.setenv("ASAP_CACHE", str(tmp_path / "cache"))
+    weights = tiny_detector / "weights" / "best.pt"
+    rgb = read_rgb(sorted((Path(tiny_dataset) / "images").rglob("*.png"))[0])
+    a = Detector(weights, imgsz=96, conf=0.0, backend="torch").predict(rgb)
+    b = Detector(weights, imgsz=96, conf=0.0, backend="onnxruntime").predict(rgb)
+    # a barely trained model scores everything near 0, where NMS ties make the tail differ: the top agrees
+    assert len(a) >= 10 and len(b) >= 10
+    np.testing.assert_allclose(b.scores[:10], a.scores[:10], atol=1e-4)
+    # a replaced weights file gets its own twin, never the stale one
+    other = tmp_path / "other.pt"
+    shutil.copyfile(weights, other)
+    with open(other, "ab") as f:
+        f.write(b"\0")
+    assert onnx_backend.twin_path(other, (96, 128)) != onnx_backend.twin_path(weights, (96, 128))

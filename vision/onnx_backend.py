@@ -1,0 +1,137 @@
+"""The detector's ONNX twins: exported once per weights file and input shape, run by ONNX Runtime.
+
+ONNX Runtime runs the shipped detector about 2x faster than torch on this CPU with the same
+detections (``benchmarks/bench_vision.py``, ``asap eval detection --backend``; docs/vision.md).
+The export is ultralytics' own (``YOLO.export(format="onnx")``, a static input shape, no graph
+simplifier) and the pre- and post-processing stay ultralytics' (letterbox, NMS), so only the
+network's forward pass changes hands.
+
+Twins live in ``$ASAP_CACHE/onnx`` (default ~/.cache/asap-vision/onnx), named by the SHA-256 of
+the weights file and the input shape, so a retrained or replaced ``.pt`` never meets a stale
+twin. An export writes into a private temporary folder and is renamed into place whole: a
+crashed or concurrent export never leaves a file that looks complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+STRIDE = 32     # the detector's largest stride: letterboxed sides are multiples of it
+
+
+def available() -> bool:
+    """True when ONNX Runtime and the ONNX exporter (the ``onnx`` package) are importable."""
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def cache_dir() -> Path:
+    """Where the twins are kept (``$ASAP_CACHE/onnx``)."""
+    base = Path(os.environ.get("ASAP_CACHE", Path.home() / ".cache" / "asap-vision"))
+    return base / "onnx"
+
+
+def letterbox_shape(height: int, width: int, imgsz: int) -> tuple[int, int]:
+    """(h, w) network input for an image of ``height`` x ``width`` pixels at inference size
+    ``imgsz``: the longest side scaled to ``imgsz``, the other padded up to a multiple of
+    :data:`STRIDE`, as ultralytics' rectangular letterbox does for a torch model
+    (640x480 at 608 -> (480, 608))."""
+    r = min(imgsz / height, imgsz / width)
+    h, w = int(round(height * r)), int(round(width * r))
+    return h + (imgsz - h) % STRIDE, w + (imgsz - w) % STRIDE
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def twin_path(weights: Path, shape: tuple[int, int]) -> Path:
+    """The cache file of the twin of ``weights`` for network input ``shape`` (h, w)."""
+    return cache_dir() / f"{Path(weights).stem}-{_sha256(Path(weights))[:16]}-{shape[0]}x{shape[1]}.onnx"
+
+
+def export_twin(weights: Path, shape: tuple[int, int]) -> Path:
+    """The ONNX twin of ``weights`` for input ``shape`` (h, w), exported if not cached yet."""
+    from vision.detector import load_yolo
+
+    target = twin_path(weights, shape)
+    if target.is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".export-") as tmp:
+        # ultralytics writes the export beside the weights: export a private copy
+        local = Path(tmp) / "model.pt"
+        shutil.copyfile(weights, local)
+        import torch
+
+        threads = torch.get_num_threads()
+        try:
+            with warnings.catch_warnings():     # torch.jit.trace's deprecation and constant-folding notes
+                warnings.simplefilter("ignore")
+                out = load_yolo(local).export(format="onnx", imgsz=list(shape), simplify=False, dynamic=False,
+                                              half=False, batch=1, device="cpu", verbose=False)
+        finally:
+            torch.set_num_threads(threads)      # ultralytics' CPU set-up leaves cpu_count - 1
+        os.replace(out, target)
+    return target
+
+
+class OnnxRunner:
+    """The forward pass of one weights file on ONNX Runtime, with ultralytics' own letterbox,
+    NMS and box scaling around it (``DetectionPredictor``'s steps, so the detections match the
+    torch path's). Sessions are made per input shape and thread count: ``threads`` follows
+    torch's setting at each call, which the parallel workers pin (common.parallel), since ONNX
+    Runtime would otherwise take every core in every worker."""
+
+    def __init__(self, weights: Path) -> None:
+        self.weights = Path(weights)
+        self._sessions: dict[tuple[tuple[int, int], int], object] = {}
+
+    def session(self, shape: tuple[int, int], threads: int):
+        key = (shape, threads)
+        if key not in self._sessions:
+            import onnxruntime as ort
+
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+            # no busy-waiting between frames: the segmenter's torch threads run next on the same cores
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            self._sessions[key] = ort.InferenceSession(str(export_twin(self.weights, shape)), options,
+                                                       providers=["CPUExecutionProvider"])
+        return self._sessions[key]
+
+    def __call__(self, rgb: np.ndarray, imgsz: int, *, conf: float, iou: float, max_det: int,
+                 threads: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Detections of one RGB uint8 (H, W, 3) image: float32 boxes (N, 4) xyxy in its pixels,
+        scores (N,), classes (N,)."""
+        import torch
+        from ultralytics.data.augment import LetterBox
+        from ultralytics.utils import nms, ops
+
+        shape = letterbox_shape(rgb.shape[0], rgb.shape[1], imgsz)
+        # the letterbox pads with grey (114, 114, 114): RGB in, RGB out, as the network wants
+        boxed = LetterBox(shape, auto=False, stride=STRIDE)(image=rgb)
+        x = np.ascontiguousarray(boxed.transpose(2, 0, 1))[None].astype(np.float32) / 255.0
+        session = self.session(shape, threads)
+        raw = session.run(None, {session.get_inputs()[0].name: x})[0]
+        pred = nms.non_max_suppression(torch.from_numpy(raw), conf, iou, None, False, max_det=max_det, nc=0,
+                                       end2end=False)[0]
+        pred[:, :4] = ops.scale_boxes(shape, pred[:, :4], rgb.shape)
+        pred = pred.numpy()
+        return pred[:, :4], pred[:, 4], pred[:, 5]
