@@ -218,6 +218,8 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
     (handover,) = rec.handovers
     assert handover["held"] and len(handover["grip_local"]) == 3 and rec.lifts == [True]
     assert [g["held"] for g in rec.grasps] == [True]
+    (grasp,) = rec.grasps
+    assert grasp["shape"] in ("tri", "hex") and math.hypot(*grasp["centre_err_mm"]) < 3 and 0 <= grasp["yaw_err_deg"] <= 60
     assert math.hypot(*release["miss"]) < 2.5 and math.hypot(*release["pole"]) < 3 and math.hypot(*release["ring"]) < 3
 
 

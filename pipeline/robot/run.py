@@ -51,7 +51,9 @@ class TransferRecord:
     # point lay in the ring's frame (mm; the wall spans apothems 4.3-9.5 mm of a hexagon, 4-6.9 of a triangle)
     handovers: list = field(default_factory=list)     # {held, grip_local}
     lifts: list = field(default_factory=list)         # per lift's hold check: is the ring in the jaws (truth)
-    grasps: list = field(default_factory=list)        # per closing on a ring at rest: {held, grip_local} of the nearest ring
+    # per closing on a ring at rest: {held, grip_local (mm, the nearest ring's frame), shape, shape_seen,
+    # centre_err_mm (x-y), yaw_err_deg (under the ring's symmetry)} of the pose the grasp was planned on
+    grasps: list = field(default_factory=list)
 
 
 @dataclass
@@ -127,10 +129,20 @@ class TruthProbe:
         return [round(1000 * float(v), 2) for v in T[:3, :3].T @ (p_world - T[:3, 3])]
 
     def _grasp(self, fields: dict) -> None:
+        from pipeline.geometry import RING_GEOMETRY
+        from vision.prism_fit import yaw_error
+
         tool = fields["tool"]
         g = self.world.grip_point(tool)
         ring = min(self.world.truth(), key=lambda p: float(np.linalg.norm(p.T_world_peg[:3, 3] - g)))
-        self.record.grasps.append({"held": tool in ring.held_by, "grip_local": self._local_mm(ring, g)})
+        rec = {"held": tool in ring.held_by, "grip_local": self._local_mm(ring, g),
+               "shape": ring.shape, "shape_seen": fields.get("shape")}
+        if "centre" in fields:      # the pose the grasp was planned on, against the truth
+            rec["centre_err_mm"] = self._error_mm(fields["centre"], ring.T_world_peg[:3, 3])
+            R_world = self.world.T_world_base[:3, :3] @ fields["R"]
+            seen, true = (math.atan2(R[1, 0], R[0, 0]) for R in (R_world, ring.T_world_peg[:3, :3]))
+            rec["yaw_err_deg"] = round(math.degrees(yaw_error(seen, true, RING_GEOMETRY[ring.shape][0])), 1)
+        self.record.grasps.append(rec)
 
     def _lift(self, fields: dict) -> None:
         self.record.lifts.append(_held_ring(self.world, fields["tool"]) is not None)
@@ -309,6 +321,9 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
             "handovers_held": [sum(h["held"] for r in records for h in r.handovers), sum(len(r.handovers) for r in records)],
             "lifts_held": [sum(sum(r.lifts) for r in records), sum(len(r.lifts) for r in records)],
             "grasps_held": [sum(g["held"] for r in records for g in r.grasps), sum(len(r.grasps) for r in records)],
+            "grasp_centre_error_mm": _quantiles([math.hypot(*g["centre_err_mm"]) for r in records for g in r.grasps
+                                                 if "centre_err_mm" in g]),
+            "grasp_yaw_error_deg": _quantiles([g["yaw_err_deg"] for r in records for g in r.grasps if "yaw_err_deg" in g]),
             "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
             "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
 
@@ -356,7 +371,8 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
              f"- hand-overs where the partner's closed jaws held the ring (truth): {summary['handovers_held'][0]} of "
              f"{summary['handovers_held'][1]}; lift checks with the ring in the jaws (truth): "
              f"{summary['lifts_held'][0]} of {summary['lifts_held'][1]}; grasps that closed on the wall: "
-             f"{summary['grasps_held'][0]} of {summary['grasps_held'][1]}",
+             f"{summary['grasps_held'][0]} of {summary['grasps_held'][1]}; error of the ring pose each grasp was "
+             f"planned on: centre (mm) {summary['grasp_centre_error_mm']}, yaw (deg) {summary['grasp_yaw_error_deg']}",
              f"- speed: {summary['speed_x_real_time']:.2f}x real time (world s per wall s); vision latency "
              f"{summary['vision_latency_s']:.2f} s per frame", "",
              "| trial | transfer | success | time s | failure | surgemes (label status duration recoveries) |",
