@@ -64,7 +64,7 @@ class ExecutorConfig:
     # ring centre to pole axis, seen. A flat ring at rest that near a pole can only be on it (off
     # it, the pole would stand in its wall: 13.5 mm or more); the clearance is 2.5 mm, pose error ~2 mm
     seated_tolerance_m: float = 0.006
-    settle_s: float = 0.3               # after a release, before a frame counts: a ring slides down a pole in ~0.1 s
+    settle_s: float = 0.3               # after a release, before looking: a ring slides down a pole in ~0.1 s
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -167,11 +167,8 @@ class Executor:
         while self.rt.now < end and not self.arm.tool_reading(tool)[3]:
             self.rt.advance(self.rt.tick_s)
 
-    def _fresh_view(self, since: float | None = None) -> bool:
-        """Wait for a processed frame taken after ``since`` (default: now). A check whose truth
-        stopped changing at ``since`` takes a frame shot while the tools still moved: the
-        vision's latency then overlaps the motion instead of following it."""
-        return self.rt.wait_for_view(newer_than=self.rt.now if since is None else since, timeout_s=4.0)
+    def _fresh_view(self) -> bool:
+        return self.rt.wait_for_view(newer_than=self.rt.now, timeout_s=4.0)
 
     def _tell(self, event: str, **fields) -> None:
         """Report ``event`` to ``on_event`` (diagnosis), if a harness listens."""
@@ -321,17 +318,16 @@ class Executor:
         return self._ok(s, started)
 
     def _held_peg_seen(self, tool: int, predicted: np.ndarray, origin: np.ndarray | None = None,
-                       views: int = 3, *, since: float | None = None) -> bool:
+                       views: int = 3) -> bool:
         """Is the ring in ``tool``'s jaws? In one of the next ``views`` processed frames, a peg
         box covers the image of where the held ring should be and, given ``origin`` (where it
         sat), no *other* peg box still covers the image of that seat; a box whose track's pose
         in that frame is at rest is not the held ring (seen from the camera, a point above a ring
         lying on the board can fall inside its box: the ring left on its seat at a lift, or one
-        that fell straight down from the hand-over point, seed 32007). The first view may be any
-        frame taken after ``since`` (the held ring has been where it is since then)."""
-        for k in range(views):
-            t_view = since if k == 0 and since is not None else self.rt.now
-            self._fresh_view(t_view)
+        that fell straight down from the hand-over point, seed 32007)."""
+        for _ in range(views):
+            t_view = self.rt.now
+            self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
             held = {k for k in held if not self._at_rest_since(k, t_view)}
@@ -420,14 +416,12 @@ class Executor:
         self._jaw(other, self.cfg.jaw_closed)
         self._tell("handover", tool=tool, partner=other)
         self._jaw(tool, self.cfg.jaw_open)
-        # a ring the partner did not catch has fallen the 6 cm to the board within settle_s
-        let_go = self.rt.now + self.cfg.settle_s
         centre = self._tip(tool) + h.offset
         away = (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6)
         self._move(tool, self._tip(tool) + away * self.cfg.back_off_m)
         del self.hold[tool]
         self.together = False
-        seen = self._held_peg_seen(other, centre, since=let_go)
+        seen = self._held_peg_seen(other, centre)
         if not seen:
             # the two shafts over the hand-over point can hide the ring (seed 38200: in the
             # partner's jaws, no box over it in 3 views, the check failed again at each redo):
@@ -466,12 +460,11 @@ class Executor:
         above = self._base(np.array([*self.plan[tool]["pole_xy"], self.cfg.pole_height + self.cfg.peg_height / 2 + 0.015]))
         self._move(tool, above - self.hold[tool].offset)
 
-    def _seated_seen(self, pole_xy: np.ndarray, views: int = 5, *, since: float | None = None) -> bool:
+    def _seated_seen(self, pole_xy: np.ndarray, views: int = 5) -> bool:
         """Is a ring seen at rest on the pole at ``pole_xy`` (board frame) in one of the next
-        ``views`` processed frames, the first of them any taken after ``since``? (Under
-        turbulent blood a seated ring misses some frames.)"""
-        for k in range(views):
-            self._fresh_view(since if k == 0 else None)
+        ``views`` processed frames? (Under turbulent blood a seated ring misses some frames.)"""
+        for _ in range(views):
+            self._fresh_view()
             peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])), resting=True)
             if peg is not None and np.linalg.norm(self._board(peg.position)[:2] - pole_xy) < self.cfg.seated_tolerance_m:
                 return True
@@ -505,7 +498,6 @@ class Executor:
             self._move(tool, target - h.offset)
             self._tell("release", tool=tool, pole=target.copy(), ring=self._tip(tool) + h.offset, attempt=attempt)
             self._jaw(tool, self.cfg.jaw_open)
-            settled = self.rt.now + self.cfg.settle_s     # a ring slides down a pole in ~0.1 s
             # straight up out of the ring (moving sideways, the open jaws would drag it off the
             # pole), then back along the shaft: from above, the jaws would hide it from the camera
             self._move(tool, self._tip(tool) + self.up * 0.02)
@@ -513,8 +505,8 @@ class Executor:
             away = back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6)
             self._move(tool, self._tip(tool) + away)
             del self.hold[tool]
-            # frames shot during the back-off count: the ring has been where it is since settled
-            seated = self._seated_seen(pole_xy, since=settled)
+            self.rt.settle(self.cfg.settle_s)
+            seated = self._seated_seen(pole_xy)
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
                 # 32022: seated, yet no box over it in 5 views): clear out of the view and look again
