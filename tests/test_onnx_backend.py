@@ -89,3 +89,25 @@ def test_tiny_detector_predicts_on_both_backends(tiny_detector, tiny_dataset, tm
     with open(other, "ab") as f:
         f.write(b"\0")
     assert onnx_backend.twin_path(other, (96, 128)) != onnx_backend.twin_path(weights, (96, 128))
+
+
+def test_a_twin_that_cannot_be_made_falls_back_to_torch_under_auto(tiny_detector, tiny_dataset, monkeypatch):
+    from common.images import read_rgb
+    from vision.detector import WeightsError
+
+    def broken(weights, shape):
+        raise WeightsError(f"cannot export {weights} to ONNX: simulated")
+    monkeypatch.setattr(onnx_backend, "export_twin", broken)
+    weights = tiny_detector / "weights" / "best.pt"
+    rgb = read_rgb(sorted((Path(tiny_dataset) / "images").rglob("*.png"))[0])
+    auto = Detector(weights, imgsz=96, conf=0.0)
+    assert auto.backend == "onnxruntime"
+    with pytest.warns(RuntimeWarning, match="falls back to torch"):
+        got = auto.predict(rgb)
+    assert auto.backend == "torch"
+    np.testing.assert_array_equal(got.rows(), Detector(weights, imgsz=96, conf=0.0, backend="torch").predict(rgb).rows())
+    with pytest.raises(WeightsError, match="simulated"):
+        Detector(weights, imgsz=96, conf=0.0, backend="onnxruntime").predict(rgb)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        Detector(weights, imgsz=100, backend="onnxruntime")
+    assert Detector(weights, imgsz=100).backend == "torch"

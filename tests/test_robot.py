@@ -280,3 +280,43 @@ def test_the_vision_mask_path_is_checked():
     with pytest.raises(ValueError, match="masks must be 'boxes' or 'instances'"):
         VisionConfig(masks="box")
 
+
+
+def test_a_ring_at_rest_is_fused_over_its_views():
+    from vision.prism_fit import yaw_error
+
+    clock = types.SimpleNamespace(now=0.0)
+    vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+
+    def view(t, xy, yaw, shape="hex"):
+        sym = 6 if shape == "hex" else 3
+        return ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]), rotation=rotation_about_z(yaw),
+                          yaw=yaw, symmetry=sym, shape=shape, confidence=0.9, timestamp=t, track_id=4)
+
+    # four views of a hexagon (one of them a triangle by mistake, one 2 mm off), yaws about 0.1 rad
+    views = [view(1.0, (0.2000, 0.0), 0.10), view(2.0, (0.2004, 0.0002), 0.12, "tri"),
+             view(3.0, (0.2020, 0.0), 0.09 + 2 * math.pi / 6), view(4.0, (0.1998, -0.0002), 0.11)]
+    for v in views:
+        clock.now = v.timestamp
+        vision.commit(types.SimpleNamespace(poses=[v]))
+    fused = vision.store.get(4).pose
+    assert fused.shape == "hex" and fused.timestamp == 4.0
+    np.testing.assert_allclose(fused.position[:2], [0.2002, 0.0], atol=3e-4)     # the median, not the 2 mm view
+    assert yaw_error(fused.yaw, 0.10, 6) < 0.015 and yaw_error(math.atan2(fused.rotation[1, 0], fused.rotation[0, 0]), 0.10, 6) < 0.015
+    # one frame 5 mm off (a bad fit under the blood) moves nothing: the median of five views
+    clock.now = 4.2
+    vision.commit(types.SimpleNamespace(poses=[view(4.2, (0.2050, 0.0), 0.10)]))
+    np.testing.assert_allclose(vision.store.get(4).pose.position[:2], [0.2004, 0.0], atol=3e-4)
+    # a tool acted there: the earlier views no longer count
+    vision.disturb(np.array([0.2, 0.0, 0.006]), 4.5)
+    clock.now = 5.0
+    vision.commit(types.SimpleNamespace(poses=[view(5.0, (0.2010, 0.0010), 0.30)]))
+    moved = vision.store.get(4).pose
+    np.testing.assert_allclose(moved.position[:2], [0.2010, 0.0010], atol=1e-9)
+    assert moved.yaw == pytest.approx(0.30)
+    # a ring seen elsewhere (a new resting place) starts again
+    clock.now = 6.0
+    vision.commit(types.SimpleNamespace(poses=[view(6.0, (0.2100, 0.0), 0.2)]))
+    np.testing.assert_allclose(vision.store.get(4).pose.position[:2], [0.2100, 0.0], atol=1e-9)

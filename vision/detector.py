@@ -8,6 +8,7 @@ returns a :class:`~vision.detections.Detections` record (boxes in pixels of the 
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -93,7 +94,13 @@ class Detector:
         trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
         self.imgsz = int(imgsz or (provenance(self.weights) or {}).get("inference_imgsz") or trained_at)
         self.conf, self.iou, self.max_det = conf, iou, max_det
-        self.backend = backend if backend != "auto" else ("onnxruntime" if onnx_backend.available() else "torch")
+        if backend == "onnxruntime" and self.imgsz % onnx_backend.STRIDE:
+            raise ValueError(f"detector backend onnxruntime needs an inference size that is a multiple of "
+                             f"{onnx_backend.STRIDE}, got {self.imgsz}")
+        # auto: onnxruntime when installed and the size suits a static twin; torch otherwise
+        self.backend = backend if backend != "auto" else (
+            "onnxruntime" if onnx_backend.available() and self.imgsz % onnx_backend.STRIDE == 0 else "torch")
+        self._auto = backend == "auto"
         self._onnx = onnx_backend.OnnxRunner(self.weights) if self.backend == "onnxruntime" else None
 
     def predict(self, image: np.ndarray) -> Detections:
@@ -109,8 +116,15 @@ class Detector:
             check_rgb(im, f"image {i}")
         threads = torch.get_num_threads()
         if self._onnx is not None:
-            return [Detections(*self._onnx(im, self.imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
-                                           threads=threads)) for im in images]
+            try:
+                return [Detections(*self._onnx(im, self.imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+                                               threads=threads)) for im in images]
+            except WeightsError as exc:
+                if not self._auto:
+                    raise
+                # auto: the twin cannot be made or run here; torch gives the same detections
+                warnings.warn(f"{exc}; the detector falls back to torch", RuntimeWarning, stacklevel=2)
+                self._onnx, self.backend = None, "torch"
         bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
         try:
             with torch.inference_mode():

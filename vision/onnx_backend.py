@@ -42,14 +42,21 @@ def cache_dir() -> Path:
     return base / "onnx"
 
 
+def _letterbox(image: np.ndarray, imgsz: int) -> np.ndarray:
+    """``image`` letterboxed as ultralytics' predictor does for a torch model: the longest side
+    scaled to ``imgsz``, the other padded (grey, centred) up to a multiple of :data:`STRIDE`."""
+    from vision.ultralytics_env import import_ultralytics
+
+    import_ultralytics()
+    from ultralytics.data.augment import LetterBox
+
+    return LetterBox((imgsz, imgsz), auto=True, stride=STRIDE)(image=image)
+
+
 def letterbox_shape(height: int, width: int, imgsz: int) -> tuple[int, int]:
     """(h, w) network input for an image of ``height`` x ``width`` pixels at inference size
-    ``imgsz``: the longest side scaled to ``imgsz``, the other padded up to a multiple of
-    :data:`STRIDE`, as ultralytics' rectangular letterbox does for a torch model
-    (640x480 at 608 -> (480, 608))."""
-    r = min(imgsz / height, imgsz / width)
-    h, w = int(round(height * r)), int(round(width * r))
-    return h + (imgsz - h) % STRIDE, w + (imgsz - w) % STRIDE
+    ``imgsz`` (640x480 at 608 -> (480, 608))."""
+    return tuple(_letterbox(np.zeros((height, width, 3), np.uint8), imgsz).shape[:2])
 
 
 def _sha256(path: Path) -> str:
@@ -67,7 +74,8 @@ def twin_path(weights: Path, shape: tuple[int, int]) -> Path:
 
 def export_twin(weights: Path, shape: tuple[int, int]) -> Path:
     """The ONNX twin of ``weights`` for input ``shape`` (h, w), exported if not cached yet."""
-    from vision.detector import load_yolo
+    from common.files import first_line
+    from vision.detector import WeightsError, load_yolo
 
     target = twin_path(weights, shape)
     if target.is_file():
@@ -85,6 +93,11 @@ def export_twin(weights: Path, shape: tuple[int, int]) -> Path:
                 warnings.simplefilter("ignore")
                 out = load_yolo(local).export(format="onnx", imgsz=list(shape), simplify=False, dynamic=False,
                                               half=False, batch=1, device="cpu", verbose=False)
+        except WeightsError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the exporter raises many kinds
+            raise WeightsError(f"cannot export {weights} to ONNX for input {shape[0]}x{shape[1]}: {first_line(exc)}; "
+                               "the torch backend still works (backend='torch', --backend torch)") from exc
         finally:
             torch.set_num_threads(threads)      # ultralytics' CPU set-up leaves cpu_count - 1
         os.replace(out, target)
@@ -106,14 +119,20 @@ class OnnxRunner:
         key = (shape, threads)
         if key not in self._sessions:
             import onnxruntime as ort
+            from common.files import first_line
+            from vision.detector import WeightsError
 
+            path = export_twin(self.weights, shape)
             options = ort.SessionOptions()
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
             # no busy-waiting between frames: the segmenter's torch threads run next on the same cores
             options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-            self._sessions[key] = ort.InferenceSession(str(export_twin(self.weights, shape)), options,
-                                                       providers=["CPUExecutionProvider"])
+            try:
+                self._sessions[key] = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own pybind kinds
+                raise WeightsError(f"ONNX Runtime cannot load {path}: {first_line(exc)}; delete it to export it "
+                                   "again, or use the torch backend") from exc
         return self._sessions[key]
 
     def __call__(self, rgb: np.ndarray, imgsz: int, *, conf: float, iou: float, max_det: int,
@@ -121,12 +140,11 @@ class OnnxRunner:
         """Detections of one RGB uint8 (H, W, 3) image: float32 boxes (N, 4) xyxy in its pixels,
         scores (N,), classes (N,)."""
         import torch
-        from ultralytics.data.augment import LetterBox
         from ultralytics.utils import nms, ops
 
-        shape = letterbox_shape(rgb.shape[0], rgb.shape[1], imgsz)
         # the letterbox pads with grey (114, 114, 114): RGB in, RGB out, as the network wants
-        boxed = LetterBox(shape, auto=False, stride=STRIDE)(image=rgb)
+        boxed = _letterbox(rgb, imgsz)
+        shape = boxed.shape[:2]
         x = np.ascontiguousarray(boxed.transpose(2, 0, 1))[None].astype(np.float32) / 255.0
         session = self.session(shape, threads)
         raw = session.run(None, {session.get_inputs()[0].name: x})[0]

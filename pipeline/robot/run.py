@@ -139,9 +139,10 @@ class TruthProbe:
                "shape": ring.shape, "shape_seen": fields.get("shape")}
         if "centre" in fields:      # the pose the grasp was planned on, against the truth
             rec["centre_err_mm"] = self._error_mm(fields["centre"], ring.T_world_peg[:3, 3])
-            R_world = self.world.T_world_base[:3, :3] @ fields["R"]
-            seen, true = (math.atan2(R[1, 0], R[0, 0]) for R in (R_world, ring.T_world_peg[:3, :3]))
-            rec["yaw_err_deg"] = round(math.degrees(yaw_error(seen, true, RING_GEOMETRY[ring.shape][0])), 1)
+            if fields.get("shape") == ring.shape:      # a triangle seen on a hexagon has no yaw error to speak of
+                R_world = self.world.T_world_base[:3, :3] @ fields["R"]
+                seen, true = (math.atan2(R[1, 0], R[0, 0]) for R in (R_world, ring.T_world_peg[:3, :3]))
+                rec["yaw_err_deg"] = round(math.degrees(yaw_error(seen, true, RING_GEOMETRY[ring.shape][0])), 1)
         self.record.grasps.append(rec)
 
     def _lift(self, fields: dict) -> None:

@@ -60,6 +60,15 @@ class VisionConfig:
     duplicate_m: float = 0.008               # two rings' centres are 22 mm apart or more (side by side)
     submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
+    # A ring at rest is the same ring frame after frame: its pose is fused over its last
+    # ``rest_fuse_views`` resting poses taken since a tool last acted there (median centre, the
+    # shape most of them saw, the yaw of the view nearest the others), leaving out views more
+    # than ``rest_fuse_m`` from this frame's (another ring on the same track id: rings' centres
+    # are 22 mm apart or more). One frame's fit under turbulent blood is now and then a few mm
+    # off or takes a hexagon for a triangle; the grasp-time centre is the held ring's offset,
+    # so its error is the drop's (seed 38520: a 2.5 mm pose at the grasp, the ring misplaced)
+    rest_fuse_views: int = 5
+    rest_fuse_m: float = 0.008
     # "boxes": the segmenter's mask head run on the detector's boxes (every box gets a mask; the
     # RPN and box head are skipped: 0.53-0.63x the segmenter's time, the same mask IoU with the
     # truth, 0.763 vs 0.756 on 446 detections of 24 fresh frames at turbulence 1,
@@ -229,7 +238,8 @@ class VisionService:
         self.frames_processed = 0
         self.last: Observation | None = None
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
-        self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its last pose at rest
+        self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its fused pose at rest
+        self._rest_views: dict[int, list[ObjectPose]] = {}             # track id -> its last resting poses
         self.pole_layout: np.ndarray | None = None     # (12, 3) pole centres, base frame (fit_pole_layout)
         self.frames_committed = 0
         self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
@@ -247,6 +257,7 @@ class VisionService:
         self.frames_processed = 0
         self._disturbed = []
         self._at_rest = {}
+        self._rest_views = {}
         self.pole_layout = None
         self.frames_committed = 0
         self._pole_axes_cache = None
@@ -307,14 +318,16 @@ class VisionService:
         self.frames_committed += 1
         if self.T_base_cam is not None:
             self.store.update_many(obs.poses)
-            # the store keeps a track's latest pose; a ring at rest keeps its last resting pose
-            # here too, for when a later frame's pose of that track is spoilt (a tool hovering
-            # over it, the blood): only a tool can move it (``disturb``)
+            # the store keeps a track's latest pose; a ring at rest keeps its fused resting pose
+            # here too (and in the store), for when a later frame's pose of that track is
+            # spoilt (a tool hovering over it, the blood): only a tool can move it (``disturb``)
             for pose in obs.poses:
                 if pose.category == "peg" and pose.track_id is not None and pose.valid:
                     sp = StoredPose(pose=pose, key=pose.track_id, age=0.0, stale=False)
                     if self.resting(sp) is not None:
-                        self._at_rest[pose.track_id] = pose
+                        fused = self._fuse_at_rest(pose)
+                        self._at_rest[pose.track_id] = fused
+                        self.store.update(fused)
         self.last = obs
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
@@ -460,12 +473,42 @@ class VisionService:
             self._pole_axes_cache = None
         return report
 
+    def _fuse_at_rest(self, pose: ObjectPose) -> ObjectPose:
+        """``pose`` (a ring at rest, base frame) fused with its track's earlier resting poses
+        that are still usable (no tool acted there since) and lie within ``rest_fuse_m`` of it:
+        the median centre of all of them; the shape most of them saw (ties: the newest view's);
+        rotation and yaw of the view of that shape whose yaw lies nearest the others' under the
+        shape's symmetry (a median on the circle; ties: the newest). One outlier among five
+        views moves none of it. Keeps the newest ``rest_fuse_views`` views; ``pose``'s
+        timestamp and confidence stand."""
+        from vision.prism_fit import yaw_error
+
+        track = int(pose.track_id)
+        views = [p for p in self._rest_views.get(track, [])
+                 if np.linalg.norm(p.position[:2] - pose.position[:2]) <= self.config.rest_fuse_m and self.usable(
+                     StoredPose(pose=p, key=track, age=self._clock() - p.timestamp, stale=False))]
+        views = (views + [pose])[-self.config.rest_fuse_views:]
+        self._rest_views[track] = views
+        if len(views) == 1:
+            return pose
+        counts = {s: sum(p.shape == s for p in views) for s in {p.shape for p in views}}
+        shape = next(p.shape for p in reversed(views) if counts[p.shape] == max(counts.values()))
+        same = [p for p in reversed(views) if p.shape == shape]          # newest first
+        best = same[0]
+        if best.symmetry and all(math.isfinite(p.yaw) for p in same):
+            cost = [sum(yaw_error(a.yaw, b.yaw, best.symmetry) for b in same) for a in same]
+            best = same[int(np.argmin(cost))]                             # argmin: the first (newest) of ties
+        position = np.median(np.array([p.position for p in views]), axis=0)
+        return dataclasses.replace(best, position=position, timestamp=pose.timestamp, confidence=pose.confidence,
+                                   track_id=pose.track_id)
+
     def forget_ring(self, track: int | None, where: np.ndarray, t: float) -> None:
         """A ring left ``where`` (base frame) by ``t`` (lifted by a tool): forget its track's
         poses and treat every pose there taken before ``t`` as past (:meth:`disturb`)."""
         if track is not None:
             self.store.forget(track)
             self._at_rest.pop(int(track), None)
+            self._rest_views.pop(int(track), None)
         self.disturb(where, t)
 
     def _pole_axes(self) -> np.ndarray:
