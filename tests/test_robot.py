@@ -320,3 +320,28 @@ def test_a_ring_at_rest_is_fused_over_its_views():
     clock.now = 6.0
     vision.commit(types.SimpleNamespace(poses=[view(6.0, (0.2100, 0.0), 0.2)]))
     np.testing.assert_allclose(vision.store.get(4).pose.position[:2], [0.2100, 0.0], atol=1e-9)
+
+
+def test_the_idle_partner_steps_across_its_shaft_away_from_the_pole():
+    class Arm:
+        def __init__(self):
+            self.tips = {0: np.array([0.20, 0.0, 0.08]), 1: np.array([0.15, 0.05, 0.05])}
+            self.az = {0: 0.0, 1: math.pi / 2}
+
+        def tool_reading(self, t):
+            return self.tips[t].copy(), self.az[t], 0.0, True
+
+        def command(self, t, tip=None, azimuth=None, jaw=None):
+            if tip is not None:
+                self.tips[t] = np.asarray(tip, float)
+
+    ex, _ = _executor()
+    ex.arm = Arm()
+    ex.rt.advance = lambda dt: None
+    ex.rt.now = 0.0
+    pole = np.array([0.22, 0.03, 0.0])              # on tool 0's +y side: it steps to -y, and up
+    ex._clear_partner(1, pole)
+    np.testing.assert_allclose(ex.arm.tips[0], [0.20, -0.04, 0.11], atol=1e-9)
+    ex.hold[0] = object()                           # a partner holding a ring stays where it is
+    ex._clear_partner(1, pole)
+    np.testing.assert_allclose(ex.arm.tips[0], [0.20, -0.04, 0.11], atol=1e-9)

@@ -392,6 +392,21 @@ class Executor:
         way, before a second look at a ring its jaws and shaft may have hidden."""
         self._move(tool, self._tip(tool) + self.up * 0.04 + away)
 
+    def _clear_partner(self, tool: int, point: np.ndarray) -> None:
+        """The tool other than ``tool``, if free, steps 4 cm across its shaft, away from
+        ``point`` (base frame), and 3 cm up. Idle where the hand-over left it, its shaft can
+        stand between the camera and a pole (seed 38541: 3 px from the pole's image, 9 cm up the
+        shaft; the seated ring unseen in 9 views). Along its own shaft would not do: the shaft's
+        image stays on the same line."""
+        other = 1 - tool
+        if other in self.hold:
+            return
+        tip, az = self.arm.tool_reading(other)[:2]
+        side = np.array([-math.sin(az), math.cos(az), 0.0])
+        if np.dot(side[:2], np.asarray(point)[:2] - tip[:2]) > 0:
+            side = -side
+        self._move(other, tip + side * 0.04 + self.up * 0.03)
+
     def _handover_point(self) -> np.ndarray:
         x, y = self.cfg.handover_xy_board
         return self._base(np.array([x, y, self.cfg.safe_height]))
@@ -509,8 +524,10 @@ class Executor:
             seated = self._seated_seen(pole_xy)
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
-                # 32022: seated, yet no box over it in 5 views): clear out of the view and look again
+                # 32022: seated, yet no box over it in 5 views), or the idle partner's shaft may
+                # (seed 38541): both clear out of the view, and look again
                 self._clear_view(tool, away)
+                self._clear_partner(tool, target)
                 seated = self._seated_seen(pole_xy, views=4)
             if seated:
                 self.plan.pop(tool, None)
