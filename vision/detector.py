@@ -75,8 +75,9 @@ class Detector:
         iou: NMS IoU threshold.
         max_det: at most this many detections per image.
         backend: who runs the network (:data:`BACKENDS`): "torch" (ultralytics' PyTorch model),
-            "onnxruntime" (the weights' ONNX twin, :mod:`vision.onnx_backend`: ~2x faster on
-            CPU, the same detections) or "auto" (onnxruntime when installed, else torch).
+            "onnxruntime" (the weights' ONNX twin, :mod:`vision.onnx_backend`: ~1.1x faster on
+            CPU, the same detections) or "auto" (onnxruntime when installed and the size is a
+            multiple of 32, else torch; torch too if the twin cannot be made, with a warning).
             Pre- and post-processing are ultralytics' either way.
     """
 

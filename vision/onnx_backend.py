@@ -1,7 +1,8 @@
 """The detector's ONNX twins: exported once per weights file and input shape, run by ONNX Runtime.
 
-ONNX Runtime runs the shipped detector about 2x faster than torch on this CPU with the same
-detections (``benchmarks/bench_vision.py``, ``asap eval detection --backend``; docs/vision.md).
+ONNX Runtime runs the shipped detector's whole predict ~1.1x faster than torch on this 2-core
+CPU (forward 1.05x; thirteenth session, ``benchmarks/bench_vision.py``) with the same detections
+(AP50 equal on 300 fresh frames: ``asap eval detection --backend torch|onnxruntime``; README).
 The export is ultralytics' own (``YOLO.export(format="onnx")``, a static input shape, no graph
 simplifier) and the pre- and post-processing stay ultralytics' (letterbox, NMS), so only the
 network's forward pass changes hands.
