@@ -159,3 +159,10 @@ def remove_stale_partials(out: str | Path) -> list[Path]:
                 shutil.rmtree(p, ignore_errors=True)
                 removed.append(p)
     return removed
+
+
+def cache_dir(name: str) -> Path:
+    """The project's cache folder ``name`` under ``$ASAP_CACHE`` (default ~/.cache/asap-vision):
+    what is derived once and kept (ultralytics' settings, the detector's ONNX twins)."""
+    base = Path(os.environ.get("ASAP_CACHE", Path.home() / ".cache" / "asap-vision"))
+    return base / name

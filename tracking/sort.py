@@ -331,7 +331,8 @@ class Sort:
         if not cfg.presence:
             present, passes = None, matched & streak_ok
         elif cfg.presence_rule == "score":
-            present = self._evidence.sum(axis=1) >= cfg.presence_evidence - 1e-9
+            evidence = self._evidence.sum(axis=1)
+            present = evidence >= cfg.presence_evidence - 1e-9
             passes = matched & present
         else:
             present = hits >= cfg.presence_min
@@ -342,10 +343,12 @@ class Sort:
         # a coasting track keeps its id up to max_age frames, but is reported only for its first
         # coast_report misses: in our scenes a missed object is mostly a hidden one (blood, a
         # tool), and a predicted box there is a false positive (docs/tracking.md)
-        coasting_shown = present & (self._misses <= cfg.coast_report) if present is not None else None
-        report = passes if present is None else (self._ids > 0) & (matched | coasting_shown)
+        if present is None:
+            report = passes
+        else:
+            report = (self._ids > 0) & (matched | (present & (self._misses <= cfg.coast_report)))
         if cfg.presence and cfg.presence_rule == "score":
-            confidence = 1.0 - np.exp(-np.maximum(self._evidence.sum(axis=1), 0.0))
+            confidence = 1.0 - np.exp(-np.maximum(evidence, 0.0))
         else:
             confidence = hits / cfg.presence_window
         return self._result(report, matched, det_index, confidence, det_box)

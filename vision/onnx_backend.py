@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import cache_dir as project_cache
+
 STRIDE = 32     # the detector's largest stride: letterboxed sides are multiples of it
 
 
@@ -38,9 +40,8 @@ def available() -> bool:
 
 
 def cache_dir() -> Path:
-    """Where the twins are kept (``$ASAP_CACHE/onnx``)."""
-    base = Path(os.environ.get("ASAP_CACHE", Path.home() / ".cache" / "asap-vision"))
-    return base / "onnx"
+    """Where the twins are kept (``$ASAP_CACHE/onnx``, common.files.cache_dir)."""
+    return project_cache("onnx")
 
 
 def _letterbox(image: np.ndarray, imgsz: int) -> np.ndarray:

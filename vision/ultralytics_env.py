@@ -14,11 +14,12 @@ import shutil
 from pathlib import Path
 from types import ModuleType
 
+from common.files import cache_dir
+
 
 def config_dir() -> Path:
-    """The private ultralytics settings folder (``$ASAP_CACHE`` or ~/.cache/asap-vision)."""
-    base = Path(os.environ.get("ASAP_CACHE", Path.home() / ".cache" / "asap-vision"))
-    return base / "ultralytics"
+    """The private ultralytics settings folder (``$ASAP_CACHE/ultralytics``, common.files.cache_dir)."""
+    return cache_dir("ultralytics")
 
 
 def _prepare_font(cfg: Path) -> None:
