@@ -141,6 +141,21 @@ def test_an_undisturbed_ring_at_rest_keeps_its_pose_until_a_tool_acts_near_it():
     assert vision.nearest("peg", np.array([0.1, 0.0, 0.0])).key == 3
 
 
+def test_a_ring_at_rest_whose_height_is_the_prior_is_not_kept_once_old():
+    from pipeline.robot.vision_service import Observation
+
+    ex, vision = _executor(now=10.0)
+    ghost = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                       confidence=0.5, timestamp=9.0, shape="hex", track_id=5, height_source="prior")
+    vision.commit(Observation(frame_time=9.0, poses=[ghost], compute_s=0.0, detections=1, tracks=np.zeros((0, 8))))
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])).key == 5      # fresh: usable as any pose
+    assert 5 not in vision._at_rest                                       # but not fused as at rest
+    ex.rt.now = 20.0                                                      # 11 s on, seated by the prior only
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])) is None
+    vision.store.update(dataclasses.replace(ghost, timestamp=9.5, height_source="depth"))
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])).key == 5      # measured at rest: kept
+
+
 def test_a_spoilt_later_pose_of_a_ring_at_rest_does_not_hide_it():
     from pipeline.robot.vision_service import Observation
 

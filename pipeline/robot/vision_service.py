@@ -320,9 +320,10 @@ class VisionService:
             self.store.update_many(obs.poses)
             # the store keeps a track's latest pose; a ring at rest keeps its fused resting pose
             # here too (and in the store), for when a later frame's pose of that track is
-            # spoilt (a tool hovering over it, the blood): only a tool can move it (``disturb``)
+            # spoilt (a tool hovering over it, the blood): only a tool can move it (``disturb``).
+            # Views whose height is the prior (no depth) are not fused: see :meth:`usable`
             for pose in obs.poses:
-                if pose.category == "peg" and pose.track_id is not None and pose.valid:
+                if pose.category == "peg" and pose.track_id is not None and pose.valid and pose.height_source != "prior":
                     sp = StoredPose(pose=pose, key=pose.track_id, age=0.0, stale=False)
                     if self.resting(sp) is not None:
                         fused = self._fuse_at_rest(pose)
@@ -547,8 +548,9 @@ class VisionService:
 
     def usable(self, s: StoredPose) -> bool:
         """May the robot act on ``s``? Poles: ``static_max_age_s``. Pegs: not taken before a tool
-        acted near them, and either younger than ``max_pose_age_s`` or at rest on the board
-        (``undisturbed_max_age_s``): a ring nobody touched is where it was last seen."""
+        acted near them, and either younger than ``max_pose_age_s`` or at rest on the board with
+        its height from depth (``undisturbed_max_age_s``): a ring nobody touched is where it was
+        last seen."""
         age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
         if s.pose.category == "pole":
             return age <= self.config.static_max_age_s
@@ -557,7 +559,11 @@ class VisionService:
             return False
         if age <= self.config.max_pose_age_s:
             return True
-        return s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s and self.resting(s) is not None
+        # an old pose counts only as a ring at rest measured in depth: a "prior" height is the
+        # seated height put in for depth that failed, which is also what a ring carried through
+        # a spot leaves behind (seed 38556: a one-view ghost at rest, planned on 19 s later)
+        return (s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s
+                and s.pose.height_source != "prior" and self.resting(s) is not None)
 
     def usable_poses(self, category: str) -> list[StoredPose]:
         """Poses of ``category`` the robot may act on (:meth:`usable`). Poles: the placed pole
