@@ -286,6 +286,35 @@ def test_asap_trial_succeeds_at_0_and_5_s_and_pays_the_delay_once(world, truth_v
     assert len(probe["releases"]) == 1 and math.hypot(*probe["releases"][0]["miss"]) < 2.5
 
 
+@pytest.mark.slow
+def test_a_live_trial_over_real_sockets_matches_the_in_process_one(world, truth_vision):
+    from pipeline.loop.sweep import run_one
+
+    cfg = LoopConfig(transfers=1, vision_latency_s=0.5, cap_s=120.0, delay_s=0.5)
+    live = run_one(cfg, seed=40, trial=0, perception="truth", live_rate=1.0)
+    sim, _ = _trial(world, truth_vision, delay_s=0.5)
+    assert live["success"] and sim["success"], (live["failure"], sim["failure"])
+    assert [c[1:3] for c in live["details"]["commands"]] == [[f"S{k}", "SUCCESS"] for k in range(1, 8)]
+    assert abs(live["completion_time_s"] - sim["completion_time_s"]) < 1.5
+    info = live["details"]["live"]
+    assert info["relay"]["connections"] >= 1 and info["relay"]["datagrams_out"] > 50    # feedback through the relay
+    assert info["relay"]["stream_bytes"]["up"] == live["bytes_up"] > 0                    # every surgeme byte crossed it
+    assert info["robot_lag"]["ticks"] > 500
+
+
+def test_the_live_link_runs_the_configured_delays_in_wall_seconds():
+    from pipeline.loop.live import SharedClock, wall_link_model
+
+    cfg = LoopConfig(delay_s=1.0, jitter_s=0.1, loss=0.2, outages=((10.0, 2.0),))
+    model = wall_link_model(cfg, rate=0.5)                 # half speed: every world second lasts two
+    assert model.up.delay_s == model.down.delay_s == 2.0 and model.up.jitter_s == 0.2 and model.down.loss == 0.2
+    assert (model.outages[0].start_s, model.outages[0].duration_s) == (20.0, 4.0)
+    clock = SharedClock(rate=0.5, t_start=30.0)
+    assert clock() == 30.0                                 # stands still before the go
+    clock.wall_start = 1000.0
+    assert clock.wall_due(31.0) == 1002.0
+
+
 def _robot_on_truth(world, truth_vision):
     """(runtime, executor) of a robot on seed 3's calm board, perceiving the truth, 0.5 s in."""
     from pipeline.robot.executor import Executor
@@ -514,6 +543,9 @@ def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, caps
     assert main(["run", "loop", "--out", str(tmp_path)]) == 2
     assert "not empty" in capsys.readouterr().err
     assert (tmp_path / "mine.txt").read_text() == "keep me"
+    assert main(["run", "loop", "--live", "--mode", "teleop", "--rate", "0", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "ASAP mode only" in err and "--rate must be > 0" in err and not (tmp_path / "x").exists()
 
 
 def test_wilson_intervals_hold_the_proportion_with_exact_ends():

@@ -52,6 +52,12 @@ def register_run(rsub: argparse._SubParsersAction) -> None:
     r.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="write the video(s), kinematics and surgeme log of the trial to DIR")
     r.add_argument("--out", type=Path, default=Path("out/run_loop"), help="output folder (result.json, report.md)")
+    r.add_argument("--live", action="store_true",
+                   help="run the two ends as two processes over real loopback sockets through the impairing relay, "
+                        "on the wall clock (ASAP only; default: one process, simulated link, virtual clock)")
+    r.add_argument("--rate", type=float, default=1.0,
+                   help="with --live: world seconds per wall second (1: real time; lower it when the robot's "
+                        "process cannot keep up, see details.live.robot_lag in result.json)")
     _common(r)
     r.set_defaults(func=_run_loop)
 
@@ -136,6 +142,13 @@ def _run_loop(args: argparse.Namespace) -> int:
         problems.append(str(exc))
     if args.trial < 0:
         problems.append(f"--trial must be >= 0, got {args.trial}")
+    if args.live:
+        if args.mode != "asap":
+            problems.append("--live runs the ASAP mode only (teleoperation runs in one process)")
+        if args.record is not None:
+            problems.append("--record is not available with --live (record an in-process run of the same seed)")
+        if not args.rate > 0:
+            problems.append(f"--rate must be > 0, got {args.rate}")
     problems += _recogniser_weights_problems(args)
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="result.json", what="loop run")
     if bad:
@@ -151,6 +164,7 @@ def _run_loop(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from common.files import atomic_write_json, atomic_write_text
+    from pipeline.loop.live import LiveError
     from pipeline.loop.record import Recording
     from pipeline.loop.sweep import run_one
     from synthetic.gl import GLBackendError
@@ -170,8 +184,9 @@ def _run_loop(args: argparse.Namespace) -> int:
     try:
         result, art = run_one(cfg, seed=args.seed, trial=args.trial, perception="truth" if args.truth_poses else "vision",
                               on_frame=recording.on_remote_frame if recording else None, progress=progress,
-                              display=recording.display if recording else None, want_artefacts=True)
-    except (WeightsError, GLBackendError) as exc:
+                              display=recording.display if recording else None, want_artefacts=True,
+                              live_rate=args.rate if args.live else None)
+    except (WeightsError, GLBackendError, LiveError) as exc:
         bar.close()
         return _fail(prog, [str(exc)])
     bar.close()
@@ -188,7 +203,9 @@ def _run_loop(args: argparse.Namespace) -> int:
              else "- completion time: none (not finished)",
              f"- traffic: up {result['bytes_per_s'][0]:.0f} B/s, down {result['bytes_per_s'][1]:.0f} B/s; one compressed "
              f"RGB-D frame {result['rgbd_frame_bytes']} B ({result['rgbd_frame_bytes'] * 30 / 1e6:.2f} MB/s at 30 fps)",
-             f"- speed: {result['world_s'] / max(result['wall_s'], 1e-9):.2f}x real time",
+             f"- speed: {result['world_s'] / max(result['wall_s'], 1e-9):.2f}x real time"
+             + (f" (live at rate {args.rate:g}; robot behind its schedule by up to "
+                f"{details['live']['robot_lag']['max_s']:.2f} s)" if "live" in details else ""),
              "", "Details (full record in result.json):", "", "```json",
              json.dumps({k: v for k, v in details.items() if k not in ("link_up", "link_down", "replica_error_mm")},
                         indent=1, default=str), "```"]

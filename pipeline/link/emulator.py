@@ -288,6 +288,10 @@ class Relay:
         """Where new TCP connections go (when the robot's port is known only after start)."""
         self._target = target
 
+    def set_udp_target(self, target: tuple[str, int]) -> None:
+        """Where feedback datagrams go from now on (when the operator binds its port after start)."""
+        self._udp_target = target
+
     def restart_clock(self) -> None:
         """Outage times count from now (e.g. once both ends are up)."""
         self.t0 = self._clock()
@@ -340,7 +344,9 @@ class Relay:
             self._sched.at(t, lambda: self._send_datagram(data))
 
     def _send_datagram(self, data: bytes) -> None:
-        if self._udp is not None and self._udp_target is not None and not self.model.in_outage(self.elapsed()):
+        # datagrams still in flight when the relay closes are dropped (their timers outlive it)
+        if (self._udp is not None and not self._udp.is_closing() and self._udp_target is not None
+                and not self.model.in_outage(self.elapsed())):
             self._udp.sendto(data, self._udp_target)
             self.stats.datagrams_out += 1
 

@@ -16,7 +16,7 @@ target pole) or the cap.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -38,15 +38,60 @@ from pipeline.robot.vision_service import VisionError
 from pipeline.recognition.paths import DEFAULT_WEIGHTS
 
 
-def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subject, replica: Replica | None = None,
-                   on_frame=None, progress=None, display=None, display_hz: float = 5.0) -> tuple[TrialResult, dict]:
-    """One trial; (result, artefacts: the station, robot side and link, for recording).
+@dataclass
+class RobotReport:
+    """What the robot's end knows when a trial ends, as JSON-able fields (a live robot process
+    sends it to the operator's at the end): its command log, its link statistics and, for
+    scoring only, the world's truth."""
 
-    ``on_frame(frame, observation)`` sees every remote frame the robot processes;
-    ``display(now, station)`` is called ``display_hz`` times a second once the operator works."""
-    wall0 = time.perf_counter()
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x41534150]))   # "ASAP"
-    link_rng, human_rng, rec_rng = rng.spawn(3)
+    world_s: float
+    seated: int                                # rings on target poles (the world's truth)
+    last_end: float | None                     # end of the robot's last executed surgeme (world s)
+    log: dict                                  # seq -> :class:`Executed` fields
+    rings_at_end: list
+    link: dict                                 # the robot session's statistics
+    bytes_sent: int
+    frames_processed: int
+    vision_latency_s: float | None
+    truth_probe: dict
+    calibration_rms_mm: float | None
+    rgbd_frame_bytes: int
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RobotReport":
+        return cls(**{**d, "log": {int(k): v for k, v in d["log"].items()}})
+
+
+@dataclass
+class RobotEnd:
+    """The robot's end of a trial, calibrated and ready for commands (:func:`prepare_robot`)."""
+
+    world: object
+    rt: RobotRuntime
+    robot: RobotSide
+    probe_log: ProbeLog
+    calib: dict
+    frame_bytes: dict                          # {"n": bytes of the first compressed RGB-D frame}
+
+    def report(self, session: RobotSession) -> RobotReport:
+        seated, _ = seated_on_targets(self.world)
+        rt = self.rt
+        return RobotReport(
+            world_s=float(self.world.time), seated=seated, last_end=self.robot.last_end,
+            log={seq: asdict(r) for seq, r in self.robot.log.items()}, rings_at_end=rings_at_end(self.world),
+            link=session.stats.as_dict(), bytes_sent=int(sum(session.stats.bytes_sent.values())),
+            frames_processed=rt.stats.frames_processed,
+            vision_latency_s=float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
+            truth_probe=asdict(self.probe_log), calibration_rms_mm=self.calib.get("residual_rms_mm"),
+            rgbd_frame_bytes=self.frame_bytes["n"])
+
+
+def prepare_robot(world, vision, cfg: LoopConfig, *, seed: int, on_frame=None) -> RobotEnd:
+    """Reset the world to ``seed``, calibrate in it (board plane, hand-eye), let the tracker
+    confirm the objects (3 s), place the pole layout: the robot's end, before the link starts.
+    Raises CalibrationError or VisionError when calibration fails.
+
+    ``on_frame(frame, observation)`` sees every remote frame the robot processes."""
     world.reset(seed, turbulence=cfg.turbulence)
     vision.reset()
     frame_bytes = {"n": 0}
@@ -57,35 +102,118 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         if on_frame is not None:
             on_frame(frame, obs)
 
-    def failed(failure: str, detail: dict) -> tuple[TrialResult, dict]:
-        n, _ = seated_on_targets(world)
-        return TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=False,
-                           completion_time_s=None, seated=n, world_s=world.time, wall_s=time.perf_counter() - wall0,
-                           bytes_up=0, bytes_down=0, active_s=0.0, rgbd_frame_bytes=frame_bytes["n"],
-                           failure=failure, details=detail), {}
-
-    try:
-        calib = calibrate_for_trial(world, vision)
-    except (CalibrationError, VisionError) as exc:
-        return failed("calibration", {"error": str(exc)})
+    calib = calibrate_for_trial(world, vision)
     rt = RobotRuntime(world, vision, latency_s=cfg.vision_latency_s, on_frame=first_frame)
     ex = Executor(world, rt, vision)
     probe_log = ProbeLog()              # the truth at the executor's grasps, lifts, hand-overs, releases (diagnosis)
     ex.on_event = TruthProbe(world, probe_log)
     rt.advance(3.0)
     place_pole_layout(world, vision)
-    robot = RobotSide(world, rt, vision, ex)
-    key = LinkKey(bytes(rng.integers(0, 256, 32, dtype=np.uint8)))
+    return RobotEnd(world=world, rt=rt, robot=RobotSide(world, rt, vision, ex), probe_log=probe_log, calib=calib,
+                    frame_bytes=frame_bytes)
+
+
+def trial_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator, LinkKey]:
+    """(link, operator, recogniser generators, the link key) of trial ``seed``: one seeded root."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x41534150]))   # "ASAP"
+    link_rng, human_rng, rec_rng = rng.spawn(3)
+    return link_rng, human_rng, rec_rng, LinkKey(bytes(rng.integers(0, 256, 32, dtype=np.uint8)))
+
+
+def make_station(cfg: LoopConfig, subject: Subject, replica: Replica, *, human_rng, rec_rng, send_surgeme,
+                 send_reset) -> OperatorStation:
+    """The operator's station (replica, simulated surgeon, recogniser, sender) on a link end's calls."""
+    if cfg.recogniser == "lstm":
+        recogniser = LearnedRecogniser(cfg.recogniser_weights or DEFAULT_WEIGHTS,
+                                       elevation=replica.world.world.limits.elevation)
+    else:
+        recogniser = ScriptedRecogniser.preset(cfg.recogniser, rec_rng)
+    return OperatorStation(replica, lambda targets: HumanOperator(subject, human_rng, targets, goal=cfg.transfers),
+                           recogniser, send_surgeme=send_surgeme, send_reset=send_reset, divergence_m=cfg.divergence_m)
+
+
+def failed_result(cfg: LoopConfig, *, seed: int, subject: Subject, failure: str, detail: dict, seated: int,
+                  world_s: float, wall0: float, rgbd_frame_bytes: int) -> TrialResult:
+    """A trial that ended before the operator could work (calibration, no usable feedback)."""
+    return TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=False,
+                       completion_time_s=None, seated=seated, world_s=world_s, wall_s=time.perf_counter() - wall0,
+                       bytes_up=0, bytes_down=0, active_s=0.0, rgbd_frame_bytes=rgbd_frame_bytes,
+                       failure=failure, details=detail)
+
+
+def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: OperatorStation, report: RobotReport,
+                 operator_link: dict, bytes_up: int, t_start: float, wall0: float,
+                 replica_err: list[float]) -> TrialResult:
+    """The trial's record from the operator's station and the robot's report (the sent surgemes
+    get the robot's outcome and times)."""
+    h = station.human
+    first = h.first_motion if h is not None and h.first_motion is not None else t_start
+    done = station.state == "done"
+    end = report.last_end if done else None
+    success = done and report.seated >= cfg.transfers
+    completion = (end - first) if (success and end is not None) else None
+    sent = station.sender.sent
+    for s in sent:
+        r = report.log.get(s.seq)
+        if r is not None:
+            s.outcome, s.robot_start, s.robot_end, s.delivered_at = r["status"], r["start"], r["end"], r["delivered_at"]
+    failure = "" if success else ("timeout" if not done else f"{cfg.transfers - report.seated} rings not on target poles")
+    details = {
+        "calibration_rms_mm": report.calibration_rms_mm,
+        "recogniser": cfg.recogniser,
+        "surgemes_sent": len(sent),
+        "surgemes_executed": sum(s.outcome == "SUCCESS" for s in sent),
+        "surgemes_refused": sum(s.outcome == "REFUSED" for s in sent),
+        "surgemes_failed": sum(s.outcome == "FAILED" for s in sent),
+        "wrong_label": sum(not s.right_label for s in sent),
+        "wrong_object": sum(s.right_object is False for s in sent),
+        "wrong_objects": [[s.seq, s.label.short, list(s.named), list(s.intended)] for s in sent if s.right_object is False],
+        "named_object": sum(s.right_object is not None for s in sent),
+        "error_recoveries": station.stats.error_recoveries,
+        "incomplete_views": station.stats.incomplete_views,
+        "resyncs": station.stats.resyncs,
+        "operator_wait_s": station.stats.wait_s,
+        "operator_done_s": (max((sg.end or 0.0) for sg in h.segments) - first) if h and h.segments else None,
+        "replica_error_mm": [round(1000 * e, 3) for e in replica_err],
+        "table_v": _table_v(sent, h.segments if h else []),
+        "commands": [[r["seq"], r["label"], r["status"], round(r["end"] - r["start"], 2) if r["end"] is not None else None,
+                      r["reason"]] for _, r in sorted(report.log.items())],
+        "rings_at_end": report.rings_at_end,
+        "pegs_reported_at_end": sum(o.category == "peg" for o in station.feedback.objects) if station.feedback else 0,
+        "link_up": operator_link,
+        "link_down": report.link,
+        "frames_processed": report.frames_processed,
+        "vision_latency_s": report.vision_latency_s,
+        "truth_probe": report.truth_probe,
+    }
+    return TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,
+                       completion_time_s=completion, seated=report.seated, world_s=report.world_s,
+                       wall_s=time.perf_counter() - wall0, bytes_up=bytes_up, bytes_down=report.bytes_sent,
+                       active_s=report.world_s - first, rgbd_frame_bytes=report.rgbd_frame_bytes, failure=failure,
+                       details=details)
+
+
+def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subject, replica: Replica | None = None,
+                   on_frame=None, progress=None, display=None, display_hz: float = 5.0) -> tuple[TrialResult, dict]:
+    """One trial; (result, artefacts: the station, robot side and link, for recording).
+
+    ``on_frame(frame, observation)`` sees every remote frame the robot processes;
+    ``display(now, station)`` is called ``display_hz`` times a second once the operator works."""
+    wall0 = time.perf_counter()
+    link_rng, human_rng, rec_rng, key = trial_rngs(seed)
+    try:
+        end = prepare_robot(world, vision, cfg, seed=seed, on_frame=on_frame)
+    except (CalibrationError, VisionError) as exc:
+        return failed_result(cfg, seed=seed, subject=subject, failure="calibration", detail={"error": str(exc)},
+                             seated=seated_on_targets(world)[0], world_s=world.time, wall0=wall0,
+                             rgbd_frame_bytes=0), {}
+    rt, robot = end.rt, end.robot
     t_start = world.time
     link = SimulatedLink(OperatorSession(key), RobotSession(key), cfg.link_model(t_start), link_rng, start=t_start)
     own_replica = replica is None
     replica = replica or Replica()
-    if cfg.recogniser == "lstm":
-        recogniser = LearnedRecogniser(cfg.recogniser_weights or DEFAULT_WEIGHTS, elevation=world.world.limits.elevation)
-    else:
-        recogniser = ScriptedRecogniser.preset(cfg.recogniser, rec_rng)
-    station = OperatorStation(replica, lambda targets: HumanOperator(subject, human_rng, targets, goal=cfg.transfers), recogniser,
-                              send_surgeme=link.send_surgeme, send_reset=link.send_reset, divergence_m=cfg.divergence_m)
+    station = make_station(cfg, subject, replica, human_rng=human_rng, rec_rng=rec_rng,
+                           send_surgeme=link.send_surgeme, send_reset=link.send_reset)
     replica_err: list[float] = []
 
     def score_replica(now: float, reason: str) -> None:           # scoring only: the truth in the base frame
@@ -122,56 +250,15 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
         if own_replica:           # its GL context (if the display made one) freed now, in its own context
             replica.world.close()
     if station.human is None:
-        return failed("replica", {"error": station.last_error or "no feedback reached the operator",
-                                  "calibration_rms_mm": calib.get("residual_rms_mm")})
-    h = station.human
-    first = h.first_motion if h is not None and h.first_motion is not None else t_start
-    seated, _ = seated_on_targets(world)
-    done = station.state == "done"
-    end = robot.last_end if done and robot.last_end is not None else None
-    success = done and seated >= cfg.transfers
-    completion = (end - first) if (success and end is not None) else None
-    active = world.time - first
-    sent = station.sender.sent
-    for s in sent:
-        r = robot.log.get(s.seq)
-        if r is not None:
-            s.outcome, s.robot_start, s.robot_end, s.delivered_at = r.status, r.start, r.end, r.delivered_at
-    failure = "" if success else ("timeout" if not done else f"{cfg.transfers - seated} rings not on target poles")
-    details = {
-        "calibration_rms_mm": calib.get("residual_rms_mm"),
-        "recogniser": cfg.recogniser,
-        "surgemes_sent": len(sent),
-        "surgemes_executed": sum(s.outcome == "SUCCESS" for s in sent),
-        "surgemes_refused": sum(s.outcome == "REFUSED" for s in sent),
-        "surgemes_failed": sum(s.outcome == "FAILED" for s in sent),
-        "wrong_label": sum(not s.right_label for s in sent),
-        "wrong_object": sum(s.right_object is False for s in sent),
-        "wrong_objects": [[s.seq, s.label.short, list(s.named), list(s.intended)] for s in sent if s.right_object is False],
-        "named_object": sum(s.right_object is not None for s in sent),
-        "error_recoveries": station.stats.error_recoveries,
-        "incomplete_views": station.stats.incomplete_views,
-        "resyncs": station.stats.resyncs,
-        "operator_wait_s": station.stats.wait_s,
-        "operator_done_s": (max((sg.end or 0.0) for sg in h.segments) - first) if h and h.segments else None,
-        "replica_error_mm": [round(1000 * e, 3) for e in replica_err],
-        "table_v": _table_v(sent, h.segments if h else []),
-        "commands": [[r.seq, r.label, r.status, round(r.end - r.start, 2) if r.end is not None else None, r.reason]
-                     for r in sorted(robot.log.values(), key=lambda r: r.seq)],
-        "rings_at_end": rings_at_end(world),
-        "pegs_reported_at_end": sum(o.category == "peg" for o in station.feedback.objects) if station.feedback else 0,
-        "link_up": link.operator.stats.as_dict(),
-        "link_down": link.robot.stats.as_dict(),
-        "frames_processed": rt.stats.frames_processed,
-        "vision_latency_s": float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
-        "truth_probe": asdict(probe_log),
-    }
-    up = int(sum(link.operator.stats.bytes_sent.values()))
-    down = int(sum(link.robot.stats.bytes_sent.values()))
-    result = TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,
-                         completion_time_s=completion, seated=seated, world_s=world.time,
-                         wall_s=time.perf_counter() - wall0, bytes_up=up, bytes_down=down, active_s=active,
-                         rgbd_frame_bytes=frame_bytes["n"], failure=failure, details=details)
+        return failed_result(cfg, seed=seed, subject=subject, failure="replica",
+                             detail={"error": station.last_error or "no feedback reached the operator",
+                                     "calibration_rms_mm": end.calib.get("residual_rms_mm")},
+                             seated=seated_on_targets(world)[0], world_s=world.time, wall0=wall0,
+                             rgbd_frame_bytes=end.frame_bytes["n"]), {}
+    result = trial_result(cfg, seed=seed, subject=subject, station=station, report=end.report(link.robot),
+                          operator_link=link.operator.stats.as_dict(),
+                          bytes_up=int(sum(link.operator.stats.bytes_sent.values())), t_start=t_start, wall0=wall0,
+                          replica_err=replica_err)
     return result, {"station": station, "robot": robot, "link": link}
 
 

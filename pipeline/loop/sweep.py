@@ -37,12 +37,22 @@ def _load(perception: str):
 
 
 def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, perception: str = "vision",
-            on_frame=None, progress=None, display=None, want_artefacts: bool = False):
-    """Trial ``trial`` of ``cfg`` (world seed ``seed + trial``); the result dict (and artefacts)."""
+            on_frame=None, progress=None, display=None, want_artefacts: bool = False, live_rate: float | None = None):
+    """Trial ``trial`` of ``cfg`` (world seed ``seed + trial``); the result dict (and artefacts).
+    ``live_rate``: run it over real sockets, the robot in a child process, at that many world
+    seconds per wall second (``pipeline/loop/live.py``; ASAP only, no recording)."""
     from pipeline.loop.asap import run_asap_trial
     from pipeline.loop.teleop import run_teleop_trial
     from pipeline.operator.subjects import draw_subject
 
+    if live_rate is not None:
+        from pipeline.loop.live import run_live_trial
+
+        res, art = run_live_trial(cfg, seed=seed + trial, subject=draw_subject(seed, trial, cfg.subject_split),
+                                  rate=live_rate, perception=perception, progress=progress)
+        out = res.to_dict()
+        out["trial"] = trial
+        return (out, art) if want_artefacts else out
     if world is None:
         world, vision = _load(perception if cfg.mode == "asap" else "truth")
     subject = draw_subject(seed, trial, cfg.subject_split)

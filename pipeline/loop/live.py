@@ -1,0 +1,315 @@
+"""``asap run loop --live``: one ASAP trial as separate processes over real sockets.
+
+The in-process trial (``asap.py``) runs both ends on the simulated link and one virtual clock.
+Here the two ends are what they would be in a deployment:
+
+- **the robot's end** is a child process (``python -m pipeline.loop.live``): the blood-covered
+  world, its camera, the vision stack and the executor behind a :class:`LiveRobot` (commands
+  over TCP, feedback out over UDP);
+- **the operator's end** is this process: the replica, the simulated surgeon, the recogniser
+  and the sender behind a :class:`LiveOperator`;
+- between them the impairing :class:`~pipeline.link.emulator.Relay` (the one ``asap link
+  relay`` runs) in this process's event loop adds the delay, jitter, loss and outages, on
+  loopback sockets.
+
+**One clock.** Both ends run on world time paced to the wall clock: world seconds =
+``t_start + rate * (wall - wall_start)``, ``t_start`` being the robot's world time once it is
+calibrated (calibration runs before the link, as fast as it can) and ``wall_start`` the wall
+instant the parent gives the go at. ``rate`` 1 is real time; below 1 everything (the delay the
+relay adds, in wall seconds ``delay / rate``, included) is slowed down by the same factor, for
+a machine on which the world and its vision cannot keep up with real time. A tick that comes
+due late is run late, never skipped: how far each end fell behind its schedule is reported
+(``details.live``), and a run whose robot fell far behind measured a slower robot, not ASAP.
+
+Not deterministic (the operating system schedules the processes), unlike the in-process mode:
+a live run checks that the loop works over real sockets and gives the same success and times
+within noise. The replica's error against the remote truth is not scored (the operator's
+process never sees the robot world's truth); the in-process mode measures it.
+
+Child protocol (JSON lines; the child's protocol lines on stdout start with ``asap-live ``,
+anything else a library prints there is ignored): parent -> child ``{"job": ...}``; child ->
+parent ``{"ready": ...}`` once calibrated; parent -> child ``{"go": wall_start}``; parent ->
+child ``stop`` (or end of input); child -> parent ``{"report": RobotReport}``. The link key
+travels in the child's environment, never on a command line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from pipeline.link.aio import LiveOperator, LiveRobot
+from pipeline.link.emulator import LinkModel, Outage, PathModel, Relay
+from pipeline.link.keys import KEY_ENV, LinkKey
+from pipeline.link.session import OperatorSession, RobotSession
+from pipeline.loop.trial import LoopConfig, TrialResult
+
+LOCALHOST = "127.0.0.1"
+PREFIX = "asap-live "
+DEFAULT_RATE = 1.0
+GO_AHEAD_S = 0.2          # the go is given this long before the shared clock starts
+STOP_TIMEOUT_S = 120.0    # how long the robot may take to report after the stop
+
+
+class LiveError(RuntimeError):
+    """The robot process failed or broke the protocol (the message says how)."""
+
+
+@dataclass
+class Lag:
+    """How far one end ran behind its schedule (wall seconds), over its ticks."""
+
+    ticks: int = 0
+    late: int = 0                     # ticks run more than 0.1 s late
+    max_s: float = 0.0
+    total_s: float = 0.0
+
+    def add(self, behind_s: float) -> None:
+        self.ticks += 1
+        if behind_s > 0:
+            self.total_s += behind_s
+            self.max_s = max(self.max_s, behind_s)
+            self.late += behind_s > 0.1
+
+    def summary(self) -> dict:
+        return {"ticks": self.ticks, "late_over_0.1s": self.late, "max_s": round(self.max_s, 3),
+                "mean_s": round(self.total_s / max(self.ticks, 1), 4)}
+
+
+@dataclass
+class SharedClock:
+    """World seconds on the wall clock: ``t_start + rate * (time.time() - wall_start)``; before
+    the go (``wall_start`` None) it stands at ``t_start``."""
+
+    rate: float
+    t_start: float = 0.0
+    wall_start: float | None = None
+
+    def __call__(self) -> float:
+        if self.wall_start is None:
+            return self.t_start
+        return self.t_start + self.rate * (time.time() - self.wall_start)
+
+    def wall_due(self, t: float) -> float:
+        """The wall instant at which world time ``t`` comes due."""
+        return self.wall_start + (t - self.t_start) / self.rate
+
+
+def wall_link_model(cfg: LoopConfig, rate: float) -> LinkModel:
+    """``cfg``'s link in wall seconds for the relay (delays, jitter and outages divided by
+    ``rate``; outages counted from the go)."""
+    path = PathModel(delay_s=cfg.delay_s / rate, jitter_s=cfg.jitter_s / rate, loss=cfg.loss)
+    return LinkModel(up=path, down=path, outages=tuple(Outage(s / rate, d / rate) for s, d in cfg.outages))
+
+
+def _send(proc: subprocess.Popen, msg) -> None:
+    proc.stdin.write((msg if isinstance(msg, str) else json.dumps(msg)) + "\n")
+    proc.stdin.flush()
+
+
+def _read(proc: subprocess.Popen) -> dict:
+    """The child's next protocol line (blocking)."""
+    while True:
+        line = proc.stdout.readline()
+        if not line:
+            code = proc.wait()
+            raise LiveError(f"the robot process exited (code {code}) before it answered; its error is above")
+        if line.startswith(PREFIX):
+            return json.loads(line[len(PREFIX):])
+
+
+def run_live_trial(cfg: LoopConfig, *, seed: int, subject, rate: float = DEFAULT_RATE,
+                   perception: str = "vision", progress=None) -> tuple[TrialResult, dict]:
+    """One ASAP trial over real sockets (see the module docstring); (result, {}).
+
+    ``seed`` is the world seed (as :func:`~pipeline.loop.asap.run_asap_trial`), ``subject`` the
+    simulated operator; ``progress(world_s_since_start)`` is called every tick."""
+    if cfg.mode != "asap":
+        raise ValueError("--live runs the ASAP mode only (teleoperation runs in one process)")
+    if not rate > 0:
+        raise ValueError(f"--rate must be > 0, got {rate}")
+    return asyncio.run(_operator_end(cfg, seed, subject, rate, perception, progress)), {}
+
+
+async def _operator_end(cfg: LoopConfig, seed: int, subject, rate: float, perception: str, progress) -> TrialResult:
+    from pipeline.loop.asap import failed_result, make_station, trial_result, trial_rngs
+    from pipeline.operator.replica import Replica
+
+    wall0 = time.perf_counter()
+    link_rng, human_rng, rec_rng, key = trial_rngs(seed)
+    loop = asyncio.get_running_loop()
+    relay = Relay(wall_link_model(cfg, rate), link_rng, listen=(LOCALHOST, 0), target=(LOCALHOST, 0),
+                  udp_listen=(LOCALHOST, 0), udp_target=None)
+    await relay.start()
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.loop.live"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env={**os.environ, KEY_ENV: key.hex()})
+    op: LiveOperator | None = None
+    replica = None
+    try:
+        _send(proc, {"job": {"cfg": asdict(cfg), "seed": seed, "perception": perception, "rate": rate,
+                             "feedback_to": [LOCALHOST, relay.udp_port]}})
+        ready = await loop.run_in_executor(None, _read, proc)
+        if not ready["ready"]:
+            return failed_result(cfg, seed=seed, subject=subject, failure=ready["failure"],
+                                 detail={"error": ready["error"]}, seated=ready["seated"], world_s=ready["world_s"],
+                                 wall0=wall0, rgbd_frame_bytes=0)
+        clock = SharedClock(rate=rate, t_start=ready["t_start"])
+        relay.set_target((LOCALHOST, ready["port"]))
+        op = LiveOperator(OperatorSession(key), connect=(LOCALHOST, relay.tcp_port), feedback_bind=(LOCALHOST, 0),
+                          clock=clock)
+        replica = Replica()
+        station = make_station(cfg, subject, replica, human_rng=human_rng, rec_rng=rec_rng,
+                               send_surgeme=op.send_surgeme, send_reset=op.send_reset)
+        clock.wall_start = time.time() + GO_AHEAD_S
+        _send(proc, {"go": clock.wall_start})
+        await asyncio.sleep(max(0.0, clock.wall_start - time.time()))
+        relay.restart_clock()                         # outages count from the go
+        await op.start()                              # binds the feedback port; connects on its timer
+        relay.set_udp_target((LOCALHOST, op.feedback_port))
+        lag, now, tick = Lag(), clock.t_start, station.tick_s
+        while station.state != "done":
+            first = station.human.first_motion if station.human is not None else None
+            if now - (first if first is not None else clock.t_start) > cfg.cap_s:
+                break
+            if proc.poll() is not None:
+                raise LiveError(f"the robot process exited (code {proc.returncode}) mid-trial; its error is above")
+            now += tick
+            wait = clock.wall_due(now) - time.time()
+            await asyncio.sleep(max(0.0, wait))
+            lag.add(-wait)
+            station.on_events(op.events())
+            station.tick(now)
+            if progress is not None:
+                progress(now - clock.t_start)
+        _send(proc, "stop")
+        answer = await asyncio.wait_for(loop.run_in_executor(None, _read, proc), STOP_TIMEOUT_S)
+    finally:
+        if op is not None:
+            await op.close()
+        await relay.close()
+        if proc.poll() is None:
+            try:
+                proc.stdin.close()
+                await loop.run_in_executor(None, proc.wait, 10)
+            except (OSError, subprocess.TimeoutExpired):
+                proc.kill()
+        if replica is not None:
+            replica.world.close()
+    from pipeline.loop.asap import RobotReport
+
+    if station.human is None:
+        return failed_result(cfg, seed=seed, subject=subject, failure="replica",
+                             detail={"error": station.last_error or "no feedback reached the operator"},
+                             seated=answer["report"]["seated"], world_s=answer["report"]["world_s"], wall0=wall0,
+                             rgbd_frame_bytes=answer["report"]["rgbd_frame_bytes"])
+    result = trial_result(cfg, seed=seed, subject=subject, station=station,
+                          report=RobotReport.from_dict(answer["report"]), operator_link=op.session.stats.as_dict(),
+                          bytes_up=int(sum(op.session.stats.bytes_sent.values())), t_start=clock.t_start,
+                          wall0=wall0, replica_err=[])
+    result.details["live"] = {"rate": rate, "operator_lag": lag.summary(), "robot_lag": answer["lag"],
+                              "relay": asdict(relay.stats), "replica_error": "not scored live (no remote truth)"}
+    return result
+
+
+# ------------------------------------------------------------------------------ the robot's end
+class _Stopped(Exception):
+    """The parent said stop: unwind the executor's primitive in progress."""
+
+
+@dataclass
+class _Pump:
+    """Runs an event loop that nobody runs forever: :meth:`wait` lets it work (sockets, the live
+    end's timers) for ``s`` wall seconds, from inside the world's synchronous ticks."""
+
+    loop: asyncio.AbstractEventLoop = field(default_factory=asyncio.new_event_loop)
+
+    def wait(self, s: float) -> None:
+        self.loop.run_until_complete(asyncio.sleep(max(0.0, s)))
+
+
+def _say(msg: dict) -> None:
+    sys.stdout.write(PREFIX + json.dumps(msg, default=_jsonable) + "\n")
+    sys.stdout.flush()
+
+
+def _jsonable(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
+def robot_child() -> int:
+    """The robot process's main (``python -m pipeline.loop.live``; see the module docstring)."""
+    from pipeline.link.keys import load_key
+    from pipeline.loop.asap import prepare_robot
+    from pipeline.loop.sweep import _load
+    from pipeline.loop.trial import seated_on_targets
+    from pipeline.robot.calibrate import CalibrationError
+    from pipeline.robot.vision_service import VisionError
+
+    job = json.loads(sys.stdin.readline())["job"]
+    c = job["cfg"]
+    cfg = LoopConfig(**{**c, "outages": tuple(tuple(o) for o in c["outages"])})
+    seed = int(job["seed"])
+    key = load_key()
+    world, vision = _load(job["perception"])
+    try:
+        end = prepare_robot(world, vision, cfg, seed=seed)
+    except (CalibrationError, VisionError) as exc:
+        _say({"ready": False, "failure": "calibration", "error": str(exc), "seated": seated_on_targets(world)[0],
+              "world_s": world.time})
+        return 0
+    pump = _Pump()
+    live = LiveRobot(RobotSession(key), listen=(LOCALHOST, 0), feedback_to=tuple(job["feedback_to"]),
+                     clock=lambda: world.time)
+    pump.loop.run_until_complete(live.start())
+    clock = SharedClock(rate=float(job["rate"]), t_start=world.time)
+    _say({"ready": True, "port": live.port, "t_start": clock.t_start})
+    msg = sys.stdin.readline()
+    if not msg:
+        return 0                                       # the parent went away before the go
+    clock.wall_start = float(json.loads(msg)["go"])
+    stop = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
+    rt, robot = end.rt, end.robot
+    lag = Lag()
+    next_fb, period = [clock.t_start], 1.0 / cfg.feedback_hz
+
+    def hook(now: float) -> None:
+        wait = clock.wall_due(now) - time.time()
+        pump.wait(wait)
+        lag.add(-wait)
+        robot.on_events(live.events())
+        if now + 1e-9 >= next_fb[0]:
+            live.send_feedback(**robot.feedback_fields(now))
+            live.flush()
+            next_fb[0] += period
+        if stop.is_set():
+            raise _Stopped
+
+    rt.hooks.append(hook)
+    try:
+        while True:
+            robot.step()
+    except _Stopped:
+        pass
+    finally:
+        rt.hooks.remove(hook)
+    report = end.report(live.session)
+    pump.loop.run_until_complete(live.close())
+    _say({"report": asdict(report), "lag": lag.summary()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(robot_child())
