@@ -270,10 +270,12 @@ def robot_child() -> int:
               "world_s": world.time})
         return 0
     pump = _Pump()
-    live = LiveRobot(RobotSession(key), listen=(LOCALHOST, 0), feedback_to=tuple(job["feedback_to"]),
-                     clock=lambda: world.time)
-    pump.loop.run_until_complete(live.start())
     clock = SharedClock(rate=float(job["rate"]), t_start=world.time)
+    # the session runs on the shared clock, not on the world's: when the world falls behind its
+    # schedule (a frame's vision computed in the world's thread), the operator's stamps would
+    # read as coming from the future and the session would reject them (max_skew_s)
+    live = LiveRobot(RobotSession(key), listen=(LOCALHOST, 0), feedback_to=tuple(job["feedback_to"]), clock=clock)
+    pump.loop.run_until_complete(live.start())
     _say({"ready": True, "port": live.port, "t_start": clock.t_start})
     msg = sys.stdin.readline()
     if not msg:
