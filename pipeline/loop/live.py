@@ -19,7 +19,11 @@ instant the parent gives the go at. ``rate`` 1 is real time; below 1 everything 
 relay adds, in wall seconds ``delay / rate``, included) is slowed down by the same factor, for
 a machine on which the world and its vision cannot keep up with real time. A tick that comes
 due late is run late, never skipped: how far each end fell behind its schedule is reported
-(``details.live``), and a run whose robot fell far behind measured a slower robot, not ASAP.
+(``details.live``). The robot's vision runs in the world's thread, so the world stands still
+while a frame is processed and then catches up; the robot's command log (start, end, and so the
+completion time) is kept on the shared clock, so a robot that fell behind shows as a slower one.
+The link sessions of both ends run on the shared clock too (on the world's, a lagging robot would
+read the operator's stamps as coming from the future and drop the connection).
 
 Not deterministic (the operating system schedules the processes), unlike the in-process mode:
 a live run checks that the loop works over real sockets and gives the same success and times
@@ -284,6 +288,7 @@ def robot_child() -> int:
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
     rt, robot = end.rt, end.robot
+    robot.clock = clock          # the command log on the shared clock: a robot that fell behind took longer
     lag = Lag()
     next_fb, period = [clock.t_start], 1.0 / cfg.feedback_hz
 

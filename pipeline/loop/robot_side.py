@@ -49,10 +49,13 @@ class RobotSide:
         runtime: the :class:`~pipeline.robot.runtime.RobotRuntime`.
         vision: the ``VisionService``.
         executor: the :class:`~pipeline.robot.executor.Executor`.
+        clock: what the command log's start and end times read (default: the world's clock;
+            a live run passes the shared wall-paced clock, on which the world may fall behind).
     """
 
-    def __init__(self, world, runtime, vision, executor) -> None:
+    def __init__(self, world, runtime, vision, executor, clock=None) -> None:
         self.world, self.rt, self.vision, self.ex = world, runtime, vision, executor
+        self.clock = clock if clock is not None else (lambda: self.rt.now)
         self.queue: deque = deque()
         self.log: dict[int, Executed] = {}
         self._last_seq, self._last_outcome = 0, m.Outcome.NONE
@@ -99,7 +102,7 @@ class RobotSide:
         if self.halted_after is not None and not isinstance(cmd, m.Reset):
             rec.status, rec.reason = "dropped", f"halted after surgeme {self.halted_after} (waiting for a reset)"
             return
-        rec.start = self.rt.now
+        rec.start = self.clock()
         self._busy = cmd
         if isinstance(cmd, m.Reset):
             self._reset()
@@ -110,7 +113,7 @@ class RobotSide:
             rec.status, rec.reason, rec.failure, outcome = out.status.name, out.reason, out.failure, out.status
             if outcome is m.Outcome.FAILED:
                 self.halted_after = cmd.seq
-        rec.end = self.rt.now
+        rec.end = self.clock()
         self._busy = None
         self._last_seq, self._last_outcome = cmd.seq, outcome
 
