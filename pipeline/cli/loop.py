@@ -55,9 +55,9 @@ def register_run(rsub: argparse._SubParsersAction) -> None:
     r.add_argument("--live", action="store_true",
                    help="run the two ends as two processes over real loopback sockets through the impairing relay, "
                         "on the wall clock (ASAP only; default: one process, simulated link, virtual clock)")
-    r.add_argument("--rate", type=float, default=1.0,
-                   help="with --live: world seconds per wall second (1: real time; lower it when the robot's "
-                        "process cannot keep up, see details.live.robot_lag in result.json)")
+    r.add_argument("--rate", type=float, default=0.5,
+                   help="with --live: world seconds per wall second (1: real time; on 2 cores the robot's process "
+                        "keeps up at 0.5, not at 1: see details.live.robot_lag in result.json)")
     _common(r)
     r.set_defaults(func=_run_loop)
 

@@ -58,7 +58,7 @@ from pipeline.loop.trial import LoopConfig, TrialResult
 
 LOCALHOST = "127.0.0.1"
 PREFIX = "asap-live "
-DEFAULT_RATE = 1.0
+DEFAULT_RATE = 0.5       # on 2 shared cores the robot keeps up at 0.5 (mean lag 0.09 s), not at 1 (1.1 s)
 GO_AHEAD_S = 0.2          # the go is given this long before the shared clock starts
 STOP_TIMEOUT_S = 120.0    # how long the robot may take to report after the stop
 
