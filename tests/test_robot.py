@@ -205,6 +205,18 @@ def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     assert vision.nearest("peg", np.array([0.25, 0.0, 0.0]), resting=True).key == 1   # ring 2 is not at rest
 
 
+def test_a_pole_is_taken_by_a_ring_on_it_not_by_one_in_the_air_above_it():
+    _, vision = _executor(now=10.0)
+    vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),
+                                   rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=100))
+    high = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.003, 0.14]), rotation=np.eye(3),
+                      confidence=0.9, timestamp=9.5, shape="hex", track_id=7)
+    vision.store.update(high)                                 # 14 cm up: a raised tool's jaws seen as a ring
+    assert [p.key for p in vision.free_poles()] == [100]
+    vision.store.update(dataclasses.replace(high, position=np.array([0.2, 0.003, 0.03]), timestamp=9.6))   # sliding down it
+    assert vision.free_poles() == []
+
+
 def test_vision_needs_a_board_plane_first():
     vision = VisionService(detector=None, segmenter=None)
     with pytest.raises(VisionError, match="board plane"):

@@ -603,8 +603,13 @@ class VisionService:
         return min(cands, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
 
     def free_poles(self, *, min_gap: float = 0.008) -> list[StoredPose]:
-        """The usable poles with no usable peg within ``min_gap`` (x-y) of their axis."""
-        pegs = [s.position[:2] for s in self.usable_poses("peg")]
+        """The usable poles with no usable peg within ``min_gap`` (x-y) of their axis and low
+        enough to be on the pole (centre at most ``pole_top_m + peg_top_m`` above the board: a
+        "peg" higher up is in the air, e.g. a false detection on a raised tool: seed 38617's
+        S6 found its target pole taken by a peg pose 140 mm above it and refused)."""
+        T = self.T_base_board
+        top = self.config.pole_top_m + self.config.peg_top_m
+        pegs = [s.position[:2] for s in self.usable_poses("peg") if float(T[:3, 2] @ (s.position - T[:3, 3])) <= top]
         return [s for s in self.usable_poses("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
 
     def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
