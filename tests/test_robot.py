@@ -349,6 +349,24 @@ def test_a_ring_at_rest_is_fused_over_its_views():
     np.testing.assert_allclose(vision.store.get(4).pose.position[:2], [0.2100, 0.0], atol=1e-9)
 
 
+def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():
+    clock = types.SimpleNamespace(now=0.0)
+    vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+
+    def view(t, x, points):
+        return ObjectPose(category="peg", valid=True, position=np.array([x, 0.0, 0.006]), rotation=np.eye(3), yaw=0.0,
+                          symmetry=3, shape="tri", confidence=0.8, timestamp=t, track_id=2, point_count=points)
+
+    # two whole views, then three of the ring half under a tool: 7 mm off, a fifth of the points
+    for t, x, n in ((1.0, 0.2000, 167), (2.0, 0.2002, 171), (3.0, 0.2070, 32), (4.0, 0.2071, 40), (5.0, 0.2069, 39)):
+        clock.now = t
+        vision.commit(types.SimpleNamespace(poses=[view(t, x, n)]))
+    fused = vision.store.get(2).pose
+    assert abs(fused.position[0] - 0.2001) < 2e-4 and fused.timestamp == 5.0
+
+
 def test_the_idle_partner_steps_across_its_shaft_away_from_the_pole():
     class Arm:
         def __init__(self):

@@ -69,6 +69,10 @@ class VisionConfig:
     # so its error is the drop's (seed 38520: a 2.5 mm pose at the grasp, the ring misplaced)
     rest_fuse_views: int = 5
     rest_fuse_m: float = 0.008
+    # views that saw less than this share of the best view's depth points are left out of the
+    # fusion: a ring half hidden (a tool over it) fits off-centre, and three such views outvoted
+    # two whole ones at seed 38613 (7.8 mm off vs 1.2 mm; the grasp closed beside the wall)
+    rest_fuse_min_share: float = 0.5
     # "boxes": the segmenter's mask head run on the detector's boxes (every box gets a mask; the
     # RPN and box head are skipped: 0.53-0.63x the segmenter's time, the same mask IoU with the
     # truth, 0.763 vs 0.756 on 446 detections of 24 fresh frames at turbulence 1,
@@ -480,8 +484,9 @@ class VisionService:
         the median centre of all of them; the shape most of them saw (ties: the newest view's);
         rotation and yaw of the view of that shape whose yaw lies nearest the others' under the
         shape's symmetry (a median on the circle; ties: the newest). One outlier among five
-        views moves none of it. Keeps the newest ``rest_fuse_views`` views; ``pose``'s
-        timestamp and confidence stand."""
+        views moves none of it. Keeps the newest ``rest_fuse_views`` views, and fuses those
+        with at least ``rest_fuse_min_share`` of the most depth points among them (the others
+        saw the ring half hidden); ``pose``'s timestamp and confidence stand."""
         from vision.prism_fit import yaw_error
 
         track = int(pose.track_id)
@@ -490,8 +495,11 @@ class VisionService:
                      StoredPose(pose=p, key=track, age=self._clock() - p.timestamp, stale=False))]
         views = (views + [pose])[-self.config.rest_fuse_views:]
         self._rest_views[track] = views
+        most = max(p.point_count for p in views)
+        views = [p for p in views if p.point_count >= self.config.rest_fuse_min_share * most]
         if len(views) == 1:
-            return pose
+            return dataclasses.replace(views[0], timestamp=pose.timestamp, confidence=pose.confidence,
+                                       track_id=pose.track_id)
         counts = {s: sum(p.shape == s for p in views) for s in {p.shape for p in views}}
         shape = next(p.shape for p in reversed(views) if counts[p.shape] == max(counts.values()))
         same = [p for p in reversed(views) if p.shape == shape]          # newest first
