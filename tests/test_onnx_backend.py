@@ -36,6 +36,46 @@ def test_twin_is_named_by_the_weights_content(tmp_path, monkeypatch):
     assert onnx_backend.twin_path(a, (480, 608)).parent == tmp_path / "cache" / "onnx"
 
 
+def test_twin_is_named_by_the_exporting_stack_too(tmp_path, monkeypatch):
+    monkeypatch.setenv("ASAP_CACHE", str(tmp_path / "cache"))
+    a = tmp_path / "a.pt"
+    a.write_bytes(b"one")
+    before = onnx_backend.twin_path(a, (480, 608))
+    monkeypatch.setattr(onnx_backend, "_exporter_versions", lambda: "ultralytics=9.9,torch=9.9,onnx=9.9")
+    assert onnx_backend.twin_path(a, (480, 608)) != before
+
+
+def test_concurrent_exports_make_one_twin_and_clear_what_a_killed_one_left(tmp_path, monkeypatch):
+    import os
+    import threading
+    import time
+
+    monkeypatch.setenv("ASAP_CACHE", str(tmp_path / "cache"))
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(b"weights")
+    folder = onnx_backend.cache_dir()
+    folder.mkdir(parents=True)
+    (folder / ".export-killed").mkdir()
+    old = time.time() - 2 * onnx_backend.STALE_EXPORT_S
+    os.utime(folder / ".export-killed", (old, old))
+    (folder / ".export-running").mkdir()             # a live export elsewhere: left alone
+    calls = []
+
+    def slow_export(w, shape, target):
+        calls.append(shape)
+        time.sleep(0.3)
+        target.write_bytes(b"onnx")
+    monkeypatch.setattr(onnx_backend, "_export", slow_export)
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(onnx_backend.export_twin(weights, (96, 128)))) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len(set(got)) == 1 and got[0].read_bytes() == b"onnx"
+    assert not (folder / ".export-killed").exists() and (folder / ".export-running").exists()
+
+
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default detector weights shipped")
 def test_onnxruntime_finds_what_torch_finds_on_a_real_frame(tmp_path, monkeypatch):
     from synthetic.generate import GenerateRequest, generate
@@ -54,9 +94,9 @@ def test_onnxruntime_finds_what_torch_finds_on_a_real_frame(tmp_path, monkeypatc
     np.testing.assert_allclose(onnx_dets.boxes, torch_dets.boxes, atol=0.05)
     np.testing.assert_allclose(onnx_dets.scores, torch_dets.scores, atol=1e-3)
     np.testing.assert_array_equal(onnx_dets.classes, torch_dets.classes)
-    # exported once, renamed into place whole: one .onnx, no temporary folder left behind
+    # exported once, renamed into place whole: one .onnx (and its lock file), no temporary folder left behind
     cached = sorted(p.name for p in (tmp_path / "cache" / "onnx").iterdir())
-    assert len(cached) == 1 and cached[0].endswith("-480x608.onnx")
+    assert len(cached) == 2 and "-480x608-" in cached[1] and cached[1].endswith(".onnx") and cached[0].endswith(".lock")
     # a second detector reuses the twin
     mtime = (tmp_path / "cache" / "onnx" / cached[0]).stat().st_mtime_ns
     Detector(conf=0.05, backend="onnxruntime").predict(rgb)

@@ -8,18 +8,25 @@ simplifier) and the pre- and post-processing stay ultralytics' (letterbox, NMS),
 network's forward pass changes hands.
 
 Twins live in ``$ASAP_CACHE/onnx`` (default ~/.cache/asap-vision/onnx), named by the SHA-256 of
-the weights file and the input shape, so a retrained or replaced ``.pt`` never meets a stale
-twin. An export writes into a private temporary folder and is renamed into place whole: a
-crashed or concurrent export never leaves a file that looks complete.
+the weights file, the input shape and the versions of the exporting stack (ultralytics, torch,
+onnx), so a retrained or replaced ``.pt`` or an upgraded exporter never meets a stale twin. An
+export writes into a private temporary folder and is renamed into place whole: a crashed export
+never leaves a file that looks complete. Exports of one twin are serialised by a lock file
+(parallel workers starting on a cold cache export it once, the others wait and load it), and
+temporary folders left by a killed export are removed by the next export.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
 import tempfile
+import time
 import warnings
+from contextlib import contextmanager
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +34,8 @@ import numpy as np
 from common.files import cache_dir as project_cache
 
 STRIDE = 32     # the detector's largest stride: letterboxed sides are multiples of it
+EXPORTERS = ("ultralytics", "torch", "onnx")    # their versions name the twin too
+STALE_EXPORT_S = 3600.0                         # a temporary export folder older than this was killed
 
 
 def available() -> bool:
@@ -69,20 +78,63 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _exporter_versions() -> str:
+    versions = []
+    for name in EXPORTERS:
+        try:
+            versions.append(f"{name}={metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            versions.append(f"{name}=none")
+    return ",".join(versions)
+
+
 def twin_path(weights: Path, shape: tuple[int, int]) -> Path:
-    """The cache file of the twin of ``weights`` for network input ``shape`` (h, w)."""
-    return cache_dir() / f"{Path(weights).stem}-{_sha256(Path(weights))[:16]}-{shape[0]}x{shape[1]}.onnx"
+    """The cache file of the twin of ``weights`` for network input ``shape`` (h, w): named by
+    the weights' SHA-256 and a digest of the exporting stack's versions."""
+    stack = hashlib.sha256(_exporter_versions().encode()).hexdigest()[:8]
+    return cache_dir() / f"{Path(weights).stem}-{_sha256(Path(weights))[:16]}-{shape[0]}x{shape[1]}-{stack}.onnx"
+
+
+@contextmanager
+def _export_lock(target: Path):
+    """Hold ``target``'s lock file (exclusive, blocking) while exporting it."""
+    with open(target.with_suffix(".lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _remove_stale_exports(folder: Path) -> None:
+    """Temporary export folders a killed process left (older than ``STALE_EXPORT_S``)."""
+    for d in folder.glob(".export-*"):
+        try:
+            if d.is_dir() and time.time() - d.stat().st_mtime > STALE_EXPORT_S:
+                shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            pass
 
 
 def export_twin(weights: Path, shape: tuple[int, int]) -> Path:
     """The ONNX twin of ``weights`` for input ``shape`` (h, w), exported if not cached yet."""
-    from common.files import first_line
-    from vision.detector import WeightsError, load_yolo
-
     target = twin_path(weights, shape)
     if target.is_file():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
+    with _export_lock(target):
+        if target.is_file():            # another process exported it while this one waited
+            return target
+        _remove_stale_exports(target.parent)
+        _export(weights, shape, target)
+    return target
+
+
+def _export(weights: Path, shape: tuple[int, int], target: Path) -> None:
+    """Export ``weights`` for ``shape`` into ``target`` (through a private temporary folder)."""
+    from common.files import first_line
+    from vision.detector import WeightsError, load_yolo
+
     with tempfile.TemporaryDirectory(dir=target.parent, prefix=".export-") as tmp:
         # ultralytics writes the export beside the weights: export a private copy
         local = Path(tmp) / "model.pt"
@@ -103,7 +155,6 @@ def export_twin(weights: Path, shape: tuple[int, int]) -> Path:
         finally:
             torch.set_num_threads(threads)      # ultralytics' CPU set-up leaves cpu_count - 1
         os.replace(out, target)
-    return target
 
 
 class OnnxRunner:
