@@ -300,6 +300,27 @@ def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch)
     assert ex._held_peg_seen(1, grip)
 
 
+def test_a_lifted_ring_over_another_ring_at_rest_is_seen_held_unless_its_seat_is_still_taken(monkeypatch):
+    # seed 38636: the lifted ring, 6 cm up, overlapped in the image a ring lying 3.5 cm further
+    # back; the only box over the grip point was that ring's, and the lift was called a miss
+    ex, vision = _executor(now=50.0)
+    ex.rt.wait_for_view = lambda newer_than, timeout_s: True
+    grip, seat = np.array([0.179, 0.061, 0.014]), np.array([0.1666, 0.0883, -0.045])
+    covering = {"grip": {45}, "seat": set()}
+    monkeypatch.setattr(vision, "tracks_covering",
+                        lambda category, p, margin_px=4.0: covering["grip" if p[2] > 0 else "seat"])
+    behind = ObjectPose(category="peg", valid=True, position=np.array([0.2011, 0.0884, 0.006]), rotation=np.eye(3),
+                        confidence=0.9, timestamp=50.2, shape="hex", track_id=45, height_source="board")
+    vision.store.update(behind)
+    assert ex._held_peg_seen(0, grip, origin=seat)             # that ring is 35 mm from the seat: not the seat's
+    assert not ex._held_peg_seen(0, grip)                      # with no seat to check (a hand-over): as before
+    covering["seat"] = {46}                                    # a ring still on the seat: a miss
+    assert not ex._held_peg_seen(0, grip, origin=seat)
+    covering["seat"] = set()
+    vision.store.update(dataclasses.replace(behind, position=np.array([0.170, 0.085, 0.006]), timestamp=50.3))
+    assert not ex._held_peg_seen(0, grip, origin=seat)         # at rest on the seat itself: left behind
+
+
 def test_the_vision_mask_path_is_checked():
     from pipeline.robot.vision_service import VisionConfig
 

@@ -120,12 +120,12 @@ def trial_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.
     return link_rng, human_rng, rec_rng, LinkKey(bytes(rng.integers(0, 256, 32, dtype=np.uint8)))
 
 
-def make_station(cfg: LoopConfig, subject: Subject, replica: Replica, *, human_rng, rec_rng, send_surgeme,
-                 send_reset) -> OperatorStation:
-    """The operator's station (replica, simulated surgeon, recogniser, sender) on a link end's calls."""
+def make_station(cfg: LoopConfig, subject: Subject, replica: Replica, *, elevation: float, human_rng, rec_rng,
+                 send_surgeme, send_reset) -> OperatorStation:
+    """The operator's station (replica, simulated surgeon, recogniser, sender) on a link end's
+    calls; ``elevation``: the remote tools' elevation (rad), which the learned recogniser needs."""
     if cfg.recogniser == "lstm":
-        recogniser = LearnedRecogniser(cfg.recogniser_weights or DEFAULT_WEIGHTS,
-                                       elevation=replica.world.world.limits.elevation)
+        recogniser = LearnedRecogniser(cfg.recogniser_weights or DEFAULT_WEIGHTS, elevation=elevation)
     else:
         recogniser = ScriptedRecogniser.preset(cfg.recogniser, rec_rng)
     return OperatorStation(replica, lambda targets: HumanOperator(subject, human_rng, targets, goal=cfg.transfers),
@@ -142,10 +142,11 @@ def failed_result(cfg: LoopConfig, *, seed: int, subject: Subject, failure: str,
 
 
 def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: OperatorStation, report: RobotReport,
-                 operator_link: dict, bytes_up: int, t_start: float, wall0: float,
+                 operator_link: dict, bytes_up: int, t_start: float, end_s: float, wall0: float,
                  replica_err: list[float]) -> TrialResult:
     """The trial's record from the operator's station and the robot's report (the sent surgemes
-    get the robot's outcome and times)."""
+    get the robot's outcome and times); ``end_s``: when the trial stopped, on the operator's
+    clock (the bytes/s denominator runs from the first motion to it)."""
     h = station.human
     first = h.first_motion if h is not None and h.first_motion is not None else t_start
     done = station.state == "done"
@@ -189,7 +190,7 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
     return TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,
                        completion_time_s=completion, seated=report.seated, world_s=report.world_s,
                        wall_s=time.perf_counter() - wall0, bytes_up=bytes_up, bytes_down=report.bytes_sent,
-                       active_s=report.world_s - first, rgbd_frame_bytes=report.rgbd_frame_bytes, failure=failure,
+                       active_s=end_s - first, rgbd_frame_bytes=report.rgbd_frame_bytes, failure=failure,
                        details=details)
 
 
@@ -212,8 +213,8 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
     link = SimulatedLink(OperatorSession(key), RobotSession(key), cfg.link_model(t_start), link_rng, start=t_start)
     own_replica = replica is None
     replica = replica or Replica()
-    station = make_station(cfg, subject, replica, human_rng=human_rng, rec_rng=rec_rng,
-                           send_surgeme=link.send_surgeme, send_reset=link.send_reset)
+    station = make_station(cfg, subject, replica, elevation=world.world.limits.elevation, human_rng=human_rng,
+                           rec_rng=rec_rng, send_surgeme=link.send_surgeme, send_reset=link.send_reset)
     replica_err: list[float] = []
 
     def score_replica(now: float, reason: str) -> None:           # scoring only: the truth in the base frame
@@ -257,8 +258,8 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
                              rgbd_frame_bytes=end.frame_bytes["n"]), {}
     result = trial_result(cfg, seed=seed, subject=subject, station=station, report=end.report(link.robot),
                           operator_link=link.operator.stats.as_dict(),
-                          bytes_up=int(sum(link.operator.stats.bytes_sent.values())), t_start=t_start, wall0=wall0,
-                          replica_err=replica_err)
+                          bytes_up=int(sum(link.operator.stats.bytes_sent.values())), t_start=t_start,
+                          end_s=world.time, wall0=wall0, replica_err=replica_err)
     return result, {"station": station, "robot": robot, "link": link}
 
 

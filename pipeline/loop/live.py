@@ -60,6 +60,7 @@ LOCALHOST = "127.0.0.1"
 PREFIX = "asap-live "
 DEFAULT_RATE = 0.5       # on 2 shared cores the robot keeps up at 0.5 (mean lag 0.09 s), not at 1 (1.1 s)
 GO_AHEAD_S = 0.2          # the go is given this long before the shared clock starts
+READY_TIMEOUT_S = 900.0   # how long the robot may take to load its models and calibrate
 STOP_TIMEOUT_S = 120.0    # how long the robot may take to report after the stop
 
 
@@ -115,8 +116,11 @@ def wall_link_model(cfg: LoopConfig, rate: float) -> LinkModel:
 
 
 def _send(proc: subprocess.Popen, msg) -> None:
-    proc.stdin.write((msg if isinstance(msg, str) else json.dumps(msg)) + "\n")
-    proc.stdin.flush()
+    try:
+        proc.stdin.write((msg if isinstance(msg, str) else json.dumps(msg)) + "\n")
+        proc.stdin.flush()
+    except OSError as exc:          # BrokenPipeError: it died between our checks
+        raise LiveError(f"the robot process stopped listening ({exc}); its error is above") from exc
 
 
 def _read(proc: subprocess.Popen) -> dict:
@@ -127,7 +131,36 @@ def _read(proc: subprocess.Popen) -> dict:
             code = proc.wait()
             raise LiveError(f"the robot process exited (code {code}) before it answered; its error is above")
         if line.startswith(PREFIX):
-            return json.loads(line[len(PREFIX):])
+            try:
+                return json.loads(line[len(PREFIX):])
+            except ValueError as exc:
+                raise LiveError(f"the robot process sent a malformed protocol line: {line[:200]!r}") from exc
+
+
+async def _answer(proc: subprocess.Popen, timeout_s: float, what: str) -> dict:
+    """The child's next protocol line within ``timeout_s`` (a hung child is a LiveError)."""
+    try:
+        return await asyncio.wait_for(asyncio.get_running_loop().run_in_executor(None, _read, proc), timeout_s)
+    except (TimeoutError, asyncio.TimeoutError):
+        raise LiveError(f"the robot process did not {what} within {timeout_s:.0f} s") from None
+
+
+async def _reap(proc: subprocess.Popen) -> None:
+    """End the child: close its input (it reports and exits), wait, kill it if it will not go."""
+    try:
+        if proc.poll() is None:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            await asyncio.get_running_loop().run_in_executor(None, proc.wait, 10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    except BaseException:           # Ctrl-C while waiting: never leave it running
+        proc.kill()
+        proc.wait()
+        raise
 
 
 def run_live_trial(cfg: LoopConfig, *, seed: int, subject, rate: float = DEFAULT_RATE,
@@ -144,12 +177,11 @@ def run_live_trial(cfg: LoopConfig, *, seed: int, subject, rate: float = DEFAULT
 
 
 async def _operator_end(cfg: LoopConfig, seed: int, subject, rate: float, perception: str, progress) -> TrialResult:
-    from pipeline.loop.asap import failed_result, make_station, trial_result, trial_rngs
+    from pipeline.loop.asap import RobotReport, failed_result, make_station, trial_result, trial_rngs
     from pipeline.operator.replica import Replica
 
     wall0 = time.perf_counter()
     link_rng, human_rng, rec_rng, key = trial_rngs(seed)
-    loop = asyncio.get_running_loop()
     relay = Relay(wall_link_model(cfg, rate), link_rng, listen=(LOCALHOST, 0), target=(LOCALHOST, 0),
                   udp_listen=(LOCALHOST, 0), udp_target=None)
     await relay.start()
@@ -160,7 +192,7 @@ async def _operator_end(cfg: LoopConfig, seed: int, subject, rate: float, percep
     try:
         _send(proc, {"job": {"cfg": asdict(cfg), "seed": seed, "perception": perception, "rate": rate,
                              "feedback_to": [LOCALHOST, relay.udp_port]}})
-        ready = await loop.run_in_executor(None, _read, proc)
+        ready = await _answer(proc, READY_TIMEOUT_S, "load its models and calibrate")
         if not ready["ready"]:
             return failed_result(cfg, seed=seed, subject=subject, failure=ready["failure"],
                                  detail={"error": ready["error"]}, seated=ready["seated"], world_s=ready["world_s"],
@@ -170,8 +202,8 @@ async def _operator_end(cfg: LoopConfig, seed: int, subject, rate: float, percep
         op = LiveOperator(OperatorSession(key), connect=(LOCALHOST, relay.tcp_port), feedback_bind=(LOCALHOST, 0),
                           clock=clock)
         replica = Replica()
-        station = make_station(cfg, subject, replica, human_rng=human_rng, rec_rng=rec_rng,
-                               send_surgeme=op.send_surgeme, send_reset=op.send_reset)
+        station = make_station(cfg, subject, replica, elevation=ready["elevation"], human_rng=human_rng,
+                               rec_rng=rec_rng, send_surgeme=op.send_surgeme, send_reset=op.send_reset)
         clock.wall_start = time.time() + GO_AHEAD_S
         _send(proc, {"go": clock.wall_start})
         await asyncio.sleep(max(0.0, clock.wall_start - time.time()))
@@ -194,32 +226,27 @@ async def _operator_end(cfg: LoopConfig, seed: int, subject, rate: float, percep
             if progress is not None:
                 progress(now - clock.t_start)
         _send(proc, "stop")
-        answer = await asyncio.wait_for(loop.run_in_executor(None, _read, proc), STOP_TIMEOUT_S)
+        answer = await _answer(proc, STOP_TIMEOUT_S, "report after the stop")
     finally:
         if op is not None:
             await op.close()
         await relay.close()
-        if proc.poll() is None:
-            try:
-                proc.stdin.close()
-                await loop.run_in_executor(None, proc.wait, 10)
-            except (OSError, subprocess.TimeoutExpired):
-                proc.kill()
+        await _reap(proc)
         if replica is not None:
             replica.world.close()
-    from pipeline.loop.asap import RobotReport
-
+    live = {"rate": rate, "operator_lag": lag.summary(), "robot_lag": answer["lag"], "relay": asdict(relay.stats),
+            "replica_error": "not scored live (no remote truth)"}
+    report = RobotReport.from_dict(answer["report"])
     if station.human is None:
         return failed_result(cfg, seed=seed, subject=subject, failure="replica",
-                             detail={"error": station.last_error or "no feedback reached the operator"},
-                             seated=answer["report"]["seated"], world_s=answer["report"]["world_s"], wall0=wall0,
-                             rgbd_frame_bytes=answer["report"]["rgbd_frame_bytes"])
-    result = trial_result(cfg, seed=seed, subject=subject, station=station,
-                          report=RobotReport.from_dict(answer["report"]), operator_link=op.session.stats.as_dict(),
-                          bytes_up=int(sum(op.session.stats.bytes_sent.values())), t_start=clock.t_start,
-                          wall0=wall0, replica_err=[])
-    result.details["live"] = {"rate": rate, "operator_lag": lag.summary(), "robot_lag": answer["lag"],
-                              "relay": asdict(relay.stats), "replica_error": "not scored live (no remote truth)"}
+                             detail={"error": station.last_error or "no feedback reached the operator",
+                                     "calibration_rms_mm": report.calibration_rms_mm, "live": live},
+                             seated=report.seated, world_s=report.world_s, wall0=wall0,
+                             rgbd_frame_bytes=report.rgbd_frame_bytes)
+    result = trial_result(cfg, seed=seed, subject=subject, station=station, report=report,
+                          operator_link=op.session.stats.as_dict(), bytes_up=int(sum(op.session.stats.bytes_sent.values())),
+                          t_start=clock.t_start, end_s=now, wall0=wall0, replica_err=[])
+    result.details["live"] = live
     return result
 
 
@@ -239,9 +266,12 @@ class _Pump:
         self.loop.run_until_complete(asyncio.sleep(max(0.0, s)))
 
 
+_PROTOCOL = None      # the robot process's private copy of its stdout (see robot_child)
+
+
 def _say(msg: dict) -> None:
-    sys.stdout.write(PREFIX + json.dumps(msg, default=_jsonable) + "\n")
-    sys.stdout.flush()
+    _PROTOCOL.write(PREFIX + json.dumps(msg, default=_jsonable) + "\n")
+    _PROTOCOL.flush()
 
 
 def _jsonable(x):
@@ -261,6 +291,13 @@ def robot_child() -> int:
     from pipeline.robot.calibrate import CalibrationError
     from pipeline.robot.vision_service import VisionError
 
+    global _PROTOCOL
+    # the protocol gets a private copy of stdout; everything else written to fd 1 (a library's
+    # C code included) goes to stderr, so it can neither garble a protocol line nor fill a pipe
+    # nobody reads during the trial
+    _PROTOCOL = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
     job = json.loads(sys.stdin.readline())["job"]
     c = job["cfg"]
     cfg = LoopConfig(**{**c, "outages": tuple(tuple(o) for o in c["outages"])})
@@ -280,7 +317,7 @@ def robot_child() -> int:
     # read as coming from the future and the session would reject them (max_skew_s)
     live = LiveRobot(RobotSession(key), listen=(LOCALHOST, 0), feedback_to=tuple(job["feedback_to"]), clock=clock)
     pump.loop.run_until_complete(live.start())
-    _say({"ready": True, "port": live.port, "t_start": clock.t_start})
+    _say({"ready": True, "port": live.port, "t_start": clock.t_start, "elevation": world.world.limits.elevation})
     msg = sys.stdin.readline()
     if not msg:
         return 0                                       # the parent went away before the go
@@ -314,6 +351,8 @@ def robot_child() -> int:
         rt.hooks.remove(hook)
     report = end.report(live.session)
     pump.loop.run_until_complete(live.close())
+    pump.wait(0.0)                     # let the cancelled timer and the aborted transports finish
+    pump.loop.close()
     _say({"report": asdict(report), "lag": lag.summary()})
     return 0
 

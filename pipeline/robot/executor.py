@@ -324,13 +324,17 @@ class Executor:
         sat), no *other* peg box still covers the image of that seat; a box whose track's pose
         in that frame is at rest is not the held ring (seen from the camera, a point above a ring
         lying on the board can fall inside its box: the ring left on its seat at a lift, or one
-        that fell straight down from the hand-over point, seed 32007)."""
+        that fell straight down from the hand-over point, seed 32007). After a lift (``origin``
+        given) only a ring at rest on that seat (within ``target_match_m``) is ruled out so: the
+        lifted ring, 6 cm up, can overlap in the image a ring lying 3 cm further back, whose
+        box then covers the held one's (seed 38636: two lifts that held called misses; the seat
+        check below still catches a ring left behind)."""
         for _ in range(views):
             t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
-            held = {k for k in held if not self._at_rest_since(k, t_view)}
+            held = {k for k in held if not self._at_rest_since(k, t_view, near=origin)}
             if not held:
                 continue
             if origin is not None and self.vision.tracks_covering("peg", origin) - held:
@@ -338,13 +342,15 @@ class Executor:
             return True
         return False
 
-    def _at_rest_since(self, track: int, since: float) -> bool:
-        """Does ``track``'s pose, taken after ``since``, show a ring at rest, its height measured?
-        (A ring in the jaws with too little depth gets the seated height as a prior: at rest
-        by its numbers, in the air in fact; seed 32021.)"""
+    def _at_rest_since(self, track: int, since: float, near: np.ndarray | None = None) -> bool:
+        """Does ``track``'s pose, taken after ``since``, show a ring at rest, its height measured
+        (and, given ``near``, within ``target_match_m`` of it in x-y)? (A ring in the jaws with
+        too little depth gets the seated height as a prior: at rest by its numbers, in the air in
+        fact; seed 32021.)"""
         s = self.vision.store.get(track)
         return (s is not None and s.pose.timestamp > since and s.pose.height_source != "prior"
-                and self.vision.resting(s) is not None)
+                and self.vision.resting(s) is not None
+                and (near is None or np.linalg.norm(s.position[:2] - np.asarray(near)[:2]) <= self.cfg.target_match_m))
 
     def _lift(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
