@@ -52,7 +52,7 @@ import numpy as np
 
 from pipeline.link.aio import LiveOperator, LiveRobot
 from pipeline.link.emulator import LinkModel, Outage, PathModel, Relay
-from pipeline.link.keys import KEY_ENV, LinkKey
+from pipeline.link.keys import KEY_ENV
 from pipeline.link.session import OperatorSession, RobotSession
 from pipeline.loop.trial import LoopConfig, TrialResult
 
