@@ -202,6 +202,10 @@ async def _operator_end(cfg: LoopConfig, seed: int, subject, rate: float, percep
         op = LiveOperator(OperatorSession(key), connect=(LOCALHOST, relay.tcp_port), feedback_bind=(LOCALHOST, 0),
                           clock=clock)
         replica = Replica()
+        # the replica's first sync registers the board with open3d: imported during the trial, it
+        # stalled the operator's clock by 1.3 s (its worst lag); import it before the go
+        import open3d  # noqa: F401
+
         station = make_station(cfg, subject, replica, elevation=ready["elevation"], human_rng=human_rng,
                                rec_rng=rec_rng, send_surgeme=op.send_surgeme, send_reset=op.send_reset)
         clock.wall_start = time.time() + GO_AHEAD_S
