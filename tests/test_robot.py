@@ -370,6 +370,37 @@ def test_a_ring_at_rest_is_fused_over_its_views():
     np.testing.assert_allclose(vision.store.get(4).pose.position[:2], [0.2100, 0.0], atol=1e-9)
 
 
+def test_a_ring_takes_the_boards_shape_when_some_of_its_views_saw_it():
+    from vision.prism_fit import yaw_error
+
+    clock = types.SimpleNamespace(now=0.0)
+    vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+
+    def view(t, track, x, shape, yaw):
+        return ObjectPose(category="peg", valid=True, position=np.array([x, 0.0, 0.006]), rotation=rotation_about_z(yaw),
+                          yaw=yaw, symmetry=3 if shape == "tri" else 6, shape=shape, confidence=0.8, timestamp=t,
+                          track_id=track)
+
+    def commit(*poses):
+        clock.now = poses[0].timestamp
+        vision.commit(types.SimpleNamespace(poses=list(poses)))
+
+    # seed 38655: a triangle seen as a hexagon in 3 of its 5 views, while the board is triangles
+    seq = ["hex", "tri", "hex", "hex", "tri"]
+    for k, shape in enumerate(seq):
+        commit(view(1.0 + k, 9, 0.2, shape, 0.3 if shape == "tri" else 0.9))
+    assert vision.board_ring_shape() is None and vision.store.get(9).pose.shape == "hex"   # too few views to tell
+    for k in range(30):                                     # the other rings, triangles every one
+        commit(view(10.0 + k, 1 + k % 5, 0.1 - 0.03 * (k % 5), "tri", 0.2))
+    assert vision.board_ring_shape() == "tri"
+    for k, shape in enumerate(seq):
+        commit(view(50.0 + k, 9, 0.2, shape, 0.3 if shape == "tri" else 0.9))
+    fused = vision.store.get(9).pose
+    assert fused.shape == "tri" and fused.symmetry == 3 and yaw_error(fused.yaw, 0.3, 3) < 1e-9
+
+
 def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():
     clock = types.SimpleNamespace(now=0.0)
     vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)

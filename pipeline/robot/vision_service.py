@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +74,13 @@ class VisionConfig:
     # fusion: a ring half hidden (a tool over it) fits off-centre, and three such views outvoted
     # two whole ones at seed 38613 (7.8 mm off vs 1.2 mm; the grasp closed beside the wall)
     rest_fuse_min_share: float = 0.5
+    # The FLS kit's six rings are one kind (the world draws one shape per board, as the kit
+    # has): once ``board_shape_min_views`` resting views are in and one shape has
+    # ``board_shape_share`` of them, a ring's fusion takes its views of that shape when it has
+    # any (seed 38655: a triangle seen as a hexagon in 3 of 5 views was gripped as a hexagon and
+    # dropped at the hand-over). 0 views: each ring on its own views only
+    board_shape_min_views: int = 30
+    board_shape_share: float = 0.7
     # "boxes": the segmenter's mask head run on the detector's boxes (every box gets a mask; the
     # RPN and box head are skipped: 0.53-0.63x the segmenter's time, the same mask IoU with the
     # truth, 0.763 vs 0.756 on 446 detections of 24 fresh frames at turbulence 1,
@@ -244,6 +252,7 @@ class VisionService:
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
         self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its fused pose at rest
         self._rest_views: dict[int, list[ObjectPose]] = {}             # track id -> its last resting poses
+        self._shape_votes: Counter = Counter()                          # ring shape -> resting views that saw it
         self.pole_layout: np.ndarray | None = None     # (12, 3) pole centres, base frame (fit_pole_layout)
         self.frames_committed = 0
         self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
@@ -262,6 +271,7 @@ class VisionService:
         self._disturbed = []
         self._at_rest = {}
         self._rest_views = {}
+        self._shape_votes = Counter()
         self.pole_layout = None
         self.frames_committed = 0
         self._pole_axes_cache = None
@@ -481,7 +491,8 @@ class VisionService:
     def _fuse_at_rest(self, pose: ObjectPose) -> ObjectPose:
         """``pose`` (a ring at rest, base frame) fused with its track's earlier resting poses
         that are still usable (no tool acted there since) and lie within ``rest_fuse_m`` of it:
-        the median centre of all of them; the shape most of them saw (ties: the newest view's);
+        the median centre of all of them; the board's ring shape (:meth:`board_ring_shape`) if
+        some of them saw it, else the shape most of them saw (ties: the newest view's);
         rotation and yaw of the view of that shape whose yaw lies nearest the others' under the
         shape's symmetry (a median on the circle; ties: the newest). One outlier among five
         views moves none of it. Keeps the newest ``rest_fuse_views`` views, and fuses those
@@ -495,13 +506,19 @@ class VisionService:
                      StoredPose(pose=p, key=track, age=self._clock() - p.timestamp, stale=False))]
         views = (views + [pose])[-self.config.rest_fuse_views:]
         self._rest_views[track] = views
+        if pose.shape:
+            self._shape_votes[pose.shape] += 1
         most = max(p.point_count for p in views)
         views = [p for p in views if p.point_count >= self.config.rest_fuse_min_share * most]
         if len(views) == 1:
             return dataclasses.replace(views[0], timestamp=pose.timestamp, confidence=pose.confidence,
                                        track_id=pose.track_id)
         counts = {s: sum(p.shape == s for p in views) for s in {p.shape for p in views}}
-        shape = next(p.shape for p in reversed(views) if counts[p.shape] == max(counts.values()))
+        board = self.board_ring_shape()
+        if board is not None and counts.get(board):
+            shape = board
+        else:
+            shape = next(p.shape for p in reversed(views) if counts[p.shape] == max(counts.values()))
         same = [p for p in reversed(views) if p.shape == shape]          # newest first
         best = same[0]
         if best.symmetry and all(math.isfinite(p.yaw) for p in same):
@@ -510,6 +527,15 @@ class VisionService:
         position = np.median(np.array([p.position for p in views]), axis=0)
         return dataclasses.replace(best, position=position, timestamp=pose.timestamp, confidence=pose.confidence,
                                    track_id=pose.track_id)
+
+    def board_ring_shape(self) -> str | None:
+        """The board's ring shape ("tri"/"hex") by the vote of every resting view so far, or None
+        while fewer than ``board_shape_min_views`` are in or no shape has ``board_shape_share``."""
+        total = sum(self._shape_votes.values())
+        if self.config.board_shape_min_views <= 0 or total < self.config.board_shape_min_views:
+            return None
+        shape, n = self._shape_votes.most_common(1)[0]
+        return shape if n >= self.config.board_shape_share * total else None
 
     def forget_ring(self, track: int | None, where: np.ndarray, t: float) -> None:
         """A ring left ``where`` (base frame) by ``t`` (lifted by a tool): forget its track's
