@@ -45,10 +45,6 @@ from calibration.transforms import make_transform, rotation_about_z
 from vision.pose_config import DEFAULT_CONFIG_PATH, PEG_SHAPES, PoseConfig, PrismModel, load_config  # noqa: F401
 from vision.prism_fit import fit_prism, rays_world, top_face_samples, wrap_yaw, yaw_error  # noqa: F401
 
-# A second ring shape is refined only if its best yaw start costs less than this multiple of
-# the first shape's: on our rendered pegs the wrong shape's start cost is 3-20x higher, so 1.5
-# skips it almost always and never dropped the right one in the evaluation set.
-_SHAPE_PRUNE = 1.5
 _FIT_PAD = 24   # pixels of context around a mask for the prism fit's coverage term
 
 
@@ -328,9 +324,10 @@ class PoseEstimator:
         b_dirs = rays_world(camera, R_wc, np.stack([bx + x0, by + y0], axis=1))
         all_dirs = rays_world(camera, R_wc, np.stack([xs, ys], axis=1)[:: max(1, len(xs) // 400)])
 
-        # coarse stage of every shape first, then refine from the cheapest: a shape whose best
-        # yaw start already costs _SHAPE_PRUNE x more is not refined (the other ring explains
-        # the mask far better), whichever order the shapes are listed in
+        # coarse stage of every shape, then refine every one and keep the best refined cost. A
+        # shape whose best yaw start cost 1.5x more was once skipped: under the robot world's
+        # blood a triangle's coarse cost ran 2-30x the hexagon's while its refined cost was half
+        # (seed 38672: two triangles read as hexagons in every view, every grasp beside the wall)
         staged = []
         for name in names:
             model = getattr(cfg.models, name)
@@ -346,8 +343,6 @@ class PoseEstimator:
         staged.sort(key=lambda t: t[0])
         best = None
         for coarse, name, h, source, model, refine in staged:
-            if coarse > _SHAPE_PRUNE * staged[0][0]:
-                break
             fit = refine()
             if best is None or fit.score < best[0].score:
                 best = (fit, h, source, model, name)
