@@ -30,8 +30,8 @@ a live run checks that the loop works over real sockets and gives the same succe
 within noise. The replica's error against the remote truth is not scored (the operator's
 process never sees the robot world's truth); the in-process mode measures it.
 
-Child protocol (JSON lines; the child's protocol lines on stdout start with ``asap-live ``,
-anything else a library prints there is ignored): parent -> child ``{"job": ...}``; child ->
+Child protocol (JSON lines starting with ``asap-live ``; the child writes them on a private
+copy of its stdout and sends everything else written to fd 1 to stderr): parent -> child ``{"job": ...}``; child ->
 parent ``{"ready": ...}`` once calibrated; parent -> child ``{"go": wall_start}``; parent ->
 child ``stop`` (or end of input); child -> parent ``{"report": RobotReport}``. The link key
 travels in the child's environment, never on a command line.
@@ -40,6 +40,7 @@ travels in the child's environment, never on a command line.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import os
 import subprocess
@@ -109,10 +110,15 @@ class SharedClock:
 
 
 def wall_link_model(cfg: LoopConfig, rate: float) -> LinkModel:
-    """``cfg``'s link in wall seconds for the relay (delays, jitter and outages divided by
-    ``rate``; outages counted from the go)."""
-    path = PathModel(delay_s=cfg.delay_s / rate, jitter_s=cfg.jitter_s / rate, loss=cfg.loss)
-    return LinkModel(up=path, down=path, outages=tuple(Outage(s / rate, d / rate) for s, d in cfg.outages))
+    """``cfg.link_model()`` in wall seconds for the relay (every delay, jitter and outage time
+    divided by ``rate``; outages counted from the go)."""
+    world = cfg.link_model(0.0)
+
+    def path(p: PathModel) -> PathModel:
+        return dataclasses.replace(p, delay_s=p.delay_s / rate, jitter_s=p.jitter_s / rate,
+                                   trace_s=tuple(t / rate for t in p.trace_s))
+    return LinkModel(up=path(world.up), down=path(world.down),
+                     outages=tuple(Outage(o.start_s / rate, o.duration_s / rate) for o in world.outages))
 
 
 def _send(proc: subprocess.Popen, msg) -> None:

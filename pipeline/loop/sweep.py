@@ -45,18 +45,15 @@ def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, 
     from pipeline.loop.teleop import run_teleop_trial
     from pipeline.operator.subjects import draw_subject
 
-    if live_rate is not None:
+    subject = draw_subject(seed, trial, cfg.subject_split)
+    if live_rate is None and world is None:
+        world, vision = _load(perception if cfg.mode == "asap" else "truth")
+    if live_rate is not None:                  # the robot's world and vision live in the child process
         from pipeline.loop.live import run_live_trial
 
-        res, art = run_live_trial(cfg, seed=seed + trial, subject=draw_subject(seed, trial, cfg.subject_split),
-                                  rate=live_rate, perception=perception, progress=progress)
-        out = res.to_dict()
-        out["trial"] = trial
-        return (out, art) if want_artefacts else out
-    if world is None:
-        world, vision = _load(perception if cfg.mode == "asap" else "truth")
-    subject = draw_subject(seed, trial, cfg.subject_split)
-    if cfg.mode == "asap":
+        res, art = run_live_trial(cfg, seed=seed + trial, subject=subject, rate=live_rate, perception=perception,
+                                  progress=progress)
+    elif cfg.mode == "asap":
         res, art = run_asap_trial(world, vision, cfg, seed=seed + trial, subject=subject, on_frame=on_frame,
                                   progress=progress, display=display)
     else:

@@ -510,9 +510,6 @@ class VisionService:
             self._shape_votes[pose.shape] += 1
         most = max(p.point_count for p in views)
         views = [p for p in views if p.point_count >= self.config.rest_fuse_min_share * most]
-        if len(views) == 1:
-            return dataclasses.replace(views[0], timestamp=pose.timestamp, confidence=pose.confidence,
-                                       track_id=pose.track_id)
         counts = {s: sum(p.shape == s for p in views) for s in {p.shape for p in views}}
         board = self.board_ring_shape()
         if board is not None and counts.get(board):
@@ -556,6 +553,11 @@ class VisionService:
             self._pole_axes_cache = (key, axes)
         return self._pole_axes_cache[1]
 
+    def _height(self, p_base: np.ndarray) -> float:
+        """Height (m) of base-frame point ``p_base`` above the board plane."""
+        T = self.T_base_board
+        return float(T[:3, 2] @ (np.asarray(p_base) - T[:3, 3]))
+
     def resting(self, s: StoredPose) -> StoredPose | None:
         """``s`` as a ring at rest, its centre at the resting height (base frame), or None.
 
@@ -568,7 +570,7 @@ class VisionService:
             return None
         T = self.T_base_board
         up = T[:3, 2]
-        z = float(up @ (s.position - T[:3, 3]))
+        z = self._height(s.position)
         rest = self.config.peg_top_m / 2
         if float(up @ s.pose.rotation[:, 2]) < math.cos(math.radians(self.config.rest_tilt_deg)):
             return None
@@ -641,9 +643,8 @@ class VisionService:
         enough to be on the pole (centre at most ``pole_top_m + peg_top_m`` above the board: a
         "peg" higher up is in the air, e.g. a false detection on a raised tool: seed 38617's
         S6 found its target pole taken by a peg pose 140 mm above it and refused)."""
-        T = self.T_base_board
         top = self.config.pole_top_m + self.config.peg_top_m
-        pegs = [s.position[:2] for s in self.usable_poses("peg") if float(T[:3, 2] @ (s.position - T[:3, 3])) <= top]
+        pegs = [s.position[:2] for s in self.usable_poses("peg") if self._height(s.position) <= top]
         return [s for s in self.usable_poses("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
 
     def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
