@@ -12,7 +12,11 @@ import re
 import signal
 import sys
 
-from pipeline.cli import calibrate, evaluate, generate, link, run, track, vision
+from vision.torch_env import passive_openmp
+
+passive_openmp()        # before anything imports torch (vision/torch_env.py says why)
+
+from pipeline.cli import calibrate, evaluate, generate, link, run, track, vision  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
