@@ -5,6 +5,7 @@ torch's thread count. Process-wide set-up happens only in functions that say so.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -53,3 +54,18 @@ def test_the_command_line_starts_without_the_heavy_libraries():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "", f"imported at start-up: {out.stdout.strip()}"
+
+
+def test_the_command_line_lets_openmp_threads_sleep_unless_told_otherwise():
+    # spinning OpenMP threads took the shared cores from the working ones (vision/torch_env.py);
+    # `asap` sets the policy before any command imports torch, and leaves a user's own choice
+    code = ("import os, pipeline.cli.main as m\n"
+            "try:\n    m.main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "import sys; print('POLICY', os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)")
+    for preset, want in ((None, "PASSIVE"), ("ACTIVE", "ACTIVE")):
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        if preset:
+            env["OMP_WAIT_POLICY"] = preset
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert out.stdout.strip().splitlines()[-1] == f"POLICY {want} False"

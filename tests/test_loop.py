@@ -548,6 +548,24 @@ def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, caps
     assert "ASAP mode only" in err and "--rate must be > 0" in err and not (tmp_path / "x").exists()
 
 
+def test_an_interrupted_run_or_sweep_is_theirs_to_overwrite(tmp_path, capsys):
+    # an interrupted sweep (or robot run) leaves trials.partial.jsonl and no summary: a rerun
+    # with --overwrite may replace it (it was refused as "not a loop sweep"); without, it says so
+    from pipeline.cli.main import main
+
+    for cmd, partial in ((["eval", "loop"], "trials.partial.jsonl"), (["run", "robot"], "transfers.partial.jsonl")):
+        out = tmp_path / partial
+        out.mkdir()
+        (out / partial).write_text('{"trial": 0}\n')
+        assert main([*cmd, "--trials", "0", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "pass --overwrite" in err and "not empty" not in err
+        assert main([*cmd, "--trials", "0", "--out", str(out), "--overwrite"]) == 2
+        err = capsys.readouterr().err
+        assert "--trials" in err and str(out) not in err
+        assert (out / partial).exists()         # bad input: nothing touched
+
+
 def test_wilson_intervals_hold_the_proportion_with_exact_ends():
     # 6/6 once gave an upper end of 0.9999999999999999, and the sweep's plot rejected the
     # negative error bar after a 78-minute sweep

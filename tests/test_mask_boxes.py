@@ -36,3 +36,27 @@ def test_label_boxes_and_masks_in_boxes_equal_the_whole_image_comparison(labels)
         ys, xs = np.nonzero(want)
         assert box_to_coco(tight_box(want)) == ([float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1),
                                                  float(ys.max() - ys.min() + 1)] if len(xs) else [0.0, 0.0, 0.0, 0.0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 6))
+def test_pasted_binary_masks_are_torchvisions_paste_thresholded(seed, n):
+    # the segmenter's own paste (one bool array, box regions only) gives the pixels of
+    # torchvision's paste_masks_in_image >= threshold; boxes inside the image as the detector's
+    # are, reaching its edges (the expanded box then crosses them; torchvision itself fails on
+    # a box wholly outside)
+    import torch
+    from torchvision.models.detection.roi_heads import paste_masks_in_image
+
+    from vision.segmenter import _paste_binary
+
+    rng = np.random.default_rng(seed)
+    H, W = int(rng.integers(8, 60)), int(rng.integers(8, 60))
+    probs = torch.from_numpy(rng.random((n, 1, 28, 28)).astype(np.float32))
+    x0, y0 = rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)
+    x1, y1 = np.minimum(x0 + rng.uniform(0, 30, n), W - 1), np.minimum(y0 + rng.uniform(0, 30, n), H - 1)
+    boxes = torch.from_numpy(np.stack([x0, y0, x1, y1], 1).astype(np.float32))
+    want = paste_masks_in_image(probs, boxes, (H, W))[:, 0].numpy() >= 0.5
+    got = _paste_binary(probs, boxes, (H, W), 0.5)
+    assert got.dtype == bool and got.shape == (n, H, W)
+    assert np.array_equal(got, want)

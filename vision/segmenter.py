@@ -90,6 +90,30 @@ def build_maskrcnn(*, backbone: str = "detector", num_classes: int = len(CLASS_N
                     **PROPOSALS)
 
 
+def _paste_binary(probs, boxes, image_size: tuple[int, int], threshold: float) -> np.ndarray:
+    """bool (N, H, W) masks: each (1, M, M) mask probability of ``probs`` (N, 1, M, M) pasted
+    into its box (``boxes`` (N, 4) xyxy px, float tensor) of an ``image_size`` (H, W) image and
+    thresholded. The same pixels as torchvision's ``paste_masks_in_image`` followed by
+    ``>= threshold`` (its padding, box expansion, integer box and bilinear resize), without a
+    full-image float tensor per mask: that took ~10 % of the robot's vision step."""
+    import torch
+    import torch.nn.functional as F
+    from torchvision.models.detection.roi_heads import expand_boxes, expand_masks
+
+    H, W = image_size
+    masks, scale = expand_masks(probs, padding=1)
+    boxes = expand_boxes(boxes, scale).to(dtype=torch.int64)
+    out = np.zeros((len(masks), H, W), bool)
+    for k, (mask, box) in enumerate(zip(masks, boxes.tolist())):
+        x0b, y0b, x1b, y1b = box
+        w, h = max(x1b - x0b + 1, 1), max(y1b - y0b + 1, 1)
+        resized = F.interpolate(mask[None], size=(h, w), mode="bilinear", align_corners=False)[0, 0]
+        x0, x1, y0, y1 = max(x0b, 0), min(x1b + 1, W), max(y0b, 0), min(y1b + 1, H)
+        if x1 > x0 and y1 > y0:
+            out[k, y0:y1, x0:x1] = (resized[y0 - y0b:y1 - y0b, x0 - x0b:x1 - x0b] >= threshold).numpy()
+    return out
+
+
 class Segmenter:
     """A trained Mask R-CNN."""
 
@@ -149,6 +173,7 @@ class Segmenter:
         :meth:`predict`'s instances with the detector's boxes leaves some without one)."""
         import torch
         from torchvision.models.detection.roi_heads import maskrcnn_inference
+        from torchvision.models.detection.transform import resize_boxes
 
         rgb = check_rgb(image)
         n = len(dets.boxes)
@@ -166,9 +191,8 @@ class Segmenter:
             heads = model.roi_heads
             pooled = heads.mask_roi_pool(features, [boxes], images.image_sizes)
             probs = maskrcnn_inference(heads.mask_predictor(heads.mask_head(pooled)), [labels])[0]
-            out = model.transform.postprocess([{"boxes": boxes, "labels": labels, "masks": probs,
-                                                "scores": torch.ones(n)}], images.image_sizes, [(h0, w0)])[0]
-        return list(out["masks"][:, 0].numpy() >= self.mask_threshold)
+            return list(_paste_binary(probs, resize_boxes(boxes, images.image_sizes[0], (h0, w0)), (h0, w0),
+                                      self.mask_threshold))
 
     def masks_for_boxes(self, image: np.ndarray, dets: Detections, *, source: str = "boxes",
                         min_iou: float = 0.3) -> list[dict]:

@@ -296,7 +296,9 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
 
 def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
-    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep")
+    # an interrupted sweep leaves its finished trials (trials.partial.jsonl) and no summary
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep",
+                                is_ours=lambda d: (d / "summary.json").exists() or (d / "trials.partial.jsonl").exists())
     return [bad] if bad else []
 
 

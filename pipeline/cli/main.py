@@ -12,11 +12,8 @@ import re
 import signal
 import sys
 
+from pipeline.cli import calibrate, evaluate, generate, link, run, track, vision
 from vision.torch_env import passive_openmp
-
-passive_openmp()        # before anything imports torch (vision/torch_env.py says why)
-
-from pipeline.cli import calibrate, evaluate, generate, link, run, track, vision  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,6 +57,7 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    passive_openmp()        # before any command imports torch (vision/torch_env.py says why)
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     previous = signal.signal(signal.SIGTERM, _raise_terminated)

@@ -54,7 +54,9 @@ def _robot(args: argparse.Namespace) -> int:
         problems.append(f"--latency must be in [0, 10] s, got {args.latency}")
     if not args.cap > 0:
         problems.append(f"--cap must be > 0, got {args.cap}")
-    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="robot run")
+    # an interrupted run leaves its finished trials (transfers.partial.jsonl) and no summary
+    bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="robot run",
+                                is_ours=lambda d: (d / "summary.json").exists() or (d / "transfers.partial.jsonl").exists())
     if bad:
         problems.append(bad)
     if problems:
