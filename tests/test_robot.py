@@ -248,6 +248,12 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
     (grasp,) = rec.grasps
     assert grasp["shape"] in ("tri", "hex") and math.hypot(*grasp["centre_err_mm"]) < 3 and 0 <= grasp["yaw_err_deg"] <= 60
     assert math.hypot(*release["miss"]) < 2.5 and math.hypot(*release["pole"]) < 3 and math.hypot(*release["ring"]) < 3
+    # where the time went: the activities add up to the transfer's time; the tools moved, the
+    # checks waited for views (S3, S5, S7 at least one each: >= 3 x the 0.5 s latency)
+    budget = rec.time_budget
+    assert set(budget) == {"motion", "jaw", "view", "settle", "other"}
+    assert abs(sum(budget.values()) - rec.time_s) < 0.01 and min(budget.values()) >= 0
+    assert budget["motion"] > 2.0 and budget["view"] >= 1.5 and budget["jaw"] > 0
 
 
 def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():

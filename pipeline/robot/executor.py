@@ -38,7 +38,9 @@ Units: metres, seconds, radians; all positions in the robot base frame.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import defaultdict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -87,10 +89,19 @@ class Outcome:
     finished: float = 0.0
     recoveries: int = 0
     failure: str = ""        # class for the report: missed_grasp, dropped, misplaced, lost_track, refused
+    # world seconds of this surgeme by activity (:data:`ACTIVITIES`): where its time went
+    spent: dict = field(default_factory=dict)
 
     @property
     def duration(self) -> float:
         return self.finished - self.started
+
+
+#: What the executor spends world time on: tools moving ("motion", at the arm's speed and
+#: acceleration limits), jaws opening or closing ("jaw"), waiting for a processed frame taken
+#: after a given moment ("view": the camera period plus the vision's latency) and letting a
+#: released ring come to rest ("settle").
+ACTIVITIES = ("motion", "jaw", "view", "settle")
 
 
 @dataclass
@@ -120,6 +131,7 @@ class Executor:
         self.state = m.ExecutorState.IDLE
         self.current: m.Surgeme | None = None
         self.outcomes: list[Outcome] = []
+        self.spent: dict[str, float] = defaultdict(float)     # world s by activity, since start
         # diagnosis only: called as on_event(name, fields) when the jaws have closed on a ring at
         # rest ("grasp"), before the lift's hold check ("lift"), when the partner's jaws have
         # closed at the hand-over ("handover") and just before the jaws open over a pole
@@ -150,25 +162,43 @@ class Executor:
     def _move(self, tool: int, tip: np.ndarray, *, azimuth: float | None = None, timeout_s: float = 6.0) -> bool:
         return self._move_both({tool: (tip, azimuth)}, timeout_s)
 
+    @contextmanager
+    def _spending(self, activity: str):
+        """Count the world time the block takes as ``activity``'s (:data:`ACTIVITIES`)."""
+        t0 = self.rt.now
+        try:
+            yield
+        finally:
+            self.spent[activity] += self.rt.now - t0
+
     def _move_both(self, targets: dict[int, tuple[np.ndarray, float | None]], timeout_s: float = 6.0) -> bool:
         """Move several tools at once ({tool: (tip, azimuth or None)}); True when all arrived."""
         for tool, (tip, az) in targets.items():
             self.arm.command(tool, tip=np.asarray(tip, float), azimuth=az)
         end = self.rt.now + timeout_s
-        while self.rt.now < end:
-            self.rt.advance(self.rt.tick_s)
-            if all(self.arm.tool_reading(t)[3] for t in targets):
-                return True
+        with self._spending("motion"):
+            while self.rt.now < end:
+                self.rt.advance(self.rt.tick_s)
+                if all(self.arm.tool_reading(t)[3] for t in targets):
+                    return True
         return False
 
     def _jaw(self, tool: int, angle: float) -> None:
         self.arm.command(tool, jaw=angle)
         end = self.rt.now + 1.0
-        while self.rt.now < end and not self.arm.tool_reading(tool)[3]:
-            self.rt.advance(self.rt.tick_s)
+        with self._spending("jaw"):
+            while self.rt.now < end and not self.arm.tool_reading(tool)[3]:
+                self.rt.advance(self.rt.tick_s)
 
     def _fresh_view(self) -> bool:
-        return self.rt.wait_for_view(newer_than=self.rt.now, timeout_s=4.0)
+        with self._spending("view"):
+            return self.rt.wait_for_view(newer_than=self.rt.now, timeout_s=4.0)
+
+    def _settle(self, seconds: float) -> None:
+        """Let ``seconds`` of world time pass (none if <= 0)."""
+        if seconds > 0:
+            with self._spending("settle"):
+                self.rt.settle(seconds)
 
     def _tell(self, event: str, **fields) -> None:
         """Report ``event`` to ``on_event`` (diagnosis), if a harness listens."""
@@ -209,7 +239,7 @@ class Executor:
     # ---------------------------------------------------------------------------- entry point
     def execute(self, s: m.Surgeme) -> Outcome:
         """Execute ``s`` (or refuse it); the outcome is also appended to :attr:`outcomes`."""
-        started = self.rt.now
+        started, before = self.rt.now, dict(self.spent)
         reason = self.check(s)
         if reason:
             out = self._refuse(s, reason, started)
@@ -218,6 +248,7 @@ class Executor:
             out = getattr(self, f"_{s.label.name.lower()}")(s, started)
             self.state, self.current = m.ExecutorState.IDLE, None
         out.finished = self.rt.now
+        out.spent = {a: round(self.spent[a] - before.get(a, 0.0), 3) for a in ACTIVITIES}
         self.outcomes.append(out)
         return out
 
@@ -519,6 +550,7 @@ class Executor:
             self._move(tool, target - h.offset)
             self._tell("release", tool=tool, pole=target.copy(), ring=self._tip(tool) + h.offset, attempt=attempt)
             self._jaw(tool, self.cfg.jaw_open)
+            released = self.rt.now
             # straight up out of the ring (moving sideways, the open jaws would drag it off the
             # pole), then back along the shaft: from above, the jaws would hide it from the camera
             self._move(tool, self._tip(tool) + self.up * 0.02)
@@ -526,7 +558,8 @@ class Executor:
             away = back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6)
             self._move(tool, self._tip(tool) + away)
             del self.hold[tool]
-            self.rt.settle(self.cfg.settle_s)
+            # the rise and the back-off (~0.7 s) already gave the ring its settle time, mostly
+            self._settle(released + self.cfg.settle_s - self.rt.now)
             seated = self._seated_seen(pole_xy)
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed

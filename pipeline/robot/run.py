@@ -27,7 +27,7 @@ from common.stats import wilson_interval
 from pipeline.link import messages as m
 from pipeline.robot.calibrate import CalibrationError, calibrate_in_world
 from pipeline.robot.vision_service import VisionError
-from pipeline.robot.executor import Executor
+from pipeline.robot.executor import ACTIVITIES, Executor
 from pipeline.robot.runtime import RobotRuntime
 
 FAILURE_CLASSES = ("missed_grasp", "dropped", "misplaced", "lost_track", "refused", "timeout", "calibration")
@@ -54,6 +54,9 @@ class TransferRecord:
     # per closing on a ring at rest: {held, grip_local (mm, the nearest ring's frame), shape, shape_seen,
     # centre_err_mm (x-y), yaw_err_deg (under the ring's symmetry)} of the pose the grasp was planned on
     grasps: list = field(default_factory=list)
+    # world s of the transfer by activity (executor.ACTIVITIES; "other": the script's own waits
+    # for a view of the rings and poles, and the tools' reset after the transfer)
+    time_budget: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -253,6 +256,8 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
                           params=m.SurgemeParams(target=tuple(float(v) for v in target), arm=arm))
             out = ex.execute(s)
             rec.surgemes.append((label.short, out.status.name, round(out.duration, 3), out.recoveries, out.reason))
+            for a, v in out.spent.items():
+                rec.time_budget[a] = round(rec.time_budget.get(a, 0.0) + v, 3)
             rec.recovered |= out.recoveries > 0 and out.status is m.Outcome.SUCCESS
             if out.status is not m.Outcome.SUCCESS:
                 rec.failure, failed = out.failure or "refused", True
@@ -262,6 +267,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
                 break
         _reset_tools(world, rt, ex)
         rec.time_s = world.time - t0
+        rec.time_budget["other"] = round(rec.time_s - sum(rec.time_budget.get(a, 0.0) for a in ACTIVITIES), 3)
         rec.target_pole_world = _true_pole(world, pole_target)
         truth = world.truth()
         seated = [p for p in truth if p.pole == rec.target_pole_world and p.speed < 0.01]
@@ -311,6 +317,9 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
     return {"transfers": n, "success_rate": len(ok) / n if n else 0.0, "success_ci95": [lo, hi],
             "time_per_transfer_s": float(np.mean([r.time_s for r in ok])) if ok else None,
             "time_per_transfer_all_s": float(np.mean([r.time_s for r in records])) if records else None,
+            # where a successful transfer's time goes (mean world s per activity; they sum to the mean time)
+            "time_budget_s": {a: round(float(np.mean([r.time_budget.get(a, 0.0) for r in ok])), 3)
+                              for a in (*ACTIVITIES, "other")} if ok else None,
             "failures": failures, "recovered": sum(r.recovered for r in ok),
             "first_attempt_failures": len(first_fail),
             "seed": seed, "turbulence": turbulence, "trials": len(infos),
@@ -362,7 +371,9 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
     lines = ["# asap run robot", "", f"Command: `{command}`", "",
              f"- transfers: {summary['transfers']}, success rate {summary['success_rate']:.3f} "
              f"(95 % CI {summary['success_ci95'][0]:.3f}-{summary['success_ci95'][1]:.3f})",
-             f"- time per successful transfer: {summary['time_per_transfer_s']} s of world time",
+             f"- time per successful transfer: {summary['time_per_transfer_s']} s of world time"
+             + (", of which " + ", ".join(f"{a} {v:.2f} s" for a, v in summary["time_budget_s"].items())
+                if summary.get("time_budget_s") else ""),
              f"- failures: {summary['failures']}",
              f"- recovered by re-grasp/re-drop: {summary['recovered']} of {summary['first_attempt_failures']} "
              "transfers with a first-attempt failure",
