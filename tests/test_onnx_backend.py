@@ -94,6 +94,24 @@ def test_onnxruntime_finds_what_torch_finds_on_a_real_frame(tmp_path, monkeypatc
     np.testing.assert_allclose(onnx_dets.boxes, torch_dets.boxes, atol=0.05)
     np.testing.assert_allclose(onnx_dets.scores, torch_dets.scores, atol=1e-3)
     np.testing.assert_array_equal(onnx_dets.classes, torch_dets.classes)
+    # the twin also returns the maps its Detect head reads: the detector's layers on the
+    # letterboxed frame (the segmenter's mask head runs on them), with the letterbox geometry
+    import torch
+    from ultralytics.utils import ops
+
+    from vision.detector_backbone import DetectorBackbone, detector_layers
+
+    same, feats = onnx.predict_with_features(rgb)
+    np.testing.assert_array_equal(same.rows(), onnx_dets.rows())
+    body = DetectorBackbone(*detector_layers(DEFAULT_WEIGHTS))
+    boxed = onnx_backend._letterbox(rgb, onnx.imgsz)
+    with torch.inference_mode():
+        want = body._detector_features(torch.from_numpy(np.ascontiguousarray(boxed.transpose(2, 0, 1)))[None].float() / 255)
+    assert feats.input_hw == boxed.shape[:2] and len(feats.maps) == len(want) == 3
+    for got, ref in zip(feats.maps, want):
+        np.testing.assert_allclose(got, ref.numpy(), atol=2e-3)
+    back = ops.scale_boxes(feats.input_hw, torch.from_numpy(feats.to_input(onnx_dets.boxes)), rgb.shape).numpy()
+    np.testing.assert_allclose(back, onnx_dets.boxes, atol=1e-3)
     # exported once, renamed into place whole: one .onnx (and its lock file), no temporary folder left behind
     cached = sorted(p.name for p in (tmp_path / "cache" / "onnx").iterdir())
     assert len(cached) == 2 and "-480x608-" in cached[1] and cached[1].endswith(".onnx") and cached[0].endswith(".lock")

@@ -333,6 +333,9 @@ def test_the_vision_mask_path_is_checked():
     assert VisionConfig().masks == "boxes" and VisionConfig(masks="instances").masks == "instances"
     with pytest.raises(ValueError, match="masks must be 'boxes' or 'instances'"):
         VisionConfig(masks="box")
+    assert VisionConfig().mask_features == "detector"
+    with pytest.raises(ValueError, match="mask_features must be 'detector' or 'segmenter'"):
+        VisionConfig(mask_features="onnx")
 
 
 

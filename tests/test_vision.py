@@ -265,6 +265,38 @@ def test_default_segmenter_masks_the_pegs_on_a_calm_frame(calm_frame):
     assert np.mean(np.max(iou, axis=1) >= 0.5) >= 0.8
 
 
+def test_default_segmenter_masks_from_the_detectors_features(calm_frame):
+    # the shipped segmenter's backbone is the shipped detector's layers: the detector's feature
+    # maps stand in for its pass (the robot's vision, one pass per frame). Fed the very maps its
+    # own backbone makes (no letterbox), the masks are those of its own path, pixel for pixel;
+    # fed the detector's letterboxed 608 maps, they mask the same pegs
+    import torch
+
+    from vision import onnx_backend
+    from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter
+
+    if not SEG_WEIGHTS.is_file() or not onnx_backend.available():
+        pytest.skip("no default segmenter weights shipped, or no ONNX Runtime")
+    seg, det = Segmenter(), Detector()
+    assert seg.shares_layers_with(det.weights)
+    rgb = _first_image(calm_frame)
+    dets = det.predict(rgb)
+    x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)[None]
+    with torch.inference_mode():
+        own_maps = [m.numpy() for m in seg.model.backbone._detector_features(x)]
+    same = onnx_backend.Features(maps=tuple(own_maps), input_hw=rgb.shape[:2], ratio=1.0, pad=(0, 0))
+    for a, b in zip(seg.masks_in_boxes(rgb, dets), seg.masks_in_boxes(rgb, dets, features=same)):
+        assert np.array_equal(a, b)
+    shared_dets, feats = det.predict_with_features(rgb)
+    np.testing.assert_array_equal(shared_dets.rows(), dets.rows())
+    assert feats.input_hw == (480, 608) and feats.ratio == 0.95 and feats.pad == (0, 12)
+    own, shared = seg.masks_in_boxes(rgb, dets), seg.masks_in_boxes(rgb, dets, features=feats)
+    pegs = [k for k in range(len(dets)) if dets.classes[k] == 0 and own[k].sum() > 50]
+    assert len(pegs) >= 3
+    ious = [(own[k] & shared[k]).sum() / (own[k] | shared[k]).sum() for k in pegs]
+    assert np.median(ious) > 0.8, ious
+
+
 def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector, tiny_dataset, tmp_path):
     from pipeline.cli.main import main
 

@@ -109,6 +109,24 @@ class Detector:
         no masks; class 0 peg, 1 pole, 2 tool)."""
         return self.predict_batch([image])[0]
 
+    def predict_with_features(self, image: np.ndarray):
+        """(:meth:`predict`'s detections, the detector's feature maps of the image as
+        :class:`vision.onnx_backend.Features`, or None when the torch backend ran it)."""
+        import torch
+
+        check_rgb(image)
+        if self._onnx is not None:
+            try:
+                *dets, feats = self._onnx(image, self.imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+                                          threads=torch.get_num_threads(), features=True)
+                return Detections(*dets), feats
+            except WeightsError as exc:
+                if not self._auto:
+                    raise
+                warnings.warn(f"{exc}; the detector falls back to torch", RuntimeWarning, stacklevel=2)
+                self._onnx, self.backend = None, "torch"
+        return self.predict(image), None
+
     def predict_batch(self, images: list[np.ndarray]) -> list[Detections]:
         """:meth:`predict` over several images at once; one record each."""
         import torch

@@ -14,6 +14,10 @@ export writes into a private temporary folder and is renamed into place whole: a
 never leaves a file that looks complete. Exports of one twin are serialised by a lock file
 (parallel workers starting on a cold cache export it once, the others wait and load it), and
 temporary folders left by a killed export are removed by the next export.
+
+The twin also returns the feature maps the Detect head reads (:class:`Features`): the
+segmenter's mask head was trained on these very layers (vision/detector_backbone.py), so the
+robot's vision runs them once per frame for both models instead of twice.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import tempfile
 import time
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
@@ -36,6 +41,27 @@ from common.files import cache_dir as project_cache
 STRIDE = 32     # the detector's largest stride: letterboxed sides are multiples of it
 EXPORTERS = ("ultralytics", "torch", "onnx")    # their versions name the twin too
 STALE_EXPORT_S = 3600.0                         # a temporary export folder older than this was killed
+GRAPH_FORMAT = "taps1"                          # the twin's graph: detections, then the Detect head's inputs
+
+
+@dataclass(frozen=True)
+class Features:
+    """The detector's feature maps of one image, as its Detect head read them.
+
+    ``maps``: float32 arrays (1, C, h / stride, w / stride) in the head's input order (its
+    ``f``, e.g. layers 23, 19, 15: strides 8, 16, 32); ``input_hw``: the letterboxed network
+    input (h, w) px; the image went in scaled by ``ratio`` and shifted by ``pad`` (left, top)
+    px, so an image point (x, y) is (x * ratio + left, y * ratio + top) on the input."""
+
+    maps: tuple
+    input_hw: tuple[int, int]
+    ratio: float
+    pad: tuple[int, int]
+
+    def to_input(self, boxes: np.ndarray) -> np.ndarray:
+        """float32 (N, 4) xyxy image boxes -> the same boxes on the network input."""
+        left, top = self.pad
+        return (np.asarray(boxes, np.float32) * self.ratio + np.array([left, top, left, top], np.float32)).astype(np.float32)
 
 
 def available() -> bool:
@@ -91,7 +117,7 @@ def _exporter_versions() -> str:
 def twin_path(weights: Path, shape: tuple[int, int]) -> Path:
     """The cache file of the twin of ``weights`` for network input ``shape`` (h, w): named by
     the weights' SHA-256 and a digest of the exporting stack's versions."""
-    stack = hashlib.sha256(_exporter_versions().encode()).hexdigest()[:8]
+    stack = hashlib.sha256(f"{_exporter_versions()},{GRAPH_FORMAT}".encode()).hexdigest()[:8]
     return cache_dir() / f"{Path(weights).stem}-{_sha256(Path(weights))[:16]}-{shape[0]}x{shape[1]}-{stack}.onnx"
 
 
@@ -143,10 +169,13 @@ def _export(weights: Path, shape: tuple[int, int], target: Path) -> None:
 
         threads = torch.get_num_threads()
         try:
+            yolo = load_yolo(local)
+            head = yolo.model.model[-1]
             with warnings.catch_warnings():     # torch.jit.trace's deprecation and constant-folding notes
                 warnings.simplefilter("ignore")
-                out = load_yolo(local).export(format="onnx", imgsz=list(shape), simplify=False, dynamic=False,
-                                              half=False, batch=1, device="cpu", verbose=False)
+                out = yolo.export(format="onnx", imgsz=list(shape), simplify=False, dynamic=False,
+                                  half=False, batch=1, device="cpu", verbose=False)
+            _add_tap_outputs(Path(out), head=int(head.i), taps=[int(i) for i in head.f])
         except WeightsError:
             raise
         except Exception as exc:  # noqa: BLE001 - the exporter raises many kinds
@@ -155,6 +184,30 @@ def _export(weights: Path, shape: tuple[int, int], target: Path) -> None:
         finally:
             torch.set_num_threads(threads)      # ultralytics' CPU set-up leaves cpu_count - 1
         os.replace(out, target)
+
+
+def _add_tap_outputs(path: Path, *, head: int, taps: list[int]) -> None:
+    """Make the exported graph at ``path`` also output the tensors its Detect head (layer
+    ``head``) reads from layers ``taps``, in that order (found by the exporter's node names,
+    ``/model.<layer>/...``: the head's inputs produced by each tap layer's nodes)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    producer = {o: n.name for n in graph.node for o in n.output}
+    inside = f"/model.{head}/"
+    read = [i for n in graph.node if n.name.startswith(inside) for i in n.input
+            if i in producer and not producer[i].startswith(inside)]
+    names = []
+    for tap in taps:
+        found = sorted({i for i in read if producer[i].startswith(f"/model.{tap}/")})
+        if len(found) != 1:
+            raise ValueError(f"the exported graph's Detect head (layer {head}) reads {len(found)} tensors of layer {tap}, "
+                             "expected 1 (an exporter whose node names differ?)")
+        names.append(found[0])
+    for name in names:
+        graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
+    onnx.save(model, str(path))
 
 
 class OnnxRunner:
@@ -189,9 +242,9 @@ class OnnxRunner:
         return self._sessions[key]
 
     def __call__(self, rgb: np.ndarray, imgsz: int, *, conf: float, iou: float, max_det: int,
-                 threads: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 threads: int, features: bool = False) -> tuple:
         """Detections of one RGB uint8 (H, W, 3) image: float32 boxes (N, 4) xyxy in its pixels,
-        scores (N,), classes (N,)."""
+        scores (N,), classes (N,); with ``features``, also its :class:`Features`."""
         import torch
         from ultralytics.utils import nms, ops
 
@@ -200,9 +253,21 @@ class OnnxRunner:
         shape = boxed.shape[:2]
         x = np.ascontiguousarray(boxed.transpose(2, 0, 1))[None].astype(np.float32) / 255.0
         session = self.session(shape, threads)
-        raw = session.run(None, {session.get_inputs()[0].name: x})[0]
-        pred = nms.non_max_suppression(torch.from_numpy(raw), conf, iou, None, False, max_det=max_det, nc=0,
+        outputs = session.run(None, {session.get_inputs()[0].name: x})
+        pred = nms.non_max_suppression(torch.from_numpy(outputs[0]), conf, iou, None, False, max_det=max_det, nc=0,
                                        end2end=False)[0]
         pred[:, :4] = ops.scale_boxes(shape, pred[:, :4], rgb.shape)
         pred = pred.numpy()
-        return pred[:, :4], pred[:, 4], pred[:, 5]
+        if not features:
+            return pred[:, :4], pred[:, 4], pred[:, 5]
+        return pred[:, :4], pred[:, 4], pred[:, 5], _features(outputs[1:], rgb.shape[:2], shape, imgsz)
+
+
+def _features(maps: list, image_hw: tuple[int, int], input_hw: tuple[int, int], imgsz: int) -> Features:
+    """:class:`Features` of an image of ``image_hw`` letterboxed to ``input_hw`` at ``imgsz``
+    (the geometry of ultralytics' LetterBox: scale, then centre with the padding's rounding)."""
+    (H, W), (h, w) = image_hw, input_hw
+    ratio = min(imgsz / H, imgsz / W)
+    left = int(round((w - int(round(W * ratio))) / 2 - 0.1))
+    top = int(round((h - int(round(H * ratio))) / 2 - 0.1))
+    return Features(maps=tuple(maps), input_hw=(int(h), int(w)), ratio=float(ratio), pad=(left, top))

@@ -164,13 +164,36 @@ class Segmenter:
         return Detections(boxes=out["boxes"].numpy()[keep], scores=out["scores"].numpy()[keep],
                           classes=out["labels"].numpy()[keep] - 1, masks=masks)
 
-    def masks_in_boxes(self, image: np.ndarray, dets: Detections) -> list[np.ndarray]:
+    def shares_layers_with(self, detector_weights: str | Path) -> bool:
+        """True when this segmenter's frozen backbone is the detector ``detector_weights``'s
+        layers (the same tensors, to the fp16 the checkpoint keeps them in): the detector's own
+        feature maps (:class:`vision.onnx_backend.Features`) may then stand in for the
+        segmenter's backbone pass (:meth:`masks_in_boxes`)."""
+        import torch
+
+        from vision.detector_backbone import detector_layers
+
+        if self.meta.get("backbone") != "detector":
+            return False
+        layers, taps, _ = detector_layers(detector_weights)
+        mine, theirs = self.model.backbone.layers.state_dict(), layers.state_dict()
+        return (list(taps) == list(self.model.backbone.taps) and mine.keys() == theirs.keys()
+                and all(torch.equal(theirs[k].half().float(), mine[k].float()) for k in mine))
+
+    def masks_in_boxes(self, image: np.ndarray, dets: Detections, *, features=None) -> list[np.ndarray]:
         """bool (H, W) mask of each detection of ``dets`` (boxes xyxy in pixels, our class ids)
         from the mask head alone, the boxes standing in for the proposals (Mask R-CNN's own
         inference feeds its box head's detections to the mask head the same way).
 
         Skips the RPN and the box head, and gives every box a mask (the pairing of
-        :meth:`predict`'s instances with the detector's boxes leaves some without one)."""
+        :meth:`predict`'s instances with the detector's boxes leaves some without one).
+
+        ``features`` (:class:`vision.onnx_backend.Features`, from the detector that made
+        ``dets``, whose layers this segmenter's backbone must be: :meth:`shares_layers_with`)
+        replace the backbone's pass over the image: its FPN and mask head run on the
+        detector's letterboxed maps (at 608 px for a 640 px frame: 0.95x the scale the heads
+        were trained at; mask IoU with the truth 0.757 vs 0.761 on 741 detections of 40 fresh
+        frames, pegs 0.760 vs 0.759: docs/robot.md)."""
         import torch
         from torchvision.models.detection.roi_heads import maskrcnn_inference
         from torchvision.models.detection.transform import resize_boxes
@@ -179,20 +202,30 @@ class Segmenter:
         n = len(dets.boxes)
         if n == 0:
             return []
-        model = self.model
-        x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+        model, heads = self.model, self.model.roi_heads
+        labels = torch.as_tensor(np.asarray(dets.classes, np.int64) + 1)
+        h0, w0 = rgb.shape[:2]
         with torch.inference_mode():
-            images, _ = model.transform([x])
-            features = model.backbone(images.tensors)
-            (h0, w0), (h1, w1) = rgb.shape[:2], images.image_sizes[0]
-            scale = torch.tensor([w1 / w0, h1 / h0, w1 / w0, h1 / h0])
-            boxes = torch.as_tensor(np.asarray(dets.boxes, np.float32)) * scale
-            labels = torch.as_tensor(np.asarray(dets.classes, np.int64) + 1)
-            heads = model.roi_heads
-            pooled = heads.mask_roi_pool(features, [boxes], images.image_sizes)
+            if features is not None:
+                from collections import OrderedDict
+
+                body = model.backbone
+                maps = [torch.from_numpy(np.asarray(m, np.float32)) for m in features.maps]
+                pyramid = body.fpn(OrderedDict((str(k), maps[j]) for k, j in enumerate(body.order)))
+                on_input = torch.from_numpy(features.to_input(dets.boxes))
+                pooled = heads.mask_roi_pool(pyramid, [on_input], [features.input_hw])
+                boxes = torch.as_tensor(np.asarray(dets.boxes, np.float32))
+            else:
+                x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+                images, _ = model.transform([x])
+                pyramid = model.backbone(images.tensors)
+                h1, w1 = images.image_sizes[0]
+                scale = torch.tensor([w1 / w0, h1 / h0, w1 / w0, h1 / h0])
+                on_input = torch.as_tensor(np.asarray(dets.boxes, np.float32)) * scale
+                pooled = heads.mask_roi_pool(pyramid, [on_input], images.image_sizes)
+                boxes = resize_boxes(on_input, images.image_sizes[0], (h0, w0))
             probs = maskrcnn_inference(heads.mask_predictor(heads.mask_head(pooled)), [labels])[0]
-            return list(_paste_binary(probs, resize_boxes(boxes, images.image_sizes[0], (h0, w0)), (h0, w0),
-                                      self.mask_threshold))
+            return list(_paste_binary(probs, boxes, (h0, w0), self.mask_threshold))
 
     def masks_for_boxes(self, image: np.ndarray, dets: Detections, *, source: str = "boxes",
                         min_iou: float = 0.3) -> list[dict]:

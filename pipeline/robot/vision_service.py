@@ -1,7 +1,8 @@
 """The robot's eyes: RGB-D frames in, tracked object poses in the robot base frame out.
 
 Per processed frame: detector -> false-positive filters -> tracker (SORT + presence) -> masks
-(the segmenter's mask head on each tracked detection's box) -> pose per tracked peg, pole
+(the segmenter's mask head on each tracked detection's box, on the detector's own feature
+maps: one pass of those layers per frame) -> pose per tracked peg, pole
 and tool -> a :class:`~vision.pose_store.PoseStore` keyed by track id, in the base frame. The
 service processes the newest frame it is given and never queues: a frame offered while the
 last one is still "being computed" on the world clock is dropped (see ``pipeline/robot/run.py``).
@@ -88,6 +89,11 @@ class VisionConfig:
     # R-CNN's own instances, each paired with the detector box of best IoU (before session 11)
     masks: str = "boxes"
     mask_min_iou: float = 0.3        # "instances": detector box vs segmenter instance, same class
+    # "boxes" masks from "detector": the detector's own feature maps of the frame (its ONNX twin
+    # returns them) stand in for the segmenter's backbone, which is those very layers: one pass
+    # of them per frame instead of two (when the segmenter's layers are the detector's, else
+    # "segmenter" anyway); "segmenter": its own backbone pass at the frame's size
+    mask_features: str = "detector"
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     min_plane_points: int = 6
@@ -98,6 +104,8 @@ class VisionConfig:
     def __post_init__(self) -> None:
         if self.masks not in MASK_SOURCES:
             raise ValueError(f"VisionConfig.masks must be 'boxes' or 'instances', got {self.masks!r}")
+        if self.mask_features not in ("detector", "segmenter"):
+            raise ValueError(f"VisionConfig.mask_features must be 'detector' or 'segmenter', got {self.mask_features!r}")
 
 
 @dataclass
@@ -256,6 +264,7 @@ class VisionService:
         self.pole_layout: np.ndarray | None = None     # (12, 3) pole centres, base frame (fit_pole_layout)
         self.frames_committed = 0
         self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
+        self._features_shared: bool | None = None      # decided on first use (_detect)
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -290,8 +299,8 @@ class VisionService:
     def fit_board(self, frame: RGBDFrame) -> np.ndarray:
         """Estimate the board plane from the tops of the pegs and poles in ``frame``; returns
         T_cam_board. Call with the pegs seated (the task's start)."""
-        dets = self.detector.predict(frame.rgb)
-        masks = self._masks(frame.rgb, dets)
+        dets, feats = self._detect(frame.rgb)
+        masks = self._masks(frame.rgb, dets, feats)
         # a seated ring's mask may take in the pole standing through its hole, whose top is
         # 23 mm nearer the camera than the ring's: a ring's top is read outside every pole mask
         poles = np.zeros(frame.depth.shape, bool)
@@ -315,12 +324,25 @@ class VisionService:
         return self.T_cam_board
 
     # ---------------------------------------------------------------------------- per frame
-    def _masks(self, rgb: np.ndarray, dets: Detections) -> list[np.ndarray | None]:
+    def _detect(self, rgb: np.ndarray):
+        """(the detector's detections of ``rgb``, its feature maps for the mask head or None:
+        ``config.mask_features``)."""
+        if self._features_shared is None:
+            self._features_shared = bool(
+                self.config.masks == "boxes" and self.config.mask_features == "detector"
+                and hasattr(self.detector, "predict_with_features") and hasattr(self.segmenter, "shares_layers_with")
+                and self.segmenter.shares_layers_with(self.detector.weights))
+        if self._features_shared:
+            return self.detector.predict_with_features(rgb)
+        return self.detector.predict(rgb), None
+
+    def _masks(self, rgb: np.ndarray, dets: Detections, features=None) -> list[np.ndarray | None]:
         """The segmenter's mask for each detection, or None (``config.masks``: the mask head on
-        the box, None if it finds nothing there; or the same-class instance of best IoU >=
-        ``mask_min_iou``)."""
+        the box, None if it finds nothing there, on the detector's ``features`` where given; or
+        the same-class instance of best IoU >= ``mask_min_iou``)."""
         if self.config.masks == "boxes":
-            return [m if m.any() else None for m in self.segmenter.masks_in_boxes(rgb, dets)]
+            extra = {} if features is None else {"features": features}
+            return [m if m.any() else None for m in self.segmenter.masks_in_boxes(rgb, dets, **extra)]
         return self._paired_masks(self.segmenter.predict(rgb), dets)
 
     def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
@@ -354,10 +376,10 @@ class VisionService:
         from the lens, was the more confident detection at half the stations: 119 mm RMS)."""
         if self.T_cam_board is None:
             raise VisionError("fit the board plane first")
-        dets = self.detector.predict(frame.rgb)
+        dets, feats = self._detect(frame.rgb)
         tools = dets.select(dets.classes == CLASS_TOOL)
         if self.config.masks == "boxes":
-            masks = self._masks(frame.rgb, tools)
+            masks = self._masks(frame.rgb, tools, feats)
         else:
             seg = self.segmenter.predict(frame.rgb) if len(tools) else None
             # each candidate its own best instance
@@ -380,13 +402,13 @@ class VisionService:
         if self.T_cam_board is None:
             raise VisionError("fit the board plane first (fit_board on a frame with the pegs seated)")
         t0 = time.perf_counter()
-        raw = self.detector.predict(frame.rgb)
+        raw, feats = self._detect(frame.rgb)
         kept = apply_filters(raw, self.filters, roi_accumulator=self._roi).kept
         result = self.tracker.update(kept.rows())
         tracks = result.tracks
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
-        masks = self._masks(frame.rgb, dets)
+        masks = self._masks(frame.rgb, dets, feats)
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
         T_base_board = self.T_base_board if self.T_base_cam is not None else None
         union = np.zeros(frame.depth.shape, bool)
