@@ -74,6 +74,44 @@ def test_reset_to_sync_restores_the_replica(world):
     assert {t.shape for t in replica.world.truth()} == set(world.shapes)
 
 
+def test_a_seated_ring_keeps_its_reported_offset_from_the_axis_within_the_hole(world):
+    # a seated ring sits up to ~1.8 mm off its pole's axis; the replica places it as reported
+    # (it used to snap every seated ring onto the axis), capped at what the hole leaves
+    from pipeline.geometry import RING_GEOMETRY
+    from pipeline.operator.replica import SEAT_MARGIN
+
+    world.reset(5, turbulence=0.0)
+    fb = _feedback_of(world)
+    seated = [t for t in world.truth() if t.pole >= 0]
+    assert len(seated) >= 2
+    ring_a, ring_b = seated[0], seated[1]
+    axis = {t.index: np.array([*mjcf.pole_positions(world.config)[t.pole], 0.0]) for t in seated}
+    moved = {ring_a.index: axis[ring_a.index] + np.array([0.0010, 0.0, 0.0]),      # within the hole
+             ring_b.index: axis[ring_b.index] + np.array([0.0, 0.0030, 0.0])}      # more than it allows
+    objs = []
+    for o in fb.objects:
+        k = o.track_id - 1
+        if o.category == "peg" and k in moved:
+            w = world.truth()[k].T_world_peg[:3, 3].copy()
+            w[:2] = moved[k][:2]
+            o = m.FeedbackObject(o.track_id, "peg", tuple(world.world_to_base(w)), o.yaw, o.confidence, o.shape)
+        objs.append(o)
+    replica = Replica()
+    replica.sync(m.Feedback(seq=1, stamp=fb.stamp, objects=tuple(objs)))
+    got = np.array([t.T_world_peg[:3, 3] for t in replica.world.truth()])
+    # the replica's board is registered to the reported poles (exact here): its own world frame;
+    # its rings are its own (matched to the reports by position), so look around each pole
+
+    def offset(k):
+        axis_xy = mjcf.pole_positions(replica.world.config)[world.truth()[k].pole]
+        nearest = got[np.argmin(np.linalg.norm(got[:, :2] - axis_xy, axis=1))]
+        return nearest[:2] - axis_xy
+    assert np.allclose(offset(ring_a.index), [0.0010, 0.0], atol=2e-4)
+    sides, _, inner = RING_GEOMETRY[ring_b.shape]
+    room = inner * math.cos(math.pi / sides) - world.config.board.pole_radius - SEAT_MARGIN
+    assert abs(np.linalg.norm(offset(ring_b.index)) - room) < 2e-4 and offset(ring_b.index)[1] > 0
+
+
 def test_replica_refuses_feedback_without_enough_poles(world):
     from pipeline.operator.replica import ReplicaError
 
@@ -564,6 +602,21 @@ def test_an_interrupted_run_or_sweep_is_theirs_to_overwrite(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "--trials" in err and str(out) not in err
         assert (out / partial).exists()         # bad input: nothing touched
+
+
+def test_the_replica_is_scored_in_the_frame_the_robot_acts_in(world):
+    # the arm's actuation bias (1-2 mm, unknown to the robot) is absorbed by its hand-eye
+    # calibration: the true rings, scored against the replica, are where a commanded point of
+    # the robot's base frame puts the tool (TruthProbe's convention), not the unshifted frame
+    from pipeline.loop.asap import rings_in_robot_frame
+
+    world.reset(38799, turbulence=0.0)
+    truth = np.array([t.T_world_peg[:3, 3] for t in world.truth()])
+    got = rings_in_robot_frame(world)
+    assert got.shape == (6, 3)
+    np.testing.assert_allclose(np.array([world.base_to_world(p) for p in got]) + world.bias_world, truth, atol=1e-9)
+    plain = np.array([world.world_to_base(p) for p in truth])
+    assert np.allclose(np.linalg.norm(plain - got, axis=1), np.linalg.norm(world.bias_world)) and np.linalg.norm(world.bias_world) >= 0.001
 
 
 def test_wilson_intervals_hold_the_proportion_with_exact_ends():

@@ -141,6 +141,17 @@ def failed_result(cfg: LoopConfig, *, seed: int, subject: Subject, failure: str,
                        failure=failure, details=detail)
 
 
+def rings_in_robot_frame(world) -> np.ndarray:
+    """(N, 3) the remote rings' true centres in the robot's base frame as the robot acts in it
+    (scoring only): the frame its hand-eye calibration gives, where commanding a point puts the
+    tool there: the world's base frame shifted by the arm's actuation bias, which the
+    calibration absorbs (``run.TruthProbe``'s convention). The replica lives in that frame (it
+    is built from the robot's reports, and the operator's targets go back in it); scored against
+    the unshifted base frame, the per-trial 1-2 mm bias, which nothing in the loop can see or
+    needs to, counted as replica error (fourteenth session and before)."""
+    return np.array([world.world_to_base(t.T_world_peg[:3, 3] - world.bias_world) for t in world.truth()])
+
+
 def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: OperatorStation, report: RobotReport,
                  operator_link: dict, bytes_up: int, t_start: float, end_s: float, wall0: float,
                  replica_err: list[float]) -> TrialResult:
@@ -217,9 +228,8 @@ def run_asap_trial(world, vision, cfg: LoopConfig, *, seed: int, subject: Subjec
                            rec_rng=rec_rng, send_surgeme=link.send_surgeme, send_reset=link.send_reset)
     replica_err: list[float] = []
 
-    def score_replica(now: float, reason: str) -> None:           # scoring only: the truth in the base frame
-        truth = np.array([world.world_to_base(t.T_world_peg[:3, 3]) for t in world.truth()])
-        replica_err.extend(station.positions_error(truth).tolist())
+    def score_replica(now: float, reason: str) -> None:           # scoring only
+        replica_err.extend(station.positions_error(rings_in_robot_frame(world)).tolist())
 
     station.on_sync = score_replica
     next_fb, next_display = [t_start], [t_start]

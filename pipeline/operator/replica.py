@@ -10,8 +10,11 @@ Its objects come from the robot's reports, never from the remote world's truth:
 - the board is registered to the poles the robot reports (their nominal layout fitted to the
   reported centres, rigid, trimmed: ``calibration.registration.register_points``), which puts
   the replica's world frame where the robot's base frame says the board is;
-- each reported ring is placed at its reported position and yaw (on the pole it sits on when it
-  is within the ring's clearance of one, else flat on the board) with the reported shape;
+- each reported ring is placed at its reported position and yaw with the reported shape: flat
+  on the board, or, within ``SEAT_RADIUS`` of a pole, around that pole at the reported offset
+  from its axis, capped at what the hole leaves (a seated ring is off its pole's axis by up to
+  ~1.8 mm; placing every seated ring on the axis made that offset replica error, fifteenth
+  session);
   a ring the robot did not report keeps its place in the replica (the operator's memory).
 
 :meth:`Replica.sync` does both (the first feedback, and every reset-to-sync);
@@ -29,12 +32,13 @@ from scipy.optimize import linear_sum_assignment
 
 from calibration.registration import RegistrationError, register_points
 from calibration.transforms import make_transform, rotation_about_z
-from pipeline.geometry import PEG_HEIGHT, POLE_HEIGHT
+from pipeline.geometry import PEG_HEIGHT, POLE_HEIGHT, RING_GEOMETRY
 from pipeline.link import messages as m
 from synthetic import mjcf
 from synthetic.peg_world import PegWorld, ToolLimits, WorldConfig
 
 SEAT_RADIUS = 0.004          # a reported ring this close (xy) to a pole is placed on it
+SEAT_MARGIN = 0.0003         # ... its centre at most the hole's inscribed radius less the pole's and this off the axis
 
 
 class ReplicaError(RuntimeError):
@@ -101,6 +105,20 @@ class Replica:
         self.world.T_world_base = reg.T
         return int(reg.used.sum()), float(reg.rms_m) * 1000.0
 
+    def _seat_xy(self, xy: np.ndarray, shape: str) -> np.ndarray:
+        """Where a ring of ``shape`` reported at ``xy`` (replica world, m) goes: there, unless it
+        is within ``SEAT_RADIUS`` of a pole; then around that pole, at the reported offset from
+        its axis capped at the room the hole leaves (its inscribed radius less the pole's and
+        ``SEAT_MARGIN``), so that the ring never stands in the pole."""
+        poles = mjcf.pole_positions(self.world.config)
+        d = np.linalg.norm(poles - xy, axis=1)
+        k = int(np.argmin(d))
+        if d[k] >= SEAT_RADIUS:
+            return np.asarray(xy, float)
+        sides, _, inner = RING_GEOMETRY[shape]
+        room = max(inner * math.cos(math.pi / sides) - self.world.config.board.pole_radius - SEAT_MARGIN, 0.0)
+        return poles[k] + (xy - poles[k]) * min(1.0, room / max(d[k], 1e-9))
+
     def sync(self, fb: m.Feedback) -> SyncReport:
         """Place the board and the rings as ``fb`` reports them (see the module docstring)."""
         poles = [o for o in fb.objects if o.category == "pole"]
@@ -119,12 +137,8 @@ class Replica:
             rep = np.array([self.world.base_to_world(o.position) for o in pegs])
             cost = np.linalg.norm(current[:, None, :2, 3] - rep[None, :, :2], axis=2)
             rows, cols = linear_sum_assignment(cost)
-            pole_xy = mjcf.pole_positions(self.world.config)
             for i, j in zip(rows, cols):
-                p = rep[j]
-                d = np.linalg.norm(pole_xy - p[:2], axis=1)
-                k = int(np.argmin(d))
-                xy = pole_xy[k] if d[k] < SEAT_RADIUS else p[:2]
+                xy = self._seat_xy(rep[j][:2], shape)
                 yaw_base = pegs[j].yaw if math.isfinite(pegs[j].yaw) else 0.0
                 yaw = yaw_base + math.atan2(self.world.T_world_base[1, 0], self.world.T_world_base[0, 0])
                 poses[i] = make_transform(rotation_about_z(yaw), np.array([xy[0], xy[1], PEG_HEIGHT / 2 + 1e-4]))

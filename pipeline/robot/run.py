@@ -4,7 +4,8 @@ Per trial: reset the world (seed + trial), calibrate in the world (board plane, 
 the tracker confirm the objects, then transfer the six pegs from the group they start on to
 the other group, each with the mid-air hand-over: S1-S3 with tool 0, S4-S5 hand it to tool 1,
 S6-S7 with tool 1. The script picks every target from the vision's own estimates at the start
-of each transfer (a ring at rest on the source side nearest tool 0; the free pole on the other
+of each transfer (a ring at rest on the source side nearest tool 0, one whose transfer failed
+left for last; the free pole on the other
 side nearest tool 1, not used before; the sides split once at the start), never from the truth,
 which is read only to score: a transfer succeeds when the ring sits on the commanded pole (the
 pole's axis inside the ring's inner polygon, no more than 3 mm above the board) and is at rest
@@ -220,6 +221,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     records: list[TransferRecord] = []
     seq = 0
     used_targets: list[np.ndarray] = []
+    failed_at: list[np.ndarray] = []    # where the rings of failed transfers lay when picked
     wall0 = time.perf_counter()
     for k in range(transfers):
         t0 = world.time
@@ -243,7 +245,11 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
             rec.time_s = world.time - t0
             records.append(rec)
             continue
-        peg = min(src_pegs, key=lambda s: float(np.linalg.norm(s.position[:2] - tip0[:2])))
+        # a ring whose transfer failed is left for last (as the loop's simulated surgeon does,
+        # pipeline/operator/human.py): one ring the robot cannot take (seed 38672: a triangle
+        # read as a hexagon in every view) cost every remaining transfer of its trial
+        peg = min(src_pegs, key=lambda s: (_failures_near(s.position, failed_at),
+                                           float(np.linalg.norm(s.position[:2] - tip0[:2]))))
         pole_target = min(dst, key=lambda p: float(np.linalg.norm(p.position[:2] - tip1[:2]))).position.copy()
         plan = [(m.SurgemeLabel.APPROACH_PEG, 0, peg.position), (m.SurgemeLabel.ALIGN_GRASP, 0, peg.position),
                 (m.SurgemeLabel.LIFT, 0, peg.position), (m.SurgemeLabel.BRING_TOGETHER, 0, peg.position),
@@ -275,6 +281,8 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         if not failed and not seated:
             rec.failure = "misplaced"
         used_targets.append(pole_target)
+        if not rec.success:
+            failed_at.append(peg.position.copy())
         records.append(rec)
     info["wall_s"] = time.perf_counter() - wall0
     info["world_s"] = world.time
@@ -284,14 +292,24 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     return records, info
 
 
+def _failures_near(p: np.ndarray, failed_at: list[np.ndarray], radius_m: float = 0.015) -> int:
+    """How many failed transfers picked a ring within ``radius_m`` (x-y) of ``p``."""
+    return sum(float(np.linalg.norm(np.asarray(p)[:2] - q[:2])) < radius_m for q in failed_at)
+
+
 def _reset_tools(world, rt, ex) -> None:
-    """After a transfer (or a failure): open both jaws and forget what is held and planned."""
+    """After a transfer (or a failure): open both jaws and forget what is held and planned.
+    Waits until both tools report arrived (jaws open; at most 1 s), no longer than that: after a
+    successful transfer both jaws are open already (a fixed 0.3 s wait was the script's, not
+    the robot's, time)."""
     for t in (0, 1):
         world.command(t, jaw=math.radians(25))
     ex.hold.clear()
     ex.plan.clear()
     ex.together = False
-    rt.advance(0.3)
+    end = world.time + 1.0
+    while world.time < end and not all(world.tool_reading(t)[3] for t in (0, 1)):
+        rt.advance(rt.tick_s)
 
 
 def _quantiles(values: list[float]) -> dict | None:
