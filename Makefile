@@ -34,6 +34,7 @@ bench: setup
 	$(PY) benchmarks/bench_pose.py --json bench/pose.json
 	$(PY) benchmarks/bench_masks.py --json bench/masks.json
 	$(PY) benchmarks/bench_robot_vision.py --json bench/robot_vision.json
+	$(PY) benchmarks/bench_tool_pivot.py --json bench/tool_pivot.json
 	$(ASAP) link bench --fuzz 100000 --json bench/link.json
 
 # 40 short loop trials on local workers and through a local Ray instance: identical records? (~15 min)

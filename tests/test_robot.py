@@ -451,3 +451,23 @@ def test_the_idle_partner_steps_across_its_shaft_away_from_the_pole():
     ex.hold[0] = object()                           # a partner holding a ring stays where it is
     ex._clear_partner(1, pole)
     np.testing.assert_allclose(ex.arm.tips[0], [0.20, -0.04, 0.11], atol=1e-9)
+
+
+def test_a_lifted_rings_track_is_moved_where_its_image_went():
+    # the executor tells the vision where it took a ring (VisionService.moved): the track's box
+    # is shifted by the projected displacement and scaled by the depth ratio
+    from calibration.camera import PinholeCamera
+    from pipeline.robot.vision_service import Observation
+
+    ex, vision = _executor()
+    cam = PinholeCamera(fx=600.0, fy=600.0, cx=320.0, cy=240.0, width=640, height=480)
+    vision.last = Observation(frame_time=9.8, poses=[], compute_s=0.0, detections=0, tracks=np.zeros((0, 8)), camera=cam)
+    for _ in range(3):
+        vision.tracker.update(np.array([[300.0, 220.0, 340.0, 260.0, 0.9, 0.0]]))
+    tid = int(vision.tracker.update(np.array([[300.0, 220.0, 340.0, 260.0, 0.9, 0.0]])).ids[0])
+    box = vision.track_box(tid)
+    assert vision.moved(tid, box, np.array([0.0, 0.0, 0.4]), np.array([0.03, 0.0, 0.34]))   # base = camera here
+    x1, y1, x2, y2 = vision.track_box(tid)
+    assert ((x1 + x2) / 2, (y1 + y2) / 2) == pytest.approx((320 + 600 * 0.03 / 0.34, 240.0), abs=0.5)
+    assert (x2 - x1) == pytest.approx(40 * 0.4 / 0.34, abs=0.5)
+    assert not vision.moved(None, box, np.zeros(3), np.ones(3)) and not vision.moved(tid, None, np.zeros(3), np.ones(3))

@@ -266,3 +266,26 @@ def test_import_has_no_side_effects():
             "assert 'matplotlib' not in sys.modules and 'trackeval' not in sys.modules; "
             "assert numpy.random.get_state()[1][:3].tolist() == s0")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("kalman", ["vectorised", "filterpy"])
+def test_a_track_moved_by_a_known_amount_keeps_its_id_at_once(kalman):
+    # the robot lifts a ring: its image jumps 60 px. Told where it went, the track matches the
+    # next detection (same id, reported that frame); untold, a new track starts, reported only
+    # once it is confirmed (min_hits), and the old one coasts
+    def confirmed(tracker):
+        for _ in range(3):
+            out = tracker.update(frame(box(100, 100)))
+        return int(out.ids[0])
+
+    told = Sort(max_age=3, min_hits=2, presence=False, kalman=kalman)
+    tid = confirmed(told)
+    np.testing.assert_allclose(told.track_box(tid), box(100, 100)[:4], atol=0.5)
+    assert told.move_track(tid, np.array(box(100, 40, 44, 66)[:4]))
+    out = told.update(frame(box(101, 41, 44, 66)))
+    assert out.ids.tolist() == [tid] and not out.coasting[0]
+    untold = Sort(max_age=3, min_hits=2, presence=False, kalman=kalman)
+    tid = confirmed(untold)
+    out = untold.update(frame(box(101, 41, 44, 66)))
+    assert out.ids.tolist() == [] or tid not in out.ids[~out.coasting].tolist()
+    assert not untold.move_track(99, np.array([0.0, 0.0, 1.0, 1.0])) and untold.track_box(99) is None

@@ -135,6 +135,12 @@ class VectorisedBoxFilters:
         self.x = self.x[mask]
         self.P = self.P[mask]
 
+    def place(self, row: int, z: np.ndarray) -> None:
+        """Put filter ``row`` at measurement-space state ``z`` (4,) ``[u, v, s, r]``, at rest
+        (zero velocities; the covariance is kept): an object moved by a known amount."""
+        self.x[row, :DIM_Z] = z
+        self.x[row, DIM_Z:] = 0.0
+
     def predict(self) -> None:
         """Advance every filter by one frame."""
         if len(self.x) == 0:
@@ -209,6 +215,11 @@ class FilterpyBoxFilters:
 
     def keep(self, mask: np.ndarray) -> None:
         self.filters = [kf for kf, k in zip(self.filters, mask) if k]
+
+    def place(self, row: int, z: np.ndarray) -> None:
+        kf = self.filters[int(row)]
+        kf.x[:DIM_Z, 0] = z
+        kf.x[DIM_Z:, 0] = 0.0
 
     def predict(self) -> None:
         for kf in self.filters:

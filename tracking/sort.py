@@ -248,6 +248,23 @@ class Sort:
         """Detection rows skipped as invalid (``on_invalid="drop"``) since the last reset."""
         return self._dropped_rows
 
+    def track_box(self, track_id: int) -> np.ndarray | None:
+        """float (4,) xyxy box of the confirmed track ``track_id`` as its filter holds it now
+        (the last frame's estimate), or None if there is no such live track."""
+        rows = np.flatnonzero(self._ids == track_id)
+        return z_to_xyxy(self._filters.x[rows[:1]])[0] if track_id > 0 and len(rows) else None
+
+    def move_track(self, track_id: int, box: np.ndarray) -> bool:
+        """Put the confirmed track ``track_id`` at ``box`` (xyxy px), at rest: its object was
+        moved by a known amount (a robot lifted it), so that the next frame's detection of it
+        matches the track instead of starting a new one, which would be reported only
+        ``min_hits`` frames later. False (nothing changed) if there is no such live track."""
+        rows = np.flatnonzero(self._ids == track_id)
+        if track_id <= 0 or not len(rows):
+            return False
+        self._filters.place(int(rows[0]), xyxy_to_z(np.asarray(box, float)[None])[0])
+        return True
+
     def update(self, dets: np.ndarray) -> TrackResult:
         """Process one frame.
 

@@ -430,7 +430,7 @@ class PoseEstimator:
         view /= max(np.linalg.norm(view), 1e-12)
         line = mean + view * (2 * tc.shaft_radius / math.pi)
         s = (pts - line) @ axis
-        s_min = float(np.percentile(s, 1))
+        s_min = float(np.percentile(s, 1)) - tc.tip_offset
         tip = line + s_min * axis
         pivot = tip + tc.jaw_length * axis
         perp = pts - line - np.outer(s, axis)

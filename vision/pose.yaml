@@ -29,6 +29,7 @@ fit:
   occluder_margin: 0.003   # (float) a pixel whose depth is this much nearer than the top plane occludes it (m)
 tool:
   jaw_length: 0.013        # (float) jaw pivot to jaw tip along the shaft (m)
+  tip_offset: 0.0012       # (float) the jaw tip beyond the depth cloud's 1st percentile along the shaft (m; benchmarks/bench_tool_pivot.py)
   shaft_radius: 0.0035     # (float) shaft radius, to move the surface points' line onto the axis (m)
   min_points: 30           # (int) fewer valid depth points: invalid tool pose
   submerged_below: 0.012   # (float) a lowest visible point under this world height may be the liquid line (m)

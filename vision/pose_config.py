@@ -69,6 +69,13 @@ class FitConfig:
 @dataclass(frozen=True)
 class ToolConfig:
     jaw_length: float = 0.013
+    # the jaw tip lies this far beyond the depth cloud's extent along the shaft (the cloud's 1st
+    # percentile): the thin jaws' last millimetres give little depth and the mask's edge cuts
+    # them. Measured as the median error along the shaft of the pivots the robot's hand-eye
+    # calibration observed, 116 stations of dev seeds 9520-9527 (+1.24 mm, the pivot read too far
+    # up the shaft; python benchmarks/bench_tool_pivot.py): it went into T_base_cam as a
+    # constant offset, ~1.4 mm low and ~0.8 mm aside for everything the robot saw
+    tip_offset: float = 0.0012
     shaft_radius: float = 0.0035
     min_points: int = 30
     submerged_below: float = 0.012

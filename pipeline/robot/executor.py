@@ -16,7 +16,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   is named early, from where the operator's reach was heading), approach that one first; then
   the ring's latest pose (a refreshed pose not at rest, or off the planned one by more than
   10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
-- S3 LIFT: lift to the safe height; confirm with vision that the peg rose with the jaws; if
+- S3 LIFT: lift to the safe height (the ring's track told where it went: ``VisionService.moved``);
+  confirm with vision that the peg rose with the jaws; if
   not, open and grasp again from a fresh view (up to ``max_regrasps``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
@@ -323,7 +324,8 @@ class Executor:
         self._tell("grasp", tool=tool, centre=peg.position.copy(), R=peg.pose.rotation.copy(),
                    shape=peg.pose.shape or "hex")
         self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
-                               R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool), seen=None)
+                               R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool), seen=None,
+                               box=self.vision.track_box(peg.key))
         return True
 
     def _align_grasp(self, s: m.Surgeme, started: float) -> Outcome:
@@ -393,6 +395,8 @@ class Executor:
             aside = self._handover_point() - (self._tip(tool) + plan["offset"])
             aside -= self.up * np.dot(aside, self.up)
             self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
+            # where the ring is now, if it rose with the jaws: its track follows (VisionService.moved)
+            self.vision.moved(plan["track"], plan.get("box"), plan["where"], self._tip(tool) + plan["offset"])
             self._tell("lift", tool=tool, attempt=attempt)
             if self._take_hold(tool):
                 self.plan.pop(tool, None)

@@ -457,6 +457,32 @@ class VisionService:
                 if int(c) == cls and det >= 0 and x1 - margin_px <= u <= x2 + margin_px
                 and y1 - margin_px <= v <= y2 + margin_px}
 
+    def track_box(self, track_id: int | None) -> np.ndarray | None:
+        """float (4,) xyxy image box of track ``track_id`` as the tracker holds it now, or None."""
+        return None if track_id is None else self.tracker.track_box(int(track_id))
+
+    def moved(self, track_id: int | None, box: np.ndarray | None, from_base: np.ndarray, to_base: np.ndarray) -> bool:
+        """The robot moved the object of track ``track_id``, whose image box was ``box`` (xyxy
+        px, :meth:`track_box` before the move), from ``from_base`` to ``to_base`` (base frame,
+        m): put its track where the move puts its image (``box`` shifted by the projected
+        displacement and scaled by the depth ratio), so that the next frame's detection of it
+        continues the track. Without it a lifted ring (6 cm up: its image moves tens of pixels)
+        started a new track, reported only at its second hit: the lift's hold check waited for a
+        second view (S3 1.74 s of views per lift, seed 38690). False when it cannot (no track,
+        no frame seen, a point behind the camera)."""
+        obs = self.last
+        if track_id is None or box is None or obs is None or obs.camera is None or self.T_base_cam is None:
+            return False
+        T = invert(self.T_base_cam)
+        a, b = ((T @ np.array([*np.asarray(q, float), 1.0]))[:3] for q in (from_base, to_base))
+        if a[2] <= 0 or b[2] <= 0:
+            return False
+        (ua, va), (ub, vb) = obs.camera.project(np.stack([a, b]))
+        x1, y1, x2, y2 = np.asarray(box, float)
+        cx, cy = (x1 + x2) / 2 + (ub - ua), (y1 + y2) / 2 + (vb - va)
+        hw, hh = (x2 - x1) / 2 * a[2] / b[2], (y2 - y1) / 2 * a[2] / b[2]
+        return self.tracker.move_track(int(track_id), np.array([cx - hw, cy - hh, cx + hw, cy + hh]))
+
     def disturb(self, p_base: np.ndarray, t: float, *, radius_m: float | None = None) -> None:
         """A tool acted at ``p_base`` (base frame) at world time ``t`` (a grasp, a release, a
         drop): peg poses within ``radius_m`` (x-y) taken before ``t`` no longer say where a ring is."""

@@ -1,0 +1,101 @@
+"""How far off the robot's hand-eye calibration sees the tool's jaw pivot, in the tool's frame.
+
+For each seed: reset the robot's world, run the in-world calibration (``calibrate_for_trial``:
+board plane, tool 0 at the stations, ``VisionService.observe_tool``) and compare every
+observed pivot with the world's true pivot (camera frame, then the tool's axes: x, y across
+the shaft, z up it), in mm. A constant error there goes into T_base_cam whole and shifts
+everything the robot sees (``vision/pose_config.ToolConfig.tip_offset`` was set from this
+benchmark on dev seeds 9520-9527). Also reports the calibration's own residual and where the
+calibrated base frame puts the true rings (the error the robot and the operator's replica then
+carry, along the board's normal and across it). Writes JSON (default bench/tool_pivot.json).
+
+    python benchmarks/bench_tool_pivot.py [--seeds 9530-9537] [--turbulence 1.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _seeds(text: str) -> list[int]:
+    lo, _, hi = text.partition("-")
+    return list(range(int(lo), int(hi or lo) + 1))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="9530-9537", help="world seeds, A-B (inclusive) or one")
+    ap.add_argument("--turbulence", type=float, default=1.0)
+    ap.add_argument("--json", type=Path, default=Path("bench/tool_pivot.json"))
+    args = ap.parse_args(argv)
+    from vision.torch_env import import_torch
+
+    import_torch()
+    from pipeline.robot import vision_service as vs
+    from pipeline.robot.run import calibrate_for_trial
+    from synthetic.peg_world import PegWorld
+    from vision.detector import Detector
+    from vision.segmenter import Segmenter
+
+    world = PegWorld()
+    vision = vs.VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    stations: list[np.ndarray] = []
+    observe = vision.observe_tool
+
+    def observed(frame):
+        p = observe(frame)
+        if p is not None:      # the true pivot of tool 0 (the calibrated one), camera frame and tool axes
+            pw, R = world._tool_pose_world(world._tools[0])
+            T = np.linalg.inv(world._state.T_world_cam)
+            stations.append((T[:3, :3] @ R).T @ (p - (T[:3, :3] @ pw + T[:3, 3])) * 1000.0)
+        return p
+
+    vision.observe_tool = observed
+    trials = []
+    try:
+        for seed in _seeds(args.seeds):
+            world.reset(seed, turbulence=args.turbulence)
+            vision.reset()
+            first = len(stations)
+            calib = calibrate_for_trial(world, vision)
+            e = np.array(stations[first:]).reshape(-1, 3)
+            truth = np.array([t.T_world_peg[:3, 3] for t in world.truth()])
+            robot = np.array([world.world_to_base(p - world.bias_world) for p in truth])   # where commands go
+            T_cam_world = np.linalg.inv(world._state.T_world_cam)
+            cam = truth @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+            seen = cam @ vision.T_base_cam[:3, :3].T + vision.T_base_cam[:3, 3]
+            up = (vision.T_base_cam @ vision.T_cam_board)[:3, 2]
+            d = (seen - robot) * 1000.0
+            along = d @ up
+            trials.append({"seed": seed, "stations": len(e), "calibration_rms_mm": round(calib["residual_rms_mm"], 3),
+                           "pivot_error_median_mm": np.round(np.median(e, axis=0), 3).tolist() if len(e) else None,
+                           "rings_via_hand_eye_mm": {"normal_median": round(float(np.median(along)), 3),
+                                                     "across_median": round(float(np.median(np.linalg.norm(
+                                                         d - np.outer(along, up), axis=1))), 3)}})
+            t = trials[-1]
+            print(f"seed {seed}: {len(e)} stations, RMS {t['calibration_rms_mm']:.2f} mm; pivot error (x, y, up the "
+                  f"shaft) median {t['pivot_error_median_mm']} mm; rings through T_base_cam: "
+                  f"{t['rings_via_hand_eye_mm']['normal_median']:+.2f} mm along the board's normal, "
+                  f"{t['rings_via_hand_eye_mm']['across_median']:.2f} mm across")
+    finally:
+        world.close()
+    every = np.array(stations).reshape(-1, 3)
+    out = {"benchmark": "tool_pivot", "seeds": args.seeds, "turbulence": args.turbulence, "stations": len(every),
+           "pivot_error_median_mm": np.round(np.median(every, axis=0), 3).tolist(),
+           "rings_normal_median_mm": round(float(np.median([t["rings_via_hand_eye_mm"]["normal_median"] for t in trials])), 3),
+           "rings_across_median_mm": round(float(np.median([t["rings_via_hand_eye_mm"]["across_median"] for t in trials])), 3),
+           "trials": trials}
+    print(f"all {len(every)} stations: pivot error median (x, y, up the shaft) {out['pivot_error_median_mm']} mm; "
+          f"rings through T_base_cam, median over trials: {out['rings_normal_median_mm']:+.2f} mm along the normal, "
+          f"{out['rings_across_median_mm']:.2f} mm across")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
