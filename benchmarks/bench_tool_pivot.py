@@ -1,8 +1,8 @@
 """How far off the robot's hand-eye calibration sees the tool's jaw pivot, in the tool's frame.
 
 For each seed: reset the robot's world, run the in-world calibration (``calibrate_for_trial``:
-board plane, tool 0 at the stations, ``VisionService.observe_tool``) and compare every
-observed pivot with the world's true pivot (camera frame, then the tool's axes: x, y across
+board plane, tool 0 at the stations, ``VisionService.tool_sightings``) and compare the most
+confident sighting's pivot at every station with the world's true pivot (camera frame, then the tool's axes: x, y across
 the shaft, z up it), in mm. A constant error there goes into T_base_cam whole and shifts
 everything the robot sees (``vision/pose_config.ToolConfig.tip_offset`` was set from this
 benchmark on dev seeds 9520-9527). Also reports the calibration's own residual and where the
@@ -44,17 +44,17 @@ def main(argv=None) -> int:
     world = PegWorld()
     vision = vs.VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
     stations: list[np.ndarray] = []
-    observe = vision.observe_tool
+    sightings = vision.tool_sightings
 
     def observed(frame):
-        p = observe(frame)
-        if p is not None:      # the true pivot of tool 0 (the calibrated one), camera frame and tool axes
+        seen = sightings(frame)
+        if seen:      # the true pivot of tool 0 (the calibrated one), camera frame and tool axes
             pw, R = world._tool_pose_world(world._tools[0])
             T = np.linalg.inv(world._state.T_world_cam)
-            stations.append((T[:3, :3] @ R).T @ (p - (T[:3, :3] @ pw + T[:3, 3])) * 1000.0)
-        return p
+            stations.append((T[:3, :3] @ R).T @ (seen[0].pivot - (T[:3, :3] @ pw + T[:3, 3])) * 1000.0)
+        return seen
 
-    vision.observe_tool = observed
+    vision.tool_sightings = observed
     trials = []
     try:
         for seed in _seeds(args.seeds):

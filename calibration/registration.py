@@ -4,7 +4,9 @@ The eye-to-hand set-up of the robot side: the robot puts its jaw pivot at N know
 its base frame, the camera's vision measures the pivot at each; the rigid transform between the
 two point sets is T_base_cam. Unlike AX = XB (``handeye.py``) this needs no target orientation,
 only positions, which is what a detected tool tip gives. Outliers (a mis-detected tip) are
-dropped by iterative trimming.
+dropped by iterative trimming; where each station has several candidate sightings and many
+are wrong, :func:`register_candidates` first finds the ones that agree (open3d's RANSAC over
+every station-candidate pair).
 """
 
 from __future__ import annotations
@@ -69,3 +71,52 @@ def register_points(points_a: np.ndarray, points_b: np.ndarray, *, trim_sigma: f
             break
         used[worst] = False
     return Registration(T=T, rms_m=float(np.sqrt(np.mean(res[used] ** 2))), max_m=float(res[used].max()), used=used)
+
+
+def register_candidates(points_a: np.ndarray, candidates_b: list[list[np.ndarray]], *, inlier_m: float = 0.003,
+                        min_points: int = 4, seed: int = 0) -> tuple[Registration, list[int]]:
+    """:func:`register_points` when station ``i`` (``points_a[i]``, (3,), m) has several
+    candidate matches ``candidates_b[i]`` (each (3,), m; possibly none), of which at most one
+    is right: open3d's RANSAC over every (station, candidate) pair finds the rigid transform
+    most of them agree with (within ``inlier_m``), each station then takes its candidate
+    nearest that transform's prediction if it is an inlier, and :func:`register_points` fits
+    those. Returns (the registration, per station the index of the candidate used or -1).
+    ``seed`` fixes open3d's RANSAC sampling (deterministic results).
+
+    Raises:
+        RegistrationError: fewer than ``min_points`` stations agree, or the points are degenerate.
+    """
+    import open3d as o3d
+
+    a = np.asarray(points_a, float).reshape(-1, 3)
+    pairs = [(i, j) for i, cands in enumerate(candidates_b) for j in range(len(cands))]
+    if len({i for i, _ in pairs}) < min_points:
+        raise RegistrationError(f"need at least {min_points} stations with a candidate, got {len({i for i, _ in pairs})}")
+    flat = np.array([np.asarray(candidates_b[i][j], float) for i, j in pairs])
+    source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    source.points = o3d.utility.Vector3dVector(flat)
+    target.points = o3d.utility.Vector3dVector(a)
+    corr = o3d.utility.Vector2iVector(np.array([[k, i] for k, (i, _) in enumerate(pairs)], dtype=np.int32))
+    o3d.utility.random.seed(seed)
+    reg = o3d.pipelines.registration
+    result = reg.registration_ransac_based_on_correspondence(
+        source, target, corr, inlier_m, reg.TransformationEstimationPointToPoint(False), 3, [],
+        reg.RANSACConvergenceCriteria(100000, 0.9999))
+    T = np.asarray(result.transformation)
+    choice = []
+    for i, cands in enumerate(candidates_b):
+        if not cands:
+            choice.append(-1)
+            continue
+        res = [float(np.linalg.norm(a[i] - (T[:3, :3] @ np.asarray(c, float) + T[:3, 3]))) for c in cands]
+        j = int(np.argmin(res))
+        choice.append(j if res[j] <= inlier_m else -1)
+    used = [i for i, j in enumerate(choice) if j >= 0]
+    if len(used) < min_points:
+        raise RegistrationError(f"only {len(used)} stations agree on one transform within {1000 * inlier_m:.0f} mm "
+                                f"(need {min_points})")
+    fit = register_points(a[used], np.array([candidates_b[i][choice[i]] for i in used]), min_points=min_points)
+    for k, i in enumerate(used):
+        if not fit.used[k]:
+            choice[i] = -1
+    return fit, choice

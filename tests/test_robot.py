@@ -74,6 +74,33 @@ def test_registration_recovers_the_transform_and_trims_outliers():
         register_points(a[:3], b[:3])
 
 
+def test_registration_finds_the_candidates_that_agree_when_most_are_wrong():
+    # seed 38723: at most stations the most confident "tool" was something else, 50-190 mm off;
+    # the right sightings were second, or alone at a few stations
+    from calibration.registration import register_candidates
+
+    rng = np.random.default_rng(2)
+    T = make_transform(rotation_about_z(-0.7), np.array([0.1, 0.2, 0.35]))      # base <- camera
+    cam = rng.uniform(-0.05, 0.05, (18, 3)) + [0.0, 0.0, 0.4]
+    base = cam @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0003, (18, 3))
+    candidates = []
+    for i in range(18):
+        wrong = [cam[i] + rng.uniform(-0.2, 0.2, 3) for _ in range(int(rng.integers(1, 3)))]
+        candidates.append(wrong + [cam[i]] if i % 3 == 0 else wrong if i % 3 == 1 else [cam[i]] + wrong)
+    candidates[4] = []
+    reg, choice = register_candidates(base, candidates)
+    # where it puts the workspace (a 0.4 m lever arm: compare mapped points, not matrix entries)
+    mapped, truth = cam @ reg.T[:3, :3].T + reg.T[:3, 3], cam @ T[:3, :3].T + T[:3, 3]
+    assert np.linalg.norm(mapped - truth, axis=1).max() < 0.001 and reg.rms_m < 0.001
+    for i, j in enumerate(choice):
+        if j >= 0:
+            assert np.allclose(candidates[i][j], cam[i])          # only the right ones are used
+    assert sum(j >= 0 for j in choice) >= 10 and choice[4] == -1
+    assert register_candidates(base, candidates)[1] == choice   # deterministic
+    with pytest.raises(RegistrationError, match="at least 4 stations"):
+        register_candidates(base[:3], [[c] for c in cam[:3]])
+
+
 def _tilt_about_x(angle: float) -> np.ndarray:
     c, s_ = math.cos(angle), math.sin(angle)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])
@@ -471,3 +498,22 @@ def test_a_lifted_rings_track_is_moved_where_its_image_went():
     assert ((x1 + x2) / 2, (y1 + y2) / 2) == pytest.approx((320 + 600 * 0.03 / 0.34, 240.0), abs=0.5)
     assert (x2 - x1) == pytest.approx(40 * 0.4 / 0.34, abs=0.5)
     assert not vision.moved(None, box, np.zeros(3), np.ones(3)) and not vision.moved(tid, None, np.zeros(3), np.ones(3))
+
+
+def test_a_tool_sighting_that_stays_put_while_the_tool_moves_is_not_the_tool():
+    # seed 38723: two false "tool tip" detections at fixed pixels, more confident than the tool
+    # at half the hand-eye stations (62 mm RMS, the trial refused)
+    from pipeline.robot.calibrate import static_sightings, station_grid
+
+    believed = station_grid(np.array([0.2, 0.0, 0.05]))
+    tool_px = [np.array([320.0, 240.0]) + 800.0 * (p[:2] - [0.2, 0.0]) for p in believed]   # ~40 px per 5 cm
+    ghost = np.array([165.0, 228.0])
+    centres = [[ghost + 1.5 * (k % 2), t] if k % 3 else [t] for k, t in enumerate(tool_px)]
+    static = static_sightings(believed, centres)
+    for k, (cs, st) in enumerate(zip(centres, static)):
+        assert st[-1] is False                         # the tool itself moves with the stations
+        if len(cs) == 2:
+            assert st[0] is True                       # the ghost stays put
+    # a sighting seen at fewer than `repeats` far stations is kept
+    few = [[ghost, t] if k < 2 else [t] for k, t in enumerate(tool_px)]
+    assert not any(st[0] for st in static_sightings(believed, few)[:2])

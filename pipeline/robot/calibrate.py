@@ -2,8 +2,10 @@
 stations. Never from the world's ground truth (that is read only to report the error).
 
 The robot moves tool 0's jaw pivot through a grid of stations around its start position (base
-frame, from its own kinematics), the vision measures the pivot in the camera frame at each,
-and a trimmed rigid registration gives T_base_cam. The arm's constant actuation bias is
+frame, from its own kinematics), the vision measures the pivot in the camera frame at each
+(every tool sighting that does not stay put while the tool moves), and a rigid registration of
+the stations and sightings that agree (RANSAC, then trimmed least squares) gives T_base_cam.
+The arm's constant actuation bias is
 absorbed into it: calibrating the arm as it really moves is what takes a cable-driven arm from
 millimetres of error to sub-millimetre (LOOP-ANCHORS: 2.96 -> 0.65 mm).
 """
@@ -15,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibration.registration import RegistrationError, register_points
+from calibration.registration import RegistrationError, register_candidates
 
 MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a usable calibration
 
@@ -94,24 +96,43 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
 
 
 def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float):
-    """One sweep of ``stations``: the registration of the believed pivots to the seen ones."""
-    a, b = [], []
+    """One sweep of ``stations``: the registration of the believed pivots to the seen ones
+    (at each station the most confident tool sighting that is not :func:`static_sightings`)."""
+    believed, sightings = [], []
     for p in stations:
         world.command(tool, tip=p, jaw=np.radians(10))
         _wait(world, tool)
         world.step(settle_s)
-        seen = vision.observe_tool(world.render())
-        if seen is not None:
-            a.append(world.tool_reading(tool)[0])
-            b.append(seen)
+        believed.append(world.tool_reading(tool)[0])
+        sightings.append(vision.tool_sightings(world.render()))
+    static = static_sightings(believed, [[s.centre_px for s in seen] for seen in sightings])
+    candidates = [[s.pivot for s, st in zip(seen, still) if not st] for seen, still in zip(sightings, static)]
     try:
-        reg = register_points(np.array(a), np.array(b))
+        reg, _ = register_candidates(np.array(believed), candidates)
     except RegistrationError as exc:
-        raise CalibrationError(f"hand-eye: {exc} ({len(a)} of {len(stations)} stations saw the tool)") from exc
+        raise CalibrationError(f"hand-eye: {exc} ({sum(map(bool, candidates))} of {len(stations)} stations saw "
+                               "the tool)") from exc
     if reg.rms_m > MAX_RESIDUAL_M:
         raise CalibrationError(f"hand-eye residual {1000 * reg.rms_m:.1f} mm RMS over {int(reg.used.sum())} stations "
                                f"(bound {1000 * MAX_RESIDUAL_M:.0f} mm): the tool tip was mis-detected")
     return reg
+
+
+def static_sightings(believed: list[np.ndarray], centres: list[list[np.ndarray]], *, px: float = 5.0,
+                     apart_m: float = 0.03, repeats: int = 3) -> list[list[bool]]:
+    """Which tool sightings cannot be the tool the robot moves: per station (``believed``
+    pivot, base frame, m) and sighting (its image box ``centres``, px), True when a sighting
+    within ``px`` of it comes at ``repeats`` or more other stations ``apart_m`` or more away
+    from this one. The calibrated tool's image moves ~40 px per 3 cm there; something that
+    only looks like a jaw tip stays put (seed 38723: two such detections at fixed pixels, more
+    confident than the tool at half the stations: 62 mm RMS, the trial refused)."""
+    believed = [np.asarray(p, float) for p in believed]
+    out = []
+    for i, mine in enumerate(centres):
+        far = [j for j in range(len(centres)) if j != i and np.linalg.norm(believed[j] - believed[i]) >= apart_m]
+        out.append([sum(any(np.linalg.norm(np.asarray(o) - np.asarray(c)) <= px for o in centres[j]) for j in far) >= repeats
+                    for c in mine])
+    return out
 
 
 def _wait(world, tool: int, timeout_s: float = 10.0) -> None:

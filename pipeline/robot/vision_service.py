@@ -120,6 +120,15 @@ class Observation:
     camera: object = None      # the frame's PinholeCamera
 
 
+@dataclass
+class ToolSighting:
+    """One tool detection with a valid pose (:meth:`VisionService.tool_sightings`)."""
+
+    pivot: np.ndarray          # (3,) jaw pivot, camera frame, m
+    centre_px: np.ndarray      # (2,) its detection box's centre, px
+    score: float               # the detector's score
+
+
 def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None:
     """Camera-frame (3,) point on an object's top face: the median of the nearest 5 % of its
     depth readings (the top faces the camera; a mask's edges and a hex ring's hole read the
@@ -369,7 +378,14 @@ class VisionService:
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
         """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` that is inside the
-        working volume (no tracking: for calibration, with the other tool parked), or None.
+        working volume (no tracking: for calibration, with the other tool parked), or None
+        (the first of :meth:`tool_sightings`)."""
+        seen = self.tool_sightings(frame)
+        return seen[0].pivot if seen else None
+
+    def tool_sightings(self, frame: RGBDFrame) -> list["ToolSighting"]:
+        """Every tool detection of ``frame`` with a valid pose inside the working volume, most
+        confident first: camera-frame (3,) jaw pivot, image box centre (px), detector score.
 
         A tool whose pivot is more than ``tool_max_height_m`` above the board is the parked
         one: lifted out of the way, it can still be in view (seed 31004: the parked tool, 15 cm
@@ -384,6 +400,7 @@ class VisionService:
             seg = self.segmenter.predict(frame.rgb) if len(tools) else None
             # each candidate its own best instance
             masks = [self._paired_masks(seg, tools.select([k]))[0] for k in range(len(tools))]
+        out = []
         for k in np.argsort(-tools.scores):
             mask = masks[k]
             if mask is None:
@@ -392,8 +409,10 @@ class VisionService:
                                            timestamp=frame.timestamp)
             if not pose.valid or pose.position[2] > self.config.tool_max_height_m:
                 continue
-            return self.T_cam_board[:3, :3] @ pose.position + self.T_cam_board[:3, 3]
-        return None
+            x1, y1, x2, y2 = tools.boxes[k]
+            out.append(ToolSighting(pivot=self.T_cam_board[:3, :3] @ pose.position + self.T_cam_board[:3, 3],
+                                    centre_px=np.array([(x1 + x2) / 2, (y1 + y2) / 2]), score=float(tools.scores[k])))
+        return out
 
     def process(self, frame: RGBDFrame) -> Observation:
         """Run the whole pipeline on ``frame``; :meth:`commit` publishes the result."""
