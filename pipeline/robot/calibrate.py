@@ -97,7 +97,8 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
 
 def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float):
     """One sweep of ``stations``: the registration of the believed pivots to the seen ones
-    (at each station the most confident tool sighting that is not :func:`static_sightings`)."""
+    (every tool sighting at each station that is not :func:`static_sightings`; the stations
+    and sightings that agree: ``register_candidates``)."""
     believed, sightings = [], []
     for p in stations:
         world.command(tool, tip=p, jaw=np.radians(10))
