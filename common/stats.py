@@ -32,3 +32,18 @@ def unpaired_t_test(a, b) -> dict:
         return {"t": math.nan, "p": math.nan, "n_a": int(len(a)), "n_b": int(len(b))}
     r = stats.ttest_ind(a, b, equal_var=False)
     return {"t": float(r.statistic), "p": float(r.pvalue), "n_a": int(len(a)), "n_b": int(len(b))}
+
+
+def mean_ci95(x, seed: int = 0, resamples: int = 10_000) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of the mean of ``x`` (scipy.stats.bootstrap, seeded:
+    the same sample always gives the same interval); (x, x) for one value, NaNs for none."""
+    from scipy import stats
+
+    x = np.asarray(x, float)
+    if len(x) == 0:
+        return math.nan, math.nan
+    if len(x) == 1 or np.all(x == x[0]):
+        return float(x[0]), float(x[0])
+    r = stats.bootstrap((x,), np.mean, n_resamples=resamples, confidence_level=0.95, method="percentile",
+                        rng=np.random.default_rng(seed))
+    return float(r.confidence_interval.low), float(r.confidence_interval.high)

@@ -7,6 +7,9 @@ Figures 11-12 and Table V), ASAP vs teleoperation t-tests, traffic against the R
 bytes_per_s {up, down}, traffic_ratio`` (+ Table V columns and recovery counts for ASAP).
 ``traffic_ratio`` is the mode's total bytes/s over the compressed RGB-D stream a remote
 operator would need at 30 frames/s (JPEG-90 RGB + PNG depth, measured on the trials' frames).
+``delay_cost`` pairs each delay's trials with the same seeds' trials at the smallest delay swept
+(the same board and subject): what the delay added to the completion time, with a bootstrap
+interval, and how many pairs kept within the issue's budget of delay + 2 s.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_write_text
-from common.stats import unpaired_t_test, wilson_interval
+from common.stats import mean_ci95, unpaired_t_test, wilson_interval
 
 STREAM_FPS = 30.0
 
@@ -76,7 +79,35 @@ def summarise(results: list[dict]) -> dict:
             ma, mt = (np.mean(a) if a else math.nan), (np.mean(t) if t else math.nan)
             tests.append({"delay_s": delay, "asap_mean_s": _none(ma), "teleop_mean_s": _none(mt),
                           "asap_faster_by": _none(1 - ma / mt) if a and t else None, **test})
-    return {"results": entries, "t_tests": tests, "rgbd_stream_bytes_per_s": stream_bps, "stream_fps": STREAM_FPS}
+    return {"results": entries, "t_tests": tests, "delay_cost": delay_cost(cells),
+            "rgbd_stream_bytes_per_s": stream_bps, "stream_fps": STREAM_FPS}
+
+
+DELAY_BUDGET_S = 2.0    # the issue's goal: a delay d costs at most d + 2 s of completion time
+
+
+def delay_cost(cells: dict) -> list[dict]:
+    """Per mode and delay above the smallest one swept (the reference): the completion time
+    minus the reference's, paired by seed (both trials successful). ``mean_s`` with its 95 %
+    bootstrap interval ``ci95``, ``median_s``, ``pairs``, ``within_budget``: pairs whose cost is
+    at most the reference-to-delay difference + 2 s. Seeds missing from either cell, or failed
+    in either, are left out (``unpaired``)."""
+    out = []
+    for mode in sorted({mo for mo, _ in cells}):
+        delays = sorted(d for mo, d in cells if mo == mode)
+        if len(delays) < 2:
+            continue
+        ref = {r["seed"]: r["completion_time_s"] for r in cells[(mode, delays[0])] if r["success"]}
+        for d in delays[1:]:
+            rs = cells[(mode, d)]
+            diffs = [r["completion_time_s"] - ref[r["seed"]] for r in rs if r["success"] and r["seed"] in ref]
+            lo, hi = mean_ci95(diffs)
+            budget = d - delays[0] + DELAY_BUDGET_S
+            out.append({"mode": mode, "delay_s": d, "reference_delay_s": delays[0], "pairs": len(diffs),
+                        "unpaired": len(rs) - len(diffs), "mean_s": _none(np.mean(diffs)) if diffs else None,
+                        "median_s": _none(np.median(diffs)) if diffs else None, "ci95": [_none(lo), _none(hi)],
+                        "budget_s": budget, "within_budget": int(sum(x <= budget for x in diffs))})
+    return out
 
 
 def _count(xs) -> dict:
@@ -150,14 +181,16 @@ def report(summary: dict, meta: dict) -> str:
              f"- RGB-D stream (JPEG-90 + PNG depth at {summary['stream_fps']:.0f} frames/s): "
              f"{(summary['rgbd_stream_bytes_per_s'] or 0) / 1e6:.2f} MB/s", "",
              "| mode | delay s | trials | success (95 % CI) | completion s (mean +- sd, n) | up B/s | down B/s | "
-             "traffic vs RGB-D | failures |", "|---|---|---|---|---|---|---|---|---|"]
+             "traffic vs RGB-D | world s / wall s | failures |", "|---|---|---|---|---|---|---|---|---|---|"]
     for e in summary["results"]:
         c = e["completion_time_s"]
         ct = f"{c['mean']:.1f} +- {c['sd']:.1f} ({c['n']})" if c["n"] else "-"
         ratio = f"{100 * e['traffic_ratio']:.3f} %" if e["traffic_ratio"] is not None else "-"
+        # each trial's own pace, with the sweep's other workers sharing the machine
+        rt = f"{e['world_s'] / e['wall_s']:.2f}x" if e.get("wall_s") else "-"
         lines.append(f"| {e['mode']} | {e['delay_s']:g} | {e['trials']} | {e['success_rate']:.2f} "
                      f"({e['success_ci95'][0]:.2f}-{e['success_ci95'][1]:.2f}) | {ct} | {e['bytes_per_s']['up']:.0f} | "
-                     f"{e['bytes_per_s']['down']:.0f} | {ratio} | {e['failures'] or ''} |")
+                     f"{e['bytes_per_s']['down']:.0f} | {ratio} | {rt} | {e['failures'] or ''} |")
     asap = [e for e in summary["results"] if e["mode"] == "asap"]
     if asap:
         lines += ["", "ASAP per delay (the paper's Table V columns, mean s per executed surgeme; recoveries):", "",
@@ -183,6 +216,17 @@ def report(summary: dict, meta: dict) -> str:
             g = lambda x, fmt: "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)  # noqa: E731
             lines.append(f"| {t['delay_s']:g} | {g(t['asap_mean_s'], '{:.1f}')} | {g(t['teleop_mean_s'], '{:.1f}')} | "
                          f"{g(t['asap_faster_by'], '{:.0%}')} | {g(t['t'], '{:.2f}')} | {g(t['p'], '{:.3g}')} |")
+    if summary.get("delay_cost"):
+        lines += ["", "What the delay costs, paired by seed with the smallest delay swept (both trials successful; "
+                  f"budget: the extra delay + {DELAY_BUDGET_S:g} s):", "",
+                  "| mode | delay s | vs delay s | pairs | mean s (95 % bootstrap) | median s | within budget |",
+                  "|---|---|---|---|---|---|---|"]
+        for c in summary["delay_cost"]:
+            g = lambda x: "-" if x is None else f"{x:+.1f}"  # noqa: E731
+            ci = "" if c["ci95"][0] is None else f" ({c['ci95'][0]:+.1f} to {c['ci95'][1]:+.1f})"
+            lines.append(f"| {c['mode']} | {c['delay_s']:g} | {c['reference_delay_s']:g} | {c['pairs']} | "
+                         f"{g(c['mean_s'])}{ci} | {g(c['median_s'])} | {c['within_budget']} of {c['pairs']} "
+                         f"(<= {c['budget_s']:g} s) |")
     lines += ["", "Figures: `fig11_success.png`, `fig12_time.png`. Per-trial records: `trials.jsonl`."]
     return "\n".join(lines) + "\n"
 

@@ -542,6 +542,25 @@ def test_summary_schema_and_report(tmp_path):
     assert "| asap | 0 | 2 |" in (tmp_path / "report.md").read_text()
 
 
+def test_delay_cost_pairs_trials_by_seed_and_counts_those_within_the_budget(tmp_path):
+    from evaluation.loop_metrics import report, summarise
+
+    zero = {10: 90.0, 11: 95.0, 12: 100.0, 13: 93.0}
+    five = {10: 96.0, 11: 99.0, 12: 109.0}                  # +6, +4, +9 (over 5 + 2); 13 failed at 5 s
+    results = ([_trial_record("asap", 0.0, True, t, seed=k) for k, t in zero.items()]
+               + [_trial_record("asap", 5.0, True, t, seed=k) for k, t in five.items()]
+               + [_trial_record("asap", 5.0, False, None, seed=13), _trial_record("asap", 5.0, True, 80.0, seed=99)])
+    (cost,) = summarise(results)["delay_cost"]
+    assert (cost["mode"], cost["delay_s"], cost["reference_delay_s"]) == ("asap", 5.0, 0.0)
+    assert cost["pairs"] == 3 and cost["unpaired"] == 2           # seed 13 failed, seed 99 has no 0 s trial
+    assert cost["mean_s"] == pytest.approx(19 / 3) and cost["median_s"] == pytest.approx(6.0)
+    assert cost["ci95"][0] <= cost["mean_s"] <= cost["ci95"][1] and 4.0 <= cost["ci95"][0] < cost["ci95"][1] <= 9.0
+    assert cost["budget_s"] == 7.0 and cost["within_budget"] == 2
+    assert summarise(results)["delay_cost"] == [cost]             # seeded: the same interval every time
+    text = report(summarise(results), {"command": "asap eval loop"})
+    assert "| asap | 5 | 0 | 3 | +6.3 (" in text and "2 of 3 (<= 7 s)" in text
+
+
 def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_together(tmp_path, capsys):
     import json
 
