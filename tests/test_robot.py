@@ -452,7 +452,42 @@ def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():
         clock.now = t
         vision.commit(types.SimpleNamespace(poses=[view(t, x, n)]))
     fused = vision.store.get(2).pose
-    assert abs(fused.position[0] - 0.2001) < 2e-4 and fused.timestamp == 5.0
+    assert abs(fused.position[0] - 0.2001) < 2e-4 and fused.timestamp == 2.0      # the weak views not published
+
+
+def test_a_fused_resting_pose_stands_against_weaker_views_until_a_tool_acts_there():
+    # seed 38764: with the jaws hovering over a ring, views of 26-35 points (no depth, or little)
+    # 8-12 mm off replaced its pose fused from views of 157-185 points, 1 mm off
+    clock = types.SimpleNamespace(now=0.0)
+    vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+
+    def view(t, x, y, points, source="board", track=18):
+        return ObjectPose(category="peg", valid=True, position=np.array([x, y, 0.006]), rotation=np.eye(3), yaw=0.0,
+                          symmetry=3, shape="tri", confidence=0.8, timestamp=t, track_id=track, point_count=points,
+                          height_source=source)
+
+    def commit(*poses):
+        clock.now = poses[0].timestamp
+        vision.commit(types.SimpleNamespace(poses=list(poses)))
+
+    for k, n in enumerate((183, 185, 157, 166)):
+        commit(view(1.0 + k, 0.2000 + 1e-4 * k, 0.0, n))
+    commit(view(5.0, 0.2000, 0.0085, 26, "prior"))                 # no depth under the jaws
+    commit(view(6.0, 0.2000, 0.0117, 35))                          # a fifth of the points, 11.7 mm off
+    stored = vision.store.get(18).pose
+    assert stored.timestamp == 4.0 and abs(stored.position[1]) < 1e-3
+    assert np.linalg.norm(vision.nearest("peg", np.array([0.2, 0.01, 0.006]), resting=True).position[:2]
+                          - [0.2001, 0.0]) < 1e-3
+    commit(view(7.0, 0.2000, 0.0200, 30))                          # 20 mm off: another ring on this track
+    assert vision.store.get(18).pose.timestamp == 7.0
+    commit(view(8.0, 0.2300, 0.0, 160, track=19))
+    for k, n in enumerate((170, 168, 172)):
+        commit(view(9.0 + k, 0.2300, 0.0, n, track=19))
+    vision.disturb(np.array([0.23, 0.0, 0.006]), 12.5)               # a tool descends on it
+    commit(view(13.0, 0.2300, 0.0090, 30, "prior", track=19))
+    assert vision.store.get(19).pose.timestamp == 13.0             # after the tool acted, what is seen stands
 
 
 def test_the_idle_partner_steps_across_its_shaft_away_from_the_pole():

@@ -75,6 +75,12 @@ class VisionConfig:
     # fusion: a ring half hidden (a tool over it) fits off-centre, and three such views outvoted
     # two whole ones at seed 38613 (7.8 mm off vs 1.2 mm; the grasp closed beside the wall)
     rest_fuse_min_share: float = 0.5
+    # A ring's fused resting pose stands against a weaker view of its track (no depth, or less
+    # than ``rest_fuse_min_share`` of the fused views' depth points) within this distance, while
+    # no tool has acted there: such a view, taken with the jaws hovering over the ring, is not
+    # published (seed 38764: five views of 26-35 points, 8-12 mm off, replaced a pose fused from
+    # views of 157-185 points, 1 mm off; the grasp closed beside the wall, the drop missed by 11 mm)
+    half_seen_m: float = 0.015
     # The FLS kit's six rings are one kind (the world draws one shape per board, as the kit
     # has): once ``board_shape_min_views`` resting views are in and one shape has
     # ``board_shape_share`` of them, a ring's fusion takes its views of that shape when it has
@@ -362,12 +368,13 @@ class VisionService:
         """Publish ``obs``'s poses to the store (when the result would exist on the world clock)."""
         self.frames_committed += 1
         if self.T_base_cam is not None:
-            self.store.update_many(obs.poses)
+            poses = [p for p in obs.poses if not self._half_seen(p)]
+            self.store.update_many(poses)
             # the store keeps a track's latest pose; a ring at rest keeps its fused resting pose
             # here too (and in the store), for when a later frame's pose of that track is
             # spoilt (a tool hovering over it, the blood): only a tool can move it (``disturb``).
             # Views whose height is the prior (no depth) are not fused: see :meth:`usable`
-            for pose in obs.poses:
+            for pose in poses:
                 if pose.category == "peg" and pose.track_id is not None and pose.valid and pose.height_source != "prior":
                     sp = StoredPose(pose=pose, key=pose.track_id, age=0.0, stale=False)
                     if self.resting(sp) is not None:
@@ -375,6 +382,21 @@ class VisionService:
                         self._at_rest[pose.track_id] = fused
                         self.store.update(fused)
         self.last = obs
+
+    def _half_seen(self, pose: ObjectPose) -> bool:
+        """Is ``pose`` a weaker view of a ring whose fused resting pose still stands (no tool
+        acted there since, within ``half_seen_m``)? Weaker: no depth under it ("prior" height) or
+        fewer than ``rest_fuse_min_share`` of the depth points of the views fused into it."""
+        if pose.category != "peg" or pose.track_id is None or not pose.valid:
+            return False
+        track = int(pose.track_id)
+        kept = self._at_rest.get(track)
+        if kept is None or np.linalg.norm(pose.position[:2] - kept.position[:2]) > self.config.half_seen_m:
+            return False
+        if not self.usable(StoredPose(pose=kept, key=track, age=0.0, stale=False)):
+            return False
+        best = max((p.point_count for p in self._rest_views.get(track, [])), default=kept.point_count)
+        return pose.height_source == "prior" or pose.point_count < self.config.rest_fuse_min_share * best
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
         """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` that is inside the
