@@ -552,3 +552,32 @@ def test_a_tool_sighting_that_stays_put_while_the_tool_moves_is_not_the_tool():
     # a sighting seen at fewer than `repeats` far stations is kept
     few = [[ghost, t] if k < 2 else [t] for k, t in enumerate(tool_px)]
     assert not any(st[0] for st in static_sightings(believed, few)[:2])
+
+
+@pytest.mark.slow
+def test_after_a_lift_leaves_the_ring_behind_the_regrasp_goes_deeper():
+    # seed 38765: the calibration's height error at one corner put the grip point 0.9 mm over
+    # the ring's top; the same grasp, repeated, missed 27 times. Here the board plane is believed
+    # 2.8 mm higher than it is, so every ring is aimed at 2.8 mm too high
+    from calibration.transforms import make_transform
+    from pipeline.robot.runtime import RobotRuntime
+    from pipeline.robot.truth_vision import TruthVision
+    from synthetic.peg_world import PegWorld
+
+    world = PegWorld()
+    try:
+        world.reset(3, turbulence=0.0)
+        vision = TruthVision(world)
+        vision.calibrate_from_truth()
+        vision.T_cam_board = vision.T_cam_board @ make_transform(np.eye(3), np.array([0.0, 0.0, 0.0028]))
+        rt = RobotRuntime(world, vision, latency_s=0.2)
+        ex = Executor(world, rt, vision)
+        rt.wait_for_view(newer_than=world.time)
+        ring = vision.nearest("peg", ex._tip(0), resting=True)
+        outcomes = [ex.execute(_s(label, target=tuple(ring.position), seq=k + 1)) for k, label in
+                    enumerate((m.SurgemeLabel.APPROACH_PEG, m.SurgemeLabel.ALIGN_GRASP, m.SurgemeLabel.LIFT))]
+        assert [o.status for o in outcomes] == [m.Outcome.SUCCESS] * 3, [o.reason for o in outcomes]
+        assert outcomes[2].recoveries == 1 and len(ex.missed_at) == 1          # one miss, then deeper: held
+        assert any(0 in p.held_by for p in world.truth())
+    finally:
+        world.close()

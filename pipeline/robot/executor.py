@@ -18,7 +18,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
 - S3 LIFT: lift to the safe height (the ring's track told where it went: ``VisionService.moved``);
   confirm with vision that the peg rose with the jaws; if
-  not, open and grasp again from a fresh view (up to ``max_regrasps``).
+  not, open and grasp again from a fresh view (up to ``max_regrasps``), and from then on grasp
+  deeper there (``deeper_after_miss_m``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
@@ -55,6 +56,11 @@ class ExecutorConfig:
     peg_height: float = 0.012
     pole_height: float = 0.035
     grip_below_top: float = 0.002       # the jaw pivot sits this far below the ring's top
+    # where a lift left a ring behind, every later grasp there goes this much deeper: the jaws
+    # closed above the wall (seed 38765: the calibration's height error at one corner put the
+    # grip point 0.9 mm over the ring's top, 27 grasps in a row; elsewhere it runs +-1 mm). No
+    # deeper than that: the jaw tips reach 7.8 mm below the grip point, 0.7 mm over the board
+    deeper_after_miss_m: float = 0.0015
     grip_depth: float = 0.004           # grip point below the pivot along the shaft (the world's)
     elevation: float = math.radians(60.0)
     approach_height: float = 0.03       # above the grip point before descending
@@ -129,6 +135,7 @@ class Executor:
         self.hold: dict[int, _Hold] = {}
         self.plan: dict[int, dict] = {}         # per tool: the peg chosen by APPROACH_PEG
         self.together = False
+        self.missed_at: list[np.ndarray] = []   # ring centres (base frame) where a lift left the ring behind
         self.state = m.ExecutorState.IDLE
         self.current: m.Surgeme | None = None
         self.outcomes: list[Outcome] = []
@@ -155,9 +162,12 @@ class Executor:
 
     def _grip(self, centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest ``toward``
-        (:func:`pipeline.geometry.ring_grip` with this executor's tool model)."""
+        (:func:`pipeline.geometry.ring_grip` with this executor's tool model), deeper where a
+        lift has left a ring behind before (:attr:`missed_at`)."""
+        missed = any(np.linalg.norm(np.asarray(centre)[:2] - q[:2]) <= self.cfg.target_match_m for q in self.missed_at)
+        below = self.cfg.grip_below_top + (self.cfg.deeper_after_miss_m if missed else 0.0)
         return ring_grip(centre, R_peg, shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth,
-                         grip_below_top=self.cfg.grip_below_top, peg_height=self.cfg.peg_height)
+                         grip_below_top=below, peg_height=self.cfg.peg_height)
 
     # ---------------------------------------------------------------------------- motion
     def _move(self, tool: int, tip: np.ndarray, *, azimuth: float | None = None, timeout_s: float = 6.0) -> bool:
@@ -401,9 +411,10 @@ class Executor:
             if self._take_hold(tool):
                 self.plan.pop(tool, None)
                 return self._ok(s, started, recoveries=attempt)
+            self.missed_at.append(plan["where"].copy())
             if attempt == self.cfg.max_regrasps:
                 break
-            # missed: the ring stayed behind; look again and grasp again
+            # missed: the ring stayed behind; look again and grasp again (deeper: ``_grip``)
             if not self._grasp_once(tool):
                 break
         self._jaw(tool, self.cfg.jaw_open)
