@@ -88,19 +88,29 @@ DELAY_BUDGET_S = 2.0    # the issue's goal: a delay d costs at most d + 2 s of c
 
 def delay_cost(cells: dict) -> list[dict]:
     """Per mode and delay above the smallest one swept (the reference): the completion time
-    minus the reference's, paired by seed (both trials successful). ``mean_s`` with its 95 %
-    bootstrap interval ``ci95``, ``median_s``, ``pairs``, ``within_budget``: pairs whose cost is
-    at most the reference-to-delay difference + 2 s. Seeds missing from either cell, or failed
-    in either, are left out (``unpaired``)."""
+    minus the reference's, paired by world seed and subject (both trials successful). ``mean_s``
+    with its 95 % bootstrap interval ``ci95`` (with a handful of pairs the percentile interval
+    is about their range), ``median_s``, ``pairs``, ``within_budget``: pairs whose cost is at
+    most the reference-to-delay difference + 2 s. Trials with no partner, failed in either cell,
+    or whose (seed, subject) appears twice in a cell (merged sweeps) are left out (``unpaired``)."""
+    def key(r):
+        return r["seed"], r.get("subject")
+
+    def once(rs):
+        counts: dict = defaultdict(int)
+        for r in rs:
+            counts[key(r)] += 1
+        return {key(r): r for r in rs if counts[key(r)] == 1}
+
     out = []
     for mode in sorted({mo for mo, _ in cells}):
         delays = sorted(d for mo, d in cells if mo == mode)
         if len(delays) < 2:
             continue
-        ref = {r["seed"]: r["completion_time_s"] for r in cells[(mode, delays[0])] if r["success"]}
+        ref = {k: r["completion_time_s"] for k, r in once(cells[(mode, delays[0])]).items() if r["success"]}
         for d in delays[1:]:
             rs = cells[(mode, d)]
-            diffs = [r["completion_time_s"] - ref[r["seed"]] for r in rs if r["success"] and r["seed"] in ref]
+            diffs = [r["completion_time_s"] - ref[k] for k, r in once(rs).items() if r["success"] and k in ref]
             lo, hi = mean_ci95(diffs)
             budget = d - delays[0] + DELAY_BUDGET_S
             out.append({"mode": mode, "delay_s": d, "reference_delay_s": delays[0], "pairs": len(diffs),
@@ -186,7 +196,8 @@ def report(summary: dict, meta: dict) -> str:
         c = e["completion_time_s"]
         ct = f"{c['mean']:.1f} +- {c['sd']:.1f} ({c['n']})" if c["n"] else "-"
         ratio = f"{100 * e['traffic_ratio']:.3f} %" if e["traffic_ratio"] is not None else "-"
-        # each trial's own pace, with the sweep's other workers sharing the machine
+        # the cell's world seconds over its wall seconds (each trial's pace, summed; the sweep's
+        # other workers share the machine)
         rt = f"{e['world_s'] / e['wall_s']:.2f}x" if e.get("wall_s") else "-"
         lines.append(f"| {e['mode']} | {e['delay_s']:g} | {e['trials']} | {e['success_rate']:.2f} "
                      f"({e['success_ci95'][0]:.2f}-{e['success_ci95'][1]:.2f}) | {ct} | {e['bytes_per_s']['up']:.0f} | "

@@ -559,6 +559,10 @@ def test_delay_cost_pairs_trials_by_seed_and_counts_those_within_the_budget(tmp_
     assert summarise(results)["delay_cost"] == [cost]             # seeded: the same interval every time
     text = report(summarise(results), {"command": "asap eval loop"})
     assert "| asap | 5 | 0 | 3 | +6.3 (" in text and "2 of 3 (<= 7 s)" in text
+    # a seed twice in a cell (two sweeps merged) pairs with nothing
+    twice = results + [_trial_record("asap", 5.0, True, 100.0, seed=10)]
+    (cost,) = summarise(twice)["delay_cost"]
+    assert cost["pairs"] == 2 and cost["unpaired"] == 4
 
 
 def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_together(tmp_path, capsys):

@@ -452,7 +452,14 @@ def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():
         clock.now = t
         vision.commit(types.SimpleNamespace(poses=[view(t, x, n)]))
     fused = vision.store.get(2).pose
-    assert abs(fused.position[0] - 0.2001) < 2e-4 and fused.timestamp == 2.0      # the weak views not published
+    assert abs(fused.position[0] - 0.2001) < 2e-4 and fused.timestamp == 5.0
+    # after a tool acted there the weak views reach the fusion again, and the share rule keeps
+    # them out of the median: a whole view after a half-hidden one stands alone
+    vision.disturb(np.array([0.2, 0.0, 0.006]), 5.5)
+    for t, x, n in ((6.0, 0.2070, 32), (7.0, 0.2001, 170)):
+        clock.now = t
+        vision.commit(types.SimpleNamespace(poses=[view(t, x, n)]))
+    assert abs(vision.store.get(2).pose.position[0] - 0.2001) < 1e-6
 
 
 def test_a_fused_resting_pose_stands_against_weaker_views_until_a_tool_acts_there():
@@ -474,10 +481,15 @@ def test_a_fused_resting_pose_stands_against_weaker_views_until_a_tool_acts_ther
 
     for k, n in enumerate((183, 185, 157, 166)):
         commit(view(1.0 + k, 0.2000 + 1e-4 * k, 0.0, n))
-    commit(view(5.0, 0.2000, 0.0085, 26, "prior"))                 # no depth under the jaws
+    commit(view(5.0, 0.2000, 0.0085, 26, "prior"))                 # no depth under the jaws: nothing
+    assert vision.store.get(18).pose.timestamp == 4.0
     commit(view(6.0, 0.2000, 0.0117, 35))                          # a fifth of the points, 11.7 mm off
-    stored = vision.store.get(18).pose
-    assert stored.timestamp == 4.0 and abs(stored.position[1]) < 1e-3
+    stored = vision.store.get(18).pose                             # the fused pose, seen at rest again now
+    assert stored.timestamp == 6.0 and abs(stored.position[1]) < 1e-3 and stored.height_source == "board"
+    in_air = dataclasses.replace(view(6.5, 0.2000, 0.0100, 30), position=np.array([0.2, 0.01, 0.03]))
+    commit(in_air)                                                 # a ring in the air is no weaker view
+    assert vision.store.get(18).pose.position[2] == pytest.approx(0.03)
+    commit(view(6.6, 0.2001, 0.0, 170))                            # seen whole at rest again
     assert np.linalg.norm(vision.nearest("peg", np.array([0.2, 0.01, 0.006]), resting=True).position[:2]
                           - [0.2001, 0.0]) < 1e-3
     commit(view(7.0, 0.2000, 0.0200, 30))                          # 20 mm off: another ring on this track

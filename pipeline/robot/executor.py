@@ -59,8 +59,9 @@ class ExecutorConfig:
     # where a lift left a ring behind, every later grasp there goes this much deeper: the jaws
     # closed above the wall (seed 38765: the calibration's height error at one corner put the
     # grip point 0.9 mm over the ring's top, 27 grasps in a row; elsewhere it runs +-1 mm). No
-    # deeper than that: the jaw tips reach 7.8 mm below the grip point, 0.7 mm over the board
-    deeper_after_miss_m: float = 0.0015
+    # deeper than that: the jaws' lowest corners sit 1.3 mm over the board at the nominal grip
+    # (7.8 mm down the shaft from the grip point, 0.9 mm more for the jaw's thickness), 0.3 here
+    deeper_after_miss_m: float = 0.0010
     grip_depth: float = 0.004           # grip point below the pivot along the shaft (the world's)
     elevation: float = math.radians(60.0)
     approach_height: float = 0.03       # above the grip point before descending
@@ -160,11 +161,13 @@ class Executor:
         T = self.vision.T_base_board
         return T[:3, :3] @ np.asarray(p_board) + T[:3, 3]
 
-    def _grip(self, centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    def _grip(self, centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray, *,
+              on_board: bool = False) -> tuple[np.ndarray, float, np.ndarray]:
         """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest ``toward``
-        (:func:`pipeline.geometry.ring_grip` with this executor's tool model), deeper where a
-        lift has left a ring behind before (:attr:`missed_at`)."""
-        missed = any(np.linalg.norm(np.asarray(centre)[:2] - q[:2]) <= self.cfg.target_match_m for q in self.missed_at)
+        (:func:`pipeline.geometry.ring_grip` with this executor's tool model); a ring at rest
+        (``on_board``) deeper where a lift has left a ring behind before (:attr:`missed_at`)."""
+        missed = on_board and any(np.linalg.norm(np.asarray(centre)[:2] - q[:2]) <= self.cfg.target_match_m
+                                  for q in self.missed_at)
         below = self.cfg.grip_below_top + (self.cfg.deeper_after_miss_m if missed else 0.0)
         return ring_grip(centre, R_peg, shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth,
                          grip_below_top=below, peg_height=self.cfg.peg_height)
@@ -296,7 +299,7 @@ class Executor:
     def _approach(self, tool: int, peg) -> bool:
         """Plan the grasp of ``peg`` (a stored pose at rest) and bring ``tool`` above it, jaws open."""
         toward = self._tip(tool) - peg.position        # grasp on the side facing the tool
-        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", toward)
+        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", toward, on_board=True)
         self.plan[tool] = {"track": peg.key, "toward": toward, "where": peg.position.copy(), "seen": peg}
         if not self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az):
             return False
@@ -325,12 +328,14 @@ class Executor:
                 break
         if peg is None:
             return False
-        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", plan["toward"])
+        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", plan["toward"], on_board=True)
         self._jaw(tool, self.cfg.jaw_open)
         self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az)
         self.vision.disturb(peg.position, self.rt.now)      # the jaws may push the ring from here on
         self._move(tool, pivot, azimuth=az)
         self._jaw(tool, self.cfg.jaw_closed)
+        # the closing jaws may have pushed it: a view taken during the descent is past too
+        self.vision.disturb(peg.position, self.rt.now)
         self._tell("grasp", tool=tool, centre=peg.position.copy(), R=peg.pose.rotation.copy(),
                    shape=peg.pose.shape or "hex")
         self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
@@ -600,6 +605,7 @@ class Executor:
             lift = self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
             self._move(tool, self._tip(tool) + lift)
             if not self._take_hold(tool):
+                self.missed_at.append(fallen.position.copy())
                 self._jaw(tool, self.cfg.jaw_open)
                 break
         self.plan.pop(tool, None)

@@ -368,7 +368,16 @@ class VisionService:
         """Publish ``obs``'s poses to the store (when the result would exist on the world clock)."""
         self.frames_committed += 1
         if self.T_base_cam is not None:
-            poses = [p for p in obs.poses if not self._half_seen(p)]
+            # a weaker view of a ring at rest whose fused pose stands: that pose, seen again now
+            # (its timestamp is the view's, so "seen at rest since t" holds: ``_at_rest_since``),
+            # or, with no depth under the view, nothing (such a view never counted as at rest)
+            poses = []
+            for p in obs.poses:
+                kept = self._half_seen(p)
+                if kept is None:
+                    poses.append(p)
+                elif p.height_source != "prior":
+                    self.store.update(dataclasses.replace(kept, timestamp=p.timestamp, track_id=p.track_id))
             self.store.update_many(poses)
             # the store keeps a track's latest pose; a ring at rest keeps its fused resting pose
             # here too (and in the store), for when a later frame's pose of that track is
@@ -383,20 +392,26 @@ class VisionService:
                         self.store.update(fused)
         self.last = obs
 
-    def _half_seen(self, pose: ObjectPose) -> bool:
-        """Is ``pose`` a weaker view of a ring whose fused resting pose still stands (no tool
-        acted there since, within ``half_seen_m``)? Weaker: no depth under it ("prior" height) or
-        fewer than ``rest_fuse_min_share`` of the depth points of the views fused into it."""
+    def _half_seen(self, pose: ObjectPose) -> ObjectPose | None:
+        """The fused resting pose of ``pose``'s ring if ``pose`` is a weaker view of it, else
+        None. Weaker: a view at rest (by its numbers) within ``half_seen_m`` of the fused pose,
+        with no depth under it ("prior" height) or fewer than ``rest_fuse_min_share`` of the depth
+        points of the views fused into it, while the fused pose still stands (no tool acted
+        there since its newest view: :meth:`usable` on its own timestamp). A view of a ring in
+        the air, or farther off (another ring on the track's id), is no weaker view."""
         if pose.category != "peg" or pose.track_id is None or not pose.valid:
-            return False
+            return None
         track = int(pose.track_id)
         kept = self._at_rest.get(track)
         if kept is None or np.linalg.norm(pose.position[:2] - kept.position[:2]) > self.config.half_seen_m:
-            return False
+            return None
+        if self.resting(StoredPose(pose=pose, key=track, age=0.0, stale=False)) is None:
+            return None
         if not self.usable(StoredPose(pose=kept, key=track, age=0.0, stale=False)):
-            return False
+            return None
         best = max((p.point_count for p in self._rest_views.get(track, [])), default=kept.point_count)
-        return pose.height_source == "prior" or pose.point_count < self.config.rest_fuse_min_share * best
+        weaker = pose.height_source == "prior" or pose.point_count < self.config.rest_fuse_min_share * best
+        return kept if weaker else None
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
         """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` that is inside the
