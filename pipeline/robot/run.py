@@ -207,7 +207,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         # the robot refuses to work uncalibrated: every transfer of the trial fails, said so
         info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": {"error": str(exc),
                 "residual_rms_mm": None}, "wall_s": 0.0, "world_s": world.time, "frames_processed": 0,
-                "frames_dropped": 0, "vision_latency_s": 0.0}
+                "frames_dropped": 0, "vision_latency_s": 0.0, "vision_compute_s": None}
         return [TransferRecord(trial=trial, index=k, success=False, time_s=0.0, failure="calibration")
                 for k in range(transfers)], info
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
@@ -289,6 +289,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     info["frames_processed"] = rt.stats.frames_processed
     info["frames_dropped"] = rt.stats.frames_dropped
     info["vision_latency_s"] = float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else 0.0
+    info["vision_compute_s"] = rt.stats.vision_compute_s
     return records, info
 
 
@@ -353,7 +354,13 @@ def summarise(records: list[TransferRecord], infos: list[dict], *, seed: int, tu
                                                  if "centre_err_mm" in g]),
             "grasp_yaw_error_deg": _quantiles([g["yaw_err_deg"] for r in records for g in r.grasps if "yaw_err_deg" in g]),
             "calibration_rms_mm": [i["calibration"].get("residual_rms_mm") for i in infos],
-            "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0}
+            "vision_latency_s": float(np.mean([i["vision_latency_s"] for i in infos])) if infos else 0.0,
+            "vision_compute_s": _mean_or_none([i.get("vision_compute_s") for i in infos])}
+
+
+def _mean_or_none(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
 
 
 class VideoRecorder:
@@ -404,7 +411,9 @@ def write_outputs(out: Path, records: list[TransferRecord], infos: list[dict], s
              f"{summary['grasps_held'][0]} of {summary['grasps_held'][1]}; error of the ring pose each grasp was "
              f"planned on: centre (mm) {summary['grasp_centre_error_mm']}, yaw (deg) {summary['grasp_yaw_error_deg']}",
              f"- speed: {summary['speed_x_real_time']:.2f}x real time (world s per wall s); vision latency "
-             f"{summary['vision_latency_s']:.2f} s per frame", "",
+             f"{summary['vision_latency_s']:.2f} s per frame"
+             + (f" (its measured compute here: {summary['vision_compute_s']:.2f} s per frame)"
+                if summary.get("vision_compute_s") is not None else ""), "",
              "| trial | transfer | success | time s | failure | surgemes (label status duration recoveries) |",
              "|---|---|---|---|---|---|"]
     for r in records:

@@ -24,6 +24,12 @@ class RuntimeStats:
     render_wall_s: float = 0.0
     latencies_s: list = field(default_factory=list)
 
+    @property
+    def vision_compute_s(self) -> float | None:
+        """Mean wall seconds the vision took per processed frame on this machine (whatever
+        latency was applied: with a fixed one, this says how conservative it was), or None."""
+        return self.vision_wall_s / self.frames_processed if self.frames_processed else None
+
 
 class RobotRuntime:
     """Args:
