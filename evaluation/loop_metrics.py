@@ -65,9 +65,6 @@ def summarise(results: list[dict]) -> dict:
                                                                                        for x in d)))
             err = [v for x in d for v in x.get("replica_error_mm", [])]
             e["replica_error_mm_p95"] = float(np.percentile(err, 95)) if err else None
-            # the vision's measured wall s per processed frame, whatever latency was applied
-            e["vision_compute_s"] = _mean_sd([x.get("vision_compute_s") for x in d])["mean"]
-            e["vision_latency_s"] = _mean_sd([x.get("vision_latency_s") for x in d])["mean"]
         else:
             lags = [r["details"].get("observed_lag_s") for r in rs if r.get("details")]
             e["observed_lag_s"] = _mean_sd(lags)["mean"]
@@ -216,11 +213,6 @@ def report(summary: dict, meta: dict) -> str:
             lines.append(f"| {e['delay_s']:g} | {f(tv['recognition_s'])} | {f(tv['robot_s'])} | {f(tv['user_s'])} | "
                          f"{f(tv['wait_s'])} | {e['error_recoveries']} | {e['resyncs']} | {f(e['wrong_object_rate'])} | "
                          f"{f(e['wrong_label_rate'])} | {f(e['replica_error_mm_p95'])} |")
-        timed = [e for e in asap if e.get("vision_compute_s") is not None]
-        if timed:
-            lines += ["", "Robot vision per processed frame: latency applied " + ", ".join(
-                f"{e['vision_latency_s']:.2f}" for e in timed) + " s; its measured compute on this machine "
-                + ", ".join(f"{e['vision_compute_s']:.2f}" for e in timed) + " s (per delay, as above)."]
     tele = [e for e in summary["results"] if e["mode"] == "teleop"]
     if tele:
         lines += ["", "Teleoperation: the lag the person observed and how it homed in (submovements):", "",

@@ -518,7 +518,6 @@ def _trial_record(mode, delay, ok, t, seed=0):
             "details": {"table_v": {"recognition_s": 1.0, "robot_s": 2.0, "user_s": 2.0, "wait_s": 1.0},
                         "named_object": 7, "wrong_object": 1, "surgemes_sent": 7, "wrong_label": 0,
                         "replica_error_mm": [1.0, 2.0], "observed_lag_s": delay * 2,
-                        "vision_latency_s": 0.6, "vision_compute_s": 0.31,
                         "homing": {"continuous": 3, "move_and_wait": 1}}}
 
 
@@ -540,9 +539,7 @@ def test_summary_schema_and_report(tmp_path):
     assert t0["success_rate"] == 0.5 and t0["failures"] == {"timeout": 1}
     write_report(tmp_path, s, {"command": "asap eval loop", "seed": 1, "trials": 2})
     assert (tmp_path / "fig11_success.png").stat().st_size > 0 and (tmp_path / "fig12_time.png").exists()
-    text = (tmp_path / "report.md").read_text()
-    assert "| asap | 0 | 2 |" in text and "latency applied 0.60, 0.60 s; its measured compute on this machine 0.31" in text
-    assert a0["vision_compute_s"] == pytest.approx(0.31)
+    assert "| asap | 0 | 2 |" in (tmp_path / "report.md").read_text()
 
 
 def test_delay_cost_pairs_trials_by_seed_and_counts_those_within_the_budget(tmp_path):

@@ -53,7 +53,6 @@ class RobotReport:
     bytes_sent: int
     frames_processed: int
     vision_latency_s: float | None
-    vision_compute_s: float | None             # measured wall s per processed frame (RuntimeStats)
     truth_probe: dict
     calibration_rms_mm: float | None
     rgbd_frame_bytes: int
@@ -83,7 +82,7 @@ class RobotEnd:
             link=session.stats.as_dict(), bytes_sent=int(sum(session.stats.bytes_sent.values())),
             frames_processed=rt.stats.frames_processed,
             vision_latency_s=float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
-            vision_compute_s=rt.stats.vision_compute_s, truth_probe=asdict(self.probe_log), calibration_rms_mm=self.calib.get("residual_rms_mm"),
+            truth_probe=asdict(self.probe_log), calibration_rms_mm=self.calib.get("residual_rms_mm"),
             rgbd_frame_bytes=self.frame_bytes["n"])
 
 
@@ -197,7 +196,6 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
         "link_down": report.link,
         "frames_processed": report.frames_processed,
         "vision_latency_s": report.vision_latency_s,
-        "vision_compute_s": report.vision_compute_s,
         "truth_probe": report.truth_probe,
     }
     return TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,
