@@ -594,3 +594,20 @@ def test_after_a_lift_leaves_the_ring_behind_the_regrasp_goes_deeper():
         assert any(0 in p.held_by for p in world.truth())
     finally:
         world.close()
+
+
+def test_grip_depths_on_the_board_after_a_miss_and_in_the_air():
+    ex, _ = _executor()
+    centre, toward = np.array([0.2, 0.0, 0.006]), np.array([-1.0, 0.0, 0.0])
+    top = centre[2] + ex.cfg.peg_height / 2
+
+    def grip_z(**kw):
+        return ex._grip(centre, np.eye(3), "hex", toward, **kw)[2][2]
+
+    assert grip_z(on_board=True) == pytest.approx(top - ex.cfg.grip_below_top)
+    assert grip_z() == pytest.approx(top - ex.cfg.handover_below_top)            # a ring held in the air
+    ex.missed_at.append(centre + np.array([0.01, 0.0, 0.0]))                     # a lift left a ring here
+    assert grip_z(on_board=True) == pytest.approx(top - ex.cfg.grip_below_top - ex.cfg.deeper_after_miss_m)
+    assert grip_z() == pytest.approx(top - ex.cfg.handover_below_top)            # the air's depth is its own
+    # the jaw tips stay within the ring's height in the air (7.8 mm down the shaft from the grip point)
+    assert ex.cfg.handover_below_top + (13e-3 - ex.cfg.grip_depth) * math.sin(ex.cfg.elevation) <= ex.cfg.peg_height

@@ -62,6 +62,12 @@ class ExecutorConfig:
     # deeper than that: the jaws' lowest corners sit 1.3 mm over the board at the nominal grip
     # (7.8 mm down the shaft from the grip point, 0.9 mm more for the jaw's thickness), 0.3 here
     deeper_after_miss_m: float = 0.0010
+    # the partner's grip at the hand-over sits this far below the held ring's top: deeper than on
+    # the board (nothing below the ring in the air), as deep as keeps the jaw tips within the
+    # ring's height. The held ring's height is the grasp-time offset's, and a calibration's
+    # height error at the seat carries into it (seed 38869: the partner's grip point 0.5-0.9 mm
+    # over the ring's top, two rings dropped, at 2 mm below it)
+    handover_below_top: float = 0.004
     grip_depth: float = 0.004           # grip point below the pivot along the shaft (the world's)
     elevation: float = math.radians(60.0)
     approach_height: float = 0.03       # above the grip point before descending
@@ -164,11 +170,14 @@ class Executor:
     def _grip(self, centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray, *,
               on_board: bool = False) -> tuple[np.ndarray, float, np.ndarray]:
         """(pivot, azimuth, grip point) to grasp a ring at the vertex nearest ``toward``
-        (:func:`pipeline.geometry.ring_grip` with this executor's tool model); a ring at rest
-        (``on_board``) deeper where a lift has left a ring behind before (:attr:`missed_at`)."""
-        missed = on_board and any(np.linalg.norm(np.asarray(centre)[:2] - q[:2]) <= self.cfg.target_match_m
-                                  for q in self.missed_at)
-        below = self.cfg.grip_below_top + (self.cfg.deeper_after_miss_m if missed else 0.0)
+        (:func:`pipeline.geometry.ring_grip` with this executor's tool model): a ring at rest
+        (``on_board``) ``grip_below_top`` under its top, deeper where a lift has left a ring
+        behind before (:attr:`missed_at`); a ring in the air ``handover_below_top``."""
+        if not on_board:
+            below = self.cfg.handover_below_top
+        else:
+            missed = any(np.linalg.norm(np.asarray(centre)[:2] - q[:2]) <= self.cfg.target_match_m for q in self.missed_at)
+            below = self.cfg.grip_below_top + (self.cfg.deeper_after_miss_m if missed else 0.0)
         return ring_grip(centre, R_peg, shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth,
                          grip_below_top=below, peg_height=self.cfg.peg_height)
 
