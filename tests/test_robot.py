@@ -611,3 +611,16 @@ def test_grip_depths_on_the_board_after_a_miss_and_in_the_air():
     assert grip_z() == pytest.approx(top - ex.cfg.handover_below_top)            # the air's depth is its own
     # the jaw tips stay within the ring's height in the air (7.8 mm down the shaft from the grip point)
     assert ex.cfg.handover_below_top + (13e-3 - ex.cfg.grip_depth) * math.sin(ex.cfg.elevation) <= ex.cfg.peg_height
+
+
+def test_a_transfer_after_the_partners_plan_was_replaced_is_refused_not_raised():
+    # the live recogniser's wrong labels: BRING_TOGETHER, then an APPROACH_PEG for the partner
+    # (its plan replaced by a ring's), then TRANSFER: a KeyError once, a refusal now
+    from pipeline.robot.executor import _Hold
+
+    ex, _ = _executor()
+    ex.hold[0] = _Hold(track=3, offset=np.zeros(3), shape="hex", R_peg=np.eye(3))
+    ex.together = True
+    ex.plan[1] = {"track": 5, "toward": np.array([1.0, 0.0, 0.0]), "where": np.array([0.2, 0.0, 0.006])}
+    out = ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0))
+    assert out.status is m.Outcome.REFUSED and "hand-over approach was replaced" in out.reason

@@ -257,6 +257,10 @@ class Executor:
             return f"{s.label.name} with nothing held by tool {tool}"
         if s.label is L.TRANSFER and (tool not in self.hold or other in self.hold or not self.together):
             return "TRANSFER needs tool {0} holding, tool {1} free and BRING_TOGETHER first".format(tool, other)
+        if s.label is L.TRANSFER and "pivot" not in self.plan.get(other, {}):
+            # a surgeme for the partner after BRING_TOGETHER (a wrong label) replaced its hand-over
+            # plan (the paper's live recognition figures, seed 38800 at 5 s: a KeyError killed the trial)
+            return f"TRANSFER: tool {other}'s hand-over approach was replaced since BRING_TOGETHER"
         return ""
 
     # ---------------------------------------------------------------------------- entry point
