@@ -378,7 +378,7 @@ class VisionService:
                 if kept is None:
                     poses.append(p)
                 elif p.height_source != "prior":
-                    self.store.update(dataclasses.replace(kept, timestamp=p.timestamp, track_id=p.track_id))
+                    self.store.update(dataclasses.replace(kept, timestamp=p.timestamp))
             self.store.update_many(poses)
             # the store keeps a track's latest pose; a ring at rest keeps its fused resting pose
             # here too (and in the store), for when a later frame's pose of that track is
