@@ -145,8 +145,8 @@ class GeneratorConfig:
 _NOT_RANGES = {("board", "size")}
 
 
-def _check_values(config: "GeneratorConfig") -> None:
-    """The rules every section shares: a (low, high) range is not reversed, a probability
+def _check_values(config, not_ranges: set[tuple[str, str]] = _NOT_RANGES) -> None:
+    """The rules every section of ``config`` (a generator config) shares: a (low, high) range is not reversed, a probability
     (``p_*``) lies in [0, 1], a count or size (int) and every length, speed or amount (float)
     is not negative (angles ``*_deg`` may be)."""
     from dataclasses import fields
@@ -155,7 +155,7 @@ def _check_values(config: "GeneratorConfig") -> None:
         sub = getattr(config, section.name)
         for f in fields(sub):
             name, value = f"{section.name}.{f.name}", getattr(sub, f.name)
-            if isinstance(value, tuple) and len(value) == 2 and (section.name, f.name) not in _NOT_RANGES:
+            if isinstance(value, tuple) and len(value) == 2 and (section.name, f.name) not in not_ranges:
                 if value[0] > value[1]:
                     raise ConfigError(f"{name} is a (low, high) range but is reversed: {list(value)}")
                 values = value

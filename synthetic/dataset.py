@@ -19,7 +19,7 @@ from common.dataset_format import CLOT_ID, FORMAT_VERSION, LIQUID_ID, SHAFT_ID, 
 from common.files import atomic_write_json, atomic_write_text
 from common.mask_boxes import box_to_coco
 from common.rle import encode_rle
-from synthetic.config import CATEGORIES
+from common.classes import CATEGORIES, TASK_CATEGORIES, dataset_categories
 from synthetic.ground_truth import InstanceTruth
 
 
@@ -85,7 +85,8 @@ def write_frame(root: Path, record: FrameRecord, *, rgb: np.ndarray, depth: np.n
             "symmetry": t.symmetry, "annotated": annotated, "visible_pixels": n_vis,
             "amodal_pixels": t.amodal_pixels, "visible_fraction": round(t.visible_fraction, 6),
             "submerged_fraction": round(t.submerged_fraction, 6), "bbox": bbox,
-            "T_world_obj": np.round(t.T_world_obj, 9).tolist(), "T_cam_obj": np.round(t.T_cam_obj, 9).tolist()})
+            "T_world_obj": np.round(t.T_world_obj, 9).tolist(), "T_cam_obj": np.round(t.T_cam_obj, 9).tolist(),
+            **t.extra})
         if not annotated:
             continue
         x, y, w, h = bbox
@@ -113,11 +114,18 @@ def make_dirs(root: Path, splits) -> None:
     (root / "annotations").mkdir(parents=True, exist_ok=True)
 
 
-def coco_categories() -> list[dict]:
-    return [{"id": i + 1, "name": name, "supercategory": "peg_transfer"} for i, name in enumerate(CATEGORIES)]
+def coco_categories(categories: tuple[str, ...] = CATEGORIES) -> list[dict]:
+    """COCO categories of a dataset declaring ``categories`` (global ids: index + 1)."""
+    task = {c: t for t in ("skin", "peg") for c in TASK_CATEGORIES[t]}
+    supercategory = {"peg": "peg_transfer", "skin": "debridement"}
+    return [{"id": i + 1, "name": name, "supercategory": supercategory[task[name]]} for i, name in enumerate(categories)]
 
 
-def write_coco(root: Path, split: str, records: list[FrameRecord], seed: int) -> dict:
+_DESCRIPTIONS = {"peg": "ASAP synthetic peg transfer in artificial blood",
+                 "skin": "ASAP synthetic burned skin for debridement"}
+
+
+def write_coco(root: Path, split: str, records: list[FrameRecord], seed: int, task: str = "peg") -> dict:
     """``annotations/<split>.json``; image ids are frame index + 1 (COCO ids start at 1)."""
     images, annotations = [], []
     for r in records:
@@ -128,9 +136,9 @@ def write_coco(root: Path, split: str, records: list[FrameRecord], seed: int) ->
                        "sequence": r.sequence, "frame_in_sequence": r.frame_in_sequence})
         for a in r.annotations:
             annotations.append({"id": len(annotations) + 1, "image_id": image_id, **a})
-    coco = {"info": {"description": "ASAP synthetic peg transfer in artificial blood", "version": str(FORMAT_VERSION),
-                     "seed": seed},
-            "licenses": [], "categories": coco_categories(), "images": images, "annotations": annotations}
+    coco = {"info": {"description": _DESCRIPTIONS[task], "version": str(FORMAT_VERSION), "seed": seed},
+            "licenses": [], "categories": coco_categories(dataset_categories(task)), "images": images,
+            "annotations": annotations}
     atomic_write_json(root / "annotations" / f"{split}.json", coco, indent=None)
     return coco
 
@@ -160,13 +168,13 @@ def write_mot(root: Path, sequence: int, records: list[FrameRecord], fps: float)
     atomic_write_json(d / "frames.json", {"split": split, "images": [f"images/{split}/{f}.png" for f in frames]})
 
 
-def write_data_yaml(root: Path, splits_present: list[str]) -> None:
+def write_data_yaml(root: Path, splits_present: list[str], categories: tuple[str, ...] = CATEGORIES) -> None:
     """Ultralytics dataset YAML. No ``path`` key: ultralytics then uses this file's folder."""
     lines = ["# Ultralytics dataset file written by `asap generate`; paths relative to this file"]
     for split in SPLITS:
         if split in splits_present:
             lines.append(f"{split}: images/{split}")
-    lines.append(f"nc: {len(CATEGORIES)}")
+    lines.append(f"nc: {len(categories)}")
     lines.append("names:")
-    lines += [f"  {i}: {n}" for i, n in enumerate(CATEGORIES)]
+    lines += [f"  {i}: {n}" for i, n in enumerate(categories)]
     atomic_write_text(root / "data.yaml", "\n".join(lines) + "\n")

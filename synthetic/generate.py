@@ -27,7 +27,8 @@ from common.config import to_dict
 from common.dataset_format import FORMAT_NAME, FORMAT_VERSION, SPLITS, dataset_problem
 from common.files import atomic_write_json, output_folder_problem, remove_stale_partials
 from common.parallel import BACKENDS, run_tasks
-from synthetic.config import CATEGORIES, GeneratorConfig
+from common.classes import TASK_CATEGORIES, dataset_categories
+from synthetic.config import GeneratorConfig
 from synthetic.dataset import FrameRecord, make_dirs, write_coco, write_data_yaml, write_frame, write_mot
 from synthetic.randomization import FRAME, SEQUENCE, SPLIT, unit_rng
 
@@ -43,7 +44,12 @@ MAX_FRAMES = 1_000_000     # per run
 
 @dataclass(frozen=True)
 class GenerateRequest:
-    """What to generate. ``frames`` is the total count, or the length of each sequence."""
+    """What to generate. ``frames`` is the total count, or the length of each sequence.
+
+    ``task`` picks the scene: "peg" (the peg board in blood; ``config`` a GeneratorConfig) or
+    "skin" (burned skin; ``config`` a SkinConfig, and ``turbulence`` is the amount of blood on
+    the skin in [0, 1] instead of the liquid's turbulence).
+    """
 
     out: Path
     frames: int
@@ -59,7 +65,8 @@ class GenerateRequest:
     preview: bool = False
     overwrite: bool = False
     progress: bool = True
-    config: GeneratorConfig = field(default_factory=GeneratorConfig)
+    config: object = field(default_factory=GeneratorConfig)   # GeneratorConfig, or SkinConfig for task "skin"
+    task: str = "peg"
 
 
 @dataclass(frozen=True)
@@ -79,7 +86,8 @@ class Shard:
     turbulence: tuple[float, float]
     size: tuple[int, int]
     frames_per_sequence: int
-    config: GeneratorConfig
+    config: object
+    task: str = "peg"
 
 
 # ---------------------------------------------------------------------------- validation
@@ -101,13 +109,28 @@ def validate(req: GenerateRequest) -> None:
                             "split the work into runs with different --seed")
     if req.sequence and req.frames < 2:
         raise GenerateError("a sequence needs at least 2 frames")
-    if req.sequence and req.config.board.n_pegs > 11:
+    if req.task not in TASK_CATEGORIES:
+        raise GenerateError(f"unknown task {req.task!r}; one of {', '.join(TASK_CATEGORIES)}")
+    from synthetic.skin_config import SkinConfig
+
+    want = SkinConfig if req.task == "skin" else GeneratorConfig
+    if not isinstance(req.config, want):
+        raise GenerateError(f"task {req.task!r} needs a {want.__name__}, got {type(req.config).__name__}")
+    if req.task == "peg" and req.sequence and req.config.board.n_pegs > 11:
         raise GenerateError("a pick-and-place sequence needs a free pole: board.n_pegs must be at most 11")
     lo, hi = req.turbulence
+    amount = "--blood" if req.task == "skin" else "turbulence"
     if not (0.0 <= lo <= 1.0 and 0.0 <= hi <= 1.0 and math.isfinite(lo) and math.isfinite(hi)):
-        raise GenerateError(f"turbulence must lie in [0, 1], got {lo:g}..{hi:g}")
+        raise GenerateError(f"{amount} must lie in [0, 1], got {lo:g}..{hi:g}")
     if lo > hi:
-        raise GenerateError(f"turbulence range is reversed: {lo:g}..{hi:g}")
+        raise GenerateError(f"{amount} range is reversed: {lo:g}..{hi:g}")
+    if req.task == "skin":
+        from synthetic.skin_randomization import sample_mesh
+
+        try:   # burns that cannot be placed would otherwise fail in every worker
+            sample_mesh(unit_rng(req.seed, SPLIT, 1), req.config)
+        except ValueError as exc:
+            raise GenerateError(f"skin config: {exc}") from None
     if req.workers < 1:
         raise GenerateError(f"--workers must be at least 1, got {req.workers}")
     if req.backend not in BACKENDS:
@@ -160,7 +183,7 @@ def plan_shards(req: GenerateRequest, root: Path, units: list[Unit]) -> list[Sha
     # Frames: a few shards per worker, for balance and a lively progress bar; sequences: one each.
     per = 1 if req.sequence else max(1, min(16, math.ceil(len(units) / (4 * req.workers))))
     return [Shard(root=str(root), units=tuple(units[i:i + per]), seed=req.seed, turbulence=req.turbulence,
-                  size=req.size, frames_per_sequence=req.frames, config=req.config)
+                  size=req.size, frames_per_sequence=req.frames, config=req.config, task=req.task)
             for i in range(0, len(units), per)]
 
 
@@ -182,6 +205,24 @@ def _scene_for(config: GeneratorConfig, size: tuple[int, int]):
     return _WORKER_CACHE[key]
 
 
+def _skin_scene_for(config, size: tuple[int, int], mesh):
+    """A SkinScene of ``mesh`` and this process's renderer, rebound to it (one GL context per
+    process serves every mesh: the skin models share their assets)."""
+    from synthetic.render import SceneRenderer
+    from synthetic.skin_scene import SkinScene
+
+    scene = SkinScene(config, mesh, *size)
+    key = ("skin", config, size)
+    if key not in _WORKER_CACHE:
+        for _, old in _WORKER_CACHE.values():
+            old.close()
+        _WORKER_CACHE.clear()
+        _WORKER_CACHE[key] = (None, SceneRenderer(scene))
+    renderer = _WORKER_CACHE[key][1]
+    renderer.rebind(scene)
+    return scene, renderer
+
+
 def _turbulence(rng: np.random.Generator, rng_range: tuple[float, float]) -> float:
     lo, hi = rng_range
     return float(lo) if lo == hi else float(rng.uniform(lo, hi))
@@ -194,13 +235,22 @@ def _render_one(shard: Shard, scene, renderer, state, turbulence: float, rng: np
     from synthetic.peg_scene import CLOT, LIQUID
 
     cfg = shard.config
-    scene.apply(state)
+    if state is not None:
+        scene.apply(state)
     layers = renderer.render()
-    truths = annotate(scene, layers)
+    if shard.task == "skin":
+        from synthetic.skin_truth import annotate_skin
+
+        truths = annotate_skin(scene, layers)
+        turbulence_of_liquid = 0.0    # no liquid surface; the blood is painted on the skin
+    else:
+        truths = annotate(scene, layers)
+        turbulence_of_liquid = turbulence
     rgb = add_sensor_noise(layers.rgb, cfg.render.rgb_noise, rng)
     liquid = (layers.labels == LIQUID) | (layers.labels == CLOT)
-    depth = simulate_depth(layers.depth, layers.rgb, liquid, turbulence, cfg.sensor, rng,
+    depth = simulate_depth(layers.depth, layers.rgb, liquid, turbulence_of_liquid, cfg.sensor, rng,
                            image_width=shard.size[0])
+    state = scene.state
     camera = scene.camera_model(state.fovy_deg)
     write_frame(Path(shard.root), record, rgb=rgb, depth=depth, depth_clean=layers.depth, labels=layers.labels,
                 truths=truths, camera_dict=camera.to_dict(), T_world_cam=state.T_world_cam,
@@ -228,6 +278,8 @@ def render_shard(shard: Shard) -> list[FrameRecord]:
 
     Pure in its inputs: the same shard always writes the same bytes, wherever it runs.
     """
+    if shard.task == "skin":
+        return _render_skin_shard(shard)
     from synthetic.randomization import sample_frame_state
     from synthetic.sequence import PickAndPlace
 
@@ -250,6 +302,37 @@ def render_shard(shard: Shard) -> list[FrameRecord]:
                 frame_rng = unit_rng(shard.seed, SEQUENCE, unit.index, k + 1)
                 rec = FrameRecord(unit.index * n + k, unit.split, W, H, turb, unit.index, k)
                 records.append(_render_one(shard, scene, renderer, task.state(k), turb, frame_rng, rec))
+    return records
+
+
+def _render_skin_shard(shard: Shard) -> list[FrameRecord]:
+    """:func:`render_shard` for the skin task: a mesh (and model) per frame or per sequence."""
+    from synthetic.skin_randomization import sample_mesh, sample_skin_frame
+    from synthetic.skin_sequence import Debridement
+
+    W, H = shard.size
+    records = []
+    for unit in shard.units:
+        if unit.kind == FRAME:
+            rng = unit_rng(shard.seed, FRAME, unit.index)
+            blood = _turbulence(rng, shard.turbulence)
+            mesh = sample_mesh(rng, shard.config)
+            scene, renderer = _skin_scene_for(shard.config, shard.size, mesh)
+            state = sample_skin_frame(rng, shard.config, mesh, blood)
+            rec = FrameRecord(unit.index, unit.split, W, H, blood, None, None)
+            records.append(_render_one(shard, scene, renderer, state, blood, rng, rec))
+        else:
+            rng = unit_rng(shard.seed, SEQUENCE, unit.index)
+            blood = _turbulence(rng, shard.turbulence)
+            mesh = sample_mesh(rng, shard.config)
+            scene, renderer = _skin_scene_for(shard.config, shard.size, mesh)
+            n = shard.frames_per_sequence
+            task = Debridement(rng, shard.config, mesh, blood, n, shard.config.dataset.sequence_fps)
+            for k, _state in enumerate(task.frames(scene)):
+                frame_rng = unit_rng(shard.seed, SEQUENCE, unit.index, k + 1)
+                rec = FrameRecord(unit.index * n + k, unit.split, W, H, blood, unit.index, k)
+                # the scene already holds frame k (physics); nothing to apply
+                records.append(_render_one(shard, scene, renderer, None, blood, frame_rng, rec))
     return records
 
 
@@ -277,32 +360,34 @@ def assemble(req: GenerateRequest, root: Path, records: list[FrameRecord]) -> di
 
     records = sorted(records, key=lambda r: r.index)
     present = [s for s in SPLITS if any(r.split == s for r in records)]
+    categories = dataset_categories(req.task)
     counts = {}
     for split in present:
         recs = [r for r in records if r.split == split]
-        write_coco(root, split, recs, req.seed)
-        per_cat = {c: 0 for c in CATEGORIES}
+        write_coco(root, split, recs, req.seed, req.task)
+        per_cat = {c: 0 for c in TASK_CATEGORIES[req.task]}
         for r in recs:
             for a in r.annotations:
-                per_cat[CATEGORIES[a["category_id"] - 1]] += 1
+                per_cat[categories[a["category_id"] - 1]] += 1
         counts[split] = {"images": len(recs), "annotations": per_cat}
     if req.sequence:
         for s in sorted({r.sequence for r in records}):
             write_mot(root, s, [r for r in records if r.sequence == s], req.config.dataset.sequence_fps)
     W, H = req.size
     PinholeCamera.from_fovy(req.config.camera.fovy_deg, W, H).save_json(root / "camera.json")
-    write_data_yaml(root, present)
+    write_data_yaml(root, present, categories)
     if req.preview:
         from synthetic.preview import write_preview
 
         write_preview(root, root / "preview.png")
     meta = {
-        "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "complete": True,
+        "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "complete": True, "task": req.task,
         "seed": req.seed, "frames": len(records), "size": [W, H],
         "turbulence": list(req.turbulence), "split": req.split, "sequence": req.sequence,
         "sequences": req.sequences if req.sequence else 0,
         "frames_per_sequence": req.frames if req.sequence else 0,
-        "splits": counts, "categories": {i: c for i, c in enumerate(CATEGORIES)},
+        "splits": counts, "categories": {i: c for i, c in enumerate(categories)},
+        **({"blood": list(req.turbulence)} if req.task == "skin" else {}),
         "config": to_dict(req.config), "versions": _versions(),
     }
     atomic_write_json(root / "meta.json", meta)

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from calibration.transforms import invert
 from common.mask_boxes import label_boxes, masks_in_boxes
 from synthetic.blood import surface_height_at
-from synthetic.config import CATEGORIES
+from common.classes import ALL_CATEGORIES
 from synthetic.mjcf import PEG_SHAPES
 from synthetic.peg_scene import PegBoardScene
 from synthetic.render import RenderLayers
@@ -21,7 +21,7 @@ class InstanceTruth:
 
     Attributes:
         instance_id: stable id of the object slot (1-based; the MOT track id).
-        category: "peg", "pole" or "tool".
+        category: a name of ``common.classes.ALL_CATEGORIES``.
         visible_mask, amodal_mask: bool (H, W); visible = first surface along the ray (the
             liquid and clots occlude), amodal = the whole silhouette with no occluder.
         T_world_obj, T_cam_obj: float64 (4, 4); object frames: peg and pole at their centre
@@ -50,6 +50,7 @@ class InstanceTruth:
 
     visible_pixels: int = 0
     amodal_pixels: int = 0
+    extra: dict = field(default_factory=dict)   # scene-specific truth for poses/ (a burn's boundary)
 
     def __post_init__(self) -> None:
         self.visible_pixels = _count(self.visible_mask, self.visible_box)
@@ -57,7 +58,8 @@ class InstanceTruth:
 
     @property
     def category_index(self) -> int:
-        return CATEGORIES.index(self.category)
+        """The global class id (YOLO class; COCO category_id - 1), the same in every task."""
+        return ALL_CATEGORIES.index(self.category)
 
     @property
     def visible_fraction(self) -> float:

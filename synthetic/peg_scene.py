@@ -31,6 +31,7 @@ class InstanceSpec:
     name: str
     geom_ids: tuple[int, ...]
     symmetry: int              # rotational symmetry order about the object's z (0 = continuous)
+    flex_ids: tuple[int, ...] = ()   # flexes that draw the object (the skin scene's sheet pieces)
 
 
 class PegBoardScene:
@@ -87,7 +88,12 @@ class PegBoardScene:
         self._jaw_geoms = [(gid(f"tool{t}_jaw0"), gid(f"tool{t}_jaw1")) for t in range(mjcf.N_TOOLS)]
         self._jaw_pos0 = {g: m.geom_pos[g].copy() for pair in self._jaw_geoms for g in pair}
         self._default_group = m.geom_group.copy()
+        self.flex_label = np.zeros(m.nflex, dtype=np.int32)   # no flexes here (see skin_scene)
         self.state: SceneState | None = None
+
+    def dynamic_assets(self) -> tuple[list[int], list[int]]:
+        """(height field ids, texture ids) that change every frame and must be re-uploaded."""
+        return [self.blood_hfield], [self.blood_texture]
 
     def _compile(self, xml: str):
         """The MjModel of the scene's MJCF (a physical world edits the spec first)."""

@@ -9,9 +9,11 @@ import cv2
 import numpy as np
 
 from common.files import atomic_write_bytes
+from common.classes import ALL_CATEGORIES
 from common.dataset_format import CLOT_ID, LIQUID_ID, SHAFT_ID
 
-_COLOURS = np.array([(0, 200, 255), (255, 160, 0), (80, 255, 80)], dtype=np.uint8)  # BGR per category
+# BGR per global category: peg, pole, tool, skin, burn
+_COLOURS = np.array([(0, 200, 255), (255, 160, 0), (80, 255, 80), (200, 170, 150), (255, 0, 200)], dtype=np.uint8)
 
 
 def _depth_colour(depth_mm: np.ndarray) -> np.ndarray:
@@ -30,7 +32,7 @@ def _mask_overlay(bgr: np.ndarray, ids: np.ndarray, objects: list[dict]) -> np.n
     out[ids == LIQUID_ID] = (out[ids == LIQUID_ID] * 0.6 + np.array([40, 40, 120]) * 0.4).astype(np.uint8)
     out[ids == CLOT_ID] = (60, 0, 90)
     out[ids == SHAFT_ID] = (out[ids == SHAFT_ID] * 0.5 + 60).astype(np.uint8)
-    cats = {"peg": 0, "pole": 1, "tool": 2}
+    cats = {name: i for i, name in enumerate(ALL_CATEGORIES)}
     for o in objects:
         if not o["annotated"]:
             continue
@@ -56,7 +58,8 @@ def contact_sheet(root: Path, max_frames: int = 6, row_width: int = 960) -> np.n
         row = np.concatenate([bgr, _depth_colour(depth), _mask_overlay(bgr, ids, info["objects"])], axis=1)
         scale = row_width / row.shape[1]
         row = cv2.resize(row, (row_width, max(1, int(round(row.shape[0] * scale)))), interpolation=cv2.INTER_AREA)
-        label = f"{split}/{name}  turbulence {info['turbulence']:.2f}"
+        kind = "blood" if any(o["category"] in ("skin", "burn") for o in info["objects"]) else "turbulence"
+        label = f"{split}/{name}  {kind} {info['turbulence']:.2f}"
         cv2.putText(row, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(row)
     if not rows:

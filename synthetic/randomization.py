@@ -49,6 +49,13 @@ def sample_camera(rng: np.random.Generator, cfg: GeneratorConfig) -> np.ndarray:
     return T
 
 
+def sample_lights(rng: np.random.Generator, L, n_lights: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (n, 3) m and diffuse colours (n, 3) of the scene's lights (a LightConfig ``L``)."""
+    light_pos = np.column_stack([rng.uniform(-L.spread, L.spread, (n_lights, 2)), rng.uniform(*L.height, n_lights)])
+    light_diffuse = rng.uniform(*L.diffuse, (n_lights, 1)) * rng.uniform(0.9, 1.0, (n_lights, 3))
+    return light_pos, light_diffuse
+
+
 def tool_rotation(azimuth: float, elevation: float, roll: float) -> np.ndarray:
     """World-from-tool rotation (3, 3): tool +z up the shaft, pointing at ``azimuth``/``elevation``."""
     z = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
@@ -120,9 +127,7 @@ def sample_frame_state(rng: np.random.Generator, cfg: GeneratorConfig, turbulenc
     """One independent frame: everything random, the liquid caught at a random instant."""
     L = cfg.lights
     T_world_cam = sample_camera(rng, cfg)
-    n_lights = 2
-    light_pos = np.column_stack([rng.uniform(-L.spread, L.spread, (n_lights, 2)), rng.uniform(*L.height, n_lights)])
-    light_diffuse = rng.uniform(*L.diffuse, (n_lights, 1)) * rng.uniform(0.9, 1.0, (n_lights, 3))
+    light_pos, light_diffuse = sample_lights(rng, L)
     board_tint = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.25), rng.uniform(0.75, 1.0))
     pole_rgba = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.3), rng.uniform(0.8, 1.0))
     pegs = sample_pegs(rng, cfg, pole_xy)

@@ -1,4 +1,4 @@
-"""Offscreen rendering of a :class:`PegBoardScene` into named layers.
+"""Offscreen rendering of a scene (:class:`PegBoardScene`, :class:`SkinScene`) into named layers.
 
 Passes per frame: one lit RGB pass (liquid transparent); one segmentation pass with the liquid
 drawn opaque, whose depth buffer is what a depth sensor sees (the surface, not the submerged
@@ -74,6 +74,19 @@ class SceneRenderer:
         d = -(2.0 * far * near) / (far - near)
         self._zc, self._zd = -0.5 * c - 0.5, -0.5 * d
 
+    def rebind(self, scene) -> None:
+        """Draw ``scene`` from now on, keeping this GL context (the skin scene compiles a model
+        per unit of work; its assets are the same every time, so the uploaded context serves
+        them all, bit-identical to a fresh one, while making one costs ~70 ms a frame)."""
+        old, new = self.scene.model, scene.model
+        same = (old.ntex == new.ntex and old.nmesh == new.nmesh and old.nhfield == new.nhfield
+                and np.array_equal(old.tex_width, new.tex_width) and np.array_equal(old.tex_height, new.tex_height)
+                and (scene.width, scene.height) == (self.width, self.height))
+        if not same:
+            raise ValueError("rebind needs a scene with the same textures, meshes, height fields and image size")
+        self.scene = scene
+        self._scn = self._mj.MjvScene(new, maxgeom=500)
+
     def close(self) -> None:
         if self._ctx is not None:
             self._gl.make_current()
@@ -91,8 +104,10 @@ class SceneRenderer:
     def _update(self, groups: tuple[int, ...]) -> None:
         mj = self._mj
         self._opt.geomgroup[:] = 0
+        self._opt.flexgroup[:] = 0
         for g in groups:
             self._opt.geomgroup[g] = 1
+            self._opt.flexgroup[g] = 1
         mj.mjv_updateScene(self.scene.model, self.scene.data, self._opt, None, self._cam,
                            mj.mjtCatBit.mjCAT_ALL, self._scn)
 
@@ -118,11 +133,13 @@ class SceneRenderer:
         (scene.geom_label values). MuJoCo writes segid + 1 as a 24-bit colour; the scene has
         fewer than 255 geoms (checked at start-up), so the red channel alone holds it."""
         lut = np.zeros(256, dtype=np.int32)  # segid 0 is the background
-        geom_type = int(self._mj.mjtObj.mjOBJ_GEOM)
+        geom_type, flex_type = int(self._mj.mjtObj.mjOBJ_GEOM), int(self._mj.mjtObj.mjOBJ_FLEX)
         for k in range(self._scn.ngeom):
             g = self._scn.geoms[k]
             if g.segid >= 0 and g.objtype == geom_type:
                 lut[g.segid + 1] = self.scene.geom_label[g.objid]
+            elif g.segid >= 0 and g.objtype == flex_type:
+                lut[g.segid + 1] = self.scene.flex_label[g.objid]
         return lut
 
     def _segment_labels(self, rgb: np.ndarray) -> np.ndarray:
@@ -139,11 +156,15 @@ class SceneRenderer:
         return cv2.LUT(np.ascontiguousarray(rgb[..., 0]), ids)
 
     def upload_dynamic_assets(self) -> None:
-        """Send the liquid's height field and texture (changed every frame) to the GPU."""
+        """Send the height fields and textures that change every frame (the peg scene's liquid,
+        the skin scene's painted sheet) to the GPU."""
         mj = self._mj
         self._gl.make_current()
-        mj.mjr_uploadHField(self.scene.model, self._ctx, self.scene.blood_hfield)
-        mj.mjr_uploadTexture(self.scene.model, self._ctx, self.scene.blood_texture)
+        hfields, textures = self.scene.dynamic_assets()
+        for h in hfields:
+            mj.mjr_uploadHField(self.scene.model, self._ctx, h)
+        for t in textures:
+            mj.mjr_uploadTexture(self.scene.model, self._ctx, t)
 
     def render(self, *, amodal: bool = True, liquid: bool = True) -> RenderLayers:
         """Render the scene's current state (call ``scene.apply`` first).
@@ -221,17 +242,21 @@ class SceneRenderer:
                     break
             else:
                 layers.append([iid])
-        saved = m.geom_group.copy()
+        saved, saved_flex = m.geom_group.copy(), m.flex_group.copy()
         masks: dict[int, np.ndarray] = {}
         boxes: dict[int, tuple[slice, slice]] = {}
         try:
             spec_of = {s.instance_id: s for s in scene.instances}
             for layer in layers:
                 m.geom_group[:] = mjcf.GROUP_HIDDEN
+                m.flex_group[:] = mjcf.GROUP_HIDDEN
                 for iid in layer:
                     for g in spec_of[iid].geom_ids:
                         if saved[g] == mjcf.GROUP_SCENE:
                             m.geom_group[g] = mjcf.GROUP_LAYER
+                    for f in spec_of[iid].flex_ids:
+                        if saved_flex[f] == mjcf.GROUP_SCENE:
+                            m.flex_group[f] = mjcf.GROUP_LAYER
                 self._update((mjcf.GROUP_LAYER,))
                 ids, _ = self._draw(segment=True, want_depth=False)
                 labels = self._instance_labels(ids)
@@ -241,4 +266,5 @@ class SceneRenderer:
                 boxes.update({iid: found[iid] for iid in layer if iid in found})
         finally:
             m.geom_group[:] = saved
+            m.flex_group[:] = saved_flex
         return masks, boxes

@@ -56,3 +56,26 @@ class SceneState:
     blood: BloodState
     turbulence: float
     time: float = 0.0
+
+
+@dataclass
+class SkinState:
+    """One frame of the burned-skin scene (see :mod:`synthetic.skin_scene`).
+
+    The sheet's mesh (burn shapes) is fixed per unit and lives in the scene; this holds what
+    varies per frame. Positions are metres in the world frame (bed top at z = 0, +z up).
+    """
+
+    T_world_cam: np.ndarray    # (4, 4) OpenCV camera pose
+    fovy_deg: float
+    light_pos: np.ndarray      # (L, 3)
+    light_diffuse: np.ndarray  # (L, 3)
+    headlight: float
+    sheet_texture: np.ndarray  # (n, n, 3) uint8, the skin and burns in rest (u, v) coordinates
+    bed_texture: np.ndarray    # (n/2, n/2, 3) uint8, the tissue bed (wound bed under a cut burn)
+    sheet_specular: float
+    tools: list[ToolState]     # [grasper, blade]
+    removed: tuple[bool, ...]  # per burn: cut away and gone (independent frames only)
+    vertices: list[np.ndarray] | None = None   # per piece (V, 3) kinematic positions; None = physics
+    blood: float = 0.0         # amount of blood on the skin in [0, 1] (the peg scene's turbulence slot)
+    time: float = 0.0

@@ -1,0 +1,192 @@
+"""The burned-skin generator: mesh pieces, the flex scene, its ground truth and sequences."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pycocotools import mask as mask_utils
+
+from common.classes import ALL_CATEGORIES
+from synthetic.skin_config import SkinConfig
+from synthetic.skin_mesh import build_sheet, edge_vertices, piece_area_centroid, sample_burns
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = (128, 96)
+
+
+@pytest.fixture(scope="module")
+def skin_frames(tmp_path_factory) -> Path:
+    from synthetic.generate import GenerateRequest, generate
+
+    out = tmp_path_factory.mktemp("skin") / "frames"
+    generate(GenerateRequest(out=out, frames=5, seed=11, size=SIZE, progress=False, preview=True,
+                             task="skin", config=SkinConfig(), turbulence=(0.5, 0.5)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def skin_sequence(tmp_path_factory) -> Path:
+    from synthetic.generate import GenerateRequest, generate
+
+    out = tmp_path_factory.mktemp("skin") / "seq"
+    generate(GenerateRequest(out=out, frames=30, seed=4, size=SIZE, progress=False, sequence=True,
+                             task="skin", config=SkinConfig(), split="test"))
+    return out
+
+
+def _poses(root: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((root / "poses").glob("*/*.json"))]
+
+
+def test_sheet_pieces_partition_the_sheet_and_joints_coincide():
+    cfg = SkinConfig()
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        burns = sample_burns(rng, cfg.sheet.size, 3, cfg.burns.radius, cfg.burns.corners, cfg.burns.margin)
+        mesh = build_sheet(cfg.sheet.size, burns, cfg.sheet.mesh_spacing)
+        areas = [piece_area_centroid(p.rest, p.triangles)[0] for p in mesh.pieces]
+        assert sum(areas) == pytest.approx(cfg.sheet.size[0] * cfg.sheet.size[1], rel=1e-9)
+        skin = mesh.pieces[0]
+        for k, (burn, joints) in enumerate(zip(mesh.burns, mesh.joints)):
+            piece = mesh.pieces[1 + k]
+            # each joint ties two vertices that sit at the same rest point
+            assert np.allclose(piece.rest[joints[:, 0]], skin.rest[joints[:, 1]])
+            assert len(joints) >= cfg.burns.corners * 0.75
+            # the burn piece covers the burn's outline polygon (shoelace area) to within a few %
+            x, y = burn.outline[:, 0], burn.outline[:, 1]
+            polygon = 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
+            assert areas[1 + k] == pytest.approx(polygon, rel=0.08)
+            # the boundary runs once around the burn, in order of angle
+            d = piece.rest[piece.boundary, :2] - burn.centre
+            assert np.all(np.diff(np.arctan2(d[:, 1], d[:, 0])) > 0)
+        assert len(edge_vertices(skin, cfg.sheet.size)) > 20
+
+
+def test_burns_that_cannot_fit_are_a_clear_error(tmp_path):
+    from synthetic.generate import GenerateError, GenerateRequest, generate
+    from synthetic.skin_config import BurnConfig
+
+    big = SkinConfig(burns=BurnConfig(radius=(0.03, 0.04)))
+    with pytest.raises(GenerateError, match="cannot place 3 burns"):
+        generate(GenerateRequest(out=tmp_path / "x", frames=1, task="skin", config=big, progress=False))
+    with pytest.raises(GenerateError, match="needs a SkinConfig"):
+        generate(GenerateRequest(out=tmp_path / "x", frames=1, task="skin", progress=False))
+    assert not (tmp_path / "x").exists()
+
+
+def test_skin_yaml_holds_the_defaults():
+    from common.config import ConfigError, load_yaml
+
+    assert load_yaml(SkinConfig, ROOT / "synthetic" / "skin.yaml") == SkinConfig()
+    from synthetic.skin_config import BurnConfig
+
+    with pytest.raises(ConfigError, match="burns.count must be 3"):
+        SkinConfig(burns=BurnConfig(count=2))
+
+
+def test_frames_have_global_classes_and_masks_that_decode(skin_frames):
+    meta = json.loads((skin_frames / "meta.json").read_text())
+    assert meta["task"] == "skin" and meta["blood"] == [0.5, 0.5]
+    assert list(meta["categories"].values()) == list(ALL_CATEGORIES)
+    assert "nc: 5" in (skin_frames / "data.yaml").read_text()
+    classes = set()
+    for lab in (skin_frames / "labels").glob("*/*.txt"):
+        classes |= {int(line.split()[0]) for line in lab.read_text().splitlines()}
+    assert classes <= {2, 3, 4} and {3, 4} <= classes
+    for split_file in (skin_frames / "annotations").glob("*.json"):
+        coco = json.loads(split_file.read_text())
+        assert [c["name"] for c in coco["categories"]] == list(ALL_CATEGORIES)
+        for img in coco["images"]:
+            ids = cv2.imread(str(skin_frames / img["file_name"].replace("images", "masks")), cv2.IMREAD_UNCHANGED)
+            pose = json.loads((skin_frames / img["file_name"].replace("images", "poses").replace(".png", ".json")).read_text())
+            for ann in (a for a in coco["annotations"] if a["image_id"] == img["id"]):
+                visible = mask_utils.decode(ann["segmentation"]).astype(bool)
+                assert np.array_equal(visible, ids == ann["instance_id"])
+                amodal = mask_utils.decode(ann["amodal_segmentation"]).astype(bool)
+                if ALL_CATEGORIES[ann["category_id"] - 1] == "burn":
+                    assert (visible & ~amodal).sum() <= 0.02 * visible.sum() + 2
+            burns = [o for o in pose["objects"] if o["category"] == "burn"]
+            skin = next(o for o in pose["objects"] if o["category"] == "skin")
+            assert len(skin["vertices"]) == 4
+            for b in burns:
+                boundary = np.array(b["boundary"])
+                c = np.array(b["centroid"])
+                assert np.all(c[:2] > boundary[:, :2].min(axis=0)) and np.all(c[:2] < boundary[:, :2].max(axis=0))
+                assert np.allclose(np.array(b["T_world_obj"])[:3, 3], c, atol=1e-6)
+                assert all(b["attached"])
+
+
+def test_same_seed_same_bytes_whatever_the_worker_count(tmp_path):
+    from synthetic.generate import GenerateRequest, generate
+
+    for w in (1, 2):
+        generate(GenerateRequest(out=tmp_path / f"w{w}", frames=3, seed=2, size=(64, 48), workers=w,
+                                 progress=False, task="skin", config=SkinConfig()))
+    files = sorted(p.relative_to(tmp_path / "w1") for p in (tmp_path / "w1").rglob("*") if p.is_file())
+    for f in files:
+        if f.name != "meta.json":
+            assert (tmp_path / "w1" / f).read_bytes() == (tmp_path / "w2" / f).read_bytes(), f
+
+
+def test_a_debridement_sequence_lifts_cuts_and_removes_one_burn(skin_sequence):
+    poses = _poses(skin_sequence)
+    assert len(poses) == 30
+    burns = [{o["name"]: o for o in p["objects"] if o["category"] == "burn"} for p in poses]
+    attached = {name: [sum(b[name]["attached"]) for b in burns] for name in burns[0]}
+    cut = [n for n, a in attached.items() if a[-1] == 0]
+    assert len(cut) == 1, attached                              # one burn cut free ...
+    target = cut[0]
+    a = attached[target]
+    assert a[0] == len(burns[0][target]["attached"]) and all(x >= y for x, y in zip(a, a[1:]))  # ... joint by joint
+    assert all(a[-1] == a[0] for n, a in attached.items() if n != target)
+    c = np.array([b[target]["centroid"] for b in burns])
+    assert c[:, 2].max() > 0.008                                # lifted
+    assert np.linalg.norm(c[-1, :2] - c[0, :2]) > 0.015         # and carried away
+    # the skin around the grasped burn is stretched up while the burn still holds
+    skin_z = [max(max(v[2] for v in piece) for piece in next(o for o in p["objects"] if o["name"] == "skin")["vertices"][:1])
+              for p in poses]
+    assert max(skin_z) > 0.005 and skin_z[-1] < 0.004
+    # MOT ground truth keeps one id per burn for the whole sequence
+    gt = np.loadtxt(skin_sequence / "mot" / "seq0000" / "gt" / "gt.txt", delimiter=",")
+    burn_ids = set(gt[gt[:, 7] == ALL_CATEGORIES.index("burn") + 1, 1].astype(int))
+    assert burn_ids == {2, 3, 4}
+
+
+def test_rebinding_the_renderer_draws_what_a_fresh_context_draws():
+    from synthetic.render import SceneRenderer
+    from synthetic.skin_randomization import sample_mesh, sample_skin_frame
+    from synthetic.skin_scene import SkinScene
+
+    cfg = SkinConfig()
+    scenes = []
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        mesh = sample_mesh(rng, cfg)
+        scene = SkinScene(cfg, mesh, 96, 72)
+        scene.apply(sample_skin_frame(rng, cfg, mesh, 0.5))
+        scenes.append(scene)
+    with SceneRenderer(scenes[0]) as first:
+        first.render()
+        first.rebind(scenes[1])
+        rebound = first.render()
+    with SceneRenderer(scenes[1]) as fresh:
+        own = fresh.render()
+    assert np.array_equal(rebound.rgb, own.rgb) and np.array_equal(rebound.labels, own.labels)
+    assert np.array_equal(rebound.depth, own.depth)
+    assert rebound.amodal.keys() == own.amodal.keys()
+
+
+def test_cli_generate_skin(tmp_path):
+    env_cmd = [sys.executable, "-m", "pipeline.cli", "generate", "skin", "--frames", "2", "--size", "64x48",
+               "--quiet", "--out", str(tmp_path / "d")]
+    bad = subprocess.run([*env_cmd, "--blood", "1.5"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--blood must lie in [0, 1]" in bad.stderr
+    ok = subprocess.run(env_cmd, capture_output=True, text=True, cwd=ROOT)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads((tmp_path / "d" / "meta.json").read_text())["task"] == "skin"
