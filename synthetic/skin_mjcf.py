@@ -24,7 +24,6 @@ from synthetic.skin_config import SkinConfig
 from synthetic.skin_mesh import SheetMesh, edge_vertices
 
 GRASP_POINTS = 4
-PIECE_NAMES = ("skin", "burn0", "burn1", "burn2")
 
 
 def piece_name(k: int) -> str:
