@@ -21,9 +21,23 @@ from collections import defaultdict
 
 import numpy as np
 
+from common.classes import TASK_CATEGORIES
 from vision.detector import CLASS_NAMES
 
-CATEGORY_NAMES = {i + 1: name for i, name in enumerate(CLASS_NAMES)}   # COCO category ids
+CATEGORY_NAMES = {i + 1: name for i, name in enumerate(CLASS_NAMES)}   # the peg task's COCO category ids
+
+
+def task_category_names(gt_dict: dict) -> dict[int, str]:
+    """COCO category id -> name of the classes a ground truth's task has: a skin dataset
+    declares the global list up to ``burn`` but holds only tool, skin and burn."""
+    declared = {c["id"]: c["name"] for c in gt_dict.get("categories", [])} or CATEGORY_NAMES
+    task = "skin" if {"skin", "burn"} & set(declared.values()) else "peg"
+    return {cid: name for cid, name in sorted(declared.items()) if name in TASK_CATEGORIES[task]}
+
+
+def _class_names(result: dict) -> list[str]:
+    """The classes of an :func:`evaluate_detections` result, in id order."""
+    return [n for n in result["overall"]["bbox"] if n != "all"]
 
 
 def turbulence_groups(images: list[dict], max_levels: int = 8) -> dict[str, list[int]]:
@@ -206,14 +220,15 @@ def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = 
     if masks and any("segmentation" not in d for d in dets):
         raise ValueError("mask AP needs a 'segmentation' in every detection (run asap detect --masks)")
     groups = {"all": [im["id"] for im in gt_dict["images"]], **turbulence_groups(gt_dict["images"])}
-    cat_ids = sorted(CATEGORY_NAMES)
+    names = task_category_names(gt_dict)
+    cat_ids = sorted(names)
     result: dict = {"levels": {}}
     if not dets:
         # nothing detected: AP 0 where there is ground truth, NaN where there is none (as COCOeval)
         for level, ids in groups.items():
             idset = set(ids)
             present = {a["category_id"] for a in gt_dict["annotations"] if a["image_id"] in idset}
-            per = {CATEGORY_NAMES[c]: ({"AP50": 0.0, "AP50_95": 0.0} if c in present
+            per = {names[c]: ({"AP50": 0.0, "AP50_95": 0.0} if c in present
                                        else {"AP50": float("nan"), "AP50_95": float("nan")}) for c in cat_ids}
             per["all"] = {"AP50": 0.0, "AP50_95": 0.0} if present else {"AP50": float("nan"), "AP50_95": float("nan")}
             entry = {"images": len(ids), "bbox": per}
@@ -237,12 +252,12 @@ def evaluate_detections(gt_dict: dict, detections: list[dict], *, masks: bool = 
             aps = _aps(ev)
             per = {"all": dict(zip(("AP50", "AP50_95"), aps["all"]))}
             for cid in cat_ids:
-                per[CATEGORY_NAMES[cid]] = dict(zip(("AP50", "AP50_95"), aps[cid]))
+                per[names[cid]] = dict(zip(("AP50", "AP50_95"), aps[cid]))
             if bootstrap > 0:
                 ci = ap50_intervals(ev, units, resamples=bootstrap, rng=rng)
                 per["all"]["AP50_ci95"] = ci["all"]
                 for cid in cat_ids:
-                    per[CATEGORY_NAMES[cid]]["AP50_ci95"] = ci[cid]
+                    per[names[cid]]["AP50_ci95"] = ci[cid]
             entry[iou_type] = per
         result["levels"][level] = entry
     if bootstrap > 0:
@@ -264,7 +279,7 @@ def format_table(result: dict, title: str = "detection") -> str:
             + f" {'AP50-95':>8}" + (f" {'maskAP50':>9}" if segm else "") + (f" {'95% CI':>11}" if segm and cis else "")]
     entries = list(result["levels"].items()) + [("overall", result["overall"])]
     for level, e in entries:
-        for name in ["all", *CATEGORY_NAMES.values()]:
+        for name in ["all", *_class_names(result)]:
             b = e["bbox"][name]
             line = f"{level:>10} {name:>6} {e['images']:>6} {b['AP50']:>7.3f}" + (f" {_ci(b):>11}" if cis else "")
             line += f" {b['AP50_95']:>8.3f}"
@@ -293,7 +308,7 @@ def write_reports(result: dict, out_dir, json_path=None) -> None:
     lines = ["level,class,images,AP50,AP50_95" + (",mask_AP50" if has_segm else "")
              + (",AP50_lo,AP50_hi" + (",mask_AP50_lo,mask_AP50_hi" if has_segm else "") if cis else "")]
     for level, e in list(result["levels"].items()) + [("overall", result["overall"])]:
-        for name in ["all", *CATEGORY_NAMES.values()]:
+        for name in ["all", *_class_names(result)]:
             b = e["bbox"][name]
             row = f"{level},{name},{e['images']},{b['AP50']:.4f},{b['AP50_95']:.4f}"
             if has_segm:

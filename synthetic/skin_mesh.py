@@ -90,33 +90,39 @@ def sample_burns(rng: np.random.Generator, size: tuple[float, float], count: int
     from round to lobed; a burn keeps ``margin`` from the sheet's edge and from other burns.
     """
     half = np.asarray(size, float) / 2
-    burns: list[BurnShape] = []
-    for _ in range(count):
-        for _attempt in range(200):
-            r = rng.uniform(*radius)
-            amps = rng.uniform(0.0, 0.18, 3) * np.array([1.0, 0.7, 0.45])
-            phases = rng.uniform(0, 2 * np.pi, 3)
-            elong = rng.uniform(1.0, 1.5)      # burns are often longer one way
-            tilt = rng.uniform(0, np.pi)
-            reach = half - r * elong - margin
-            if np.any(reach <= 0):
-                continue
-            c = rng.uniform(-reach, reach)
-            if all(np.linalg.norm(c - b.centre) > r * elong + _max_radius(b) + margin for b in burns):
+    for _restart in range(50):       # a crowded first draw can leave no room: draw all again
+        burns: list[BurnShape] = []
+        while len(burns) < count:
+            for _attempt in range(100):
+                b = _random_burn(rng, half, radius, corners)
+                inside = np.all(np.abs(b.outline) <= half - margin)
+                if inside and all(np.linalg.norm(b.centre - o.centre) > _max_radius(b) + _max_radius(o) + margin
+                                  for o in burns):
+                    burns.append(b)
+                    break
+            else:
                 break
-        else:
-            raise ValueError(f"cannot place {count} burns of radius {radius} on a {size} m sheet; "
-                             "make the sheet larger or the burns smaller")
-        ang = np.arange(corners) * 2 * np.pi / corners + rng.uniform(0, 2 * np.pi)
-        rr = r * (1 + sum(a * np.cos((k + 2) * ang + p) for k, (a, p) in enumerate(zip(amps, phases))))
-        local = np.c_[rr * np.cos(ang) * elong, rr * np.sin(ang)]
-        rot = np.array([[np.cos(tilt), -np.sin(tilt)], [np.sin(tilt), np.cos(tilt)]])
-        outline = c + local @ rot.T
-        n_partial = int(rng.integers(0, 4))
-        partial = np.array([[*c + rng.uniform(-0.5, 0.5, 2) * r, rng.uniform(0.25, 0.5) * r]
-                            for _ in range(n_partial)]).reshape(-1, 3)
-        burns.append(BurnShape(centre=c, outline=outline, partial=partial))
-    return tuple(burns)
+        if len(burns) == count:
+            return tuple(burns)
+    raise ValueError(f"cannot place {count} burns of radius {radius} on a {size} m sheet; "
+                     "make the sheet larger or the burns smaller")
+
+
+def _random_burn(rng: np.random.Generator, half: np.ndarray, radius: tuple[float, float], corners: int) -> BurnShape:
+    r = rng.uniform(*radius)
+    amps = rng.uniform(0.0, 0.18, 3) * np.array([1.0, 0.7, 0.45])
+    phases = rng.uniform(0, 2 * np.pi, 3)
+    elong = rng.uniform(1.0, 1.5)      # burns are often longer one way
+    tilt = rng.uniform(0, np.pi)
+    c = rng.uniform(-half, half)
+    ang = np.arange(corners) * 2 * np.pi / corners + rng.uniform(0, 2 * np.pi)
+    rr = r * (1 + sum(a * np.cos((k + 2) * ang + p) for k, (a, p) in enumerate(zip(amps, phases))))
+    local = np.c_[rr * np.cos(ang) * elong, rr * np.sin(ang)]
+    rot = np.array([[np.cos(tilt), -np.sin(tilt)], [np.sin(tilt), np.cos(tilt)]])
+    n_partial = int(rng.integers(0, 4))
+    partial = np.array([[*c + rng.uniform(-0.5, 0.5, 2) * r, rng.uniform(0.25, 0.5) * r]
+                        for _ in range(n_partial)]).reshape(-1, 3)
+    return BurnShape(centre=c, outline=c + local @ rot.T, partial=partial)
 
 
 def _max_radius(b: BurnShape) -> float:

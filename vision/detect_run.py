@@ -3,16 +3,18 @@ COCO-results ``detections.json`` plus overlay PNGs. A bad file is skipped and re
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from common.classes import ALL_CATEGORIES
 from common.dataset_format import DatasetError, open_dataset
 from common.files import atomic_write_bytes, atomic_write_json, output_folder_problem
 from common.images import ImageError, read_rgb
 from vision.detections import Detections
-from vision.detector import CLASS_NAMES, Detector, WeightsError, check_weights_file
+from vision.detector import Detector, WeightsError, check_weights_file, default_weights
 from vision.segmenter import MASK_SOURCES
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -46,6 +48,17 @@ def list_images(source: Path, split: str | None) -> list[tuple[Path, int]]:
     return [(p, i + 1) for i, p in enumerate(files)]
 
 
+def source_task(source: Path) -> str:
+    """The task of a dataset folder (its meta.json ``task``), "peg" for anything else."""
+    meta = Path(source) / "meta.json"
+    if Path(source).is_dir() and meta.is_file():
+        try:
+            return str(json.loads(meta.read_text()).get("task", "peg"))
+        except (OSError, ValueError):
+            return "peg"
+    return "peg"
+
+
 def check_detect_options(*, conf: float, imgsz: int | None, weights: Path | None) -> None:
     """DetectError naming the flag if the score threshold, the inference size or the weights
     file cannot be used (checked before any image is read or model loaded)."""
@@ -77,7 +90,7 @@ def draw_overlay(rgb: np.ndarray, dets: Detections, masks: list[dict] | None = N
     for x1, y1, x2, y2, score, cls in dets.rows():
         c = _COLOURS_BGR[int(cls) % 3]
         cv2.rectangle(img, (int(x1), int(y1)), (int(x2), int(y2)), c, 1)
-        cv2.putText(img, f"{CLASS_NAMES[int(cls)]} {score:.2f}", (int(x1), max(8, int(y1) - 3)),
+        cv2.putText(img, f"{ALL_CATEGORIES[int(cls)]} {score:.2f}", (int(x1), max(8, int(y1) - 3)),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.35, c, 1, cv2.LINE_AA)
     return img
 
@@ -103,6 +116,8 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     if bad:
         raise DetectError(bad)
     items = list_images(Path(source), split)
+    if weights is None:   # the shipped model of the dataset's task (meta.json "task"; peg if absent)
+        weights = default_weights(source_task(Path(source)))
     try:
         detector = Detector(weights, conf=conf, imgsz=imgsz, backend=backend)
     except (WeightsError, ValueError) as exc:

@@ -1,4 +1,5 @@
-"""YOLOv3-style detector of pegs, poles and tool tips, through ultralytics.
+"""YOLOv3-style detector of pegs, poles and tool tips (peg task) or skin, burns and tools (skin
+task), through ultralytics.
 
 Built from a model YAML (no downloaded weights) and trained on our synthetic datasets. The
 default is ``vision/models/yolov3-tiny-asap.yaml`` (YOLOv3-tiny backbone, half width, three
@@ -14,15 +15,27 @@ from pathlib import Path
 
 import numpy as np
 
-from common.classes import CATEGORIES
+from common.classes import CATEGORIES, TASK_CATEGORIES, dataset_categories
 from common.files import first_line, read_json
 from common.images import check_rgb
 from vision.detections import Detections
 
-CLASS_NAMES = CATEGORIES  # the detector's class index = position in common.classes.CATEGORIES
+CLASS_NAMES = CATEGORIES  # the peg task's classes; a class index is global (common.classes.ALL_CATEGORIES)
 MODELS_DIR = Path(__file__).parent / "models"
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "detector.pt"
+
+
+def default_weights(task: str = "peg") -> Path:
+    """The shipped detector weights of ``task``: ``detector.pt`` (peg), ``<task>_detector.pt``."""
+    if task not in TASK_CATEGORIES:
+        raise ValueError(f"unknown task {task!r}; one of {', '.join(TASK_CATEGORIES)}")
+    return DEFAULT_WEIGHTS if task == "peg" else WEIGHTS_DIR / f"{task}_detector.pt"
+
+
+def task_of_classes(names: tuple[str, ...]) -> str | None:
+    """The task whose dataset class list is ``names`` (global ids), or None."""
+    return next((t for t in TASK_CATEGORIES if dataset_categories(t) == tuple(names)), None)
 MODEL_YAMLS = {"yolov3-tiny": str(MODELS_DIR / "yolov3-tiny-asap.yaml"), "yolov3": "yolov3u.yaml"}
 #: ``Detector(backend=...)``: "auto" is onnxruntime when installed, else torch.
 BACKENDS = ("auto", "torch", "onnxruntime")
@@ -58,8 +71,10 @@ def load_yolo(weights: Path):
     except Exception as exc:  # noqa: BLE001 - torch/ultralytics raise many kinds
         raise WeightsError(f"cannot load detector weights {weights}: {first_line(exc)}; {TRAIN_HINT}") from exc
     names = tuple(model.names[i] for i in sorted(model.names))
-    if names != CLASS_NAMES:
-        raise WeightsError(f"detector weights {weights} predict classes {names}, not {CLASS_NAMES}; {TRAIN_HINT}")
+    if task_of_classes(names) is None:
+        known = "; ".join(f"{t}: {list(dataset_categories(t))}" for t in TASK_CATEGORIES)
+        raise WeightsError(f"detector weights {weights} predict classes {list(names)}, not one of our tasks' "
+                           f"({known}); {TRAIN_HINT}")
     return model
 
 
@@ -92,6 +107,8 @@ class Detector:
                              "(pip install onnx onnxruntime; `make setup` installs them)")
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
         self.model = load_yolo(self.weights)
+        self.class_names = tuple(self.model.names[i] for i in sorted(self.model.names))
+        self.task = task_of_classes(self.class_names)
         trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
         self.imgsz = int(imgsz or (provenance(self.weights) or {}).get("inference_imgsz") or trained_at)
         self.conf, self.iou, self.max_det = conf, iou, max_det
@@ -106,7 +123,7 @@ class Detector:
 
     def predict(self, image: np.ndarray) -> Detections:
         """Detect objects in one RGB uint8 (H, W, 3) image (:class:`~vision.detections.Detections`,
-        no masks; class 0 peg, 1 pole, 2 tool)."""
+        no masks; global class ids: 0 peg, 1 pole, 2 tool, 3 skin, 4 burn)."""
         return self.predict_batch([image])[0]
 
     def predict_with_features(self, image: np.ndarray):

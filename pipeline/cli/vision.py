@@ -114,8 +114,8 @@ def run_train_detector(args: argparse.Namespace) -> int:
     print(f"trained {args.model} for {args.epochs} epochs: mAP50 {m.get('metrics/mAP50(B)', float('nan')):.3f}, "
           f"mAP50-95 {m.get('metrics/mAP50-95(B)', float('nan')):.3f} (val); weights {args.out / 'weights' / 'best.pt'}")
     if args.install:
-        install_weights(args.out, inference_imgsz=args.inference_imgsz)
-        print("installed as the default detector weights (vision/weights/detector.pt)")
+        target = install_weights(args.out, inference_imgsz=args.inference_imgsz)
+        print(f"installed as the default detector weights of its task ({target})")
     return 0
 
 

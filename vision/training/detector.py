@@ -9,8 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.files import read_json
-from vision.detector import (CLASS_NAMES, DEFAULT_WEIGHTS, MODEL_YAMLS, check_inference_imgsz, load_yolo,
-                             provenance)
+from common.classes import dataset_categories
+from vision.detector import MODEL_YAMLS, check_inference_imgsz, default_weights, load_yolo, provenance
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,8 @@ def train_detector(req: TrainRequest) -> dict:
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},
-        "final_metrics": metrics, "classes": list(CLASS_NAMES),
+        "final_metrics": metrics, "task": meta.get("task", "peg"),
+        "classes": list(dataset_categories(meta.get("task", "peg"))),
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "ultralytics": __import__("ultralytics").__version__},
     }
@@ -96,8 +97,9 @@ def train_detector(req: TrainRequest) -> dict:
     return record
 
 
-def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS, *, inference_imgsz: int | None = None) -> None:
-    """Copy a run's best weights and provenance to the shipped default location (atomic).
+def install_weights(run: Path, target: Path | None = None, *, inference_imgsz: int | None = None) -> Path:
+    """Copy a run's best weights and provenance to the shipped default location of its task
+    (atomic; ``target`` overrides it); returns where they went.
 
     ``inference_imgsz`` (a multiple of 32) is recorded in the installed JSON as the size
     :class:`Detector` predicts at by default (else the training size): a detector trained at one
@@ -106,8 +108,10 @@ def install_weights(run: Path, target: Path = DEFAULT_WEIGHTS, *, inference_imgs
 
     if inference_imgsz is not None:
         check_inference_imgsz(inference_imgsz)
-    install_file(Path(run) / "weights" / "best.pt", target)
     record = read_json(Path(run) / "train.json")
+    target = Path(target) if target is not None else default_weights(record.get("task", "peg"))
+    install_file(Path(run) / "weights" / "best.pt", target)
     if inference_imgsz is not None:
         record["inference_imgsz"] = int(inference_imgsz)
     atomic_write_json(target.with_suffix(".json"), record)
+    return target
