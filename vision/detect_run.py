@@ -116,8 +116,9 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     if bad:
         raise DetectError(bad)
     items = list_images(Path(source), split)
+    task = source_task(Path(source))
     if weights is None:   # the shipped model of the dataset's task (meta.json "task"; peg if absent)
-        weights = default_weights(source_task(Path(source)))
+        weights = default_weights(task)
     try:
         detector = Detector(weights, conf=conf, imgsz=imgsz, backend=backend)
     except (WeightsError, ValueError) as exc:
@@ -127,9 +128,9 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
         raise DetectError(f"mask source must be one of {', '.join(MASK_SOURCES)}, got {mask_source!r}")
     if masks:
         try:
-            from vision.segmenter import Segmenter
+            from vision.segmenter import Segmenter, default_segmenter_weights
 
-            segmenter = Segmenter(segmenter_weights)
+            segmenter = Segmenter(segmenter_weights or default_segmenter_weights(task))
         except (ImportError, WeightsError, FileNotFoundError) as exc:
             raise DetectError(f"--masks needs the segmenter: {exc}") from exc
     out = Path(out)

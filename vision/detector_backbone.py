@@ -48,7 +48,8 @@ def detector_layers(weights: str | Path | None = None, *, config: dict | None = 
 
         if config is None:
             raise ValueError("detector_layers needs the detector's weights or its model config")
-        model = DetectionModel(cfg=dict(config), nc=len(CLASS_NAMES), verbose=False)
+        # the class count the detector was trained with (its config records it; peg's 3 else)
+        model = DetectionModel(cfg=dict(config), nc=int(config.get("nc") or len(CLASS_NAMES)), verbose=False)
     model.fuse(verbose=False)  # Conv+BN -> Conv: no batch statistics to keep frozen
     head = model.model[-1]
     return nn.ModuleList(list(model.model)[:-1]), [int(i) for i in head.f], dict(model.yaml)

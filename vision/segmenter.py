@@ -1,4 +1,5 @@
-"""Mask R-CNN instance segmentation of pegs, poles and tool tips (torchvision, no downloads).
+"""Mask R-CNN instance segmentation of pegs, poles and tool tips, or of skin, burns and tools
+(torchvision, no downloads; the class list is the weights' task's, ids global).
 
 ``build_maskrcnn`` makes the model with ``weights=None``. Backbones: ``detector`` (default: the
 frozen layers of our trained YOLO detector, ``vision/detector_backbone.py``, under a trainable
@@ -22,10 +23,18 @@ import numpy as np
 from common.files import first_line
 from common.rle import encode_rle
 from vision.detections import Detections
-from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError
+from common.classes import TASK_CATEGORIES, dataset_categories
+from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, task_of_classes
 from common.images import check_rgb
 
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "segmenter.pt"
+
+
+def default_segmenter_weights(task: str = "peg") -> Path:
+    """The shipped segmenter weights of ``task``: ``segmenter.pt`` (peg), ``<task>_segmenter.pt``."""
+    if task not in TASK_CATEGORIES:
+        raise ValueError(f"unknown task {task!r}; one of {', '.join(TASK_CATEGORIES)}")
+    return DEFAULT_WEIGHTS if task == "peg" else WEIGHTS_DIR / f"{task}_segmenter.pt"
 BACKBONES = ("detector", "mobilenet_v3", "resnet50")
 MASK_SOURCES = ("boxes", "instances")      # where a detector box's mask comes from (masks_for_boxes)
 TRAIN_HINT = "train them with `asap train segmenter --data DATASET --out RUN --install`"
@@ -134,15 +143,19 @@ class Segmenter:
             raise WeightsError(f"{self.weights} is not a segmenter checkpoint of ours (no 'meta'/'state_dict': "
                                f"detector weights?); {TRAIN_HINT}")
         meta = ckpt["meta"]
-        if tuple(meta.get("classes", ())) != CLASS_NAMES:
+        self.class_names = tuple(meta.get("classes", ()))
+        self.task = task_of_classes(self.class_names)
+        if self.task is None:
+            known = "; ".join(f"{t}: {list(dataset_categories(t))}" for t in TASK_CATEGORIES)
             raise WeightsError(f"segmenter weights {self.weights} are for classes {meta.get('classes')}, "
-                               f"not {CLASS_NAMES}; {TRAIN_HINT}")
+                               f"not one of our tasks' ({known}); {TRAIN_HINT}")
         if meta.get("backbone") == "detector" and not meta.get("detector_config"):
             raise WeightsError(f"segmenter weights {self.weights} lack the detector model config of their "
                                f"backbone; {TRAIN_HINT}")
         self.meta = meta
         self.model = build_maskrcnn(backbone=meta["backbone"], min_size=meta["min_size"], max_size=meta["max_size"],
-                                    detector_config=meta.get("detector_config"))
+                                    detector_config=meta.get("detector_config"),
+                                    num_classes=len(self.class_names) + 1)
         self.model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
         self.model.eval()
         self.score_threshold, self.mask_threshold = score_threshold, mask_threshold

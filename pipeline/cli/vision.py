@@ -76,11 +76,11 @@ def register(sub) -> None:
                        description="Run the detector on a dataset folder, an image folder or one image. "
                        "Writes detections.json (COCO results format) and overlay PNGs.")
     d.add_argument("--source", type=Path, required=True, help="dataset folder, image folder or image file")
-    d.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    d.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones of the dataset's task, meta.json \"task\": peg or skin)")
     d.add_argument("--split", default=None, help="with a dataset folder: which split (default: test, else all)")
     d.add_argument("--out", type=Path, default=Path("out/detect"), help="output folder")
     d.add_argument("--masks", action="store_true", help="add instance masks (RLE) from the segmenter")
-    d.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
+    d.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones of the dataset's task)")
     add_detector_run_options(d)
     d.add_argument("--conf", type=float, default=0.25, help="score threshold")
     d.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
@@ -121,7 +121,7 @@ def run_train_detector(args: argparse.Namespace) -> int:
 
 def run_train_segmenter(args: argparse.Namespace) -> int:
     from vision.detector import WeightsError
-    from vision.segmenter import DEFAULT_WEIGHTS, Segmenter
+    from vision.segmenter import Segmenter, default_segmenter_weights
     from vision.training.segmenter import SegmenterTrainRequest, install_segmenter, train_segmenter
 
     try:
@@ -137,9 +137,10 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
     print(f"trained Mask R-CNN ({args.backbone}) on {meta['train_images']} images: final loss "
           f"{meta['final_loss']:.3f}; weights {args.out / 'segmenter.pt'}")
     if args.install:
-        Segmenter(args.out / "segmenter.pt")          # the run's weights load (checked) before they are installed
-        install_segmenter(args.out / "segmenter.pt")
-        print(f"installed as the default segmenter weights ({DEFAULT_WEIGHTS})")
+        run = Segmenter(args.out / "segmenter.pt")    # the run's weights load (checked) before they are installed
+        target = default_segmenter_weights(run.task)
+        install_segmenter(args.out / "segmenter.pt", target)
+        print(f"installed as the default segmenter weights of its task ({target})")
     return 0
 
 

@@ -13,8 +13,8 @@ import numpy as np
 
 from common.boxes import xywh_to_xyxy
 from common.files import install_file
-from vision.detector import CLASS_NAMES, provenance
-from vision.detector import DEFAULT_WEIGHTS as DEFAULT_DETECTOR_WEIGHTS
+from common.classes import dataset_categories
+from vision.detector import default_weights, provenance
 from vision.segmenter import DEFAULT_WEIGHTS, build_maskrcnn
 
 
@@ -92,9 +92,12 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
     gen = torch.Generator().manual_seed(req.seed)
     n = len(ds) if req.max_images is None else min(len(ds), req.max_images)
     order = torch.randperm(len(ds), generator=gen)[:n].tolist()
-    det_weights = Path(req.detector_weights or DEFAULT_DETECTOR_WEIGHTS) if req.backbone == "detector" else None
+    task = dataset.meta.get("task", "peg")
+    classes = dataset_categories(task)
+    # the frozen backbone: the given detector, else the shipped one of the dataset's task
+    det_weights = Path(req.detector_weights or default_weights(task)) if req.backbone == "detector" else None
     model = build_maskrcnn(backbone=req.backbone, min_size=min(w, h), max_size=max(w, h),
-                           detector_weights=det_weights)
+                           detector_weights=det_weights, num_classes=len(classes) + 1)
     detector = {}
     if det_weights is not None:
         record = provenance(det_weights) or {}
@@ -120,7 +123,8 @@ def train_segmenter(req: SegmenterTrainRequest) -> dict:
         from common.files import atomic_write_json
 
         out.mkdir(parents=True, exist_ok=True)
-        meta = {"backbone": req.backbone, "classes": list(CLASS_NAMES), "min_size": min(w, h), "max_size": max(w, h),
+        meta = {"backbone": req.backbone, "task": task, "classes": list(classes),
+                "min_size": min(w, h), "max_size": max(w, h),
                 "epochs": req.epochs, "epochs_done": epochs_done, "complete": epochs_done == req.epochs,
                 "batch": req.batch, "lr": req.lr, "seed": req.seed, "train_images": n, "steps": len(losses),
                 "final_loss": float(np.mean(losses[-50:])), "seconds": round(time.perf_counter() - t0, 1),
