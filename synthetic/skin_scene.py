@@ -210,8 +210,9 @@ class SkinScene:
 
     def surface_frame(self, piece: int) -> np.ndarray:
         """T_world_obj (4, 4) of a sheet piece: its area centroid, z along its mean normal,
-        x along the rest frame's x projected on the surface (so it turns with the tissue)."""
-        v = self.piece_vertices(piece)
+        x along the rest frame's x projected on the surface (so it turns with the tissue); on
+        the upper surface (:meth:`top_surface`)."""
+        v = self.top_surface(piece)
         tris = self.mesh.pieces[piece].triangles
         _, centre = piece_area_centroid(v, tris)
         a, b, c = (v[tris[:, k]] for k in range(3))
@@ -255,10 +256,24 @@ class SkinScene:
             out.append((centre + signs * half) @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
         return np.concatenate(out) if out else np.zeros((0, 3))
 
-    def burn_geometry(self, k: int) -> dict:
-        """Burn ``k``'s ground-truth geometry now: area (m^2), centroid (3,), and boundary
-        (B, 3), the outline's vertices in order around it (the cut path), world metres."""
-        piece = 1 + k
+    def top_surface(self, piece: int) -> np.ndarray:
+        """(V, 3) the piece's vertices lifted to its upper surface (what a camera sees): the
+        flex's radius (half the skin's thickness) along the area-weighted vertex normals."""
         v = self.piece_vertices(piece)
+        tris = self.mesh.pieces[piece].triangles
+        a, b, c = (v[tris[:, k]] for k in range(3))
+        face = np.cross(b - a, c - a)            # length = 2 x area: area-weighted
+        normals = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(normals, tris[:, k], face)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        return v + float(self.model.flex_radius[self.flex_ids[piece]]) * normals
+
+    def burn_geometry(self, k: int) -> dict:
+        """Burn ``k``'s ground-truth geometry now, on its upper surface: area (m^2), area
+        centroid (3,), and boundary (B, 3), the outline's vertices in order around it (the cut
+        path), world metres."""
+        piece = 1 + k
+        v = self.top_surface(piece)
         area, centre = piece_area_centroid(v, self.mesh.pieces[piece].triangles)
         return {"area_m2": area, "centroid": centre, "boundary": v[self.mesh.pieces[piece].boundary]}

@@ -190,3 +190,46 @@ def test_cli_generate_skin(tmp_path):
     ok = subprocess.run(env_cmd, capture_output=True, text=True, cwd=ROOT)
     assert ok.returncode == 0, ok.stderr
     assert json.loads((tmp_path / "d" / "meta.json").read_text())["task"] == "skin"
+
+
+def test_patch_geometry_of_a_disc_seen_from_above():
+    from calibration.camera import PinholeCamera
+    from vision.burn_geometry import chamfer_distance, patch_geometry
+
+    cam = PinholeCamera.from_fovy(42.0, 320, 240)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])        # looking down at the z = 0 plane from 0.3 m
+    T[:3, 3] = (0.0, 0.0, 0.3)
+    yy, xx = np.mgrid[0:240, 0:320]
+    rays = cam.normalized_rays(np.stack([xx, yy], axis=-1).astype(float))
+    world_xy = np.stack([rays[..., 0] * 0.3, -rays[..., 1] * 0.3], axis=-1)
+    centre, radius = np.array([0.01, -0.005]), 0.012
+    mask = np.linalg.norm(world_xy - centre, axis=-1) < radius
+    depth = np.full((240, 320), 0.3, np.float32)
+    depth[::7, ::5] = 0.0                          # holes, as a stereo sensor leaves them
+    g = patch_geometry(mask, depth, cam, T)
+    assert g.valid and np.linalg.norm(g.centroid - [*centre, 0.0]) < 2e-4
+    assert abs(g.normal @ [0, 0, 1]) > 0.999
+    ang = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    truth = np.c_[centre + radius * np.c_[np.cos(ang), np.sin(ang)], np.zeros(64)]
+    assert chamfer_distance(g.boundary, truth) < 5e-4
+    assert chamfer_distance(truth, truth + [0.002, 0, 0]) == pytest.approx(0.002 * 2 / np.pi, rel=0.15)
+    empty = patch_geometry(np.zeros_like(mask), depth, cam, T)
+    assert not empty.valid and np.isnan(empty.centroid).all()
+
+
+def test_eval_burns_with_true_masks_on_visible_burns(skin_sequence):
+    from evaluation.burn_metrics import evaluate_burns
+
+    result = evaluate_burns(skin_sequence)
+    seen = result.summary["groups"]["visible>=0.9"]
+    assert seen["burns"] > 20
+    # at 128 x 96 a pixel spans ~1.5 mm of skin (at 640 x 480 the medians are ~0.3 and ~0.6 mm)
+    assert seen["centroid_error_mm"]["median"] < 1.0 and seen["chamfer_mm"]["median"] < 2.5
+
+
+def test_eval_burns_refuses_a_peg_dataset(tiny_dataset):
+    from evaluation.burn_metrics import evaluate_burns
+
+    with pytest.raises(ValueError, match="not a skin dataset"):
+        evaluate_burns(tiny_dataset)

@@ -280,7 +280,50 @@ def _run_fp(args: argparse.Namespace) -> int:
     return 0
 
 
-_SUBCOMMANDS = (_register_tracking, _register_detection, _register_fp, _register_pose)
+def _register_burns(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("burns", help="3D burn centroid and boundary error (mm) on a skin dataset",
+                       description="Find every annotated burn's 3D centroid and boundary from its mask "
+                       "(ground truth, or the skin segmenter's matched by IoU >= 0.5) and the sensor depth "
+                       "(vision.burn_geometry), and compare with the exact ground truth; groups: all, "
+                       "deforming (burn lifted > 3 mm), flat, blood levels.")
+    p.add_argument("--data", required=True, type=Path, help="skin dataset folder (asap generate skin)")
+    p.add_argument("--split", default=None, help="split to evaluate (default: every split present)")
+    p.add_argument("--masks", choices=("gt", "pred"), default="gt", help="ground-truth masks or the segmenter's")
+    p.add_argument("--segmenter", type=Path, default=None,
+                   help="with --masks pred: segmenter weights (default: the shipped skin ones)")
+    p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames")
+    p.add_argument("--json", type=Path, default=None, help="also write the summary and per-burn records here")
+    p.set_defaults(func=_run_burns)
+
+
+def _run_burns(args: argparse.Namespace) -> int:
+    from evaluation.burn_metrics import evaluate_burns, format_table
+    from vision.detector import WeightsError
+
+    try:
+        if args.max_frames is not None and args.max_frames < 1:
+            raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+        bad = dataset_problem(args.data, split=args.split) or output_file_problem(args.json, "--json")
+        if bad:
+            raise ValueError(bad)
+        segmenter = None
+        if args.masks == "pred":
+            from vision.segmenter import Segmenter, default_segmenter_weights
+
+            segmenter = Segmenter(args.segmenter or default_segmenter_weights("skin"))
+        result = evaluate_burns(args.data, split=args.split, masks=args.masks, segmenter=segmenter,
+                                max_frames=args.max_frames, progress=sys.stderr.isatty())
+        if args.json is not None:
+            atomic_write_json(args.json, {**result.summary, "records": result.records})
+    except (ValueError, WeightsError) as exc:
+        print(f"asap eval burns: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(result.summary, title=f"burns: {args.data} ({args.masks} masks; "
+                                               f"{result.summary['frames']} frames)"))
+    return 0
+
+
+_SUBCOMMANDS = (_register_tracking, _register_detection, _register_fp, _register_pose, _register_burns)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

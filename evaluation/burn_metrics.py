@@ -1,0 +1,128 @@
+"""Burn geometry error on a skin dataset: the 3D centroid and boundary that
+:func:`vision.burn_geometry.patch_geometry` finds from a mask and the sensor depth, against the
+exact ground truth (``poses/``: the burn piece's area centroid and its outline vertices).
+
+Masks are the ground truth's (the geometry step alone) or the segmenter's (the whole stack: a
+predicted burn matched to a true one by mask IoU >= 0.5; a true burn with no match is a miss).
+"Deforming" frames are those where the burn's centroid is lifted more than 3 mm off the bed;
+burns a tool hides in part (visible fraction < 0.9) are grouped apart: their visible mask has
+a different outline and centroid, whatever the geometry step does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calibration.camera import PinholeCamera
+from common.dataset_format import open_dataset
+from common.stats import mean_ci95
+from vision.burn_geometry import chamfer_distance, patch_geometry
+
+LIFTED_M = 0.003       # a burn's centroid this far above the bed counts as deforming
+MATCH_IOU = 0.5
+VISIBLE = 0.9          # burns at least this visible (not hidden by a tool) form their own group
+
+
+@dataclass
+class BurnEval:
+    records: list[dict]
+    summary: dict
+
+
+def _match(pred_masks: np.ndarray, truth: np.ndarray) -> int | None:
+    """Index of the predicted mask with the highest IoU >= MATCH_IOU with ``truth``, or None."""
+    best, arg = MATCH_IOU, None
+    for k, m in enumerate(pred_masks):
+        inter = np.count_nonzero(m & truth)
+        if inter == 0:
+            continue
+        iou = inter / np.count_nonzero(m | truth)
+        if iou >= best:
+            best, arg = iou, k
+    return arg
+
+
+def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", segmenter=None,
+                   max_frames: int | None = None, progress: bool = False) -> BurnEval:
+    """Per annotated burn of every frame: centroid error and boundary chamfer (mm)."""
+    from tqdm import tqdm
+
+    ds = open_dataset(data, split=split)
+    if ds.meta.get("task") != "skin":
+        raise ValueError(f"{data} is not a skin dataset (meta.json task {ds.meta.get('task', 'peg')!r}); "
+                         "generate one with `asap generate skin`")
+    splits = [split] if split else list(ds.splits)
+    frames = [f for s in splits for f in ds.frames(s)][:max_frames]
+    burn_class = 4      # global class id of "burn"
+    records = []
+    for f in tqdm(frames, desc="burns", unit="frame", disable=not progress):
+        info = f.poses()
+        camera = PinholeCamera.from_dict(info["camera"])
+        T = np.asarray(info["T_world_cam"])
+        depth = f.depth()
+        ids = f.instance_ids()
+        pred = None
+        if masks == "pred":
+            dets = segmenter.predict(f.rgb())
+            pred = dets.masks[dets.classes == burn_class] if dets.masks is not None else np.zeros((0, *ids.shape), bool)
+        for o in info["objects"]:
+            if o["category"] != "burn" or not o["annotated"]:
+                continue
+            truth = ids == o["instance_id"]
+            mask = truth
+            if pred is not None:
+                k = _match(pred, truth)
+                mask = pred[k] if k is not None else None
+            rec = {"image_id": f.image_id, "instance_id": o["instance_id"], "blood": f.turbulence,
+                   "sequence": f.sequence, "visible_fraction": o["visible_fraction"],
+                   "lifted": bool(o["centroid"][2] > LIFTED_M), "matched": mask is not None}
+            if mask is not None:
+                g = patch_geometry(mask, depth, camera, T)
+                if g.valid:
+                    rec["centroid_error_mm"] = float(np.linalg.norm(g.centroid - np.asarray(o["centroid"])) * 1e3)
+                    rec["chamfer_mm"] = chamfer_distance(g.boundary, np.asarray(o["boundary"])) * 1e3
+            records.append(rec)
+    return BurnEval(records, summarize(records) | {"frames": len(frames), "masks": masks, "data": str(data)})
+
+
+def _stats(values: list[float]) -> dict:
+    if not values:
+        return {"n": 0}
+    v = np.asarray(values, float)
+    lo, hi = mean_ci95(v)
+    return {"n": len(v), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+            "mean": float(v.mean()), "mean_ci95": [lo, hi]}
+
+
+def summarize(records: list[dict]) -> dict:
+    """Median, p90 and mean (95 % bootstrap interval) of both errors: all, deforming, by blood."""
+    seen = [r for r in records if r["visible_fraction"] >= VISIBLE]
+    groups = {"all": records, f"visible>={VISIBLE:g}": seen, f"visible<{VISIBLE:g}": [r for r in records if r not in seen],
+              "deforming": [r for r in records if r["lifted"]], "deforming seen": [r for r in seen if r["lifted"]],
+              "flat": [r for r in records if not r["lifted"]]}
+    for lo in (0.0, 0.5):
+        groups[f"blood {lo:.1f}-{lo + 0.5:.1f}"] = [r for r in records if lo <= r["blood"] < lo + 0.5
+                                                    or (lo == 0.5 and r["blood"] == 1.0)]
+    out = {}
+    for name, rs in groups.items():
+        if not rs:
+            continue
+        out[name] = {"burns": len(rs), "matched": sum(r["matched"] for r in rs),
+                     "centroid_error_mm": _stats([r["centroid_error_mm"] for r in rs if "centroid_error_mm" in r]),
+                     "chamfer_mm": _stats([r["chamfer_mm"] for r in rs if "chamfer_mm" in r])}
+    return {"groups": out}
+
+
+def format_table(summary: dict, title: str) -> str:
+    rows = [title, f"{'group':>14} {'burns':>6} {'matched':>7} {'centroid med':>12} {'p90':>6} {'chamfer med':>11} {'p90':>6}"]
+    for name, g in summary["groups"].items():
+        c, b = g["centroid_error_mm"], g["chamfer_mm"]
+        fmt = lambda s, k: f"{s[k]:.2f}" if s.get("n") else "-"  # noqa: E731
+        rows.append(f"{name:>14} {g['burns']:>6} {g['matched']:>7} {fmt(c, 'median'):>12} {fmt(c, 'p90'):>6} "
+                    f"{fmt(b, 'median'):>11} {fmt(b, 'p90'):>6}")
+    rows.append("errors in mm; centroid = area centroid of the burn's surface, chamfer = symmetric mean "
+                "distance between boundaries")
+    return "\n".join(rows)
