@@ -16,14 +16,17 @@ test: setup
 	@$(PY) -m pytest tests; rc=$$?; if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 # The main job on built-in defaults: a small held-out dataset with its preview sheet, the shipped
-# detector on it (COCO results + overlays), a short false-positive sweep under turbulence, and
-# one short ASAP trial of the full loop at 1 s delay (robot vision in the loop).
+# detector on it (COCO results + overlays), a short false-positive sweep under turbulence, a
+# preview of the burned-skin scene, and one short ASAP trial of the full loop at 1 s delay
+# (robot vision in the loop).
 demo: setup
 	$(ASAP) generate peg --frames 24 --out $(DEMO_OUT)/dataset --seed 7 --split test --workers 2 --preview --overwrite
 	$(ASAP) detect --source $(DEMO_OUT)/dataset --out $(DEMO_OUT)/detect --quiet
 	$(ASAP) eval fp --turbulence 0,0.5,1 --sequences 1 --frames 30 --out $(DEMO_OUT)/fp --quiet
+	$(ASAP) generate skin --frames 6 --out $(DEMO_OUT)/skin --seed 7 --split test --workers 2 --preview --overwrite --quiet
 	$(ASAP) run loop --mode asap --delay 1 --transfers 2 --seed 7 --out $(DEMO_OUT)/loop --record $(DEMO_OUT)/loop_record --overwrite
 	@echo "demo: look at $(DEMO_OUT)/dataset/preview.png, $(DEMO_OUT)/detect/overlays/, $(DEMO_OUT)/fp/report.md,"
+	@echo "      the burned-skin scene: $(DEMO_OUT)/skin/preview.png,"
 	@echo "      and the loop trial: $(DEMO_OUT)/loop/report.md, $(DEMO_OUT)/loop_record/display.mp4 (operator view), remote.mp4"
 
 bench: setup

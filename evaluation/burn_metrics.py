@@ -126,3 +126,45 @@ def format_table(summary: dict, title: str) -> str:
     rows.append("errors in mm; centroid = area centroid of the burn's surface, chamfer = symmetric mean "
                 "distance between boundaries")
     return "\n".join(rows)
+
+
+def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, progress: bool = False) -> dict:
+    """Detector -> tracker on every sequence of a skin dataset; identity metrics of the burns.
+
+    The detector's burn boxes (global class 4) go through :class:`tracking.sort.Sort` with its
+    default settings (or ``tracker_config``); each sequence's result is scored against its
+    MOTChallenge ground truth's burns (COCO category 5) by :func:`evaluation.tracking_metrics.
+    evaluate_tracking`. Returns per-sequence metrics and the share of sequences with no
+    identity switch (Wilson 95 % interval).
+    """
+    from tqdm import tqdm
+
+    from common.stats import wilson_interval
+    from evaluation.tracking_metrics import evaluate_tracking
+    from tracking.mot import MotTable, read_mot
+    from tracking.sort import Sort, load_config
+
+    ds = open_dataset(data)
+    if ds.meta.get("task") != "skin" or not ds.meta.get("sequence"):
+        raise ValueError(f"{data} is not a skin sequence dataset (`asap generate skin --sequence`)")
+    burn = 4
+    per_seq = {}
+    seqs = {s: f for split in ds.splits for s, f in ds.sequences(split).items()}
+    for s, frames in tqdm(sorted(seqs.items()), desc="burn tracks", unit="seq", disable=not progress):
+        tracker = Sort(tracker_config or load_config())
+        out = []
+        for f in sorted(frames, key=lambda f: f.frame_in_sequence):
+            rows = detector.predict(f.rgb()).rows()
+            res = tracker.update(rows[rows[:, 5] == burn])
+            out.append((f.frame_in_sequence + 1, res.tracks))
+        gt = read_mot(ds.mot_gt_path(s))
+        gt = gt.select(gt.cls == burn + 1)
+        m = evaluate_tracking(gt, MotTable.from_tracks(out, with_class=False), num_frames=len(frames))
+        per_seq[int(s)] = {k: m[k] for k in ("HOTA", "MOTA", "IDF1", "IDSW", "FP", "FN") if k in m}
+    clean = sum(1 for m in per_seq.values() if m["IDSW"] == 0)
+    lo, hi = wilson_interval(clean, len(per_seq))
+    return {"sequences": len(per_seq), "no_id_switch": clean, "no_id_switch_rate": clean / max(len(per_seq), 1),
+            "no_id_switch_ci95": [lo, hi], "IDSW_total": int(sum(m["IDSW"] for m in per_seq.values())),
+            "MOTA_mean": float(np.mean([m["MOTA"] for m in per_seq.values()])) if per_seq else float("nan"),
+            "HOTA_mean": float(np.mean([m["HOTA"] for m in per_seq.values()])) if per_seq else float("nan"),
+            "per_sequence": per_seq}

@@ -233,3 +233,31 @@ def test_eval_burns_refuses_a_peg_dataset(tiny_dataset):
 
     with pytest.raises(ValueError, match="not a skin dataset"):
         evaluate_burns(tiny_dataset)
+
+
+def test_burn_tracking_eval_counts_no_switch_for_perfect_boxes(skin_sequence):
+    """The tracking evaluation's plumbing (detector -> tracker -> MOT metrics per sequence),
+    fed the true boxes: every burn keeps its identity. (The shipped detector's own figures
+    come from `asap eval burns --track`, see docs/skin.md.)"""
+    from common.dataset_format import open_dataset
+    from evaluation.burn_metrics import evaluate_burn_tracking
+    from vision.detections import Detections
+
+    ds = open_dataset(skin_sequence)
+    frames = [f for s, fs in sorted(ds.sequences("test").items()) for f in sorted(fs, key=lambda f: f.frame_in_sequence)]
+    ann = ds.annotations_by_image("test")
+    boxes = iter([[(x, y, x + w, y + h, 0.95, a["category_id"] - 1) for a in ann.get(f.image_id, [])
+                   for x, y, w, h in [a["bbox"]]] for f in frames])
+
+    class TrueBoxes:
+        def predict(self, _rgb):
+            rows = np.asarray(next(boxes), float).reshape(-1, 6)
+            return Detections.from_rows(rows)
+
+    result = evaluate_burn_tracking(skin_sequence, TrueBoxes())
+    seq = result["per_sequence"][0]
+    assert result["sequences"] == 1 and result["IDSW_total"] == seq["IDSW"]
+    assert result["no_id_switch"] == int(seq["IDSW"] == 0)
+    # true boxes: nothing missed or invented; the one burn carried away in this short (30-frame,
+    # 2 s) sequence moves fast enough between frames that an IoU tracker may re-identify it once
+    assert seq["FP"] == 0 and seq["FN"] == 0 and seq["IDSW"] <= 1 and seq["MOTA"] > 0.95

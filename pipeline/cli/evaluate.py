@@ -292,6 +292,11 @@ def _register_burns(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--segmenter", type=Path, default=None,
                    help="with --masks pred: segmenter weights (default: the shipped skin ones)")
     p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames")
+    p.add_argument("--track", action="store_true",
+                   help="sequence datasets: also run detector -> tracker on each sequence and count the burns' "
+                   "identity switches (goal: none in >= 95 %% of sequences)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="with --track: detector weights (default: the shipped skin ones)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary and per-burn records here")
     p.set_defaults(func=_run_burns)
 
@@ -313,13 +318,26 @@ def _run_burns(args: argparse.Namespace) -> int:
             segmenter = Segmenter(args.segmenter or default_segmenter_weights("skin"))
         result = evaluate_burns(args.data, split=args.split, masks=args.masks, segmenter=segmenter,
                                 max_frames=args.max_frames, progress=sys.stderr.isatty())
+        tracking = None
+        if args.track:
+            from evaluation.burn_metrics import evaluate_burn_tracking
+            from vision.detector import Detector, default_weights
+
+            detector = Detector(args.weights or default_weights("skin"))
+            tracking = evaluate_burn_tracking(args.data, detector, progress=sys.stderr.isatty())
         if args.json is not None:
-            atomic_write_json(args.json, {**result.summary, "records": result.records})
+            atomic_write_json(args.json, {**result.summary, "tracking": tracking, "records": result.records})
     except (ValueError, WeightsError) as exc:
         print(f"asap eval burns: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result.summary, title=f"burns: {args.data} ({args.masks} masks; "
                                                f"{result.summary['frames']} frames)"))
+    if tracking is not None:
+        lo, hi = tracking["no_id_switch_ci95"]
+        print(f"burn tracking (detector -> tracker): {tracking['no_id_switch']}/{tracking['sequences']} sequences "
+              f"without an identity switch ({tracking['no_id_switch_rate']:.2f}, 95 % CI {lo:.2f}-{hi:.2f}); "
+              f"IDSW total {tracking['IDSW_total']}, MOTA mean {tracking['MOTA_mean']:.3f}, "
+              f"HOTA mean {tracking['HOTA_mean']:.3f}")
     return 0
 
 
