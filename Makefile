@@ -31,6 +31,7 @@ demo: setup
 
 bench: setup
 	$(PY) benchmarks/bench_generate.py --json bench/generate.json
+	$(PY) benchmarks/bench_skin.py --json bench/skin.json
 	$(PY) benchmarks/profile_generate.py --json bench/profile_generate.json
 	$(PY) benchmarks/bench_tracking.py --json bench/tracking.json
 	$(PY) benchmarks/bench_vision.py --json bench/vision.json

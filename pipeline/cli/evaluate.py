@@ -61,9 +61,9 @@ def _register_detection(sub: argparse._SubParsersAction) -> None:
                        "pycocotools, per class and per turbulence level.")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folder(s) from asap generate")
     p.add_argument("--split", default="test", help="split to evaluate")
-    p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones of the datasets' task)")
     p.add_argument("--masks", action="store_true", help="also score masks from the segmenter")
-    p.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones)")
+    p.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones of the datasets' task)")
     add_detector_run_options(p)
     p.add_argument("--conf", type=float, default=0.001, help="score threshold (low, as for AP)")
     p.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
@@ -85,6 +85,9 @@ def _run_detection(args: argparse.Namespace) -> int:
         check_detect_options(conf=args.conf, imgsz=args.imgsz, weights=args.weights)
         if args.bootstrap < 0:
             raise ValueError(f"--bootstrap must be >= 0, got {args.bootstrap}")
+        tasks = {open_dataset(d).meta.get("task", "peg") for d in args.data}
+        if len(tasks) > 1:
+            raise ValueError(f"the datasets are of different tasks ({', '.join(sorted(tasks))}): evaluate each task apart")
         parts = []
         for data in args.data:
             gt = open_dataset(data, split=args.split).coco(args.split)
