@@ -105,12 +105,14 @@ def evaluate_pose(root: str | Path, *, split: str | None = None, masks: str = "g
         estimator = PoseEstimator(load_config())
     if not dilate:
         estimator = PoseEstimator(replace(estimator.config, fill=replace(estimator.config.fill, enabled=False)))
-    if masks == "pred" and segmenter is None:
-        segmenter = load_segmenter()
     try:
         ds = open_dataset(root, split=split)
     except DatasetError as exc:
         raise PoseEvalError(str(exc)) from None
+    if ds.meta.get("task", "peg") == "skin":
+        raise PoseEvalError(f"{root} is a skin dataset: its burns' 3D geometry is measured by `asap eval burns`")
+    if masks == "pred" and segmenter is None:
+        segmenter = load_segmenter()
     frames = [f for s in ([split] if split is not None else ds.splits) for f in ds.frames(s)]
     if max_frames is not None:
         frames = frames[:max_frames]
