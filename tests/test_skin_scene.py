@@ -261,3 +261,18 @@ def test_burn_tracking_eval_counts_no_switch_for_perfect_boxes(skin_sequence):
     # true boxes: nothing missed or invented; the one burn carried away in this short (30-frame,
     # 2 s) sequence moves fast enough between frames that an IoU tracker may re-identify it once
     assert seq["FP"] == 0 and seq["FN"] == 0 and seq["IDSW"] <= 1 and seq["MOTA"] > 0.95
+
+
+def test_shipped_models_are_picked_by_the_dataset_task(skin_frames, tiny_dataset):
+    from common.classes import dataset_categories
+    from vision.detect_run import source_task
+    from vision.detector import default_weights, task_of_classes
+    from vision.segmenter import default_segmenter_weights
+
+    assert source_task(skin_frames) == "skin" and source_task(tiny_dataset) == "peg"
+    assert default_weights("skin").name == "skin_detector.pt" and default_weights("peg").name == "detector.pt"
+    assert default_segmenter_weights("skin").name == "skin_segmenter.pt"
+    assert task_of_classes(dataset_categories("skin")) == "skin"
+    assert task_of_classes(("peg", "pole", "tool")) == "peg" and task_of_classes(("skin", "burn")) is None
+    with pytest.raises(ValueError, match="unknown task"):
+        default_weights("suturing")
