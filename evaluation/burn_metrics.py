@@ -128,10 +128,12 @@ def format_table(summary: dict, title: str) -> str:
     return "\n".join(rows)
 
 
-def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, progress: bool = False) -> dict:
+def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, suppress: bool = True,
+                           progress: bool = False) -> dict:
     """Detector -> tracker on every sequence of a skin dataset; identity metrics of the burns.
 
-    The detector's burn boxes (global class 4) go through :class:`tracking.sort.Sort` with its
+    The detector's burn boxes (global class 4), fragments dropped (``suppress``:
+    :func:`vision.filters.suppress_fragments`), go through :class:`tracking.sort.Sort` with its
     default settings (or ``tracker_config``); each sequence's result is scored against its
     MOTChallenge ground truth's burns (COCO category 5) by :func:`evaluation.tracking_metrics.
     evaluate_tracking`. Returns per-sequence metrics and the share of sequences with no
@@ -143,6 +145,7 @@ def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, progres
     from evaluation.tracking_metrics import evaluate_tracking
     from tracking.mot import MotTable, read_mot
     from tracking.sort import Sort, load_config
+    from vision.filters import suppress_fragments
 
     ds = open_dataset(data)
     if ds.meta.get("task") != "skin" or not ds.meta.get("sequence"):
@@ -155,7 +158,10 @@ def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, progres
         out = []
         for f in sorted(frames, key=lambda f: f.frame_in_sequence):
             rows = detector.predict(f.rgb()).rows()
-            res = tracker.update(rows[rows[:, 5] == burn])
+            burns = rows[rows[:, 5] == burn]
+            if suppress:
+                burns = suppress_fragments(burns, (burn,))
+            res = tracker.update(burns)
             out.append((f.frame_in_sequence + 1, res.tracks))
         gt = read_mot(ds.mot_gt_path(s))
         gt = gt.select(gt.cls == burn + 1)
@@ -167,4 +173,4 @@ def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, progres
             "no_id_switch_ci95": [lo, hi], "IDSW_total": int(sum(m["IDSW"] for m in per_seq.values())),
             "MOTA_mean": float(np.mean([m["MOTA"] for m in per_seq.values()])) if per_seq else float("nan"),
             "HOTA_mean": float(np.mean([m["HOTA"] for m in per_seq.values()])) if per_seq else float("nan"),
-            "per_sequence": per_seq}
+            "fragments_suppressed": suppress, "per_sequence": per_seq}

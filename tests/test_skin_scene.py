@@ -276,3 +276,16 @@ def test_shipped_models_are_picked_by_the_dataset_task(skin_frames, tiny_dataset
     assert task_of_classes(("peg", "pole", "tool")) == "peg" and task_of_classes(("skin", "burn")) is None
     with pytest.raises(ValueError, match="unknown task"):
         default_weights("suturing")
+
+
+def test_fragment_suppression_keeps_the_whole_burn_and_other_classes():
+    from vision.filters import suppress_fragments
+
+    rows = np.array([[10, 10, 50, 50, 0.8, 4],      # a burn
+                     [12, 30, 30, 48, 0.9, 4],      # a piece of it (a tool splits the burn): dropped
+                     [60, 10, 90, 40, 0.7, 4],      # another burn, apart
+                     [20, 20, 40, 40, 0.9, 2],      # a tool over the burn: another class, kept
+                     [45, 10, 70, 40, 0.6, 4]])     # overlaps two burns a little: kept
+    kept = suppress_fragments(rows, (4,))
+    assert kept.tolist() == rows[[0, 2, 3, 4]].tolist()
+    assert len(suppress_fragments(np.zeros((0, 6)), (4,))) == 0

@@ -204,3 +204,28 @@ def apply_filters(dets: Detections, cfg: FilterConfig | None = None, *, roi: np.
         reports.append(_report(name, d, full))
         alive &= ~full
     return FilterResult(dets.select(alive), reports, used_roi)
+
+
+def suppress_fragments(rows: np.ndarray, classes: tuple[int, ...], containment: float = 0.6) -> np.ndarray:
+    """Drop boxes that are fragments of a larger box of the same class: ``rows`` (N, 6)
+    ``[x1, y1, x2, y2, score, class]``; a box of one of ``classes`` is dropped when at least
+    ``containment`` of its area lies inside a larger box of its class.
+
+    For objects that never overlap one another (the skin scene's burns lie >= 8 mm apart), two
+    strongly nested boxes are one object: a tool across a burn splits its visible part, and the
+    detector then reports the whole burn and a piece of it, which a tracker would follow as two
+    tracks trading one identity. Returns the kept rows, in input order.
+    """
+    rows = np.asarray(rows, float).reshape(-1, 6)
+    keep = np.ones(len(rows), bool)
+    area = np.clip(rows[:, 2] - rows[:, 0], 0, None) * np.clip(rows[:, 3] - rows[:, 1], 0, None)
+    for i in np.argsort(area):                # smallest first: a fragment goes before its whole
+        if rows[i, 5] not in classes:
+            continue
+        for j in np.flatnonzero(keep & (rows[:, 5] == rows[i, 5]) & (area > area[i])):
+            w = min(rows[i, 2], rows[j, 2]) - max(rows[i, 0], rows[j, 0])
+            h = min(rows[i, 3], rows[j, 3]) - max(rows[i, 1], rows[j, 1])
+            if w > 0 and h > 0 and w * h >= containment * max(area[i], 1e-9):
+                keep[i] = False
+                break
+    return rows[keep]
