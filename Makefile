@@ -24,9 +24,10 @@ demo: setup
 	$(ASAP) detect --source $(DEMO_OUT)/dataset --out $(DEMO_OUT)/detect --quiet
 	$(ASAP) eval fp --turbulence 0,0.5,1 --sequences 1 --frames 30 --out $(DEMO_OUT)/fp --quiet
 	$(ASAP) generate skin --frames 6 --out $(DEMO_OUT)/skin --seed 7 --split test --workers 2 --preview --overwrite --quiet
+	$(ASAP) detect --source $(DEMO_OUT)/skin --out $(DEMO_OUT)/skin_detect --masks --quiet
 	$(ASAP) run loop --mode asap --delay 1 --transfers 2 --seed 7 --out $(DEMO_OUT)/loop --record $(DEMO_OUT)/loop_record --overwrite
 	@echo "demo: look at $(DEMO_OUT)/dataset/preview.png, $(DEMO_OUT)/detect/overlays/, $(DEMO_OUT)/fp/report.md,"
-	@echo "      the burned-skin scene: $(DEMO_OUT)/skin/preview.png,"
+	@echo "      the burned-skin scene: $(DEMO_OUT)/skin/preview.png and its detections $(DEMO_OUT)/skin_detect/overlays/,"
 	@echo "      and the loop trial: $(DEMO_OUT)/loop/report.md, $(DEMO_OUT)/loop_record/display.mp4 (operator view), remote.mp4"
 
 bench: setup
