@@ -71,11 +71,12 @@ def _count(mask: np.ndarray, box: tuple[slice, slice] | None) -> int:
     return 0 if box is None else int(np.count_nonzero(mask[box]))
 
 
-def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
-    """Ground truth of every present object in the scene's current state (visible or not)."""
-    state = scene.state
-    T_cam_world = invert(state.T_world_cam)
-    half = np.array(scene.config.board.size) / 2
+def annotate_instances(scene, layers: RenderLayers, describe) -> list[InstanceTruth]:
+    """Ground truth of every present object of ``scene`` (any scene: peg board or skin) in its
+    current state, visible or not: masks and boxes from ``layers``, poses from the scene, and
+    the scene-specific fields from ``describe(spec, T_world_obj)``, a dict of
+    ``submerged_fraction``, ``symmetry``, ``shape`` and optionally ``extra``."""
+    T_cam_world = invert(scene.state.T_world_cam)
     labels = layers.labels
     empty = np.zeros(labels.shape, dtype=bool, order="F")
     present = [spec for spec in scene.instances if scene.instance_present(spec)]
@@ -84,6 +85,21 @@ def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
     out = []
     for spec in present:
         T_world_obj = scene.instance_pose(spec)
+        out.append(InstanceTruth(
+            instance_id=spec.instance_id, category=spec.category, name=spec.name,
+            visible_mask=visible[spec.instance_id], visible_box=boxes.get(spec.instance_id),
+            amodal_mask=layers.amodal.get(spec.instance_id, empty),
+            amodal_box=layers.amodal_boxes.get(spec.instance_id),
+            T_world_obj=T_world_obj, T_cam_obj=T_cam_world @ T_world_obj, **describe(spec, T_world_obj)))
+    return out
+
+
+def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
+    """Ground truth of every present object in the peg scene's current state (visible or not)."""
+    state = scene.state
+    half = np.array(scene.config.board.size) / 2
+
+    def describe(spec, T_world_obj: np.ndarray) -> dict:
         corners = scene.instance_box_corners(spec)
         zmin, zmax = corners[:, 2].min(), corners[:, 2].max()
         surface = float(surface_height_at(state.blood, half, T_world_obj[:2, 3][None])[0])
@@ -91,12 +107,7 @@ def annotate(scene: PegBoardScene, layers: RenderLayers) -> list[InstanceTruth]:
         shape = ""
         if spec.category == "peg":
             shape = PEG_SHAPES[state.pegs[spec.instance_id - 1].shape]
-        symmetry = {"tri": 3, "hex": 6}.get(shape, spec.symmetry)
-        out.append(InstanceTruth(
-            instance_id=spec.instance_id, category=spec.category, name=spec.name,
-            visible_mask=visible[spec.instance_id], visible_box=boxes.get(spec.instance_id),
-            amodal_mask=layers.amodal.get(spec.instance_id, empty),
-            amodal_box=layers.amodal_boxes.get(spec.instance_id),
-            T_world_obj=T_world_obj, T_cam_obj=T_cam_world @ T_world_obj,
-            submerged_fraction=submerged, symmetry=symmetry, shape=shape))
-    return out
+        return {"submerged_fraction": submerged, "symmetry": {"tri": 3, "hex": 6}.get(shape, spec.symmetry),
+                "shape": shape}
+
+    return annotate_instances(scene, layers, describe)

@@ -60,6 +60,38 @@ def pole_positions(cfg: GeneratorConfig) -> np.ndarray:
     return np.asarray(pts)
 
 
+def grasper_body(name: str, material: str) -> str:
+    """A grasper as a mocap body: shaft (an occluder), wrist and two jaws, its origin at the jaw
+    pivot with +z up the shaft; geoms ``<name>_shaft|wrist|jaw0|jaw1``. Both scenes use it."""
+    return (f'<body name="{name}" mocap="true" pos="0 0 -1">'
+            f'<geom name="{name}_shaft" type="cylinder" size="0.0035 0.15" pos="0 0 0.162" material="{material}" group="{GROUP_SCENE}"/>'
+            f'<geom name="{name}_wrist" type="cylinder" size="0.0028 0.006" pos="0 0 0.006" material="{material}" group="{GROUP_SCENE}"/>'
+            f'<geom name="{name}_jaw0" type="box" size="0.0011 0.0018 0.0065" pos="0.0013 0 -0.0065" material="{material}" group="{GROUP_SCENE}"/>'
+            f'<geom name="{name}_jaw1" type="box" size="0.0011 0.0018 0.0065" pos="-0.0013 0 -0.0065" material="{material}" group="{GROUP_SCENE}"/>'
+            '</body>')
+
+
+def render_settings(width: int, height: int, r) -> str:
+    """The ``statistic``, ``visual`` and ``default`` elements every scene shares (a
+    RenderConfig ``r``): the renderer's depth decoding relies on this near/far and extent."""
+    return f"""  <statistic extent="1" center="0 0 0"/>
+  <visual>
+    <global offwidth="{width}" offheight="{height}"/>
+    <quality shadowsize="{r.shadow_size if r.shadows else 0}" offsamples="{r.msaa_samples}"/>
+    <map znear="0.02" zfar="10"/>
+    <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>
+  </visual>
+  <default><geom contype="0" conaffinity="0"/></default>"""
+
+
+def lights_and_camera(r, fovy_deg: float) -> str:
+    """The two lights and the RGB-D camera (posed per frame by the scene)."""
+    lights = "".join(f'<light name="light{k}" pos="0 0 1" dir="0 0 -1" diffuse="0.5 0.5 0.5" specular="0.3 0.3 0.3" '
+                     f'castshadow="{"true" if (k == 0 and r.shadows) else "false"}" cutoff="60"/>' for k in range(2))
+    return (f'{lights}\n    <camera name="rgbd" mode="fixed" pos="0 0 0.4" quat="1 0 0 0" '
+            f'fovy="{fovy_deg:.6g}"/>')
+
+
 def _fmt(a) -> str:
     return " ".join(f"{v:.6g}" for v in np.ravel(a))
 
@@ -122,29 +154,13 @@ def build_mjcf(cfg: GeneratorConfig, width: int, height: int) -> str:
         geoms = "".join(f'<geom name="peg{i}_{s}" type="mesh" mesh="peg_{s}" material="peg_mat{i}" group="{GROUP_SCENE}"/>' for s in PEG_SHAPES)
         bodies.append(f'<body name="peg{i}" mocap="true" pos="0 0 -1">{geoms}</body>')
     for t in range(N_TOOLS):
-        bodies.append(
-            f'<body name="tool{t}" mocap="true" pos="0 0 -1">'
-            f'<geom name="tool{t}_shaft" type="cylinder" size="0.0035 0.15" pos="0 0 0.162" material="metal{t}" group="{GROUP_SCENE}"/>'
-            f'<geom name="tool{t}_wrist" type="cylinder" size="0.0028 0.006" pos="0 0 0.006" material="metal{t}" group="{GROUP_SCENE}"/>'
-            f'<geom name="tool{t}_jaw0" type="box" size="0.0011 0.0018 0.0065" pos="0.0013 0 -0.0065" material="metal{t}" group="{GROUP_SCENE}"/>'
-            f'<geom name="tool{t}_jaw1" type="box" size="0.0011 0.0018 0.0065" pos="-0.0013 0 -0.0065" material="metal{t}" group="{GROUP_SCENE}"/>'
-            '</body>')
-    lights = "".join(f'<light name="light{k}" pos="0 0 1" dir="0 0 -1" diffuse="0.5 0.5 0.5" specular="0.3 0.3 0.3" '
-                     f'castshadow="{"true" if (k == 0 and r.shadows) else "false"}" cutoff="60"/>' for k in range(2))
+        bodies.append(grasper_body(f"tool{t}", f"metal{t}"))
     return f"""<mujoco model="asap_peg_transfer">
   <compiler angle="radian"/>
-  <statistic extent="1" center="0 0 0"/>
-  <visual>
-    <global offwidth="{width}" offheight="{height}"/>
-    <quality shadowsize="{r.shadow_size if r.shadows else 0}" offsamples="{r.msaa_samples}"/>
-    <map znear="0.02" zfar="10"/>
-    <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>
-  </visual>
-  <default><geom contype="0" conaffinity="0"/></default>
+{render_settings(width, height, r)}
   <asset>{''.join(assets)}</asset>
   <worldbody>
-    {lights}
-    <camera name="rgbd" mode="fixed" pos="0 0 0.4" quat="1 0 0 0" fovy="{cfg.camera.fovy_deg:.6g}"/>
+    {lights_and_camera(r, cfg.camera.fovy_deg)}
     {''.join(world)}
     {''.join(bodies)}
   </worldbody>

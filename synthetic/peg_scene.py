@@ -34,6 +34,47 @@ class InstanceSpec:
     flex_ids: tuple[int, ...] = ()   # flexes that draw the object (the skin scene's sheet pieces)
 
 
+def write_camera_and_lights(m, s, *, specular: float) -> None:
+    """Pose the camera (``s.T_world_cam`` OpenCV, ``s.fovy_deg``) and the lights (aimed at the
+    origin; specular = ``specular`` x diffuse) and set the headlight, from a scene state ``s``."""
+    T_gl = opengl_to_opencv_camera(s.T_world_cam)   # MuJoCo stores the OpenGL-convention pose
+    m.cam_pos[0] = T_gl[:3, 3]
+    m.cam_quat[0] = matrix_to_quat(T_gl[:3, :3])
+    m.cam_fovy[0] = s.fovy_deg
+    for k in range(m.nlight):
+        m.light_pos[k] = s.light_pos[k]
+        m.light_dir[k] = -s.light_pos[k] / np.linalg.norm(s.light_pos[k])
+        m.light_diffuse[k] = s.light_diffuse[k]
+        m.light_specular[k] = specular * s.light_diffuse[k]
+    m.vis.headlight.diffuse[:] = s.headlight
+    m.vis.headlight.ambient[:] = 0.5 * s.headlight
+
+
+BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+"""(8, 3) the corners of a unit box, as signs of its half sizes."""
+
+
+def geom_box_corners(m, d, geom_ids) -> np.ndarray:
+    """(8 * G, 3) world corners of the oriented bounding boxes of the shown geoms of ``geom_ids``."""
+    out = []
+    for g in geom_ids:
+        if m.geom_group[g] == mjcf.GROUP_HIDDEN:
+            continue
+        centre, half = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
+        out.append((centre + BOX_SIGNS * half) @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def open_jaws(m, jaws: tuple[int, int], rest_pos: dict, angle: float) -> None:
+    """Swing a grasper's two jaw geoms ``jaws`` (rest positions ``rest_pos``) open by ``angle``
+    (rad, each side) about the jaw pivot."""
+    for side, g in zip((1.0, -1.0), jaws):
+        half_len = -rest_pos[g][2]
+        a = side * angle
+        m.geom_pos[g] = (rest_pos[g][0] + half_len * np.sin(a), 0.0, -half_len * np.cos(a))
+        m.geom_quat[g] = (np.cos(-a / 2), 0.0, np.sin(-a / 2), 0.0)
+
+
 class PegBoardScene:
     """The compiled scene for images of ``width`` x ``height``.
 
@@ -112,21 +153,8 @@ class PegBoardScene:
         mj, m, d = self._mj, self.model, self.data
         cfg = self.config
         m.geom_group[:] = self._default_group
-        # camera: MuJoCo stores the OpenGL-convention orientation
-        T_gl = opengl_to_opencv_camera(s.T_world_cam)
-        m.cam_pos[0] = T_gl[:3, 3]
-        m.cam_quat[0] = matrix_to_quat(T_gl[:3, :3])
-        m.cam_fovy[0] = s.fovy_deg
-        # lights aim at the board centre
-        for k in range(m.nlight):
-            m.light_pos[k] = s.light_pos[k]
-            direction = -s.light_pos[k] / np.linalg.norm(s.light_pos[k])
-            m.light_dir[k] = direction
-            m.light_diffuse[k] = s.light_diffuse[k]
-            # strong specular so the wavy liquid throws glints, as under an endoscope light
-            m.light_specular[k] = 0.9 * s.light_diffuse[k]
-        m.vis.headlight.diffuse[:] = s.headlight
-        m.vis.headlight.ambient[:] = 0.5 * s.headlight
+        # strong specular so the wavy liquid throws glints, as under an endoscope light
+        write_camera_and_lights(m, s, specular=0.9)
         # board and poles
         m.geom_matid[self.board_geom] = self._mat(f"board_mat{s.board_material}")
         m.mat_rgba[self._mat(f"board_mat{s.board_material}")] = s.board_rgba
@@ -146,11 +174,7 @@ class PegBoardScene:
             d.mocap_pos[self._tool_mocap[t]] = tool.tip if tool.present else (0.0, 0.0, -1.0)
             d.mocap_quat[self._tool_mocap[t]] = matrix_to_quat(tool.rotation)
             m.mat_rgba[self._mat(f"metal{t}")] = tool.rgba
-            for side, g in zip((1.0, -1.0), self._jaw_geoms[t]):
-                half_len = -self._jaw_pos0[g][2]
-                a = side * tool.jaw_open
-                m.geom_pos[g] = (self._jaw_pos0[g][0] + half_len * np.sin(a), 0.0, -half_len * np.cos(a))
-                m.geom_quat[g] = (np.cos(-a / 2), 0.0, np.sin(-a / 2), 0.0)
+            open_jaws(m, self._jaw_geoms[t], self._jaw_pos0, tool.jaw_open)
         self._apply_blood(s)
         mj.mj_forward(m, d)
         self.state = s
@@ -201,13 +225,4 @@ class PegBoardScene:
 
     def instance_box_corners(self, spec: InstanceSpec) -> np.ndarray:
         """(8 * G, 3) world corners of the oriented bounding boxes of the instance's shown geoms."""
-        m, d = self.model, self.data
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-        out = []
-        for g in spec.geom_ids:
-            if m.geom_group[g] == mjcf.GROUP_HIDDEN:
-                continue
-            centre, half = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
-            local = centre + signs * half
-            out.append(local @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
-        return np.concatenate(out) if out else np.zeros((0, 3))
+        return geom_box_corners(self.model, self.data, spec.geom_ids)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from synthetic.mjcf import GROUP_SCENE, _fmt
+from synthetic.mjcf import GROUP_SCENE, _fmt, grasper_body, lights_and_camera, render_settings
 from synthetic.skin_config import SkinConfig
 from synthetic.skin_mesh import SheetMesh, edge_vertices
 
@@ -78,16 +78,8 @@ def build_skin_mjcf(cfg: SkinConfig, mesh: SheetMesh, width: int, height: int) -
     for g in range(GRASP_POINTS):
         equalities.append(f'<connect name="grasp{g}" body1="grasper" body2="{any_body}" anchor="0 0 0" '
                           f'active="false" solref="{s.joint_timeconst:.6g} 1"/>')
-    lights = "".join(f'<light name="light{k}" pos="0 0 1" dir="0 0 -1" diffuse="0.5 0.5 0.5" specular="0.3 0.3 0.3" '
-                     f'castshadow="{"true" if (k == 0 and r.shadows) else "false"}" cutoff="60"/>' for k in range(2))
-    tools = (
-        '<body name="grasper" mocap="true" pos="0 0 -1">'
-        f'<geom name="grasper_shaft" type="cylinder" size="0.0035 0.15" pos="0 0 0.162" material="metal0" group="{GROUP_SCENE}"/>'
-        f'<geom name="grasper_wrist" type="cylinder" size="0.0028 0.006" pos="0 0 0.006" material="metal0" group="{GROUP_SCENE}"/>'
-        f'<geom name="grasper_jaw0" type="box" size="0.0011 0.0018 0.0065" pos="0.0013 0 -0.0065" material="metal0" group="{GROUP_SCENE}"/>'
-        f'<geom name="grasper_jaw1" type="box" size="0.0011 0.0018 0.0065" pos="-0.0013 0 -0.0065" material="metal0" group="{GROUP_SCENE}"/>'
-        '</body>'
-        # the blade's body origin is the point of its cutting edge (what touches the skin)
+    # the blade's body origin is the point of its cutting edge (what touches the skin)
+    tools = grasper_body("grasper", "metal0") + (
         '<body name="blade" mocap="true" pos="0 0 -1">'
         f'<geom name="blade_shaft" type="cylinder" size="0.003 0.15" pos="0 0 0.169" material="metal1" group="{GROUP_SCENE}"/>'
         f'<geom name="blade_holder" type="cylinder" size="0.0024 0.005" pos="0 0 0.014" material="metal1" group="{GROUP_SCENE}"/>'
@@ -96,19 +88,11 @@ def build_skin_mjcf(cfg: SkinConfig, mesh: SheetMesh, width: int, height: int) -
     return f"""<mujoco model="asap_burned_skin">
   <compiler angle="radian"/>
   <option timestep="{s.timestep:.6g}" integrator="discrete" gravity="0 0 -9.81"/>
-  <statistic extent="1" center="0 0 0"/>
   <size memory="32M"/>
-  <visual>
-    <global offwidth="{width}" offheight="{height}"/>
-    <quality shadowsize="{r.shadow_size if r.shadows else 0}" offsamples="{r.msaa_samples}"/>
-    <map znear="0.02" zfar="10"/>
-    <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>
-  </visual>
-  <default><geom contype="0" conaffinity="0"/></default>
+{render_settings(width, height, r)}
   <asset>{''.join(assets)}</asset>
   <worldbody>
-    {lights}
-    <camera name="rgbd" mode="fixed" pos="0 0 0.4" quat="1 0 0 0" fovy="{cfg.camera.fovy_deg:.6g}"/>
+    {lights_and_camera(r, cfg.camera.fovy_deg)}
     <geom name="bed" type="plane" size="{bx:.6g} {by:.6g} 0.01" material="bed_mat" contype="1" conaffinity="1"
           friction="{s.friction:.6g}" group="{GROUP_SCENE}"/>
     <geom name="bed_side" type="box" size="{bx:.6g} {by:.6g} 0.01" pos="0 0 -0.0101" material="bed_mat" group="{GROUP_SCENE}"/>

@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.camera import PinholeCamera
-from calibration.transforms import make_transform, matrix_to_quat, opengl_to_opencv_camera
+from calibration.transforms import make_transform, matrix_to_quat
 from synthetic import mjcf
 from synthetic.gl import load_mujoco
-from synthetic.peg_scene import SHAFT, InstanceSpec
+from synthetic.peg_scene import BOX_SIGNS, SHAFT, InstanceSpec, geom_box_corners, open_jaws, write_camera_and_lights
 from synthetic.skin_config import SkinConfig
 from synthetic.skin_mesh import SheetMesh, piece_area_centroid
 from synthetic.skin_mjcf import GRASP_POINTS, build_skin_mjcf, piece_name, vertex_body
@@ -104,17 +104,7 @@ class SkinScene:
         mj, m, d = self._mj, self.model, self.data
         m.geom_group[:] = self._default_group
         m.flex_group[:] = self._default_flex_group
-        T_gl = opengl_to_opencv_camera(s.T_world_cam)
-        m.cam_pos[0] = T_gl[:3, 3]
-        m.cam_quat[0] = matrix_to_quat(T_gl[:3, :3])
-        m.cam_fovy[0] = s.fovy_deg
-        for k in range(m.nlight):
-            m.light_pos[k] = s.light_pos[k]
-            m.light_dir[k] = -s.light_pos[k] / np.linalg.norm(s.light_pos[k])
-            m.light_diffuse[k] = s.light_diffuse[k]
-            m.light_specular[k] = 0.6 * s.light_diffuse[k]
-        m.vis.headlight.diffuse[:] = s.headlight
-        m.vis.headlight.ambient[:] = 0.5 * s.headlight
+        write_camera_and_lights(m, s, specular=0.6)
         for tex, img in ((self.sheet_texture, s.sheet_texture), (self.bed_texture, s.bed_texture)):
             adr = m.tex_adr[tex]
             m.tex_data[adr:adr + img.size] = img.ravel()
@@ -127,12 +117,7 @@ class SkinScene:
                 m.geom_group[g] = mjcf.GROUP_SCENE if tool.present else mjcf.GROUP_HIDDEN
             self.place_tool(t, tool.tip if tool.present else np.array([0.0, 0.0, -1.0]), tool.rotation)
             m.mat_rgba[self._mat(f"metal{t}")] = tool.rgba
-        g0 = s.tools[0]
-        for side, g in zip((1.0, -1.0), self._jaw_geoms):
-            half_len = -self._jaw_pos0[g][2]
-            a = side * g0.jaw_open
-            m.geom_pos[g] = (self._jaw_pos0[g][0] + half_len * np.sin(a), 0.0, -half_len * np.cos(a))
-            m.geom_quat[g] = (np.cos(-a / 2), 0.0, np.sin(-a / 2), 0.0)
+        open_jaws(m, self._jaw_geoms, self._jaw_pos0, s.tools[0].jaw_open)
         if s.vertices is not None:
             self.set_vertices(s.vertices)
         mj.mj_forward(m, d)
@@ -239,22 +224,14 @@ class SkinScene:
     def instance_box_corners(self, spec: InstanceSpec) -> np.ndarray:
         """(8 * K, 3) world corners bounding the instance: the axis-aligned box of a piece's
         vertices (grown by the flex radius), the oriented boxes of a tool's shown geoms."""
-        m, d = self.model, self.data
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-        if spec.flex_ids:
-            if not self.instance_present(spec):
-                return np.zeros((0, 3))
-            v = self.piece_vertices(self._piece_of(spec))
-            r = float(m.flex_radius[spec.flex_ids[0]])
-            lo, hi = v.min(axis=0) - r, v.max(axis=0) + r
-            return (lo + hi) / 2 + signs * (hi - lo) / 2
-        out = []
-        for g in spec.geom_ids:
-            if m.geom_group[g] == mjcf.GROUP_HIDDEN:
-                continue
-            centre, half = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
-            out.append((centre + signs * half) @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
-        return np.concatenate(out) if out else np.zeros((0, 3))
+        if not spec.flex_ids:
+            return geom_box_corners(self.model, self.data, spec.geom_ids)
+        if not self.instance_present(spec):
+            return np.zeros((0, 3))
+        v = self.piece_vertices(self._piece_of(spec))
+        r = float(self.model.flex_radius[spec.flex_ids[0]])
+        lo, hi = v.min(axis=0) - r, v.max(axis=0) + r
+        return (lo + hi) / 2 + BOX_SIGNS * (hi - lo) / 2
 
     def top_surface(self, piece: int) -> np.ndarray:
         """(V, 3) the piece's vertices lifted to its upper surface (what a camera sees): the
