@@ -4,6 +4,7 @@ fixed vision latency (fast and deterministic); the real vision runs in ``asap ev
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -302,6 +303,38 @@ def _trial(world, vision, **kw):
 
     cfg = LoopConfig(**{"transfers": 1, "vision_latency_s": 0.5, "cap_s": 120.0, **kw})
     return run_one(cfg, seed=40, trial=0, world=world, vision=vision, want_artefacts=True)
+
+
+def test_the_surgeon_starts_on_a_view_of_every_ring_or_after_see_all_s(world):
+    # a ring the robot has not yet reported would keep the replica's made-up place (worlds 38804,
+    # 38815: the first grasp went to such places and was refused)
+    from pipeline.link.session import FeedbackReceived
+    from pipeline.operator.station import OperatorStation
+
+    world.reset(5, turbulence=0.0)
+    full = _feedback_of(world)
+    short = [dataclasses.replace(full, seq=k, objects=tuple(o for o in full.objects if o.track_id != 1)) for k in (1, 2, 3)]
+    started = []
+    station = OperatorStation(Replica(), lambda targets: started.append(targets) or _Idle(), None,
+                              send_surgeme=None, send_reset=None)
+    station._start_human = lambda now: None
+    for fb, t in zip(short[:2], (0.0, 9.0)):
+        station.on_events([FeedbackReceived(fb, t, t)])
+        station.tick(t)
+        assert station.state == "waiting" and not started
+    station.on_events([FeedbackReceived(dataclasses.replace(full, seq=4), 9.5, 9.5)])
+    station.tick(9.5)                              # every ring reported: start
+    assert station.state == "working" and station.stats.start_wait_s == pytest.approx(9.5)
+    late = OperatorStation(Replica(), lambda targets: _Idle(), None, send_surgeme=None, send_reset=None)
+    late._start_human = lambda now: None
+    for fb, t in zip(short, (0.0, 5.0, 10.0)):
+        late.on_events([FeedbackReceived(fb, t, t)])
+        late.tick(t)
+    assert late.state == "working" and late.stats.start_wait_s == pytest.approx(10.0)   # see_all_s: start anyway
+
+
+class _Idle:
+    """A surgeon stand-in for the station's start (the station only starts it)."""
 
 
 @pytest.mark.slow

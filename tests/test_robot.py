@@ -299,6 +299,23 @@ def test_feedback_fields_make_a_valid_link_message_of_the_fresh_view():
     assert len(back.tools) == 1
 
 
+def test_feedback_reports_a_ring_in_the_air_only_at_the_tip_of_a_tool_that_holds_one():
+    # worlds 38804/38815: false pegs on the raised tools' jaws went to the operator's replica
+    ex, vision = _executor(now=10.0)
+    for k, pos in enumerate([(0.2, 0.0, 0.006), (0.2, 0.03, 0.07), (0.15, -0.03, 0.09)]):
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array(pos), rotation=np.eye(3),
+                                       yaw=0.3, confidence=0.8, timestamp=9.5, track_id=k + 1))
+    tools = (m.ToolState(tip=(0.2, 0.03, 0.075), jaw=0.1), m.ToolState(tip=(0.2, -0.03, 0.07), jaw=0.5))
+
+    def reported(holding):
+        return sorted(o.track_id for o in vision.feedback_fields(10.0, tools=tools, holding=holding)["objects"])
+
+    assert reported(()) == [1]                  # nothing held: nothing can be in the air
+    assert reported((0,)) == [1, 2]             # tool 0 holds the ring at its tip; track 3 is 50+ mm from it
+    assert reported((1,)) == [1]
+    assert ex.holding() == ()
+
+
 def test_hand_eye_ignores_the_parked_tool_in_view():
     # seed 31004: the parked tool (lifted 25 cm, 15 cm from the lens) stays in view and was the
     # more confident tool detection at half the stations (119 mm RMS, the trial refused)

@@ -183,6 +183,7 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
         "named_object": sum(s.right_object is not None for s in sent),
         "error_recoveries": station.stats.error_recoveries,
         "incomplete_views": station.stats.incomplete_views,
+        "start_wait_s": round(station.stats.start_wait_s, 3),
         "resyncs": station.stats.resyncs,
         "operator_wait_s": station.stats.wait_s,
         "operator_done_s": (max((sg.end or 0.0) for sg in h.segments) - first) if h and h.segments else None,

@@ -90,7 +90,8 @@ class RobotSide:
         for k in (0, 1):
             tip, _, jaw, _ = self.world.tool_reading(k)
             tools.append(m.ToolState(tip=tuple(float(v) for v in tip), jaw=float(jaw)))
-        return {**self.vision.feedback_fields(now, tools=tuple(tools)), "executor": self.status()}
+        return {**self.vision.feedback_fields(now, tools=tuple(tools), holding=self.ex.holding()),
+                "executor": self.status()}
 
     def step(self) -> None:
         """Execute the next queued command, or advance one tick when there is none."""

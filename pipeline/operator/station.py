@@ -11,8 +11,10 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
   sends a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
   once the robot reports the reset done the replica is reset to the remote state and the
   surgeon carries on from there (re-planning: the ring that fell is picked up again);
-- the first feedback that reports enough of the board (4 poles) builds the replica; until then
-  the surgeon waits;
+- the first feedback that reports enough of the board (4 poles) and every ring builds the
+  replica; until then the surgeon waits (a view without every ring only after ``see_all_s``:
+  a ring the robot has not reported would keep the replica's own made-up place, and the
+  surgeon's grasp there is refused; completion time runs from the first motion);
 - **reset-to-sync**: whenever the robot has caught up (idle, every sent command finished) the
   replica is compared with the remote view; a ring more than ``divergence_m`` away from where
   the robot sees it, or a jaw closed in one and open in the other (a ring still held that the
@@ -46,6 +48,7 @@ class StationStats:
     resyncs: int = 0
     wait_s: float = 0.0            # the surgeon idle, waiting for the robot (resets, the final check)
     incomplete_views: int = 0      # first feedbacks that could not place the replica (waited for the next)
+    start_wait_s: float = 0.0      # from the first feedback to the replica's first sync (rings unreported)
     syncs: list = field(default_factory=list)   # (time, reason, max divergence m before)
 
 
@@ -76,6 +79,7 @@ class OperatorStation:
         self.on_sync = None                 # optional callback(time, reason) for scoring the replica
         self._tried_seq = -1
         self._caught_up_since: float | None = None
+        self._first_feedback_at: float | None = None
         self._refused: set[int] = set()     # refused surgemes not yet judged (see _refusal_stands)
         self.see_all_s = 10.0
         self.last_error = ""
@@ -92,6 +96,11 @@ class OperatorStation:
         if self.state == "waiting":
             if self.feedback is not None and self.feedback.seq != self._tried_seq:
                 self._tried_seq = self.feedback.seq
+                self._first_feedback_at = now if self._first_feedback_at is None else self._first_feedback_at
+                reported = sum(o.category == "peg" for o in self.feedback.objects)
+                if reported < len(self.replica.world.truth()) and now - self._first_feedback_at < self.see_all_s:
+                    return
+                self.stats.start_wait_s = now - self._first_feedback_at
                 try:
                     self._first_sync(now)
                 except ReplicaError as exc:       # an incomplete view (poles not yet tracked): wait for the next

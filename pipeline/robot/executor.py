@@ -153,6 +153,10 @@ class Executor:
         # ("release"), so that a harness can read the world's truth then (``run.TruthProbe``)
         self.on_event = None
 
+    def holding(self) -> tuple[int, ...]:
+        """The tools that hold a ring, or have closed on one that the lift has not yet confirmed."""
+        return tuple(k for k in (0, 1) if k in self.hold or "offset" in self.plan.get(k, {}))
+
     # ---------------------------------------------------------------------------- frames and geometry
     @property
     def up(self) -> np.ndarray:

@@ -107,6 +107,14 @@ class VisionConfig:
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     pole_height_tolerance_m: float = 0.005
     tool_max_height_m: float = 0.15          # the working volume's top above the board (calibration stations 3-10 cm)
+    # A ring in the air (centre higher than a ring on a pole's top) is in a tool's jaws or it is
+    # not there: the feedback reports one only this close to the tip of a tool that holds a
+    # ring (the robot's own account, ``feedback_fields(holding=)``). At the start of worlds
+    # 38804 and 38815, false "pegs" on the raised tools' jaws and shafts (69-96 mm above the
+    # board) went to the operator, whose replica put them on the board under the tool; the
+    # surgeon's first grasp went there, and the robot refused it every time (5 s delay: 39 and
+    # 45 refusals, both trials timed out)
+    held_ring_m: float = 0.03
 
     def __post_init__(self) -> None:
         if self.masks not in MASK_SOURCES:
@@ -760,12 +768,21 @@ class VisionService:
         p = np.asarray(p_base, float)
         return min(free, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
 
-    def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = ()) -> dict:
+    def in_the_air(self, s: StoredPose) -> bool:
+        """Is ``s`` a ring higher than one on a pole's top can be (:attr:`VisionConfig.held_ring_m`)?"""
+        return s.pose.category == "peg" and self._height(s.position) > self.config.pole_top_m + self.config.peg_top_m
+
+    def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = (), holding: tuple[int, ...] = ()) -> dict:
         """``RobotSession.feedback_datagram`` fields of the current view (usable poses only; rings
-        at rest reported at their resting height)."""
+        at rest reported at their resting height; a ring in the air only near the tip of a tool
+        in ``holding``, indices into ``tools``: see :attr:`VisionConfig.held_ring_m`)."""
+        held_tips = [np.asarray(tools[k].tip) for k in holding if k < len(tools)]
         objects = []
         for category in CATEGORIES:
-            for s in self.usable_poses(category)[:m.MAX_OBJECTS - len(objects)]:
+            poses = [s for s in self.usable_poses(category)
+                     if not self.in_the_air(s)
+                     or any(np.linalg.norm(s.position - tip) <= self.config.held_ring_m for tip in held_tips)]
+            for s in poses[:m.MAX_OBJECTS - len(objects)]:
                 s = (self.resting(s) or s) if category == "peg" else s     # rings at rest at their height
                 yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan
                 objects.append(m.FeedbackObject(track_id=int(s.key or 0), category=category,
