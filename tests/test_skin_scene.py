@@ -228,6 +228,18 @@ def test_eval_burns_with_true_masks_on_visible_burns(skin_sequence):
     assert seen["centroid_error_mm"]["median"] < 1.0 and seen["chamfer_mm"]["median"] < 2.5
 
 
+def test_cli_eval_pose_on_a_skin_dataset_measures_the_burns(skin_sequence, tmp_path, capsys):
+    from pipeline.cli.main import main
+
+    out = tmp_path / "pose.json"
+    assert main(["eval", "pose", "--data", str(skin_sequence), "--max-frames", "4", "--json", str(out)]) == 0
+    assert "burns:" in capsys.readouterr().out
+    summary = json.loads(out.read_text())
+    assert summary["frames"] == 4 and summary["groups"]["all"]["burns"] == 12
+    assert main(["eval", "pose", "--data", str(skin_sequence), str(skin_sequence)]) == 2
+    assert "one at a time" in capsys.readouterr().err
+
+
 def test_eval_burns_refuses_a_peg_dataset(tiny_dataset):
     from evaluation.burn_metrics import evaluate_burns
 

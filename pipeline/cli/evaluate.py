@@ -125,7 +125,8 @@ def _register_pose(sub: argparse._SubParsersAction) -> None:
                        "(ground truth, or the segmenter's matched by IoU) and compare with the exact ground "
                        "truth; prints a table per turbulence level, writes a histogram PNG.")
     p.add_argument("--data", required=True, type=Path, nargs="+",
-                   help="dataset folder(s) (asap generate peg); several are pooled, grouped by turbulence")
+                   help="dataset folder(s) (asap generate peg); several are pooled, grouped by turbulence; "
+                   "a skin dataset (asap generate skin): its burns' centroid and boundary, as `asap eval burns`")
     p.add_argument("--split", default=None, help="split to evaluate (default: every split present)")
     p.add_argument("--masks", choices=("gt", "pred"), default="gt", help="ground-truth masks or vision.segmenter's")
     p.add_argument("--segmenter", type=Path, default=None,
@@ -143,8 +144,19 @@ def _register_pose(sub: argparse._SubParsersAction) -> None:
 def _run_pose(args: argparse.Namespace) -> int:
     from common.config import ConfigError
     from evaluation.pose_metrics import PoseEvalError, evaluate_pose, format_table, plot_histogram, summarize
+    from vision.detect_run import source_task
     from vision.pose import PoseEstimator, load_config
 
+    tasks = {source_task(d) for d in args.data}
+    if "skin" in tasks:
+        # a skin dataset's "pose" is its burns' 3D centroid and boundary (``asap eval burns``)
+        if len(args.data) > 1:
+            print("asap eval pose: error: skin datasets are evaluated one at a time (the burns' geometry: "
+                  f"`asap eval burns`); got {len(args.data)} folders ({', '.join(sorted(tasks))})", file=sys.stderr)
+            return 2
+        return _run_burns(argparse.Namespace(data=args.data[0], split=args.split, masks=args.masks,
+                                             segmenter=args.segmenter, max_frames=args.max_frames, track=False,
+                                             weights=None, json=args.json))
     plot = args.plot or (args.json.with_suffix(".png") if args.json is not None else Path("pose_errors.png"))
     try:
         if args.max_frames is not None and args.max_frames < 1:
