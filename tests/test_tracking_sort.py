@@ -126,6 +126,24 @@ def test_gap_longer_than_max_age_loses_id():
     assert outs[9].ids.tolist() == [1] and outs[-1].ids.tolist() == [2]
 
 
+def test_low_score_detections_carry_a_confirmed_track_but_start_none():
+    # ByteTrack's second round: a burn carried by the grasper scores 0.1-0.25 for 10-16 frames
+    moving = [frame(box(100 + 3 * k, 80, score=0.9 if k < 8 or k >= 28 else 0.15)) for k in range(40)]
+    plain = run(Sort(max_age=10), [f[f[:, 4] >= 0.25] for f in moving])        # the detector at 0.25: lost
+    assert plain[7].ids.tolist() == [1] and plain[-1].ids.tolist() == [2]
+    byte = run(Sort(max_age=10, low_below=0.25), moving)
+    assert byte[7].ids.tolist() == [1] and byte[-1].ids.tolist() == [1]
+    assert all(not o.coasting.any() for o in byte[8:28] if len(o))           # matched, not coasting
+    # low detections alone never make a track; one far from the track does not join it
+    assert all(len(o) == 0 for o in run(Sort(low_below=0.25), [frame(box(50, 50, score=0.2))] * 20))
+    away = run(Sort(max_age=3, low_below=0.25), [frame(box(100, 80))] * 5 + [frame(box(300, 80, score=0.2))] * 5
+               + [frame(box(100, 80))])
+    assert away[-1].ids.tolist() == [2]
+    # off (0): the same as before for every detection
+    frames = [frame(box(100 + 2 * k, 80, score=0.3 + 0.01 * k), box(300, 200 - k, score=0.5)) for k in range(30)]
+    assert all((a.tracks == b.tracks).all() for a, b in zip(run(Sort(), frames), run(Sort(low_below=0.0), frames)))
+
+
 def test_coasting_stops_being_reported_when_presence_falls():
     frames = [frame(box(100, 80)) for _ in range(12)] + [EMPTY] * 8
     outs = run(Sort(max_age=20, presence=True, presence_rule="count", presence_window=10, presence_min=5,
@@ -251,6 +269,8 @@ def test_config_errors_name_the_problem(tmp_path):
         Sort(kalman="ukf")
     with pytest.raises(ConfigError, match="max_age"):
         Sort(max_age=1.5)
+    with pytest.raises(ConfigError, match="low_below"):
+        Sort(low_below=-0.1)
     bad = tmp_path / "t.yaml"
     bad.write_text("max_age: 2\nmin_hit: 3\n")
     with pytest.raises(ConfigError, match="min_hit.*did you mean 'min_hits'"):

@@ -28,6 +28,15 @@ with its matched detection's box (``report_box: detection``, the default: the Ka
 lags a carried object by a frame or two) or its filtered state (``filter``, SORT's choice); a
 coasting one with the prediction. Measurements behind these defaults: docs/tracking.md.
 
+Low-score detections (``low_below`` > 0; ByteTrack, Zhang et al., ECCV 2022): a detection
+scoring below ``low_below`` never starts a track; after the first round it may still be matched
+(IoU >= ``low_iou``, same class) to a confirmed track that no confident detection took, which
+keeps that track alive through frames where the object only half looks itself (a burn lifted and
+carried by the grasper scores 0.1-0.25 at the right place for 10-16 frames; without this it
+outlived ``max_age`` and came back under a new id). Unlike ByteTrack, every confirmed track
+that is still alive takes part in the second round, not only those matched in the frame
+before. 0 (the default) treats every detection alike, as SORT.
+
 With presence off the reporting rule is SORT's: a track is reported in a frame only when it
 was matched in that frame and has ``min_hits`` consecutive matches (or the sequence is still
 in its first ``min_hits`` frames); coasting tracks are never reported.
@@ -77,6 +86,8 @@ class SortConfig:
         report_box: "detection" (a matched track's matched box) or "filter" (its Kalman state).
         coast_report: presence on: a confirmed coasting track is reported for its first
             ``coast_report`` missed frames while its presence holds (>= 0; 0: never, as SORT).
+        low_below: detections scoring below this are low (ByteTrack's second round; 0: off).
+        low_iou: minimum IoU of a low detection's match to a confirmed track (0-1).
         on_invalid: "raise" (ValueError on any bad detection row) or "drop" (skip and count).
         kalman: "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track).
         solver: assignment solver, "auto" (lap if installed), "lap" or "scipy".
@@ -93,6 +104,8 @@ class SortConfig:
     presence_min: int = 5
     report_box: str = "detection"
     coast_report: int = 0
+    low_below: float = 0.0
+    low_iou: float = 0.5
     on_invalid: str = "raise"
     kalman: str = "vectorised"
     solver: str = "auto"
@@ -123,6 +136,10 @@ class SortConfig:
             need(isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
                  and (value > lowest if name == "presence_evidence" else value >= lowest),
                  f"{name} must be a number {'>' if name == 'presence_evidence' else '>='} {lowest:g}, got {value!r}")
+        for name in ("low_below", "low_iou"):
+            value = getattr(self, name)
+            need(isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0,
+                 f"{name} must be in [0, 1], got {value!r}")
         need(self.report_box in REPORT_BOXES, f"report_box must be one of {', '.join(REPORT_BOXES)}, got {self.report_box!r}")
         need(self.on_invalid in ("raise", "drop"), f"on_invalid must be 'raise' or 'drop', got {self.on_invalid!r}")
         need(self.kalman in KALMAN_BANKS, f"kalman must be one of {sorted(KALMAN_BANKS)}, got {self.kalman!r}")
@@ -302,8 +319,7 @@ class Sort:
         self._filters.predict()
         predicted = z_to_xyxy(self._filters.x)
 
-        det_i, trk_i = associate(dets[:, :4], dets[:, 5], predicted, self._cls, cfg.iou_threshold,
-                                 solver=self._solver)
+        det_i, trk_i = self._associate(dets, predicted)
         matched = np.zeros(len(self._ids), dtype=bool)
         matched[trk_i] = True
         self._filters.update(trk_i, xyxy_to_z(dets[det_i, :4]))
@@ -320,7 +336,7 @@ class Sort:
 
         unmatched = np.ones(len(dets), dtype=bool)
         unmatched[det_i] = False
-        new = np.flatnonzero(unmatched)
+        new = np.flatnonzero(unmatched & (dets[:, 4] >= cfg.low_below))      # a low detection starts nothing
         if len(new):
             self._filters.add(xyxy_to_z(dets[new, :4]))
             self._ids = np.concatenate([self._ids, np.zeros(len(new), dtype=np.int64)])
@@ -369,6 +385,24 @@ class Sort:
         else:
             confidence = hits / cfg.presence_window
         return self._result(report, matched, det_index, confidence, det_box)
+
+    def _associate(self, dets: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(det_idx, track_idx) matched this frame: the confident detections to every track, then
+        (``low_below`` > 0) the low ones to the confirmed tracks left over (module docstring)."""
+        cfg = self.config
+        high = np.flatnonzero(dets[:, 4] >= cfg.low_below)
+        d, t = associate(dets[high, :4], dets[high, 5], predicted, self._cls, cfg.iou_threshold, solver=self._solver)
+        det_i, trk_i = high[d], t
+        low = np.flatnonzero(dets[:, 4] < cfg.low_below)
+        if len(low):
+            free = np.ones(len(self._ids), dtype=bool)
+            free[trk_i] = False
+            left = np.flatnonzero(free & (self._ids > 0))
+            d2, t2 = associate(dets[low, :4], dets[low, 5], predicted[left], self._cls[left], cfg.low_iou,
+                               solver=self._solver)
+            det_i, trk_i = np.concatenate([det_i, low[d2]]), np.concatenate([trk_i, left[t2]])
+        order = np.argsort(det_i, kind="stable")
+        return det_i[order], trk_i[order]
 
     def _keep(self, mask: np.ndarray) -> None:
         self._filters.keep(mask)

@@ -13,6 +13,8 @@ presence_miss_cost: 0.5  # (float) score rule: evidence a missed frame takes awa
 presence_min: 5      # (int) count rule: matches within the window to confirm a track and keep reporting it
 report_box: detection # (str) a matched track's box: "detection" (its matched box) or "filter" (Kalman state, SORT's)
 coast_report: 0      # (int) presence on: frames a confirmed track is still reported while coasting (0: never, as SORT)
+low_below: 0.0       # (float) ByteTrack: detections below this score only extend confirmed tracks (0: off)
+low_iou: 0.5         # (float) ... and only at this IoU or more
 on_invalid: raise    # (str) bad detection rows: "raise" a ValueError, or "drop" and count them
 kalman: vectorised   # (str) "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track)
 solver: auto         # (str) assignment solver: "auto" (lap if installed), "lap" or "scipy"
