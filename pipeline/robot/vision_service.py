@@ -756,8 +756,7 @@ class VisionService:
         enough to be on the pole (centre at most ``pole_top_m + peg_top_m`` above the board: a
         "peg" higher up is in the air, e.g. a false detection on a raised tool: seed 38617's
         S6 found its target pole taken by a peg pose 140 mm above it and refused)."""
-        top = self.config.pole_top_m + self.config.peg_top_m
-        pegs = [s.position[:2] for s in self.usable_poses("peg") if self._height(s.position) <= top]
+        pegs = [s.position[:2] for s in self.usable_poses("peg") if not self.in_the_air(s)]
         return [s for s in self.usable_poses("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
 
     def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
@@ -769,7 +768,8 @@ class VisionService:
         return min(free, key=lambda s: float(np.linalg.norm(s.position[:2] - p[:2])))
 
     def in_the_air(self, s: StoredPose) -> bool:
-        """Is ``s`` a ring higher than one on a pole's top can be (:attr:`VisionConfig.held_ring_m`)?"""
+        """Is ``s`` a ring whose centre is higher above the board than a ring on a pole's top
+        (``pole_top_m + peg_top_m``)? Only a tool can hold one there."""
         return s.pose.category == "peg" and self._height(s.position) > self.config.pole_top_m + self.config.peg_top_m
 
     def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = (), holding: tuple[int, ...] = ()) -> dict:
