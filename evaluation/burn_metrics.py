@@ -24,6 +24,9 @@ from vision.burn_geometry import chamfer_distance, patch_geometry
 LIFTED_M = 0.003       # a burn's centroid this far above the bed counts as deforming
 MATCH_IOU = 0.5
 VISIBLE = 0.9          # burns at least this visible (not hidden by a tool) form their own group
+BURN_TRACKER_CONFIG = Path(__file__).resolve().parents[1] / "tracking" / "burns.yaml"
+DETECTOR_CONF = 0.25   # the detector's usual score threshold (vision.detector.Detector)
+LOW_SCORE_FLOOR = 0.1  # ByteTrack's low threshold: the detector runs this low for a second round
 
 
 @dataclass
@@ -128,13 +131,27 @@ def format_table(summary: dict, title: str) -> str:
     return "\n".join(rows)
 
 
+def burn_tracker_config(path: Path | None = None):
+    """The burn tracker's :class:`~tracking.sort.SortConfig`: ``tracking/burns.yaml`` (or ``path``)."""
+    from tracking.sort import load_config
+
+    return load_config(path or BURN_TRACKER_CONFIG)
+
+
+def burn_detector_conf(tracker_config) -> float:
+    """The score floor to run the detector at for ``tracker_config``: ``LOW_SCORE_FLOOR`` when
+    its second round (``low_below``) wants low detections, else the detector's usual 0.25."""
+    return LOW_SCORE_FLOOR if tracker_config.low_below > LOW_SCORE_FLOOR else DETECTOR_CONF
+
+
 def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, suppress: bool = True,
                            progress: bool = False) -> dict:
     """Detector -> tracker on every sequence of a skin dataset; identity metrics of the burns.
 
-    The detector's burn boxes (global class 4), fragments dropped (``suppress``:
-    :func:`vision.filters.suppress_fragments`), go through :class:`tracking.sort.Sort` with its
-    default settings (or ``tracker_config``); each sequence's result is scored against its
+    The detector's burn boxes (global class 4; run it at :func:`burn_detector_conf`), fragments
+    dropped (``suppress``: :func:`vision.filters.suppress_fragments`), go through
+    :class:`tracking.sort.Sort` with the burn settings (:func:`burn_tracker_config`, or
+    ``tracker_config``); each sequence's result is scored against its
     MOTChallenge ground truth's burns (COCO category 5) by :func:`evaluation.tracking_metrics.
     evaluate_tracking`. Returns per-sequence metrics and the share of sequences with no
     identity switch (Wilson 95 % interval).
@@ -144,7 +161,7 @@ def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, suppres
     from common.stats import wilson_interval
     from evaluation.tracking_metrics import evaluate_tracking
     from tracking.mot import MotTable, read_mot
-    from tracking.sort import Sort, load_config
+    from tracking.sort import Sort
     from vision.filters import suppress_fragments
 
     ds = open_dataset(data)
@@ -154,7 +171,7 @@ def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, suppres
     per_seq = {}
     seqs = {s: f for split in ds.splits for s, f in ds.sequences(split).items()}
     for s, frames in tqdm(sorted(seqs.items()), desc="burn tracks", unit="seq", disable=not progress):
-        tracker = Sort(tracker_config or load_config())
+        tracker = Sort(tracker_config or burn_tracker_config())
         out = []
         for f in sorted(frames, key=lambda f: f.frame_in_sequence):
             rows = detector.predict(f.rgb()).rows()

@@ -687,3 +687,14 @@ def test_wilson_intervals_hold_the_proportion_with_exact_ends():
         assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
     lo, hi = wilson_interval(6, 6)
     assert hi == 1.0 and abs(lo - 0.6097) < 1e-3
+
+
+def test_reports_record_the_command_as_typed_also_under_python_m(monkeypatch):
+    from pipeline.cli.loop import invoked_command
+
+    monkeypatch.setattr("sys.argv", ["/repo/pipeline/cli/__main__.py", "eval", "loop", "--out", "a b"])
+    assert invoked_command() == "asap eval loop --out 'a b'"
+    monkeypatch.setattr("sys.argv", ["/venv/bin/asap", "run", "loop"])
+    assert invoked_command() == "asap run loop"
+    monkeypatch.setattr("sys.argv", ["/venv/bin/pytest", "-q"])          # a test calling main: not pytest's arguments
+    assert invoked_command("asap run robot") == "asap run robot"

@@ -156,7 +156,7 @@ def _run_pose(args: argparse.Namespace) -> int:
             return 2
         return _run_burns(argparse.Namespace(data=args.data[0], split=args.split, masks=args.masks,
                                              segmenter=args.segmenter, max_frames=args.max_frames, track=False,
-                                             weights=None, json=args.json))
+                                             weights=None, tracker_config=None, json=args.json))
     plot = args.plot or (args.json.with_suffix(".png") if args.json is not None else Path("pose_errors.png"))
     try:
         if args.max_frames is not None and args.max_frames < 1:
@@ -312,6 +312,8 @@ def _register_burns(sub: argparse._SubParsersAction) -> None:
                    "identity switches (goal: none in >= 95 %% of sequences)")
     p.add_argument("--weights", type=Path, default=None,
                    help="with --track: detector weights (default: the shipped skin ones)")
+    p.add_argument("--tracker-config", type=Path, default=None,
+                   help="with --track: the tracker's YAML (default: tracking/burns.yaml)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary and per-burn records here")
     p.set_defaults(func=_run_burns)
 
@@ -335,14 +337,15 @@ def _run_burns(args: argparse.Namespace) -> int:
                                 max_frames=args.max_frames, progress=sys.stderr.isatty())
         tracking = None
         if args.track:
-            from evaluation.burn_metrics import evaluate_burn_tracking
+            from evaluation.burn_metrics import burn_detector_conf, burn_tracker_config, evaluate_burn_tracking
             from vision.detector import Detector, default_weights
 
-            detector = Detector(args.weights or default_weights("skin"))
-            tracking = evaluate_burn_tracking(args.data, detector, progress=sys.stderr.isatty())
+            tracker = burn_tracker_config(args.tracker_config)
+            detector = Detector(args.weights or default_weights("skin"), conf=burn_detector_conf(tracker))
+            tracking = evaluate_burn_tracking(args.data, detector, tracker_config=tracker, progress=sys.stderr.isatty())
         if args.json is not None:
             atomic_write_json(args.json, {**result.summary, "tracking": tracking, "records": result.records})
-    except (ValueError, WeightsError) as exc:
+    except (ValueError, WeightsError) as exc:        # a bad --tracker-config is a ConfigError (ValueError)
         print(f"asap eval burns: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result.summary, title=f"burns: {args.data} ({args.masks} masks; "

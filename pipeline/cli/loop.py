@@ -108,8 +108,14 @@ def _recogniser_weights_problems(args) -> list[str]:
     return []
 
 
-def _command() -> str:
-    return "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap"
+def invoked_command(fallback: str = "asap") -> str:
+    """The command line as typed (``asap ...``) when this process is the ``asap`` command (its
+    console script, or ``python -m pipeline.cli``), else ``fallback`` (a test calling ``main``
+    would otherwise record pytest's arguments)."""
+    prog = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path()
+    if "asap" in str(prog) or prog.parts[-3:] == ("pipeline", "cli", "__main__.py"):
+        return "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    return fallback
 
 
 # LoopConfig's and the link's field names, as the flags that set them
@@ -190,7 +196,7 @@ def _run_loop(args: argparse.Namespace) -> int:
         bar.close()
         return _fail(prog, [str(exc)])
     bar.close()
-    result["command"] = _command()
+    result["command"] = invoked_command()
     if recording is not None:
         recording.finish(result, art)
     details = result["details"]
@@ -286,7 +292,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
     import mujoco
     import torch
 
-    meta = {"command": _command(), "seed": args.seed, "trials": args.trials, "turbulence": args.turbulence,
+    meta = {"command": invoked_command(), "seed": args.seed, "trials": args.trials, "turbulence": args.turbulence,
             "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
             "delays": delays, "modes": modes,
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
@@ -338,7 +344,7 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
         return _fail(prog, problems)
     args.out.mkdir(parents=True, exist_ok=True)
     first = metas[0]
-    meta = {"command": _command() + " (of: " + "; ".join(f"`{mt.get('command')}`" for mt in metas) + ")",
+    meta = {"command": invoked_command() + " (of: " + "; ".join(f"`{mt.get('command')}`" for mt in metas) + ")",
             "seed": sorted({mt.get("seed") for mt in metas}, key=str), "trials": sorted({mt.get("trials") for mt in metas}, key=str),
             **{k: first.get(k) for k in _SAME_IN_A_MERGE}, "versions": first.get("versions", {}),
             "delays": sorted({r["delay_s"] for r in results}), "modes": sorted({r["mode"] for r in results})}

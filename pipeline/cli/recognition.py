@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from common.files import output_folder_problem
-from pipeline.cli.loop import _command, _fail
+from pipeline.cli.loop import _fail, invoked_command
 
 from pipeline.recognition.paths import DEFAULT_WEIGHTS
 
@@ -291,7 +291,7 @@ def run_train(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.3f}")
 
-    meta = {"command": _command(), "data": [str(d) for d in args.data],
+    meta = {"command": invoked_command(), "data": [str(d) for d in args.data],
             "data_seeds": [i.get("seed") for i in indices], "subjects": sorted({t.subject for t in trials})}
     rec = train([t.x for t in trials], [t.y for t in trials], cfg, progress=progress, meta=meta)
     bar.close()
@@ -336,7 +336,7 @@ def run_eval(args: argparse.Namespace) -> int:
     summary = rm.summarise(true, pred, scores, baseline_pred=base)
     summary.update({"trials": len(trials), "subjects": len({t.subject for t in trials}), "weights": str(args.weights),
                     "data": str(args.data), "data_seed": indices[0].get("seed"), "split": indices[0].get("split"),
-                    "inference_ms_per_frame_batch": infer_ms, "command": _command(),
+                    "inference_ms_per_frame_batch": infer_ms, "command": invoked_command(),
                     "recogniser": {k: rec.meta.get(k) for k in ("command", "config", "train_s", "train_trials")}})
     lines = ["# asap eval recognition", "", f"Command: `{summary['command']}`", "",
              f"- {summary['trials']} trials of {summary['subjects']} subjects ({summary['split']} split, "
@@ -399,7 +399,7 @@ def run_eval_cross_robot(args: argparse.Namespace) -> int:
         bar.close()
         return _fail(prog, [str(exc)])
     bar.close()
-    result.update({"command": _command(), "data": {k: str(getattr(args, k)) for k in want}})
+    result.update({"command": invoked_command(), "data": {k: str(getattr(args, k)) for k in want}})
     _write_report(args.out, result, "\n".join(cross_robot.report_lines(result, result["command"])) + "\n",
                   lambda out: cross_robot.plot_curves(result, out / "cross_robot.png"))
     seg = result["modes"]["segment"]
@@ -447,7 +447,7 @@ def run_eval_task_transfer(args: argparse.Namespace) -> int:
                                modes=modes, config=config, progress=tick)
     bar.close()
     result["distances"] = task_transfer.task_distances(data["source"][1], data["target_train"][1], seed=args.seed)
-    result.update({"tasks": {"source": tasks["source"], "target": tasks["target_train"]}, "command": _command(),
+    result.update({"tasks": {"source": tasks["source"], "target": tasks["target_train"]}, "command": invoked_command(),
                    "steps": args.epochs * args.steps_per_epoch, "seed": args.seed,
                    "source_weights": str(args.source_weights),
                    "data": {k: str(getattr(args, k)) for k in ("source", "target_train", "target_eval")}})

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -107,7 +106,7 @@ def _robot(args: argparse.Namespace) -> int:
     world.close()
     summary = summarise(records, infos, seed=args.seed, turbulence=args.turbulence)
     summary["perception"] = "ground truth (diagnosis)" if args.truth_poses else "vision service"
-    command = "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "asap" in sys.argv[0] else "asap run robot"
+    command = loop.invoked_command("asap run robot")
     write_outputs(args.out, records, infos, summary, command)
     partial.unlink(missing_ok=True)
     print(f"asap run robot: {summary['transfers']} transfers, success {summary['success_rate']:.3f} "
