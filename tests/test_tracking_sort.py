@@ -144,6 +144,20 @@ def test_low_score_detections_carry_a_confirmed_track_but_start_none():
     assert all((a.tracks == b.tracks).all() for a, b in zip(run(Sort(), frames), run(Sort(low_below=0.0), frames)))
 
 
+def test_a_box_that_speeds_up_keeps_its_id_with_a_filter_that_allows_it():
+    # a burn carried away by the grasper: 4 px/frame^2 on a 40 px box (tracking/burns.yaml)
+    def ids(accel):
+        tracker, y, v, seen = Sort(centre_accel_px=accel), 100.0, 0.0, set()
+        for k in range(25):
+            v += 4.0 if k >= 10 else 0.0
+            y += v
+            seen |= set(tracker.update(frame(box(100, y, w=40, h=40))).ids.tolist())
+        return seen
+
+    assert len(ids(0.5)) > 5            # SORT's slow filter falls behind: a new id every few frames
+    assert ids(3.0) == {1}
+
+
 def test_coasting_stops_being_reported_when_presence_falls():
     frames = [frame(box(100, 80)) for _ in range(12)] + [EMPTY] * 8
     outs = run(Sort(max_age=20, presence=True, presence_rule="count", presence_window=10, presence_min=5,
@@ -271,6 +285,8 @@ def test_config_errors_name_the_problem(tmp_path):
         Sort(max_age=1.5)
     with pytest.raises(ConfigError, match="low_below"):
         Sort(low_below=-0.1)
+    with pytest.raises(ConfigError, match="centre_accel_px"):
+        Sort(centre_accel_px=0)
     bad = tmp_path / "t.yaml"
     bad.write_text("max_age: 2\nmin_hit: 3\n")
     with pytest.raises(ConfigError, match="min_hit.*did you mean 'min_hits'"):

@@ -28,10 +28,12 @@ with its matched detection's box (``report_box: detection``, the default: the Ka
 lags a carried object by a frame or two) or its filtered state (``filter``, SORT's choice); a
 coasting one with the prediction. Measurements behind these defaults: docs/tracking.md.
 
-Low-score detections (``low_below`` > 0; ByteTrack, Zhang et al., ECCV 2022): a detection
-scoring below ``low_below`` never starts a track; after the first round it may still be matched
-(IoU >= ``low_iou``, same class) to a confirmed track that no confident detection took, which
-keeps that track alive through frames where the object only half looks itself (a burn lifted and
+Low-score detections (``low_below`` > 0; ByteTrack, Zhang et al., ECCV 2022, and its order of
+rounds): the confident detections are matched to the confirmed tracks first; a detection
+scoring below ``low_below`` never starts a track, but may then be matched (IoU >= ``low_iou``,
+same class) to a confirmed track that no confident detection took; the confident detections
+left over go to the tentative tracks, then start new ones. The second round keeps a track
+alive through frames where the object only half looks itself (a burn lifted and
 carried by the grasper scores 0.1-0.25 at the right place for 10-16 frames; without this it
 outlived ``max_age`` and came back under a new id). Unlike ByteTrack, every confirmed track
 that is still alive takes part in the second round, not only those matched in the frame
@@ -88,6 +90,10 @@ class SortConfig:
             ``coast_report`` missed frames while its presence holds (>= 0; 0: never, as SORT).
         low_below: detections scoring below this are low (ByteTrack's second round; 0: off).
         low_iou: minimum IoU of a low detection's match to a confirmed track (0-1).
+        centre_accel_px: the Kalman filter's white-noise acceleration of the box centre,
+            px/frame^2 (:func:`tracking.kalman.box_model`; > 0): how fast an object may change
+            its image velocity. 0.5 suits pegs moved slowly by a tool; a burn the grasper
+            carries away speeds up by ~4 px/frame^2 (``tracking/burns.yaml``).
         on_invalid: "raise" (ValueError on any bad detection row) or "drop" (skip and count).
         kalman: "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track).
         solver: assignment solver, "auto" (lap if installed), "lap" or "scipy".
@@ -106,6 +112,7 @@ class SortConfig:
     coast_report: int = 0
     low_below: float = 0.0
     low_iou: float = 0.5
+    centre_accel_px: float = 0.5
     on_invalid: str = "raise"
     kalman: str = "vectorised"
     solver: str = "auto"
@@ -136,6 +143,9 @@ class SortConfig:
             need(isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
                  and (value > lowest if name == "presence_evidence" else value >= lowest),
                  f"{name} must be a number {'>' if name == 'presence_evidence' else '>='} {lowest:g}, got {value!r}")
+        need(isinstance(self.centre_accel_px, (int, float)) and not isinstance(self.centre_accel_px, bool)
+             and np.isfinite(self.centre_accel_px) and self.centre_accel_px > 0,
+             f"centre_accel_px must be a number > 0, got {self.centre_accel_px!r}")
         for name in ("low_below", "low_iou"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0,
@@ -226,7 +236,7 @@ class Sort:
 
     def __init__(self, config: SortConfig | None = None, **overrides: Any):
         self.config = replace_config(config or SortConfig(), **overrides)
-        self._model = box_model()
+        self._model = box_model(centre_accel_std=self.config.centre_accel_px)
         self._solver = None if self.config.solver == "auto" else self.config.solver
         self._window_mask = np.uint64((1 << self.config.presence_window) - 1)
         self.reset()
@@ -387,20 +397,28 @@ class Sort:
         return self._result(report, matched, det_index, confidence, det_box)
 
     def _associate(self, dets: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(det_idx, track_idx) matched this frame: the confident detections to every track, then
-        (``low_below`` > 0) the low ones to the confirmed tracks left over (module docstring)."""
+        """(det_idx, track_idx) matched this frame. SORT (``low_below`` 0): every detection to
+        every track, one round. ByteTrack's order otherwise (module docstring): the confident
+        detections to the confirmed tracks, the low ones to the confirmed tracks left over, the
+        confident ones left to the tentative tracks."""
         cfg = self.config
-        high = np.flatnonzero(dets[:, 4] >= cfg.low_below)
-        d, t = associate(dets[high, :4], dets[high, 5], predicted, self._cls, cfg.iou_threshold, solver=self._solver)
-        det_i, trk_i = high[d], t
-        low = np.flatnonzero(dets[:, 4] < cfg.low_below)
-        if len(low):
-            free = np.ones(len(self._ids), dtype=bool)
-            free[trk_i] = False
-            left = np.flatnonzero(free & (self._ids > 0))
-            d2, t2 = associate(dets[low, :4], dets[low, 5], predicted[left], self._cls[left], cfg.low_iou,
-                               solver=self._solver)
-            det_i, trk_i = np.concatenate([det_i, low[d2]]), np.concatenate([trk_i, left[t2]])
+        if cfg.low_below <= 0:
+            return associate(dets[:, :4], dets[:, 5], predicted, self._cls, cfg.iou_threshold, solver=self._solver)
+        det_left = np.ones(len(dets), dtype=bool)
+        trk_left = np.ones(len(self._ids), dtype=bool)
+        high = dets[:, 4] >= cfg.low_below
+        confirmed = self._ids > 0
+        pairs = []
+        for det_ok, trk_ok, iou in ((high, confirmed, cfg.iou_threshold), (~high, confirmed, cfg.low_iou),
+                                    (high, ~confirmed, cfg.iou_threshold)):
+            d = np.flatnonzero(det_ok & det_left)
+            t = np.flatnonzero(trk_ok & trk_left)
+            di, ti = associate(dets[d, :4], dets[d, 5], predicted[t], self._cls[t], iou, solver=self._solver)
+            det_left[d[di]] = False
+            trk_left[t[ti]] = False
+            pairs.append((d[di], t[ti]))
+        det_i = np.concatenate([p[0] for p in pairs])
+        trk_i = np.concatenate([p[1] for p in pairs])
         order = np.argsort(det_i, kind="stable")
         return det_i[order], trk_i[order]
 
