@@ -33,11 +33,11 @@ rounds): the confident detections are matched to the confirmed tracks first; a d
 scoring below ``low_below`` never starts a track, but may then be matched (IoU >= ``low_iou``,
 same class) to a confirmed track that no confident detection took; the confident detections
 left over go to the tentative tracks, then start new ones. The second round keeps a track
-alive through frames where the object only half looks itself (a burn lifted and
-carried by the grasper scores 0.1-0.25 at the right place for 10-16 frames; without this it
-outlived ``max_age`` and came back under a new id). Unlike ByteTrack, every confirmed track
-that is still alive takes part in the second round, not only those matched in the frame
-before. 0 (the default) treats every detection alike, as SORT.
+alive through frames where the object only half looks itself (a burn lifted and carried by
+the grasper scores 0.1-0.25 at the right place for 10-16 frames, longer than ``max_age``; on
+the burns it cut misses, not identity switches: docs/skin.md, "Burn identities"). Unlike
+ByteTrack, every confirmed track that is still alive takes part in the second round, not only
+those matched in the frame before. 0 (the default) treats every detection alike, as SORT.
 
 With presence off the reporting rule is SORT's: a track is reported in a frame only when it
 was matched in that frame and has ``min_hits`` consecutive matches (or the sequence is still
