@@ -25,7 +25,6 @@ LIFTED_M = 0.003       # a burn's centroid this far above the bed counts as defo
 MATCH_IOU = 0.5
 VISIBLE = 0.9          # burns at least this visible (not hidden by a tool) form their own group
 BURN_TRACKER_CONFIG = Path(__file__).resolve().parents[1] / "tracking" / "burns.yaml"
-DETECTOR_CONF = 0.25   # the detector's usual score threshold (vision.detector.Detector)
 LOW_SCORE_FLOOR = 0.1  # ByteTrack's low threshold: the detector runs this low for a second round
 
 
@@ -140,8 +139,10 @@ def burn_tracker_config(path: Path | None = None):
 
 def burn_detector_conf(tracker_config) -> float:
     """The score floor to run the detector at for ``tracker_config``: ``LOW_SCORE_FLOOR`` when
-    its second round (``low_below``) wants low detections, else the detector's usual 0.25."""
-    return LOW_SCORE_FLOOR if tracker_config.low_below > LOW_SCORE_FLOOR else DETECTOR_CONF
+    its second round (``low_below``) wants low detections, else the detector's default."""
+    from vision.detector import DEFAULT_CONF
+
+    return LOW_SCORE_FLOOR if tracker_config.low_below > LOW_SCORE_FLOOR else DEFAULT_CONF
 
 
 def evaluate_burn_tracking(data: Path, detector, *, tracker_config=None, suppress: bool = True,

@@ -14,7 +14,7 @@ from common.dataset_format import DatasetError, open_dataset
 from common.files import atomic_write_bytes, atomic_write_json, output_folder_problem
 from common.images import ImageError, read_rgb
 from vision.detections import Detections
-from vision.detector import Detector, WeightsError, check_weights_file, default_weights
+from vision.detector import DEFAULT_CONF, Detector, WeightsError, check_weights_file, default_weights
 from vision.segmenter import MASK_SOURCES
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -97,7 +97,7 @@ def draw_overlay(rgb: np.ndarray, dets: Detections, masks: list[dict] | None = N
 
 def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
                   masks: bool = False, segmenter_weights: Path | None = None, mask_source: str = "boxes",
-                  conf: float = 0.25, imgsz: int | None = None, max_overlays: int = 50, progress: bool = True,
+                  conf: float = DEFAULT_CONF, imgsz: int | None = None, max_overlays: int = 50, progress: bool = True,
                   backend: str = "auto") -> dict:
     """Detect in every image of ``source``; returns a summary (also written to summary.json).
 

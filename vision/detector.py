@@ -24,6 +24,7 @@ CLASS_NAMES = CATEGORIES  # the peg task's classes; a class index is global (com
 MODELS_DIR = Path(__file__).parent / "models"
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "detector.pt"
+DEFAULT_CONF = 0.25     # the detector's score threshold unless told otherwise (Detector, asap detect --conf)
 
 
 def default_weights(task: str = "peg") -> Path:
@@ -96,7 +97,7 @@ class Detector:
             Pre- and post-processing are ultralytics' either way.
     """
 
-    def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = 0.25,
+    def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = DEFAULT_CONF,
                  iou: float = 0.6, max_det: int = 100, backend: str = "auto") -> None:
         from vision import onnx_backend
 

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from pipeline.cli import recognition
+from vision.detector import DEFAULT_CONF
 
 
 def add_detector_run_options(p: argparse.ArgumentParser) -> None:
@@ -82,7 +83,7 @@ def register(sub) -> None:
     d.add_argument("--masks", action="store_true", help="add instance masks (RLE) from the segmenter")
     d.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: the shipped ones of the dataset's task)")
     add_detector_run_options(d)
-    d.add_argument("--conf", type=float, default=0.25, help="score threshold")
+    d.add_argument("--conf", type=float, default=DEFAULT_CONF, help="score threshold")
     d.add_argument("--imgsz", type=int, default=None, help="inference size (default: the size recorded with installed weights, else the training size)")
     d.add_argument("--max-overlays", type=int, default=50, help="overlay PNGs to write (0 = none)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -97,8 +97,7 @@ class OperatorStation:
             if self.feedback is not None and self.feedback.seq != self._tried_seq:
                 self._tried_seq = self.feedback.seq
                 self._first_feedback_at = now if self._first_feedback_at is None else self._first_feedback_at
-                reported = sum(o.category == "peg" for o in self.feedback.objects)
-                if reported < len(self.replica.world.truth()) and now - self._first_feedback_at < self.see_all_s:
+                if self._still_looking(self.feedback, since=self._first_feedback_at, now=now):
                     return
                 self.stats.start_wait_s = now - self._first_feedback_at
                 try:
@@ -165,8 +164,7 @@ class OperatorStation:
             if self.human.done and self._caught_up(fb):
                 # before calling it done, wait (up to see_all_s) for a view that shows every ring
                 self._caught_up_since = now if self._caught_up_since is None else self._caught_up_since
-                reported = sum(o.category == "peg" for o in fb.objects)
-                if reported < len(self.replica.world.truth()) and now - self._caught_up_since < self.see_all_s:
+                if self._still_looking(fb, since=self._caught_up_since, now=now):
                     return
                 div = self.replica.divergence(fb)
                 worst = float(div.max()) if len(div) else 0.0
@@ -191,6 +189,12 @@ class OperatorStation:
             self.recogniser.restart()
             self.sender.restart()
             self.state = "working"
+
+    def _still_looking(self, fb: m.Feedback, *, since: float, now: float) -> bool:
+        """Does ``fb`` report fewer rings than the replica has, with less than ``see_all_s`` spent
+        looking since ``since``? (A ring the robot does not report keeps its replica place unchecked.)"""
+        reported = sum(o.category == "peg" for o in fb.objects)
+        return reported < len(self.replica.world.truth()) and now - since < self.see_all_s
 
     def _start_human(self, now: float) -> None:
         """The surgeon (re)starts from the replica as it is now, forgetting earlier views."""
