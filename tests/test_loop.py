@@ -282,6 +282,51 @@ def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
     assert h._plan(scene)[0] != first and not h.gave_up
 
 
+def _lag_sampled(world, *, lag_s: float, drift_m_s: float) -> float:
+    """The person's first lag sample of one 30 mm submovement of tool 0 when the view shows the
+    tool ``lag_s`` behind the hand, plus a drift the hand's way that was already there."""
+    from pipeline.operator.human import HumanOperator
+    from pipeline.operator.scene import scene_of_world
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    h = HumanOperator(draw_subject(0, 0, "eval"), np.random.default_rng(0), (0,))
+    tick, p0, way = h.cfg.tick_s, scene.tools[0].copy(), np.array([1.0, 0.0, 0.0])
+    hand = []                                                   # (time, hand position) as commanded
+
+    def show(t: float) -> None:                                 # the view of the tool at t
+        moved = [pos for when, pos in hand if when <= t - lag_s + 1e-9]
+        tool = (moved[-1] if moved else p0) + way * drift_m_s * t
+        h.see(dataclasses.replace(scene, time=t, tools=np.array([tool, scene.tools[1]])), t)
+
+    t = 0.0
+    for _ in range(30):                                         # a still view for a reaction time and more
+        h.now = t
+        show(t)
+        hand.append((t, h.hands[0].pos.copy()))
+        t += tick
+    move = h._submove(0, p0 + 0.03 * way, h.cfg.reach_width)
+    look = h._wait_until(lambda: False, timeout_s=3.0)
+    for step in (move, look):
+        for _ in step:
+            h.now = t
+            hand.append((t, h.hands[0].pos.copy()))
+            show(t)
+            if h.stats.lag_samples:
+                return h.stats.lag_samples[0]
+            t += tick
+    raise AssertionError("no lag sample in 3 s")
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.5])
+def test_the_lag_a_person_reads_off_the_view_is_the_views_lag_even_with_a_tool_drifting_its_way(world, lag_s):
+    # teleop worlds 38880 and 38884 at 0.25 s (eighteenth session): a tool still drifting the hand's
+    # way at 6 mm/s (still enough to count as at rest) read as an instant response at the motion's
+    # onset, the lag locked at 0 and crossover homing at full gain ran off through a 0.5 s round trip
+    assert _lag_sampled(world, lag_s=lag_s, drift_m_s=0.0) == pytest.approx(lag_s, abs=0.05)
+    assert _lag_sampled(world, lag_s=lag_s, drift_m_s=0.006) == pytest.approx(lag_s, abs=0.08)
+
+
 def test_a_drop_sent_after_the_release_names_the_tool_that_held_the_ring(world):
     import dataclasses
 

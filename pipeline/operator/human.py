@@ -12,8 +12,11 @@ the link delay). Nothing in the model reads a configured delay; it reacts to wha
   W / 4.133, a curved path, physiological tremor on top. It is planned from the view the
   person has *now*, which is the view of one reaction time ago (``reaction_s``).
 - Then the person homes in, in one of two ways, chosen from the lag it has *observed* between
-  its own hand motion and the tool's motion in the view (``lag_s``, measured at each movement
-  onset):
+  its own hand motion and the tool's motion in the view (``lag_s``, sampled at each submovement
+  that starts from a tool seen at rest: the time from its hand passing half the way to the view
+  showing the tool past half the way, less its own reaction time; the mid-point, not the onset,
+  so that a tool still drifting the hand's way, or an arm slower than the hand, is not read as
+  an instant response):
 
   - **continuous (crossover model, McRuer and Jex 1967)**: hand velocity = omega * seen
     error, on the reaction-delayed view. With an extra lag L the person lowers its gain to keep
@@ -126,7 +129,7 @@ class HumanOperator:
         self._lag_seen = False
         self._views: deque = deque()     # (time it reached the eye, Scene) not yet perceived
         self._seen: deque = deque(maxlen=32)   # perceived views, newest last
-        self._watch = None               # (tool, seen position, hand-moved time, direction): a lag sample in progress
+        self._watch = None               # (tool, seen position, direction, half way (m), time the hand passed it): a lag sample in progress
         self._last_move: dict = {0: (np.zeros(3),) * 3, 1: (np.zeros(3),) * 3}
         self._script = None
         self.segments: list[Segment] = []
@@ -209,17 +212,20 @@ class HumanOperator:
         return self._seen[-1][1] if self._seen else None
 
     def _watch_lag(self) -> None:
-        """Sample the lag: the time from the hand moving 1 mm to the view showing the tool move 1 mm
-        the same way (beyond the person's own reaction time, which it knows). While no response
-        shows, the lag is known to be at least the time waited so far: a person who moved and
-        still sees nothing knows the picture is late, whatever an earlier sample said (one
-        misleading sample, a tool that drifted the same way, must not lock the lag low)."""
+        """Sample the lag: the time from the hand passing half a submovement's way to the view
+        showing the tool past half of it (beyond the person's own reaction time, which it knows).
+        The mid-point is where the seen motion is unmistakably this submovement's: at its onset a
+        tool still drifting the same way, or arriving from the previous command, would read as an
+        instant response and lock the lag at 0 (teleop worlds 38880 and 38884 at 0.25 s, eighteenth
+        session); an arm slower than the hand shows as the lag it adds. While no response shows, the
+        lag is known to be at least the time waited so far: a person who moved and still sees
+        nothing knows the picture is late, whatever an earlier sample said."""
         if self._watch is None:
             return
-        tool, seen_from, hand_moved_at, direction = self._watch
+        tool, seen_from, direction, half, hand_half_at = self._watch
         v = self._view()
-        waited = self.now - hand_moved_at - self.subject.reaction_s
-        if v is not None and float(np.dot(v.tools[tool] - seen_from, direction)) > 0.001:
+        waited = self.now - hand_half_at - self.subject.reaction_s
+        if v is not None and float(np.dot(v.tools[tool] - seen_from, direction)) >= half:
             sample = max(0.0, waited)
             self.lag_s = sample if not self.stats.lag_samples else 0.5 * self.lag_s + 0.5 * sample
             self.stats.lag_samples.append(sample)
@@ -287,16 +293,17 @@ class HumanOperator:
         seen_from = self._view().tools[tool].copy()
         self._last_move[tool] = (seen_from, start, end)
         # a lag sample needs a tool seen at rest, so that the motion that shows is this one
-        can_watch = self._watch is None and D > 0.003 and self._settled(tool)
         direction = delta / D if D > 1e-9 else np.zeros(3)
+        half = 0.5 * float(np.dot(end - start, direction))       # half the way the hand will go
+        watching = self._watch is None and D > 0.003 and half > 0.001 and self._settled(tool)
         for i in range(1, n + 1):
             s = i / n
             mj = 10 * s**3 - 15 * s**4 + 6 * s**5
             h.pos = start + (end - start) * mj + bump * math.sin(math.pi * s)
             if azimuth is not None:
                 h.azimuth = az0 + (azimuth - az0) * mj
-            if can_watch and np.linalg.norm(h.pos - start) > 0.001:
-                self._watch, can_watch = (tool, seen_from, self.now, direction), False
+            if watching and float(np.dot(h.pos - start, direction)) >= half:
+                self._watch, watching = (tool, seen_from, direction, half, self.now), False
             self._watch_lag()
             yield
 
