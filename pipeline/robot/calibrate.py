@@ -20,6 +20,12 @@ import numpy as np
 from calibration.registration import RegistrationError, register_candidates
 
 MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a usable calibration
+# The hand-eye grid's half-width is the calibration's lever arm: the rings lie up to ~12 cm
+# from tool 0's start (the poles span +-9 cm), and a rotation error fitted over a small grid
+# grows with the distance from it. 7 cm instead of 5 (nineteenth session; dev worlds
+# 38880-38893, the calibrated frame at the true rings against the frame commands go to): p95
+# 1.9 -> 1.5 mm, mean 0.87 -> 0.70. `python benchmarks/bench_tool_pivot.py --spans 0.05,0.07`.
+STATION_SPAN_M = 0.07
 
 
 class CalibrationError(RuntimeError):
@@ -39,9 +45,10 @@ class CalibrationReport:
                 "residual_max_mm": 1000 * self.residual_max_m}
 
 
-def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float = 0.05,
+def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float = STATION_SPAN_M,
                  depths: tuple[float, ...] = (0.0, 0.02)) -> list[np.ndarray]:
-    """3 x 3 x len(depths) stations (base frame) around ``home``, below it by ``depths``."""
+    """3 x 3 x len(depths) stations (base frame) around ``home``, ``span`` (m) to each side,
+    below it by ``depths``."""
     up = np.array([0.0, 0.0, 1.0]) if up is None else up
     out = []
     for dx, dy, dz in itertools.product((-span, 0.0, span), (-span, 0.0, span), depths):
@@ -50,7 +57,7 @@ def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float 
 
 
 def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarray] | None = None,
-                       settle_s: float = 0.3, attempts: int = 3) -> CalibrationReport:
+                       span: float = STATION_SPAN_M, settle_s: float = 0.3, attempts: int = 3) -> CalibrationReport:
     """Fit the board plane, then T_base_cam; sets both on ``vision``.
 
     ``world`` is used as the robot sees it: ``command``/``tool_reading`` (its arm) and
@@ -78,7 +85,7 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
             if attempt == attempts - 1:
                 raise
             world.step(1.0)
-    stations = stations or station_grid(home)
+    stations = stations or station_grid(home, span=span)
     for attempt in range(attempts):
         try:
             reg = _hand_eye(world, vision, tool, stations, settle_s)
