@@ -329,9 +329,18 @@ def test_hand_eye_ignores_the_parked_tool_in_view():
     try:
         world.reset(31004, turbulence=1.0)
         report = calibrate_in_world(world, vision, attempts=1)
+        # the true rings through the calibrated T_base_cam, against where commands put the tool
+        # (the frame the robot acts in): the grid 5 cm to each side put them up to 0.96 mm off here,
+        # 7 cm 0.60 mm (the lever arm to rings 12 cm away; bench_tool_pivot --spans)
+        T_cam_world = np.linalg.inv(world._state.T_world_cam)
+        truth = np.array([t.T_world_peg[:3, 3] for t in world.truth()])
+        commanded = np.array([world.world_to_base(p - world.bias_world) for p in truth])
+        seen = (truth @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]) @ vision.T_base_cam[:3, :3].T + vision.T_base_cam[:3, 3]
+        worst = float(np.linalg.norm(seen - commanded, axis=1).max())
     finally:
         world.close()
     assert report.residual_rms_m < 0.0015 and report.used >= 9, report.to_dict()
+    assert worst < 0.0008, worst
 
 
 def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch):

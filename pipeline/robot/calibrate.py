@@ -24,7 +24,8 @@ MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a us
 # from tool 0's start (the poles span +-9 cm), and a rotation error fitted over a small grid
 # grows with the distance from it. 7 cm instead of 5 (nineteenth session; dev worlds
 # 38880-38893, the calibrated frame at the true rings against the frame commands go to): p95
-# 1.9 -> 1.5 mm, mean 0.87 -> 0.70. `python benchmarks/bench_tool_pivot.py --spans 0.05,0.07`.
+# 1.9 -> 1.5 mm, mean 0.87 -> 0.70; held out, fresh seeds 9541-9556: p95 1.62 -> 0.97 mm, mean
+# 0.71 -> 0.69 (`python benchmarks/bench_tool_pivot.py --seeds 9541-9556 --spans 0.05,0.07`).
 STATION_SPAN_M = 0.07
 
 
