@@ -77,6 +77,7 @@ def main(argv=None) -> int:
 def _trials(world, vision, stations: list, span: float | None, args) -> list[dict]:
     """Calibrate in each seed's world (``span``: the hand-eye grid's, None: the default); per seed
     the pivot error and where T_base_cam puts the rings."""
+    from pipeline.loop.asap import rings_in_robot_frame, rings_through_calibration
     from pipeline.robot.calibrate import STATION_SPAN_M, calibrate_in_world
 
     trials = []
@@ -87,13 +88,8 @@ def _trials(world, vision, stations: list, span: float | None, args) -> list[dic
         first = len(stations)
         calib = calibrate_in_world(world, vision, span=STATION_SPAN_M if span is None else span).to_dict()
         e = np.array(stations[first:]).reshape(-1, 3)
-        truth = np.array([t.T_world_peg[:3, 3] for t in world.truth()])
-        robot = np.array([world.world_to_base(p - world.bias_world) for p in truth])   # where commands go
-        T_cam_world = np.linalg.inv(world._state.T_world_cam)
-        cam = truth @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-        seen = cam @ vision.T_base_cam[:3, :3].T + vision.T_base_cam[:3, 3]
         up = (vision.T_base_cam @ vision.T_cam_board)[:3, 2]
-        d = (seen - robot) * 1000.0
+        d = (rings_through_calibration(world, vision.T_base_cam) - rings_in_robot_frame(world)) * 1000.0
         along = d @ up
         trials.append({"seed": seed, "stations": len(e), "calibration_rms_mm": round(calib["residual_rms_mm"], 3),
                        "pivot_error_median_mm": np.round(np.median(e, axis=0), 3).tolist() if len(e) else None,

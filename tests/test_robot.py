@@ -319,6 +319,7 @@ def test_feedback_reports_a_ring_in_the_air_only_at_the_tip_of_a_tool_that_holds
 def test_hand_eye_ignores_the_parked_tool_in_view():
     # seed 31004: the parked tool (lifted 25 cm, 15 cm from the lens) stays in view and was the
     # more confident tool detection at half the stations (119 mm RMS, the trial refused)
+    from pipeline.loop.asap import rings_in_robot_frame, rings_through_calibration
     from pipeline.robot.calibrate import calibrate_in_world
     from synthetic.peg_world import PegWorld
     from vision.detector import Detector
@@ -332,11 +333,8 @@ def test_hand_eye_ignores_the_parked_tool_in_view():
         # the true rings through the calibrated T_base_cam, against where commands put the tool
         # (the frame the robot acts in): the grid 5 cm to each side put them up to 0.96 mm off here,
         # 7 cm 0.60 mm (the lever arm to rings 12 cm away; bench_tool_pivot --spans)
-        T_cam_world = np.linalg.inv(world._state.T_world_cam)
-        truth = np.array([t.T_world_peg[:3, 3] for t in world.truth()])
-        commanded = np.array([world.world_to_base(p - world.bias_world) for p in truth])
-        seen = (truth @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]) @ vision.T_base_cam[:3, :3].T + vision.T_base_cam[:3, 3]
-        worst = float(np.linalg.norm(seen - commanded, axis=1).max())
+        seen = rings_through_calibration(world, vision.T_base_cam)
+        worst = float(np.linalg.norm(seen - rings_in_robot_frame(world), axis=1).max())
     finally:
         world.close()
     assert report.residual_rms_m < 0.0015 and report.used >= 9, report.to_dict()

@@ -152,6 +152,15 @@ def rings_in_robot_frame(world) -> np.ndarray:
     return np.array([world.world_to_base(t.T_world_peg[:3, 3] - world.bias_world) for t in world.truth()])
 
 
+def rings_through_calibration(world, T_base_cam: np.ndarray) -> np.ndarray:
+    """(N, 3) the remote rings' true centres carried into the base frame through a calibrated
+    ``T_base_cam`` (scoring only): where a perfect pose estimate would put them for the robot;
+    against :func:`rings_in_robot_frame`, the calibration's own error at the rings."""
+    T_cam_world = np.linalg.inv(world._state.T_world_cam)
+    cam = np.array([t.T_world_peg[:3, 3] for t in world.truth()]) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    return cam @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
+
+
 def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: OperatorStation, report: RobotReport,
                  operator_link: dict, bytes_up: int, t_start: float, end_s: float, wall0: float,
                  replica_err: list[float]) -> TrialResult:
