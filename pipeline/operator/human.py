@@ -126,7 +126,6 @@ class HumanOperator:
         self.hands: list[_Hand] = []
         self.now = 0.0
         self.lag_s = 0.0                 # the observed lag beyond the person's own reaction time
-        self._lag_seen = False
         self._views: deque = deque()     # (time it reached the eye, Scene) not yet perceived
         self._seen: deque = deque(maxlen=32)   # perceived views, newest last
         self._watch = None               # (tool, seen position, direction, half way (m), time the hand passed it): a lag sample in progress
