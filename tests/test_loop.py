@@ -282,6 +282,58 @@ def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
     assert h._plan(scene)[0] != first and not h.gave_up
 
 
+def test_a_ring_the_overlay_does_not_show_waits_until_the_shown_ones_are_done(world):
+    import dataclasses
+
+    from pipeline.operator.human import HumanOperator
+    from pipeline.operator.scene import scene_of_world
+    from pipeline.operator.subjects import draw_subject
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    start = {p.pole for p in scene.pegs}
+    targets = tuple(k for k in range(len(scene.pole_tips)) if k not in start)
+    h = HumanOperator(draw_subject(0, 0, "eval"), np.random.default_rng(0), targets)
+    first, _ = h._plan(scene)
+    ring = scene.peg(first)
+    h.remote_rings = np.array([p.centre[:2] for p in scene.pegs if p.index != first])   # the robot does not see it
+    assert h.unshown(ring) and h._plan(scene)[0] != first          # a ring the robot sees first
+    h.remote_rings = np.array([p.centre[:2] for p in scene.pegs])
+    assert not h.unshown(ring) and h._plan(scene)[0] == first
+    h.remote_rings = np.zeros((0, 2))                               # shown or not, it is not given up
+    alone = dataclasses.replace(scene, pegs=(ring,))
+    assert h._plan(alone)[0] == first and not h.gave_up
+    h.remote_rings = None                                           # teleoperation: no overlay
+    assert not h.unshown(ring) and h._plan(scene)[0] == first
+
+
+def test_an_unreported_ring_goes_back_to_its_last_synced_place_unless_the_remote_view_showed_it_moved(world):
+    world.reset(5, turbulence=0.0)
+    fb = _feedback_of(world)
+    replica = Replica()
+    replica.sync(fb)
+    before = replica.peg_positions_base()
+    truth = replica.world.truth()
+    k = int(np.argmin(np.linalg.norm(before[:, :2] - np.array(fb.objects[0].position[:2]), axis=1)))
+    carried = [t.T_world_peg.copy() for t in truth]
+    carried[k][:2, 3] += 0.04                           # the surgeon carried ring k away in the replica
+    replica.world.place_pegs(tuple(t.shape for t in truth), carried)
+    moved_to = replica.peg_positions_base()[k].copy()
+    # the robot refused it (it cannot see that ring at all): the feedback at the reset lacks it
+    without = m.Feedback(seq=2, stamp=fb.stamp, objects=tuple(o for o in fb.objects if o is not fb.objects[0]))
+    replica.observe(without)
+    replica.sync(without)
+    after = replica.peg_positions_base()
+    assert np.linalg.norm(after[k, :2] - before[k, :2]) < 1e-3          # back where the robot last agreed
+    # the same, but the remote view showed a ring where the surgeon put it (the robot did it too)
+    replica.world.place_pegs(tuple(t.shape for t in truth), carried)
+    shown = m.Feedback(seq=3, stamp=fb.stamp, objects=without.objects + (
+        dataclasses.replace(fb.objects[0], position=tuple(moved_to)),))
+    replica.observe(shown)
+    replica.sync(without)
+    assert np.linalg.norm(replica.peg_positions_base()[k, :2] - moved_to[:2]) < 1e-3
+
+
 def _lag_sampled(world, *, lag_s: float, drift_m_s: float) -> float:
     """The person's first lag sample of one 30 mm submovement of tool 0 when the view shows the
     tool ``lag_s`` behind the hand, plus a drift the hand's way that was already there."""

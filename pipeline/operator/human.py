@@ -71,6 +71,7 @@ class HumanConfig:
     max_tries: int = 3                # grasps / drops a person attempts before re-planning
     refused_m: float = 0.015          # a ring this near (x-y) a spot where the robot refused a grasp is that ring
     give_up_refusals: int = 3         # a ring the robot refused this often is left where it is
+    shown_m: float = 0.015            # a remote ring this near (x-y) a replica ring is that ring in the overlay
     give_up_s: float = 60.0           # a look that never comes (a frozen view) ends the step
 
 
@@ -138,6 +139,9 @@ class HumanOperator:
         self.done = False
         self.gave_up = False             # the last plan found only rings the robot would not take (set by _plan)
         self.refused_at: list = []       # (x, y) where the robot refused a grasp, once per refusal (station)
+        # (N, 2) x-y of the rings the remote view shows (the ASAP display's overlay, set by the
+        # station on each feedback), or None where the view is the remote world (teleoperation)
+        self.remote_rings: np.ndarray | None = None
         self.waiting = False             # paused by its station (a reset in progress)
         self.first_motion: float | None = None
         self._transfers = 0
@@ -400,10 +404,20 @@ class HumanOperator:
         """How often the robot refused to grasp the ring ``peg`` is (by where it lies)."""
         return sum(float(np.linalg.norm(peg.centre[:2] - np.asarray(xy))) < self.cfg.refused_m for xy in self.refused_at)
 
+    def unshown(self, peg) -> bool:
+        """Does the remote view (the overlay) show no ring where the replica has ``peg``? (False
+        without an overlay.)"""
+        if self.remote_rings is None:
+            return False
+        return not any(float(np.linalg.norm(peg.centre[:2] - xy)) < self.cfg.shown_m for xy in self.remote_rings)
+
     def _plan(self, v: Scene):
         # a ring the robot has refused to grasp (it cannot see it at rest: fallen against a pole,
         # tilted) is left for last, and left alone after give_up_refusals, as an FLS trainee
-        # leaves a ring dropped out of reach: trying it again and again only repeats the refusal
+        # leaves a ring dropped out of reach: trying it again and again only repeats the refusal.
+        # Before that, a ring the overlay does not show (the robot has not seen it: under the
+        # blood) waits until the rings it shows are done: the robot would refuse it now, and at a
+        # 5 s delay each refusal costs two round trips (world 38900: +48 s, nineteenth session)
         self.gave_up = False
         todo = [p for p in v.pegs if p.pole not in self.targets]
         reachable = [p for p in todo if self.refusals(p) < self.cfg.give_up_refusals]
@@ -412,7 +426,7 @@ class HumanOperator:
             self.gave_up = bool(free) and len(reachable) < len(todo) and len(v.pegs) - len(todo) < self.goal
             return None
         hand = self.subject.hand
-        peg = min(reachable, key=lambda p: (self.refusals(p), float(np.linalg.norm(p.centre - v.tools[hand]))))
+        peg = min(reachable, key=lambda p: (self.refusals(p), self.unshown(p), float(np.linalg.norm(p.centre - v.tools[hand]))))
         placer = 1 - hand if self.handover else hand
         pole = min(free, key=lambda k: float(np.linalg.norm(v.pole_tips[k] - v.tools[placer])))
         return peg.index, pole

@@ -15,7 +15,14 @@ Its objects come from the robot's reports, never from the remote world's truth:
   from its axis, capped at what the hole leaves (a seated ring is off its pole's axis by up to
   ~1.8 mm; placing every seated ring on the axis made that offset replica error, fifteenth
   session);
-  a ring the robot did not report keeps its place in the replica (the operator's memory).
+  a ring the robot did not report keeps its place in the replica (the operator's memory) if
+  the remote view has shown a ring there since the last sync (:meth:`Replica.observe`: the
+  robot did it too, e.g. a transfer, and has lost sight of it since); otherwise it goes back
+  to where the last sync put it, the last remote state known for it: what the surgeon did to
+  it was not done remotely (keeping the surgeon's place left a ring where they had carried it
+  before a refusal, to be grasped there and refused again: world 38900 at 5 s, nineteenth
+  session). At the first sync, an unreported ring keeps its place (the task's start: a ring
+  on each source pole).
 
 :meth:`Replica.sync` does both (the first feedback, and every reset-to-sync);
 :meth:`Replica.divergence` measures how far the replica's rings are from a feedback's.
@@ -39,6 +46,7 @@ from synthetic.peg_world import PegWorld, ToolLimits, WorldConfig
 
 SEAT_RADIUS = 0.004          # a reported ring this close (xy) to a pole is placed on it
 SEAT_MARGIN = 0.0003         # ... its centre at most the hole's inscribed radius less the pole's and this off the axis
+SHOWN_M = 0.005              # a remote ring seen this near (x-y) a replica ring's place showed a ring there
 
 
 class ReplicaError(RuntimeError):
@@ -71,6 +79,8 @@ class Replica:
         self.world.reset(seed, turbulence=0.0)
         self.synced = False
         self.syncs = 0
+        self._synced_poses: list[np.ndarray] | None = None   # each ring's (4, 4) world pose as the last sync placed it
+        self._shown: set[tuple[int, int]] = set()     # x-y cells (base frame, SHOWN_M) where feedback showed a ring since
 
     # ---------------------------------------------------------------------------- the master's side
     def command(self, tool: int, tip: np.ndarray, azimuth: float, jaw: float) -> None:
@@ -119,6 +129,17 @@ class Replica:
         room = max(inner * math.cos(math.pi / sides) - self.world.config.board.pole_radius - SEAT_MARGIN, 0.0)
         return poles[k] + (xy - poles[k]) * min(1.0, room / max(d[k], 1e-9))
 
+    def observe(self, fb: m.Feedback) -> None:
+        """Note where ``fb`` shows rings (between syncs: see the module docstring)."""
+        for o in fb.objects:
+            if o.category == "peg":
+                self._shown.add((round(o.position[0] / SHOWN_M), round(o.position[1] / SHOWN_M)))
+
+    def _shown_near(self, p_base: np.ndarray) -> bool:
+        """Has feedback shown a ring within ~``SHOWN_M`` (x-y) of ``p_base`` since the last sync?"""
+        cx, cy = round(p_base[0] / SHOWN_M), round(p_base[1] / SHOWN_M)
+        return any((cx + i, cy + j) in self._shown for i in (-1, 0, 1) for j in (-1, 0, 1))
+
     def sync(self, fb: m.Feedback) -> SyncReport:
         """Place the board and the rings as ``fb`` reports them (see the module docstring)."""
         poles = [o for o in fb.objects if o.category == "pole"]
@@ -131,7 +152,10 @@ class Replica:
         shapes = [s for s in (o.shape for o in pegs) if s]
         shape = Counter(shapes).most_common(1)[0][0] if shapes else truth[0].shape
         current = np.array([t.T_world_peg for t in truth])
-        poses = [T.copy() for T in current]
+        # rings are matched to the reports where they are now; an unreported one goes back to
+        # its last synced place unless the remote view has shown a ring where it is
+        poses = [T.copy() if self._synced_poses is None or self._shown_near(self.world.world_to_base(T[:3, 3]))
+                 else self._synced_poses[i].copy() for i, T in enumerate(current)]
         placed = 0
         if pegs:
             rep = np.array([self.world.base_to_world(o.position) for o in pegs])
@@ -144,6 +168,8 @@ class Replica:
                 poses[i] = make_transform(rotation_about_z(yaw), np.array([xy[0], xy[1], PEG_HEIGHT / 2 + 1e-4]))
                 placed += 1
         self.world.place_pegs((shape,) * n, poses)
+        self._synced_poses = [T.copy() for T in poses]
+        self._shown.clear()
         self.synced = True
         self.syncs += 1
         return SyncReport(poles_used=used, pegs_placed=placed, pegs_kept=n - placed, registration_rms_mm=rms)

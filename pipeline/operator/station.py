@@ -78,6 +78,7 @@ class OperatorStation:
         self.done_at: float | None = None
         self.on_sync = None                 # optional callback(time, reason) for scoring the replica
         self._tried_seq = -1
+        self._shown_seq = -1
         self._caught_up_since: float | None = None
         self._first_feedback_at: float | None = None
         self._refused: set[int] = set()     # refused surgemes not yet judged (see _refusal_stands)
@@ -111,6 +112,10 @@ class OperatorStation:
             self.replica.step(now - w.time)
         scene = scene_of_world(w)
         h = self.human
+        if self.feedback.seq != self._shown_seq:          # the overlay the surgeon sees
+            self._shown_seq = self.feedback.seq
+            h.remote_rings = np.array([o.position[:2] for o in self.feedback.objects if o.category == "peg"]).reshape(-1, 2)
+            self.replica.observe(self.feedback)
         h.see(scene, now)
         h.tick(now)
         for k in (0, 1):
