@@ -259,9 +259,8 @@ def test_a_carry_is_aimed_at_a_free_target_pole_even_from_beside_an_emptied_star
             assert pole in targets                      # the task's rule: a target pole
 
 
-def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
-    import dataclasses
-
+def _surgeon_at_start(world):
+    """(surgeon, its view, the ring it would pick first, that ring) on seed 5's board at the start."""
     from pipeline.operator.human import HumanOperator
     from pipeline.operator.scene import scene_of_world
     from pipeline.operator.subjects import draw_subject
@@ -272,7 +271,11 @@ def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
     targets = tuple(k for k in range(len(scene.pole_tips)) if k not in start)
     h = HumanOperator(draw_subject(0, 0, "eval"), np.random.default_rng(0), targets)
     first, _ = h._plan(scene)
-    ring = scene.peg(first)
+    return h, scene, first, scene.peg(first)
+
+
+def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
+    h, scene, first, ring = _surgeon_at_start(world)
     h.refused_at.append(tuple(ring.centre[:2]))                 # the robot would not take it
     assert h._plan(scene)[0] != first                           # another ring first
     alone = dataclasses.replace(scene, pegs=(ring,))            # only that ring left to move
@@ -283,19 +286,7 @@ def test_a_ring_the_robot_refused_is_left_for_last_and_then_left_alone(world):
 
 
 def test_a_ring_the_overlay_does_not_show_waits_until_the_shown_ones_are_done(world):
-    import dataclasses
-
-    from pipeline.operator.human import HumanOperator
-    from pipeline.operator.scene import scene_of_world
-    from pipeline.operator.subjects import draw_subject
-
-    world.reset(5, turbulence=0.0)
-    scene = scene_of_world(world)
-    start = {p.pole for p in scene.pegs}
-    targets = tuple(k for k in range(len(scene.pole_tips)) if k not in start)
-    h = HumanOperator(draw_subject(0, 0, "eval"), np.random.default_rng(0), targets)
-    first, _ = h._plan(scene)
-    ring = scene.peg(first)
+    h, scene, first, ring = _surgeon_at_start(world)
     h.remote_rings = np.array([p.centre[:2] for p in scene.pegs if p.index != first])   # the robot does not see it
     assert h.unshown(ring) and h._plan(scene)[0] != first          # a ring the robot sees first
     h.remote_rings = np.array([p.centre[:2] for p in scene.pegs])

@@ -56,6 +56,11 @@ JAW_OPEN = math.radians(25.0)
 JAW_CLOSED = math.radians(2.0)
 
 
+def _near(peg, points, radius: float) -> int:
+    """How many of ``points`` (x, y each, m) lie within ``radius`` (x-y) of ring ``peg``'s centre."""
+    return sum(float(np.linalg.norm(peg.centre[:2] - np.asarray(xy))) < radius for xy in points)
+
+
 @dataclass(frozen=True)
 class HumanConfig:
     tick_s: float = 0.02              # the master device's sample period (50 Hz)
@@ -402,14 +407,14 @@ class HumanOperator:
     # ---------------------------------------------------------------------------- the task
     def refusals(self, peg) -> int:
         """How often the robot refused to grasp the ring ``peg`` is (by where it lies)."""
-        return sum(float(np.linalg.norm(peg.centre[:2] - np.asarray(xy))) < self.cfg.refused_m for xy in self.refused_at)
+        return _near(peg, self.refused_at, self.cfg.refused_m)
 
     def unshown(self, peg) -> bool:
         """Does the remote view (the overlay) show no ring where the replica has ``peg``? (False
         without an overlay.)"""
         if self.remote_rings is None:
             return False
-        return not any(float(np.linalg.norm(peg.centre[:2] - xy)) < self.cfg.shown_m for xy in self.remote_rings)
+        return _near(peg, self.remote_rings, self.cfg.shown_m) == 0
 
     def _plan(self, v: Scene):
         # a ring the robot has refused to grasp (it cannot see it at rest: fallen against a pole,
