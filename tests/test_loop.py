@@ -386,6 +386,21 @@ def test_a_drop_sent_after_the_release_names_the_tool_that_held_the_ring(world):
     assert arm == 1 and obj[0] == "pole"
 
 
+def test_a_transfer_sent_after_the_release_names_the_giver_not_the_receiver(world):
+    import types
+
+    from pipeline.operator.scene import scene_of_world
+
+    world.reset(5, turbulence=0.0)
+    scene = scene_of_world(world)
+    sender = SurgemeSender(send=None)
+    sender.sent = [types.SimpleNamespace(label=m.SurgemeLabel.BRING_TOGETHER, arm=0)]
+    for holders in ((0, 1), (1,)):                     # mid hand-over, then the giver has let go
+        held = dataclasses.replace(scene.pegs[0], held_by=holders)
+        arm, _, obj = sender.params(m.SurgemeLabel.TRANSFER, dataclasses.replace(scene, pegs=(held, *scene.pegs[1:])))
+        assert arm == 0 and obj == ("peg", scene.pegs[0].index), holders
+
+
 def _trial(world, vision, **kw):
     from pipeline.loop.sweep import run_one
 
@@ -535,18 +550,20 @@ def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world,
 @pytest.mark.parametrize("with_s1", [True, False])
 def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_vision, with_s1):
     """S1 is named early from where the reach was heading and may name a neighbour; S2, named
-    from where the operator's tool descends, wins: the robot grasps that ring. With no S1 at
-    all (a recogniser that missed it), S2 makes the approach itself."""
+    from where the operator's tool descends, wins: the robot grasps that ring. With S1 refused
+    (named so early that no ring lay near its target), S2 makes the approach itself."""
     rt, ex = _robot_on_truth(world, truth_vision)
-    rings = {t.index: world.world_to_base(t.T_world_peg[:3, 3]) for t in world.truth()}
-    a, b = sorted(rings)[:2]
+    truth = world.truth()
+    rings = {t.index: world.world_to_base(t.T_world_peg[:3, 3]) for t in truth}
+    rings["centre"] = world.world_to_base(np.array([0.0, 0.0, truth[0].T_world_peg[2, 3]]))   # no ring there
+    a, b = sorted(k for k in rings if k != "centre")[:2]
 
     def surgeme(seq, label, ring):
         return m.Surgeme(seq=seq, label=label, confidence=0.9, params=m.SurgemeParams(target=tuple(rings[ring]), arm=0),
                          sent_at=0.0)
 
-    if with_s1:
-        assert ex.execute(surgeme(1, m.SurgemeLabel.APPROACH_PEG, a)).status is m.Outcome.SUCCESS
+    first = ex.execute(surgeme(1, m.SurgemeLabel.APPROACH_PEG, a if with_s1 else "centre"))
+    assert first.status is (m.Outcome.SUCCESS if with_s1 else m.Outcome.REFUSED), first.reason
     assert ex.execute(surgeme(2, m.SurgemeLabel.ALIGN_GRASP, b)).status is m.Outcome.SUCCESS
     assert ex.execute(surgeme(3, m.SurgemeLabel.LIFT, b)).status is m.Outcome.SUCCESS
     held = [t.index for t in world.truth() if 0 in t.held_by]
@@ -557,7 +574,7 @@ def test_a_descent_onto_another_ring_than_s1_named_replans_onto_it(world, truth_
 @pytest.mark.parametrize("with_s6", [True, False])
 def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vision, with_s6):
     """The same for S6/S7: S7, named from where the held ring descends, wins over S6's guess;
-    with no S6, S7 makes the approach itself."""
+    with S6 refused (named at a pole that a ring occupies), S7 makes the approach itself."""
     from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
     rt, ex = _robot_on_truth(world, truth_vision)
@@ -571,11 +588,12 @@ def test_a_drop_onto_another_pole_than_s6_named_replans_onto_it(world, truth_vis
              (m.SurgemeLabel.BRING_TOGETHER, 0, at), (m.SurgemeLabel.TRANSFER, 0, at),
              (m.SurgemeLabel.APPROACH_POLE, 1, tuple(tips[a])), (m.SurgemeLabel.DROP, 1, tuple(tips[b]))]
     if not with_s6:
-        del steps[5]
+        steps[5] = (m.SurgemeLabel.APPROACH_POLE, 1, tuple(tips[truth[1].pole]))    # taken by a ring: refused
     for seq, (label, arm, target) in enumerate(steps, start=1):
         out = ex.execute(m.Surgeme(seq=seq, label=label, confidence=0.9, params=m.SurgemeParams(target=target, arm=arm),
                                    sent_at=0.0))
-        assert out.status is m.Outcome.SUCCESS, (label, out.reason)
+        refused = not with_s6 and seq == 6
+        assert out.status is (m.Outcome.REFUSED if refused else m.Outcome.SUCCESS), (label, out.reason)
     assert next(t.pole for t in world.truth() if t.index == ring.index) == b
 
 

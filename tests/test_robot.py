@@ -111,7 +111,9 @@ def _executor(now: float = 10.0) -> tuple[Executor, VisionService]:
     vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
     vision.T_cam_board = np.eye(4)
     vision.T_base_cam = np.eye(4)
-    return Executor(arm=None, runtime=clock, vision=vision), vision
+    # the tools rest over the board's far corner (a tool reading is all the checks ask of the arm)
+    arm = types.SimpleNamespace(tool_reading=lambda k: (np.array([0.1, 0.12, 0.05]), 0.0, 0.4, True))
+    return Executor(arm=arm, runtime=clock, vision=vision), vision
 
 
 def _s(label, *, conf=0.9, target=(0.2, 0.0, 0.0), arm=0, seq=1):
@@ -123,7 +125,7 @@ def _s(label, *, conf=0.9, target=(0.2, 0.0, 0.0), arm=0, seq=1):
     (_s(m.SurgemeLabel.APPROACH_PEG, target=(0.0, 0.0, 0.0)), "outside the workspace"),
     (_s(m.SurgemeLabel.DROP), "DROP with nothing held"),
     (_s(m.SurgemeLabel.LIFT), "LIFT with nothing grasped"),
-    (_s(m.SurgemeLabel.ALIGN_GRASP), "no fresh peg within 15 mm of the target (ALIGN_GRASP with no APPROACH_PEG)"),
+    (_s(m.SurgemeLabel.ALIGN_GRASP), "out of the task's order: S2 ALIGN_GRASP cannot come at the start of a transfer"),
     (_s(m.SurgemeLabel.TRANSFER), "TRANSFER needs"),
     (_s(m.SurgemeLabel.APPROACH_POLE, arm=1), "nothing held by tool 1"),
 ])
@@ -132,6 +134,65 @@ def test_executor_refuses_with_a_reason_and_never_moves(surgeme, fragment):
     out = ex.execute(surgeme)
     assert out.status is m.Outcome.REFUSED and fragment in out.reason and out.failure == "refused"
     assert ex.status().last_outcome is m.Outcome.REFUSED and ex.status().last_seq == surgeme.seq
+
+
+def test_the_task_order_refuses_every_mislabel_but_a_re_aim_and_lets_the_correction_through():
+    # the live recogniser's wrong first label, any of the six others, at each step of a transfer:
+    # only a repeated S1 (during S2) or S6 (during S7) may pass, re-aims of the tool
+    from pipeline.robot.task_order import TaskOrder
+
+    L = m.SurgemeLabel
+    order, passed = TaskOrder(), []
+    for _ in range(2):                                          # two transfers: S7 leads to S1
+        for true in L:
+            passed += [(wrong, true) for wrong in L if wrong is not true and not order.why_not(wrong)]
+            for wrong in L:
+                if wrong is not true and order.why_not(wrong):
+                    order.refused(wrong)
+            assert order.why_not(true) == "", (true, order.why_not(true))
+            order.executed(true)
+    assert set(passed) == {(L.APPROACH_PEG, L.ALIGN_GRASP), (L.APPROACH_POLE, L.DROP)}
+
+
+def test_a_refused_s1_or_s6_lets_the_next_surgeme_stand_in_and_nothing_else_does():
+    from pipeline.robot.task_order import TaskOrder
+
+    L = m.SurgemeLabel
+    order = TaskOrder()
+    assert "S2 ALIGN_GRASP cannot come at the start" in order.why_not(L.ALIGN_GRASP)
+    assert order.why_not(L.ALIGN_GRASP, short_approach=True) == ""     # the tool already over the ring
+    order.refused(L.APPROACH_PEG)                                       # named too early
+    assert order.why_not(L.ALIGN_GRASP) == "" and order.why_not(L.LIFT) != ""
+    for label in (L.ALIGN_GRASP, L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
+        order.executed(label)
+    assert "expected S6 APPROACH_POLE" in order.why_not(L.DROP)          # a DROP during the carry
+    assert order.why_not(L.DROP, short_approach=True) != ""             # the licence is S2's alone
+    order.refused(L.APPROACH_POLE)
+    assert order.why_not(L.DROP) == ""
+    order.executed(L.DROP)
+    assert order.why_not(L.APPROACH_PEG) == "" and order.why_not(L.ALIGN_GRASP) != ""
+    order.forget()
+    assert order.last is None
+
+
+def test_the_executor_holds_surgemes_to_the_task_order_and_forgets_it_at_a_reset():
+    from pipeline.robot.executor import _Hold
+
+    ex, _ = _executor()
+    out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.2, 0.0, 0.006)))     # no ring seen there
+    assert out.status is m.Outcome.REFUSED and "no fresh peg" in out.reason
+    out = ex.execute(_s(m.SurgemeLabel.ALIGN_GRASP, target=(0.2, 0.0, 0.006), seq=2))   # stands in for it
+    assert "no fresh peg within 15 mm of the target (ALIGN_GRASP with no APPROACH_PEG)" in out.reason
+    # tool 1 holds a ring that tool 0 lifted (S3 executed): a DROP now is a mislabel of S4
+    ex.hold[1] = _Hold(track=3, offset=np.zeros(3), shape="hex", R_peg=np.eye(3))
+    ex.order.executed(m.SurgemeLabel.LIFT)
+    out = ex.execute(_s(m.SurgemeLabel.DROP, arm=1, seq=3))
+    assert out.status is m.Outcome.REFUSED and "S7 DROP cannot come after S3 LIFT (expected S4 BRING_TOGETHER)" in out.reason
+    ex.forget()
+    assert not ex.hold and ex.order.last is None
+    # a tool already over the ring: an S2 with no S1 is a missed short approach, not a mislabel
+    out = ex.execute(_s(m.SurgemeLabel.ALIGN_GRASP, target=(0.11, 0.115, 0.006), seq=4))
+    assert "out of the task's order" not in out.reason and "no fresh peg" in out.reason
 
 
 def test_unknown_labels_never_reach_the_executor():

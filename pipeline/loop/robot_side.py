@@ -126,9 +126,7 @@ class RobotSide:
         for k in (0, 1):
             tip = self.world.tool_reading(k)[0]
             self.world.command(k, tip=tip + self.ex.up * 0.02)
-        self.ex.hold.clear()
-        self.ex.plan.clear()
-        self.ex.together = False
+        self.ex.forget()
         self.rt.settle(1.0)
         self.rt.wait_for_view(newer_than=self.rt.now)
 

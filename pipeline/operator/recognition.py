@@ -277,11 +277,17 @@ class SurgemeSender:
             i = int(np.argmin(np.linalg.norm(pts[:, :2] - aim[:2], axis=1)))
             return arm, pegs[i].centre, ("peg", pegs[i].index)
         if label in (L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
-            if label is L.TRANSFER and len(holders) == 2:       # mid hand-over: the giver is the one not moving away yet
-                arm = next((s.arm for s in reversed(self.sent) if s.label is L.BRING_TOGETHER), holders[0])
+            if label is L.TRANSFER:
+                # the giver: the tool brought together with the ring (S4), whoever holds it now.
+                # Mid hand-over both hold it; a recogniser's correction, late in the step, comes
+                # after the giver has let go, and the one holder left is the receiver (the paper's
+                # live figures, dev world 38880: three hand-overs refused, three resets)
+                arm = next((s.arm for s in reversed(self.sent) if s.label is L.BRING_TOGETHER),
+                           holders[0] if holders else self._moving_arm())
             else:
                 arm = holders[0] if holders else self._moving_arm()
-            peg = scene.held_by(arm) or min(scene.pegs, key=lambda p: float(np.linalg.norm(p.centre - scene.tools[arm])))
+            handed = scene.held_by(1 - arm) if label is L.TRANSFER else None     # the ring the receiver took
+            peg = scene.held_by(arm) or handed or min(scene.pegs, key=lambda p: float(np.linalg.norm(p.centre - scene.tools[arm])))
             return arm, peg.centre, ("peg", peg.index)
         # the holder; once it has let go (a DROP sent after the release), the tool that held last
         arm = holders[-1] if holders else (self._last_holder if self._last_holder is not None else self._moving_arm())

@@ -4,7 +4,8 @@ A surgeme's parameter says *which* object (a point near it, robot base frame); t
 vision says *where* it is now. Every call returns an :class:`Outcome`; nothing raises for a bad
 surgeme. Refused (and reported, never executed): confidence below the surgeme's tau (the shared
 ``SURGEME_THRESHOLDS``), a label outside the repertoire, an order the executor's state makes
-impossible (a DROP with nothing held, a TRANSFER before BRING_TOGETHER, ...), a target outside
+impossible (a DROP with nothing held, a TRANSFER before BRING_TOGETHER, ...), one out of the
+task's order (a DROP during the carry: :mod:`pipeline.robot.task_order`), a target outside
 the workspace, no fresh pose of the object meant, a grasp the vision cannot confirm.
 
 Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner):
@@ -49,6 +50,7 @@ import numpy as np
 from pipeline.geometry import ring_grip
 from pipeline.link import messages as m
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
+from pipeline.robot.task_order import TaskOrder
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class ExecutorConfig:
     # it, the pole would stand in its wall: 13.5 mm or more); the clearance is 2.5 mm, pose error ~2 mm
     seated_tolerance_m: float = 0.006
     settle_s: float = 0.3               # after a release, before looking: a ring slides down a pole in ~0.1 s
+    # an S2 with no S1 since the transfer began is a missed short approach (not a mislabel of
+    # the reach) when the tool tip is already this near the ring it names, in x-y (task_order)
+    short_approach_m: float = 0.03
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -142,6 +147,7 @@ class Executor:
         self.hold: dict[int, _Hold] = {}
         self.plan: dict[int, dict] = {}         # per tool: the peg chosen by APPROACH_PEG
         self.together = False
+        self.order = TaskOrder()                # the transfer's surgeme order (task_order)
         self.missed_at: list[np.ndarray] = []   # ring centres (base frame) where a lift left the ring behind
         self.state = m.ExecutorState.IDLE
         self.current: m.Surgeme | None = None
@@ -265,7 +271,18 @@ class Executor:
             # a surgeme for the partner after BRING_TOGETHER (a wrong label) replaced its hand-over
             # plan (the paper's live recognition figures, seed 38800 at 5 s: a KeyError killed the trial)
             return f"TRANSFER: tool {other}'s hand-over approach was replaced since BRING_TOGETHER"
-        return ""
+        reason = self.order.why_not(s.label)
+        if reason and s.label is L.ALIGN_GRASP and float(np.linalg.norm(
+                self._tip(tool)[:2] - np.asarray(s.params.target)[:2])) < self.cfg.short_approach_m:
+            reason = self.order.why_not(s.label, short_approach=True)
+        return reason
+
+    def forget(self) -> None:
+        """After a reset, or between scripted transfers: nothing held, planned or under way."""
+        self.hold.clear()
+        self.plan.clear()
+        self.together = False
+        self.order.forget()
 
     # ---------------------------------------------------------------------------- entry point
     def execute(self, s: m.Surgeme) -> Outcome:
@@ -278,6 +295,10 @@ class Executor:
             self.state, self.current = m.ExecutorState.EXECUTING, s
             out = getattr(self, f"_{s.label.name.lower()}")(s, started)
             self.state, self.current = m.ExecutorState.IDLE, None
+        if out.status is m.Outcome.SUCCESS:
+            self.order.executed(s.label)
+        elif out.status is m.Outcome.REFUSED:
+            self.order.refused(s.label)
         out.finished = self.rt.now
         out.spent = {a: round(self.spent[a] - before.get(a, 0.0), 3) for a in ACTIVITIES}
         self.outcomes.append(out)

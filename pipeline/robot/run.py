@@ -305,9 +305,7 @@ def _reset_tools(world, rt, ex) -> None:
     the robot's, time)."""
     for t in (0, 1):
         world.command(t, jaw=math.radians(25))
-    ex.hold.clear()
-    ex.plan.clear()
-    ex.together = False
+    ex.forget()
     end = world.time + 1.0
     while world.time < end and not all(world.tool_reading(t)[3] for t in (0, 1)):
         rt.advance(rt.tick_s)
