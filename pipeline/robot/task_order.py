@@ -13,18 +13,18 @@ mislabel as no error).
 
 Allowed after each executed surgeme (``None``: nothing executed since the start or a reset):
 
-- a transfer begins with S1 (at the start, after a reset, after S7); S1 may be repeated (the operator re-aims: the same tool above another
-  ring, or above the same one);
+- a transfer begins with S1 (at the start, after a reset, after S7); S1 may be repeated (the
+  operator re-aims: the same tool above another ring, or above the same one);
 - S2 S3 S4 S5 follow one another, each once;
 - S6 follows S5 and may be repeated (re-aimed at another free pole); S7 follows S6;
 - a surgeme may stand in for the one before it when that one was **refused** since: S2 for S1,
   S7 for S6 (both named early, from where the operator's reach was heading; the executor then
-  approaches the ring or pole itself). A refused surgeme the label skips is the only licence:
-  S2 straight after S7 is refused (a mislabel sent during the next S1), as is S7 straight
-  after S5 (a mislabel sent during the carry), unless the tool is already over the ring that S2
-  names (``short_approach``: an approach so short that a recogniser can miss it, as after a
-  reset that left the tool above the ring; from further away an S2 in place of S1 is a
-  mislabel of the reach).
+  approaches the ring or pole itself). Without that refusal, S2 straight after S7 is a
+  mislabel sent during the next S1 and S7 straight after S5 one sent during the carry: both
+  refused;
+- S2 may also stand in for an S1 never sent when the tool is already over the ring that S2
+  names (``short_approach``, the caller's geometry): an approach so short that a recogniser
+  can miss it, as after a reset that left the tool above the ring.
 
 Only the order is checked here; whether the tools' state allows a surgeme (a DROP with nothing
 held) is the executor's own check, made first.
@@ -38,7 +38,7 @@ from pipeline.link.messages import SurgemeLabel
 
 L = SurgemeLabel
 
-#: label -> the labels that may follow it (None: the start of a transfer)
+#: label -> the labels that may follow it (None: nothing executed since the start or a reset)
 FOLLOWERS = MappingProxyType({
     None: (L.APPROACH_PEG,),
     L.APPROACH_PEG: (L.APPROACH_PEG, L.ALIGN_GRASP),
