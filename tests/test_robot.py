@@ -705,7 +705,7 @@ def test_a_transfer_after_the_partners_plan_was_replaced_is_refused_not_raised()
 
     ex, _ = _executor()
     ex.hold[0] = _Hold(track=3, offset=np.zeros(3), shape="hex", R_peg=np.eye(3))
-    ex.together = True
+    ex.order.executed(m.SurgemeLabel.BRING_TOGETHER)
     ex.plan[1] = {"track": 5, "toward": np.array([1.0, 0.0, 0.0]), "where": np.array([0.2, 0.0, 0.006])}
     out = ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0))
     assert out.status is m.Outcome.REFUSED and "hand-over approach was replaced" in out.reason

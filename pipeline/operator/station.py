@@ -17,9 +17,9 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
   surgeon's grasp there is refused; completion time runs from the first motion);
 - **reset-to-sync**: once the surgeon is done and the robot has caught up (idle, every sent
   command finished) the replica is compared with the remote view (only then: a ring placed
-  off at the first sync stays off until the end; world 38958, twenty-first session); a ring more than ``divergence_m`` away from where
-  the robot sees it, or a jaw closed in one and open in the other (a ring still held that the
-  robot does not see), triggers the same reset. When they agree and every ring is on a target
+  off at the first sync stays off until the end; world 38958, twenty-first session); a ring
+  more than ``divergence_m`` away from where the robot sees it, or a jaw closed in one and
+  open in the other (a ring still held that the robot does not see), triggers the same reset. When they agree and every ring is on a target
   pole in the replica, the task is done (after waiting up to 10 s for a view that shows all six
   rings: a ring the robot does not see would otherwise keep its replica place unchecked).
 

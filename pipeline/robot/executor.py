@@ -146,7 +146,6 @@ class Executor:
         self.cfg = config or ExecutorConfig()
         self.hold: dict[int, _Hold] = {}
         self.plan: dict[int, dict] = {}         # per tool: the peg chosen by APPROACH_PEG
-        self.together = False
         self.order = TaskOrder()                # the transfer's surgeme order (task_order)
         self.missed_at: list[np.ndarray] = []   # ring centres (base frame) where a lift left the ring behind
         self.state = m.ExecutorState.IDLE
@@ -265,11 +264,12 @@ class Executor:
             return "LIFT with nothing grasped" if tool not in self.hold else f"tool {tool} has already lifted its peg"
         if s.label in (L.BRING_TOGETHER, L.APPROACH_POLE, L.DROP) and tool not in self.hold:
             return f"{s.label.name} with nothing held by tool {tool}"
-        if s.label is L.TRANSFER and (tool not in self.hold or other in self.hold or not self.together):
+        if s.label is L.TRANSFER and (tool not in self.hold or other in self.hold or self.order.last is not L.BRING_TOGETHER):
             return "TRANSFER needs tool {0} holding, tool {1} free and BRING_TOGETHER first".format(tool, other)
         if s.label is L.TRANSFER and "pivot" not in self.plan.get(other, {}):
             # a surgeme for the partner after BRING_TOGETHER (a wrong label) replaced its hand-over
-            # plan (the paper's live recognition figures, seed 38800 at 5 s: a KeyError killed the trial)
+            # plan (the paper's live recognition figures, seed 38800 at 5 s: a KeyError killed the
+            # trial); the task order now refuses such a surgeme first: a last guard against a raise
             return f"TRANSFER: tool {other}'s hand-over approach was replaced since BRING_TOGETHER"
         reason = self.order.why_not(s.label)
         if reason and s.label is L.ALIGN_GRASP and float(np.linalg.norm(
@@ -281,7 +281,6 @@ class Executor:
         """After a reset, or between scripted transfers: nothing held, planned or under way."""
         self.hold.clear()
         self.plan.clear()
-        self.together = False
         self.order.forget()
 
     # ---------------------------------------------------------------------------- entry point
@@ -515,7 +514,6 @@ class Executor:
         # both tools at once: the partner's approach point is known before the holder arrives
         self._move_both({tool: (meet - h.offset, None), other: (pivot + self.up * self.cfg.approach_height, az)})
         self.plan[other] = {"pivot": pivot, "az": az}
-        self.together = True
         return self._ok(s, started)
 
     def _transfer(self, s: m.Surgeme, started: float) -> Outcome:
@@ -530,7 +528,6 @@ class Executor:
         away = (self._tip(tool) - centre) / max(np.linalg.norm(self._tip(tool) - centre), 1e-6)
         self._move(tool, self._tip(tool) + away * self.cfg.back_off_m)
         del self.hold[tool]
-        self.together = False
         seen = self._held_peg_seen(other, centre)
         if not seen:
             # the two shafts over the hand-over point can hide the ring (seed 38200: in the
