@@ -251,6 +251,20 @@ class PegWorld:
         self._sync_tools()
         self._mj.mj_forward(m, d)
 
+    def move_peg(self, index: int, pose_world: np.ndarray) -> None:
+        """Ring ``index`` to ``pose_world`` ((4, 4)), at rest; every other body, weld and the
+        time are kept (the replica's correction of one ring, :meth:`place_pegs` for all).
+        Raises ValueError for a ring a tool holds."""
+        if any(self.scene.data.eq_active[self.scene.weld[(t, index)]] for t in range(mjcf.N_TOOLS)):
+            raise ValueError(f"ring {index} is held by a tool; release it before moving it")
+        m, d = self.scene.model, self.scene.data
+        q, dof = self.scene.peg_qpos[index], self.scene.peg_dof[index]
+        d.qpos[q:q + 3] = pose_world[:3, 3]
+        d.qpos[q + 3:q + 7] = matrix_to_quat(pose_world[:3, :3])
+        d.qvel[dof:dof + 6] = 0.0
+        self._state.pegs[index].position = pose_world[:3, 3].copy()
+        self._mj.mj_forward(m, d)
+
     def _build(self, shapes: tuple[int, ...]) -> None:
         self.close()
         w = self.world

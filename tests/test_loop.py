@@ -325,6 +325,69 @@ def test_an_unreported_ring_goes_back_to_its_last_synced_place_unless_the_remote
     assert np.linalg.norm(replica.peg_positions_base()[k, :2] - moved_to[:2]) < 1e-3
 
 
+def _reported_at(fb: m.Feedback, obj: m.FeedbackObject, xy_base: np.ndarray, *, seq: int, stamp: float) -> m.Feedback:
+    """``fb`` with ``obj`` reported at ``xy_base`` (x-y, base frame), as feedback ``seq`` at ``stamp``."""
+    moved = dataclasses.replace(obj, position=(float(xy_base[0]), float(xy_base[1]), obj.position[2]))
+    return m.Feedback(seq=seq, stamp=stamp, objects=tuple(moved if o is obj else o for o in fb.objects))
+
+
+def test_a_ring_the_surgeon_left_alone_follows_where_the_robot_reports_it_once_the_report_stands(world):
+    # world 38958: the first sync placed a ring 9.5 mm off (a track's first pose); the robot
+    # later saw it right, but the replica kept it off until the grasp the robot refused
+    world.reset(5, turbulence=0.0)
+    fb = _feedback_of(world)
+    replica = Replica()
+    replica.sync(fb)
+    rings = [o for o in fb.objects if o.category == "peg"]
+    mine = replica.peg_positions_base()
+
+    def index_of(o):
+        return int(np.argmin(np.linalg.norm(mine[:, :2] - np.array(o.position[:2]), axis=1)))
+
+    centre = mine[:, :2].mean(axis=0)
+    a, far, held = rings[0], rings[1], rings[2]
+
+    def outward(o, dist):
+        xy = np.array(o.position[:2])
+        return xy + dist * (xy - centre) / np.linalg.norm(xy - centre)
+
+    w = replica.world
+    k_held = index_of(held)
+    # the surgeon has held ring `held` in the replica (a tool's weld on it, as the world's grasp
+    # rule makes it: seen by the replica's step) and let go
+    w.scene.data.eq_active[w.scene.weld[(0, k_held)]] = 1
+    replica.step(0.0)
+    w.scene.data.eq_active[w.scene.weld[(0, k_held)]] = 0
+    a_at, far_at, held_at = outward(a, 0.016), outward(far, 0.04), outward(held, 0.016)
+    t0 = fb.stamp
+
+    def report(seq, stamp):
+        out = _reported_at(fb, a, a_at, seq=seq, stamp=stamp)
+        out = _reported_at(out, next(o for o in out.objects if o.track_id == far.track_id), far_at, seq=seq, stamp=stamp)
+        return _reported_at(out, next(o for o in out.objects if o.track_id == held.track_id), held_at, seq=seq,
+                            stamp=stamp)
+
+    assert replica.follow_resting(report(2, t0 + 0.1)) == []           # first seen
+    assert replica.follow_resting(report(3, t0 + 0.6)) == []           # not yet standing 1 s
+    assert replica.follow_resting(report(4, t0 + 1.2)) == [index_of(a)]
+    now = replica.peg_positions_base()
+    assert np.linalg.norm(now[index_of(a), :2] - a_at) < 1e-4          # where the robot sees it
+    assert np.linalg.norm(now[index_of(far), :2] - mine[index_of(far), :2]) < 1e-4   # 40 mm: not that ring
+    assert np.linalg.norm(now[k_held, :2] - mine[k_held, :2]) < 1e-3    # the surgeon has handled it since the sync
+    # a report that jumps about never stands
+    assert replica.follow_resting(report(5, t0 + 1.3)) == []
+    jumpy = []
+    for i, d in enumerate((0.010, 0.016, 0.010, 0.016)):
+        f = report(6 + i, t0 + 2 + 0.5 * i)
+        jumpy.append(_reported_at(f, next(o for o in f.objects if o.track_id == rings[3].track_id),
+                                  outward(rings[3], d), seq=f.seq, stamp=f.stamp))
+    assert all(replica.follow_resting(f) == [] for f in jumpy)
+    # after a sync every ring may follow again
+    replica.sync(fb)
+    assert replica.follow_resting(report(10, t0 + 5)) == []
+    assert index_of(held) in replica.follow_resting(report(11, t0 + 6.1))
+
+
 def _lag_sampled(world, *, lag_s: float, drift_m_s: float) -> float:
     """The person's first lag sample of one 30 mm submovement of tool 0 when the view shows the
     tool ``lag_s`` behind the hand, plus a drift the hand's way that was already there."""

@@ -588,10 +588,16 @@ def test_a_fused_resting_pose_stands_against_weaker_views_until_a_tool_acts_ther
     assert vision.store.get(19).pose.timestamp == 13.0             # after the tool acted, what is seen stands
 
 
-def test_the_idle_partner_steps_across_its_shaft_away_from_the_pole():
+def test_clearing_the_sight_of_a_ring_moves_the_free_tools_that_cover_it_in_the_image_and_no_other():
+    # world 38957 at 5 s: the old clear-out (4 cm up and back) moved the tool's image over the
+    # seated ring; now each free tool moves the least that uncovers the ring in the image
+    from calibration.camera import PinholeCamera
+    from calibration.transforms import invert, make_transform
+    from pipeline.robot.vision_service import Observation
+
     class Arm:
         def __init__(self):
-            self.tips = {0: np.array([0.20, 0.0, 0.08]), 1: np.array([0.15, 0.05, 0.05])}
+            self.tips = {0: np.array([0.20, 0.0, 0.05]), 1: np.array([0.10, 0.12, 0.05])}
             self.az = {0: 0.0, 1: math.pi / 2}
 
         def tool_reading(self, t):
@@ -601,16 +607,37 @@ def test_the_idle_partner_steps_across_its_shaft_away_from_the_pole():
             if tip is not None:
                 self.tips[t] = np.asarray(tip, float)
 
-    ex, _ = _executor()
+    ex, vision = _executor()
+    # a camera 0.5 m over the board (the base frame's x-y plane), looking straight down
+    vision.T_base_cam = make_transform(np.diag([1.0, -1.0, -1.0]), np.array([0.20, 0.0, 0.50]))
+    vision.T_cam_board = invert(vision.T_base_cam)
+    cam = PinholeCamera(fx=600.0, fy=600.0, cx=320.0, cy=240.0, width=640, height=480)
+    vision.last = Observation(frame_time=9.8, poses=[], compute_s=0.0, detections=0, tracks=np.zeros((0, 8)), camera=cam)
     ex.arm = Arm()
     ex.rt.advance = lambda dt: None
-    ex.rt.now = 0.0
-    pole = np.array([0.22, 0.03, 0.0])              # on tool 0's +y side: it steps to -y, and up
-    ex._clear_partner(1, pole)
-    np.testing.assert_allclose(ex.arm.tips[0], [0.20, -0.04, 0.11], atol=1e-9)
-    ex.hold[0] = object()                           # a partner holding a ring stays where it is
-    ex._clear_partner(1, pole)
-    np.testing.assert_allclose(ex.arm.tips[0], [0.20, -0.04, 0.11], atol=1e-9)
+    ring = np.array([0.20, 0.0, 0.006])
+    rim = ring + np.array([[0.016 * math.cos(a), 0.016 * math.sin(a), 0.0] for a in np.linspace(0, 6.28, 16)])
+    rim_uv = vision.image_of(rim)[0]
+
+    def clearance(t):
+        return ex._sight_clearance(rim_uv, ex.arm.tips[t], ex.arm.az[t])
+
+    assert clearance(0) < 0 < ex.cfg.sight_clear_px < clearance(1)      # tool 0's jaws over the ring
+    far_before = ex.arm.tips[1].copy()
+    ex.hold[1] = object()          # a tool holding a ring stays where it is, whatever it covers
+    ex.arm.tips[1] = np.array([0.20, 0.0, 0.05])
+    ex._clear_sight(ring)
+    np.testing.assert_allclose(ex.arm.tips[1], [0.20, 0.0, 0.05])
+    assert clearance(0) >= ex.cfg.sight_clear_px                        # uncovered ...
+    moved = ex.arm.tips[0] - np.array([0.20, 0.0, 0.05])
+    assert np.linalg.norm(moved) <= 0.1 and ex.arm.tips[0][2] >= ex.cfg.sight_floor_m - 1e-9   # ... by a short move, above the poles
+    assert np.all(ex.arm.tips[0] >= ex.cfg.workspace_min) and np.all(ex.arm.tips[0] <= ex.cfg.workspace_max)
+    del ex.hold[1]
+    ex.arm.tips[1] = far_before
+    before = ex.arm.tips[0].copy()
+    ex._clear_sight(ring)                                               # nothing covers it: nothing moves
+    np.testing.assert_allclose(ex.arm.tips[0], before)
+    np.testing.assert_allclose(ex.arm.tips[1], far_before)
 
 
 def test_a_lifted_rings_track_is_moved_where_its_image_went():

@@ -194,6 +194,7 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
         "incomplete_views": station.stats.incomplete_views,
         "start_wait_s": round(station.stats.start_wait_s, 3),
         "resyncs": station.stats.resyncs,
+        "replica_followed": station.stats.followed,
         "operator_wait_s": station.stats.wait_s,
         "operator_done_s": (max((sg.end or 0.0) for sg in h.segments) - first) if h and h.segments else None,
         "replica_error_mm": [round(1000 * e, 3) for e in replica_err],

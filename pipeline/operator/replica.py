@@ -22,9 +22,19 @@ Its objects come from the robot's reports, never from the remote world's truth:
   it was not done remotely (keeping the surgeon's place left a ring where they had carried it
   before a refusal, to be grasped there and refused again: world 38900 at 5 s, nineteenth
   session). At the first sync, an unreported ring keeps its place (the task's start: a ring
-  on each source pole).
+  on each source pole);
+- between syncs, a ring the surgeon has left alone follows the remote view
+  (:meth:`Replica.follow_resting`): one that no replica tool has held since the last sync,
+  resting on the board with no tool near it, is moved to where the robot reports a resting
+  ring, when that report has stood ``FOLLOW_HOLD_S`` (within ``FOLLOW_AGREE_M``) more than
+  ``FOLLOW_MIN_M`` and less than ``FOLLOW_MAX_M`` from it and is nearer to it than to any other
+  replica ring (a held ring counted at its place of the last sync too, where the robot may not
+  yet have moved it). What the robot sees of a ring nobody is working on is the remote state,
+  the delay notwithstanding: a ring placed 9.5 mm off by the first sync (a track's first pose)
+  and nudged to 16 mm off had the robot refuse its grasp 80 s later (world 38958, twenty-first
+  session).
 
-:meth:`Replica.sync` does both (the first feedback, and every reset-to-sync);
+:meth:`Replica.sync` does the first two (the first feedback, and every reset-to-sync);
 :meth:`Replica.divergence` measures how far the replica's rings are from a feedback's.
 """
 
@@ -47,6 +57,12 @@ from synthetic.peg_world import PegWorld, ToolLimits, WorldConfig
 SEAT_RADIUS = 0.004          # a reported ring this close (xy) to a pole is placed on it
 SEAT_MARGIN = 0.0003         # ... its centre at most the hole's inscribed radius less the pole's and this off the axis
 SHOWN_M = 0.005              # a remote ring seen this near (x-y) a replica ring's place showed a ring there
+FOLLOW_MIN_M = 0.005         # an untouched resting ring this far (x-y) from its remote report is moved there ...
+FOLLOW_MAX_M = 0.03          # ... unless farther than this (then the report is not that ring)
+FOLLOW_HOLD_S = 1.0          # ... once the report has stood this long (feedback time) ...
+FOLLOW_AGREE_M = 0.003       # ... within this (x-y) of where it was first seen
+FOLLOW_TOOL_CLEAR_M = 0.025  # ... and with no replica tool's pivot this near the ring (3D)
+FOLLOW_REST_DZ = 0.005       # resting: the ring centre at most this above its height lying on the board
 
 
 class ReplicaError(RuntimeError):
@@ -81,6 +97,9 @@ class Replica:
         self.syncs = 0
         self._synced_poses: list[np.ndarray] | None = None   # each ring's (4, 4) world pose as the last sync placed it
         self._shown: set[tuple[int, int]] = set()     # x-y cells (base frame, SHOWN_M) where feedback showed a ring since
+        self._held_since_sync: set[int] = set()        # rings a replica tool has held since the last sync
+        self._follow: dict[int, tuple[np.ndarray, float]] = {}   # ring -> (report x-y base, feedback stamp first seen)
+        self.followed = 0                               # rings moved by follow_resting (all syncs)
 
     # ---------------------------------------------------------------------------- the master's side
     def command(self, tool: int, tip: np.ndarray, azimuth: float, jaw: float) -> None:
@@ -88,6 +107,7 @@ class Replica:
 
     def step(self, dt: float) -> None:
         self.world.step(dt)
+        self._held_since_sync.update(t.index for t in self.world.truth() if t.held_by)
 
     def peg_positions_base(self) -> np.ndarray:
         """(6, 3) ring centres in the base frame."""
@@ -170,9 +190,58 @@ class Replica:
         self.world.place_pegs((shape,) * n, poses)
         self._synced_poses = [T.copy() for T in poses]
         self._shown.clear()
+        self._held_since_sync.clear()
+        self._follow.clear()
         self.synced = True
         self.syncs += 1
         return SyncReport(poles_used=used, pegs_placed=placed, pegs_kept=n - placed, registration_rms_mm=rms)
+
+    def follow_resting(self, fb: m.Feedback) -> list[int]:
+        """Move each ring the surgeon has left alone to where ``fb`` has stood reporting it
+        (see the module docstring); the indices of the rings moved."""
+        if not self.synced:
+            return []
+        w = self.world
+        rest_z = PEG_HEIGHT / 2 + FOLLOW_REST_DZ
+        reports = [o for o in fb.objects if o.category == "peg"]
+        rep_w = np.array([w.base_to_world(o.position) for o in reports]).reshape(-1, 3)
+        resting = rep_w[:, 2] < rest_z
+        truth = w.truth()
+        now_xy = np.array([t.T_world_peg[:2, 3] for t in truth])
+        # where each ring may be in the remote view: its place now, and a held one's synced place too
+        places = [(i, now_xy[i]) for i in range(len(truth))]
+        places += [(i, self._synced_poses[i][:2, 3]) for i in sorted(self._held_since_sync)]
+        tools = np.array([w._tool_pose_world(t)[0] for t in w._tools])
+        moved: list[int] = []
+        for i, t in enumerate(truth):
+            p = t.T_world_peg[:3, 3]
+            if (i in self._held_since_sync or t.held_by or p[2] > rest_z or not len(rep_w)
+                    or np.linalg.norm(tools - p, axis=1).min() < FOLLOW_TOOL_CLEAR_M):
+                self._follow.pop(i, None)
+                continue
+            d = np.where(resting, np.linalg.norm(rep_w[:, :2] - p[:2], axis=1), np.inf)
+            j = int(np.argmin(d))
+            nearest = min(places, key=lambda ip: float(np.linalg.norm(ip[1] - rep_w[j, :2])))[0]
+            if not FOLLOW_MIN_M < d[j] < FOLLOW_MAX_M or nearest != i:
+                self._follow.pop(i, None)
+                continue
+            seen = self._follow.get(i)
+            if seen is None or np.linalg.norm(seen[0] - rep_w[j, :2]) > FOLLOW_AGREE_M:
+                self._follow[i] = (rep_w[j, :2].copy(), fb.stamp)
+                continue
+            if fb.stamp - seen[1] < FOLLOW_HOLD_S:
+                continue
+            xy = self._seat_xy(rep_w[j, :2], t.shape)
+            yaw = math.atan2(t.T_world_peg[1, 0], t.T_world_peg[0, 0])
+            if math.isfinite(reports[j].yaw):
+                yaw = reports[j].yaw + math.atan2(w.T_world_base[1, 0], w.T_world_base[0, 0])
+            T = make_transform(rotation_about_z(yaw), np.array([xy[0], xy[1], PEG_HEIGHT / 2 + 1e-4]))
+            w.move_peg(i, T)
+            self._synced_poses[i] = T.copy()
+            self._follow.pop(i, None)
+            moved.append(i)
+        self.followed += len(moved)
+        return moved
 
     def distances_to(self, points_base: np.ndarray) -> np.ndarray:
         """Distances (m) from each of ``points_base`` ((N, 3), base frame) to a distinct replica

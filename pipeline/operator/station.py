@@ -15,13 +15,16 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
   replica; until then the surgeon waits (a view without every ring only after ``see_all_s``:
   a ring the robot has not reported would keep the replica's own made-up place, and the
   surgeon's grasp there is refused; completion time runs from the first motion);
+- between syncs, a ring the surgeon has left alone follows the remote view (the replica's
+  ``follow_resting``: resting, unheld since the last sync, no tool near, the report standing
+  1 s): a ring the first sync placed off no longer waits for the end to be corrected;
 - **reset-to-sync**: once the surgeon is done and the robot has caught up (idle, every sent
-  command finished) the replica is compared with the remote view (only then: a ring placed
-  off at the first sync stays off until the end; world 38958, twenty-first session); a ring
-  more than ``divergence_m`` away from where the robot sees it, or a jaw closed in one and
-  open in the other (a ring still held that the robot does not see), triggers the same reset. When they agree and every ring is on a target
-  pole in the replica, the task is done (after waiting up to 10 s for a view that shows all six
-  rings: a ring the robot does not see would otherwise keep its replica place unchecked).
+  command finished) the replica is compared with the remote view (the rings the surgeon has
+  moved can only be checked then); a ring more than ``divergence_m`` away from where the robot
+  sees it, or a jaw closed in one and open in the other (a ring still held that the robot does
+  not see), triggers the same reset. When they agree and every ring is on a target pole in the
+  replica, the task is done (after waiting up to 10 s for a view that shows all six rings: a
+  ring the robot does not see would otherwise keep its replica place unchecked).
 
 The station never reads the remote world: only feedback.
 """
@@ -50,6 +53,7 @@ class StationStats:
     wait_s: float = 0.0            # the surgeon idle, waiting for the robot (resets, the final check)
     incomplete_views: int = 0      # first feedbacks that could not place the replica (waited for the next)
     start_wait_s: float = 0.0      # from the first feedback to the replica's first sync (rings unreported)
+    followed: int = 0              # untouched resting rings moved to the remote view between syncs
     syncs: list = field(default_factory=list)   # (time, reason, max divergence m before)
 
 
@@ -117,6 +121,8 @@ class OperatorStation:
             self._shown_seq = self.feedback.seq
             h.remote_rings = np.array([o.position[:2] for o in self.feedback.objects if o.category == "peg"]).reshape(-1, 2)
             self.replica.observe(self.feedback)
+            if self.state == "working":
+                self.stats.followed += len(self.replica.follow_resting(self.feedback))
         h.see(scene, now)
         h.tick(now)
         for k in (0, 1):

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.geometry import ring_grip
+from pipeline.geometry import ring_grip, shaft_direction
 from pipeline.link import messages as m
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
 from pipeline.robot.task_order import TaskOrder
@@ -86,6 +86,12 @@ class ExecutorConfig:
     # an S2 with no S1 since the transfer began is a missed short approach (not a mislabel of
     # the reach) when the tool tip is already this near the ring it names, in x-y (task_order)
     short_approach_m: float = 0.03
+    # clearing the camera's sight of a ring before a second look (_clear_sight): its image is
+    # its rim at this radius (the triangle's 13.75 mm circumradius and a margin), a tool's image
+    # must keep this far from it, and a tool moved for it stays this high over the board
+    sight_ring_m: float = 0.016
+    sight_clear_px: float = 8.0
+    sight_floor_m: float = 0.045
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -481,25 +487,76 @@ class Executor:
         self.vision.forget_ring(track, where, self.rt.now)
 
     # ---------------------------------------------------------------------------- S4-S5
-    def _clear_view(self, tool: int, away: np.ndarray) -> None:
-        """Move the free ``tool`` 4 cm up and by ``away`` (base frame, m), out of the camera's
-        way, before a second look at a ring its jaws and shaft may have hidden."""
-        self._move(tool, self._tip(tool) + self.up * 0.04 + away)
+    def _shaft_image(self, tip: np.ndarray, azimuth: float):
+        """(uv (M, 2) px, radius (M,) px) of a tool with its jaw pivot at ``tip`` (base frame)
+        and shaft ``azimuth``: points every ~3 mm from the jaw tips (12 mm below the pivot) to
+        the shaft's top (312 mm up it, the world's grasper), each with its half-width in the
+        image (the shaft's 3.5 mm radius, the jaws' 5 mm); None without a camera model."""
+        along = np.linspace(-0.012, 0.312, 109)
+        pts = np.asarray(tip, float) + along[:, None] * shaft_direction(azimuth, self.cfg.elevation)
+        seen = self.vision.image_of(pts)
+        if seen is None:
+            return None
+        uv, z, fx = seen
+        radius = np.where(along < 0.012, 0.005, 0.0035) * fx / np.maximum(z, 1e-3)
+        ok = np.isfinite(uv).all(axis=1) & (z > 0)
+        return uv[ok], radius[ok]
 
-    def _clear_partner(self, tool: int, point: np.ndarray) -> None:
-        """The tool other than ``tool``, if free, steps 4 cm across its shaft, away from
-        ``point`` (base frame), and 3 cm up. Idle where the hand-over left it, its shaft can
-        stand between the camera and a pole (seed 38541: 3 px from the pole's image, 9 cm up the
-        shaft; the seated ring unseen in 9 views). Along its own shaft would not do: the shaft's
-        image stays on the same line."""
-        other = 1 - tool
-        if other in self.hold:
+    def _sight_clearance(self, ring_uv: np.ndarray, tip: np.ndarray, azimuth: float) -> float:
+        """The smallest image distance (px) from the ring's image points ``ring_uv`` to the
+        tool's (shaft and jaws, their widths taken off); +inf without a camera model."""
+        shaft = self._shaft_image(tip, azimuth)
+        if shaft is None or not len(shaft[0]) or not len(ring_uv):
+            return math.inf
+        uv, radius = shaft
+        d = np.linalg.norm(ring_uv[:, None, :] - uv[None, :, :], axis=2) - radius[None, :]
+        return float(d.min())
+
+    def _clear_sight(self, point: np.ndarray, tools: tuple[int, ...] = (0, 1)) -> None:
+        """Move each free tool of ``tools`` whose image covers the ring at ``point`` (base frame,
+        its centre) the least distance that uncovers it by ``sight_clear_px`` in the image,
+        from the hand-eye calibration and the camera's intrinsics: across its shaft, back along
+        it and up, never below ``sight_floor_m`` over the board (above the poles), inside the
+        workspace; the best it can if no candidate uncovers it. Both tools at once.
+
+        Before the twenty-second session the tool that let go moved 4 cm up and back along its
+        shaft, the idle partner 4 cm across its own: from this camera, up moves a tool's image
+        over the rings beyond it (world 38957 at 5 s: the ring seated on its pole, its visible
+        pixels 320 -> 130 of ~750 after the clear-out, unseen in 10 views: "not on the pole")."""
+        rim = np.array([[math.cos(a), math.sin(a), 0.0] for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)])
+        ring_pts = np.concatenate([point + rim @ self.vision.T_base_board[:3, :3].T * self.cfg.sight_ring_m + self.up * h
+                                   for h in (0.0, self.cfg.peg_height / 2)])
+        seen = self.vision.image_of(ring_pts)
+        if seen is None:
             return
-        tip, az = self.arm.tool_reading(other)[:2]
-        side = np.array([-math.sin(az), math.cos(az), 0.0])
-        if np.dot(side[:2], np.asarray(point)[:2] - tip[:2]) > 0:
-            side = -side
-        self._move(other, tip + side * 0.04 + self.up * 0.03)
+        ring_uv = seen[0][np.isfinite(seen[0]).all(axis=1)]
+        lo, hi = np.array(self.cfg.workspace_min), np.array(self.cfg.workspace_max)
+        moves = {}
+        for tool in tools:
+            if tool in self.hold:
+                continue
+            tip, az = self.arm.tool_reading(tool)[:2]
+            if self._sight_clearance(ring_uv, tip, az) >= self.cfg.sight_clear_px:
+                continue
+            back = shaft_direction(az, self.cfg.elevation)
+            back = back - self.up * float(back @ self.up)
+            back /= max(float(np.linalg.norm(back)), 1e-9)
+            side = np.cross(self.up, back)
+            best = None                      # (uncovered?, -distance or clearance, tip)
+            for a in (0.0, 0.03, -0.03, 0.05, -0.05, 0.08, -0.08):
+                for b in (0.0, 0.04, 0.08):
+                    for u in (0.0, 0.03, 0.06):
+                        cand = tip + side * a + back * b + self.up * u
+                        height = float(self.up @ (cand - self.vision.T_base_board[:3, 3]))
+                        cand = cand + self.up * max(0.0, self.cfg.sight_floor_m - height)
+                        cand = np.clip(cand, lo, hi)
+                        c = self._sight_clearance(ring_uv, cand, az)
+                        key = (True, -float(np.linalg.norm(cand - tip))) if c >= self.cfg.sight_clear_px else (False, c)
+                        if best is None or key > best[0]:
+                            best = (key, cand)
+            moves[tool] = (best[1], None)
+        if moves:
+            self._move_both(moves)
 
     def _handover_point(self) -> np.ndarray:
         x, y = self.cfg.handover_xy_board
@@ -532,11 +589,11 @@ class Executor:
         if not seen:
             # the two shafts over the hand-over point can hide the ring (seed 38200: in the
             # partner's jaws, no box over it in 3 views, the check failed again at each redo):
-            # the free tool clears out of the view, the partner lifts the ring 2 cm, look again
-            self._clear_view(tool, away * self.cfg.back_off_m)
+            # the partner lifts the ring 2 cm, the free tool clears the camera's sight of it, look again
             lift = self.up * 0.02
             self._move(other, self._tip(other) + lift)
             centre = centre + lift
+            self._clear_sight(centre, tools=(tool,))
             seen = self._held_peg_seen(other, centre)
         if not seen:
             # it fell from the hand-over point: whatever it landed on may have moved
@@ -619,9 +676,8 @@ class Executor:
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
                 # 32022: seated, yet no box over it in 5 views), or the idle partner's shaft may
-                # (seed 38541): both clear out of the view, and look again
-                self._clear_view(tool, away)
-                self._clear_partner(tool, target)
+                # (seed 38541): both clear the camera's sight of the seat, and look again
+                self._clear_sight(self._base(np.array([*pole_xy, self.cfg.peg_height / 2])))
                 seated = self._seated_seen(pole_xy, views=4)
             if seated:
                 self.plan.pop(tool, None)

@@ -522,6 +522,17 @@ class VisionService:
                 if int(c) == cls and det >= 0 and x1 - margin_px <= u <= x2 + margin_px
                 and y1 - margin_px <= v <= y2 + margin_px}
 
+    def image_of(self, points_base: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Where base-frame points ((N, 3), m) appear in the camera's image: (uv (N, 2) px,
+        depth (N,) m, fx px), from the hand-eye calibration and the last frame's intrinsics; None
+        before a frame or a calibration. Points behind the camera get NaN pixels."""
+        obs = self.last
+        if obs is None or obs.camera is None or self.T_base_cam is None:
+            return None
+        T = invert(self.T_base_cam)
+        p = np.asarray(points_base, float).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+        return obs.camera.project(p), p[:, 2], float(obs.camera.fx)
+
     def track_box(self, track_id: int | None) -> np.ndarray | None:
         """float (4,) xyxy image box of track ``track_id`` as the tracker holds it now, or None."""
         return None if track_id is None else self.tracker.track_box(int(track_id))
