@@ -626,7 +626,7 @@ def test_clearing_the_sight_of_a_ring_moves_the_free_tools_that_cover_it_in_the_
     far_before = ex.arm.tips[1].copy()
     ex.hold[1] = object()          # a tool holding a ring stays where it is, whatever it covers
     ex.arm.tips[1] = np.array([0.20, 0.0, 0.05])
-    ex._clear_sight(ring)
+    assert ex._clear_sight(ring)                                        # True: a tool moved
     np.testing.assert_allclose(ex.arm.tips[1], [0.20, 0.0, 0.05])
     assert clearance(0) >= ex.cfg.sight_clear_px                        # uncovered ...
     moved = ex.arm.tips[0] - np.array([0.20, 0.0, 0.05])
@@ -635,7 +635,7 @@ def test_clearing_the_sight_of_a_ring_moves_the_free_tools_that_cover_it_in_the_
     del ex.hold[1]
     ex.arm.tips[1] = far_before
     before = ex.arm.tips[0].copy()
-    ex._clear_sight(ring)                                               # nothing covers it: nothing moves
+    assert not ex._clear_sight(ring)                                    # nothing covers it: nothing moves
     np.testing.assert_allclose(ex.arm.tips[0], before)
     np.testing.assert_allclose(ex.arm.tips[1], far_before)
 

@@ -474,7 +474,14 @@ class Executor:
         jaws, forget its seat and hold it (the offset measured on the seated ring holds while it
         is welded in the jaws)."""
         plan = self.plan[tool]
-        if not self._held_peg_seen(tool, self._tip(tool) + plan["offset"], origin=plan["where"]):
+        centre = self._tip(tool) + plan["offset"]
+        seen = self._held_peg_seen(tool, centre, origin=plan["where"])
+        if not seen and self._clear_sight(centre, tools=(1 - tool,)):
+            # the other tool's image over the lifted ring (world 38975 at 5 s: held, unseen in 3
+            # views, the lift called a miss, the re-grasp found no ring at the seat: an error
+            # recovery); look again with it moved aside
+            seen = self._held_peg_seen(tool, centre, origin=plan["where"])
+        if not seen:
             return False
         self._forget_seat(plan["track"], plan["where"])
         self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(), shape=plan.get("shape", "hex"),
@@ -512,12 +519,12 @@ class Executor:
         d = np.linalg.norm(ring_uv[:, None, :] - uv[None, :, :], axis=2) - radius[None, :]
         return float(d.min())
 
-    def _clear_sight(self, point: np.ndarray, tools: tuple[int, ...] = (0, 1)) -> None:
+    def _clear_sight(self, point: np.ndarray, tools: tuple[int, ...] = (0, 1)) -> bool:
         """Move each free tool of ``tools`` whose image covers the ring at ``point`` (base frame,
         its centre) the least distance that uncovers it by ``sight_clear_px`` in the image,
         from the hand-eye calibration and the camera's intrinsics: across its shaft, back along
         it and up, never below ``sight_floor_m`` over the board (above the poles), inside the
-        workspace; the best it can if no candidate uncovers it. Both tools at once.
+        workspace; the best it can if no candidate uncovers it. Both tools at once; True if any moved.
 
         Before the twenty-second session the tool that let go moved 4 cm up and back along its
         shaft, the idle partner 4 cm across its own: from this camera, up moves a tool's image
@@ -528,7 +535,7 @@ class Executor:
                                    for h in (0.0, self.cfg.peg_height / 2)])
         seen = self.vision.image_of(ring_pts)
         if seen is None:
-            return
+            return False
         ring_uv = seen[0][np.isfinite(seen[0]).all(axis=1)]
         lo, hi = np.array(self.cfg.workspace_min), np.array(self.cfg.workspace_max)
         moves = {}
@@ -557,6 +564,7 @@ class Executor:
             moves[tool] = (best[1], None)
         if moves:
             self._move_both(moves)
+        return bool(moves)
 
     def _handover_point(self) -> np.ndarray:
         x, y = self.cfg.handover_xy_board
