@@ -481,6 +481,11 @@ class VisionService:
             if mk is not None:
                 union |= mk
         poses = []
+        # once the board's ring shape is known, every ring is fitted as that shape: the kit's
+        # six rings are one kind, and a ring whose every view fitted the other shape (under
+        # the blood) got its centre 2 mm off and a grasp planned for the wrong prism that
+        # missed 15 times in a row (world 38997, twenty-second session: a timeout at 0 and 5 s)
+        board_shape = self.board_ring_shape()
         for row, cls, mask in zip(matched, dets.classes, masks):
             if mask is None:
                 continue
@@ -489,7 +494,7 @@ class VisionService:
                 continue        # the poles are the placed layout's now (usable_poses): no pose needed
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
                                            category=category, occluders=union & ~mask, track_id=int(row[4]),
-                                           timestamp=frame.timestamp)
+                                           timestamp=frame.timestamp, shape=board_shape if category == "peg" else None)
             if not pose.valid:
                 continue
             pose = dataclasses.replace(pose, confidence=float(pose.confidence * row[5]))
