@@ -29,7 +29,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S7 DROP: descend until the ring is just above the pole's tip (placement by the in-workspace
   calibration; no visual servo on the held ring yet); release; rise out of it and back off;
   confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views; if unseen,
-  the tool clears out of the view and 4 more); otherwise pick it up where it fell and try again
+  the free tools clear the camera's sight of it, planned in the image, and 4 more); otherwise
+  pick it up where it fell and try again
   (``max_redrops``).
 
 The executor tells the vision where its tools acted (``VisionService.disturb``/``forget_ring``):
