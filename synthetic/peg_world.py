@@ -238,11 +238,8 @@ class PegWorld:
         m, d = self.scene.model, self.scene.data
         self._mj.mj_resetData(m, d)
         for i, T in enumerate(poses_world):
-            q, dof = self.scene.peg_qpos[i], self.scene.peg_dof[i]
-            d.qpos[q:q + 3] = T[:3, 3]
-            d.qpos[q + 3:q + 7] = matrix_to_quat(T[:3, :3])
-            d.qvel[dof:dof + 6] = 0.0
-            self._state.pegs[i].shape, self._state.pegs[i].position = codes[i], T[:3, 3].copy()
+            self._set_peg_pose(i, T)
+            self._state.pegs[i].shape = codes[i]
         m.eq_active0[:] = 0
         d.eq_active[:] = 0
         for t in self._tools:
@@ -255,15 +252,24 @@ class PegWorld:
         """Ring ``index`` to ``pose_world`` ((4, 4)), at rest; every other body, weld and the
         time are kept (the replica's correction of one ring, :meth:`place_pegs` for all).
         Raises ValueError for a ring a tool holds."""
-        if any(self.scene.data.eq_active[self.scene.weld[(t, index)]] for t in range(mjcf.N_TOOLS)):
+        if self.held_by(index):
             raise ValueError(f"ring {index} is held by a tool; release it before moving it")
-        m, d = self.scene.model, self.scene.data
+        self._set_peg_pose(index, pose_world)
+        self._mj.mj_forward(self.scene.model, self.scene.data)
+
+    def _set_peg_pose(self, index: int, pose_world: np.ndarray) -> None:
+        """Ring ``index``'s free joint to ``pose_world`` ((4, 4)) at rest (no forward pass)."""
+        d = self.scene.data
         q, dof = self.scene.peg_qpos[index], self.scene.peg_dof[index]
         d.qpos[q:q + 3] = pose_world[:3, 3]
         d.qpos[q + 3:q + 7] = matrix_to_quat(pose_world[:3, :3])
         d.qvel[dof:dof + 6] = 0.0
         self._state.pegs[index].position = pose_world[:3, 3].copy()
-        self._mj.mj_forward(m, d)
+
+    def held_by(self, index: int) -> tuple[int, ...]:
+        """The tools whose weld holds ring ``index`` now."""
+        d = self.scene.data
+        return tuple(t for t in range(mjcf.N_TOOLS) if d.eq_active[self.scene.weld[(t, index)]])
 
     def _build(self, shapes: tuple[int, ...]) -> None:
         self.close()
@@ -470,7 +476,7 @@ class PegWorld:
         out = []
         for i, body in enumerate(self.scene.peg_bodies):
             T = make_transform(d.xmat[body].reshape(3, 3), d.xpos[body])
-            held = tuple(t for t in range(mjcf.N_TOOLS) if d.eq_active[self.scene.weld[(t, i)]])
+            held = self.held_by(i)
             dof = self.scene.peg_dof[i]
             speed = float(np.linalg.norm(d.qvel[dof:dof + 3]))
             out.append(PegTruth(index=i, shape=mjcf.PEG_SHAPES[self._shapes[i]], T_world_peg=T,

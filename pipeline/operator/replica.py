@@ -107,7 +107,7 @@ class Replica:
 
     def step(self, dt: float) -> None:
         self.world.step(dt)
-        self._held_since_sync.update(t.index for t in self.world.truth() if t.held_by)
+        self._held_since_sync.update(i for i in range(len(self.world.shapes)) if self.world.held_by(i))
 
     def peg_positions_base(self) -> np.ndarray:
         """(6, 3) ring centres in the base frame."""

@@ -555,8 +555,7 @@ class Executor:
                 for b in (0.0, 0.04, 0.08):
                     for u in (0.0, 0.03, 0.06):
                         cand = tip + side * a + back * b + self.up * u
-                        height = float(self.up @ (cand - self.vision.T_base_board[:3, 3]))
-                        cand = cand + self.up * max(0.0, self.cfg.sight_floor_m - height)
+                        cand = cand + self.up * max(0.0, self.cfg.sight_floor_m - float(self._board(cand)[2]))
                         cand = np.clip(cand, lo, hi)
                         c = self._sight_clearance(ring_uv, cand, az)
                         key = (True, -float(np.linalg.norm(cand - tip))) if c >= self.cfg.sight_clear_px else (False, c)

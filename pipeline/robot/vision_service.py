@@ -515,15 +515,12 @@ class VisionService:
         """Ids of the matched tracks of ``category`` in the last published frame whose boxes
         cover the image of ``p_base``. An image-space check: a ring in the jaws, half hidden by
         them, fits badly in 3D but is plainly seen where it should be."""
-        obs = self.last
-        if obs is None or obs.camera is None or self.T_base_cam is None:
+        seen = self.image_of(p_base)
+        if seen is None or seen[1][0] <= 0:
             return set()
         cls = CATEGORIES.index(category)
-        p_cam = invert(self.T_base_cam) @ np.array([*np.asarray(p_base, float), 1.0])
-        if p_cam[2] <= 0:
-            return set()
-        u, v = obs.camera.project(p_cam[None, :3])[0]
-        return {int(tid) for x1, y1, x2, y2, tid, _, c, det in obs.tracks[:, :8]
+        u, v = seen[0][0]
+        return {int(tid) for x1, y1, x2, y2, tid, _, c, det in self.last.tracks[:, :8]
                 if int(c) == cls and det >= 0 and x1 - margin_px <= u <= x2 + margin_px
                 and y1 - margin_px <= v <= y2 + margin_px}
 
@@ -551,17 +548,14 @@ class VisionService:
         started a new track, reported only at its second hit: the lift's hold check waited for a
         second view (S3 1.74 s of views per lift, seed 38690). False when it cannot (no track,
         no frame seen, a point behind the camera)."""
-        obs = self.last
-        if track_id is None or box is None or obs is None or obs.camera is None or self.T_base_cam is None:
+        seen = None if track_id is None or box is None else self.image_of(np.stack([from_base, to_base]))
+        if seen is None or (seen[1] <= 0).any():
             return False
-        T = invert(self.T_base_cam)
-        a, b = ((T @ np.array([*np.asarray(q, float), 1.0]))[:3] for q in (from_base, to_base))
-        if a[2] <= 0 or b[2] <= 0:
-            return False
-        (ua, va), (ub, vb) = obs.camera.project(np.stack([a, b]))
+        (ua, va), (ub, vb) = seen[0]
+        za, zb = seen[1]
         x1, y1, x2, y2 = np.asarray(box, float)
         cx, cy = (x1 + x2) / 2 + (ub - ua), (y1 + y2) / 2 + (vb - va)
-        hw, hh = (x2 - x1) / 2 * a[2] / b[2], (y2 - y1) / 2 * a[2] / b[2]
+        hw, hh = (x2 - x1) / 2 * za / zb, (y2 - y1) / 2 * za / zb
         return self.tracker.move_track(int(track_id), np.array([cx - hw, cy - hh, cx + hw, cy + hh]))
 
     def disturb(self, p_base: np.ndarray, t: float, *, radius_m: float | None = None) -> None:
