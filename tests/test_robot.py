@@ -523,6 +523,64 @@ def test_a_ring_takes_the_boards_shape_when_some_of_its_views_saw_it():
     assert fused.shape == "tri" and fused.symmetry == 3 and yaw_error(fused.yaw, 0.3, 3) < 1e-9
 
 
+def test_once_the_boards_shape_is_known_every_ring_is_fitted_as_that_shape():
+    # world 38997: a triangle fitted as a hexagon in every view under the blood, its centre 2 mm
+    # off; the board's vote (other rings) must reach the fit itself, not only the fusion
+    from calibration.camera import PinholeCamera
+    from calibration.frame import RGBDFrame
+    from vision.detections import Detections
+
+    clock = types.SimpleNamespace(now=0.0)
+    boxes = np.array([[100, 100, 130, 130], [160, 100, 190, 130], [220, 100, 250, 130], [300, 100, 330, 130],
+                      [150, 300, 160, 320]], float)
+    classes = np.array([0, 0, 0, 0, 1])          # four rings, one pole
+    detector = types.SimpleNamespace(predict=lambda rgb: Detections(boxes, np.full(5, 0.95), classes))
+
+    def masks_in_boxes(rgb, dets):
+        out = []
+        for x1, y1, x2, y2 in dets.boxes.astype(int):
+            mk = np.zeros(rgb.shape[:2], bool)
+            mk[y1:y2, x1:x2] = True
+            out.append(mk)
+        return out
+
+    calls = []                                    # (category, shape asked for)
+
+    def estimate(mask, depth, camera, T_world_cam, *, category, shape=None, track_id=None, timestamp=0.0, **_):
+        calls.append((category, shape))
+        ys, xs = np.nonzero(mask)
+        x = 0.001 * xs.mean()
+        if category == "pole":
+            return ObjectPose(category="pole", valid=True, position=np.array([x, 0.1, 0.0175]), rotation=np.eye(3),
+                              confidence=0.9, timestamp=timestamp, track_id=track_id)
+        fitted = shape or ("hex" if x > 0.3 else "tri")       # the fourth ring's own views say hexagon
+        return ObjectPose(category="peg", valid=True, position=np.array([x, 0.0, 0.006]), rotation=np.eye(3), yaw=0.2,
+                          symmetry=3 if fitted == "tri" else 6, shape=fitted, confidence=0.9, point_count=150,
+                          height_source="depth", timestamp=timestamp, track_id=track_id)
+
+    vision = VisionService(detector=detector, segmenter=types.SimpleNamespace(masks_in_boxes=masks_in_boxes),
+                           estimator=types.SimpleNamespace(estimate=estimate), clock=lambda: clock.now)
+    vision.config = dataclasses.replace(vision.config, mask_features="segmenter")
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+    camera = PinholeCamera(fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
+    shapes_before = None
+    for k in range(20):
+        clock.now = 0.5 * k
+        frame = RGBDFrame(rgb=np.zeros((480, 640, 3), np.uint8), depth=np.full((480, 640), 0.4, np.float32),
+                          camera=camera, T_world_cam=np.eye(4), timestamp=clock.now)
+        if vision.board_ring_shape() is not None and shapes_before is None:
+            shapes_before = list(calls)
+            calls.clear()
+        vision.commit(vision.process(frame))
+    # before the vote stands, each ring is fitted on its own (both shapes tried); the vote
+    # (30 resting views, 75 % triangles) then asks every ring's fit for a triangle
+    assert shapes_before and all(s is None for _, s in shapes_before)
+    assert vision.board_ring_shape() == "tri"
+    assert {s for c, s in calls if c == "peg"} == {"tri"} and {s for c, s in calls if c == "pole"} == {None}
+    assert all(p.shape == "tri" for p in vision.last.poses if p.category == "peg")
+
+
 def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():
     clock = types.SimpleNamespace(now=0.0)
     vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
