@@ -666,8 +666,10 @@ def test_a_refusal_is_an_error_unless_a_later_surgeme_of_its_step_corrected_it()
     from pipeline.operator.station import OperatorStation
 
     station = OperatorStation(types.SimpleNamespace(), None, None, send_surgeme=None, send_reset=None)
-    station.sender.sent = [types.SimpleNamespace(seq=1, segment=0), types.SimpleNamespace(seq=2, segment=0),
-                           types.SimpleNamespace(seq=3, segment=1)]
+    lift = m.SurgemeLabel.LIFT
+    station.sender.sent = [types.SimpleNamespace(seq=1, segment=0, label=lift),
+                           types.SimpleNamespace(seq=2, segment=0, label=lift),
+                           types.SimpleNamespace(seq=3, segment=1, label=lift)]
     station.human = types.SimpleNamespace(current=types.SimpleNamespace(index=1))
     station._refused = {1}                 # refused, then corrected by 2 in the same step 0
     assert not station._refusal_stands() and not station._refused
@@ -675,6 +677,33 @@ def test_a_refusal_is_an_error_unless_a_later_surgeme_of_its_step_corrected_it()
     assert not station._refusal_stands() and station._refused == {3}
     station.human.current = types.SimpleNamespace(index=2)
     assert station._refusal_stands()       # step 1 is over and nothing replaced 3
+
+
+def test_a_refused_approach_is_judged_by_its_stand_in_not_at_its_steps_end():
+    # an S1 refused (named early, from where the reach was heading): the S2 of the next step
+    # makes the approach itself; a reset at the S1 step's end would undo that stand-in
+    import types
+
+    from pipeline.operator.station import OperatorStation
+
+    L = m.SurgemeLabel
+    station = OperatorStation(types.SimpleNamespace(), None, None, send_surgeme=None, send_reset=None)
+    s1 = types.SimpleNamespace(seq=1, segment=0, label=L.APPROACH_PEG)
+    station.sender.sent = [s1]
+    station.human = types.SimpleNamespace(current=types.SimpleNamespace(index=1))
+    station._refused = {1}
+    assert not station._refusal_stands() and station._refused == {1}     # S2's step under way: wait for it
+    station.sender.sent.append(types.SimpleNamespace(seq=2, segment=1, label=L.ALIGN_GRASP))
+    assert not station._refusal_stands() and not station._refused        # S2 sent: its own outcome judges
+    station.sender.sent = [s1]
+    station._refused = {1}
+    station.human.current = types.SimpleNamespace(index=2)
+    assert station._refusal_stands() is s1                                # the next step over, no stand-in
+    # an S3 refused has no stand-in: judged at its own step's end, as before
+    s3 = types.SimpleNamespace(seq=3, segment=2, label=L.LIFT)
+    station.sender.sent, station._refused = [s3], {3}
+    station.human.current = types.SimpleNamespace(index=3)
+    assert station._refusal_stands() is s3
 
 
 def test_a_remote_jaw_still_closed_is_a_divergence(world):

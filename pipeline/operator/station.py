@@ -7,7 +7,8 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
 
 - **error recovery**: the robot reports a FAILED surgeme (it has halted, dropping what the
   surgeon sent after it), or a REFUSED one that no later surgeme of the same step replaced
-  (a mislabel corrected by the recogniser is not an error): the surgeon stops, the station
+  (a mislabel corrected by the recogniser is not an error; a refused S1 or S6 whose stand-in,
+  the next step's S2 or S7, was sent is judged by that one's outcome): the surgeon stops, the station
   sends a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
   once the robot reports the reset done the replica is reset to the remote state and the
   surgeon carries on from there (re-planning: the ring that fell is picked up again);
@@ -41,6 +42,7 @@ from pipeline.operator.human import HumanOperator
 from pipeline.operator.recognition import LEARNED_SEND_HOLD, SurgemeSender
 from pipeline.operator.replica import Replica, ReplicaError
 from pipeline.operator.scene import scene_of_world
+from pipeline.robot.task_order import STANDS_IN_FOR
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
 JAW_MISMATCH_RAD = 0.175        # 10 deg: a jaw open in one view and closed in the other
@@ -227,15 +229,25 @@ class OperatorStation:
     def _refusal_stands(self):
         """A refused surgeme (its :class:`SentSurgeme`) whose step is over and that no later
         surgeme of that step replaced (a corrected mislabel is no error; while the step goes on,
-        a correction may still come), or None."""
+        a correction may still come), or None.
+
+        A refused S1 or S6 may have a stand-in (``task_order.STANDS_IN_FOR``: the S2 or S7 of
+        the next step, which makes the approach itself): it is judged only once the next step is
+        over too, and a stand-in sent after it settles it (that surgeme's own outcome is judged
+        in turn): a reset then would undo a stand-in the robot executed."""
         for seq in sorted(self._refused):
             rec = next((s for s in self.sender.sent if s.seq == seq), None)
             step = None if rec is None else rec.segment
+            now_at = None if self.human.current is None else self.human.current.index
             if seq <= self.handled_seq or step is None:
                 # handled, or sent while the surgeon was between steps: a refusal of nothing they
                 # did (the robot did nothing either), so nothing to redo
                 self._refused.discard(seq)
-            elif self.human.current is None or self.human.current.index != step:
+                continue
+            stand_ins = [s for s in self.sender.sent if s.seq > seq and STANDS_IN_FOR.get(s.label) is rec.label]
+            if stand_ins:
+                self._refused.discard(seq)
+            elif now_at != step and not (rec.label in STANDS_IN_FOR.values() and now_at == step + 1):
                 self._refused.discard(seq)
                 if not any(s.seq > seq and s.segment == step for s in self.sender.sent):
                     return rec
