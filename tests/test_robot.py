@@ -766,6 +766,42 @@ def test_after_a_lift_leaves_the_ring_behind_the_regrasp_goes_deeper():
         world.close()
 
 
+def test_a_lifted_ring_unseen_where_it_rose_is_looked_for_again_at_the_hand_over_point(monkeypatch):
+    # world 39048: the lifted ring in the jaws, in full sight, yet no box in 3 views there (nor
+    # after clearing the other tool); the re-grasp found its seat empty and S3 failed
+    ex, vision = _executor()
+    tips = {0: np.array([0.15, 0.05, 0.06]), 1: np.array([0.1, 0.12, 0.05])}
+    ex.arm = types.SimpleNamespace(tool_reading=lambda k: (tips[k].copy(), 0.0, 0.4, True))
+    moves = []
+
+    def move(tool, tip, **_):
+        moves.append((tool, np.asarray(tip, float).copy()))
+        tips[tool] = np.asarray(tip, float).copy()
+        return True
+
+    meet = ex._handover_point()
+    offset = np.array([0.0, 0.004, -0.002])
+    looks = []
+
+    def held_seen(tool, predicted, origin=None, views=3):
+        looks.append(predicted.copy())
+        return bool(np.linalg.norm(predicted - meet) < 1e-6)        # seen only over the hand-over point
+
+    monkeypatch.setattr(ex, "_move", move)
+    monkeypatch.setattr(ex, "_held_peg_seen", held_seen)
+    monkeypatch.setattr(ex, "_clear_sight", lambda point, tools=(0, 1): False)
+    ex.plan[0] = {"track": 7, "where": np.array([0.15, 0.05, 0.006]), "offset": offset, "shape": "tri",
+                  "R": np.eye(3)}
+    assert ex._take_hold(0)
+    assert moves == [(0, pytest.approx(meet - offset))] and len(looks) == 2
+    assert ex.hold[0].track == 7 and ex.hold[0].offset == pytest.approx(offset)
+    # a ring seen nowhere is no hold (the lift then re-grasps at the seat)
+    looks.clear()
+    monkeypatch.setattr(ex, "_held_peg_seen", lambda *a, **k: bool(looks.append(1)))
+    ex.hold.clear()
+    assert not ex._take_hold(0) and len(looks) == 2 and 0 not in ex.hold
+
+
 def test_grip_depths_on_the_board_after_a_miss_and_in_the_air():
     ex, _ = _executor()
     centre, toward = np.array([0.2, 0.0, 0.006]), np.array([-1.0, 0.0, 0.0])

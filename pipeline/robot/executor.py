@@ -18,9 +18,10 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   the ring's latest pose (a refreshed pose not at rest, or off the planned one by more than
   10 mm, is the jaws above it: S1's pose stands); descend to the grip point; close.
 - S3 LIFT: lift to the safe height (the ring's track told where it went: ``VisionService.moved``);
-  confirm with vision that the peg rose with the jaws; if
-  not, open and grasp again from a fresh view (up to ``max_regrasps``), and from then on grasp
-  deeper there (``deeper_after_miss_m``).
+  confirm with vision that the peg rose with the jaws (if unseen, the other tool clears the
+  camera's sight of it, then the ring is carried to the hand-over point, S4's goal, and looked
+  for there); if not, open and grasp again from a fresh view (up to ``max_regrasps``), and from
+  then on grasp deeper there (``deeper_after_miss_m``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
@@ -481,6 +482,14 @@ class Executor:
             # the other tool's image over the lifted ring (world 38975 at 5 s: held, unseen in 3
             # views, the lift called a miss, the re-grasp found no ring at the seat: an error
             # recovery); look again with it moved aside
+            seen = self._held_peg_seen(tool, centre, origin=plan["where"])
+        if not seen:
+            # the detector can miss a ring in the jaws against one background for every view
+            # (world 39048: held, 890 px in sight, no box in 3 views, then an aspect-ratio reject;
+            # the re-grasp found its seat empty, S3 failed): carry it to the hand-over point,
+            # where S4 takes it anyway, and look there
+            self._move(tool, self._handover_point() - plan["offset"])
+            centre = self._tip(tool) + plan["offset"]
             seen = self._held_peg_seen(tool, centre, origin=plan["where"])
         if not seen:
             return False
