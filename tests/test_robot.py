@@ -107,7 +107,13 @@ def _tilt_about_x(angle: float) -> np.ndarray:
 
 
 def _executor(now: float = 10.0) -> tuple[Executor, VisionService]:
-    clock = types.SimpleNamespace(now=now, tick_s=0.02)
+    clock = types.SimpleNamespace(now=now, tick_s=0.02, views=0)
+
+    def wait_for_view(newer_than: float, timeout_s: float = 5.0) -> bool:      # a frame 0.2 s on, nothing new in it
+        clock.now, clock.views = clock.now + 0.2, clock.views + 1
+        return True
+
+    clock.wait_for_view = wait_for_view
     vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
     vision.T_cam_board = np.eye(4)
     vision.T_base_cam = np.eye(4)
@@ -209,6 +215,32 @@ def test_stale_or_missing_poses_are_refused():
     assert out.status is m.Outcome.REFUSED and "no fresh peg" in out.reason
     out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.25, 0.05, 0.006), seq=2))
     assert out.status is m.Outcome.REFUSED
+
+
+def test_an_approach_looks_again_before_refusing_and_takes_a_ring_seen_meanwhile(monkeypatch):
+    # world 39025: a submerged ring seen in one view (the first sync's) and again 3 s later; the
+    # S1 sent in between found no fresh pose and was refused, then its S2 stand-in too: a reset
+    ex, vision = _executor(now=10.0)
+    clock = ex.rt
+    out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.2, 0.0, 0.006)))
+    assert out.status is m.Outcome.REFUSED and "no fresh peg" in out.reason
+    assert clock.views == ex.cfg.look_before_refusing == 3          # three more views, then the refusal
+
+    ring = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                      confidence=0.9, timestamp=0.0, shape="hex", track_id=5, height_source="depth")
+    seen_at = clock.views + 2
+
+    def wait_for_view(newer_than, timeout_s=5.0):      # the ring comes back in the second view
+        clock.now, clock.views = clock.now + 0.2, clock.views + 1
+        if clock.views == seen_at:
+            vision.store.update(dataclasses.replace(ring, timestamp=clock.now))
+        return True
+
+    clock.wait_for_view = wait_for_view
+    monkeypatch.setattr(ex, "_move", lambda *a, **k: True)
+    monkeypatch.setattr(ex.arm, "command", lambda *a, **k: None, raising=False)
+    out = ex.execute(_s(m.SurgemeLabel.APPROACH_PEG, target=(0.2, 0.0, 0.006), seq=2))
+    assert out.status is m.Outcome.SUCCESS and ex.plan[0]["track"] == 5 and clock.views == seen_at
 
 
 def test_an_undisturbed_ring_at_rest_keeps_its_pose_until_a_tool_acts_near_it():

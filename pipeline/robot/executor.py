@@ -10,9 +10,9 @@ the workspace, no fresh pose of the object meant, a grasp the vision cannot conf
 
 Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner):
 
-- S1 APPROACH_PEG: the ring at rest nearest the target (usable pose, at its resting height);
-  pick the ring vertex and shaft azimuth that put the jaws across the wall; go above the grip
-  point.
+- S1 APPROACH_PEG: the ring at rest nearest the target (usable pose, at its resting height;
+  none: look again in up to 3 fresh views before refusing); pick the ring vertex and shaft
+  azimuth that put the jaws across the wall; go above the grip point.
 - S2 ALIGN_GRASP: if its target names another ring at rest than S1's (more than 15 mm apart: S1
   is named early, from where the operator's reach was heading), approach that one first; then
   the ring's latest pose (a refreshed pose not at rest, or off the planned one by more than
@@ -94,6 +94,9 @@ class ExecutorConfig:
     sight_ring_m: float = 0.016
     sight_clear_px: float = 8.0
     sight_floor_m: float = 0.045
+    # fresh views S1 (or an S2 standing in for it) waits for a ring at rest near its target
+    # before refusing "no fresh peg" (_find_peg_looking)
+    look_before_refusing: int = 3
     max_regrasps: int = 2
     max_redrops: int = 2
     jaw_open: float = math.radians(25.0)
@@ -332,9 +335,23 @@ class Executor:
             return None
         return peg
 
+    def _find_peg_looking(self, near: np.ndarray):
+        """:meth:`_find_peg`, looking again in up to ``look_before_refusing`` fresh views while it
+        finds none: a ring under the blood misses frames, and a refusal costs the operator a reset
+        and a redo (world 39025 at 0 s: the first sync came from the one view that showed a
+        submerged ring, whose track then jumped to a false ring on a tool; the S1 and its S2
+        stand-in, sent 1 s later, found no fresh pose and were refused; seen again 3 s later)."""
+        peg = self._find_peg(near)
+        for _ in range(self.cfg.look_before_refusing):
+            if peg is not None:
+                break
+            self._fresh_view()
+            peg = self._find_peg(near)
+        return peg
+
     def _approach_peg(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
-        peg = self._find_peg(np.asarray(s.params.target))
+        peg = self._find_peg_looking(np.asarray(s.params.target))
         if peg is None:
             return self._refuse(s, "no fresh peg within 15 mm of the target", started)
         if not self._approach(tool, peg):
@@ -396,7 +413,7 @@ class Executor:
         # the ring, and refusing it would only make the surgeon redo the step, unrecognised again
         tool, target = s.params.arm, np.asarray(s.params.target)
         if "where" not in self.plan.get(tool, {}):
-            peg = self._find_peg(target)
+            peg = self._find_peg_looking(target)
             if peg is None:
                 return self._refuse(s, "no fresh peg within 15 mm of the target (ALIGN_GRASP with no APPROACH_PEG)", started)
             if not self._approach(tool, peg):
