@@ -325,6 +325,29 @@ def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     assert vision.nearest("peg", np.array([0.25, 0.0, 0.0]), resting=True).key == 1   # ring 2 is not at rest
 
 
+def test_a_ring_that_bounced_off_the_pole_is_found_for_the_re_drop_not_its_seated_neighbour():
+    # world 39020 at 0 s: released 2.8 mm off the axis, the ring bounced off the pole's top and
+    # lay flat 35 mm away; the ring seated on the next pole, 32 mm away, was the nearest ring
+    ex, vision = _executor(now=100.0)
+    for k, x in ((100, 0.2), (101, 0.232)):                  # the target pole and its neighbour
+        vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([x, 0.0, 0.0175]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=95.0, track_id=k))
+
+    def ring(k, xy):
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]), rotation=np.eye(3),
+                                       confidence=0.9, timestamp=99.0, shape="hex", track_id=k, height_source="depth"))
+
+    ring(1, (0.232, 0.001))                                  # seated on the neighbour
+    assert ex._fallen_ring(np.array([0.2, 0.0])) is None     # nothing loose: no re-drop
+    ring(2, (0.175, -0.025))                                 # loose on the board, 34 mm off
+    assert ex._fallen_ring(np.array([0.2, 0.0])).key == 2
+    ring(3, (0.21, 0.015))                                   # at the pole's foot, 18 mm off: first
+    assert ex._fallen_ring(np.array([0.2, 0.0])).key == 3
+    vision.store.forget(3)
+    ring(2, (0.14, -0.03))                                   # 66 mm off: past fall_radius_m
+    assert ex._fallen_ring(np.array([0.2, 0.0])) is None
+
+
 def test_a_pole_is_taken_by_a_ring_on_it_not_by_one_in_the_air_above_it():
     _, vision = _executor(now=10.0)
     vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),

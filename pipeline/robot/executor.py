@@ -31,8 +31,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   calibration; no visual servo on the held ring yet); release; rise out of it and back off;
   confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views; if unseen,
   the free tools clear the camera's sight of it, planned in the image, and 4 more); otherwise
-  pick it up where it fell and try again
-  (``max_redrops``).
+  pick it up where it fell (within 3 cm of the pole, or lying loose on the board, on no pole,
+  within ``fall_radius_m``: ``_fallen_ring``) and try again (``max_redrops``).
 
 The executor tells the vision where its tools acted (``VisionService.disturb``/``forget_ring``):
 a ring's pose taken before a tool acted near it no longer says where the ring is.
@@ -668,6 +668,21 @@ class Executor:
                 return True
         return False
 
+    def _fallen_ring(self, pole_xy: np.ndarray):
+        """The ring that missed the pole at ``pole_xy`` (board frame), or None: the ring nearest
+        the pole within 3 cm (leaning on it, or at its foot), else the nearest ring at rest on no
+        pole within ``fall_radius_m`` (world 39020 at 0 s: released 2.8 mm off the axis, the ring
+        bounced off the pole's top and lay flat 35 mm away; the ring seated on the next pole, 32
+        mm away, was the nearest, and the re-drop gave up)."""
+        at_foot = self._base(np.array([*pole_xy, 0.0]))
+        near = self.vision.nearest("peg", at_foot)
+        if near is not None and np.linalg.norm(self._board(near.position)[:2] - pole_xy) <= 0.03:
+            return near
+        loose = [r for r in map(self.vision.resting, self.vision.usable_poses("peg"))
+                 if r is not None and not self.vision.on_a_pole(r.position)
+                 and np.linalg.norm(self._board(r.position)[:2] - pole_xy) <= self.cfg.fall_radius_m]
+        return min(loose, key=lambda r: float(np.linalg.norm(self._board(r.position)[:2] - pole_xy)), default=None)
+
     def _drop(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
         # S7 is named from where the operator's held ring descends, S6 from where its carry was
@@ -719,8 +734,8 @@ class Executor:
             if attempt == self.cfg.max_redrops:
                 break
             # misplaced: pick the ring up where it lies and try again
-            fallen = self.vision.nearest("peg", self._base(np.array([*pole_xy, 0.0])))
-            if fallen is None or np.linalg.norm(self._board(fallen.position)[:2] - pole_xy) > 0.03:
+            fallen = self._fallen_ring(pole_xy)
+            if fallen is None:
                 break
             self.plan[tool] = {"track": fallen.key, "where": fallen.position.copy(),
                                "toward": self._tip(tool) - fallen.position, "pole": self.plan[tool]["pole"],

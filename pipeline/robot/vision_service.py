@@ -698,12 +698,16 @@ class VisionService:
         if float(up @ s.pose.rotation[:, 2]) < math.cos(math.radians(self.config.rest_tilt_deg)):
             return None
         if abs(z - rest) > self.config.rest_height_tolerance_m:
-            axes = self._pole_axes()
-            on_pole = len(axes) > 0 and float(np.linalg.norm(axes - s.position[:2], axis=1).min()) <= self.config.seated_axis_m
-            if not (on_pole and rest < z <= rest + self.config.submerged_max_m):
+            if not (self.on_a_pole(s.position) and rest < z <= rest + self.config.submerged_max_m):
                 return None
         pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
         return dataclasses.replace(s, pose=pose)
+
+    def on_a_pole(self, p_base: np.ndarray) -> bool:
+        """Is ``p_base`` (a ring's centre, base frame) within ``seated_axis_m`` of a pole's axis
+        (x-y)? A flat ring that near one is on it."""
+        axes = self._pole_axes()
+        return len(axes) > 0 and float(np.linalg.norm(axes - np.asarray(p_base)[:2], axis=1).min()) <= self.config.seated_axis_m
 
     def usable(self, s: StoredPose) -> bool:
         """May the robot act on ``s``? Poles: ``static_max_age_s``. Pegs: not taken before a tool
