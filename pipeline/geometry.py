@@ -26,18 +26,33 @@ def shaft_direction(azimuth: float, elevation: float) -> np.ndarray:
                      math.sin(elevation)])
 
 
+def robust_grip_radius(shape: str) -> float:
+    """Distance (m) from a ring's centre, along a vertex's axis, of the grip point with the most
+    room for error in the ring's plane: the least of its margins, inward to the hole's vertex
+    (``d - inner``) and outward to the outer sides (along the axis ``outer - d``, sideways
+    ``(outer - d) cot(pi / sides)``), is largest there. A hexagon's is its mid-wall, 8 mm (3 mm
+    each way; 2.6 mm of room in every direction of the plane); a triangle's 10.1 mm (2.1 mm each
+    way; 1.9 in every direction), where its mid-wall, 10.9 mm, leaves 1.7 mm sideways (1.4 in
+    every direction): the vertex narrows at 30 deg each side."""
+    sides, outer, inner = RING_GEOMETRY[shape]
+    c = min(1.0, 1.0 / math.tan(math.pi / sides))
+    return (inner + c * outer) / (1.0 + c)
+
+
 def ring_grip(centre: np.ndarray, R_peg: np.ndarray, shape: str, toward: np.ndarray, *, elevation: float,
-              grip_depth: float, grip_below_top: float = 0.002,
-              peg_height: float = PEG_HEIGHT) -> tuple[np.ndarray, float, np.ndarray]:
+              grip_depth: float, grip_below_top: float = 0.002, peg_height: float = PEG_HEIGHT,
+              radius: float | None = None) -> tuple[np.ndarray, float, np.ndarray]:
     """(pivot (3,), azimuth, grip point (3,)) to grasp a ring at the vertex nearest ``toward``.
 
     Args:
         centre: ring centre (3,); R_peg: its rotation (3, 3), z along the ring's axis.
         shape: ``"hex"`` or ``"tri"`` (:data:`RING_GEOMETRY`).
         toward: a direction (3,) from the ring towards the tool (only x-y counts).
+        radius: the grip point's distance (m) from the centre along the vertex's axis; None: the
+            wall's middle, ``(outer + inner) / 2`` (see :func:`robust_grip_radius`).
     """
     sides, outer, inner = RING_GEOMETRY[shape]
-    r = (outer + inner) / 2
+    r = (outer + inner) / 2 if radius is None else radius
     best = None
     for k in range(sides):
         a = math.pi / 2 + 2 * math.pi * k / sides

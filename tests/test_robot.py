@@ -857,6 +857,39 @@ def test_a_lifted_ring_unseen_where_it_rose_is_looked_for_again_at_the_hand_over
     assert not ex._take_hold(0) and len(looks) == 2 and 0 not in ex.hold
 
 
+def test_the_robust_grip_point_has_the_most_room_for_error_in_the_rings_wall():
+    # world 39065: three grasps at a triangle's mid-wall (10.9 mm out) closed 2.3-3.0 mm beside
+    # the vertex's axis and held nothing: the vertex narrows at 30 deg each side
+    from pipeline.geometry import RING_GEOMETRY, ring_grip, robust_grip_radius
+    from synthetic.peg_world import _regular_polygon_normals
+
+    def room(shape, d):
+        """The largest error (m) in any direction of the ring's plane that keeps a grip point at
+        ``d`` along the first vertex's axis inside the wall (the world's test, no tolerance)."""
+        sides, outer, inner = RING_GEOMETRY[shape]
+        normals, c = _regular_polygon_normals(sides), math.cos(math.pi / sides)
+        for e in np.arange(0.0, 0.006, 0.0001):
+            for a in np.linspace(0, 2 * math.pi, 72, endpoint=False):
+                p = np.array([0.0, d]) + e * np.array([math.cos(a), math.sin(a)])
+                proj = normals @ p
+                if not (np.all(proj <= outer * c) and np.any(proj >= inner * c)):
+                    return e
+        return 0.006
+
+    mid = {k: (o + i) / 2 for k, (_, o, i) in RING_GEOMETRY.items()}
+    assert robust_grip_radius("hex") == pytest.approx(mid["hex"])            # the hexagon's mid-wall already
+    assert room("tri", robust_grip_radius("tri")) >= 0.0018 >= room("tri", mid["tri"]) + 0.0003   # 1.9 vs 1.4 mm
+    for shape in RING_GEOMETRY:                                                # no radius does better
+        best = room(shape, robust_grip_radius(shape))
+        assert all(room(shape, d) <= best + 0.0002 for d in np.linspace(mid[shape] - 0.003, mid[shape] + 0.002, 11))
+    # the executor grips there; the operator model (its own hands) keeps the mid-wall
+    ex, _ = _executor()
+    _, _, grip = ex._grip(np.zeros(3), np.eye(3), "tri", np.array([0.0, 1.0, 0.0]), on_board=True)
+    assert np.linalg.norm(grip[:2]) == pytest.approx(robust_grip_radius("tri"))
+    _, _, grip = ring_grip(np.zeros(3), np.eye(3), "tri", np.array([0.0, 1.0, 0.0]), elevation=1.0, grip_depth=0.004)
+    assert np.linalg.norm(grip[:2]) == pytest.approx(mid["tri"])
+
+
 def test_grip_depths_on_the_board_after_a_miss_and_in_the_air():
     ex, _ = _executor()
     centre, toward = np.array([0.2, 0.0, 0.006]), np.array([-1.0, 0.0, 0.0])

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.geometry import ring_grip, shaft_direction
+from pipeline.geometry import ring_grip, robust_grip_radius, shaft_direction
 from pipeline.link import messages as m
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
 from pipeline.robot.task_order import TaskOrder
@@ -198,8 +198,11 @@ class Executor:
         else:
             missed = any(np.linalg.norm(np.asarray(centre)[:2] - q[:2]) <= self.cfg.target_match_m for q in self.missed_at)
             below = self.cfg.grip_below_top + (self.cfg.deeper_after_miss_m if missed else 0.0)
+        # the grip point with the most room for the pose's and the arm's errors (a triangle's
+        # vertex narrows: world 39065, three grasps at its mid-wall closed 2.3-3.0 mm beside the
+        # vertex's axis, where 1.7 mm (+ the world's 0.5) held; 2.1 mm at robust_grip_radius)
         return ring_grip(centre, R_peg, shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth,
-                         grip_below_top=below, peg_height=self.cfg.peg_height)
+                         grip_below_top=below, peg_height=self.cfg.peg_height, radius=robust_grip_radius(shape))
 
     # ---------------------------------------------------------------------------- motion
     def _move(self, tool: int, tip: np.ndarray, *, azimuth: float | None = None, timeout_s: float = 6.0) -> bool:
