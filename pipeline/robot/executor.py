@@ -200,7 +200,7 @@ class Executor:
             below = self.cfg.grip_below_top + (self.cfg.deeper_after_miss_m if missed else 0.0)
         # the grip point with the most room for the pose's and the arm's errors (a triangle's
         # vertex narrows: world 39065, three grasps at its mid-wall closed 2.3-3.0 mm beside the
-        # vertex's axis, where 1.7 mm (+ the world's 0.5) held; 2.1 mm at robust_grip_radius)
+        # vertex's axis, past the 1.7 mm the wall leaves there; 2.1 mm at robust_grip_radius)
         return ring_grip(centre, R_peg, shape, toward, elevation=self.cfg.elevation, grip_depth=self.cfg.grip_depth,
                          grip_below_top=below, peg_height=self.cfg.peg_height, radius=robust_grip_radius(shape))
 
