@@ -244,8 +244,7 @@ class OperatorStation:
                 # did (the robot did nothing either), so nothing to redo
                 self._refused.discard(seq)
                 continue
-            stand_ins = [s for s in self.sender.sent if s.seq > seq and STANDS_IN_FOR.get(s.label) is rec.label]
-            if stand_ins:
+            if any(s.seq > seq and STANDS_IN_FOR.get(s.label) is rec.label for s in self.sender.sent):   # a stand-in sent
                 self._refused.discard(seq)
             elif now_at != step and not (rec.label in STANDS_IN_FOR.values() and now_at == step + 1):
                 self._refused.discard(seq)

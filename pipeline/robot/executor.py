@@ -677,14 +677,15 @@ class Executor:
         pole within ``fall_radius_m`` (world 39020 at 0 s: released 2.8 mm off the axis, the ring
         bounced off the pole's top and lay flat 35 mm away; the ring seated on the next pole, 32
         mm away, was the nearest, and the re-drop gave up)."""
-        at_foot = self._base(np.array([*pole_xy, 0.0]))
-        near = self.vision.nearest("peg", at_foot)
-        if near is not None and np.linalg.norm(self._board(near.position)[:2] - pole_xy) <= 0.03:
+        def off(s) -> float:            # board-frame x-y distance from the pole's axis
+            return float(np.linalg.norm(self._board(s.position)[:2] - pole_xy))
+
+        near = self.vision.nearest("peg", self._base(np.array([*pole_xy, 0.0])))
+        if near is not None and off(near) <= 0.03:
             return near
         loose = [r for r in map(self.vision.resting, self.vision.usable_poses("peg"))
-                 if r is not None and not self.vision.on_a_pole(r.position)
-                 and np.linalg.norm(self._board(r.position)[:2] - pole_xy) <= self.cfg.fall_radius_m]
-        return min(loose, key=lambda r: float(np.linalg.norm(self._board(r.position)[:2] - pole_xy)), default=None)
+                 if r is not None and not self.vision.on_a_pole(r.position) and off(r) <= self.cfg.fall_radius_m]
+        return min(loose, key=off, default=None)
 
     def _drop(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
