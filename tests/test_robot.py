@@ -918,3 +918,92 @@ def test_a_transfer_after_the_partners_plan_was_replaced_is_refused_not_raised()
     ex.plan[1] = {"track": 5, "toward": np.array([1.0, 0.0, 0.0]), "where": np.array([0.2, 0.0, 0.006])}
     out = ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0))
     assert out.status is m.Outcome.REFUSED and "hand-over approach was replaced" in out.reason
+
+
+def test_a_tool_set_free_is_sent_on_to_its_next_start_without_waiting(monkeypatch):
+    # after the hand-over the freed tool heads back over the seat it picked from; after a drop
+    # toward the hand-over point; the executor does not wait for either, and never parks a
+    # tool that holds a ring (each saves its next surgeme's move: ~0.8 s a transfer)
+    from pipeline.robot.executor import ExecutorConfig, _Hold
+
+    ex, vision = _executor()
+    ex.cfg = ExecutorConfig(handover_xy_board=(0.2, 0.0))     # the fake's board frame is the base's
+    tips = {0: np.array([0.2, 0.0, 0.065]), 1: np.array([0.2, 0.02, 0.07])}
+    commands = []
+    ex.arm = types.SimpleNamespace(tool_reading=lambda k: (tips[k].copy(), 0.0, 0.4, False),
+                                   command=lambda tool, **kw: commands.append((tool, kw)))
+    monkeypatch.setattr(ex, "_move", lambda tool, tip, **_: tips.__setitem__(tool, np.asarray(tip, float)) or True)
+    monkeypatch.setattr(ex, "_move_through", lambda tool, points, **_: ex._move(tool, points[-1]))
+    monkeypatch.setattr(ex, "_jaw", lambda tool, angle: None)
+    monkeypatch.setattr(ex, "_held_peg_seen", lambda *a, **k: True)
+    seat = np.array([0.15, -0.06, 0.006])
+    ex.hold[0] = _Hold(track=3, offset=np.array([0.0, 0.0, -0.002]), shape="hex", R_peg=np.eye(3), seat=seat)
+    ex.plan[1] = {"pivot": np.array([0.2, 0.01, 0.067]), "az": 0.0}
+    ex.order.executed(m.SurgemeLabel.BRING_TOGETHER)
+    now = ex.rt.now
+    assert ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0)).status is m.Outcome.SUCCESS
+    assert 1 in ex.hold and 0 not in ex.hold
+    (tool, kw), = [c for c in commands if "tip" in c[1]]
+    assert tool == 0 and kw["tip"] == pytest.approx([0.15, -0.06, ex.cfg.safe_height])
+    assert ex.rt.now == now                              # sent, not waited for
+
+    # the drop: once the ring is seen seated, the free tool waits 4 cm short of the hand-over point
+    commands.clear()
+    monkeypatch.setattr(ex, "_seated_seen", lambda pole_xy, views=5: True)
+    monkeypatch.setattr(ex, "_settle", lambda seconds: None)
+    ex.plan[1] = {"pole": 9, "pole_xy": np.array([0.25, 0.05])}
+    ex.order.executed(m.SurgemeLabel.APPROACH_POLE)
+    out = ex.execute(_s(m.SurgemeLabel.DROP, arm=1, target=(0.25, 0.05, 0.04)))
+    assert out.status is m.Outcome.SUCCESS and not ex.hold
+    tool, kw = [c for c in commands if "tip" in c[1]][-1]
+    meet = ex._handover_point()
+    assert tool == 1 and kw["tip"][2] == pytest.approx(meet[2] + ex.cfg.approach_height)
+    assert np.linalg.norm(kw["tip"][:2] - meet[:2]) == pytest.approx(ex.cfg.ready_gap_m)
+    assert np.dot(kw["tip"][:2] - meet[:2], tips[1][:2] - meet[:2]) > 0      # on its own side
+
+    # a holding tool is never parked; nor any tool with parking off
+    commands.clear()
+    ex.hold[1] = _Hold(track=4, offset=np.zeros(3), shape="hex", R_peg=np.eye(3))
+    ex._park(1, meet)
+    ex.cfg = ExecutorConfig(handover_xy_board=(0.2, 0.0), park_free_tool=False)
+    ex._park(0, meet)
+    assert not [c for c in commands if "tip" in c[1]]
+
+
+def test_a_move_through_a_corner_turns_it_without_stopping_and_stays_above_it():
+    # the drop's rise out of the ring then back-off, the lift's rise then aside: on the world's
+    # own arm (0.1 m/s, 1 m/s^2), turning the corner beats stopping at it, and the tool never
+    # cuts lower than the blend radius under the corner (the open jaws stay clear of the ring)
+    from synthetic.peg_world import PegWorld, WorldConfig
+
+    world = PegWorld(world=WorldConfig(width=160, height=120))       # nothing is rendered
+    try:
+        world.reset(5, turbulence=0.0)
+        ex, _ = _executor()
+        path = []
+
+        class Clock:                    # the world's clock, no camera
+            tick_s = 0.02
+            now = property(lambda self: world.time)
+
+            def advance(self, dt):
+                world.step(dt)
+                path.append(world.tool_reading(0)[0])
+
+        ex.arm, ex.rt = world, Clock()
+        start = world.tool_reading(0)[0]
+        corner, end = start + [0.0, 0.0, 0.02], start + [0.03, 0.0, 0.02]
+        t0 = world.time
+        assert ex._move(0, corner) and ex._move(0, end)
+        stopping = world.time - t0
+        assert ex._move(0, start)
+        path.clear()
+        t0 = world.time
+        assert ex._move_through(0, [corner, end])
+        turning = world.time - t0
+    finally:
+        world.close()
+    assert np.linalg.norm(world.tool_reading(0)[0] - end) < 1e-4
+    assert turning < stopping - 0.05, (turning, stopping)
+    sideways = np.array([p for p in path if p[0] - start[0] > 1e-3])
+    assert sideways[:, 2].min() >= corner[2] - ex.cfg.blend_m - 1e-4

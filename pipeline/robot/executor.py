@@ -99,6 +99,14 @@ class ExecutorConfig:
     look_before_refusing: int = 3
     max_regrasps: int = 2
     max_redrops: int = 2
+    # a tool set free moves on, while the other works, to where its next surgeme will start:
+    # after the hand-over over the seat it picked from (at safe height), after a drop to
+    # ``ready_gap_m`` short of the hand-over point at its approach height (_park). Off, the
+    # next S1 (S4) starts from where the last surgeme left the tool
+    park_free_tool: bool = True
+    ready_gap_m: float = 0.04
+    # a move through a corner (out of a ring, then aside) turns within this of it (_move_through)
+    blend_m: float = 0.005
     jaw_open: float = math.radians(25.0)
     jaw_closed: float = math.radians(2.0)
     # the workspace: a box in the base frame (min, max), from the robot's set-up (the board
@@ -140,6 +148,7 @@ class _Hold:
     offset: np.ndarray        # peg centre minus the tool's believed pivot (base frame)
     shape: str
     R_peg: np.ndarray         # the peg's rotation when grasped (base frame)
+    seat: np.ndarray | None = None      # where the ring lay when this tool took it (base frame)
 
 
 class Executor:
@@ -229,12 +238,33 @@ class Executor:
                     return True
         return False
 
+    def _move_through(self, tool: int, waypoints: list[np.ndarray], timeout_s: float = 6.0) -> bool:
+        """Move ``tool`` through ``waypoints`` (base frame) without stopping at the inner ones:
+        the next is commanded once the tool is within ``blend_m`` of the current, so it turns
+        the corner instead of braking to a halt and starting again (~0.1 s saved per corner at
+        the arm's 0.1 m/s and 1 m/s^2). True when it arrived at the last."""
+        end = self.rt.now + timeout_s
+        with self._spending("motion"):
+            for p in waypoints[:-1]:
+                self.arm.command(tool, tip=np.asarray(p, float))
+                while self.rt.now < end and np.linalg.norm(self._tip(tool) - p) > self.cfg.blend_m:
+                    self.rt.advance(self.rt.tick_s)
+        return self._move(tool, waypoints[-1], timeout_s=max(end - self.rt.now, 0.0))
+
     def _jaw(self, tool: int, angle: float) -> None:
+        """Open or close ``tool``'s jaws to ``angle`` and wait (at most 1 s) until they are there;
+        the tool's position is not waited for (a parked tool may still be moving: _park)."""
         self.arm.command(tool, jaw=angle)
         end = self.rt.now + 1.0
         with self._spending("jaw"):
-            while self.rt.now < end and not self.arm.tool_reading(tool)[3]:
+            while self.rt.now < end and abs(self.arm.tool_reading(tool)[2] - angle) > 1e-3:
                 self.rt.advance(self.rt.tick_s)
+
+    def _park(self, tool: int, ready: np.ndarray) -> None:
+        """Send the free ``tool`` to ``ready`` (base frame) without waiting: it moves while the
+        other tool works, and the next surgeme's first move overrides it wherever it has got to."""
+        if self.cfg.park_free_tool and tool not in self.hold and self._in_workspace(ready):
+            self.arm.command(tool, tip=np.asarray(ready, float))
 
     def _fresh_view(self) -> bool:
         with self._spending("view"):
@@ -469,12 +499,12 @@ class Executor:
         tool = s.params.arm
         for attempt in range(self.cfg.max_regrasps + 1):
             plan = self.plan[tool]
-            lift = self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
-            self._move(tool, self._tip(tool) + lift)
-            # clear of its neighbours (seen from above it would overlap the ring it sat beside)
-            aside = self._handover_point() - (self._tip(tool) + plan["offset"])
+            top = self._tip(tool) + self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
+            # then clear of its neighbours (seen from above it would overlap the ring it sat
+            # beside), turning the corner once well above the pole (5 mm short of the top)
+            aside = self._handover_point() - (top + plan["offset"])
             aside -= self.up * np.dot(aside, self.up)
-            self._move(tool, self._tip(tool) + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6)))
+            self._move_through(tool, [top, top + aside * min(1.0, 0.03 / max(np.linalg.norm(aside), 1e-6))])
             # where the ring is now, if it rose with the jaws: its track follows (VisionService.moved)
             self.vision.moved(plan["track"], plan.get("box"), plan["where"], self._tip(tool) + plan["offset"])
             self._tell("lift", tool=tool, attempt=attempt)
@@ -515,7 +545,7 @@ class Executor:
             return False
         self._forget_seat(plan["track"], plan["where"])
         self.hold[tool] = _Hold(track=plan["track"], offset=plan["offset"].copy(), shape=plan.get("shape", "hex"),
-                                R_peg=plan["R"].copy())
+                                R_peg=plan["R"].copy(), seat=plan["where"].copy())
         return True
 
     def _forget_seat(self, track: int | None, where: np.ndarray) -> None:
@@ -599,6 +629,14 @@ class Executor:
         x, y = self.cfg.handover_xy_board
         return self._base(np.array([x, y, self.cfg.safe_height]))
 
+    def _ready_for_handover(self, tool: int) -> np.ndarray:
+        """Where ``tool``, free, waits for the next hand-over (base frame): ``ready_gap_m`` short
+        of the hand-over point on the side it stands, at the height of a partner's approach."""
+        meet = self._board(self._handover_point())
+        side = self._board(self._tip(tool))[:2] - meet[:2]
+        side *= self.cfg.ready_gap_m / max(float(np.linalg.norm(side)), 1e-6)
+        return self._base(np.array([*(meet[:2] + side), meet[2] + self.cfg.approach_height]))
+
     def _bring_together(self, s: m.Surgeme, started: float) -> Outcome:
         tool, other = s.params.arm, 1 - s.params.arm
         h = self.hold[tool]
@@ -637,6 +675,9 @@ class Executor:
             self.vision.disturb(centre, self.rt.now, radius_m=self.cfg.fall_radius_m)
             return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped")
         self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
+        if h.seat is not None:
+            # back over the side it picked from, above the poles, while the partner carries and drops
+            self._park(tool, self._base(np.array([*self._board(h.seat)[:2], self.cfg.safe_height])))
         return self._ok(s, started)
 
     # ---------------------------------------------------------------------------- S6-S7
@@ -718,10 +759,11 @@ class Executor:
             released = self.rt.now
             # straight up out of the ring (moving sideways, the open jaws would drag it off the
             # pole), then back along the shaft: from above, the jaws would hide it from the camera
-            self._move(tool, self._tip(tool) + self.up * 0.02)
+            out_of_ring = self._tip(tool) + self.up * 0.02
             back = -h.offset - self.up * np.dot(-h.offset, self.up)
             away = back * self.cfg.back_off_m / max(np.linalg.norm(back), 1e-6)
-            self._move(tool, self._tip(tool) + away)
+            # the corner is turned 5 mm short of the 2 cm rise: the jaw tips are then ~7 mm over the ring
+            self._move_through(tool, [out_of_ring, out_of_ring + away])
             del self.hold[tool]
             # the rise and the back-off (~0.7 s) already gave the ring its settle time, mostly
             self._settle(released + self.cfg.settle_s - self.rt.now)
@@ -734,6 +776,7 @@ class Executor:
                 seated = self._seated_seen(pole_xy, views=4)
             if seated:
                 self.plan.pop(tool, None)
+                self._park(tool, self._ready_for_handover(tool))
                 return self._ok(s, started, recoveries=attempt)
             if attempt == self.cfg.max_redrops:
                 break

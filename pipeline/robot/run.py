@@ -300,14 +300,15 @@ def _failures_near(p: np.ndarray, failed_at: list[np.ndarray], radius_m: float =
 
 def _reset_tools(world, rt, ex) -> None:
     """After a transfer (or a failure): open both jaws and forget what is held and planned.
-    Waits until both tools report arrived (jaws open; at most 1 s), no longer than that: after a
-    successful transfer both jaws are open already (a fixed 0.3 s wait was the script's, not
-    the robot's, time)."""
+    Waits until both jaws are open (at most 1 s), no longer than that: after a successful
+    transfer they are open already (a fixed 0.3 s wait was the script's, not the robot's,
+    time), and a tool the executor parked may still be on its way (``Executor._park``)."""
+    open_rad = math.radians(25)
     for t in (0, 1):
-        world.command(t, jaw=math.radians(25))
+        world.command(t, jaw=open_rad)
     ex.forget()
     end = world.time + 1.0
-    while world.time < end and not all(world.tool_reading(t)[3] for t in (0, 1)):
+    while world.time < end and not all(abs(world.tool_reading(t)[2] - open_rad) < 1e-3 for t in (0, 1)):
         rt.advance(rt.tick_s)
 
 
