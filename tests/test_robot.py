@@ -488,6 +488,9 @@ def test_a_lifted_ring_over_another_ring_at_rest_is_seen_held_unless_its_seat_is
     vision.store.update(behind)
     assert ex._held_peg_seen(0, grip, origin=seat)             # that ring is 35 mm from the seat: not the seat's
     assert not ex._held_peg_seen(0, grip)                      # with no seat to check (a hand-over): as before
+    # world 39130: the same picture with the ring left on its seat, unseen under the jaws: where
+    # it rose, the lift's first looks do not take a ring at rest behind for the held one
+    assert not ex._held_peg_seen(0, grip, origin=seat, behind_counts=False)
     covering["seat"] = {46}                                    # a ring still on the seat: a miss
     assert not ex._held_peg_seen(0, grip, origin=seat)
     covering["seat"] = set()
@@ -838,8 +841,11 @@ def test_a_lifted_ring_unseen_where_it_rose_is_looked_for_again_at_the_hand_over
     offset = np.array([0.0, 0.004, -0.002])
     looks = []
 
-    def held_seen(tool, predicted, origin=None, views=3):
+    behind = []
+
+    def held_seen(tool, predicted, origin=None, views=3, behind_counts=True):
         looks.append(predicted.copy())
+        behind.append(behind_counts)
         return bool(np.linalg.norm(predicted - meet) < 1e-6)        # seen only over the hand-over point
 
     monkeypatch.setattr(ex, "_move", move)
@@ -849,6 +855,8 @@ def test_a_lifted_ring_unseen_where_it_rose_is_looked_for_again_at_the_hand_over
                   "R": np.eye(3)}
     assert ex._take_hold(0)
     assert moves == [(0, pytest.approx(meet - offset))] and len(looks) == 2
+    # where it rose, a ring at rest behind it is no proof; over the hand-over point it may be
+    assert behind == [False, True]
     assert ex.hold[0].track == 7 and ex.hold[0].offset == pytest.approx(offset)
     # a ring seen nowhere is no hold (the lift then re-grasps at the seat)
     looks.clear()

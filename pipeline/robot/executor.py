@@ -461,7 +461,7 @@ class Executor:
         return self._ok(s, started)
 
     def _held_peg_seen(self, tool: int, predicted: np.ndarray, origin: np.ndarray | None = None,
-                       views: int = 3) -> bool:
+                       views: int = 3, *, behind_counts: bool = True) -> bool:
         """Is the ring in ``tool``'s jaws? In one of the next ``views`` processed frames, a peg
         box covers the image of where the held ring should be and, given ``origin`` (where it
         sat), no *other* peg box still covers the image of that seat; a box whose track's pose
@@ -471,13 +471,17 @@ class Executor:
         given) only a ring at rest on that seat (within ``target_match_m``) is ruled out so: the
         lifted ring, 6 cm up, can overlap in the image a ring lying 3 cm further back, whose
         box then covers the held one's (seed 38636: two lifts that held called misses; the seat
-        check below still catches a ring left behind)."""
+        check below still catches a ring left behind). ``behind_counts=False`` rules out every
+        box whose track is at rest: the lift's first looks, where a ring at rest behind is as
+        likely the only box there (world 39130: a grasp that missed, its ring left on the seat
+        under the jaws, unseen; a ring at rest 45 mm further back covered the lifted point and
+        the lift was called held; the hand-over then had nothing to take)."""
         for _ in range(views):
             t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
-            held = {k for k in held if not self._at_rest_since(k, t_view, near=origin)}
+            held = {k for k in held if not self._at_rest_since(k, t_view, near=origin if behind_counts else None)}
             if not held:
                 continue
             if origin is not None and self.vision.tracks_covering("peg", origin) - held:
@@ -527,12 +531,14 @@ class Executor:
         is welded in the jaws)."""
         plan = self.plan[tool]
         centre = self._tip(tool) + plan["offset"]
-        seen = self._held_peg_seen(tool, centre, origin=plan["where"])
+        # where it rose, a box of a ring at rest behind it is no proof (_held_peg_seen): those
+        # looks take only a ring that is not at rest; over the hand-over point no ring lies behind
+        seen = self._held_peg_seen(tool, centre, origin=plan["where"], behind_counts=False)
         if not seen and self._clear_sight(centre, tools=(1 - tool,)):
             # the other tool's image over the lifted ring (world 38975 at 5 s: held, unseen in 3
             # views, the lift called a miss, the re-grasp found no ring at the seat: an error
             # recovery); look again with it moved aside
-            seen = self._held_peg_seen(tool, centre, origin=plan["where"])
+            seen = self._held_peg_seen(tool, centre, origin=plan["where"], behind_counts=False)
         if not seen:
             # the detector can miss a ring in the jaws against one background for every view
             # (world 39048: held, 890 px in sight, no box in 3 views, then an aspect-ratio reject;
