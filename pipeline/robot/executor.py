@@ -23,7 +23,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   for there); if not, open and grasp again from a fresh view (up to ``max_regrasps``), and from
   then on grasp deeper there (``deeper_after_miss_m``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
-- S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm.
+- S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm;
+  the holder, free, heads back over the seat it picked from while the partner works (``_park``).
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
 - (S7 first: if its target names another free pole than S6's, more than 15 mm apart, the ring
   goes above that one: S6 is named early, from where the carry was heading.)
@@ -32,7 +33,8 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   confirm it sits on the pole (a ring at rest within 6 mm of its axis, up to 5 views; if unseen,
   the free tools clear the camera's sight of it, planned in the image, and 4 more); otherwise
   pick it up where it fell (within 3 cm of the pole, or lying loose on the board, on no pole,
-  within ``fall_radius_m``: ``_fallen_ring``) and try again (``max_redrops``).
+  within ``fall_radius_m``: ``_fallen_ring``) and try again (``max_redrops``). Seated, the tool
+  heads for its place beside the hand-over point (``_park``), ready for the next S4.
 
 The executor tells the vision where its tools acted (``VisionService.disturb``/``forget_ring``):
 a ring's pose taken before a tool acted near it no longer says where the ring is.
