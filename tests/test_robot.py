@@ -929,9 +929,9 @@ def test_a_transfer_after_the_partners_plan_was_replaced_is_refused_not_raised()
 
 
 def test_a_tool_set_free_is_sent_on_to_its_next_start_without_waiting(monkeypatch):
-    # after the hand-over the freed tool heads back over the seat it picked from; after a drop
-    # toward the hand-over point; the executor does not wait for either, and never parks a
-    # tool that holds a ring (each saves its next surgeme's move: ~0.8 s a transfer)
+    # after the hand-over the freed tool heads back toward the seat it picked from (not over
+    # it: world 39175's ghost); after a drop toward the hand-over point; the executor does not
+    # wait for either, and never parks a tool that holds a ring
     from pipeline.robot.executor import ExecutorConfig, _Hold
 
     ex, vision = _executor()
@@ -952,7 +952,9 @@ def test_a_tool_set_free_is_sent_on_to_its_next_start_without_waiting(monkeypatc
     assert ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0)).status is m.Outcome.SUCCESS
     assert 1 in ex.hold and 0 not in ex.hold
     (tool, kw), = [c for c in commands if "tip" in c[1]]
-    assert tool == 0 and kw["tip"] == pytest.approx([0.15, -0.06, ex.cfg.safe_height])
+    meet = ex._handover_point()
+    toward_seat = (seat[:2] - meet[:2]) / np.linalg.norm(seat[:2] - meet[:2])
+    assert tool == 0 and kw["tip"] == pytest.approx([*(meet[:2] + ex.cfg.ready_gap_m * toward_seat), ex.cfg.safe_height])
     assert ex.rt.now == now                              # sent, not waited for
 
     # the drop: once the ring is seen seated, the free tool waits 4 cm short of the hand-over point
@@ -964,7 +966,6 @@ def test_a_tool_set_free_is_sent_on_to_its_next_start_without_waiting(monkeypatc
     out = ex.execute(_s(m.SurgemeLabel.DROP, arm=1, target=(0.25, 0.05, 0.04)))
     assert out.status is m.Outcome.SUCCESS and not ex.hold
     tool, kw = [c for c in commands if "tip" in c[1]][-1]
-    meet = ex._handover_point()
     assert tool == 1 and kw["tip"][2] == pytest.approx(meet[2] + ex.cfg.approach_height)
     assert np.linalg.norm(kw["tip"][:2] - meet[:2]) == pytest.approx(ex.cfg.ready_gap_m)
     assert np.dot(kw["tip"][:2] - meet[:2], tips[1][:2] - meet[:2]) > 0      # on its own side

@@ -24,7 +24,7 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   then on grasp deeper there (``deeper_after_miss_m``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm;
-  the holder, free, heads back over the seat it picked from while the partner works (``_park``).
+  the holder, free, heads back toward the seat it picked from while the partner works (``_park``).
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
 - (S7 first: if its target names another free pole than S6's, more than 15 mm apart, the ring
   goes above that one: S6 is named early, from where the carry was heading.)
@@ -101,10 +101,10 @@ class ExecutorConfig:
     look_before_refusing: int = 3
     max_regrasps: int = 2
     max_redrops: int = 2
-    # a tool set free moves on, while the other works, to where its next surgeme will start:
-    # after the hand-over over the seat it picked from (at safe height), after a drop to
-    # ``ready_gap_m`` short of the hand-over point at its approach height (_park). Off, the
-    # next S1 (S4) starts from where the last surgeme left the tool
+    # a tool set free moves on, while the other works, toward where its next surgeme will
+    # start: ``ready_gap_m`` from the hand-over point toward the seat it picked from (after the
+    # hand-over, at safe height) or toward its own side (after a drop, at a partner's approach
+    # height) (_park). Off, the next S1 (S4) starts from where the last surgeme left the tool
     park_free_tool: bool = True
     ready_gap_m: float = 0.04
     # a move through a corner (out of a ring, then aside) turns within this of it (_move_through)
@@ -637,13 +637,18 @@ class Executor:
         x, y = self.cfg.handover_xy_board
         return self._base(np.array([x, y, self.cfg.safe_height]))
 
-    def _ready_for_handover(self, tool: int) -> np.ndarray:
-        """Where ``tool``, free, waits for the next hand-over (base frame): ``ready_gap_m`` short
-        of the hand-over point on the side it stands, at the height of a partner's approach."""
+    def _ready_point(self, side: np.ndarray, height: float) -> np.ndarray:
+        """Where a free tool waits (base frame): ``ready_gap_m`` (x-y) from the hand-over point
+        toward ``side`` (a base-frame point), ``height`` over the board."""
         meet = self._board(self._handover_point())
-        side = self._board(self._tip(tool))[:2] - meet[:2]
-        side *= self.cfg.ready_gap_m / max(float(np.linalg.norm(side)), 1e-6)
-        return self._base(np.array([*(meet[:2] + side), meet[2] + self.cfg.approach_height]))
+        away = self._board(side)[:2] - meet[:2]
+        away *= self.cfg.ready_gap_m / max(float(np.linalg.norm(away)), 1e-6)
+        return self._base(np.array([*(meet[:2] + away), height]))
+
+    def _ready_for_handover(self, tool: int) -> np.ndarray:
+        """Where ``tool``, free, waits for the next hand-over: on the side it stands, at the
+        height of a partner's approach (:meth:`_ready_point`)."""
+        return self._ready_point(self._tip(tool), self.cfg.safe_height + self.cfg.approach_height)
 
     def _bring_together(self, s: m.Surgeme, started: float) -> Outcome:
         tool, other = s.params.arm, 1 - s.params.arm
@@ -684,8 +689,11 @@ class Executor:
             return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped")
         self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
         if h.seat is not None:
-            # back over the side it picked from, above the poles, while the partner carries and drops
-            self._park(tool, self._base(np.array([*self._board(h.seat)[:2], self.cfg.safe_height])))
+            # back toward the side it picked from while the partner carries and drops; not over
+            # the seat itself: a tool hovering over an empty pole was seen as a ring at rest on it
+            # (world 39175: a 0.13-confidence ghost 22 mm up the pole, nearest the next S1's
+            # target, grasped at; the real rings lie 30 mm on). The board's middle holds no pole
+            self._park(tool, self._ready_point(h.seat, self.cfg.safe_height))
         return self._ok(s, started)
 
     # ---------------------------------------------------------------------------- S6-S7
