@@ -1016,3 +1016,32 @@ def test_a_move_through_a_corner_turns_it_without_stopping_and_stays_above_it():
     assert turning < stopping - 0.05, (turning, stopping)
     sideways = np.array([p for p in path if p[0] - start[0] > 1e-3])
     assert sideways[:, 2].min() >= corner[2] - ex.cfg.blend_m - 1e-4
+
+
+def test_regrasps_turn_the_rings_yaw_one_way_then_the_other_and_keep_the_turn_that_held(monkeypatch):
+    # world 39130 (parked over the seat): a triangle's pose 12-14 deg off in every view, three
+    # grasps at the same vertex closed 2.6 mm beside its axis; the re-grasp at +12 deg held
+    from vision.pose_store import StoredPose
+
+    ex, vision = _executor()
+    offsets, holds = [], iter([False, False, True])
+    monkeypatch.setattr(ex, "_move_through", lambda *a, **k: True)
+    monkeypatch.setattr(ex, "_take_hold", lambda tool: next(holds))
+    monkeypatch.setattr(ex, "_grasp_once", lambda tool, yaw_offset=0.0, **k: offsets.append(yaw_offset) or True)
+    ex.plan[0] = {"track": 7, "where": np.array([0.15, 0.05, 0.006]), "offset": np.zeros(3)}
+    out = ex._lift(_s(m.SurgemeLabel.LIFT), 0.0)
+    assert out.status is m.Outcome.SUCCESS and out.recoveries == 2
+    assert offsets == pytest.approx([ex.cfg.regrasp_yaw, -ex.cfg.regrasp_yaw])
+
+    # the grasp plans on the turned ring, and the hold keeps that rotation (the hand-over's
+    # partner grips the opposite vertex of the ring as the grasp that held saw it)
+    ex, vision = _executor()
+    monkeypatch.setattr(ex, "_move", lambda *a, **k: True)
+    monkeypatch.setattr(ex, "_jaw", lambda *a, **k: None)
+    pose = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.05, 0.006]), rotation=np.eye(3),
+                      confidence=0.9, timestamp=ex.rt.now, shape="tri", track_id=7)
+    ex.plan[0] = {"track": None, "where": pose.position.copy(), "toward": np.array([1.0, 0.0, 0.0]),
+                  "seen": StoredPose(pose=pose, key=7, age=0.0, stale=False)}
+    assert ex._grasp_once(0, yaw_offset=math.radians(12.0))
+    R = ex.plan[0]["R"]
+    assert math.degrees(math.atan2(R[1, 0], R[0, 0])) == pytest.approx(12.0) and R[2, 2] == pytest.approx(1.0)

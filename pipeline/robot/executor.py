@@ -20,8 +20,9 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S3 LIFT: lift to the safe height (the ring's track told where it went: ``VisionService.moved``);
   confirm with vision that the peg rose with the jaws (if unseen, the other tool clears the
   camera's sight of it, then the ring is carried to the hand-over point, S4's goal, and looked
-  for there); if not, open and grasp again from a fresh view (up to ``max_regrasps``), and from
-  then on grasp deeper there (``deeper_after_miss_m``).
+  for there); if not, open and grasp again from a fresh view (up to ``max_regrasps``), the
+  ring's yaw turned ``regrasp_yaw`` one way, then the other, and from then on grasp deeper
+  there (``deeper_after_miss_m``).
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm;
   the holder, free, heads back toward the seat it picked from while the partner works (``_park``).
@@ -100,6 +101,7 @@ class ExecutorConfig:
     # before refusing "no fresh peg" (_find_peg_looking)
     look_before_refusing: int = 3
     max_regrasps: int = 2
+    regrasp_yaw: float = math.radians(12.0)
     max_redrops: int = 2
     # a tool set free moves on, while the other works, toward where its next surgeme will
     # start: ``ready_gap_m`` from the hand-over point toward the seat it picked from (after the
@@ -403,7 +405,7 @@ class Executor:
         self.arm.command(tool, jaw=self.cfg.jaw_open)
         return True
 
-    def _grasp_once(self, tool: int, views: int = 3, *, look_first: bool = True) -> bool:
+    def _grasp_once(self, tool: int, views: int = 3, *, look_first: bool = True, yaw_offset: float = 0.0) -> bool:
         """Refresh the planned peg's pose, descend, close. False if no usable pose of the peg
         comes in ``views`` processed frames (after a missed grasp only a pose taken since counts).
         ``look_first=False`` takes the latest view as it is (the first grasp, right after S1:
@@ -425,7 +427,13 @@ class Executor:
                 break
         if peg is None:
             return False
-        pivot, az, _ = self._grip(peg.position, peg.pose.rotation, peg.pose.shape or "hex", plan["toward"], on_board=True)
+        R = peg.pose.rotation
+        if yaw_offset:
+            # about the board's normal: the ring's yaw taken ``yaw_offset`` further (a re-grasp)
+            c, s_ = math.cos(yaw_offset), math.sin(yaw_offset)
+            Tb = self.vision.T_base_board[:3, :3]
+            R = Tb @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ Tb.T @ R
+        pivot, az, _ = self._grip(peg.position, R, peg.pose.shape or "hex", plan["toward"], on_board=True)
         self._jaw(tool, self.cfg.jaw_open)
         self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az)
         self.vision.disturb(peg.position, self.rt.now)      # the jaws may push the ring from here on
@@ -433,10 +441,10 @@ class Executor:
         self._jaw(tool, self.cfg.jaw_closed)
         # the closing jaws may have pushed it: a view taken during the descent is past too
         self.vision.disturb(peg.position, self.rt.now)
-        self._tell("grasp", tool=tool, centre=peg.position.copy(), R=peg.pose.rotation.copy(),
+        self._tell("grasp", tool=tool, centre=peg.position.copy(), R=R.copy(),
                    shape=peg.pose.shape or "hex")
         self.plan[tool].update(track=peg.key, where=peg.position.copy(), shape=peg.pose.shape or "hex",
-                               R=peg.pose.rotation.copy(), offset=peg.position - self._tip(tool), seen=None,
+                               R=R.copy(), offset=peg.position - self._tip(tool), seen=None,
                                box=self.vision.track_box(peg.key))
         return True
 
@@ -520,8 +528,12 @@ class Executor:
             self.missed_at.append(plan["where"].copy())
             if attempt == self.cfg.max_regrasps:
                 break
-            # missed: the ring stayed behind; look again and grasp again (deeper: ``_grip``)
-            if not self._grasp_once(tool):
+            # missed: the ring stayed behind; look again and grasp again, deeper (``_grip``) and
+            # with the ring's yaw taken ``regrasp_yaw`` to one side, then the other: a pose's yaw
+            # error stays from view to view (world 39130: a triangle 12-14 deg off in every view,
+            # three grasps at the same vertex closed 2.6 mm beside its axis; the vertex leaves 2.1)
+            side = 1.0 if attempt % 2 == 0 else -1.0
+            if not self._grasp_once(tool, yaw_offset=side * self.cfg.regrasp_yaw):
                 break
         self._jaw(tool, self.cfg.jaw_open)
         self.plan.pop(tool, None)
