@@ -1020,18 +1020,19 @@ def test_a_move_through_a_corner_turns_it_without_stopping_and_stays_above_it():
 
 def test_regrasps_turn_the_rings_yaw_one_way_then_the_other_and_keep_the_turn_that_held(monkeypatch):
     # world 39130 (parked over the seat): a triangle's pose 12-14 deg off in every view, three
-    # grasps at the same vertex closed 2.6 mm beside its axis; the re-grasp at +12 deg held
+    # grasps at the same vertex closed 2.6 mm beside its axis; a re-grasp at +12 deg held
     from vision.pose_store import StoredPose
 
     ex, vision = _executor()
-    offsets, holds = [], iter([False, False, True])
+    offsets, holds = [], iter([False, False, False, True])
     monkeypatch.setattr(ex, "_move_through", lambda *a, **k: True)
     monkeypatch.setattr(ex, "_take_hold", lambda tool: next(holds))
     monkeypatch.setattr(ex, "_grasp_once", lambda tool, yaw_offset=0.0, **k: offsets.append(yaw_offset) or True)
     ex.plan[0] = {"track": 7, "where": np.array([0.15, 0.05, 0.006]), "offset": np.zeros(3)}
     out = ex._lift(_s(m.SurgemeLabel.LIFT), 0.0)
-    assert out.status is m.Outcome.SUCCESS and out.recoveries == 2
-    assert offsets == pytest.approx([ex.cfg.regrasp_yaw, -ex.cfg.regrasp_yaw])
+    assert out.status is m.Outcome.SUCCESS and out.recoveries == 3
+    # the first re-grasp as planned (world 39226: most misses are not the yaw's), then turned
+    assert offsets == pytest.approx([0.0, ex.cfg.regrasp_yaw, -ex.cfg.regrasp_yaw])
 
     # the grasp plans on the turned ring, and the hold keeps that rotation (the hand-over's
     # partner grips the opposite vertex of the ring as the grasp that held saw it)

@@ -20,9 +20,9 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
 - S3 LIFT: lift to the safe height (the ring's track told where it went: ``VisionService.moved``);
   confirm with vision that the peg rose with the jaws (if unseen, the other tool clears the
   camera's sight of it, then the ring is carried to the hand-over point, S4's goal, and looked
-  for there); if not, open and grasp again from a fresh view (up to ``max_regrasps``), the
-  ring's yaw turned ``regrasp_yaw`` one way, then the other, and from then on grasp deeper
-  there (``deeper_after_miss_m``).
+  for there); if not, open and grasp again from a fresh view (up to ``max_regrasps``), from
+  then on deeper there (``deeper_after_miss_m``), and from the second re-grasp on with the
+  ring's yaw turned ``regrasp_yaw`` one way, then the other.
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
 - S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm;
   the holder, free, heads back toward the seat it picked from while the partner works (``_park``).
@@ -100,7 +100,7 @@ class ExecutorConfig:
     # fresh views S1 (or an S2 standing in for it) waits for a ring at rest near its target
     # before refusing "no fresh peg" (_find_peg_looking)
     look_before_refusing: int = 3
-    max_regrasps: int = 2
+    max_regrasps: int = 3
     regrasp_yaw: float = math.radians(12.0)
     max_redrops: int = 2
     # a tool set free moves on, while the other works, toward where its next surgeme will
@@ -528,12 +528,15 @@ class Executor:
             self.missed_at.append(plan["where"].copy())
             if attempt == self.cfg.max_regrasps:
                 break
-            # missed: the ring stayed behind; look again and grasp again, deeper (``_grip``) and
-            # with the ring's yaw taken ``regrasp_yaw`` to one side, then the other: a pose's yaw
-            # error stays from view to view (world 39130: a triangle 12-14 deg off in every view,
-            # three grasps at the same vertex closed 2.6 mm beside its axis; the vertex leaves 2.1)
-            side = 1.0 if attempt % 2 == 0 else -1.0
-            if not self._grasp_once(tool, yaw_offset=side * self.cfg.regrasp_yaw):
+            # missed: the ring stayed behind; look again and grasp again, deeper (``_grip``); from
+            # the second re-grasp on with the ring's yaw taken ``regrasp_yaw`` to one side, then
+            # the other: a pose's yaw error stays from view to view (world 39130: a triangle 12-14
+            # deg off in every view, three grasps at the same vertex closed 2.6 mm beside its
+            # axis; the vertex leaves 2.1). Not at the first: most misses are not the yaw's (world
+            # 39226: the deeper re-grasp alone held; turned first, it missed, and the turn that
+            # then held left the held ring's yaw 9 deg off: the hand-over missed)
+            turn = (0.0, 1.0, -1.0)[attempt % 3] * self.cfg.regrasp_yaw
+            if not self._grasp_once(tool, yaw_offset=turn):
                 break
         self._jaw(tool, self.cfg.jaw_open)
         self.plan.pop(tool, None)
