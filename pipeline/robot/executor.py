@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calibration.transforms import rotation_about_z
 from pipeline.geometry import ring_grip, robust_grip_radius, shaft_direction
 from pipeline.link import messages as m
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
@@ -430,9 +431,8 @@ class Executor:
         R = peg.pose.rotation
         if yaw_offset:
             # about the board's normal: the ring's yaw taken ``yaw_offset`` further (a re-grasp)
-            c, s_ = math.cos(yaw_offset), math.sin(yaw_offset)
             Tb = self.vision.T_base_board[:3, :3]
-            R = Tb @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ Tb.T @ R
+            R = Tb @ rotation_about_z(yaw_offset) @ Tb.T @ R
         pivot, az, _ = self._grip(peg.position, R, peg.pose.shape or "hex", plan["toward"], on_board=True)
         self._jaw(tool, self.cfg.jaw_open)
         self._move(tool, pivot + self.up * self.cfg.approach_height, azimuth=az)

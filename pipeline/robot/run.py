@@ -303,7 +303,7 @@ def _reset_tools(world, rt, ex) -> None:
     Waits until both jaws are open (at most 1 s), no longer than that: after a successful
     transfer they are open already (a fixed 0.3 s wait was the script's, not the robot's,
     time), and a tool the executor parked may still be on its way (``Executor._park``)."""
-    open_rad = math.radians(25)
+    open_rad = ex.cfg.jaw_open
     for t in (0, 1):
         world.command(t, jaw=open_rad)
     ex.forget()
