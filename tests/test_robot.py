@@ -466,12 +466,32 @@ def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch)
     grip = np.array([0.2, 0.0, 0.059])
     fallen = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
                         confidence=0.9, timestamp=50.2, shape="hex", track_id=7)
-    vision.store.update(dataclasses.replace(fallen, height_source="prior"))
-    assert ex._held_peg_seen(1, grip)       # too little depth: the seated height is only a prior
     vision.store.update(dataclasses.replace(fallen, height_source="depth", timestamp=50.3))
     assert not ex._held_peg_seen(1, grip)
     vision.store.update(dataclasses.replace(fallen, position=grip.copy(), timestamp=50.4))
     assert ex._held_peg_seen(1, grip)
+    # worlds 39250-39257 (a partner's grip pushed 6 mm off): the fallen ring seen with no depth
+    # (its height only the seated prior), or still falling, measured 50 mm under the grip point,
+    # was called held. Over the hand-over point neither is; a ring held in the air reads 0-16 mm
+    # over its grip point
+    vision.store.update(dataclasses.replace(fallen, height_source="prior", timestamp=50.5))
+    assert not ex._held_peg_seen(1, grip)
+    vision.store.update(dataclasses.replace(fallen, position=np.array([0.2, 0.0, 0.009]), height_source="depth",
+                                            timestamp=50.6))
+    assert not ex._held_peg_seen(1, grip)                      # 50 mm under it, not at rest: falling
+    vision.store.update(dataclasses.replace(fallen, position=grip + [0.0, 0.0, 0.014], height_source="depth",
+                                            timestamp=50.7))
+    assert ex._held_peg_seen(1, grip)
+    vision.store.update(dataclasses.replace(fallen, position=grip - [0.0, 0.0, 0.015], height_source="depth",
+                                            timestamp=50.8))
+    assert ex._held_peg_seen(1, grip)                          # within held_below_m under it
+    ex.rt.now = 51.0
+    assert not ex._held_peg_seen(1, grip)                      # no pose of it in the views since
+    # where a lift rose, a held ring low over the blood may have no depth (seed 32021): the
+    # seated prior is no proof against it there
+    vision.store.update(dataclasses.replace(fallen, position=np.array([0.25, 0.05, 0.006]), height_source="prior",
+                                            timestamp=50.9))
+    assert ex._held_peg_seen(1, grip, origin=np.array([0.2, 0.0, 0.006]))
 
 
 def test_a_lifted_ring_over_another_ring_at_rest_is_seen_held_unless_its_seat_is_still_taken(monkeypatch):
@@ -1046,3 +1066,69 @@ def test_regrasps_turn_the_rings_yaw_one_way_then_the_other_and_keep_the_turn_th
     assert ex._grasp_once(0, yaw_offset=math.radians(12.0))
     R = ex.plan[0]["R"]
     assert math.degrees(math.atan2(R[1, 0], R[0, 0])) == pytest.approx(12.0) and R[2, 2] == pytest.approx(1.0)
+
+
+def test_a_ring_dropped_at_the_hand_over_is_picked_up_by_the_partner_where_it_fell(monkeypatch):
+    # the partner's jaws closed beside the wall (world 39210: its grip 10.9 mm from the centre):
+    # the ring fell when the holder let go. The partner, free, picks it up off the board and
+    # holds it as if it had taken it in the air; a ring seated on a pole is never taken for it
+    from pipeline.robot.executor import ExecutorConfig, _Hold
+
+    def setup():
+        ex, vision = _executor(now=100.0)
+        ex.cfg = ExecutorConfig(handover_xy_board=(0.2, 0.0))     # the fake's board frame is the base's
+        tips = {0: np.array([0.2, 0.0, 0.065]), 1: np.array([0.21, 0.01, 0.067])}
+        ex.arm = types.SimpleNamespace(tool_reading=lambda k: (tips[k].copy(), 0.0, 0.4, False),
+                                       command=lambda tool, **kw: None)
+        monkeypatch.setattr(ex, "_move", lambda tool, tip, **_: tips.__setitem__(tool, np.asarray(tip, float)) or True)
+        monkeypatch.setattr(ex, "_jaw", lambda tool, angle: None)
+        monkeypatch.setattr(ex, "_clear_sight", lambda *a, **k: False)
+        ex.hold[0] = _Hold(track=3, offset=np.zeros(3), shape="hex", R_peg=np.eye(3), seat=np.array([0.15, -0.06, 0.006]))
+        ex.plan[1] = {"pivot": tips[1].copy(), "az": 0.0}
+        ex.order.executed(m.SurgemeLabel.BRING_TOGETHER)
+        return ex, vision
+
+    def ring(vision, k, xy, t):
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]), rotation=np.eye(3),
+                                       confidence=0.9, timestamp=t, shape="hex", track_id=k, height_source="depth"))
+
+    ex, vision = setup()
+    looks = iter([False, False, True])          # the two hand-over checks, then the pick-up's lift check
+    monkeypatch.setattr(ex, "_held_peg_seen", lambda *a, **k: next(looks))
+    grasps = []
+    real_grasp = ex._grasp_once
+
+    def grasp_once(tool, **kw):
+        ring(vision, 8, (0.19, -0.03), ex.rt.now)       # fell 32 mm off, seen at rest once it landed
+        grasps.append((tool, ex.plan[tool]["where"].copy()))
+        return real_grasp(tool, **kw)
+    monkeypatch.setattr(ex, "_grasp_once", grasp_once)
+    ring(vision, 8, (0.19, -0.03), 100.5)                # the fallen ring, in a view after the fall
+    monkeypatch.setattr(ex, "_settle", lambda s: None)
+    monkeypatch.setattr(ex, "_dropped_ring", lambda where, views=4: vision.resting(vision.store.get(8)))
+    out = ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0))
+    assert out.status is m.Outcome.SUCCESS and out.recoveries == 1, out
+    assert 1 in ex.hold and 0 not in ex.hold and ex.hold[1].track == 8
+    assert [t for t, _ in grasps] == [1] and grasps[0][1][:2] == pytest.approx([0.19, -0.03])
+
+    # the search itself: the nearest ring at rest on no pole within fall_radius_m of the
+    # hand-over point, in a view taken after the fall
+    ex, vision = setup()
+    monkeypatch.setattr(ex, "_settle", lambda s: None)
+    where = np.array([0.2, 0.0, 0.065])
+    vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.232, 0.0, 0.0175]),
+                                   rotation=np.eye(3), confidence=0.9, timestamp=95.0, track_id=100))
+    ring(vision, 1, (0.232, 0.001), 100.1)               # seated on the pole, 32 mm off: not it
+    assert ex._dropped_ring(where) is None
+    ring(vision, 2, (0.14, 0.0), 100.1)                  # loose, 60+ mm off: past fall_radius_m
+    ring(vision, 2, (0.135, 0.0), 100.1)
+    assert ex._dropped_ring(where) is None
+    ring(vision, 3, (0.18, 0.02), 100.1)                 # loose, 28 mm off
+    assert ex._dropped_ring(where).key == 3
+
+    # nothing found: the hand-over fails "dropped", as before, the partner holding nothing
+    ex, vision = setup()
+    monkeypatch.setattr(ex, "_held_peg_seen", lambda *a, **k: False)
+    monkeypatch.setattr(ex, "_dropped_ring", lambda where, views=4: None)
+    out = ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0))
+    assert out.status is m.Outcome.FAILED and out.failure == "dropped" and out.recoveries == 0 and not ex.hold

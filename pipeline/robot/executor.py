@@ -85,6 +85,9 @@ class ExecutorConfig:
     regrasp_match_m: float = 0.010      # a refreshed pose this far from the planned one is another object
     back_off_m: float = 0.03            # after letting go, the jaws back away this far along the shaft
     fall_radius_m: float = 0.06          # a ring dropped at the hand-over may land and bounce this far
+    # a box over the held ring's image whose pose puts its ring this far under it is another
+    # ring (_could_be_held): the held ones read 2-16 mm over it, fallen ones 50 mm under
+    held_below_m: float = 0.02
     # ring centre to pole axis, seen. A flat ring at rest that near a pole can only be on it (off
     # it, the pole would stand in its wall: 13.5 mm or more); the clearance is 2.5 mm, pose error ~2 mm
     seated_tolerance_m: float = 0.006
@@ -485,19 +488,40 @@ class Executor:
         box whose track is at rest: the lift's first looks, where a ring at rest behind is as
         likely the only box there (world 39130: a grasp that missed, its ring left on the seat
         under the jaws, unseen; a ring at rest 45 mm further back covered the lifted point and
-        the lift was called held; the hand-over then had nothing to take)."""
+        the lift was called held; the hand-over then had nothing to take). Nor is a box whose
+        track's pose puts its ring well under the held point, and with no ``origin`` (the
+        hand-over) only a box whose track was seen in depth in that view counts
+        (:meth:`_could_be_held`)."""
         for _ in range(views):
             t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
-            held = {k for k in held if not self._at_rest_since(k, t_view, near=origin if behind_counts else None)}
+            held = {k for k in held if not self._at_rest_since(k, t_view, near=origin if behind_counts else None)
+                    and self._could_be_held(k, t_view, predicted, in_depth_only=origin is None)}
             if not held:
                 continue
             if origin is not None and self.vision.tracks_covering("peg", origin) - held:
                 return False
             return True
         return False
+
+    def _could_be_held(self, track: int, since: float, predicted: np.ndarray, *, in_depth_only: bool) -> bool:
+        """Can ``track``, whose box covers the image of ``predicted`` (where the held ring should
+        be), be the held ring? Not if its pose taken after ``since`` puts the ring more than
+        ``held_below_m`` under that point, measured in depth (a ring still falling, or lying on
+        another). ``in_depth_only``: only if such a pose, measured in depth, says so (with no
+        depth its height is the seated prior; with no pose since, nothing is known). The camera
+        looks down on the hand-over point almost straight, and a ring fallen from the jaws lies
+        under their image, its box over it: with a partner's grip pushed 6 mm off (worlds
+        39250-39257), 6 of 8 falls were called held, each such ring seen with no depth, 50 mm
+        low, or with no pose in that view; every ring held there, 14 of 14, was seen in depth 2-12
+        mm over its grip point. Where a lift rose, a held ring low over the blood may have no
+        depth (seed 32021): those looks leave ``in_depth_only`` off."""
+        s = self.vision.store.get(track)
+        if s is None or s.pose.timestamp <= since or s.pose.height_source == "prior":
+            return not in_depth_only
+        return float(np.dot(np.asarray(predicted) - s.position, self.up)) <= self.cfg.held_below_m
 
     def _at_rest_since(self, track: int, since: float, near: np.ndarray | None = None) -> bool:
         """Does ``track``'s pose, taken after ``since``, show a ring at rest, its height measured
@@ -698,18 +722,59 @@ class Executor:
             centre = centre + lift
             self._clear_sight(centre, tools=(tool,))
             seen = self._held_peg_seen(other, centre)
-        if not seen:
-            # it fell from the hand-over point: whatever it landed on may have moved
+        recoveries = 0
+        if seen:
+            self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
+        else:
+            # it fell from the hand-over point: whatever it landed on may have moved. The partner,
+            # free, picks it up where it lies, from its own side, as if it had taken it in the air
+            side = self._tip(other) - centre
             self.vision.disturb(centre, self.rt.now, radius_m=self.cfg.fall_radius_m)
-            return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped")
-        self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
+            if h.seat is not None:
+                self._park(tool, self._ready_point(h.seat, self.cfg.safe_height))   # out of the way first
+            fallen = self._dropped_ring(centre)
+            picked = fallen is not None and self._pick_up(other, fallen, toward=side)
+            self.plan.pop(other, None)
+            if not picked:
+                return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped",
+                                  recoveries=int(fallen is not None))
+            recoveries = 1
         if h.seat is not None:
             # back toward the side it picked from while the partner carries and drops; not over
             # the seat itself: a tool hovering over an empty pole was seen as a ring at rest on it
             # (world 39175: a 0.13-confidence ghost 22 mm up the pole, nearest the next S1's
             # target, grasped at; the real rings lie 30 mm on). The board's middle holds no pole
             self._park(tool, self._ready_point(h.seat, self.cfg.safe_height))
-        return self._ok(s, started)
+        return self._ok(s, started, recoveries=recoveries)
+
+    def _dropped_ring(self, where: np.ndarray, views: int = 4):
+        """The ring that fell from ``where`` (base frame, over the board's middle), or None: the
+        ring at rest on no pole nearest it within ``fall_radius_m`` (x-y), looked for once it has
+        had ``settle_s`` to land, in up to ``views`` fresh views (the middle lies under the blood)."""
+        self._settle(self.cfg.settle_s)
+        for _ in range(views):
+            self._fresh_view()
+            loose = [r for r in map(self.vision.resting, self.vision.usable_poses("peg"))
+                     if r is not None and not self.vision.on_a_pole(r.position)
+                     and np.linalg.norm(r.position[:2] - where[:2]) <= self.cfg.fall_radius_m]
+            if loose:
+                return min(loose, key=lambda r: float(np.linalg.norm(r.position[:2] - where[:2])))
+        return None
+
+    def _pick_up(self, tool: int, ring, *, toward: np.ndarray, **keep) -> bool:
+        """Grasp ``ring`` (a stored pose of a ring lying loose on the board) with ``tool`` at the
+        vertex facing ``toward`` (a direction, base frame), lift it to the carrying height and
+        hold it if the vision sees it rise (:meth:`_take_hold`). ``keep``: entries of the tool's
+        plan to carry on (the drop's pole). False, with the jaws open, if not held."""
+        self.plan[tool] = {"track": ring.key, "where": ring.position.copy(), "toward": np.asarray(toward, float), **keep}
+        if not self._grasp_once(tool):
+            return False
+        self._move(tool, self._tip(tool) + self.up * (self.cfg.safe_height - self.cfg.peg_height / 2))
+        if self._take_hold(tool):
+            return True
+        self.missed_at.append(ring.position.copy())
+        self._jaw(tool, self.cfg.jaw_open)
+        return False
 
     # ---------------------------------------------------------------------------- S6-S7
     def _approach_pole(self, s: m.Surgeme, started: float) -> Outcome:
@@ -815,16 +880,8 @@ class Executor:
             fallen = self._fallen_ring(pole_xy)
             if fallen is None:
                 break
-            self.plan[tool] = {"track": fallen.key, "where": fallen.position.copy(),
-                               "toward": self._tip(tool) - fallen.position, "pole": self.plan[tool]["pole"],
-                               "pole_xy": pole_xy}
-            if not self._grasp_once(tool):
-                break
-            lift = self.up * (self.cfg.safe_height - self.cfg.peg_height / 2)
-            self._move(tool, self._tip(tool) + lift)
-            if not self._take_hold(tool):
-                self.missed_at.append(fallen.position.copy())
-                self._jaw(tool, self.cfg.jaw_open)
+            if not self._pick_up(tool, fallen, toward=self._tip(tool) - fallen.position,
+                                 pole=self.plan[tool]["pole"], pole_xy=pole_xy):
                 break
         self.plan.pop(tool, None)
         return self._fail(s, started, "the ring is not on the pole", "misplaced", recoveries=attempt)
