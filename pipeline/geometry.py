@@ -18,6 +18,16 @@ import numpy as np
 RING_GEOMETRY = {"hex": (6, 0.011, 0.005), "tri": (3, 0.01375, 0.008)}
 PEG_HEIGHT = 0.012
 POLE_HEIGHT = 0.035
+POLE_RADIUS = 0.0025
+
+
+def nearest_off_pole(shape: str) -> float:
+    """The least distance (m) from a pole's axis of the centre of a ring lying flat on the board
+    *beside* the pole (not on it): its outer apothem, where the pole touches a side's middle,
+    plus the pole's radius: 9.4 mm for a triangle, 12.0 for a hexagon. A flat ring at rest whose
+    centre lies nearer can only be on the pole."""
+    sides, outer, _ = RING_GEOMETRY[shape]
+    return outer * math.cos(math.pi / sides) + POLE_RADIUS
 
 
 def shaft_direction(azimuth: float, elevation: float) -> np.ndarray:

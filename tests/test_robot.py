@@ -979,7 +979,7 @@ def test_a_tool_set_free_is_sent_on_to_its_next_start_without_waiting(monkeypatc
 
     # the drop: once the ring is seen seated, the free tool waits 4 cm short of the hand-over point
     commands.clear()
-    monkeypatch.setattr(ex, "_seated_seen", lambda pole_xy, views=5: True)
+    monkeypatch.setattr(ex, "_seated_seen", lambda pole_xy, views=5, shape="hex": True)
     monkeypatch.setattr(ex, "_settle", lambda seconds: None)
     ex.plan[1] = {"pole": 9, "pole_xy": np.array([0.25, 0.05])}
     ex.order.executed(m.SurgemeLabel.APPROACH_POLE)
@@ -1132,3 +1132,27 @@ def test_a_ring_dropped_at_the_hand_over_is_picked_up_by_the_partner_where_it_fe
     monkeypatch.setattr(ex, "_dropped_ring", lambda where, views=4: None)
     out = ex.execute(_s(m.SurgemeLabel.TRANSFER, arm=0))
     assert out.status is m.Outcome.FAILED and out.failure == "dropped" and out.recoveries == 0 and not ex.hold
+
+
+def test_a_ring_nearer_a_pole_than_a_ring_beside_it_can_lie_is_seated():
+    # world 39289: a hexagon released 1.3 mm off the axis, seated, seen under the blood 7.8 mm
+    # off; at a 6 mm tolerance it was "not seated", and the re-drop lifted it off its pole
+    from pipeline.geometry import nearest_off_pole
+
+    assert nearest_off_pole("tri") == pytest.approx(0.009375) and nearest_off_pole("hex") == pytest.approx(0.012026, abs=1e-6)
+    ex, vision = _executor(now=100.0)
+    pole = np.array([0.2, 0.0])
+
+    def ring_at(off: float) -> None:
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([0.2 + off, 0.0, 0.006]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=ex.rt.now, shape="hex",
+                                       track_id=1, height_source="depth"))
+
+    ring_at(0.0078)
+    assert ex._seated_seen(pole, views=1, shape="hex")          # under 12.0 - 2 mm
+    ring_at(0.0078)
+    assert not ex._seated_seen(pole, views=1, shape="tri")      # a triangle beside it can lie 9.4 mm off
+    ring_at(0.0050)
+    assert ex._seated_seen(pole, views=1, shape="tri")
+    ring_at(0.0105)
+    assert not ex._seated_seen(pole, views=1, shape="hex")      # within the margin of a ring beside it

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibration.transforms import rotation_about_z
-from pipeline.geometry import ring_grip, robust_grip_radius, shaft_direction
+from pipeline.geometry import nearest_off_pole, ring_grip, robust_grip_radius, shaft_direction
 from pipeline.link import messages as m
 from pipeline.link.messages import SURGEME_THRESHOLDS, SurgemeLabel
 from pipeline.robot.task_order import TaskOrder
@@ -88,9 +88,14 @@ class ExecutorConfig:
     # a box over the held ring's image whose pose puts its ring this far under it is another
     # ring (_could_be_held): the held ones read 2-16 mm over it, fallen ones 50 mm under
     held_below_m: float = 0.02
-    # ring centre to pole axis, seen. A flat ring at rest that near a pole can only be on it (off
-    # it, the pole would stand in its wall: 13.5 mm or more); the clearance is 2.5 mm, pose error ~2 mm
+    # ring centre to pole axis, seen, for the drop's check: a flat ring at rest nearer a pole than
+    # a ring beside it can be (geometry.nearest_off_pole: 9.4 mm for a triangle, 12.0 for a
+    # hexagon) can only be on it; less ``seated_margin_m`` for the pose's error, and never under
+    # ``seated_tolerance_m`` (the clearance is 2.5 mm). A seated hexagon under the blood was seen
+    # 7.8 mm off the axis (world 39289: released 1.3 mm off, called "not seated" at 6 mm, then
+    # lifted off its pole by the re-drop and released 7.7 mm off)
     seated_tolerance_m: float = 0.006
+    seated_margin_m: float = 0.002
     settle_s: float = 0.3               # after a release, before looking: a ring slides down a pole in ~0.1 s
     # an S2 with no S1 since the transfer began is a missed short approach (not a mislabel of
     # the reach) when the tool tip is already this near the ring it names, in x-y (task_order)
@@ -798,13 +803,16 @@ class Executor:
         above = self._base(np.array([*self.plan[tool]["pole_xy"], self.cfg.pole_height + self.cfg.peg_height / 2 + 0.015]))
         self._move(tool, above - self.hold[tool].offset)
 
-    def _seated_seen(self, pole_xy: np.ndarray, views: int = 5) -> bool:
-        """Is a ring seen at rest on the pole at ``pole_xy`` (board frame) in one of the next
-        ``views`` processed frames? (Under turbulent blood a seated ring misses some frames.)"""
+    def _seated_seen(self, pole_xy: np.ndarray, views: int = 5, shape: str = "hex") -> bool:
+        """Is a ring (a ``shape``) seen at rest on the pole at ``pole_xy`` (board frame) in one of
+        the next ``views`` processed frames? (Under turbulent blood a seated ring misses some
+        frames.) On it: its centre nearer the axis than a ring beside the pole can lie, less the
+        pose's margin (``seated_margin_m``)."""
+        within = max(self.cfg.seated_tolerance_m, nearest_off_pole(shape) - self.cfg.seated_margin_m)
         for _ in range(views):
             self._fresh_view()
             peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])), resting=True)
-            if peg is not None and np.linalg.norm(self._board(peg.position)[:2] - pole_xy) < self.cfg.seated_tolerance_m:
+            if peg is not None and np.linalg.norm(self._board(peg.position)[:2] - pole_xy) < within:
                 return True
         return False
 
@@ -863,13 +871,13 @@ class Executor:
             del self.hold[tool]
             # the rise and the back-off (~0.7 s) already gave the ring its settle time, mostly
             self._settle(released + self.cfg.settle_s - self.rt.now)
-            seated = self._seated_seen(pole_xy)
+            seated = self._seated_seen(pole_xy, shape=h.shape)
             if not seated:
                 # the jaws and shaft, a few cm from the ring, may hide it from the camera (seed
                 # 32022: seated, yet no box over it in 5 views), or the idle partner's shaft may
                 # (seed 38541): both clear the camera's sight of the seat, and look again
                 self._clear_sight(self._base(np.array([*pole_xy, self.cfg.peg_height / 2])))
-                seated = self._seated_seen(pole_xy, views=4)
+                seated = self._seated_seen(pole_xy, views=4, shape=h.shape)
             if seated:
                 self.plan.pop(tool, None)
                 self._park(tool, self._ready_for_handover(tool))
