@@ -24,8 +24,10 @@ Primitives (``tool`` is ``params.arm``; the other tool is the hand-over partner)
   then on deeper there (``deeper_after_miss_m``), and from the second re-grasp on with the
   ring's yaw turned ``regrasp_yaw`` one way, then the other.
 - S4 BRING_TOGETHER: the holding tool to the hand-over point; the partner beside it.
-- S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm;
-  the holder, free, heads back toward the seat it picked from while the partner works (``_park``).
+- S5 TRANSFER: the partner grasps the opposite vertex; the holder opens and backs off; confirm
+  (a ring seen in depth in the partner's jaws); a ring that fell is picked up off the board by
+  the partner (``_dropped_ring``, ``_pick_up``); the holder, free, heads back toward the seat it
+  picked from while the partner works (``_park``).
 - S6 APPROACH_POLE: the free pole nearest the target; the held ring above it.
 - (S7 first: if its target names another free pole than S6's, more than 15 mm apart, the ring
   goes above that one: S6 is named early, from where the carry was heading.)
@@ -519,7 +521,7 @@ class Executor:
         depth its height is the seated prior; with no pose since, nothing is known). The camera
         looks down on the hand-over point almost straight, and a ring fallen from the jaws lies
         under their image, its box over it: with a partner's grip pushed 6 mm off (worlds
-        39250-39257), 6 of 8 falls were called held, each such ring seen with no depth, 50 mm
+        39250, 39256, 39257; benchmarks/probe_handover_miss.py), 6 of 8 falls were called held, each such ring seen with no depth, 50 mm
         low, or with no pose in that view; every ring held there, 14 of 14, was seen in depth 2-12
         mm over its grip point. Where a lift rose, a held ring low over the blood may have no
         depth (seed 32021): those looks leave ``in_depth_only`` off."""
