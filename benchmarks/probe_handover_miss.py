@@ -69,9 +69,11 @@ def main(argv=None) -> int:
                                        transfers=args.transfers, latency_s=args.latency)
             finally:
                 world.close()
+            brought = 0         # the S4s so far: each plans one grip in the air, every odd one shifted
             for r in records:
                 s5 = [s for s in r.surgemes if s[0] == "S5"]
-                row = {"seed": seed, "transfer": r.index, "forced": r.index % 2 == 0, "success": r.success,
+                forced = any(s[0] == "S4" for s in r.surgemes) and (brought := brought + 1) % 2 == 1
+                row = {"seed": seed, "transfer": r.index, "forced": forced, "success": r.success,
                        "time_s": round(r.time_s, 2), "failure": r.failure,
                        "s5": s5[-1][1:] if s5 else None, "handover_held": [h["held"] for h in r.handovers]}
                 rows.append(row)

@@ -470,7 +470,7 @@ def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch)
     assert not ex._held_peg_seen(1, grip)
     vision.store.update(dataclasses.replace(fallen, position=grip.copy(), timestamp=50.4))
     assert ex._held_peg_seen(1, grip)
-    # worlds 39250-39257 (a partner's grip pushed 6 mm off): the fallen ring seen with no depth
+    # worlds 39250, 39256, 39257 (a partner's grip pushed 6 mm off): the fallen ring seen with no depth
     # (its height only the seated prior), or still falling, measured 50 mm under the grip point,
     # was called held. Over the hand-over point neither is; a ring held in the air reads 0-16 mm
     # over its grip point

@@ -729,6 +729,13 @@ class Executor:
             centre = centre + lift
             self._clear_sight(centre, tools=(tool,))
             seen = self._held_peg_seen(other, centre)
+        if h.seat is not None:
+            # back toward the side it picked from while the partner carries and drops (or picks a
+            # fallen ring up: out of its way and the camera's); not over the seat itself: a tool
+            # hovering over an empty pole was seen as a ring at rest on it (world 39175: a
+            # 0.13-confidence ghost 22 mm up the pole, nearest the next S1's target, grasped at;
+            # the real rings lie 30 mm on). The board's middle holds no pole
+            self._park(tool, self._ready_point(h.seat, self.cfg.safe_height))
         recoveries = 0
         if seen:
             self.hold[other] = _Hold(track=h.track, offset=centre - self._tip(other), shape=h.shape, R_peg=h.R_peg)
@@ -737,8 +744,6 @@ class Executor:
             # free, picks it up where it lies, from its own side, as if it had taken it in the air
             side = self._tip(other) - centre
             self.vision.disturb(centre, self.rt.now, radius_m=self.cfg.fall_radius_m)
-            if h.seat is not None:
-                self._park(tool, self._ready_point(h.seat, self.cfg.safe_height))   # out of the way first
             fallen = self._dropped_ring(centre)
             picked = fallen is not None and self._pick_up(other, fallen, toward=side)
             self.plan.pop(other, None)
@@ -746,27 +751,30 @@ class Executor:
                 return self._fail(s, started, "the peg is not in the partner's jaws after the hand-over", "dropped",
                                   recoveries=int(fallen is not None))
             recoveries = 1
-        if h.seat is not None:
-            # back toward the side it picked from while the partner carries and drops; not over
-            # the seat itself: a tool hovering over an empty pole was seen as a ring at rest on it
-            # (world 39175: a 0.13-confidence ghost 22 mm up the pole, nearest the next S1's
-            # target, grasped at; the real rings lie 30 mm on). The board's middle holds no pole
-            self._park(tool, self._ready_point(h.seat, self.cfg.safe_height))
         return self._ok(s, started, recoveries=recoveries)
 
     def _dropped_ring(self, where: np.ndarray, views: int = 4):
         """The ring that fell from ``where`` (base frame, over the board's middle), or None: the
-        ring at rest on no pole nearest it within ``fall_radius_m`` (x-y), looked for once it has
-        had ``settle_s`` to land, in up to ``views`` fresh views (the middle lies under the blood)."""
+        nearest ring lying loose (:meth:`_loose_ring_near`) under it, looked for once it has had
+        ``settle_s`` to land, in up to ``views`` fresh views (the middle lies under the blood)."""
         self._settle(self.cfg.settle_s)
+        xy = self._board(where)[:2]
         for _ in range(views):
             self._fresh_view()
-            loose = [r for r in map(self.vision.resting, self.vision.usable_poses("peg"))
-                     if r is not None and not self.vision.on_a_pole(r.position)
-                     and np.linalg.norm(r.position[:2] - where[:2]) <= self.cfg.fall_radius_m]
-            if loose:
-                return min(loose, key=lambda r: float(np.linalg.norm(r.position[:2] - where[:2])))
+            ring = self._loose_ring_near(xy)
+            if ring is not None:
+                return ring
         return None
+
+    def _loose_ring_near(self, xy_board: np.ndarray):
+        """The ring at rest on no pole nearest ``xy_board`` (board frame x-y) within
+        ``fall_radius_m`` of it, or None."""
+        def off(r) -> float:
+            return float(np.linalg.norm(self._board(r.position)[:2] - xy_board))
+
+        loose = [r for r in map(self.vision.resting, self.vision.usable_poses("peg"))
+                 if r is not None and not self.vision.on_a_pole(r.position) and off(r) <= self.cfg.fall_radius_m]
+        return min(loose, key=off, default=None)
 
     def _pick_up(self, tool: int, ring, *, toward: np.ndarray, **keep) -> bool:
         """Grasp ``ring`` (a stored pose of a ring lying loose on the board) with ``tool`` at the
@@ -830,9 +838,7 @@ class Executor:
         near = self.vision.nearest("peg", self._base(np.array([*pole_xy, 0.0])))
         if near is not None and off(near) <= 0.03:
             return near
-        loose = [r for r in map(self.vision.resting, self.vision.usable_poses("peg"))
-                 if r is not None and not self.vision.on_a_pole(r.position) and off(r) <= self.cfg.fall_radius_m]
-        return min(loose, key=off, default=None)
+        return self._loose_ring_near(pole_xy)
 
     def _drop(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
