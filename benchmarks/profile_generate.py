@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     renderer._draw = lambda segment, want_depth: timed(
         "GL pass: " + ("ID + depth" if want_depth else ("ID (amodal layer)" if segment else "lit RGB")), draw)(segment, want_depth)
     renderer._amodal_masks = timed("amodal layers (GL included)", renderer._amodal_masks)
-    renderer.upload_dynamic_assets = timed("height field + texture upload", renderer.upload_dynamic_assets)
+    renderer.upload_dynamic_assets = timed("mesh + texture upload", renderer.upload_dynamic_assets)
     imwrite = dataset._imwrite
     dataset._imwrite = lambda path, image: timed(f"PNG {path.parent.parent.name}", imwrite)(path, image)
     dataset.encode_rle = timed("RLE", dataset.encode_rle)

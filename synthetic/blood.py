@@ -111,6 +111,17 @@ def surface_grid(p: BloodParams, resolution: int) -> np.ndarray:
     return np.stack([gx, gy], axis=-1)
 
 
+def surface_normals(heights: np.ndarray, half_size: np.ndarray) -> np.ndarray:
+    """(R, R, 3) float64 unit normals of the surface ``heights`` (R, R) m, sampled on
+    :func:`surface_grid` over +-``half_size`` (m): central differences inside, one-sided at the
+    edges. These are the per-vertex normals the renderer shades with (smooth, not per facet)."""
+    r = heights.shape[0]
+    step = 2 * np.asarray(half_size, dtype=np.float64) / (r - 1)
+    dh_dy, dh_dx = np.gradient(heights, step[1], step[0])
+    n = np.stack([-dh_dx, -dh_dy, np.ones_like(heights)], axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
 def blood_at(p: BloodParams, t: float, resolution: int) -> BloodState:
     """The liquid at time ``t`` (s): surface heights, drifted texture, clot poses."""
     heights = wave_heights(p, surface_grid(p, resolution), t)

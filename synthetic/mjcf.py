@@ -43,6 +43,28 @@ def ring_mesh(sides: int, outer: float, inner: float, height: float) -> tuple[np
     return verts, faces
 
 
+def liquid_surface_mesh(half_x: float, half_y: float, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A flat R x R grid over [-half_x, half_x] x [-half_y, half_y] (m), R = ``resolution``.
+
+    Returns vertices (R*R, 3) float64 (vertex r*R + c at grid column c along +x and row r
+    along +y, as ``synthetic.blood.surface_grid`` and MuJoCo's height fields order them),
+    triangles (2(R-1)^2, 3) int, counter-clockwise seen from above, each cell split along its
+    (r, c)-(r+1, c+1) diagonal as MuJoCo triangulates a height field, and texture coordinates
+    (R*R, 2) in [0, 1] (u along +x, v along -y: the mapping MuJoCo gave the height field's
+    texture, so a calm surface renders as it did).
+    """
+    xs, ys = np.linspace(-half_x, half_x, resolution), np.linspace(-half_y, half_y, resolution)
+    gx, gy = np.meshgrid(xs, ys)
+    verts = np.stack([gx, gy, np.zeros_like(gx)], axis=-1).reshape(-1, 3)
+    idx = np.arange(resolution * resolution).reshape(resolution, resolution)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()          # (r, c), (r, c+1)
+    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()            # (r+1, c+1), (r+1, c)
+    faces = np.concatenate([np.stack([a, b, c], axis=1), np.stack([a, c, d], axis=1)])
+    t = np.linspace(0.0, 1.0, resolution)
+    tu, tv = np.meshgrid(t, t)
+    return verts, faces, np.stack([tu.ravel(), 1.0 - tv.ravel()], axis=1)
+
+
 def pole_positions(cfg: GeneratorConfig) -> np.ndarray:
     """(12, 2) pole centres (m) on the board: two groups of six, each 2 columns x 3 rows.
 
@@ -124,12 +146,16 @@ def build_mjcf(cfg: GeneratorConfig, width: int, height: int) -> str:
         inner = b.peg_inner_radius * (1.6 if sides == 3 else 1.0)
         v, f = ring_mesh(sides, b.peg_outer_radius * scale, inner, b.peg_height)
         assets.append(f'<mesh name="peg_{name}" vertex="{_fmt(v)}" face="{_fmt(f)}"/>')
-    res = bl.hfield_resolution
-    amp = bl.max_wave_amplitude
-    # The height field spans the tray; elevation covers +-amp around the mean level, and its
-    # base reaches the board so the liquid volume hides submerged parts in depth.
-    assets.append(f'<hfield name="blood_surface" nrow="{res}" ncol="{res}" '
-                  f'size="{bx:.6g} {by:.6g} {2 * amp:.6g} 0.001"/>')
+    # The liquid's surface: a mesh over the tray on the height field's grid, re-posed every frame
+    # (synthetic.peg_scene). A mesh rather than a MuJoCo height field because MuJoCo draws a
+    # height field with one normal per triangle, so its lighting and glints showed the grid as
+    # blocky facets; a mesh carries our per-vertex normals and shades smoothly. The triangles are
+    # the height field's (each grid cell split along the same diagonal), so depth sees the same
+    # surface. It collides with nothing, so its shell inertia only has to compile.
+    v, f, uv = liquid_surface_mesh(bx, by, bl.hfield_resolution)
+    n = np.tile((0.0, 0.0, 1.0), (len(v), 1))
+    assets.append(f'<mesh name="blood_surface" vertex="{_fmt(v)}" normal="{_fmt(n)}" texcoord="{_fmt(uv)}" '
+                  f'face="{_fmt(f)}" inertia="shell"/>')
 
     world = [f'<geom name="board" type="box" size="{bx + 0.01:.6g} {by + 0.01:.6g} {b.thickness / 2:.6g}" '
              f'pos="0 0 {-b.thickness / 2:.6g}" material="board_mat0" group="{GROUP_SCENE}"/>',
@@ -143,9 +169,11 @@ def build_mjcf(cfg: GeneratorConfig, width: int, height: int) -> str:
     for i, (px, py) in enumerate(pole_positions(cfg)):
         world.append(f'<geom name="pole{i}" type="cylinder" size="{b.pole_radius:.6g} {b.pole_height / 2:.6g}" '
                      f'pos="{px:.6g} {py:.6g} {b.pole_height / 2:.6g}" material="pole_mat" group="{GROUP_SCENE}"/>')
-    # a mocap body, because MuJoCo's kinematics leaves a static hfield geom where it was compiled
-    world.append(f'<body name="blood" mocap="true" pos="0 0 0"><geom name="blood" type="hfield" '
-                 f'hfield="blood_surface" material="blood_mat" group="{GROUP_BLOOD}"/></body>')
+    # a mocap body, so that the scene can move the liquid's level without recompiling; its
+    # inertial is given because a flat sheet's own is degenerate (and a mocap body's is unused)
+    world.append(f'<body name="blood" mocap="true" pos="0 0 0"><inertial pos="0 0 0" mass="0.001" '
+                 f'diaginertia="1e-6 1e-6 1e-6"/><geom name="blood" type="mesh" mesh="blood_surface" '
+                 f'material="blood_mat" group="{GROUP_BLOOD}"/></body>')
     for k in range(bl.max_clots):
         world.append(f'<geom name="clot{k}" type="ellipsoid" size="0.004 0.003 0.0015" pos="0 0 -1" '
                      f'material="clot_mat" group="{GROUP_BLOOD}"/>')

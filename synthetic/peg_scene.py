@@ -11,8 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.camera import PinholeCamera
-from calibration.transforms import make_transform, matrix_to_quat, opengl_to_opencv_camera
+from calibration.transforms import make_transform, matrix_to_quat, opengl_to_opencv_camera, quat_to_matrix
 from synthetic import mjcf
+from synthetic.blood import surface_normals
 from synthetic.config import CATEGORIES, GeneratorConfig
 from synthetic.gl import load_mujoco
 from synthetic.state import SceneState
@@ -122,7 +123,13 @@ class PegBoardScene:
         self.shaft_geoms = [gid(f"tool{t}_shaft") for t in range(mjcf.N_TOOLS)]
         self.geom_label[self.shaft_geoms] = SHAFT
         self.board_geom = gid("board")
-        self.blood_hfield = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_HFIELD, "blood_surface")
+        self.blood_mesh = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MESH, "blood_surface")
+        # MuJoCo stores a mesh in its inertial frame and poses the geom to match: the surface's
+        # vertices and normals, written in the blood body's frame, go through that pose
+        self._blood_mesh_pos = m.geom_pos[self.blood_geom].copy()
+        self._blood_mesh_R = quat_to_matrix(m.geom_quat[self.blood_geom])
+        self._blood_half = np.array(b.size, dtype=np.float64) / 2
+        self._blood_grid = mjcf.liquid_surface_mesh(*self._blood_half, config.blood.hfield_resolution)[0]
         self.blood_texture = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "blood_tex")
         self.blood_material = self._mat("blood_mat")
         self.pole_xy = mjcf.pole_positions(config)
@@ -133,8 +140,8 @@ class PegBoardScene:
         self.state: SceneState | None = None
 
     def dynamic_assets(self) -> tuple[list[int], list[int]]:
-        """(height field ids, texture ids) that change every frame and must be re-uploaded."""
-        return [self.blood_hfield], [self.blood_texture]
+        """(mesh ids, texture ids) that change every frame and must be re-uploaded."""
+        return [self.blood_mesh], [self.blood_texture]
 
     def _compile(self, xml: str):
         """The MjModel of the scene's MJCF (a physical world edits the spec first)."""
@@ -188,11 +195,15 @@ class PegBoardScene:
     def _apply_blood(self, s: SceneState) -> None:
         m, bl = self.model, s.blood
         amp = self.config.blood.max_wave_amplitude
-        # hfield data is elevation in [0, 1] of 2*amp, so the mean level sits at its middle
-        self.data.mocap_pos[self.blood_mocap] = (0.0, 0.0, bl.level - amp)
-        norm = np.clip((bl.heights + amp) / (2 * amp), 0.0, 1.0)
-        adr = m.hfield_adr[self.blood_hfield]
-        m.hfield_data[adr:adr + norm.size] = norm.ravel().astype(np.float32)
+        self.data.mocap_pos[self.blood_mocap] = (0.0, 0.0, bl.level)
+        heights = np.clip(bl.heights, -amp, amp)        # the waves' designed range (as the height field had)
+        verts = self._blood_grid.copy()
+        verts[:, 2] = heights.ravel()
+        normals = surface_normals(heights, self._blood_half).reshape(-1, 3)
+        R, adr, n = self._blood_mesh_R, m.mesh_vertadr[self.blood_mesh], len(verts)
+        m.mesh_vert[adr:adr + n] = (verts - self._blood_mesh_pos) @ R      # R^T (v - p), row vectors
+        nadr = m.mesh_normaladr[self.blood_mesh]
+        m.mesh_normal[nadr:nadr + n] = normals @ R
         m.mat_rgba[self.blood_material] = bl.rgba
         m.mat_specular[self.blood_material] = bl.specular
         tex_adr = m.tex_adr[self.blood_texture]

@@ -156,13 +156,13 @@ class SceneRenderer:
         return cv2.LUT(np.ascontiguousarray(rgb[..., 0]), ids)
 
     def upload_dynamic_assets(self) -> None:
-        """Send the height fields and textures that change every frame (the peg scene's liquid,
-        the skin scene's painted sheet) to the GPU."""
+        """Send the meshes and textures that change every frame (the peg scene's liquid, the skin
+        scene's painted sheet) to the GPU."""
         mj = self._mj
         self._gl.make_current()
-        hfields, textures = self.scene.dynamic_assets()
-        for h in hfields:
-            mj.mjr_uploadHField(self.scene.model, self._ctx, h)
+        meshes, textures = self.scene.dynamic_assets()
+        for k in meshes:
+            mj.mjr_uploadMesh(self.scene.model, self._ctx, k)
         for t in textures:
             mj.mjr_uploadTexture(self.scene.model, self._ctx, t)
 

@@ -89,7 +89,7 @@ class SkinScene:
         self.state: SkinState | None = None
 
     def dynamic_assets(self) -> tuple[list[int], list[int]]:
-        """(height field ids, texture ids) to re-upload before a frame is drawn."""
+        """(mesh ids, texture ids) to re-upload before a frame is drawn."""
         return [], [self.sheet_texture, self.bed_texture]
 
     def camera_model(self, fovy_deg: float) -> PinholeCamera:

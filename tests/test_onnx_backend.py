@@ -138,9 +138,20 @@ def test_tiny_detector_predicts_on_both_backends(tiny_detector, tiny_dataset, tm
     rgb = read_rgb(sorted((Path(tiny_dataset) / "images").rglob("*.png"))[0])
     a = Detector(weights, imgsz=96, conf=0.0, backend="torch").predict(rgb)
     b = Detector(weights, imgsz=96, conf=0.0, backend="onnxruntime").predict(rgb)
-    # a barely trained model scores everything near 0, where NMS ties make the tail differ: the top agrees
+    # a barely trained model scores everything near 0, where near-ties in NMS make the tail
+    # differ (a box kept by one backend, suppressed by the other at 1e-6 of overlap): the head
+    # agrees, box for box, both ways
     assert len(a) >= 10 and len(b) >= 10
-    np.testing.assert_allclose(b.scores[:10], a.scores[:10], atol=1e-4)
+    assert np.isclose(a.scores[0], b.scores[0], atol=1e-4)
+
+    def twins(x, y):
+        head = x.scores >= x.scores[0] / 2
+        assert head.sum() >= 1
+        for box, score, cls in zip(x.boxes[head], x.scores[head], x.classes[head]):
+            same = (y.classes == cls) & (np.abs(y.scores - score) <= 1e-4) & (np.abs(y.boxes - box).max(axis=1) <= 0.05)
+            assert same.any(), (box, score, cls)
+    twins(a, b)
+    twins(b, a)
     # a replaced weights file gets its own twin, never the stale one
     other = tmp_path / "other.pt"
     shutil.copyfile(weights, other)

@@ -133,3 +133,41 @@ def test_layered_amodal_masks_and_boxed_ground_truth_match_the_whole_image_compu
             else:
                 assert box is None
         assert np.array_equal(t.visible_mask, layers.labels == t.instance_id)
+
+
+def test_turbulent_liquid_shows_its_wave_heights_in_depth(world):
+    """The liquid's mesh is posed through MuJoCo's inertial frame: seen in depth, the turbulent
+    surface lies at the heights the blood model gives (``surface_height_at``), within 0.5 mm."""
+    from synthetic.blood import surface_height_at
+
+    cfg, scene, renderer = world
+    state = _frame(world, 6, turbulence=1.0)
+    layers = renderer.render(amodal=False, liquid=True)
+    cam = scene.camera_model(state.fovy_deg)
+    pts = transform_points(state.T_world_cam, cam.backproject_depth(layers.depth))[layers.labels == LIQUID]
+    assert len(pts) > 1000
+    expected = surface_height_at(state.blood, np.array(cfg.board.size) / 2, pts[:, :2])
+    assert np.ptp(expected) > 2e-3                          # waves of millimetres, not a plane
+    np.testing.assert_allclose(pts[:, 2], expected, atol=5e-4)
+
+
+def test_turbulent_liquid_is_shaded_smoothly_not_in_facets(world):
+    """Per-vertex normals: with the liquid's texture made uniform, the lit surface varies
+    smoothly (the height field drawn with one normal per triangle showed its grid as facets:
+    mean |Laplacian| 18 grey levels over these frames, 5.5 with the mesh)."""
+    import cv2
+
+    cfg, scene, renderer = world
+    m = scene.model
+    lap = []
+    for index in range(6):
+        state = _frame(world, index, turbulence=1.0)
+        t = scene.blood_texture
+        adr, n = m.tex_adr[t], m.tex_width[t] * m.tex_height[t] * m.tex_nchannel[t]
+        m.tex_data[adr:adr + n] = 200
+        layers = renderer.render(amodal=False, liquid=True)
+        grey = cv2.cvtColor(layers.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        liquid = cv2.erode((layers.labels == LIQUID).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        lap.append(np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=1))[liquid].mean())
+    assert state.blood.heights.std() > 5e-4
+    assert np.mean(lap) < 9.0, lap

@@ -447,14 +447,17 @@ def test_hand_eye_ignores_the_parked_tool_in_view():
         world.reset(31004, turbulence=1.0)
         report = calibrate_in_world(world, vision, attempts=1)
         # the true rings through the calibrated T_base_cam, against where commands put the tool
-        # (the frame the robot acts in): the grid 5 cm to each side put them up to 0.96 mm off here,
-        # 7 cm 0.60 mm (the lever arm to rings 12 cm away; bench_tool_pivot --spans)
+        # (the frame the robot acts in). One world's worst ring moves with the images: with the
+        # blood drawn as a height field the 7 cm grid put them up to 0.60 mm off here (5 cm: 0.96),
+        # with the smooth liquid mesh 0.94 mm (5 cm: 0.64), while over 16 fresh worlds the worst
+        # ring per world moved -0.15..+0.24 mm, mean +0.01 (bench_tool_pivot --seeds 9557-9572):
+        # the grid's span is judged there, over many worlds; here, that the fit is the tool's
         seen = rings_through_calibration(world, vision.T_base_cam)
         worst = float(np.linalg.norm(seen - rings_in_robot_frame(world), axis=1).max())
     finally:
         world.close()
     assert report.residual_rms_m < 0.0015 and report.used >= 9, report.to_dict()
-    assert worst < 0.0008, worst
+    assert worst < 0.0012, worst
 
 
 def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch):
