@@ -276,6 +276,35 @@ def test_a_ring_at_rest_whose_height_is_the_prior_is_not_kept_once_old():
     assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])).key == 5      # measured at rest: kept
 
 
+def test_a_poorly_supported_ring_is_no_ring_to_grasp_takes_no_pole_and_is_not_kept_once_old():
+    # world 39360: a pole's top fitted as a ring seated up it, confidence 0.00, kept as an
+    # undisturbed ring for 27 s, took the last free target pole ("lost_track" before any
+    # surgeme); world 39309: a 0.000-confidence "ring" 7 mm up the target pole, 4 s old: S6 refused
+    from pipeline.robot.vision_service import Observation
+
+    ex, vision = _executor(now=10.0)
+    at = np.array([0.2, 0.0, 0.006])
+    pole = ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]), rotation=np.eye(3),
+                      confidence=0.9, timestamp=9.0, track_id=40)
+    ghost = ObjectPose(category="peg", valid=True, position=at, rotation=np.eye(3), confidence=0.02,
+                       timestamp=9.0, shape="hex", track_id=5, height_source="depth")
+    vision.store.update(pole)
+    vision.commit(Observation(frame_time=9.0, poses=[ghost], compute_s=0.0, detections=1, tracks=np.zeros((0, 8))))
+    assert vision.nearest("peg", at).key == 5                      # fresh: a pose as any other
+    assert vision.nearest("peg", at, resting=True) is None         # but no ring at rest to grasp
+    assert [p.key for p in vision.free_poles()] == [40]            # nor one that takes the pole
+    ex.rt.now = 20.0                                               # 11 s on, nothing touched it
+    assert vision.nearest("peg", at) is None                       # and not kept as undisturbed
+    fair = dataclasses.replace(ghost, confidence=0.3)
+    vision.commit(Observation(frame_time=20.0, poses=[fair], compute_s=0.0, detections=1, tracks=np.zeros((0, 8))))
+    assert vision.nearest("peg", at, resting=True).key == 5
+    assert vision.free_poles() == []
+    vision.commit(Observation(frame_time=21.0, poses=[dataclasses.replace(ghost, timestamp=21.0)], compute_s=0.0,
+                              detections=1, tracks=np.zeros((0, 8))))
+    ex.rt.now = 40.0                        # a ring seen well, then poorly, then not for 19 s: still there
+    assert vision.nearest("peg", at, resting=True).key == 5 and vision.free_poles() == []
+
+
 def test_a_spoilt_later_pose_of_a_ring_at_rest_does_not_hide_it():
     from pipeline.robot.vision_service import Observation
 

@@ -56,6 +56,13 @@ class VisionConfig:
     # turbulent blood goes unseen for tens of seconds, but only a tool can move it, and the
     # robot knows where its tools went (``disturb``)
     undisturbed_max_age_s: float = 600.0
+    # ... if that last sighting was a fair one: a pose this poorly supported (mask pixels, fit
+    # residual, detector score) is no ring left where it was. World 39360 (fresh run, transfer
+    # 5): a pole's top fitted as a ring "seated" 17 mm up it, confidence 0.00, kept for 27 s,
+    # took the last free target pole. Over four probed worlds every pose kept this way was such
+    # a ghost (0.0004-0.03); the real rings at rest read 0.11-0.91 (1st percentile 0.6). The
+    # same floor rules poorer rings out of grasps, seated checks and pole occupancy (``fair``)
+    rest_min_confidence: float = 0.1
     rest_height_tolerance_m: float = 0.003   # ring centre this close to its resting height
     rest_tilt_deg: float = 10.0
     seated_axis_m: float = 0.006             # a flat ring centre this close to a pole's axis is on the pole
@@ -620,7 +627,7 @@ class VisionService:
         shape's symmetry (a median on the circle; ties: the newest). One outlier among five
         views moves none of it. Keeps the newest ``rest_fuse_views`` views, and fuses those
         with at least ``rest_fuse_min_share`` of the most depth points among them (the others
-        saw the ring half hidden); ``pose``'s timestamp and confidence stand."""
+        saw the ring half hidden); ``pose``'s timestamp stands, the confidence is the highest."""
         from vision.prism_fit import yaw_error
 
         track = int(pose.track_id)
@@ -645,8 +652,10 @@ class VisionService:
             cost = [sum(yaw_error(a.yaw, b.yaw, best.symmetry) for b in same) for a in same]
             best = same[int(np.argmin(cost))]                             # argmin: the first (newest) of ties
         position = np.median(np.array([p.position for p in views]), axis=0)
-        return dataclasses.replace(best, position=position, timestamp=pose.timestamp, confidence=pose.confidence,
-                                   track_id=pose.track_id)
+        # the confidence is the best fused view's: a ring seen well and poorly since is still a
+        # ring seen well (:meth:`fair`)
+        return dataclasses.replace(best, position=position, timestamp=pose.timestamp,
+                                   confidence=max(p.confidence for p in views + [pose]), track_id=pose.track_id)
 
     def board_ring_shape(self) -> str | None:
         """The board's ring shape ("tri"/"hex") by the vote of every resting view so far, or None
@@ -703,6 +712,13 @@ class VisionService:
         pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
         return dataclasses.replace(s, pose=pose)
 
+    def fair(self, s: StoredPose) -> bool:
+        """Is ``s`` a fair sighting of a ring, confidence at least ``rest_min_confidence``? Only a
+        fair one is a ring to grasp, a ring seated on a pole (:meth:`nearest` with ``resting``),
+        a ring that takes a pole (:meth:`free_poles`) or an old pose still standing
+        (:meth:`usable`); a poorer one is a pole's top or a glint fitted as a ring."""
+        return s.pose.confidence >= self.config.rest_min_confidence
+
     def on_a_pole(self, p_base: np.ndarray) -> bool:
         """Is ``p_base`` (a ring's centre, base frame) within ``seated_axis_m`` of a pole's axis
         (x-y)? A flat ring that near one is on it."""
@@ -712,8 +728,8 @@ class VisionService:
     def usable(self, s: StoredPose) -> bool:
         """May the robot act on ``s``? Poles: ``static_max_age_s``. Pegs: not taken before a tool
         acted near them, and either younger than ``max_pose_age_s`` or at rest on the board with
-        its height from depth (``undisturbed_max_age_s``): a ring nobody touched is where it was
-        last seen."""
+        its height from depth and at least ``rest_min_confidence`` (``undisturbed_max_age_s``): a
+        ring nobody touched is where it was last seen."""
         age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
         if s.pose.category == "pole":
             return age <= self.config.static_max_age_s
@@ -726,7 +742,7 @@ class VisionService:
         # seated height put in for depth that failed, which is also what a ring carried through
         # a spot leaves behind (seed 38556: a one-view ghost at rest, planned on 19 s later)
         return (s.pose.category == "peg" and age <= self.config.undisturbed_max_age_s
-                and s.pose.height_source != "prior" and self.resting(s) is not None)
+                and s.pose.height_source != "prior" and self.fair(s) and self.resting(s) is not None)
 
     def usable_poses(self, category: str) -> list[StoredPose]:
         """Poses of ``category`` the robot may act on (:meth:`usable`). Poles: the placed pole
@@ -759,7 +775,7 @@ class VisionService:
         ``resting``: only rings at rest, at their resting height (:meth:`resting`)."""
         cands = [s for s in self.usable_poses(category) if s.key not in exclude]
         if resting:
-            cands = [r for r in map(self.resting, cands) if r is not None]
+            cands = [r for r in map(self.resting, cands) if r is not None and self.fair(r)]
         if not cands:
             return None
         p = np.asarray(p_base, float)
@@ -769,8 +785,10 @@ class VisionService:
         """The usable poles with no usable peg within ``min_gap`` (x-y) of their axis and low
         enough to be on the pole (centre at most ``pole_top_m + peg_top_m`` above the board: a
         "peg" higher up is in the air, e.g. a false detection on a raised tool: seed 38617's
-        S6 found its target pole taken by a peg pose 140 mm above it and refused)."""
-        pegs = [s.position[:2] for s in self.usable_poses("peg") if not self.in_the_air(s)]
+        S6 found its target pole taken by a peg pose 140 mm above it and refused), counting
+        only fair sightings (:meth:`fair`; world 39309: a 0.000-confidence "ring" 7 mm up the
+        target pole, 4 s old, and S6 refused)."""
+        pegs = [s.position[:2] for s in self.usable_poses("peg") if not self.in_the_air(s) and self.fair(s)]
         return [s for s in self.usable_poses("pole") if all(np.linalg.norm(s.position[:2] - q) > min_gap for q in pegs)]
 
     def free_pole_nearest(self, p_base: np.ndarray, *, min_gap: float = 0.008) -> StoredPose | None:
