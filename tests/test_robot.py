@@ -1188,3 +1188,10 @@ def test_a_ring_nearer_a_pole_than_a_ring_beside_it_can_lie_is_seated():
     assert ex._seated_seen(pole, views=1, shape="tri")
     ring_at(0.0105)
     assert not ex._seated_seen(pole, views=1, shape="hex")      # within the margin of a ring beside it
+    # world 39379: a seated triangle seen only in poor views (0.02, no depth); no ring to grasp
+    # (VisionService.fair), but the ring the drop expects there
+    vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([0.2 + 0.005, 0.0, 0.006]),
+                                   rotation=np.eye(3), confidence=0.02, timestamp=ex.rt.now, shape="tri",
+                                   track_id=1, height_source="prior"))
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.006]), resting=True) is None
+    assert ex._seated_seen(pole, views=1, shape="tri")

@@ -61,7 +61,7 @@ class VisionConfig:
     # 5): a pole's top fitted as a ring "seated" 17 mm up it, confidence 0.00, kept for 27 s,
     # took the last free target pole. Over four probed worlds every pose kept this way was such
     # a ghost (0.0004-0.03); the real rings at rest read 0.11-0.91 (1st percentile 0.6). The
-    # same floor rules poorer rings out of grasps, seated checks and pole occupancy (``fair``)
+    # same floor rules poorer rings out of grasps and pole occupancy (``fair``)
     rest_min_confidence: float = 0.1
     rest_height_tolerance_m: float = 0.003   # ring centre this close to its resting height
     rest_tilt_deg: float = 10.0
@@ -714,9 +714,10 @@ class VisionService:
 
     def fair(self, s: StoredPose) -> bool:
         """Is ``s`` a fair sighting of a ring, confidence at least ``rest_min_confidence``? Only a
-        fair one is a ring to grasp, a ring seated on a pole (:meth:`nearest` with ``resting``),
-        a ring that takes a pole (:meth:`free_poles`) or an old pose still standing
-        (:meth:`usable`); a poorer one is a pole's top or a glint fitted as a ring."""
+        fair one is a ring to grasp (:meth:`nearest` with ``resting``), a ring that takes a pole
+        (:meth:`free_poles`) or an old pose still standing (:meth:`usable`); a poorer one may be
+        a pole's top or a glint fitted as a ring. (The drop's seated check still takes any: a
+        ring just released onto a pole is expected there, and a poor view of it is a view of it.)"""
         return s.pose.confidence >= self.config.rest_min_confidence
 
     def on_a_pole(self, p_base: np.ndarray) -> bool:
@@ -770,12 +771,13 @@ class VisionService:
         return sorted(kept, key=lambda s: s.key if s.key is not None else -1)
 
     def nearest(self, category: str, p_base: np.ndarray, *, exclude: set[int] = frozenset(),
-                resting: bool = False) -> StoredPose | None:
+                resting: bool = False, fair: bool = True) -> StoredPose | None:
         """The usable pose of ``category`` nearest (in x, y) to ``p_base``, or None. With
-        ``resting``: only rings at rest, at their resting height (:meth:`resting`)."""
+        ``resting``: only rings at rest, at their resting height (:meth:`resting`), and, unless
+        ``fair`` is False, fair sightings only (:meth:`fair`)."""
         cands = [s for s in self.usable_poses(category) if s.key not in exclude]
         if resting:
-            cands = [r for r in map(self.resting, cands) if r is not None and self.fair(r)]
+            cands = [r for r in map(self.resting, cands) if r is not None and (self.fair(r) or not fair)]
         if not cands:
             return None
         p = np.asarray(p_base, float)
