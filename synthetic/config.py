@@ -62,7 +62,7 @@ class ToolConfig:
 class BloodConfig:
     level: tuple[float, float] = (0.25, 0.75)      # surface height as a fraction of peg height
     opacity: tuple[float, float] = (0.72, 0.92)    # material alpha of the liquid
-    hfield_resolution: int = 84                   # surface grid samples per side
+    hfield_resolution: int = 84                    # liquid surface grid samples per side (a mesh)
     max_wave_amplitude: float = 0.0030             # crest height at turbulence 1 (m)
     wavelength: tuple[float, float] = (0.015, 0.06)
     wave_speed: tuple[float, float] = (0.02, 0.08) # phase speed at turbulence 1 (m/s)

@@ -40,7 +40,7 @@ tools:
 blood:
   level: [0.25, 0.75]               # (tuple[float, float]) surface height as a fraction of peg height
   opacity: [0.72, 0.92]             # (tuple[float, float]) material alpha of the liquid
-  hfield_resolution: 84             # (int) surface grid samples per side
+  hfield_resolution: 84             # (int) liquid surface grid samples per side (a mesh; the name is historical)
   max_wave_amplitude: 0.003         # (float) crest height at turbulence 1 (m)
   wavelength: [0.015, 0.06]         # (tuple[float, float])
   wave_speed: [0.02, 0.08]          # (tuple[float, float]) phase speed at turbulence 1 (m/s)
