@@ -375,6 +375,12 @@ def test_a_ring_that_bounced_off_the_pole_is_found_for_the_re_drop_not_its_seate
     vision.store.forget(3)
     ring(2, (0.14, -0.03))                                   # 66 mm off: past fall_radius_m
     assert ex._fallen_ring(np.array([0.2, 0.0])) is None
+    # world 39405, transfer 4: the ring flipped off the pole's top and lay 23 mm away; its own
+    # track, last seen in the jaws 60 mm over the pole, was nearer, and the re-drop gave up on it
+    ring(2, (0.19, -0.021))
+    vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([0.204, 0.004, 0.06]), rotation=np.eye(3),
+                                   confidence=0.77, timestamp=99.0, shape="hex", track_id=4, height_source="depth"))
+    assert ex._fallen_ring(np.array([0.2, 0.0])).key == 2
 
 
 def test_a_pole_is_taken_by_a_ring_on_it_not_by_one_in_the_air_above_it():

@@ -835,11 +835,15 @@ class Executor:
         the pole within 3 cm (leaning on it, or at its foot), else the nearest ring at rest on no
         pole within ``fall_radius_m`` (world 39020 at 0 s: released 2.8 mm off the axis, the ring
         bounced off the pole's top and lay flat 35 mm away; the ring seated on the next pole, 32
-        mm away, was the nearest, and the re-drop gave up)."""
+        mm away, was the nearest, and the re-drop gave up). Not a sighting in the air: the held
+        ring's own track, last seen in the jaws over the pole, is the nearest until a view
+        moves it (world 39405, transfer 4: the ring flipped off the pole's top and lay 23 mm
+        away, seen; the re-drop took its 60 mm high old pose, could not grasp it and gave up)."""
         def off(s) -> float:            # board-frame x-y distance from the pole's axis
             return float(np.linalg.norm(self._board(s.position)[:2] - pole_xy))
 
-        near = self.vision.nearest("peg", self._base(np.array([*pole_xy, 0.0])))
+        low = [s for s in self.vision.usable_poses("peg") if not self.vision.in_the_air(s)]
+        near = min(low, key=off, default=None)
         if near is not None and off(near) <= 0.03:
             return near
         return self._loose_ring_near(pole_xy)
