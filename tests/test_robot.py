@@ -465,6 +465,13 @@ def test_feedback_reports_a_ring_in_the_air_only_at_the_tip_of_a_tool_that_holds
     assert reported((0,)) == [1, 2]             # tool 0 holds the ring at its tip; track 3 is 50+ mm from it
     assert reported((1,)) == [1]
     assert ex.holding() == ()
+    # a poor sighting at rest (under rest_min_confidence: a pole's top or a glint fitted as a
+    # ring) is no ring the robot would grasp, and the operator is not shown it; one in the jaws is
+    vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([0.25, 0.0, 0.006]), rotation=np.eye(3),
+                                   yaw=0.3, confidence=0.05, timestamp=9.5, track_id=4))
+    vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.03, 0.07]), rotation=np.eye(3),
+                                   yaw=0.3, confidence=0.05, timestamp=9.6, track_id=2))
+    assert reported(()) == [1] and reported((0,)) == [1, 2]
 
 
 def test_hand_eye_ignores_the_parked_tool_in_view():

@@ -808,14 +808,19 @@ class VisionService:
 
     def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = (), holding: tuple[int, ...] = ()) -> dict:
         """``RobotSession.feedback_datagram`` fields of the current view (usable poses only; rings
-        at rest reported at their resting height; a ring in the air only near the tip of a tool
-        in ``holding``, indices into ``tools``: see :attr:`VisionConfig.held_ring_m`)."""
+        at rest reported at their resting height, fair sightings only (:meth:`fair`: what the
+        robot would not grasp, the operator is not shown); a ring in the air only near the tip
+        of a tool in ``holding``, indices into ``tools``: see :attr:`VisionConfig.held_ring_m`)."""
         held_tips = [np.asarray(tools[k].tip) for k in holding if k < len(tools)]
+
+        def reported(s: StoredPose) -> bool:
+            if self.in_the_air(s):
+                return any(np.linalg.norm(s.position - tip) <= self.config.held_ring_m for tip in held_tips)
+            return s.pose.category != "peg" or self.fair(s)
+
         objects = []
         for category in CATEGORIES:
-            poses = [s for s in self.usable_poses(category)
-                     if not self.in_the_air(s)
-                     or any(np.linalg.norm(s.position - tip) <= self.config.held_ring_m for tip in held_tips)]
+            poses = [s for s in self.usable_poses(category) if reported(s)]
             for s in poses[:m.MAX_OBJECTS - len(objects)]:
                 s = (self.resting(s) or s) if category == "peg" else s     # rings at rest at their height
                 yaw = float(s.pose.yaw) if math.isfinite(s.pose.yaw) else math.nan
