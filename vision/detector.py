@@ -122,20 +122,22 @@ class Detector:
         self._auto = backend == "auto"
         self._onnx = onnx_backend.OnnxRunner(self.weights) if self.backend == "onnxruntime" else None
 
-    def predict(self, image: np.ndarray) -> Detections:
+    def predict(self, image: np.ndarray, *, conf: float | None = None) -> Detections:
         """Detect objects in one RGB uint8 (H, W, 3) image (:class:`~vision.detections.Detections`,
-        no masks; global class ids: 0 peg, 1 pole, 2 tool, 3 skin, 4 burn)."""
-        return self.predict_batch([image])[0]
+        no masks; global class ids: 0 peg, 1 pole, 2 tool, 3 skin, 4 burn). ``conf``: this
+        call's score threshold instead of the detector's own."""
+        return self.predict_batch([image], conf=conf)[0]
 
-    def predict_with_features(self, image: np.ndarray):
+    def predict_with_features(self, image: np.ndarray, *, conf: float | None = None):
         """(:meth:`predict`'s detections, the detector's feature maps of the image as
         :class:`vision.onnx_backend.Features`, or None when the torch backend ran it)."""
         import torch
 
         check_rgb(image)
+        conf = self.conf if conf is None else conf
         if self._onnx is not None:
             try:
-                *dets, feats = self._onnx(image, self.imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+                *dets, feats = self._onnx(image, self.imgsz, conf=conf, iou=self.iou, max_det=self.max_det,
                                           threads=torch.get_num_threads(), features=True)
                 return Detections(*dets), feats
             except WeightsError as exc:
@@ -143,18 +145,19 @@ class Detector:
                     raise
                 warnings.warn(f"{exc}; the detector falls back to torch", RuntimeWarning, stacklevel=2)
                 self._onnx, self.backend = None, "torch"
-        return self.predict(image), None
+        return self.predict(image, conf=conf), None
 
-    def predict_batch(self, images: list[np.ndarray]) -> list[Detections]:
+    def predict_batch(self, images: list[np.ndarray], *, conf: float | None = None) -> list[Detections]:
         """:meth:`predict` over several images at once; one record each."""
         import torch
 
         for i, im in enumerate(images):
             check_rgb(im, f"image {i}")
+        conf = self.conf if conf is None else conf
         threads = torch.get_num_threads()
         if self._onnx is not None:
             try:
-                return [Detections(*self._onnx(im, self.imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+                return [Detections(*self._onnx(im, self.imgsz, conf=conf, iou=self.iou, max_det=self.max_det,
                                                threads=threads)) for im in images]
             except WeightsError as exc:
                 if not self._auto:
@@ -165,7 +168,7 @@ class Detector:
         bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
         try:
             with torch.inference_mode():
-                results = self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou,
+                results = self.model.predict(bgr, imgsz=self.imgsz, conf=conf, iou=self.iou,
                                              max_det=self.max_det, device="cpu", verbose=False)
         finally:
             # ultralytics' CPU device set-up leaves torch at cpu_count - 1 threads (one core spared

@@ -27,6 +27,17 @@ MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a us
 # 1.9 -> 1.5 mm, mean 0.87 -> 0.70; held out, fresh seeds 9541-9556: p95 1.62 -> 0.97 mm, mean
 # 0.71 -> 0.69 (`python benchmarks/bench_tool_pivot.py --seeds 9541-9556 --spans 0.05,0.07`).
 STATION_SPAN_M = 0.07
+# The tool over the blood can score under the detector's threshold at whole columns of the
+# grid (world 39413, fresh run: seen at 5 of 18 stations, all in one column; T_base_cam came
+# out 2.4 deg off, and the executor's model of a tool's shaft, near the camera, missed it by
+# 80 px). A sweep is therefore seen down to LOW_TOOL_CONF; the registration takes the
+# sightings at the detector's own threshold first, and the weaker ones too only when fewer
+# than MIN_STATIONS_USED stations agree (39413: 5 -> 11 stations, 2.4 -> 1.3 deg; on worlds
+# where the confident ones suffice they are left out: lower-scored sightings agree within the
+# 3 mm inlier bound but are noisier, and dev worlds 9573-9580 calibrated from all of them were
+# no better, rotation error mean 0.38 -> 0.41 deg at 0.1)
+LOW_TOOL_CONF = 0.05
+MIN_STATIONS_USED = 9
 
 
 class CalibrationError(RuntimeError):
@@ -106,21 +117,35 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
 def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float):
     """One sweep of ``stations``: the registration of the believed pivots to the seen ones
     (every tool sighting at each station that is not :func:`static_sightings`; the stations
-    and sightings that agree: ``register_candidates``)."""
+    and sightings that agree: ``register_candidates``), from the confident sightings, or from
+    every one down to ``LOW_TOOL_CONF`` when that makes more than the confident ones, which
+    are fewer than ``MIN_STATIONS_USED``."""
     believed, sightings = [], []
     for p in stations:
         world.command(tool, tip=p, jaw=np.radians(10))
         _wait(world, tool)
         world.step(settle_s)
         believed.append(world.tool_reading(tool)[0])
-        sightings.append(vision.tool_sightings(world.render()))
+        sightings.append(vision.tool_sightings(world.render(), conf=LOW_TOOL_CONF))
     static = static_sightings(believed, [[s.centre_px for s in seen] for seen in sightings])
-    candidates = [[s.pivot for s, st in zip(seen, still) if not st] for seen, still in zip(sightings, static)]
-    try:
-        reg, _ = register_candidates(np.array(believed), candidates)
-    except RegistrationError as exc:
-        raise CalibrationError(f"hand-eye: {exc} ({sum(map(bool, candidates))} of {len(stations)} stations saw "
-                               "the tool)") from exc
+    moving = [[s for s, st in zip(seen, still) if not st] for seen, still in zip(sightings, static)]
+    confident = min(float(getattr(vision.detector, "conf", LOW_TOOL_CONF)), 1.0)
+    tiers = [[[s.pivot for s in seen if s.score >= confident] for seen in moving],
+             [[s.pivot for s in seen] for seen in moving]]
+    reg, error = None, None
+    for candidates in tiers:
+        try:
+            fit, _ = register_candidates(np.array(believed), candidates)
+        except RegistrationError as exc:
+            error = error or CalibrationError(f"hand-eye: {exc} ({sum(map(bool, candidates))} of {len(stations)} "
+                                              "stations saw the tool)")
+            continue
+        if reg is None or fit.used.sum() > reg.used.sum():
+            reg = fit
+        if reg.used.sum() >= MIN_STATIONS_USED:
+            break
+    if reg is None:
+        raise error
     if reg.rms_m > MAX_RESIDUAL_M:
         raise CalibrationError(f"hand-eye residual {1000 * reg.rms_m:.1f} mm RMS over {int(reg.used.sum())} stations "
                                f"(bound {1000 * MAX_RESIDUAL_M:.0f} mm): the tool tip was mis-detected")

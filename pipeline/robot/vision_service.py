@@ -355,17 +355,19 @@ class VisionService:
         return self.T_cam_board
 
     # ---------------------------------------------------------------------------- per frame
-    def _detect(self, rgb: np.ndarray):
+    def _detect(self, rgb: np.ndarray, conf: float | None = None):
         """(the detector's detections of ``rgb``, its feature maps for the mask head or None:
-        ``config.mask_features``)."""
+        ``config.mask_features``). ``conf``: a score threshold for this frame instead of the
+        detector's own."""
+        kw = {} if conf is None else {"conf": conf}
         if self._features_shared is None:
             self._features_shared = bool(
                 self.config.masks == "boxes" and self.config.mask_features == "detector"
                 and hasattr(self.detector, "predict_with_features") and hasattr(self.segmenter, "shares_layers_with")
                 and self.segmenter.shares_layers_with(self.detector.weights))
         if self._features_shared:
-            return self.detector.predict_with_features(rgb)
-        return self.detector.predict(rgb), None
+            return self.detector.predict_with_features(rgb, **kw)
+        return self.detector.predict(rgb, **kw), None
 
     def _masks(self, rgb: np.ndarray, dets: Detections, features=None) -> list[np.ndarray | None]:
         """The segmenter's mask for each detection, or None (``config.masks``: the mask head on
@@ -436,16 +438,17 @@ class VisionService:
         seen = self.tool_sightings(frame)
         return seen[0].pivot if seen else None
 
-    def tool_sightings(self, frame: RGBDFrame) -> list["ToolSighting"]:
+    def tool_sightings(self, frame: RGBDFrame, *, conf: float | None = None) -> list["ToolSighting"]:
         """Every tool detection of ``frame`` with a valid pose inside the working volume, most
         confident first: camera-frame (3,) jaw pivot, image box centre (px), detector score.
+        ``conf``: the detections' score threshold (None: the detector's own).
 
         A tool whose pivot is more than ``tool_max_height_m`` above the board is the parked
         one: lifted out of the way, it can still be in view (seed 31004: the parked tool, 15 cm
         from the lens, was the more confident detection at half the stations: 119 mm RMS)."""
         if self.T_cam_board is None:
             raise VisionError("fit the board plane first")
-        dets, feats = self._detect(frame.rgb)
+        dets, feats = self._detect(frame.rgb, conf=conf)
         tools = dets.select(dets.classes == CLASS_TOOL)
         if self.config.masks == "boxes":
             masks = self._masks(frame.rgb, tools, feats)
