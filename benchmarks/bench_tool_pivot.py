@@ -51,9 +51,11 @@ def main(argv=None) -> int:
     stations: list[np.ndarray] = []
     sightings = vision.tool_sightings
 
-    def observed(frame):
-        seen = sightings(frame)
-        if seen:      # the true pivot of tool 0 (the calibrated one), camera frame and tool axes
+    def observed(frame, **kw):
+        seen = sightings(frame, **kw)
+        # the true pivot of tool 0 (the calibrated one), camera frame and tool axes; the sweep
+        # sees down to calibrate.LOW_TOOL_CONF, the pivot error is the confident sightings'
+        if seen and seen[0].score >= vision.detector.conf:
             pw, R = world._tool_pose_world(world._tools[0])
             T = np.linalg.inv(world._state.T_world_cam)
             stations.append((T[:3, :3] @ R).T @ (seen[0].pivot - (T[:3, :3] @ pw + T[:3, 3])) * 1000.0)

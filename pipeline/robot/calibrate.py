@@ -129,8 +129,7 @@ def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: fl
         sightings.append(vision.tool_sightings(world.render(), conf=LOW_TOOL_CONF))
     static = static_sightings(believed, [[s.centre_px for s in seen] for seen in sightings])
     moving = [[s for s, st in zip(seen, still) if not st] for seen, still in zip(sightings, static)]
-    confident = min(float(getattr(vision.detector, "conf", LOW_TOOL_CONF)), 1.0)
-    tiers = [[[s.pivot for s in seen if s.score >= confident] for seen in moving],
+    tiers = [[[s.pivot for s in seen if s.score >= vision.detector.conf] for seen in moving],
              [[s.pivot for s in seen] for seen in moving]]
     reg, error = None, None
     for candidates in tiers:
