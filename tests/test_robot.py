@@ -276,6 +276,28 @@ def test_a_ring_at_rest_whose_height_is_the_prior_is_not_kept_once_old():
     assert vision.nearest("peg", np.array([0.2, 0.0, 0.0])).key == 5      # measured at rest: kept
 
 
+def test_a_ring_at_rest_by_the_prior_height_alone_is_no_ring_to_grasp_or_show_but_still_takes_its_pole():
+    # world 39415, transfer 5: the ring held at the hand-over, seen with no depth under it, left a
+    # 0.22 "ring at rest" at the board's middle (the seated height put in for the depth), 62 mm
+    # from any ring; 3.8 s later the script took it for the last ring to move: a missed grasp
+    ex, vision = _executor(now=10.0)
+    pole = ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]), rotation=np.eye(3),
+                      confidence=0.9, timestamp=9.0, track_id=40)
+    ghost = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),
+                       yaw=0.3, confidence=0.22, timestamp=9.5, shape="tri", track_id=5, height_source="prior")
+    vision.store.update_many([pole, ghost])
+    stored = vision.store.get(5)
+    assert vision.fair(stored) and vision.resting(stored) is not None      # at rest and fair by its numbers
+    assert not vision.graspable(stored)
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.006]), resting=True) is None
+    assert [o.track_id for o in vision.feedback_fields(10.0)["objects"] if o.category == "peg"] == []
+    assert vision.free_poles() == []                                        # a pole under it is not offered
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.006]), resting=True, graspable=False).key == 5
+    vision.store.update(dataclasses.replace(ghost, timestamp=9.8, height_source="board"))   # measured in depth
+    assert vision.nearest("peg", np.array([0.2, 0.0, 0.006]), resting=True).key == 5
+    assert [o.track_id for o in vision.feedback_fields(10.0)["objects"] if o.category == "peg"] == [5]
+
+
 def test_a_poorly_supported_ring_is_no_ring_to_grasp_takes_no_pole_and_is_not_kept_once_old():
     # world 39360: a pole's top fitted as a ring seated up it, confidence 0.00, kept as an
     # undisturbed ring for 27 s, took the last free target pole ("lost_track" before any

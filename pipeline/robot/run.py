@@ -233,7 +233,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         for _ in range(4):              # a ring or pole under turbulent blood may miss a frame
             if sides is not None:
                 src_pegs = [s for s in vision.usable_poses("peg") if _on_side(s.position, sides, True)
-                            and vision.resting(s) is not None and vision.fair(s)]
+                            and vision.resting(s) is not None and vision.graspable(s)]
                 dst = [p for p in vision.free_poles() if _on_side(p.position, sides, False)
                        and all(np.linalg.norm(p.position[:2] - q[:2]) > 0.01 for q in used_targets)]
             if src_pegs and dst:

@@ -717,11 +717,22 @@ class VisionService:
 
     def fair(self, s: StoredPose) -> bool:
         """Is ``s`` a fair sighting of a ring, confidence at least ``rest_min_confidence``? Only a
-        fair one is a ring to grasp (:meth:`nearest` with ``resting``), a ring that takes a pole
+        fair one may be a ring to grasp (:meth:`graspable`), a ring that takes a pole
         (:meth:`free_poles`) or an old pose still standing (:meth:`usable`); a poorer one may be
         a pole's top or a glint fitted as a ring. (The drop's seated check still takes any: a
         ring just released onto a pole is expected there, and a poor view of it is a view of it.)"""
         return s.pose.confidence >= self.config.rest_min_confidence
+
+    def graspable(self, s: StoredPose) -> bool:
+        """Is ``s`` a ring to grasp: a fair sighting (:meth:`fair`) whose height was measured in
+        depth, not the seated prior put in where depth failed? A ring in a tool's jaws seen with
+        no depth under it gets that prior: "at rest" on the board by its numbers, where the jaws
+        were (world 39415, transfer 5: the ring held at the hand-over left such a pose at the
+        board's middle, 0.22, 62 mm from any ring; 3.8 s later the script took it for the last
+        ring to move, the grasp closed on nothing). Only the source, target and the operator's
+        view of rings are kept from it: a prior-height sighting still takes a pole
+        (:meth:`free_poles`) and still shows a seated ring to the drop's check."""
+        return self.fair(s) and s.pose.height_source != "prior"
 
     def on_a_pole(self, p_base: np.ndarray) -> bool:
         """Is ``p_base`` (a ring's centre, base frame) within ``seated_axis_m`` of a pole's axis
@@ -774,13 +785,13 @@ class VisionService:
         return sorted(kept, key=lambda s: s.key if s.key is not None else -1)
 
     def nearest(self, category: str, p_base: np.ndarray, *, exclude: set[int] = frozenset(),
-                resting: bool = False, fair: bool = True) -> StoredPose | None:
+                resting: bool = False, graspable: bool = True) -> StoredPose | None:
         """The usable pose of ``category`` nearest (in x, y) to ``p_base``, or None. With
         ``resting``: only rings at rest, at their resting height (:meth:`resting`), and, unless
-        ``fair`` is False, fair sightings only (:meth:`fair`)."""
+        ``graspable`` is False, rings to grasp only (:meth:`graspable`)."""
         cands = [s for s in self.usable_poses(category) if s.key not in exclude]
         if resting:
-            cands = [r for r in map(self.resting, cands) if r is not None and (self.fair(r) or not fair)]
+            cands = [r for r in map(self.resting, cands) if r is not None and (self.graspable(r) or not graspable)]
         if not cands:
             return None
         p = np.asarray(p_base, float)
@@ -811,15 +822,15 @@ class VisionService:
 
     def feedback_fields(self, now: float, *, tools: tuple[m.ToolState, ...] = (), holding: tuple[int, ...] = ()) -> dict:
         """``RobotSession.feedback_datagram`` fields of the current view (usable poses only; rings
-        at rest reported at their resting height, fair sightings only (:meth:`fair`: what the
-        robot would not grasp, the operator is not shown); a ring in the air only near the tip
+        at rest reported at their resting height, rings to grasp only (:meth:`graspable`: what
+        the robot would not grasp, the operator is not shown); a ring in the air only near the tip
         of a tool in ``holding``, indices into ``tools``: see :attr:`VisionConfig.held_ring_m`)."""
         held_tips = [np.asarray(tools[k].tip) for k in holding if k < len(tools)]
 
         def reported(s: StoredPose) -> bool:
             if self.in_the_air(s):
                 return any(np.linalg.norm(s.position - tip) <= self.config.held_ring_m for tip in held_tips)
-            return s.pose.category != "peg" or self.fair(s)
+            return s.pose.category != "peg" or self.graspable(s)
 
         objects = []
         for category in CATEGORIES:
