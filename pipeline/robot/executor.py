@@ -821,9 +821,10 @@ class Executor:
         within = max(self.cfg.seated_tolerance_m, nearest_off_pole(shape) - self.cfg.seated_margin_m)
         for _ in range(views):
             self._fresh_view()
-            # any sighting, fair or poor, with depth or not (VisionService.graspable): world 39379 (fresh run, transfer 5),
-            # a triangle seated 0.2 mm off its axis was seen only in 0.02-confidence views with
-            # no depth, 7.4 mm off; refused, the re-drop took it off the pole and lost it
+            # any sighting, fair or poor, with depth or not (VisionService.graspable): world 39379
+            # (fresh run, transfer 5), a triangle seated 0.2 mm off its axis was seen only in
+            # 0.02-confidence views with no depth, 7.4 mm off; refused, the re-drop took it off
+            # the pole and lost it
             peg = self.vision.nearest("peg", self._base(np.array([*pole_xy, self.cfg.peg_height / 2])),
                                       resting=True, graspable=False)
             if peg is not None and np.linalg.norm(self._board(peg.position)[:2] - pole_xy) < within:

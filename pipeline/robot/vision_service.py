@@ -729,9 +729,10 @@ class VisionService:
         no depth under it gets that prior: "at rest" on the board by its numbers, where the jaws
         were (world 39415, transfer 5: the ring held at the hand-over left such a pose at the
         board's middle, 0.22, 62 mm from any ring; 3.8 s later the script took it for the last
-        ring to move, the grasp closed on nothing). Only the source, target and the operator's
-        view of rings are kept from it: a prior-height sighting still takes a pole
-        (:meth:`free_poles`) and still shows a seated ring to the drop's check."""
+        ring to move, the grasp closed on nothing). Such a sighting is kept out of the grasps'
+        targets (:meth:`nearest` with ``resting``), the script's source rings and the operator's
+        view; it still takes a pole (:meth:`free_poles`) and still shows a seated ring to the
+        drop's check."""
         return self.fair(s) and s.pose.height_source != "prior"
 
     def on_a_pole(self, p_base: np.ndarray) -> bool:
