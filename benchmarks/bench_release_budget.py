@@ -15,9 +15,13 @@ of world time at a fixed latency), places the pole layout, and measures against 
 - every pole and ring fit at rest during the 3 s, in the camera's true frame (no calibration):
   its error along the camera's horizontal view direction (+ away from the camera) and across it.
 
+``--along-shaft-weight A,B``: each seed's hand-eye calibrated with each
+``calibrate_in_world(..., along_shaft_weight=)`` in turn (how much a sighting's error up the
+tool's shaft counts in the registration; 1: a plain rigid fit), its rotation error and release
+share reported per value in one process; the rest of the budget is measured after the last.
 The truth is read for scoring only. Writes JSON (default bench/release_budget.json).
 
-    python benchmarks/bench_release_budget.py [--seeds 9581-9588] [--turbulence 1.0]
+    python benchmarks/bench_release_budget.py [--seeds 9581-9588] [--turbulence 1.0] [--along-shaft-weight 1,0.1]
 """
 
 from __future__ import annotations
@@ -41,8 +45,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="9581-9588", help="world seeds, A-B (inclusive) or one")
     ap.add_argument("--turbulence", type=float, default=1.0)
+    ap.add_argument("--along-shaft-weight", default=None, help="hand-eye weights of the error up the shaft to "
+                    "compare, comma-separated (default: the calibration's own)")
     ap.add_argument("--json", type=Path, default=Path("bench/release_budget.json"))
     args = ap.parse_args(argv)
+    from pipeline.robot.calibrate import ALONG_SHAFT_WEIGHT
+
+    weights = [float(x) for x in args.along_shaft_weight.split(",")] if args.along_shaft_weight else [ALONG_SHAFT_WEIGHT]
     from vision.torch_env import import_torch
 
     import_torch()
@@ -69,7 +78,14 @@ def main(argv=None) -> int:
     try:
         for seed in _seeds(args.seeds):
             first = {k: len(v) for k, v in fits.items()}
-            trial = _trial(world, vision, seed, args.turbulence)
+            variants = []
+            for weight in weights:
+                trial = _trial(world, vision, seed, args.turbulence, weight)
+                trial.update(_layout_errors(world, vision))
+                variants.append({k: trial[k] for k in ("along_shaft_weight", "used", "hand_eye_rotation_error_deg",
+                                                       "calibration_differential_mm")})
+                print(f"seed {seed}, weight {weight}: {variants[-1]}", flush=True)
+            trial["variants"] = variants
             recording = True
             _settle(world, vision)
             recording = False
@@ -95,18 +111,19 @@ def main(argv=None) -> int:
     return 0
 
 
-def _trial(world, vision, seed: int, turbulence: float) -> dict:
+def _trial(world, vision, seed: int, turbulence: float, along_shaft_weight: float) -> dict:
     import cv2
 
     from calibration.transforms import invert
-    from pipeline.robot.run import calibrate_for_trial
+    from pipeline.robot.calibrate import calibrate_in_world
 
     world.reset(seed, turbulence=turbulence)
     vision.reset()
-    calib = calibrate_for_trial(world, vision)
+    calib = calibrate_in_world(world, vision, along_shaft_weight=along_shaft_weight).to_dict()
     T_true = invert(world.T_world_base) @ world._state.T_world_cam
     dR = vision.T_base_cam[:3, :3] @ T_true[:3, :3].T
-    return {"seed": seed, "calibration_rms_mm": round(calib["residual_rms_mm"], 3),
+    return {"seed": seed, "along_shaft_weight": along_shaft_weight, "used": calib["used"],
+            "calibration_rms_mm": round(calib["residual_rms_mm"], 3),
             "hand_eye_rotation_error_deg": round(math.degrees(float(np.linalg.norm(cv2.Rodrigues(dR)[0]))), 3)}
 
 
@@ -205,6 +222,17 @@ def _summary(trials: list[dict]) -> dict:
                                                                if t["pole_fits"]["views"]], axis=0), 3).tolist(),
            "ring_fits_along_across_mm_mean": np.round(np.mean([t["ring_fits"]["along_across_mean_mm"] for t in trials
                                                                if t["ring_fits"]["views"]], axis=0), 3).tolist()}
+    by_weight: dict[float, list[dict]] = {}
+    for t in trials:
+        for v in t["variants"]:
+            by_weight.setdefault(v["along_shaft_weight"], []).append(v)
+    out["along_shaft_weight_variants"] = [
+        {"along_shaft_weight": w, "used_mean": round(float(np.mean([v["used"] for v in vs])), 2),
+         "hand_eye_rotation_error_deg_mean": round(float(np.mean([v["hand_eye_rotation_error_deg"] for v in vs])), 3),
+         "hand_eye_rotation_error_deg_max": round(float(np.max([v["hand_eye_rotation_error_deg"] for v in vs])), 3),
+         "calibration_differential_mm_mean": round(float(np.mean([v["calibration_differential_mm"] for v in vs])), 3),
+         "calibration_differential_mm_max": round(float(np.max([v["calibration_differential_mm"] for v in vs])), 3)}
+        for w, vs in by_weight.items()]
     print("over the seeds: " + ", ".join(f"{k} {v}" for k, v in out.items()))
     return out
 

@@ -73,6 +73,37 @@ def register_points(points_a: np.ndarray, points_b: np.ndarray, *, trim_sigma: f
     return Registration(T=T, rms_m=float(np.sqrt(np.mean(res[used] ** 2))), max_m=float(res[used].max()), used=used)
 
 
+def refine_anisotropic(points_a: np.ndarray, points_b: np.ndarray, directions_a: np.ndarray, *, along_weight: float,
+                       T0: np.ndarray) -> np.ndarray:
+    """T (4, 4) minimising sum_i |W_i (a_i - T b_i)|^2, where W_i = I - (1 - sqrt(w)) d_i d_i^T:
+    each pair's residual along its direction ``d_i`` counts ``along_weight`` (w, 0-1) as much as
+    across it. For pairs measured less well along a known axis (a tool's jaw pivot, read from
+    depth, errs most up the shaft). ``points_a``, ``points_b`` (N, 3) m, ``directions_a`` (N, 3)
+    unit vectors in a's frame; ``T0`` the start (the isotropic fit). scipy's least squares over
+    a rotation vector and a translation, from ``T0``."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    a, b = np.asarray(points_a, float), np.asarray(points_b, float)
+    d = np.asarray(directions_a, float)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    shrink = 1.0 - np.sqrt(float(along_weight))
+    R0, t0 = np.asarray(T0, float)[:3, :3], np.asarray(T0, float)[:3, 3]
+
+    def transform(x):
+        return cv2.Rodrigues(x[:3])[0] @ R0, t0 + x[3:]
+
+    def residuals(x):
+        R, t = transform(x)
+        r = a - (b @ R.T + t)
+        return (r - shrink * np.sum(r * d, axis=1, keepdims=True) * d).ravel()
+
+    R, t = transform(least_squares(residuals, np.zeros(6), x_scale=np.array([1e-2] * 3 + [1e-3] * 3)).x)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
 def register_candidates(points_a: np.ndarray, candidates_b: list[list[np.ndarray]], *, inlier_m: float = 0.003,
                         min_points: int = 4, seed: int = 0) -> tuple[Registration, list[int]]:
     """:func:`register_points` when station ``i`` (``points_a[i]``, (3,), m) has several

@@ -101,6 +101,29 @@ def test_registration_finds_the_candidates_that_agree_when_most_are_wrong():
         register_candidates(base[:3], [[c] for c in cam[:3]])
 
 
+def test_anisotropic_refinement_discounts_the_error_along_each_pairs_own_axis():
+    # the tool's pivot errs most up its shaft; a fit that weighs that part less recovers the
+    # transform the plain rigid fit gets wrong, and at weight 1 it is the plain fit
+    from calibration.registration import refine_anisotropic
+
+    rng = np.random.default_rng(5)
+    T = make_transform(rotation_about_z(0.4) @ _tilt_about_x(0.3), np.array([0.05, -0.1, 0.3]))
+    cam = rng.uniform(-0.07, 0.07, (18, 3)) + [0.0, 0.0, 0.4]
+    base = cam @ T[:3, :3].T + T[:3, 3]
+    axes = rng.standard_normal((18, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    seen = base + axes * rng.normal(0.0, 0.002, (18, 1))            # 2 mm up each pair's axis, nothing across
+    plain = register_points(seen, cam, trim_sigma=1e9)
+    weighted = refine_anisotropic(seen, cam, axes, along_weight=1e-4, T0=plain.T)
+    again = refine_anisotropic(seen, cam, axes, along_weight=1.0, T0=plain.T)
+
+    def worst_mm(Tx):
+        return 1000 * np.linalg.norm(cam @ Tx[:3, :3].T + Tx[:3, 3] - base, axis=1).max()
+
+    assert worst_mm(plain.T) > 0.5 and worst_mm(weighted) < 0.05
+    assert np.abs(again - plain.T).max() < 1e-6
+
+
 def _tilt_about_x(angle: float) -> np.ndarray:
     c, s_ = math.cos(angle), math.sin(angle)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])

@@ -13,11 +13,12 @@ millimetres of error to sub-millimetre (LOOP-ANCHORS: 2.96 -> 0.65 mm).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calibration.registration import RegistrationError, register_candidates
+from calibration.registration import RegistrationError, refine_anisotropic, register_candidates
+from pipeline.geometry import shaft_direction
 
 MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a usable calibration
 # The hand-eye grid's half-width is the calibration's lever arm: the rings lie up to ~12 cm
@@ -38,6 +39,16 @@ STATION_SPAN_M = 0.07
 # no better, rotation error mean 0.38 -> 0.41 deg at 0.1)
 LOW_TOOL_CONF = 0.05
 MIN_STATIONS_USED = 9
+# How much a sighting's error up the tool's shaft counts in the registration, against across it
+# (1: a plain rigid fit). The pivot is read from depth, and its error up the shaft is the
+# largest (sd 0.62 mm against 0.18-0.26 across it on dev worlds 9581-9586) and changes across the
+# grid (+0.41 mm on the row at -7 cm, -0.37 at +7 cm): the rigid fit reads that as a rotation.
+# 0.1 chosen on dev worlds 9581-9588 (rotation error mean 0.43 -> 0.39 at 0.3 -> 0.35 deg);
+# held out, fresh worlds 9589-9604: 0.66 -> 0.43 deg (paired -0.23, 95 % -0.40 to -0.09; 12 of
+# 16 better), its share of a release 0.55 -> 0.43 mm, worst 1.42 -> 0.85 mm
+# (`python benchmarks/bench_release_budget.py --seeds 9589-9604 --along-shaft-weight 1,0.1`).
+ALONG_SHAFT_WEIGHT = 0.1
+SHAFT_ELEVATION = np.radians(60.0)     # the tool's shaft over the board plane (the arm's, as the executor's)
 
 
 class CalibrationError(RuntimeError):
@@ -69,13 +80,15 @@ def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float 
 
 
 def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarray] | None = None,
-                       span: float = STATION_SPAN_M, settle_s: float = 0.3, attempts: int = 3) -> CalibrationReport:
+                       span: float = STATION_SPAN_M, settle_s: float = 0.3, attempts: int = 3,
+                       along_shaft_weight: float = ALONG_SHAFT_WEIGHT) -> CalibrationReport:
     """Fit the board plane, then T_base_cam; sets both on ``vision``.
 
     ``world`` is used as the robot sees it: ``command``/``tool_reading`` (its arm) and
     ``render`` (its camera). Each step is tried up to ``attempts`` times (the blood moves: a
     frame with too few dry ring tops, or a sweep with mis-detected tips, is followed by another
-    a second later); the last failure is raised.
+    a second later); the last failure is raised. ``along_shaft_weight``: the registration's
+    weight of a sighting's error up the shaft (``ALONG_SHAFT_WEIGHT``).
 
     Raises:
         CalibrationError: the hand-eye sweep failed ``attempts`` times.
@@ -100,7 +113,7 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
     stations = stations or station_grid(home, span=span)
     for attempt in range(attempts):
         try:
-            reg = _hand_eye(world, vision, tool, stations, settle_s)
+            reg = _hand_eye(world, vision, tool, stations, settle_s, along_shaft_weight)
             break
         except CalibrationError:
             if attempt == attempts - 1:
@@ -114,18 +127,21 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
                              residual_rms_m=reg.rms_m, residual_max_m=reg.max_m)
 
 
-def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float):
+def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float, along_shaft_weight: float):
     """One sweep of ``stations``: the registration of the believed pivots to the seen ones
     (every tool sighting at each station that is not :func:`static_sightings`; the stations
     and sightings that agree: ``register_candidates``), from the confident sightings, or from
     every one down to ``LOW_TOOL_CONF`` when that makes more than the confident ones, which
-    are fewer than ``MIN_STATIONS_USED``."""
-    believed, sightings = [], []
+    are fewer than ``MIN_STATIONS_USED``; below weight 1, refined with each sighting's error up
+    the shaft (the arm's own azimuth, ``SHAFT_ELEVATION``) weighted ``along_shaft_weight``."""
+    believed, shafts, sightings = [], [], []
     for p in stations:
         world.command(tool, tip=p, jaw=np.radians(10))
         _wait(world, tool)
         world.step(settle_s)
-        believed.append(world.tool_reading(tool)[0])
+        tip, azimuth, _, _ = world.tool_reading(tool)
+        believed.append(tip)
+        shafts.append(shaft_direction(azimuth, SHAFT_ELEVATION))
         sightings.append(vision.tool_sightings(world.render(), conf=LOW_TOOL_CONF))
     static = static_sightings(believed, [[s.centre_px for s in seen] for seen in sightings])
     moving = [[s for s, st in zip(seen, still) if not st] for seen, still in zip(sightings, static)]
@@ -134,17 +150,23 @@ def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: fl
     reg, error = None, None
     for candidates in tiers:
         try:
-            fit, _ = register_candidates(np.array(believed), candidates)
+            fit, choice = register_candidates(np.array(believed), candidates)
         except RegistrationError as exc:
             error = error or CalibrationError(f"hand-eye: {exc} ({sum(map(bool, candidates))} of {len(stations)} "
                                               "stations saw the tool)")
             continue
         if reg is None or fit.used.sum() > reg.used.sum():
-            reg = fit
+            reg, pairs = fit, [(i, candidates[i][j]) for i, j in enumerate(choice) if j >= 0]
         if reg.used.sum() >= MIN_STATIONS_USED:
             break
     if reg is None:
         raise error
+    if along_shaft_weight < 1.0:
+        a = np.array([believed[i] for i, _ in pairs])
+        b = np.array([seen for _, seen in pairs])
+        T = refine_anisotropic(a, b, np.array([shafts[i] for i, _ in pairs]), along_weight=along_shaft_weight, T0=reg.T)
+        res = np.linalg.norm(a - (b @ T[:3, :3].T + T[:3, 3]), axis=1)
+        reg = replace(reg, T=T, rms_m=float(np.sqrt(np.mean(res ** 2))), max_m=float(res.max()))
     if reg.rms_m > MAX_RESIDUAL_M:
         raise CalibrationError(f"hand-eye residual {1000 * reg.rms_m:.1f} mm RMS over {int(reg.used.sum())} stations "
                                f"(bound {1000 * MAX_RESIDUAL_M:.0f} mm): the tool tip was mis-detected")

@@ -1,0 +1,128 @@
+"""Which tool tips the shipped detector misses, and how it boxes the ones it half finds.
+
+Runs the detector (score >= 0.01) on every frame of a dataset split and matches each
+ground-truth tool (COCO box; pose from ``poses/``) to the best-scored tool detection at IoU >=
+0.5, 0.3 and 0.1. Reports recall at the detector's threshold per group: visible fraction, box
+area, the tip's height over the board, and whether the image behind the tip is the board or
+what lies beyond it (the camera ray through the tip meets the board plane outside the board).
+For the detections that overlap a tool only at IoU 0.1-0.5, and for those at 0.5 or more:
+their score, box area against the truth's, and centre shift up the shaft's image (px; the
+shaft's direction from the tool's pose) and across it.
+
+    python benchmarks/probe_tool_misses.py --data DIR [--split test] [--json bench/tool_misses.json]
+
+A dataset of fresh frames: ``asap generate peg --frames 300 --seed 9740 --turbulence 1 --split
+test --out DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+TOOL_CATEGORY_ID = 3            # COCO id of the tool class (class 2 + 1)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    x1, y1 = max(a[0], b[0]), max(a[1], b[1])
+    x2, y2 = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter + 1e-9)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="a dataset written by `asap generate peg`")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--json", type=Path, default=Path("bench/tool_misses.json"))
+    args = ap.parse_args(argv)
+    ann_file = args.data / "annotations" / f"{args.split}.json"
+    if not ann_file.is_file():
+        raise SystemExit(f"error: {ann_file} not found: --data must be a dataset with a {args.split!r} split")
+    import cv2
+
+    from vision.torch_env import import_torch
+
+    import_torch()
+    from vision.detector import Detector
+
+    detector = Detector()
+    coco = json.loads(ann_file.read_text())
+    board = None
+    tools: dict[int, list[dict]] = {}
+    for a in coco["annotations"]:
+        if a["category_id"] == TOOL_CATEGORY_ID:
+            tools.setdefault(a["image_id"], []).append(a)
+    meta = json.loads((args.data / "meta.json").read_text())
+    board = np.array(meta["config"]["board"]["size"]) / 2
+    rows, boxes = [], []
+    for im in coco["images"]:
+        if im["id"] not in tools:
+            continue
+        rgb = cv2.imread(str(args.data / im["file_name"]))[..., ::-1]
+        pose = json.loads((args.data / "poses" / args.split / f"{Path(im['file_name']).stem}.json").read_text())
+        K, T_world_cam = np.array(pose["camera"]["K"]), np.array(pose["T_world_cam"])
+        objects = {o["instance_id"]: o for o in pose["objects"]}
+        dets = detector.predict(rgb, conf=0.01)
+        keep = dets.classes == 2
+        det_boxes, scores = dets.boxes[keep], dets.scores[keep]
+        for a in tools[im["id"]]:
+            x, y, w, h = a["bbox"]
+            gt = np.array([x, y, x + w, y + h])
+            ious = np.array([_iou(gt, b) for b in det_boxes])
+            best = {t: float(max(scores[ious >= t], default=0.0)) for t in (0.5, 0.3, 0.1)}
+            obj = objects[a["instance_id"]]
+            T_cam_obj, tip = np.array(obj["T_cam_obj"]), np.array(obj["T_world_obj"])[:3, 3]
+            ray = tip - T_world_cam[:3, 3]
+            hit = T_world_cam[:3, 3] - ray * T_world_cam[2, 3] / ray[2] if ray[2] < 0 else np.full(3, np.inf)
+            rows.append({"score_iou50": best[0.5], "score_iou30": best[0.3], "score_iou10": best[0.1],
+                         "visible_fraction": a["visible_fraction"], "area_px": a["area"], "tip_height_m": float(tip[2]),
+                         "behind_is_board": bool(np.all(np.abs(hit[:2]) < board))})
+            if len(ious) and ious.max() >= 0.1:
+                k = int(np.argmax(np.where(ious >= 0.1, scores + 1e-3, 0.0)))
+                p0 = K @ T_cam_obj[:3, 3]
+                p1 = K @ (T_cam_obj[:3, 3] + 0.02 * T_cam_obj[:3, 2])
+                up = p1[:2] / p1[2] - p0[:2] / p0[2]
+                up /= max(float(np.linalg.norm(up)), 1e-9)
+                b = det_boxes[k]
+                shift = (b[:2] + b[2:]) / 2 - (gt[:2] + gt[2:]) / 2
+                boxes.append({"iou": float(ious[k]), "score": float(scores[k]),
+                              "area_ratio": float(np.prod(b[2:] - b[:2]) / max(w * h, 1e-9)),
+                              "shift_up_shaft_px": float(shift @ up), "shift_across_px": float(shift @ [-up[1], up[0]])})
+    conf = detector.conf
+
+    def recall(group):
+        return {f"iou{t}": f"{sum(r[f'score_iou{t}'] >= conf for r in group)}/{len(group)}" for t in (50, 30, 10)}
+
+    groups = {"all": lambda r: True, "visible < 0.5": lambda r: r["visible_fraction"] < 0.5,
+              "visible >= 0.5": lambda r: r["visible_fraction"] >= 0.5, "area < 200 px": lambda r: r["area_px"] < 200,
+              "area 200-600 px": lambda r: 200 <= r["area_px"] < 600, "area >= 600 px": lambda r: r["area_px"] >= 600,
+              "tip < 3 cm over the board": lambda r: r["tip_height_m"] < 0.03,
+              "tip >= 3 cm": lambda r: r["tip_height_m"] >= 0.03,
+              "board behind the tip": lambda r: r["behind_is_board"], "beyond the board behind it": lambda r: not r["behind_is_board"]}
+    out = {"benchmark": "tool_misses", "data": str(args.data), "split": args.split, "detector_conf": conf,
+           "tools": len(rows), "recall_at_conf": {name: recall([r for r in rows if f(r)]) for name, f in groups.items()},
+           "score_histogram_iou50": np.histogram([r["score_iou50"] for r in rows],
+                                                 [0, 0.01, 0.05, 0.1, 0.15, 0.25, 0.4, 0.6, 0.8, 1])[0].tolist(),
+           "boxes": {}}
+    for name, lo, hi in (("iou 0.1-0.5", 0.1, 0.5), ("iou >= 0.5", 0.5, 1.01)):
+        sel = [b for b in boxes if lo <= b["iou"] < hi]
+        out["boxes"][name] = {"n": len(sel), **{k: np.round(np.percentile([b[k] for b in sel], [10, 50, 90]), 2).tolist()
+                                                for k in ("score", "area_ratio", "shift_up_shaft_px", "shift_across_px")}
+                              } if sel else {"n": 0}
+    for name, r in out["recall_at_conf"].items():
+        print(f"{name:28s} recall at {conf}: IoU 0.5 {r['iou50']}, 0.3 {r['iou30']}, 0.1 {r['iou10']}")
+    for name, b in out["boxes"].items():
+        print(f"detections at {name}: {b} (p10, median, p90)")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.json.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(out, indent=2) + "\n")
+    tmp.replace(args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
