@@ -59,6 +59,40 @@ def test_board_plane_ignores_rings_under_the_blood():
         board_plane_from_tops(cam_pts[wet], is_peg[wet])
 
 
+def test_the_board_fit_reads_a_rings_top_clear_of_its_poles_edge():
+    # world 39519: the pole masks left out their edge pixels, so the nearest readings of each
+    # ring's mask were the pole standing through it; grown 2 px, the masks leave the ring's top
+    from calibration.camera import PinholeCamera
+    from calibration.frame import RGBDFrame
+    from vision.detections import Detections
+
+    camera = PinholeCamera(fx=600.0, fy=600.0, cx=100.0, cy=100.0, width=200, height=200)
+    v, u = np.mgrid[0:200, 0:200]
+    depth = np.full((200, 200), 0.400, np.float32)              # the board, seen straight down
+    ring_masks, pole_masks = [], []
+    for cx, cy, ring in ((55, 55, True), (145, 55, True), (55, 145, True), (145, 145, True), (100, 100, False),
+                         (100, 20, False), (20, 100, False)):
+        r = np.hypot(u - cx, v - cy)
+        if ring:
+            depth[(r > 7.7) & (r < 16.9)] = 0.400 - 0.012          # the ring's top; its hole shows the board
+            ring_masks.append(r < 16.9)
+        depth[r < 4.1] = 0.400 - 0.035                           # the pole's top, 4.1 px across at its depth
+        pole_masks.append(r < 2.6)                              # its mask misses the edge
+    depth += np.random.default_rng(0).normal(0.0, 0.0003, depth.shape).astype(np.float32)   # the sensor's noise
+    masks = ring_masks + pole_masks
+    classes = np.array([0] * len(ring_masks) + [1] * len(pole_masks))
+    dets = Detections(boxes=np.zeros((len(masks), 4), np.float32), scores=np.ones(len(masks), np.float32), classes=classes)
+    vision = VisionService(detector=None, segmenter=None)
+    vision._detect = lambda rgb, conf=None: (dets, None)
+    vision._masks = lambda rgb, d, feats=None: masks
+    frame = RGBDFrame(rgb=np.zeros((200, 200, 3), np.uint8), depth=depth, camera=camera, T_world_cam=np.eye(4))
+    T = vision.fit_board(frame)
+    assert T[:3, 2] @ [0, 0, -1] > math.cos(math.radians(0.5)) and abs(T[2, 3] - 0.400) < 0.001
+    vision.config = dataclasses.replace(vision.config, board_pole_dilate_px=0)
+    with pytest.raises(VisionError, match="ring tops"):         # every ring read 23 mm high: none is a reference
+        vision.fit_board(frame)
+
+
 def test_registration_recovers_the_transform_and_trims_outliers():
     rng = np.random.default_rng(1)
     T = make_transform(rotation_about_z(1.1), np.array([0.2, -0.1, 0.3]))

@@ -4,7 +4,8 @@ stations. Never from the world's ground truth (that is read only to report the e
 The robot moves tool 0's jaw pivot through a grid of stations around its start position (base
 frame, from its own kinematics), the vision measures the pivot in the camera frame at each
 (every tool sighting that does not stay put while the tool moves), and a rigid registration of
-the stations and sightings that agree (RANSAC, then trimmed least squares) gives T_base_cam.
+the stations and sightings that agree (RANSAC, trimmed least squares, then a refinement that
+weighs each sighting's error up the tool's shaft less) gives T_base_cam.
 The arm's constant actuation bias is
 absorbed into it: calibrating the arm as it really moves is what takes a cable-driven arm from
 millimetres of error to sub-millimetre (LOOP-ANCHORS: 2.96 -> 0.65 mm).

@@ -112,6 +112,15 @@ class VisionConfig:
     pole_top_m: float = 0.035
     min_plane_points: int = 6
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
+    # The board fit reads a ring's top outside the pole masks grown by this (px): a pole's mask
+    # can miss its edge pixels, and the nearest 5 % of a ring's readings are then the pole's side
+    # above it (world 39519: four of six ring tops read 1.0-2.9 mm high, the board plane 2.4 mm
+    # high, every first grasp closed over the ring: 2 of 6 transfers). Board offset error at the
+    # rings (`python benchmarks/bench_board_plane.py --seeds S --dilate 0,2`), 0 -> 2 px: dev
+    # worlds 9573-9588 + 39519 + 39478, p95 |error| 1.51 -> 1.17 mm, worst 2.36 -> 1.25; fresh
+    # worlds 9605-9636 (none contaminated), mean -0.24 -> -0.40 mm (lower: the safe side for a
+    # grasp), p95 1.00 -> 1.00, worst 1.24 -> 1.26
+    board_pole_dilate_px: int = 2
     pole_height_tolerance_m: float = 0.005
     tool_max_height_m: float = 0.15          # the working volume's top above the board (calibration stations 3-10 cm)
     # A ring in the air (centre higher than a ring on a pole's top) is in a tool's jaws or it is
@@ -338,6 +347,11 @@ class VisionService:
         for cls, mask in zip(dets.classes, masks):
             if cls == CLASS_POLE and mask is not None:
                 poles |= mask
+        if self.config.board_pole_dilate_px > 0:
+            import cv2
+
+            k = 2 * self.config.board_pole_dilate_px + 1
+            poles = cv2.dilate(poles.view(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         pts, hs = [], []
         for cls, mask in zip(dets.classes, masks):
             if cls not in (CLASS_PEG, CLASS_POLE) or mask is None:
