@@ -1,5 +1,7 @@
 """The robot's hand-eye sweep (pipeline.robot.calibrate._hand_eye) on a fake arm and camera:
-which tool sightings the registration takes."""
+which tool sightings the registration takes. The fake camera's noise is the same in every
+direction, so the sweeps here fit plainly (``along_shaft_weight=1``): the shaft's weighting is
+tested in tests/test_robot.py."""
 
 from types import SimpleNamespace
 
@@ -66,7 +68,7 @@ def test_a_sweep_seen_weakly_at_most_stations_takes_the_weak_sightings_too():
     # stations; the 5 confident ones, one column of the grid, gave T_base_cam 2.4 deg off
     T, home, stations = _setup()
     cam = _Camera(T, lambda p: 0.5 if p[0] < home[0] - 0.01 else 0.15, weak_offset=(0.0, 0.0, 0.0))
-    reg = calibrate._hand_eye(_Arm(), cam, 0, stations, settle_s=0.1)
+    reg = calibrate._hand_eye(_Arm(), cam, 0, stations, settle_s=0.1, along_shaft_weight=1.0)
     assert set(cam.asked) == {calibrate.LOW_TOOL_CONF}
     assert int(reg.used.sum()) == 18              # the confident column alone: 6
     dR = T[:3, :3].T @ reg.T[:3, :3]
@@ -78,5 +80,5 @@ def test_a_sweep_seen_confidently_enough_leaves_the_weak_sightings_out():
     T, home, stations = _setup()
     # 12 confident stations; the weak ones read 1.5 mm off, inside the 3 mm inlier bound
     cam = _Camera(T, lambda p: 0.5 if p[0] < home[0] + 0.01 else 0.15, weak_offset=(0.0015, 0.0, 0.0))
-    reg = calibrate._hand_eye(_Arm(), cam, 0, stations, settle_s=0.1)
+    reg = calibrate._hand_eye(_Arm(), cam, 0, stations, settle_s=0.1, along_shaft_weight=1.0)
     assert int(reg.used.sum()) == 12 and reg.rms_m < 0.0006

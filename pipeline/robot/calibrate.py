@@ -114,7 +114,7 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
     stations = stations or station_grid(home, span=span)
     for attempt in range(attempts):
         try:
-            reg = _hand_eye(world, vision, tool, stations, settle_s, along_shaft_weight)
+            reg = _hand_eye(world, vision, tool, stations, settle_s, along_shaft_weight=along_shaft_weight)
             break
         except CalibrationError:
             if attempt == attempts - 1:
@@ -128,7 +128,8 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
                              residual_rms_m=reg.rms_m, residual_max_m=reg.max_m)
 
 
-def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float, along_shaft_weight: float):
+def _hand_eye(world, vision, tool: int, stations: list[np.ndarray], settle_s: float, *,
+              along_shaft_weight: float = ALONG_SHAFT_WEIGHT):
     """One sweep of ``stations``: the registration of the believed pivots to the seen ones
     (every tool sighting at each station that is not :func:`static_sightings`; the stations
     and sightings that agree: ``register_candidates``), from the confident sightings, or from
