@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
+
+from common.files import atomic_write_json
 
 
 def _seeds(text: str) -> list[int]:
@@ -91,9 +92,7 @@ def main(argv=None) -> int:
     out = {"benchmark": "board_plane", "seeds": args.seeds, "turbulence": args.turbulence, "summary": summary,
            "trials": trials}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(out, indent=2) + "\n")
-    tmp.replace(args.json)
+    atomic_write_json(args.json, out)
     return 0
 
 

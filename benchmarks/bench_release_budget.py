@@ -27,11 +27,12 @@ The truth is read for scoring only. Writes JSON (default bench/release_budget.js
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
+
+from common.files import atomic_write_json
 
 RELEASE_HEIGHT_M = 0.036        # the held ring's centre over a pole's top at the release (m above the board)
 
@@ -105,9 +106,7 @@ def main(argv=None) -> int:
     out = {"benchmark": "release_budget", "seeds": args.seeds, "turbulence": args.turbulence, **_summary(trials),
            "trials": trials}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(out, indent=2) + "\n")
-    tmp.replace(args.json)
+    atomic_write_json(args.json, out)
     return 0
 
 

@@ -23,14 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common.boxes import iou_matrix
+from common.files import atomic_write_json
+
 TOOL_CATEGORY_ID = 3            # COCO id of the tool class (class 2 + 1)
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    x1, y1 = max(a[0], b[0]), max(a[1], b[1])
-    x2, y2 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter + 1e-9)
 
 
 def main(argv=None) -> int:
@@ -72,7 +68,7 @@ def main(argv=None) -> int:
         for a in tools[im["id"]]:
             x, y, w, h = a["bbox"]
             gt = np.array([x, y, x + w, y + h])
-            ious = np.array([_iou(gt, b) for b in det_boxes])
+            ious = iou_matrix(gt[None], det_boxes)[0]
             best = {t: float(max(scores[ious >= t], default=0.0)) for t in (0.5, 0.3, 0.1)}
             obj = objects[a["instance_id"]]
             T_cam_obj, tip = np.array(obj["T_cam_obj"]), np.array(obj["T_world_obj"])[:3, 3]
@@ -118,9 +114,7 @@ def main(argv=None) -> int:
     for name, b in out["boxes"].items():
         print(f"detections at {name}: {b} (p10, median, p90)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(out, indent=2) + "\n")
-    tmp.replace(args.json)
+    atomic_write_json(args.json, out)
     return 0
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from calibration.registration import RegistrationError, refine_anisotropic, register_candidates
 from pipeline.geometry import shaft_direction
+from pipeline.robot.executor import ExecutorConfig
 
 MAX_RESIDUAL_M = 0.002     # an RMS above this means mis-detected tips, not a usable calibration
 # The hand-eye grid's half-width is the calibration's lever arm: the rings lie up to ~12 cm
@@ -49,7 +50,7 @@ MIN_STATIONS_USED = 9
 # 16 better), its share of a release 0.55 -> 0.43 mm, worst 1.42 -> 0.85 mm
 # (`python benchmarks/bench_release_budget.py --seeds 9589-9604 --along-shaft-weight 1,0.1`).
 ALONG_SHAFT_WEIGHT = 0.1
-SHAFT_ELEVATION = np.radians(60.0)     # the tool's shaft over the board plane (the arm's, as the executor's)
+SHAFT_ELEVATION = ExecutorConfig.elevation     # the tool's shaft over the board plane (the arm's)
 
 
 class CalibrationError(RuntimeError):
