@@ -300,6 +300,28 @@ def test_an_approach_looks_again_before_refusing_and_takes_a_ring_seen_meanwhile
     assert out.status is m.Outcome.SUCCESS and ex.plan[0]["track"] == 5 and clock.views == seen_at
 
 
+def test_a_seat_a_lift_emptied_takes_a_ring_seen_on_it_only_on_a_good_sighting_until_a_tool_acts_there():
+    # world 39580 (lift probe, transfer 5): an empty source pole, its ring lifted 30 s before,
+    # seen as a ring at rest 4 mm off its axis at confidence 0.26; the script took it for the last
+    # ring and the grasp closed on nothing
+    _, vision = _executor(now=80.0)
+    seat = np.array([0.2, 0.0, 0.006])
+    vision.forget_ring(None, seat, 45.0)                                   # a ring lifted from it at 45 s
+    ghost = ObjectPose(category="peg", valid=True, position=seat + [0.003, 0.003, 0.0], rotation=np.eye(3),
+                       confidence=0.26, timestamp=75.0, shape="tri", track_id=100, height_source="board")
+    vision.store.update(ghost)
+    assert vision.nearest("peg", seat, resting=True) is None
+    vision.store.update(dataclasses.replace(ghost, confidence=0.8, timestamp=76.0))    # a good sighting: a ring
+    assert vision.nearest("peg", seat, resting=True).key == 100
+    # a ring 25 mm away is no ring on that seat; a tool acting on the seat since (a fallen ring,
+    # a release) may have put one there
+    vision.store.update(dataclasses.replace(ghost, confidence=0.26, timestamp=77.0))
+    vision.store.update(dataclasses.replace(ghost, track_id=101, position=seat + [0.025, 0.0, 0.0]))
+    assert vision.nearest("peg", seat, resting=True).key == 101
+    vision.disturb(seat, 60.0, radius_m=0.06)
+    assert vision.nearest("peg", seat, resting=True).key == 100
+
+
 def test_an_undisturbed_ring_at_rest_keeps_its_pose_until_a_tool_acts_near_it():
     _, vision = _executor(now=100.0)
     seated = ObjectPose(category="peg", valid=True, position=np.array([0.2, 0.0, 0.006]), rotation=np.eye(3),

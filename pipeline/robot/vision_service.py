@@ -69,6 +69,13 @@ class VisionConfig:
     duplicate_m: float = 0.008               # two rings' centres are 22 mm apart or more (side by side)
     submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
+    # a seat a tool lifted its ring from stays empty until a tool acts there again (a release, a
+    # fall): a ring seen on it since is believed only on a sighting this good. World 39580 (lift
+    # probe, transfer 5): an empty source pole, its ring taken 30 s before, seen as a ring at rest
+    # 4 mm off its axis, confidence 0.26; the script took it for the last ring to move, nearer the
+    # tool than the real one (0.84), and the grasp closed on nothing. Real rings at rest read
+    # 0.6 or more in 99 of 100 views kept (rest_min_confidence's probe)
+    emptied_seat_min_confidence: float = 0.5
     # A ring at rest is the same ring frame after frame: its pose is fused over its last
     # ``rest_fuse_views`` resting poses taken since a tool last acted there (median centre, the
     # shape most of them saw, the yaw of the view nearest the others), leaving out views more
@@ -298,6 +305,7 @@ class VisionService:
         self.frames_processed = 0
         self.last: Observation | None = None
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
+        self._emptied: list[tuple[np.ndarray, float]] = []             # (base x-y, world time): seats lifted from
         self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its fused pose at rest
         self._rest_views: dict[int, list[ObjectPose]] = {}             # track id -> its last resting poses
         self._shape_votes: Counter = Counter()                          # ring shape -> resting views that saw it
@@ -318,6 +326,7 @@ class VisionService:
         self.last = None
         self.frames_processed = 0
         self._disturbed = []
+        self._emptied = []
         self._at_rest = {}
         self._rest_views = {}
         self._shape_votes = Counter()
@@ -685,12 +694,23 @@ class VisionService:
 
     def forget_ring(self, track: int | None, where: np.ndarray, t: float) -> None:
         """A ring left ``where`` (base frame) by ``t`` (lifted by a tool): forget its track's
-        poses and treat every pose there taken before ``t`` as past (:meth:`disturb`)."""
+        poses and treat every pose there taken before ``t`` as past (:meth:`disturb`), and the
+        seat as empty from then on (:meth:`on_emptied_seat`)."""
         if track is not None:
             self.store.forget(track)
             self._at_rest.pop(int(track), None)
             self._rest_views.pop(int(track), None)
         self.disturb(where, t)
+        self._emptied.append((np.asarray(where, float)[:2].copy(), float(t)))
+
+    def on_emptied_seat(self, s: StoredPose) -> bool:
+        """Does ``s`` (a peg's pose) lie within ``disturb_radius_m`` of a seat a tool lifted its
+        ring from (:meth:`forget_ring`) before ``s`` was taken, with no tool acting there since
+        (:meth:`disturb`: a release, a ring that fell)? Only a tool puts a ring there."""
+        xy, r = s.position[:2], self.config.disturb_radius_m
+        return any(s.pose.timestamp > te and np.linalg.norm(xy - seat) < r
+                   and not any(td > te and np.linalg.norm(xy - dxy) < dr for dxy, td, dr in self._disturbed)
+                   for seat, te in self._emptied)
 
     def _pole_axes(self) -> np.ndarray:
         """(P, 2) base x-y of the usable poles' axes. Asked for every ring pose a query looks at,
@@ -759,13 +779,17 @@ class VisionService:
         """May the robot act on ``s``? Poles: ``static_max_age_s``. Pegs: not taken before a tool
         acted near them, and either younger than ``max_pose_age_s`` or at rest on the board with
         its height from depth and at least ``rest_min_confidence`` (``undisturbed_max_age_s``): a
-        ring nobody touched is where it was last seen."""
+        ring nobody touched is where it was last seen. On a seat emptied by a lift
+        (:meth:`on_emptied_seat`) only a sighting of ``emptied_seat_min_confidence`` or more."""
         age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
         if s.pose.category == "pole":
             return age <= self.config.static_max_age_s
         if s.pose.category == "peg" and any(s.pose.timestamp < t and np.linalg.norm(s.position[:2] - xy) < r
                                             for xy, t, r in self._disturbed):
             return False
+        if (s.pose.category == "peg" and s.pose.confidence < self.config.emptied_seat_min_confidence
+                and self.on_emptied_seat(s)):
+            return False        # a poor sighting on a seat emptied by a lift: a ghost, not a ring put back
         if age <= self.config.max_pose_age_s:
             return True
         # an old pose counts only as a ring at rest measured in depth: a "prior" height is the
