@@ -5,11 +5,12 @@ In the 1st, 3rd, 5th transfer of a trial, the first grasp's planned pivot (S2's)
 ``--raise-mm`` (``Executor._grip`` wrapped in this process only), so that the jaws close over
 the ring's top and leave it on its seat, as a board plane read 2.4 mm high did on world 39519.
 The world's truth says whether each lift held; the executor never sees it. Prints one line per
-transfer and, for every hold check that called a missed lift held, the peg tracks its looks
-weighed (height over the lifted point, distance from the seat in x-y, height source), and the
-same for every look that missed a ring truly held (``wrong_looks``). Writes
-JSON: per transfer, and the counts of forced misses, of those recovered, and of lifts called
-held with the ring left behind (truth).
+transfer. Writes JSON: per transfer; the counts of forced misses, of those recovered, and of
+lifts called held with the ring left behind (truth); and, for every hold-check call whose answer
+the truth contradicts (``looks``; with ``--all-looks`` every call), the peg tracks covering the
+held point's image in its last look: height over that point, distance from the seat in x-y,
+height source, the pose's age, whether it is the planned track, its box's IoU with the
+grasp-time box. ``--board-pole-dilate-px 0`` turns the board fit's pole margin off (world 39519).
 
     python benchmarks/probe_lift_miss.py [--seed 39580] [--trials 2] [--transfers 6]
         [--raise-mm 3] [--latency 0.16] [--board-pole-dilate-px N] [--json bench/probe_lift_miss.json]
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
                "success": sum(r["success"] for r in rows), "forced_misses": len(forced),
                "recovered": sum(r["success"] for r in forced),
                "held_but_left": sum(r["held_but_left"] for r in rows),
-               "wrong_looks": state["looks"],
+               "looks": state["looks"],
                "rows": rows}
     atomic_write_json(args.json, summary)
     print(f"{summary['success']}/{len(rows)} transfers; forced misses {len(forced)}, recovered {summary['recovered']}, "

@@ -636,8 +636,13 @@ def test_a_ring_fallen_below_the_jaws_is_not_taken_for_the_held_one(monkeypatch)
     # where a lift rose, a held ring low over the blood may have no depth (seed 32021): the
     # seated prior is no proof against it there
     vision.store.update(dataclasses.replace(fallen, position=np.array([0.25, 0.05, 0.006]), height_source="prior",
-                                            timestamp=50.9))
+                                            timestamp=51.1))
     assert ex._held_peg_seen(1, grip, origin=np.array([0.2, 0.0, 0.006]))
+    # ... but a box whose track has no pose in the view is no proof there either (world 39519:
+    # five missed lifts called held by boxes of tracks posed 0.4-1.2 s before, the ring left on
+    # its seat or a box on the tool)
+    ex.rt.now = 52.0
+    assert not ex._held_peg_seen(1, grip, origin=np.array([0.2, 0.0, 0.006]))
 
 
 def test_a_lifted_ring_over_another_ring_at_rest_is_seen_held_unless_its_seat_is_still_taken(monkeypatch):
@@ -662,6 +667,23 @@ def test_a_lifted_ring_over_another_ring_at_rest_is_seen_held_unless_its_seat_is
     covering["seat"] = set()
     vision.store.update(dataclasses.replace(behind, position=np.array([0.170, 0.085, 0.006]), timestamp=50.3))
     assert not ex._held_peg_seen(0, grip, origin=seat)         # at rest on the seat itself: left behind
+
+
+def test_the_ring_left_on_its_seat_is_not_taken_for_the_lifted_one_whatever_its_heights_source(monkeypatch):
+    # world 39519 with its board fix off: a missed ring under the blood, its height the seated
+    # prior, 3.5 mm from its seat; its box covered the lifted point too and no other box the seat
+    ex, vision = _executor(now=50.0)
+    ex.rt.wait_for_view = lambda newer_than, timeout_s: True
+    lifted, seat = np.array([0.2, 0.03, 0.065]), np.array([0.2, 0.0, 0.006])
+    monkeypatch.setattr(vision, "tracks_covering", lambda category, p, margin_px=4.0: {62})
+    left = ObjectPose(category="peg", valid=True, position=seat + [0.0035, 0.0, 0.0], rotation=np.eye(3),
+                      confidence=0.9, timestamp=50.2, shape="hex", track_id=62, height_source="prior")
+    vision.store.update(left)
+    assert not ex._held_peg_seen(0, lifted, origin=seat, behind_counts=False)
+    assert not ex._held_peg_seen(0, lifted, origin=seat)
+    # a prior 25 mm from the seat (the held ring's ray meeting the seated height elsewhere) still counts
+    vision.store.update(dataclasses.replace(left, position=seat + [0.0, 0.025, 0.0], timestamp=50.3))
+    assert ex._held_peg_seen(0, lifted, origin=seat, behind_counts=False)
 
 
 def test_the_vision_mask_path_is_checked():

@@ -498,13 +498,18 @@ class Executor:
         the lift was called held; the hand-over then had nothing to take). Nor is a box whose
         track's pose puts its ring well under the held point, and with no ``origin`` (the
         hand-over) only a box whose track was seen in depth in that view counts
-        (:meth:`_could_be_held`)."""
+        (:meth:`_could_be_held`). After a lift, a track whose pose in that view puts its ring on
+        the seat, whatever its height's source, is the ring left there (world 39519 with its
+        board fix off: a missed ring under the blood, its height the seated prior, 3.5 mm from
+        the seat; its box covered the lifted point and the seat check found no *other* box; on
+        worlds 39584-39586 every track that confirmed a held lift lay 24-35 mm from the seat)."""
         for _ in range(views):
             t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
             held = {k for k in held if not self._at_rest_since(k, t_view, near=origin if behind_counts else None)
+                    and not (origin is not None and self._seen_at(k, t_view, origin))
                     and self._could_be_held(k, t_view, predicted, in_depth_only=origin is None)}
             if not held:
                 continue
@@ -517,8 +522,13 @@ class Executor:
         """Can ``track``, whose box covers the image of ``predicted`` (where the held ring should
         be), be the held ring? Not if its pose taken after ``since`` puts the ring more than
         ``held_below_m`` under that point, measured in depth (a ring still falling, or lying on
-        another). ``in_depth_only``: only if such a pose, measured in depth, says so (with no
-        depth its height is the seated prior; with no pose since, nothing is known). The camera
+        another). Never with no pose of it since: its box alone is no proof (world 39519, its
+        board plane read high, lift probe with the fix off: 5 missed lifts called held, each by
+        a box whose track had no pose in that view, 0.4-1.2 s old, the ring left on its seat or a
+        box on the tool; on worlds 39584-39586, 18 of 18 lifts that held were confirmed by a
+        track posed in that very view, 1 mm under to 28 mm over the held point).
+        ``in_depth_only``: only if such a pose, measured in depth, says so (with no depth its
+        height is the seated prior). The camera
         looks down on the hand-over point almost straight, and a ring fallen from the jaws lies
         under their image, its box over it: with a partner's grip pushed 6 mm off (worlds
         39250, 39256, 39257; benchmarks/probe_handover_miss.py), 6 of 8 falls were called held, each such ring seen with no depth, 50 mm
@@ -526,9 +536,20 @@ class Executor:
         mm over its grip point. Where a lift rose, a held ring low over the blood may have no
         depth (seed 32021): those looks leave ``in_depth_only`` off."""
         s = self.vision.store.get(track)
-        if s is None or s.pose.timestamp <= since or s.pose.height_source == "prior":
+        if s is None or s.pose.timestamp <= since:
+            return False
+        if s.pose.height_source == "prior":
             return not in_depth_only
         return float(np.dot(np.asarray(predicted) - s.position, self.up)) <= self.cfg.held_below_m
+
+    def _seen_at(self, track: int, since: float, seat: np.ndarray) -> bool:
+        """Does ``track``'s pose, taken after ``since``, put its ring within ``target_match_m``
+        (x-y) of ``seat``, its height measured or not? (A ring lifted 6 cm and carried 3 cm
+        aside reads there only with no depth, and only where the camera's ray through it meets
+        the seated height at the seat: then its image is the seat's too.)"""
+        s = self.vision.store.get(track)
+        return (s is not None and s.pose.timestamp > since
+                and float(np.linalg.norm(s.position[:2] - np.asarray(seat)[:2])) <= self.cfg.target_match_m)
 
     def _at_rest_since(self, track: int, since: float, near: np.ndarray | None = None) -> bool:
         """Does ``track``'s pose, taken after ``since``, show a ring at rest, its height measured
