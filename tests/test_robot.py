@@ -684,6 +684,13 @@ def test_the_ring_left_on_its_seat_is_not_taken_for_the_lifted_one_whatever_its_
     # a prior 25 mm from the seat (the held ring's ray meeting the seated height elsewhere) still counts
     vision.store.update(dataclasses.replace(left, position=seat + [0.0, 0.025, 0.0], timestamp=50.3))
     assert ex._held_peg_seen(0, lifted, origin=seat, behind_counts=False)
+    # a pick-up lifts straight up: there the held ring's pose lies over its seat (world 39513,
+    # transfer 5: a ring picked up again, in the jaws, seen in depth 10 mm over the held point and
+    # 3 mm from its seat, was called a miss)
+    straight_up = seat + [0.0, 0.0, 0.059]
+    vision.store.update(dataclasses.replace(left, position=straight_up + [0.0, 0.003, 0.010], height_source="depth",
+                                            timestamp=50.4))
+    assert ex._held_peg_seen(0, straight_up, origin=seat, behind_counts=False)
 
 
 def test_the_vision_mask_path_is_checked():

@@ -498,18 +498,22 @@ class Executor:
         the lift was called held; the hand-over then had nothing to take). Nor is a box whose
         track's pose puts its ring well under the held point, and with no ``origin`` (the
         hand-over) only a box whose track was seen in depth in that view counts
-        (:meth:`_could_be_held`). After a lift, a track whose pose in that view puts its ring on
-        the seat, whatever its height's source, is the ring left there (world 39519 with its
+        (:meth:`_could_be_held`). After a lift that carried the ring aside (S3's: 3 cm, not a
+        pick-up's, straight up), a track whose pose in that view puts its ring on the seat,
+        whatever its height's source, is the ring left there (world 39519 with its
         board fix off: a missed ring under the blood, its height the seated prior, 3.5 mm from
         the seat; its box covered the lifted point and the seat check found no *other* box; on
         worlds 39584-39586 every track that confirmed a held lift lay 24-35 mm from the seat)."""
+        # carried aside from its seat (S3's lift, the hand-over point), not straight up (a pick-up)
+        aside = origin is not None and float(np.linalg.norm(np.asarray(predicted)[:2] - np.asarray(origin)[:2])) > \
+            self.cfg.target_match_m
         for _ in range(views):
             t_view = self.rt.now
             self._fresh_view()
             # the lifted ring is nearer the camera, half hidden by the jaws: a generous margin
             held = self.vision.tracks_covering("peg", predicted, margin_px=12.0)
             held = {k for k in held if not self._at_rest_since(k, t_view, near=origin if behind_counts else None)
-                    and not (origin is not None and self._seen_at(k, t_view, origin))
+                    and not (aside and self._seen_at(k, t_view, origin))
                     and self._could_be_held(k, t_view, predicted, in_depth_only=origin is None)}
             if not held:
                 continue
