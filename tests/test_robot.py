@@ -441,6 +441,20 @@ def test_the_pole_layout_is_placed_on_the_poles_seen_despite_misses_and_a_ghost(
     poles = np.array([p.position[:2] for p in vision.free_poles()])
     assert len(poles) == 12
     assert np.linalg.norm(poles[:, None] - true[None], axis=2).min(axis=1).max() < 0.0006   # all twelve, the ghost gone
+    # a pole free when the layout was placed gets a ring only from a tool: a poor sighting on it
+    # later does not take it (world 39627: a 0.17-confidence "ring" 25 mm up the target pole, S6
+    # refused), a good one does, and after a release there a poor one does too
+    pole = poles[0]
+    ghost = ObjectPose(category="peg", valid=True, position=np.array([*pole, 0.025]), rotation=np.eye(3),
+                       confidence=0.17, timestamp=12.0, shape="tri", track_id=80, height_source="depth")
+    vision.store.update(ghost)
+    vision._clock = lambda: 13.0
+    assert len(vision.free_poles()) == 12
+    vision.store.update(dataclasses.replace(ghost, confidence=0.8))
+    assert len(vision.free_poles()) == 11
+    vision.store.update(dataclasses.replace(ghost, confidence=0.17, timestamp=12.5))
+    vision.disturb(np.array([*pole, 0.0]), 12.2)                     # a ring released there
+    assert len(vision.free_poles()) == 11
 
 
 def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():

@@ -69,8 +69,9 @@ class VisionConfig:
     duplicate_m: float = 0.008               # two rings' centres are 22 mm apart or more (side by side)
     submerged_max_m: float = 0.025           # blood over a seated ring reads up to this much above its top
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
-    # a seat a tool lifted its ring from stays empty until a tool acts there again (a release, a
-    # fall): a ring seen on it since is believed only on a sighting this good. World 39580 (lift
+    # a seat a tool lifted its ring from, or a pole with no ring when the pole layout was placed,
+    # stays empty until a tool acts there (a release, a fall): a ring seen on it since is
+    # believed only on a sighting this good. World 39580 (lift
     # probe, transfer 5): an empty source pole, its ring taken 30 s before, seen as a ring at rest
     # 4 mm off its axis, confidence 0.26; the script took it for the last ring to move, nearer the
     # tool than the real one (0.84), and the grasp closed on nothing. Real rings at rest read
@@ -305,7 +306,7 @@ class VisionService:
         self.frames_processed = 0
         self.last: Observation | None = None
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
-        self._emptied: list[tuple[np.ndarray, float]] = []             # (base x-y, world time): seats lifted from
+        self._emptied: list[tuple[np.ndarray, float]] = []             # (base x-y, world time): seats known empty
         self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its fused pose at rest
         self._rest_views: dict[int, list[ObjectPose]] = {}             # track id -> its last resting poses
         self._shape_votes: Counter = Counter()                          # ring shape -> resting views that saw it
@@ -642,6 +643,12 @@ class VisionService:
             board = np.column_stack([xy, np.full(len(xy), self.config.pole_top_m / 2)])
             self.pole_layout = board @ T[:3, :3].T + T[:3, 3]
             self._pole_axes_cache = None
+            # a pole with no ring on it now gets one only from a tool (a release, a fall): a ring
+            # seen on it later needs a good sighting (on_emptied_seat). World 39627 (transfer 3):
+            # the target pole, free, "taken" at S6 by a 0.17-confidence ring seen 25 mm up it
+            # (its top, 3.6 s old, as a tool passed), and S6 refused
+            now = self._clock()
+            self._emptied += [(q.position[:2].copy(), now) for q in self.free_poles()]
         return report
 
     def _fuse_at_rest(self, pose: ObjectPose) -> ObjectPose:
@@ -704,9 +711,10 @@ class VisionService:
         self._emptied.append((np.asarray(where, float)[:2].copy(), float(t)))
 
     def on_emptied_seat(self, s: StoredPose) -> bool:
-        """Does ``s`` (a peg's pose) lie within ``disturb_radius_m`` of a seat a tool lifted its
-        ring from (:meth:`forget_ring`) before ``s`` was taken, with no tool acting there since
-        (:meth:`disturb`: a release, a ring that fell)? Only a tool puts a ring there."""
+        """Does ``s`` (a peg's pose) lie within ``disturb_radius_m`` of a seat known empty before
+        ``s`` was taken (a tool lifted its ring, :meth:`forget_ring`; a pole free when the layout
+        was placed, :meth:`fit_pole_layout`), with no tool acting there since (:meth:`disturb`: a
+        release, a ring that fell)? Only a tool puts a ring there."""
         xy, r = s.position[:2], self.config.disturb_radius_m
         return any(s.pose.timestamp > te and np.linalg.norm(xy - seat) < r
                    and not any(td > te and np.linalg.norm(xy - dxy) < dr for dxy, td, dr in self._disturbed)
