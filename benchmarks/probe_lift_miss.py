@@ -123,7 +123,9 @@ def main(argv=None) -> int:
             for r in records:
                 s3 = [s for s in r.surgemes if s[0] == "S3"]
                 called_held = bool(s3) and s3[-1][1] == "SUCCESS"
-                row = {"seed": seed, "transfer": r.index, "forced": r.index % 2 == 0, "success": r.success,
+                # one S2 per transfer (the script's): the 1st, 3rd, 5th transfer's was raised
+                forced = args.raise_mm > 0 and r.index % 2 == 0 and any(s[0] == "S2" for s in r.surgemes)
+                row = {"seed": seed, "transfer": r.index, "forced": forced, "success": r.success,
                        "time_s": round(r.time_s, 2), "failure": r.failure, "s3": s3[-1][1:] if s3 else None,
                        "lifts_held": list(r.lifts), "held_but_left": called_held and bool(r.lifts) and not r.lifts[-1]}
                 rows.append(row)

@@ -71,11 +71,11 @@ class VisionConfig:
     disturb_radius_m: float = 0.02           # a grasp or drop may move what lies this close (poles 32+ mm apart)
     # a seat a tool lifted its ring from, or a pole with no ring when the pole layout was placed,
     # stays empty until a tool acts there (a release, a fall): a ring seen on it since is
-    # believed only on a sighting this good. World 39580 (lift
-    # probe, transfer 5): an empty source pole, its ring taken 30 s before, seen as a ring at rest
-    # 4 mm off its axis, confidence 0.26; the script took it for the last ring to move, nearer the
-    # tool than the real one (0.84), and the grasp closed on nothing. Real rings at rest read
-    # 0.6 or more in 99 of 100 views kept (rest_min_confidence's probe)
+    # believed only on a sighting this good. World 39580 (lift probe, transfer 5): an empty
+    # source pole, its ring taken 30 s before, seen as a ring at rest 4 mm off its axis,
+    # confidence 0.26; the script took it for the last ring to move, nearer the tool than the
+    # real one (0.84), and the grasp closed on nothing. Real rings at rest read 0.6 or more in 99
+    # of 100 views kept (rest_min_confidence's probe)
     emptied_seat_min_confidence: float = 0.5
     # A ring at rest is the same ring frame after frame: its pose is fused over its last
     # ``rest_fuse_views`` resting poses taken since a tool last acted there (median centre, the
@@ -787,8 +787,8 @@ class VisionService:
         """May the robot act on ``s``? Poles: ``static_max_age_s``. Pegs: not taken before a tool
         acted near them, and either younger than ``max_pose_age_s`` or at rest on the board with
         its height from depth and at least ``rest_min_confidence`` (``undisturbed_max_age_s``): a
-        ring nobody touched is where it was last seen. On a seat emptied by a lift
-        (:meth:`on_emptied_seat`) only a sighting of ``emptied_seat_min_confidence`` or more."""
+        ring nobody touched is where it was last seen. On a seat known empty (:meth:`on_emptied_seat`)
+        only a sighting of ``emptied_seat_min_confidence`` or more."""
         age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
         if s.pose.category == "pole":
             return age <= self.config.static_max_age_s
@@ -797,7 +797,7 @@ class VisionService:
             return False
         if (s.pose.category == "peg" and s.pose.confidence < self.config.emptied_seat_min_confidence
                 and self.on_emptied_seat(s)):
-            return False        # a poor sighting on a seat emptied by a lift: a ghost, not a ring put back
+            return False        # a poor sighting on a seat known empty: a ghost, not a ring put there
         if age <= self.config.max_pose_age_s:
             return True
         # an old pose counts only as a ring at rest measured in depth: a "prior" height is the
