@@ -539,8 +539,8 @@ class Executor:
         low, or with no pose in that view; every ring held there, 14 of 14, was seen in depth 2-12
         mm over its grip point. Where a lift rose, a held ring low over the blood may have no
         depth (seed 32021): those looks leave ``in_depth_only`` off."""
-        s = self.vision.store.get(track)
-        if s is None or s.pose.timestamp <= since:
+        s = self._posed_since(track, since)
+        if s is None:
             return False
         if s.pose.height_source == "prior":
             return not in_depth_only
@@ -551,19 +551,26 @@ class Executor:
         (x-y) of ``seat``, its height measured or not? (A ring lifted 6 cm and carried 3 cm
         aside reads there only with no depth, and only where the camera's ray through it meets
         the seated height at the seat: then its image is the seat's too.)"""
-        s = self.vision.store.get(track)
-        return (s is not None and s.pose.timestamp > since
-                and float(np.linalg.norm(s.position[:2] - np.asarray(seat)[:2])) <= self.cfg.target_match_m)
+        s = self._posed_since(track, since)
+        return s is not None and self._within_match(s, seat)
 
     def _at_rest_since(self, track: int, since: float, near: np.ndarray | None = None) -> bool:
         """Does ``track``'s pose, taken after ``since``, show a ring at rest, its height measured
         (and, given ``near``, within ``target_match_m`` of it in x-y)? (A ring in the jaws with
         too little depth gets the seated height as a prior: at rest by its numbers, in the air in
         fact; seed 32021.)"""
+        s = self._posed_since(track, since)
+        return (s is not None and s.pose.height_source != "prior" and self.vision.resting(s) is not None
+                and (near is None or self._within_match(s, near)))
+
+    def _posed_since(self, track: int, since: float):
+        """``track``'s stored pose if it was taken after ``since`` (world s), else None."""
         s = self.vision.store.get(track)
-        return (s is not None and s.pose.timestamp > since and s.pose.height_source != "prior"
-                and self.vision.resting(s) is not None
-                and (near is None or np.linalg.norm(s.position[:2] - np.asarray(near)[:2]) <= self.cfg.target_match_m))
+        return s if s is not None and s.pose.timestamp > since else None
+
+    def _within_match(self, s, p: np.ndarray) -> bool:
+        """Does stored pose ``s`` lie within ``target_match_m`` of base-frame point ``p`` in x-y?"""
+        return float(np.linalg.norm(s.position[:2] - np.asarray(p)[:2])) <= self.cfg.target_match_m
 
     def _lift(self, s: m.Surgeme, started: float) -> Outcome:
         tool = s.params.arm
