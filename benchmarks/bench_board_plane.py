@@ -44,13 +44,10 @@ def main(argv=None) -> int:
     import_torch()
     from calibration.transforms import invert
     from pipeline.robot.calibrate import _wait
-    from pipeline.robot.vision_service import VisionError, VisionService
-    from synthetic.peg_world import PegWorld
-    from vision.detector import Detector
-    from vision.segmenter import Segmenter
+    from pipeline.robot.assemble import world_and_vision
+    from pipeline.robot.vision_service import VisionError
 
-    world = PegWorld()
-    vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    world, vision = world_and_vision()
     config = vision.config
     trials = []
     try:

@@ -57,13 +57,9 @@ def main(argv=None) -> int:
 
     import_torch()
     import vision.pose as vp
-    from pipeline.robot.vision_service import VisionService
-    from synthetic.peg_world import PegWorld
-    from vision.detector import Detector
-    from vision.segmenter import Segmenter
+    from pipeline.robot.assemble import world_and_vision
 
-    world = PegWorld()
-    vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    world, vision = world_and_vision()
     fits: dict[str, list] = {"pole": [], "peg": []}
     estimate_prism = vp.PoseEstimator._estimate_prism
 

@@ -41,13 +41,9 @@ def main(argv=None) -> int:
     from vision.torch_env import import_torch
 
     import_torch()
-    from pipeline.robot import vision_service as vs
-    from synthetic.peg_world import PegWorld
-    from vision.detector import Detector
-    from vision.segmenter import Segmenter
+    from pipeline.robot.assemble import world_and_vision
 
-    world = PegWorld()
-    vision = vs.VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+    world, vision = world_and_vision()
     stations: list[np.ndarray] = []
     sightings = vision.tool_sightings
 

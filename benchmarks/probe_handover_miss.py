@@ -39,10 +39,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from pipeline.robot import executor as ex_module
     from pipeline.robot.run import run_trial
-    from pipeline.robot.vision_service import VisionService
-    from synthetic.peg_world import PegWorld
-    from vision.detector import Detector
-    from vision.segmenter import Segmenter
+    from pipeline.robot.assemble import world_and_vision
 
     plain_grip = ex_module.Executor._grip
     count = {"n": 0}
@@ -62,8 +59,7 @@ def main(argv=None) -> int:
         for trial in range(args.trials):
             seed = args.seed + trial
             count["n"] = 0
-            world = PegWorld()
-            vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+            world, vision = world_and_vision()
             try:
                 records, _ = run_trial(world, vision, trial=trial, seed=seed, turbulence=args.turbulence,
                                        transfers=args.transfers, latency_s=args.latency)

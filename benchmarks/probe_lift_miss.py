@@ -46,10 +46,8 @@ def main(argv=None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from pipeline.robot import executor as ex_module
     from pipeline.robot.run import _held_ring, run_trial
-    from pipeline.robot.vision_service import VisionConfig, VisionService
-    from synthetic.peg_world import PegWorld
-    from vision.detector import Detector
-    from vision.segmenter import Segmenter
+    from pipeline.robot.assemble import world_and_vision
+    from pipeline.robot.vision_service import VisionConfig
 
     plain = {name: getattr(ex_module.Executor, name)
              for name in ("_grip", "_align_grasp", "_grasp_once", "_held_peg_seen")}
@@ -110,11 +108,9 @@ def main(argv=None) -> int:
         for trial in range(args.trials):
             seed = args.seed + trial
             state["s2"] = 0
-            world = PegWorld()
             config = VisionConfig() if args.board_pole_dilate_px is None else \
                 VisionConfig(board_pole_dilate_px=args.board_pole_dilate_px)
-            vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time,
-                                   config=config)
+            world, vision = world_and_vision(config=config)
             try:
                 records, _ = run_trial(world, vision, trial=trial, seed=seed, turbulence=args.turbulence,
                                        transfers=args.transfers, latency_s=args.latency)

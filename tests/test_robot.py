@@ -1352,3 +1352,28 @@ def test_a_ring_nearer_a_pole_than_a_ring_beside_it_can_lie_is_seated():
                                    track_id=1, height_source="prior"))
     assert vision.nearest("peg", np.array([0.2, 0.0, 0.006]), resting=True) is None
     assert ex._seated_seen(pole, views=1, shape="tri")
+
+
+def test_the_robot_side_is_assembled_one_way_for_every_command():
+    """``world_and_vision``: the shipped models on the world's clock, the truth for diagnosis, a
+    named error for an unknown perception."""
+    from pipeline.robot.assemble import world_and_vision
+    from pipeline.robot.truth_vision import TruthVision
+    from pipeline.robot.vision_service import VisionConfig
+
+    with pytest.raises(ValueError, match="perception must be one of"):
+        world_and_vision("lidar")
+    world, vision = world_and_vision("truth", config=VisionConfig(max_pose_age_s=4.0))
+    try:
+        assert isinstance(vision, TruthVision) and vision.config.max_pose_age_s == 4.0
+        world.reset(3, turbulence=0.0)
+        world.step(0.25)
+        assert vision._clock() == pytest.approx(world.time) and world.time > 0
+    finally:
+        world.close()
+    world, vision = world_and_vision()
+    try:
+        assert type(vision) is VisionService and vision.detector is not None and vision.segmenter is not None
+        assert vision.detector.task == "peg"
+    finally:
+        world.close()

@@ -65,21 +65,13 @@ def _robot(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from pipeline.robot.assemble import world_and_vision
     from pipeline.robot.run import VideoRecorder, run_trial, summarise, write_outputs
-    from pipeline.robot.vision_service import VisionService
     from synthetic.gl import GLBackendError
-    from synthetic.peg_world import PegWorld
-    from vision.detector import Detector, WeightsError
-    from vision.segmenter import Segmenter
+    from vision.detector import WeightsError
 
     try:
-        world = PegWorld()
-        if args.truth_poses:
-            from pipeline.robot.truth_vision import TruthVision
-
-            vision = TruthVision(world)
-        else:
-            vision = VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
+        world, vision = world_and_vision("truth" if args.truth_poses else "vision")
     except (WeightsError, GLBackendError) as exc:
         print(f"asap run robot: error: {exc}", file=sys.stderr)
         return 2

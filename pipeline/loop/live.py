@@ -296,8 +296,8 @@ def robot_child() -> int:
     """The robot process's main (``python -m pipeline.loop.live``; see the module docstring)."""
     from pipeline.link.keys import load_key
     from pipeline.loop.asap import prepare_robot
-    from pipeline.loop.sweep import _load
     from pipeline.loop.trial import seated_on_targets
+    from pipeline.robot.assemble import world_and_vision
     from pipeline.robot.calibrate import CalibrationError
     from pipeline.robot.vision_service import VisionError
 
@@ -313,7 +313,7 @@ def robot_child() -> int:
     cfg = LoopConfig(**{**c, "outages": tuple(tuple(o) for o in c["outages"])})
     seed = int(job["seed"])
     key = load_key()
-    world, vision = _load(job["perception"])
+    world, vision = world_and_vision(job["perception"])
     try:
         end = prepare_robot(world, vision, cfg, seed=seed)
     except (CalibrationError, VisionError) as exc:

@@ -20,22 +20,6 @@ from pipeline.loop.trial import LoopConfig
 _WORKER: dict = {}
 
 
-def _load(perception: str):
-    """(world, vision) for this process."""
-    from synthetic.peg_world import PegWorld
-
-    world = PegWorld()
-    if perception == "truth":
-        from pipeline.robot.truth_vision import TruthVision
-
-        return world, TruthVision(world)
-    from pipeline.robot.vision_service import VisionService
-    from vision.detector import Detector
-    from vision.segmenter import Segmenter
-
-    return world, VisionService(detector=Detector(), segmenter=Segmenter.load_default(), clock=lambda: world.time)
-
-
 def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, perception: str = "vision",
             on_frame=None, progress=None, display=None, want_artefacts: bool = False, live_rate: float | None = None):
     """Trial ``trial`` of ``cfg`` (world seed ``seed + trial``); the result dict (and artefacts).
@@ -47,7 +31,9 @@ def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, 
 
     subject = draw_subject(seed, trial, cfg.subject_split)
     if live_rate is None and world is None:
-        world, vision = _load(perception if cfg.mode == "asap" else "truth")
+        from pipeline.robot.assemble import world_and_vision
+
+        world, vision = world_and_vision(perception if cfg.mode == "asap" else "truth")
     if live_rate is not None:                  # the robot's world and vision live in the child process
         from pipeline.loop.live import run_live_trial
 
@@ -65,7 +51,10 @@ def run_one(cfg: LoopConfig, *, seed: int, trial: int, world=None, vision=None, 
 
 
 def _init(perception: str) -> None:
-    _WORKER["world"], _WORKER["vision"] = _load(perception)
+    """One world and its vision per worker process (models loaded once)."""
+    from pipeline.robot.assemble import world_and_vision
+
+    _WORKER["world"], _WORKER["vision"] = world_and_vision(perception)
 
 
 def _task(args) -> dict:
