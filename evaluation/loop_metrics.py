@@ -187,6 +187,9 @@ def report(summary: dict, meta: dict) -> str:
     lines = ["# asap eval loop", "", f"Command: `{meta.get('command', '')}`", "",
              f"- seed {meta.get('seed')}, trials per cell {meta.get('trials')}, turbulence {meta.get('turbulence')}, "
              f"recogniser {meta.get('recogniser')}, perception {meta.get('perception')}",
+             "- link: " + (f"live, two processes over real sockets through the relay at {meta['live_rate']:g} world s "
+                           "per wall s (not deterministic)" if meta.get("live_rate") else
+                           "simulated, one process on the virtual clock (deterministic)"),
              f"- versions: {json.dumps(meta.get('versions', {}))}",
              f"- RGB-D stream (JPEG-90 + PNG depth at {summary['stream_fps']:.0f} frames/s): "
              f"{(summary['rgbd_stream_bytes_per_s'] or 0) / 1e6:.2f} MB/s", "",

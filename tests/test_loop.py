@@ -5,6 +5,7 @@ fixed vision latency (fast and deterministic); the real vision runs in ``asap ev
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -524,11 +525,18 @@ def test_asap_trial_succeeds_at_0_and_5_s_and_pays_the_delay_once(world, truth_v
 
 
 @pytest.mark.slow
-def test_a_live_trial_over_real_sockets_matches_the_in_process_one(world, truth_vision):
-    from pipeline.loop.sweep import run_one
+def test_a_live_trial_over_real_sockets_matches_the_in_process_one(world, truth_vision, tmp_path):
+    # through the sweep's command line (`asap eval loop --live`), which runs its trials that way
+    from common.files import read_json
+    from pipeline.cli.main import main
 
-    cfg = LoopConfig(transfers=1, vision_latency_s=0.5, cap_s=120.0, delay_s=0.5)
-    live = run_one(cfg, seed=40, trial=0, perception="truth", live_rate=1.0)
+    out = tmp_path / "live"
+    assert main(["eval", "loop", "--live", "--rate", "1", "--delays", "0.5", "--modes", "asap", "--trials", "1",
+                 "--seed", "40", "--transfers", "1", "--vision-latency", "0.5", "--cap", "120", "--truth-poses",
+                 "--out", str(out)]) == 0
+    summary = read_json(out / "summary.json")
+    assert summary["live_rate"] == 1.0 and "live, two processes over real sockets" in (out / "report.md").read_text()
+    live = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
     sim, _ = _trial(world, truth_vision, delay_s=0.5)
     assert live["success"] and sim["success"], (live["failure"], sim["failure"])
     assert [c[1:3] for c in live["details"]["commands"]] == [[f"S{k}", "SUCCESS"] for k in range(1, 8)]
@@ -838,6 +846,11 @@ def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, caps
     assert main(["run", "loop", "--live", "--mode", "teleop", "--rate", "0", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "ASAP mode only" in err and "--rate must be > 0" in err and not (tmp_path / "x").exists()
+    assert main(["eval", "loop", "--live", "--modes", "asap,teleop", "--rate", "-1", "--workers", "2",
+                 "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err
+    assert "ASAP mode only" in err and "--rate must be > 0" in err and "--workers 1" in err
+    assert not (tmp_path / "y").exists()
 
 
 def test_an_interrupted_run_or_sweep_is_theirs_to_overwrite(tmp_path, capsys):

@@ -42,6 +42,28 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
 
 
+def _live_flags(p: argparse.ArgumentParser, *, what: str) -> None:
+    """``--live`` and ``--rate``, shared by ``run loop`` and ``eval loop``; ``what`` names what runs live."""
+    p.add_argument("--live", action="store_true",
+                   help=f"run {what} as two processes over real loopback sockets through the impairing relay, "
+                        "on the wall clock (ASAP only; default: one process, simulated link, virtual clock)")
+    p.add_argument("--rate", type=float, default=0.5,
+                   help="with --live: world seconds per wall second (1: real time; on 2 cores the robot's process "
+                        "keeps up at 0.5, not at 1: see details.live.robot_lag in result.json)")
+
+
+def _live_problems(args, modes: list[str]) -> list[str]:
+    """What is wrong with ``--live``/``--rate`` for ``modes`` (empty when nothing, or not live)."""
+    if not args.live:
+        return []
+    problems = []
+    if any(mo != "asap" for mo in modes):
+        problems.append("--live runs the ASAP mode only (teleoperation runs in one process)")
+    if not args.rate > 0:
+        problems.append(f"--rate must be > 0, got {args.rate}")
+    return problems
+
+
 def register_run(rsub: argparse._SubParsersAction) -> None:
     r = rsub.add_parser("loop", help="one trial of the full loop (ASAP or teleoperation) under delay",
                         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -52,12 +74,7 @@ def register_run(rsub: argparse._SubParsersAction) -> None:
     r.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="write the video(s), kinematics and surgeme log of the trial to DIR")
     r.add_argument("--out", type=Path, default=Path("out/run_loop"), help="output folder (result.json, report.md)")
-    r.add_argument("--live", action="store_true",
-                   help="run the two ends as two processes over real loopback sockets through the impairing relay, "
-                        "on the wall clock (ASAP only; default: one process, simulated link, virtual clock)")
-    r.add_argument("--rate", type=float, default=0.5,
-                   help="with --live: world seconds per wall second (1: real time; on 2 cores the robot's process "
-                        "keeps up at 0.5, not at 1: see details.live.robot_lag in result.json)")
+    _live_flags(r, what="the trial's two ends")
     _common(r)
     r.set_defaults(func=_run_loop)
 
@@ -70,6 +87,8 @@ def register_eval(esub: argparse._SubParsersAction) -> None:
     e.add_argument("--trials", type=int, default=20, help="trials per mode and delay")
     e.add_argument("--workers", type=int, default=1, help="worker processes (each loads the vision models)")
     add_backend_arguments(e, what="trials")
+    _live_flags(e, what="each trial (one after another, --workers 1, local backend: a live trial is two processes "
+                        "already; not deterministic, the OS schedules them)")
     e.add_argument("--out", type=Path, default=Path("out/eval_loop"), help="output folder")
     e.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
                    help="run no trials: combine finished sweeps (their trials.jsonl; same turbulence, recogniser "
@@ -148,13 +167,9 @@ def _run_loop(args: argparse.Namespace) -> int:
         problems.append(str(exc))
     if args.trial < 0:
         problems.append(f"--trial must be >= 0, got {args.trial}")
-    if args.live:
-        if args.mode != "asap":
-            problems.append("--live runs the ASAP mode only (teleoperation runs in one process)")
-        if args.record is not None:
-            problems.append("--record is not available with --live (record an in-process run of the same seed)")
-        if not args.rate > 0:
-            problems.append(f"--rate must be > 0, got {args.rate}")
+    problems += _live_problems(args, [args.mode])
+    if args.live and args.record is not None:
+        problems.append("--record is not available with --live (record an in-process run of the same seed)")
     problems += _recogniser_weights_problems(args)
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="result.json", what="loop run")
     if bad:
@@ -245,6 +260,9 @@ def _eval_loop(args: argparse.Namespace) -> int:
         problems.append(f"--workers must be in 1..64, got {args.workers}")
     problems += _recogniser_weights_problems(args)
     problems += backend_problems(args)
+    problems += _live_problems(args, modes)
+    if args.live and (args.workers != 1 or args.backend != "local"):
+        problems.append("--live runs its trials one after another: use --workers 1 and --backend local")
     tasks = []
     if not problems:
         try:
@@ -262,6 +280,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from common.parallel import BackendUnavailable, TaskFailed
+    from pipeline.loop.live import LiveError
     from pipeline.loop.sweep import run_sweep
     from synthetic.gl import GLBackendError
     from vision.detector import WeightsError
@@ -280,11 +299,12 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     try:
         results = run_sweep(tasks, workers=args.workers, perception="truth" if args.truth_poses else "vision",
-                            on_result=on_result, backend=args.backend, ray_address=args.ray_address)
+                            on_result=on_result, backend=args.backend, ray_address=args.ray_address,
+                            live_rate=args.rate if args.live else None)
     except (WeightsError, GLBackendError, BackendUnavailable) as exc:
         bar.close()
         return _fail(prog, [str(exc)])
-    except TaskFailed as exc:
+    except (TaskFailed, LiveError) as exc:
         bar.close()
         print(f"{prog}: error: {exc}; the trials that finished are in {partial} (no summary written)", file=sys.stderr)
         return 1
@@ -294,6 +314,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     meta = {"command": invoked_command(), "seed": args.seed, "trials": args.trials, "turbulence": args.turbulence,
             "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
+            "live_rate": args.rate if args.live else None,
             "delays": delays, "modes": modes,
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
     code = _write_sweep(prog, args.out, results, meta)
@@ -308,7 +329,7 @@ def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
     return [bad] if bad else []
 
 
-_SAME_IN_A_MERGE = ("turbulence", "recogniser", "perception")
+_SAME_IN_A_MERGE = ("turbulence", "recogniser", "perception", "live_rate")
 
 
 def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
@@ -361,6 +382,7 @@ def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
 
     summary = summarise(results)
     summary.update({k: meta[k] for k in ("command", "seed", "trials", "turbulence", "recogniser", "perception", "versions")})
+    summary["live_rate"] = meta.get("live_rate")       # None: in one process on the virtual clock
     write_report(out, summary, meta)
     atomic_write_json(out / "summary.json", summary)
     for e in summary["results"]:

@@ -67,12 +67,20 @@ def sweep_tasks(base: LoopConfig, *, modes, delays, trials: int, seed: int) -> l
 
 
 def run_sweep(tasks, *, workers: int = 1, perception: str = "vision", on_result=None, backend: str = "local",
-              ray_address: str | None = None) -> list[dict]:
+              ray_address: str | None = None, live_rate: float | None = None) -> list[dict]:
     """Every task ``(cfg, seed, trial)``; results in task order. ``on_result(i, result)`` as each ends.
 
     ``backend``: ``local`` (``workers`` processes, each with its world and vision) or ``ray``
-    (one Ray task per trial, 1 CPU and one torch thread each; see :mod:`common.parallel`)."""
+    (one Ray task per trial, 1 CPU and one torch thread each; see :mod:`common.parallel`).
+    ``live_rate``: each trial over real sockets at that many world seconds per wall second, one
+    after another in this process (each is two processes already: ``pipeline/loop/live.py``)."""
     results: list[dict | None] = [None] * len(tasks)
+    if live_rate is not None:
+        for i, (cfg, seed, trial) in enumerate(tasks):
+            results[i] = run_one(cfg, seed=seed, trial=trial, perception=perception, live_rate=live_rate)
+            if on_result is not None:
+                on_result(i, results[i])
+        return results
     # run_tasks' thread defaults are the sweep's: a Ray task 1, a local worker cores / workers
     for i, r in run_tasks(_task, tasks, backend=backend, workers=workers, ray_address=ray_address,
                           initializer=_init, initargs=(perception,)):
