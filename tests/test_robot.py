@@ -457,6 +457,35 @@ def test_the_pole_layout_is_placed_on_the_poles_seen_despite_misses_and_a_ghost(
     assert len(vision.free_poles()) == 11
 
 
+def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
+    # a pole with a ring seated on it shows only its top, and its fit is off ~1 mm one way (dev
+    # worlds 9647-9652); weighed alike, those six dragged the free target poles ~0.5 mm with them
+    from synthetic import mjcf
+    from synthetic.config import GeneratorConfig
+
+    nominal = mjcf.pole_positions(GeneratorConfig())
+    true = nominal + np.array([0.2, 0.0])
+    occupied = range(6)                                          # the source group, a ring on each
+
+    def placed(weight: float) -> np.ndarray:
+        _, vision = _executor(now=10.0)
+        vision.config = dataclasses.replace(vision.config, layout_occupied_weight=weight)
+        for k, xy in enumerate(true):
+            seen = xy + (np.array([0.001, 0.0]) if k in occupied else 0.0)
+            vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*seen, 0.0175]),
+                                           rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
+            if k in occupied:
+                vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]),
+                                               rotation=np.eye(3), confidence=0.9, timestamp=9.0, shape="hex",
+                                               track_id=10 + k, height_source="board"))
+        assert vision.fit_pole_layout(nominal)["used"]
+        layout = vision.pole_layout[:, :2]
+        return np.array([np.linalg.norm(layout - xy, axis=1).min() for xy in true[6:]])   # the free poles' error
+
+    assert placed(1.0).mean() == pytest.approx(0.0005, abs=0.0001)       # weighed alike: half the lean
+    assert placed(0.1).max() < 0.0001 < placed(0.25).max()              # the default: under 0.1 mm
+
+
 def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     _, vision = _executor(now=100.0)
     vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),

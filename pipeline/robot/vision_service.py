@@ -118,6 +118,14 @@ class VisionConfig:
     mask_features: str = "detector"
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
+    # The pole layout's fit weighs a pole seen with a ring seated on it (a ring at rest within
+    # seated_axis_m) this much against a free one: only its top shows over the ring, and its fit
+    # is off by ~1 mm, one way (dev worlds 9647-9652, exact extrinsic: occupied poles (+1.07,
+    # -0.26) mm, sd (0.96, 1.18); free ones (+0.13, -0.30), sd (0.21, 0.22)). Weighed alike they
+    # dragged the whole layout, the free target poles too, ~0.5 mm: the lean every release
+    # shared (fresh runs 39720/39740: the pole estimate (+0.50, +0.25) mm, the held ring's
+    # (+0.11, -0.01)). The occupied poles still steady the layout's rotation.
+    layout_occupied_weight: float = 0.1
     min_plane_points: int = 6
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     # The board fit reads a ring's top outside the pole masks grown by this (px): a pole's mask
@@ -614,6 +622,10 @@ class VisionService:
             return {"matched": 0, "rms_mm": None, "poles_seen": len(seen), "used": False}
         # coarse: every rotation (5 deg steps) and every pairing of a seen pole with a layout
         # pole as the translation; the hypothesis that puts most seen poles within 6 mm wins
+        # a seen pole with a ring seated on it fits worse (layout_occupied_weight)
+        rings = np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self.usable_poses("peg")]).reshape(-1, 2)
+        occupied = (cdist(seen, rings).min(axis=1) <= self.config.seated_axis_m) if len(rings) else np.zeros(len(seen), bool)
+        weight = np.where(occupied, self.config.layout_occupied_weight, 1.0)
         best = None
         for theta in np.radians(np.arange(0.0, 360.0, 5.0)):
             R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
@@ -631,7 +643,7 @@ class VisionService:
             j, close = d.argmin(axis=1), d.min(axis=1) < 0.006
             if close.sum() < 3:
                 break
-            R, t = _rigid_2d(nominal[j[close]], seen[close])
+            R, t = _rigid_2d(nominal[j[close]], seen[close], weight[close])
         d = cdist(seen, nominal @ R.T + t).min(axis=1)
         ok = d < 0.004
         matched = int(ok.sum())
@@ -893,10 +905,13 @@ class VisionService:
         return {"stamp": stamp, "objects": tuple(objects), "tools": tuple(tools)}
 
 
-def _rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(R (2, 2), t (2,)) minimising |R a + t - b| over paired 2-D points (Kabsch, no reflection)."""
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+def _rigid_2d(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(R (2, 2), t (2,)) minimising sum w |R a + t - b|^2 over paired 2-D points ``a``, ``b``
+    (N, 2) with weights ``w`` (N,) (default 1; weighted Kabsch, no reflection)."""
+    w = np.ones(len(a)) if w is None else np.asarray(w, float)
+    w = w / w.sum()
+    ca, cb = w @ a, w @ b
+    U, _, Vt = np.linalg.svd((w[:, None] * (a - ca)).T @ (b - cb))
     D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     return R, cb - R @ ca
