@@ -486,6 +486,32 @@ def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
     assert placed(0.1).max() < 0.0001 < placed(0.25).max()              # the default: under 0.1 mm
 
 
+def test_no_ring_lies_under_the_hand_over_point_unless_one_is_seen_to_fall_there():
+    # world 39819: the ring held at the hand-over, under a new track id, got one view fitted at
+    # the board's height 8 mm from the hand-over point; kept at rest, the next S1 went for it
+    _, vision = _executor(now=10.0)
+    meet = np.array([0.2, 0.0, 0.06])
+    vision.keep_clear(meet, 10.0, radius_m=0.03)
+
+    def seen(xy, z, t, k):
+        pose = ObjectPose(category="peg", valid=True, position=np.array([*xy, z]), rotation=np.eye(3), confidence=0.6,
+                          timestamp=t, shape="tri", track_id=k, height_source="board" if z < 0.01 else "depth")
+        vision.store.update(pose)
+        return vision.store.get(k)
+
+    vision._clock = lambda: 12.0
+    ghost = seen((0.205, 0.007), 0.006, 11.0, 65)
+    assert not vision.usable(ghost) and vision.nearest("peg", meet, resting=True) is None
+    held = seen((0.2, 0.0), 0.06, 11.5, 66)                      # the held ring in the air: seen as ever
+    assert vision.usable(held) and vision.nearest("peg", meet).key == 66
+    beside = seen((0.2, 0.04), 0.006, 11.0, 67)                  # 40 mm off: another place
+    assert vision.usable(beside)
+    vision.disturb(meet, 12.5, radius_m=0.06)                    # the executor saw it fall
+    vision._clock = lambda: 14.0
+    fallen = seen((0.21, 0.01), 0.006, 13.5, 68)
+    assert vision.usable(fallen) and vision.nearest("peg", meet, resting=True).key == 68
+
+
 def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     _, vision = _executor(now=100.0)
     vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([0.2, 0.0, 0.0175]),

@@ -87,6 +87,9 @@ class ExecutorConfig:
     regrasp_match_m: float = 0.010      # a refreshed pose this far from the planned one is another object
     back_off_m: float = 0.03            # after letting go, the jaws back away this far along the shaft
     fall_radius_m: float = 0.06          # a ring dropped at the hand-over may land and bounce this far
+    # from each hand-over on, no ring lies this close to the hand-over point (board x-y) unless
+    # one is seen to fall there (VisionService.keep_clear; the nearest pole is 60 mm away)
+    clear_radius_m: float = 0.03
     # a box over the held ring's image whose pose puts its ring this far under it is another
     # ring (_could_be_held): the held ones read 2-16 mm over it, fallen ones 50 mm under
     held_below_m: float = 0.02
@@ -732,6 +735,8 @@ class Executor:
         tool, other = s.params.arm, 1 - s.params.arm
         h = self.hold[tool]
         meet = self._handover_point()                   # the held ring's centre once there
+        # a view of the held ring there read at the board's height is no ring at rest (world 39819)
+        self.vision.keep_clear(meet, self.rt.now, radius_m=self.cfg.clear_radius_m)
         pivot, az, _ = self._grip(meet, h.R_peg, h.shape, self._tip(other) - meet)
         self.arm.command(other, jaw=self.cfg.jaw_open)
         # both tools at once: the partner's approach point is known before the holder arrives

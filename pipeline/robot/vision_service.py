@@ -315,6 +315,7 @@ class VisionService:
         self.last: Observation | None = None
         self._disturbed: list[tuple[np.ndarray, float, float]] = []   # (base x-y, world time, radius m)
         self._emptied: list[tuple[np.ndarray, float]] = []             # (base x-y, world time): seats known empty
+        self._clear: list[tuple[np.ndarray, float, float]] = []        # (base x-y, world time, radius m): no ring lies there
         self._at_rest: dict[int, ObjectPose] = {}                      # track id -> its fused pose at rest
         self._rest_views: dict[int, list[ObjectPose]] = {}             # track id -> its last resting poses
         self._shape_votes: Counter = Counter()                          # ring shape -> resting views that saw it
@@ -336,6 +337,7 @@ class VisionService:
         self.frames_processed = 0
         self._disturbed = []
         self._emptied = []
+        self._clear = []
         self._at_rest = {}
         self._rest_views = {}
         self._shape_votes = Counter()
@@ -722,6 +724,25 @@ class VisionService:
         self.disturb(where, t)
         self._emptied.append((np.asarray(where, float)[:2].copy(), float(t)))
 
+    def keep_clear(self, p_base: np.ndarray, t: float, *, radius_m: float) -> None:
+        """No ring lies within ``radius_m`` (x-y) of ``p_base`` (base frame) from world time ``t``
+        on unless a tool puts one there: the board's middle under the hand-over point, between
+        the pole groups, where only a fall the executor sees (:meth:`disturb`) leaves a ring.
+        World 39819 (fresh run, transfer 4): the ring held at the hand-over, seen under a new
+        track id, got one view fitted at the board's height 8 mm from the hand-over point (0.57
+        confidence, depth read as the seated top); kept as a ring at rest, the next S1 went for
+        it, 80 mm from any ring."""
+        self._clear.append((np.asarray(p_base, float)[:2].copy(), float(t), float(radius_m)))
+
+    def in_kept_clear(self, s: StoredPose) -> bool:
+        """Does ``s`` (a peg's pose, taken after the zone was set) lie at rest (:meth:`resting`)
+        in a zone kept clear (:meth:`keep_clear`) with no tool acting there since the zone was
+        set? (A ring in the air there is the one held at the hand-over.)"""
+        xy = s.position[:2]
+        return any(s.pose.timestamp > tz and np.linalg.norm(xy - cz) < rz
+                   and not any(td > tz and np.linalg.norm(xy - dxy) < dr for dxy, td, dr in self._disturbed)
+                   for cz, tz, rz in self._clear) and self.resting(s) is not None
+
     def on_emptied_seat(self, s: StoredPose) -> bool:
         """Does ``s`` (a peg's pose) lie within ``disturb_radius_m`` of a seat known empty before
         ``s`` was taken (a tool lifted its ring, :meth:`forget_ring`; a pole free when the layout
@@ -800,7 +821,8 @@ class VisionService:
         acted near them, and either younger than ``max_pose_age_s`` or at rest on the board with
         its height from depth and at least ``rest_min_confidence`` (``undisturbed_max_age_s``): a
         ring nobody touched is where it was last seen. On a seat known empty (:meth:`on_emptied_seat`)
-        only a sighting of ``emptied_seat_min_confidence`` or more."""
+        only a sighting of ``emptied_seat_min_confidence`` or more; in a zone kept clear
+        (:meth:`in_kept_clear`) none."""
         age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
         if s.pose.category == "pole":
             return age <= self.config.static_max_age_s
@@ -810,6 +832,8 @@ class VisionService:
         if (s.pose.category == "peg" and s.pose.confidence < self.config.emptied_seat_min_confidence
                 and self.on_emptied_seat(s)):
             return False        # a poor sighting on a seat known empty: a ghost, not a ring put there
+        if s.pose.category == "peg" and self.in_kept_clear(s):
+            return False        # where only a fall puts a ring, and none was seen to fall
         if age <= self.config.max_pose_age_s:
             return True
         # an old pose counts only as a ring at rest measured in depth: a "prior" height is the
