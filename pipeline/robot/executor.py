@@ -382,7 +382,7 @@ class Executor:
         """The usable ring at rest nearest ``near`` (within ``target_match_m``), at its resting
         height (under the blood the depth reads the surface, not the ring), or None."""
         peg = self.vision.nearest("peg", near, exclude=exclude, resting=True)
-        if peg is None or np.linalg.norm(peg.position[:2] - near[:2]) > self.cfg.target_match_m:
+        if peg is None or not self._within_match(peg, near):
             return None
         return peg
 
@@ -840,7 +840,7 @@ class Executor:
     def _free_pole_at(self, target: np.ndarray):
         """The free pole nearest ``target`` if it lies within ``target_match_m`` (x-y), else None."""
         pole = self.vision.free_pole_nearest(target)
-        if pole is None or np.linalg.norm(pole.position[:2] - target[:2]) > self.cfg.target_match_m:
+        if pole is None or not self._within_match(pole, target):
             return None
         return pole
 

@@ -619,13 +619,16 @@ class VisionService:
 
         nominal = np.asarray(layout_xy, float)
         T = self.T_base_board
-        seen = np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self.usable_poses("pole")]).reshape(-1, 2)
+        def board_xy(category: str) -> np.ndarray:
+            return np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self.usable_poses(category)]).reshape(-1, 2)
+
+        seen = board_xy("pole")
         if len(seen) < min_matched:
             return {"matched": 0, "rms_mm": None, "poles_seen": len(seen), "used": False}
         # coarse: every rotation (5 deg steps) and every pairing of a seen pole with a layout
         # pole as the translation; the hypothesis that puts most seen poles within 6 mm wins
         # a seen pole with a ring seated on it fits worse (layout_occupied_weight)
-        rings = np.array([(T[:3, :3].T @ (q.position - T[:3, 3]))[:2] for q in self.usable_poses("peg")]).reshape(-1, 2)
+        rings = board_xy("peg")
         occupied = (cdist(seen, rings).min(axis=1) <= self.config.seated_axis_m) if len(rings) else np.zeros(len(seen), bool)
         weight = np.where(occupied, self.config.layout_occupied_weight, 1.0)
         best = None
@@ -739,8 +742,7 @@ class VisionService:
         in a zone kept clear (:meth:`keep_clear`) with no tool acting there since the zone was
         set? (A ring in the air there is the one held at the hand-over.)"""
         xy = s.position[:2]
-        return any(s.pose.timestamp > tz and np.linalg.norm(xy - cz) < rz
-                   and not any(td > tz and np.linalg.norm(xy - dxy) < dr for dxy, td, dr in self._disturbed)
+        return any(s.pose.timestamp > tz and np.linalg.norm(xy - cz) < rz and self._left_alone_since(xy, tz)
                    for cz, tz, rz in self._clear) and self.resting(s) is not None
 
     def on_emptied_seat(self, s: StoredPose) -> bool:
@@ -749,9 +751,12 @@ class VisionService:
         was placed, :meth:`fit_pole_layout`), with no tool acting there since (:meth:`disturb`: a
         release, a ring that fell)? Only a tool puts a ring there."""
         xy, r = s.position[:2], self.config.disturb_radius_m
-        return any(s.pose.timestamp > te and np.linalg.norm(xy - seat) < r
-                   and not any(td > te and np.linalg.norm(xy - dxy) < dr for dxy, td, dr in self._disturbed)
+        return any(s.pose.timestamp > te and np.linalg.norm(xy - seat) < r and self._left_alone_since(xy, te)
                    for seat, te in self._emptied)
+
+    def _left_alone_since(self, xy: np.ndarray, t: float) -> bool:
+        """Has no tool acted within reach of base x-y ``xy`` after world time ``t`` (:meth:`disturb`)?"""
+        return not any(td > t and np.linalg.norm(xy - dxy) < dr for dxy, td, dr in self._disturbed)
 
     def _pole_axes(self) -> np.ndarray:
         """(P, 2) base x-y of the usable poles' axes. Asked for every ring pose a query looks at,
@@ -826,8 +831,7 @@ class VisionService:
         age = self._clock() - s.pose.timestamp        # now, not when ``s`` was looked up
         if s.pose.category == "pole":
             return age <= self.config.static_max_age_s
-        if s.pose.category == "peg" and any(s.pose.timestamp < t and np.linalg.norm(s.position[:2] - xy) < r
-                                            for xy, t, r in self._disturbed):
+        if s.pose.category == "peg" and not self._left_alone_since(s.position[:2], s.pose.timestamp):
             return False
         if (s.pose.category == "peg" and s.pose.confidence < self.config.emptied_seat_min_confidence
                 and self.on_emptied_seat(s)):
