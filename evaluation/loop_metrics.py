@@ -167,7 +167,10 @@ def plot(summary: dict, out: Path) -> list[Path]:
                     color=colours[mode])
     ax.set_xlabel("one-way delay (s)")
     ax.set_ylabel("completion time (s, successful trials)")
-    ax.legend()
+    if ax.lines:
+        ax.legend()
+    else:                   # no trial succeeded: say so rather than draw empty axes without a key
+        ax.text(0.5, 0.5, "no successful trial", transform=ax.transAxes, ha="center", va="center")
     ax.set_title("Completion time under delay (mean +- sd)")
     fig.tight_layout()
     paths.append(_save(fig, out / "fig12_time.png"))
@@ -190,7 +193,10 @@ def report(summary: dict, meta: dict) -> str:
              "- link: " + (f"live, two processes over real sockets through the relay at {meta['live_rate']:g} world s "
                            "per wall s (not deterministic)" if meta.get("live_rate") else
                            "simulated, one process on the virtual clock (deterministic)"),
-             f"- versions: {json.dumps(meta.get('versions', {}))}",
+             f"- versions: {json.dumps(meta.get('versions', {}))}"
+             + (f"; code fingerprint {meta['code']}" if meta.get("code") else ""),
+             *([f"- wall time: {meta['sweep_wall_s'] / 60:.1f} min over {meta['runs']} run(s) of the command"]
+               if meta.get("sweep_wall_s") is not None else []),
              f"- RGB-D stream (JPEG-90 + PNG depth at {summary['stream_fps']:.0f} frames/s): "
              f"{(summary['rgbd_stream_bytes_per_s'] or 0) / 1e6:.2f} MB/s", "",
              "| mode | delay s | trials | success (95 % CI) | completion s (mean +- sd, n) | up B/s | down B/s | "

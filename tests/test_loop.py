@@ -909,3 +909,51 @@ def test_reports_record_the_command_as_typed_also_under_python_m(monkeypatch):
     assert invoked_command() == "asap run loop"
     monkeypatch.setattr("sys.argv", ["/venv/bin/pytest", "-q"])          # a test calling main: not pytest's arguments
     assert invoked_command("asap run robot") == "asap run robot"
+
+
+def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tmp_path, capsys):
+    # real (short) teleoperated trials: a sweep of two, against one run of one trial, then left
+    # as an interrupted sweep leaves its folder, then resumed: the resumed sweep's records are
+    # the uninterrupted one's (wall times aside), and only the missing trial ran again
+    from pipeline.cli.main import main
+    from pipeline.loop import resume
+
+    flags = ["--delays", "0", "--modes", "teleop", "--transfers", "1", "--cap", "1.5", "--seed", "39620",
+             "--truth-poses"]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(whole)]) == 0
+    assert main(["eval", "loop", *flags, "--trials", "1", "--out", str(part)]) == 0
+    # what an interrupted sweep leaves: sweep.json, the finished trials in trials.partial.jsonl, no summary
+    (part / "trials.jsonl").rename(part / resume.PARTIAL_FILE)
+    (part / "summary.json").unlink()
+    with (part / resume.PARTIAL_FILE).open("a") as f:
+        f.write('{"mode": "teleop", "del')           # a record torn by a kill: that trial runs again
+    capsys.readouterr()
+    assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(part)]) == 2   # not without --resume
+    assert "pass --overwrite" in capsys.readouterr().err
+    for extra, said in ((["--cap", "2"], "--cap = 1.5, this command asks for 2.0"),
+                        (["--trials", "1", "--modes", "asap"], "does not ask for (e.g. teleop at 0 s, trial 0)"),
+                        (["--overwrite"], "choose one")):
+        assert main(["eval", "loop", *flags, "--trials", "2", *extra, "--out", str(part), "--resume"]) == 2
+        assert said in capsys.readouterr().err
+    assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(part), "--resume"]) == 0
+
+    def records(d):
+        rows = [json.loads(line) for line in (d / "trials.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+    assert records(part) == records(whole) and len(records(part)) == 2
+    header = json.loads((part / resume.SWEEP_FILE).read_text())
+    assert [r["trials_run"] for r in header["runs"]] == [1, 1] and all(r["complete"] for r in header["runs"])
+    summary = json.loads((part / "summary.json").read_text())
+    assert summary["runs"] == 2 and summary["code"] == header["code"] and summary["sweep_wall_s"] > 0
+    assert "kept 1 trials finished by earlier runs" in summary["command"]
+    assert not (part / resume.PARTIAL_FILE).exists()
+    # a finished sweep can be extended, but not on other code
+    header["code"] = "0" * 16
+    (part / resume.SWEEP_FILE).write_text(json.dumps(header))
+    assert main(["eval", "loop", *flags, "--trials", "3", "--out", str(part), "--resume"]) == 2
+    assert "ran on other code or weights" in capsys.readouterr().err
+    assert len(records(part)) == 2 and (part / "summary.json").exists()     # refused: nothing touched

@@ -90,6 +90,10 @@ def register_eval(esub: argparse._SubParsersAction) -> None:
     _live_flags(e, what="each trial (one after another, --workers 1, local backend: a live trial is two processes "
                         "already; not deterministic, the OS schedules them)")
     e.add_argument("--out", type=Path, default=Path("out/eval_loop"), help="output folder")
+    e.add_argument("--resume", action="store_true",
+                   help="go on with the sweep in --out (interrupted, or finished and now asked for more trials, "
+                        "delays or modes): its finished trials are kept and only the rest run; refused when its "
+                        "settings or code differ from this command's")
     e.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
                    help="run no trials: combine finished sweeps (their trials.jsonl; same turbulence, recogniser "
                         "and perception, no trial twice) into one summary and report in --out, e.g. an ASAP "
@@ -263,16 +267,27 @@ def _eval_loop(args: argparse.Namespace) -> int:
     problems += _live_problems(args, modes)
     if args.live and (args.workers != 1 or args.backend != "local"):
         problems.append("--live runs its trials one after another: use --workers 1 and --backend local")
-    tasks = []
+    if args.resume and args.overwrite:
+        problems.append("--resume keeps the sweep in --out and --overwrite replaces it: choose one")
+    tasks, done, header, previous = [], {}, None, None
+    perception = "truth" if args.truth_poses else "vision"
+    live_rate = args.rate if args.live else None
     if not problems:
         try:
+            from pipeline.loop.resume import finished_trials, sweep_header
             from pipeline.loop.sweep import sweep_tasks
 
             base = _config(args, modes[0], delays[0])
             tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
+            header = sweep_header(base, seed=args.seed, perception=perception, live_rate=live_rate,
+                                  command=invoked_command())
         except ValueError as exc:
             problems.append(flag_names(str(exc), delay_s="--delays"))
-    problems += _sweep_out_problems(args)
+    if args.resume and header is not None:
+        done, previous, more = finished_trials(args.out, header, tasks)
+        problems += more
+    elif not args.resume:
+        problems += _sweep_out_problems(args)
     if problems:
         return _fail(prog, problems)
     import platform
@@ -285,38 +300,51 @@ def _eval_loop(args: argparse.Namespace) -> int:
     from synthetic.gl import GLBackendError
     from vision.detector import WeightsError
 
+    import time
+
+    from pipeline.loop import resume
+
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").unlink(missing_ok=True)
-    partial = args.out / "trials.partial.jsonl"
-    partial.write_text("")
-    bar = tqdm(total=len(tasks), desc="trials", unit="trial")
+    header = resume.begin(args.out, header, done, previous)
+    partial = args.out / resume.PARTIAL_FILE
+    todo = [t for t in tasks if resume.task_key(t[0], t[2]) not in done]
+    fresh: list[dict] = []
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="trials", unit="trial")
 
     def on_result(i: int, r: dict) -> None:
         with partial.open("a") as f:
             f.write(json.dumps(r, default=str) + "\n")
+        fresh.append(r)
         bar.update(1)
         bar.set_postfix(last=f"{r['mode']} {r['delay_s']:g}s {'ok' if r['success'] else 'fail'}")
 
+    wall0, complete = time.perf_counter(), False
     try:
-        results = run_sweep(tasks, workers=args.workers, perception="truth" if args.truth_poses else "vision",
-                            on_result=on_result, backend=args.backend, ray_address=args.ray_address,
-                            live_rate=args.rate if args.live else None)
+        run_sweep(todo, workers=args.workers, perception=perception, on_result=on_result, backend=args.backend,
+                  ray_address=args.ray_address, live_rate=live_rate)
+        complete = True
     except (WeightsError, GLBackendError, BackendUnavailable) as exc:
-        bar.close()
         return _fail(prog, [str(exc)])
     except (TaskFailed, LiveError) as exc:
-        bar.close()
-        print(f"{prog}: error: {exc}; the trials that finished are in {partial} (no summary written)", file=sys.stderr)
+        print(f"{prog}: error: {exc}; the trials that finished are in {partial} (no summary written; "
+              "--resume goes on with them)", file=sys.stderr)
         return 1
-    bar.close()
+    finally:
+        bar.close()
+        sweep_wall_s = resume.record_run(args.out, header, command=invoked_command(), trials_run=len(fresh),
+                                         wall_s=time.perf_counter() - wall0, complete=complete)
+    by_key = {**done, **{resume.record_key(r): r for r in fresh}}
+    results = [by_key[resume.task_key(cfg, trial)] for cfg, _, trial in tasks]
     import mujoco
     import torch
 
     meta = {"command": invoked_command(), "seed": args.seed, "trials": args.trials, "turbulence": args.turbulence,
             "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
-            "live_rate": args.rate if args.live else None,
-            "delays": delays, "modes": modes,
+            "live_rate": live_rate, "delays": delays, "modes": modes, "code": header["code"],
+            "sweep_wall_s": sweep_wall_s, "runs": len(header["runs"]),
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
+    if done:
+        meta["command"] += f" (kept {len(done)} trials finished by earlier runs: `{header['command']}`)"
     code = _write_sweep(prog, args.out, results, meta)
     partial.unlink(missing_ok=True)
     return code
@@ -325,7 +353,8 @@ def _eval_loop(args: argparse.Namespace) -> int:
 def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
     # an interrupted sweep leaves its finished trials (trials.partial.jsonl) and no summary
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep",
-                                is_ours=lambda d: (d / "summary.json").exists() or (d / "trials.partial.jsonl").exists())
+                                is_ours=lambda d: any((d / f).exists() for f in ("summary.json", "trials.partial.jsonl",
+                                                                                 "sweep.json")))
     return [bad] if bad else []
 
 
@@ -383,6 +412,9 @@ def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
     summary = summarise(results)
     summary.update({k: meta[k] for k in ("command", "seed", "trials", "turbulence", "recogniser", "perception", "versions")})
     summary["live_rate"] = meta.get("live_rate")       # None: in one process on the virtual clock
+    for k in ("code", "sweep_wall_s", "runs"):          # a merge has none of these
+        if k in meta:
+            summary[k] = meta[k]
     write_report(out, summary, meta)
     atomic_write_json(out / "summary.json", summary)
     for e in summary["results"]:

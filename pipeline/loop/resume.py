@@ -1,0 +1,125 @@
+"""Continuing a sweep (``asap eval loop --resume``): what its folder holds, and whether a command may go on with it.
+
+A sweep writes ``sweep.json`` when it starts: the settings every trial shares (the base
+:class:`~pipeline.loop.trial.LoopConfig` less mode and delay, the seed, the perception, the live
+rate), the fingerprint of the code and weights (:func:`common.fingerprint.code_fingerprint`) and
+one entry per run of the command (its command line, trials finished, wall seconds). Finished
+trials go to ``trials.partial.jsonl`` as they end, and to ``trials.jsonl`` (with
+``summary.json``) when the sweep completes. A resume keeps every finished trial that the new
+command asks for and runs the rest, so an interrupted sweep loses no finished trial, and a
+finished one can be extended (more trials, delays or modes) without rerunning what it has. It is
+refused when the settings or the code differ (the trials would not be comparable) or when the
+folder holds trials the command does not ask for (they would silently leave the table).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from common.files import atomic_write_json, atomic_write_text, read_json
+from common.fingerprint import code_fingerprint
+
+SWEEP_FILE = "sweep.json"
+PARTIAL_FILE = "trials.partial.jsonl"
+FINISHED_FILE = "trials.jsonl"
+
+# settings as the flags that set them (the rest have no flag: their field names are said)
+_FLAG_OF = {"jitter_s": "--jitter", "loss": "--loss", "outages": "--outage", "turbulence": "--turbulence",
+            "cap_s": "--cap", "recogniser": "--recogniser", "recogniser_weights": "--recogniser-weights",
+            "vision_latency_s": "--vision-latency", "transfers": "--transfers", "seed": "--seed",
+            "perception": "--truth-poses", "live_rate": "--live/--rate"}
+
+
+def task_key(cfg, trial: int) -> tuple[str, float, int]:
+    """A sweep task's identity: (mode, one-way delay s, trial index)."""
+    return cfg.mode, float(cfg.delay_s), int(trial)
+
+
+def record_key(record: dict) -> tuple[str, float, int]:
+    return str(record["mode"]), float(record["delay_s"]), int(record["trial"])
+
+
+def sweep_header(base, *, seed: int, perception: str, live_rate: float | None, command: str) -> dict:
+    """What ``sweep.json`` records when a sweep starts (``base``: any of its tasks' LoopConfig)."""
+    settings = asdict(base)
+    for k in ("mode", "delay_s"):
+        settings.pop(k)
+    settings.update(seed=int(seed), perception=perception, live_rate=live_rate)
+    # through JSON once, so that a tuple and the list it is read back as compare equal
+    return {"command": command, "settings": json.loads(json.dumps(settings)), "code": code_fingerprint(), "runs": []}
+
+
+def _records(path: Path, problems: list[str]) -> list[dict]:
+    """The trial records of a jsonl file; a torn last line (the process killed mid-write) is
+    dropped, since that trial simply runs again; a bad line elsewhere is a problem."""
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    out = []
+    for i, line in enumerate(lines):
+        try:
+            r = json.loads(line)
+            record_key(r)
+            out.append(r)
+        except (ValueError, KeyError, TypeError) as exc:
+            if i < len(lines) - 1:
+                problems.append(f"--resume: {path} line {i + 1} is not a trial record ({exc})")
+    return out
+
+
+def finished_trials(out: Path, header: dict, tasks) -> tuple[dict, dict | None, list[str]]:
+    """(finished records by task key, the folder's ``sweep.json``, problems that forbid the resume)
+    for continuing the sweep in ``out`` with a command of ``header`` over ``tasks`` ((cfg, seed, trial))."""
+    problems: list[str] = []
+    if not out.is_dir():
+        return {}, None, [f"--resume: {out} does not exist: there is no sweep to go on with"]
+    if not (out / SWEEP_FILE).is_file():
+        return {}, None, [f"--resume: {out} holds no {SWEEP_FILE}: not a sweep, or one begun before sweeps "
+                          "could be resumed (run it again in a new folder)"]
+    try:
+        old = read_json(out / SWEEP_FILE)
+        old_settings, old_code = dict(old["settings"]), str(old["code"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return {}, None, [f"--resume: {out / SWEEP_FILE} is unreadable ({exc})"]
+    new_settings = header["settings"]
+    for k in sorted(set(old_settings) | set(new_settings)):
+        if old_settings.get(k) != new_settings.get(k):
+            problems.append(f"--resume: the sweep in {out} was run with {_FLAG_OF.get(k, k)} = "
+                            f"{old_settings.get(k)!r}, this command asks for {new_settings.get(k)!r}")
+    if old_code != header["code"]:
+        problems.append(f"--resume: the sweep in {out} ran on other code or weights (fingerprint {old_code}, this "
+                        f"code {header['code']}): its trials and new ones would not be comparable; start a new sweep "
+                        "in another folder")
+    path = out / PARTIAL_FILE if (out / PARTIAL_FILE).is_file() else out / FINISHED_FILE
+    records = _records(path, problems) if path.is_file() else []
+    wanted = {task_key(cfg, trial) for cfg, _, trial in tasks}
+    done: dict = {}
+    for r in records:
+        done.setdefault(record_key(r), r)
+    extra = [k for k in done if k not in wanted]
+    if extra:
+        mode, delay, trial = extra[0]
+        problems.append(f"--resume: {out} holds {len(extra)} finished trial(s) this command does not ask for (e.g. "
+                        f"{mode} at {delay:g} s, trial {trial}): ask for them too (--delays, --modes, --trials)")
+    return done, old, problems
+
+
+def begin(out: Path, header: dict, done: dict, previous: dict | None) -> dict:
+    """Make ``out`` an interrupted sweep holding ``done`` (its finished records), ready for new ones
+    to be appended to ``trials.partial.jsonl``; the header to keep (the earlier runs carried over).
+    Written in an order that loses nothing if it is itself interrupted: the records first."""
+    if previous:     # the command that began the sweep stays its name; this one joins its runs
+        header = dict(header, command=previous.get("command", header["command"]), runs=list(previous.get("runs", [])))
+    atomic_write_text(out / PARTIAL_FILE, "".join(json.dumps(r, default=str) + "\n" for r in done.values()))
+    (out / "summary.json").unlink(missing_ok=True)
+    (out / FINISHED_FILE).unlink(missing_ok=True)
+    atomic_write_json(out / SWEEP_FILE, header)
+    return header
+
+
+def record_run(out: Path, header: dict, *, command: str, trials_run: int, wall_s: float, complete: bool) -> float:
+    """Add this run of the command to ``sweep.json``; the wall seconds of all its runs so far."""
+    header["runs"].append({"command": command, "trials_run": int(trials_run), "wall_s": round(float(wall_s), 1),
+                           "complete": bool(complete)})
+    atomic_write_json(out / SWEEP_FILE, header)
+    return sum(r["wall_s"] for r in header["runs"])
