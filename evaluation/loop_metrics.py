@@ -80,7 +80,27 @@ def summarise(results: list[dict]) -> dict:
             tests.append({"delay_s": delay, "asap_mean_s": _none(ma), "teleop_mean_s": _none(mt),
                           "asap_faster_by": _none(1 - ma / mt) if a and t else None, **test})
     return {"results": entries, "t_tests": tests, "delay_cost": delay_cost(cells),
+            "teleop_vs_own_time": teleop_vs_own_time(cells),
             "rgbd_stream_bytes_per_s": stream_bps, "stream_fps": STREAM_FPS}
+
+
+def teleop_vs_own_time(cells: dict) -> dict | None:
+    """The teleoperation baseline's check against its person model: at the smallest delay both
+    modes swept, each successful teleoperated trial's completion time over the same subject's
+    own time on the same board (``details.operator_done_s`` of its ASAP trial: first motion to
+    the end of its last movement in the replica, where nothing lags). ``ratio`` is the mean
+    teleop time over the mean own time of the pairs; the issue's goal is within 20 % at 0 s."""
+    delays = sorted({d for mo, d in cells if mo == "teleop"} & {d for mo, d in cells if mo == "asap"})
+    if not delays:
+        return None
+    d = delays[0]
+    own = {(r["seed"], r.get("subject")): (r.get("details") or {}).get("operator_done_s") for r in cells[("asap", d)]}
+    pairs = [(r["completion_time_s"], own[(r["seed"], r.get("subject"))]) for r in cells[("teleop", d)]
+             if r["success"] and own.get((r["seed"], r.get("subject"))) is not None]
+    if not pairs:
+        return {"delay_s": d, "pairs": 0, "teleop_mean_s": None, "own_mean_s": None, "ratio": None}
+    tele, mine = (float(np.mean([p[i] for p in pairs])) for i in (0, 1))
+    return {"delay_s": d, "pairs": len(pairs), "teleop_mean_s": tele, "own_mean_s": mine, "ratio": tele / mine}
 
 
 DELAY_BUDGET_S = 2.0    # the issue's goal: a delay d costs at most d + 2 s of completion time
@@ -236,6 +256,11 @@ def report(summary: dict, meta: dict) -> str:
             g = lambda x, fmt: "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)  # noqa: E731
             lines.append(f"| {t['delay_s']:g} | {g(t['asap_mean_s'], '{:.1f}')} | {g(t['teleop_mean_s'], '{:.1f}')} | "
                          f"{g(t['asap_faster_by'], '{:.0%}')} | {g(t['t'], '{:.2f}')} | {g(t['p'], '{:.3g}')} |")
+    own = summary.get("teleop_vs_own_time")
+    if own and own["pairs"]:
+        lines += ["", f"Teleoperation at {own['delay_s']:g} s against the same subjects' own time on the same boards (their "
+                  f"movements in the ASAP replica, where nothing lags): {own['teleop_mean_s']:.1f} s vs "
+                  f"{own['own_mean_s']:.1f} s, {own['ratio'] - 1:+.0%} over {own['pairs']} pairs (goal at 0 s: within 20 %)."]
     if summary.get("delay_cost"):
         lines += ["", "What the delay costs, paired by seed with the smallest delay swept (both trials successful; "
                   f"budget: the extra delay + {DELAY_BUDGET_S:g} s):", "",

@@ -957,3 +957,24 @@ def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tm
     assert main(["eval", "loop", *flags, "--trials", "3", "--out", str(part), "--resume"]) == 2
     assert "ran on other code or weights" in capsys.readouterr().err
     assert len(records(part)) == 2 and (part / "summary.json").exists()     # refused: nothing touched
+
+
+def test_teleoperation_is_set_against_the_same_subjects_own_time_on_the_same_boards():
+    from evaluation.loop_metrics import report, summarise
+
+    def asap(seed, own):
+        r = _trial_record("asap", 0.0, True, own + 1.0, seed=seed)
+        r["details"]["operator_done_s"] = own
+        return r
+
+    results = [asap(1, 100.0), asap(2, 110.0), asap(3, 90.0),
+               _trial_record("teleop", 0.0, True, 120.0, seed=1), _trial_record("teleop", 0.0, True, 121.0, seed=2),
+               _trial_record("teleop", 0.0, False, None, seed=3),            # failed: no pair
+               _trial_record("teleop", 0.0, True, 500.0, seed=4),            # no ASAP trial of that board
+               _trial_record("teleop", 5.0, True, 300.0, seed=1)]            # another delay: not the reference
+    own = summarise(results)["teleop_vs_own_time"]
+    assert own["delay_s"] == 0.0 and own["pairs"] == 2
+    assert own["teleop_mean_s"] == pytest.approx(120.5) and own["own_mean_s"] == pytest.approx(105.0)
+    assert own["ratio"] == pytest.approx(120.5 / 105.0)
+    assert "120.5 s vs 105.0 s, +15% over 2 pairs" in report(summarise(results), {"command": "asap eval loop"})
+    assert summarise([r for r in results if r["mode"] == "teleop"])["teleop_vs_own_time"] is None
