@@ -1,8 +1,9 @@
 """Detector and segmenter latency per 640x480 frame on this CPU, and the detector's backends.
 
 Uses the shipped weights when present (else the same architectures, randomly initialised:
-latency does not depend on the weight values). The detector's backends (torch, ONNX Runtime,
-and OpenVINO when installed: ``pip install openvino``; it is measured, not shipped) run the same
+latency does not depend on the weight values). The detector's backends (torch, ONNX Runtime's
+float32 twin, its int8 twin when the weights have one (``asap quantize detector``), and
+OpenVINO when installed: ``pip install openvino``; it is measured, not shipped) run the same
 frames in one process, interleaved, best of ``--repeats``: the network's forward pass alone and
 the whole ``predict`` (letterbox, forward, NMS), with the largest box difference between them.
 Prints a table, writes JSON (bench/vision.json).
@@ -54,6 +55,14 @@ def _backends(frame: np.ndarray, repeats: int) -> list[dict]:
         xn = x.numpy()
         runs["onnxruntime"] = (lambda: session.run(None, {session.get_inputs()[0].name: xn}),
                                lambda: ort_det.predict(frame))
+        from vision.quantize import find_twin
+
+        if find_twin(torch_det.weights, shape)[0] is not None:       # the int8 twin (asap quantize detector)
+            int8_det = Detector(backend="int8")
+            int8_det.predict(frame)
+            int8_session = int8_det._onnx.session(shape, torch.get_num_threads())
+            runs["int8"] = (lambda: int8_session.run(None, {int8_session.get_inputs()[0].name: xn}),
+                            lambda: int8_det.predict(frame))
     os.environ["OPENVINO_TELEMETRY_OPTOUT"] = "1"      # no network at run time
     try:
         import openvino as ov
@@ -85,8 +94,8 @@ def _backends(frame: np.ndarray, repeats: int) -> list[dict]:
     out = []
     for k in runs:
         diff = np.nan
-        if k == "onnxruntime":
-            got = ort_det.predict(frame).boxes
+        if k in ("onnxruntime", "int8"):
+            got = (ort_det if k == "onnxruntime" else int8_det).predict(frame).boxes
             diff = float(np.abs(got - ref).max()) if got.shape == ref.shape and len(ref) else np.nan
         elif k == "torch":
             diff = 0.0

@@ -104,7 +104,7 @@ def test_onnxruntime_finds_what_torch_finds_on_a_real_frame(tmp_path, monkeypatc
     same, feats = onnx.predict_with_features(rgb)
     np.testing.assert_array_equal(same.rows(), onnx_dets.rows())
     body = DetectorBackbone(*detector_layers(DEFAULT_WEIGHTS))
-    boxed = onnx_backend._letterbox(rgb, onnx.imgsz)
+    boxed = onnx_backend.letterbox(rgb, onnx.imgsz)
     with torch.inference_mode():
         want = body._detector_features(torch.from_numpy(np.ascontiguousarray(boxed.transpose(2, 0, 1)))[None].float() / 255)
     assert feats.input_hw == boxed.shape[:2] and len(feats.maps) == len(want) == 3

@@ -39,7 +39,7 @@ def task_of_classes(names: tuple[str, ...]) -> str | None:
     return next((t for t in TASK_CATEGORIES if dataset_categories(t) == tuple(names)), None)
 MODEL_YAMLS = {"yolov3-tiny": str(MODELS_DIR / "yolov3-tiny-asap.yaml"), "yolov3": "yolov3u.yaml"}
 #: ``Detector(backend=...)``: "auto" is onnxruntime when installed, else torch.
-BACKENDS = ("auto", "torch", "onnxruntime")
+BACKENDS = ("auto", "torch", "onnxruntime", "int8")
 TRAIN_HINT = ("train them with `asap train detector --data DATASET --out RUN --install` "
               "(see README, 'Default weights')")
 
@@ -91,10 +91,14 @@ class Detector:
         iou: NMS IoU threshold.
         max_det: at most this many detections per image.
         backend: who runs the network (:data:`BACKENDS`): "torch" (ultralytics' PyTorch model),
-            "onnxruntime" (the weights' ONNX twin, :mod:`vision.onnx_backend`: ~1.1x faster on
-            CPU, the same detections) or "auto" (onnxruntime when installed and the size is a
-            multiple of 32, else torch; torch too if the twin cannot be made, with a warning).
-            Pre- and post-processing are ultralytics' either way.
+            "onnxruntime" (the weights' float32 ONNX twin, :mod:`vision.onnx_backend`: ~1.1x
+            faster on CPU, the same detections), "int8" (the int8 twin made by ``asap quantize
+            detector`` and kept beside the weights, :mod:`vision.quantize`: ~1.3-1.8x faster
+            than float32 on a VNNI CPU, AP50 within 0.001) or "auto" (int8 when the weights have
+            a twin made from them, for input shapes it takes, else the float32 twin; onnxruntime
+            needs its packages and a size that is a multiple of 32, else torch; torch too if
+            the twin cannot be made, with a warning). Pre- and post-processing are
+            ultralytics' either way.
     """
 
     def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = DEFAULT_CONF,
@@ -103,8 +107,8 @@ class Detector:
 
         if backend not in BACKENDS:
             raise ValueError(f"detector backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-        if backend == "onnxruntime" and not onnx_backend.available():
-            raise ValueError("detector backend onnxruntime needs the onnx and onnxruntime packages "
+        if backend in ("onnxruntime", "int8") and not onnx_backend.available():
+            raise ValueError(f"detector backend {backend} needs the onnx and onnxruntime packages "
                              "(pip install onnx onnxruntime; `make setup` installs them)")
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
         self.model = load_yolo(self.weights)
@@ -113,14 +117,33 @@ class Detector:
         trained_at = (getattr(self.model, "ckpt", None) or {}).get("train_args", {}).get("imgsz", 640)
         self.imgsz = int(imgsz or (provenance(self.weights) or {}).get("inference_imgsz") or trained_at)
         self.conf, self.iou, self.max_det = conf, iou, max_det
-        if backend == "onnxruntime" and self.imgsz % onnx_backend.STRIDE:
-            raise ValueError(f"detector backend onnxruntime needs an inference size that is a multiple of "
+        if backend in ("onnxruntime", "int8") and self.imgsz % onnx_backend.STRIDE:
+            raise ValueError(f"detector backend {backend} needs an inference size that is a multiple of "
                              f"{onnx_backend.STRIDE}, got {self.imgsz}")
-        # auto: onnxruntime when installed and the size suits a static twin; torch otherwise
+        if backend == "int8":
+            from vision.quantize import twin_paths
+
+            if not twin_paths(self.weights)[0].is_file():
+                raise ValueError(f"detector backend int8 needs the int8 twin of {self.weights} beside it "
+                                 f"({twin_paths(self.weights)[0].name}): make it with asap quantize detector "
+                                 f"--weights {self.weights} --data DIR")
+        # auto: onnxruntime when installed and the size suits a static twin (its int8 twin where
+        # one was made from these weights); torch otherwise
         self.backend = backend if backend != "auto" else (
             "onnxruntime" if onnx_backend.available() and self.imgsz % onnx_backend.STRIDE == 0 else "torch")
         self._auto = backend == "auto"
-        self._onnx = onnx_backend.OnnxRunner(self.weights) if self.backend == "onnxruntime" else None
+        int8 = {"int8": "require", "onnxruntime": "prefer" if self._auto else "off"}.get(self.backend, "off")
+        self._onnx = (onnx_backend.OnnxRunner(self.weights, int8=int8) if self.backend in ("onnxruntime", "int8")
+                      else None)
+
+    @property
+    def backend_in_use(self) -> str:
+        """Who ran the network so far: "torch", or "onnxruntime" with the graphs its sessions ran
+        ("onnxruntime (int8)", "onnxruntime (float32)"; nothing added before the first image)."""
+        if self._onnx is None:
+            return "torch"
+        kinds = sorted(set(self._onnx.models.values()))
+        return "onnxruntime" + (f" ({', '.join(kinds)})" if kinds else "")
 
     def predict(self, image: np.ndarray, *, conf: float | None = None) -> Detections:
         """Detect objects in one RGB uint8 (H, W, 3) image (:class:`~vision.detections.Detections`,

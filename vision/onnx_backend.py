@@ -42,6 +42,7 @@ STRIDE = 32     # the detector's largest stride: letterboxed sides are multiples
 EXPORTERS = ("ultralytics", "torch", "onnx")    # their versions name the twin too
 STALE_EXPORT_S = 3600.0                         # a temporary export folder older than this was killed
 GRAPH_FORMAT = "taps1"                          # the twin's graph: detections, then the Detect head's inputs
+INT8_USES = ("off", "prefer", "require")        # OnnxRunner: whether it runs the int8 twin (vision/quantize.py)
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ def cache_dir() -> Path:
     return project_cache("onnx")
 
 
-def _letterbox(image: np.ndarray, imgsz: int) -> np.ndarray:
+def letterbox(image: np.ndarray, imgsz: int) -> np.ndarray:
     """``image`` letterboxed as ultralytics' predictor does for a torch model: the longest side
     scaled to ``imgsz``, the other padded (grey, centred) up to a multiple of :data:`STRIDE`."""
     from vision.ultralytics_env import import_ultralytics
@@ -93,10 +94,10 @@ def _letterbox(image: np.ndarray, imgsz: int) -> np.ndarray:
 def letterbox_shape(height: int, width: int, imgsz: int) -> tuple[int, int]:
     """(h, w) network input for an image of ``height`` x ``width`` pixels at inference size
     ``imgsz`` (640x480 at 608 -> (480, 608))."""
-    return tuple(_letterbox(np.zeros((height, width, 3), np.uint8), imgsz).shape[:2])
+    return tuple(letterbox(np.zeros((height, width, 3), np.uint8), imgsz).shape[:2])
 
 
-def _sha256(path: Path) -> str:
+def sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -118,7 +119,7 @@ def twin_path(weights: Path, shape: tuple[int, int]) -> Path:
     """The cache file of the twin of ``weights`` for network input ``shape`` (h, w): named by
     the weights' SHA-256 and a digest of the exporting stack's versions."""
     stack = hashlib.sha256(f"{_exporter_versions()},{GRAPH_FORMAT}".encode()).hexdigest()[:8]
-    return cache_dir() / f"{Path(weights).stem}-{_sha256(Path(weights))[:16]}-{shape[0]}x{shape[1]}-{stack}.onnx"
+    return cache_dir() / f"{Path(weights).stem}-{sha256(Path(weights))[:16]}-{shape[0]}x{shape[1]}-{stack}.onnx"
 
 
 @contextmanager
@@ -213,13 +214,37 @@ def _add_tap_outputs(path: Path, *, head: int, taps: list[int]) -> None:
 class OnnxRunner:
     """The forward pass of one weights file on ONNX Runtime, with ultralytics' own letterbox,
     NMS and box scaling around it (``DetectionPredictor``'s steps, so the detections match the
-    torch path's). Sessions are made per input shape and thread count: ``threads`` follows
+    torch path's). ``int8``: "off" runs the float32 twin, "prefer" the int8 twin beside the
+    weights where one matches the input shape (float32 elsewhere), "require" only the int8 twin.
+    Sessions are made per input shape and thread count: ``threads`` follows
     torch's setting at each call, which the parallel workers pin (common.parallel), since ONNX
     Runtime would otherwise take every core in every worker."""
 
-    def __init__(self, weights: Path) -> None:
+    def __init__(self, weights: Path, *, int8: str = "off") -> None:
+        if int8 not in INT8_USES:
+            raise ValueError(f"int8 must be one of {', '.join(INT8_USES)}, got {int8!r}")
         self.weights = Path(weights)
+        self.int8 = int8
+        self.models: dict[tuple[int, int], str] = {}    # per input shape: "int8" or "float32", as run
         self._sessions: dict[tuple[tuple[int, int], int], object] = {}
+
+    def model_for(self, shape: tuple[int, int]) -> Path:
+        """The graph this runner runs for input ``shape``: the int8 twin beside the weights
+        (:mod:`vision.quantize`) when ``int8`` is "prefer" or "require" and one matches, else the
+        float32 twin ("require" raises :class:`~vision.detector.WeightsError` instead)."""
+        if self.int8 != "off":
+            from vision.quantize import find_twin
+
+            twin, why = find_twin(self.weights, shape)
+            if twin is not None:
+                self.models[shape] = "int8"
+                return twin
+            if self.int8 == "require":
+                from vision.detector import WeightsError
+
+                raise WeightsError(f"int8 backend: {why}")
+        self.models[shape] = "float32"
+        return export_twin(self.weights, shape)
 
     def session(self, shape: tuple[int, int], threads: int):
         key = (shape, threads)
@@ -228,7 +253,7 @@ class OnnxRunner:
             from common.files import first_line
             from vision.detector import WeightsError
 
-            path = export_twin(self.weights, shape)
+            path = self.model_for(shape)
             options = ort.SessionOptions()
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
@@ -237,6 +262,11 @@ class OnnxRunner:
             try:
                 self._sessions[key] = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
             except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own pybind kinds
+                if self.models[shape] == "int8" and self.int8 == "prefer":     # auto: the float32 twin instead
+                    warnings.warn(f"ONNX Runtime cannot load the int8 twin {path} ({first_line(exc)}); the detector "
+                                  "runs its float32 twin", RuntimeWarning, stacklevel=2)
+                    self.int8 = "off"
+                    return self.session(shape, threads)
                 raise WeightsError(f"ONNX Runtime cannot load {path}: {first_line(exc)}; delete it to export it "
                                    "again, or use the torch backend") from exc
         return self._sessions[key]
@@ -249,7 +279,7 @@ class OnnxRunner:
         from ultralytics.utils import nms, ops
 
         # the letterbox pads with grey (114, 114, 114): RGB in, RGB out, as the network wants
-        boxed = _letterbox(rgb, imgsz)
+        boxed = letterbox(rgb, imgsz)
         shape = boxed.shape[:2]
         x = np.ascontiguousarray(boxed.transpose(2, 0, 1))[None].astype(np.float32) / 255.0
         session = self.session(shape, threads)

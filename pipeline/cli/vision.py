@@ -18,9 +18,10 @@ def add_detector_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask-source", choices=("boxes", "instances"), default="boxes",
                    help="with --masks: the segmenter's mask head on each detector box, or its own instances paired "
                         "with the boxes by IoU")
-    p.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
-                   help="who runs the detector network: auto = onnxruntime when installed (same detections, "
-                        "faster), else torch")
+    p.add_argument("--backend", choices=("auto", "torch", "onnxruntime", "int8"), default="auto",
+                   help="who runs the detector network: onnxruntime = its float32 ONNX twin (same detections as "
+                        "torch, faster); int8 = its int8 twin (asap quantize detector; faster again, AP50 within "
+                        "0.001); auto = int8 where the weights have a twin, else onnxruntime when installed, else torch")
 
 
 def register(sub) -> None:
@@ -72,6 +73,27 @@ def register(sub) -> None:
     s.set_defaults(func=run_train_segmenter)
     recognition.register_train(models)
 
+    q = sub.add_parser("quantize", help="make a model's int8 twin for faster CPU inference",
+                       description="Make the int8 twin of the detector (ONNX Runtime static quantization, "
+                       "calibrated on a dataset's frames) beside its weights (W.pt -> W_int8.onnx + W_int8.json), "
+                       "where the detector's auto and int8 backends find it.")
+    qm = q.add_subparsers(dest="model_kind", metavar="MODEL")
+    qm.required = True
+    qd = qm.add_parser("detector", help="the YOLOv3-style detector", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Statically quantize the detector's ONNX twin to int8 (QDQ; weights per channel, "
+                       "activations per tensor; the Detect head's decoding left in float32), calibrated on "
+                       "frames of the detector's training recipe (a dataset from `asap generate peg`). Check "
+                       "the result with `asap eval detection --backend int8` against `--backend onnxruntime`.")
+    qd.add_argument("--data", type=Path, required=True, help="calibration dataset folder (its frames at the size "
+                    "the detector will see)")
+    qd.add_argument("--split", default="train", help="which split's frames to calibrate on")
+    qd.add_argument("--frames", type=int, default=48, help="calibration frames (the split's first N)")
+    qd.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    qd.add_argument("--imgsz", type=int, default=None, help="inference size (default: the weights' own)")
+    qd.add_argument("--method", choices=("percentile", "minmax"), default="percentile",
+                    help="activation range calibration: percentile (99.999 %%, robust to glints) or minmax")
+    qd.set_defaults(func=run_quantize_detector)
+
     d = sub.add_parser("detect", help="detect pegs, poles and tools in images",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                        description="Run the detector on a dataset folder, an image folder or one image. "
@@ -117,6 +139,34 @@ def run_train_detector(args: argparse.Namespace) -> int:
     if args.install:
         target = install_weights(args.out, inference_imgsz=args.inference_imgsz)
         print(f"installed as the default detector weights of its task ({target})")
+    return 0
+
+
+def run_quantize_detector(args: argparse.Namespace) -> int:
+    from common.dataset_format import DatasetError, open_dataset
+    from vision.detector import DEFAULT_WEIGHTS, WeightsError
+    from vision.quantize import quantize_detector, twin_paths
+
+    prog = "asap quantize detector"
+    weights = args.weights or DEFAULT_WEIGHTS
+    try:
+        if not 1 <= args.frames <= 10000:
+            raise ValueError(f"--frames must be in 1..10000, got {args.frames}")
+        if not weights.is_file():
+            raise ValueError(f"--weights {weights} does not exist")
+        ds = open_dataset(args.data, split=args.split)
+        frames = ds.frames(args.split)[: args.frames]
+        out, meta_path = twin_paths(weights)
+        print(f"{prog}: calibrating on {len(frames)} frames of {args.data} ({args.split}); writing {out}", file=sys.stderr)
+        meta = quantize_detector(weights, [f.image_path for f in frames], out, imgsz=args.imgsz, method=args.method,
+                                 record={"command": " ".join(["asap", *sys.argv[1:]]),
+                                         "calibration_data": {"folder": str(args.data), "split": args.split,
+                                                              "seed": ds.meta.get("seed"), "frames": len(frames)}})
+    except (DatasetError, ValueError, WeightsError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{prog}: wrote {out} and {meta_path.name} (input {meta['input_shape'][0]}x{meta['input_shape'][1]}, "
+          f"{meta['seconds']:.0f} s); the detector's auto backend now runs it for these weights")
     return 0
 
 
