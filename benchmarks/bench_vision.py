@@ -94,8 +94,8 @@ def _backends(frame: np.ndarray, repeats: int) -> list[dict]:
     out = []
     for k in runs:
         diff = np.nan
-        if k in ("onnxruntime", "int8"):
-            got = (ort_det if k == "onnxruntime" else int8_det).predict(frame).boxes
+        if k == "onnxruntime":      # int8 rounds otherwise: its detections are compared by AP (README), not here
+            got = ort_det.predict(frame).boxes
             diff = float(np.abs(got - ref).max()) if got.shape == ref.shape and len(ref) else np.nan
         elif k == "torch":
             diff = 0.0
@@ -131,9 +131,10 @@ def main(argv=None) -> int:
             det = Detector.__new__(Detector)
             det.model, det.imgsz, det.conf, det.iou, det.max_det = YOLO(MODEL_YAMLS["yolov3-tiny"]), imgsz, 0.25, 0.6, 100
             det.backend, det._onnx = "torch", None
-        rows.append({"model": f"detector ({det.backend})",
+        timing = _time(lambda: det.predict(frame), args.repeats)
+        rows.append({"model": f"detector ({det.backend_in_use})",
                      "input": f"640x480 @ imgsz {imgsz}{' (default)' if imgsz == default else ''}",
-                     "weights": "shipped" if trained else "random init", **_time(lambda: det.predict(frame), args.repeats)})
+                     "weights": "shipped" if trained else "random init", **timing})
     from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter, build_maskrcnn
 
     if SEG_WEIGHTS.is_file():
@@ -162,8 +163,9 @@ def main(argv=None) -> int:
         print(f"{'backend':<14} {'forward ms':>11} {'predict ms':>11} {'vs torch':>9} {'max box diff px':>16}")
         for b in backends:
             predict = f"{b['predict_ms']:.1f}" if b["predict_ms"] is not None else "-"
+            diff = "-" if not np.isfinite(b["max_box_diff_px"]) else f"{b['max_box_diff_px']:.3f}"
             print(f"{b['backend']:<14} {b['forward_ms']:>11.1f} {predict:>11} "
-                  f"{b['speedup_vs_torch']:>8.2f}x {b['max_box_diff_px']:>16.3f}")
+                  f"{b['speedup_vs_torch']:>8.2f}x {diff:>16}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"benchmark": "vision", "rows": rows, "backends": backends,
                                      "cpus": os.cpu_count()}, indent=2) + "\n")
