@@ -2,8 +2,10 @@
 in one process on the same frames, interleaved.
 
 ``segmenter``: the mask head on the segmenter's own backbone pass over the frame (before the
-fifteenth session); ``detector``: on the detector's own feature maps (its ONNX twin returns
-them; the default, ``VisionConfig.mask_features``). Both services are calibrated once in the
+fifteenth session); ``detector``: on the detector's own feature maps (its float32 ONNX twin
+returns them; ``VisionConfig.mask_features``); ``int8``: the same on the detector's int8 twin
+(the default since the thirty-second session, where the weights have one: vision/quantize.py).
+The services are calibrated once in the
 world (board plane, hand-eye), then see the same frames of a trial's opening (the board at
 rest, tools parked, blood moving); each keeps its own tracker. Reports the median and p90
 milliseconds per frame of each and their ratio, and the OpenMP wait policy in effect (torch's
@@ -42,20 +44,26 @@ def main(argv=None) -> int:
     from vision.detector import Detector
     from vision.segmenter import Segmenter
 
+    from vision.quantize import twin_paths
+
     world = PegWorld()
-    detector, segmenter = Detector(), Segmenter.load_default()
-    ways = ("segmenter", "detector")
-    services = {w: VisionService(detector=detector, segmenter=segmenter, clock=lambda: world.time,
-                                 config=VisionConfig(mask_features=w)) for w in ways}
+    float32, segmenter = Detector(backend="onnxruntime"), Segmenter.load_default()
+    ways = {"segmenter": (float32, "segmenter"), "detector": (float32, "detector")}
+    if twin_paths(float32.weights)[0].is_file():
+        ways["int8"] = (Detector(backend="int8"), "detector")
+    services = {w: VisionService(detector=det, segmenter=segmenter, clock=lambda: world.time,
+                                 config=VisionConfig(mask_features=feats)) for w, (det, feats) in ways.items()}
     spent: dict[str, list[float]] = {w: [] for w in ways}
     try:
         world.reset(args.seed, turbulence=args.turbulence)
         first = services["detector"]
         calibrate_in_world(world, first)
-        for w in ways[:1]:
-            services[w].T_cam_board = first.T_cam_board.copy()
-            services[w].set_extrinsics(first.T_base_cam)
+        for w in ways:
+            if w != "detector":
+                services[w].T_cam_board = first.T_cam_board.copy()
+                services[w].set_extrinsics(first.T_base_cam)
         shared = bool(first._detect(world.render().rgb)[1] is not None)
+        ways = tuple(ways)
         for k in range(args.frames + 1):
             world.step(0.2)
             frame = world.render()
@@ -69,14 +77,20 @@ def main(argv=None) -> int:
     rows = {w: {"median_ms": round(1000 * float(np.median(v)), 1), "p90_ms": round(1000 * float(np.percentile(v, 90)), 1)}
             for w, v in spent.items()}
     ratio = rows["segmenter"]["median_ms"] / rows["detector"]["median_ms"]
+    int8 = rows["detector"]["median_ms"] / rows["int8"]["median_ms"] if "int8" in rows else None
     out = {"benchmark": "robot_vision", "frames": args.frames, "seed": args.seed, "turbulence": args.turbulence,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch_threads": torch.get_num_threads(),
-           "features_shared": shared, "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3)}
+           "features_shared": shared, "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
+           "speedup_int8_vs_float32": None if int8 is None else round(int8, 3)}
     print(f"robot vision step per frame, {args.frames} frames, torch threads {torch.get_num_threads()}, "
           f"OMP_WAIT_POLICY={out['omp_wait_policy']}")
+    said = {"segmenter": "masks on the segmenter's features", "detector": "masks on the detector's features (float32)",
+            "int8": "masks on the detector's features (int8 twin)"}
     for w in ways:
-        print(f"  masks on the {w}'s features: median {rows[w]['median_ms']:.0f} ms, p90 {rows[w]['p90_ms']:.0f} ms")
-    print(f"  speed-up: {ratio:.2f}x" + ("" if shared else " (features NOT shared: the torch backend, or other layers)"))
+        print(f"  {said[w]}: median {rows[w]['median_ms']:.0f} ms, p90 {rows[w]['p90_ms']:.0f} ms")
+    print(f"  speed-up, shared features: {ratio:.2f}x" + ("" if shared else " (features NOT shared: the torch backend, or other layers)"))
+    if int8 is not None:
+        print(f"  speed-up, int8 twin over float32: {int8:.2f}x")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0
