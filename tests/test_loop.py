@@ -912,23 +912,32 @@ def test_reports_record_the_command_as_typed_also_under_python_m(monkeypatch):
 
 
 def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tmp_path, capsys):
-    # real (short) teleoperated trials: a sweep of two, against one run of one trial, then left
-    # as an interrupted sweep leaves its folder, then resumed: the resumed sweep's records are
-    # the uninterrupted one's (wall times aside), and only the missing trial ran again
+    # real (short) teleoperated trials: a sweep of two, then left as a sweep interrupted after
+    # its first trial leaves its folder, then resumed: the resumed sweep's records are the
+    # uninterrupted one's (wall times aside), and only the missing trial ran again
     from pipeline.cli.main import main
     from pipeline.loop import resume
 
     flags = ["--delays", "0", "--modes", "teleop", "--transfers", "1", "--cap", "1.5", "--seed", "39620",
              "--truth-poses"]
-    whole, part = tmp_path / "whole", tmp_path / "part"
-    assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(whole)]) == 0
-    assert main(["eval", "loop", *flags, "--trials", "1", "--out", str(part)]) == 0
+    part = tmp_path / "part"
+    assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(part)]) == 0
+
+    def records(d):
+        rows = [json.loads(line) for line in (d / "trials.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+    whole = records(part)
     # what an interrupted sweep leaves: sweep.json, the finished trials in trials.partial.jsonl, no summary
-    (part / "trials.jsonl").rename(part / resume.PARTIAL_FILE)
+    first = (part / "trials.jsonl").read_text().splitlines()[0]
+    (part / resume.PARTIAL_FILE).write_text(first + "\n" + '{"mode": "teleop", "del')   # the second torn by a kill
+    (part / "trials.jsonl").unlink()
     (part / "summary.json").unlink()
-    with (part / resume.PARTIAL_FILE).open("a") as f:
-        f.write('{"mode": "teleop", "del')           # a record torn by a kill: that trial runs again
     capsys.readouterr()
+    # what it has so far can be reported (--merge reads an interrupted sweep's finished trials)
+    assert main(["eval", "loop", "--merge", str(part), "--out", str(tmp_path / "so_far")]) == 0
+    so_far = json.loads((tmp_path / "so_far" / "summary.json").read_text())
+    assert [e["trials"] for e in so_far["results"]] == [1] and "interrupted: 1 of 2 trials finished" in so_far["command"]
     assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(part)]) == 2   # not without --resume
     assert "pass --overwrite" in capsys.readouterr().err
     for extra, said in ((["--cap", "2"], "--cap = 1.5, this command asks for 2.0"),
@@ -939,14 +948,9 @@ def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tm
     assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(tmp_path / "none"), "--resume"]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["eval", "loop", *flags, "--trials", "2", "--out", str(part), "--resume"]) == 0
-
-    def records(d):
-        rows = [json.loads(line) for line in (d / "trials.jsonl").read_text().splitlines()]
-        return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
-
-    assert records(part) == records(whole) and len(records(part)) == 2
+    assert records(part) == whole and len(whole) == 2
     header = json.loads((part / resume.SWEEP_FILE).read_text())
-    assert [r["trials_run"] for r in header["runs"]] == [1, 1] and all(r["complete"] for r in header["runs"])
+    assert [r["trials_run"] for r in header["runs"]] == [2, 1] and all(r["complete"] for r in header["runs"])
     summary = json.loads((part / "summary.json").read_text())
     assert summary["runs"] == 2 and summary["code"] == header["code"] and summary["sweep_wall_s"] > 0
     assert "kept 1 trials finished by earlier runs" in summary["command"]

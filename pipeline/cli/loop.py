@@ -95,9 +95,9 @@ def register_eval(esub: argparse._SubParsersAction) -> None:
                         "delays or modes): its finished trials are kept and only the rest run; refused when its "
                         "settings or code differ from this command's")
     e.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
-                   help="run no trials: combine finished sweeps (their trials.jsonl; same turbulence, recogniser "
-                        "and perception, no trial twice) into one summary and report in --out, e.g. an ASAP "
-                        "and a teleoperation sweep run apart")
+                   help="run no trials: combine sweeps (their trials.jsonl, or an interrupted one's finished "
+                        "trials; same turbulence, recogniser and perception, no trial twice) into one summary and "
+                        "report in --out, e.g. an ASAP and a teleoperation sweep run apart")
     _common(e)
     e.set_defaults(func=_eval_loop)
 
@@ -280,7 +280,8 @@ def _eval_loop(args: argparse.Namespace) -> int:
             base = _config(args, modes[0], delays[0])
             tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
             header = sweep_header(base, seed=args.seed, perception=perception, live_rate=live_rate,
-                                  command=invoked_command())
+                                  command=invoked_command(),
+                                  plan={"delays": delays, "modes": modes, "trials": args.trials})
         except ValueError as exc:
             problems.append(flag_names(str(exc), delay_s="--delays"))
     if args.resume and header is not None:
@@ -339,7 +340,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
     import torch
 
     meta = {"command": invoked_command(), "seed": args.seed, "trials": args.trials, "turbulence": args.turbulence,
-            "recogniser": args.recogniser, "perception": "ground truth (diagnosis)" if args.truth_poses else "vision service",
+            "recogniser": args.recogniser, "perception": resume.PERCEPTION_NAMES[perception],
             "live_rate": live_rate, "delays": delays, "modes": modes, "code": header["code"],
             "sweep_wall_s": sweep_wall_s, "runs": len(header["runs"]),
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__}}
@@ -362,12 +363,19 @@ _SAME_IN_A_MERGE = ("turbulence", "recogniser", "perception", "live_rate")
 
 
 def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
-    """``--merge``: one summary and report from finished sweeps' trials (no trial runs)."""
+    """``--merge``: one summary and report from sweeps' trials (no trial runs): finished ones,
+    and interrupted ones (their finished trials), e.g. to report a sweep stopped part way."""
     from common.files import read_json
+    from pipeline.loop import resume
 
     problems, results, metas = [], [], []
     for d in args.merge:
         try:
+            if not (d / "summary.json").is_file() and (d / resume.SWEEP_FILE).is_file():
+                rows, meta = resume.interrupted(d)
+                results += rows
+                metas.append(meta)
+                continue
             summary = read_json(d / "summary.json")
             lines = (d / "trials.jsonl").read_text().splitlines()
             results += [json.loads(line) for line in lines if line.strip()]

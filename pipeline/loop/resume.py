@@ -41,14 +41,41 @@ def record_key(record: dict) -> tuple[str, float, int]:
     return str(record["mode"]), float(record["delay_s"]), int(record["trial"])
 
 
-def sweep_header(base, *, seed: int, perception: str, live_rate: float | None, command: str) -> dict:
-    """What ``sweep.json`` records when a sweep starts (``base``: any of its tasks' LoopConfig)."""
+PERCEPTION_NAMES = {"vision": "vision service", "truth": "ground truth (diagnosis)"}   # as summaries say them
+
+
+def sweep_header(base, *, seed: int, perception: str, live_rate: float | None, command: str,
+                 plan: dict | None = None) -> dict:
+    """What ``sweep.json`` records when a sweep starts (``base``: any of its tasks' LoopConfig;
+    ``plan``: the cells it was asked for, ``{"delays", "modes", "trials"}``, for the record)."""
     settings = asdict(base)
     for k in ("mode", "delay_s"):
         settings.pop(k)
     settings.update(seed=int(seed), perception=perception, live_rate=live_rate)
     # through JSON once, so that a tuple and the list it is read back as compare equal
-    return {"command": command, "settings": json.loads(json.dumps(settings)), "code": code_fingerprint(), "runs": []}
+    return {"command": command, "settings": json.loads(json.dumps(settings)), "code": code_fingerprint(),
+            "plan": plan or {}, "runs": []}
+
+
+def interrupted(folder: Path) -> tuple[list[dict], dict]:
+    """(finished trial records, summary-like meta) of the interrupted sweep in ``folder`` (its
+    ``sweep.json`` and ``trials.partial.jsonl``), for ``--merge`` to report what it has;
+    FileNotFoundError when it is none, ValueError when a record is unreadable."""
+    header = read_json(folder / SWEEP_FILE)
+    path = folder / PARTIAL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(2, "no trials.partial.jsonl", str(path))
+    problems: list[str] = []
+    rows = _records(path, problems)
+    if problems:
+        raise ValueError(problems[0].removeprefix("--resume: "))
+    s, plan = header["settings"], header.get("plan") or {}
+    planned = len(plan.get("delays", [])) * len(plan.get("modes", [])) * int(plan.get("trials", 0))
+    meta = {"command": f"{header['command']} (interrupted: {len(rows)} of {planned or '?'} trials finished)",
+            "seed": s["seed"], "trials": plan.get("trials"), "turbulence": s["turbulence"],
+            "recogniser": s["recogniser"], "perception": PERCEPTION_NAMES.get(s["perception"], s["perception"]),
+            "live_rate": s["live_rate"], "code": header.get("code")}
+    return rows, meta
 
 
 def _records(path: Path, problems: list[str]) -> list[dict]:
