@@ -54,7 +54,22 @@ def sweep_header(base, *, seed: int, perception: str, live_rate: float | None, c
     settings.update(seed=int(seed), perception=perception, live_rate=live_rate)
     # through JSON once, so that a tuple and the list it is read back as compare equal
     return {"command": command, "settings": json.loads(json.dumps(settings)), "code": code_fingerprint(),
-            "plan": plan or {}, "runs": []}
+            "plan": plan or {}, "versions": _versions(), "runs": []}
+
+
+def _versions() -> dict:
+    """The stack's versions as a sweep's summary records them (read from the installed
+    packages' metadata: nothing is imported)."""
+    import platform
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for name in ("torch", "mujoco"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "none"
+    return out
 
 
 def interrupted(folder: Path) -> tuple[list[dict], dict]:
@@ -74,7 +89,7 @@ def interrupted(folder: Path) -> tuple[list[dict], dict]:
     meta = {"command": f"{header['command']} (interrupted: {len(rows)} of {planned or '?'} trials finished)",
             "seed": s["seed"], "trials": plan.get("trials"), "turbulence": s["turbulence"],
             "recogniser": s["recogniser"], "perception": PERCEPTION_NAMES.get(s["perception"], s["perception"]),
-            "live_rate": s["live_rate"], "code": header.get("code")}
+            "live_rate": s["live_rate"], "code": header.get("code"), "versions": header.get("versions", {})}
     return rows, meta
 
 
