@@ -38,7 +38,7 @@ def task_of_classes(names: tuple[str, ...]) -> str | None:
     """The task whose dataset class list is ``names`` (global ids), or None."""
     return next((t for t in TASK_CATEGORIES if dataset_categories(t) == tuple(names)), None)
 MODEL_YAMLS = {"yolov3-tiny": str(MODELS_DIR / "yolov3-tiny-asap.yaml"), "yolov3": "yolov3u.yaml"}
-#: ``Detector(backend=...)``: "auto" is onnxruntime when installed, else torch.
+#: ``Detector(backend=...)``: "auto" is onnxruntime when installed (the int8 twin where the weights have one), else torch.
 BACKENDS = ("auto", "torch", "onnxruntime", "int8")
 TRAIN_HINT = ("train them with `asap train detector --data DATASET --out RUN --install` "
               "(see README, 'Default weights')")
@@ -123,9 +123,10 @@ class Detector:
         if backend == "int8":
             from vision.quantize import twin_paths
 
-            if not twin_paths(self.weights)[0].is_file():
+            twin = twin_paths(self.weights)[0]
+            if not twin.is_file():
                 raise ValueError(f"detector backend int8 needs the int8 twin of {self.weights} beside it "
-                                 f"({twin_paths(self.weights)[0].name}): make it with asap quantize detector "
+                                 f"({twin.name}): make it with asap quantize detector "
                                  f"--weights {self.weights} --data DIR")
         # auto: onnxruntime when installed and the size suits a static twin (its int8 twin where
         # one was made from these weights); torch otherwise

@@ -66,12 +66,6 @@ def find_twin(weights: Path, shape: tuple[int, int]) -> tuple[Path | None, str]:
     return model, ""
 
 
-def _head_index(weights: Path) -> int:
-    from vision.detector import load_yolo
-
-    return int(load_yolo(weights).model.model[-1].i)
-
-
 def nodes_left_in_float(graph_nodes, head: int) -> list[str]:
     """Names of the Detect head's nodes (layer ``head``) to leave in float32: all but its
     branches' first two convolutions per scale (or the whole head if none is found by name)."""
@@ -134,7 +128,7 @@ def quantize_detector(weights: Path, images: list[Path], out: Path, *, imgsz: in
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=f".{out.stem}.partial-") as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(source), str(pre), skip_symbolic_shape=True)
-        left = nodes_left_in_float(onnx.load(str(pre)).graph.node, _head_index(weights))
+        left = nodes_left_in_float(onnx.load(str(pre)).graph.node, int(det.model.model.model[-1].i))   # the Detect head
         model = Path(tmp) / "int8.onnx"
         quantize_static(str(pre), str(model), Frames(), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, nodes_to_exclude=left,

@@ -274,18 +274,18 @@ def _eval_loop(args: argparse.Namespace) -> int:
     live_rate = args.rate if args.live else None
     if not problems:
         try:
-            from pipeline.loop.resume import finished_trials, sweep_header
+            from pipeline.loop import resume
             from pipeline.loop.sweep import sweep_tasks
 
             base = _config(args, modes[0], delays[0])
             tasks = sweep_tasks(base, modes=modes, delays=delays, trials=args.trials, seed=args.seed)
-            header = sweep_header(base, seed=args.seed, perception=perception, live_rate=live_rate,
+            header = resume.sweep_header(base, seed=args.seed, perception=perception, live_rate=live_rate,
                                   command=invoked_command(),
                                   plan={"delays": delays, "modes": modes, "trials": args.trials})
         except ValueError as exc:
             problems.append(flag_names(str(exc), delay_s="--delays"))
     if args.resume and header is not None:
-        done, previous, more = finished_trials(args.out, header, tasks)
+        done, previous, more = resume.finished_trials(args.out, header, tasks)
         problems += more
     elif not args.resume:
         problems += _sweep_out_problems(args)
@@ -302,8 +302,6 @@ def _eval_loop(args: argparse.Namespace) -> int:
     from vision.detector import WeightsError
 
     import time
-
-    from pipeline.loop import resume
 
     args.out.mkdir(parents=True, exist_ok=True)
     header = resume.begin(args.out, header, done, previous)
