@@ -325,3 +325,26 @@ def test_a_track_moved_by_a_known_amount_keeps_its_id_at_once(kalman):
     out = untold.update(frame(box(101, 41, 44, 66)))
     assert out.ids.tolist() == [] or tid not in out.ids[~out.coasting].tolist()
     assert not untold.move_track(99, np.array([0.0, 0.0, 1.0, 1.0])) and untold.track_box(99) is None
+
+
+@pytest.mark.parametrize("kalman", ["vectorised", "filterpy"])
+def test_recovery_by_last_observation_keeps_the_id_of_an_object_hidden_after_it_stopped(kalman):
+    # a burn the grasper lifts: it moved right at 4 px/frame, stopped where the grasper hid it,
+    # and comes back 30 frames later where it was last seen. The coasting prediction ran on
+    # 120 px, so SORT's round starts a new id; recovery against the last seen box keeps id 1
+    frames = ([frame(box(100 + 4 * k, 80)) for k in range(12)] + [EMPTY] * 30
+              + [frame(box(146, 82)) for _ in range(5)])
+
+    def last_ids(**kw):
+        return run(Sort(max_age=40, kalman=kalman, **kw), frames)[-1].ids.tolist()
+
+    assert last_ids() == [2]
+    assert last_ids(recover_iou=0.3) == [1]
+    # a leftover detection elsewhere is not taken, nor one of another class
+    far = frames[:42] + [frame(box(400, 300))] * 5
+    assert run(Sort(max_age=40, recover_iou=0.3, kalman=kalman), far)[-1].ids.tolist() == [2]
+    other = frames[:42] + [frame(box(146, 82, cls=1))] * 5
+    assert run(Sort(max_age=40, recover_iou=0.3, kalman=kalman), other)[-1].ids.tolist() == [2]
+    # a detection the first round matched is not taken twice: two objects keep their ids
+    two = [frame(box(100, 80), box(300, 80)) for _ in range(10)]
+    assert run(Sort(recover_iou=0.3, kalman=kalman), two)[-1].ids.tolist() == [1, 2]

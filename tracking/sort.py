@@ -39,6 +39,14 @@ the burns it cut misses, not identity switches: docs/skin.md, "Burn identities")
 ByteTrack, every confirmed track that is still alive takes part in the second round, not only
 those matched in the frame before. 0 (the default) treats every detection alike, as SORT.
 
+Recovery by last observation (``recover_iou`` > 0; OC-SORT's observation-centric recovery,
+Cao et al., CVPR 2023): a confirmed track that no detection took this frame gets a second chance
+against the detections left over, matched to the box it was last *seen* at instead of its
+prediction (a coasting constant-velocity prediction runs off while the object is hidden or
+stands still). A recovered track is put at its detection, at rest, and goes on as matched. It
+is what keeps a burn's identity through a long occlusion by the grasper (``tracking/burns.yaml``
+with a long ``max_age``); 0 (the default) is SORT's single round.
+
 With presence off the reporting rule is SORT's: a track is reported in a frame only when it
 was matched in that frame and has ``min_hits`` consecutive matches (or the sequence is still
 in its first ``min_hits`` frames); coasting tracks are never reported.
@@ -90,6 +98,8 @@ class SortConfig:
             ``coast_report`` missed frames while its presence holds (>= 0; 0: never, as SORT).
         low_below: detections scoring below this are low (ByteTrack's second round; 0: off).
         low_iou: minimum IoU of a low detection's match to a confirmed track (0-1).
+        recover_iou: minimum IoU between a confirmed track's last matched box and a detection
+            left unmatched for the track to be recovered there (0-1; 0: off, SORT's one round).
         centre_accel_px: the Kalman filter's white-noise acceleration of the box centre,
             px/frame^2 (:func:`tracking.kalman.box_model`; > 0): how fast an object may change
             its image velocity. 0.5 suits pegs moved slowly by a tool; a burn the grasper
@@ -112,6 +122,7 @@ class SortConfig:
     coast_report: int = 0
     low_below: float = 0.0
     low_iou: float = 0.5
+    recover_iou: float = 0.0
     centre_accel_px: float = 0.5
     on_invalid: str = "raise"
     kalman: str = "vectorised"
@@ -146,7 +157,7 @@ class SortConfig:
         need(isinstance(self.centre_accel_px, (int, float)) and not isinstance(self.centre_accel_px, bool)
              and np.isfinite(self.centre_accel_px) and self.centre_accel_px > 0,
              f"centre_accel_px must be a number > 0, got {self.centre_accel_px!r}")
-        for name in ("low_below", "low_iou"):
+        for name in ("low_below", "low_iou", "recover_iou"):
             value = getattr(self, name)
             need(isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0,
                  f"{name} must be in [0, 1], got {value!r}")
@@ -256,6 +267,7 @@ class Sort:
         self._evidence = np.zeros((0, self.config.presence_window))  # per-frame evidence, newest last
         self._streak = np.zeros(0, dtype=np.int64)
         self._misses = np.zeros(0, dtype=np.int64)  # frames since the last match
+        self._last_box = np.zeros((0, 4))  # xyxy px of each track's last matched detection
         self._next_id = 1
         self._frame_count = 0
         self._dropped_rows = 0
@@ -290,6 +302,7 @@ class Sort:
         if track_id <= 0 or not len(rows):
             return False
         self._filters.place(int(rows[0]), xyxy_to_z(np.asarray(box, float)[None])[0])
+        self._last_box[rows[0]] = box
         return True
 
     def update(self, dets: np.ndarray) -> TrackResult:
@@ -330,10 +343,13 @@ class Sort:
         predicted = z_to_xyxy(self._filters.x)
 
         det_i, trk_i = self._associate(dets, predicted)
+        if cfg.recover_iou > 0:
+            det_i, trk_i = self._recover(dets, det_i, trk_i)
         matched = np.zeros(len(self._ids), dtype=bool)
         matched[trk_i] = True
         self._filters.update(trk_i, xyxy_to_z(dets[det_i, :4]))
         self._score[trk_i] = dets[det_i, 4]
+        self._last_box[trk_i] = dets[det_i, :4]
         self._misses = np.where(matched, 0, self._misses + 1)
         self._streak = np.where(matched, self._streak + 1, 0)
         self._history = ((self._history << np.uint64(1)) | matched.astype(np.uint64)) & self._window_mask
@@ -358,6 +374,7 @@ class Sort:
             self._evidence = np.concatenate([self._evidence, first])
             self._streak = np.concatenate([self._streak, np.ones(len(new), dtype=np.int64)])
             self._misses = np.concatenate([self._misses, np.zeros(len(new), dtype=np.int64)])
+            self._last_box = np.concatenate([self._last_box, dets[new, :4]])
             matched = np.concatenate([matched, np.ones(len(new), dtype=bool)])
             det_index = np.concatenate([det_index, rows[new]])
             det_box = np.concatenate([det_box, dets[new, :4]])
@@ -422,9 +439,26 @@ class Sort:
         order = np.argsort(det_i, kind="stable")
         return det_i[order], trk_i[order]
 
+    def _recover(self, dets: np.ndarray, det_i: np.ndarray, trk_i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(det_i, trk_i)`` with the recovered pairs added (module docstring): the confirmed
+        tracks left unmatched against the detections left over (those that may start a track),
+        by IoU with each track's last matched box; a recovered filter is put at its detection."""
+        cfg = self.config
+        d = np.setdiff1d(np.flatnonzero(dets[:, 4] >= cfg.low_below), det_i)
+        t = np.setdiff1d(np.flatnonzero(self._ids > 0), trk_i)
+        if not len(d) or not len(t):
+            return det_i, trk_i
+        di, ti = associate(dets[d, :4], dets[d, 5], self._last_box[t], self._cls[t], cfg.recover_iou,
+                           solver=self._solver)
+        for row, box in zip(t[ti], dets[d[di], :4]):
+            self._filters.place(int(row), xyxy_to_z(box[None])[0])
+        det_i, trk_i = np.concatenate([det_i, d[di]]), np.concatenate([trk_i, t[ti]])
+        order = np.argsort(det_i, kind="stable")
+        return det_i[order], trk_i[order]
+
     def _keep(self, mask: np.ndarray) -> None:
         self._filters.keep(mask)
-        for name in ("_ids", "_cls", "_score", "_history", "_evidence", "_streak", "_misses"):
+        for name in ("_ids", "_cls", "_score", "_history", "_evidence", "_streak", "_misses", "_last_box"):
             setattr(self, name, getattr(self, name)[mask])
 
     def _result(self, report: np.ndarray, matched: np.ndarray, det_index: np.ndarray,

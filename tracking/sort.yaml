@@ -15,6 +15,7 @@ report_box: detection # (str) a matched track's box: "detection" (its matched bo
 coast_report: 0      # (int) presence on: frames a confirmed track is still reported while coasting (0: never, as SORT)
 low_below: 0.0       # (float) ByteTrack: detections below this score only extend confirmed tracks (0: off)
 low_iou: 0.5         # (float) ... and only at this IoU or more
+recover_iou: 0.0     # (float) OC-SORT recovery: IoU of an unmatched track's last seen box with a leftover detection (0: off)
 centre_accel_px: 0.5 # (float) Kalman white-noise acceleration of the box centre, px/frame^2 (pegs move slowly)
 on_invalid: raise    # (str) bad detection rows: "raise" a ValueError, or "drop" and count them
 kalman: vectorised   # (str) "vectorised" (batched numpy) or "filterpy" (one KalmanFilter per track)
