@@ -6,7 +6,9 @@ Masks are the ground truth's (the geometry step alone) or the segmenter's (the w
 predicted burn matched to a true one by mask IoU >= 0.5; a true burn with no match is a miss).
 "Deforming" frames are those where the burn's centroid is lifted more than 3 mm off the bed;
 burns a tool hides in part (visible fraction < 0.9) are grouped apart: their visible mask has
-a different outline and centroid, whatever the geometry step does.
+a different outline and centroid. In sequences the outline an occluder hides is completed from
+the burn's last whole outline (:class:`vision.burn_geometry.OutlineMemory`); ``chamfer_visible_mm``
+is the visible mask's outline as it is.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from calibration.camera import PinholeCamera
 from common.dataset_format import open_dataset
 from common.stats import mean_ci95
-from vision.burn_geometry import chamfer_distance, patch_geometry
+from vision.burn_geometry import OutlineMemory, chamfer_distance, patch_geometry
 
 LIFTED_M = 0.003       # a burn's centroid this far above the bed counts as deforming
 MATCH_IOU = 0.5
@@ -48,8 +50,14 @@ def _match(pred_masks: np.ndarray, truth: np.ndarray) -> int | None:
 
 
 def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", segmenter=None,
-                   max_frames: int | None = None, progress: bool = False) -> BurnEval:
-    """Per annotated burn of every frame: centroid error and boundary chamfer (mm)."""
+                   max_frames: int | None = None, memory: bool = True, progress: bool = False) -> BurnEval:
+    """Per annotated burn of every frame: centroid error and boundary chamfer (mm).
+
+    ``memory`` (sequence datasets): each burn's outline is completed where an occluder hides it
+    from the last outline of it seen whole (:class:`vision.burn_geometry.OutlineMemory`, one per
+    burn and sequence, in frame order; with predicted masks the burn is the true one its mask
+    matched, i.e. a tracker that keeps identities, as ``--track`` measures). ``chamfer_visible_mm``
+    keeps the uncompleted outline's error beside it."""
     from tqdm import tqdm
 
     ds = open_dataset(data, split=split)
@@ -60,6 +68,7 @@ def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", s
     frames = [f for s in splits for f in ds.frames(s)][:max_frames]
     burn_class = 4      # global class id of "burn"
     records = []
+    memories: dict[tuple[int, int], OutlineMemory] = {}
     for f in tqdm(frames, desc="burns", unit="frame", disable=not progress):
         info = f.poses()
         camera = PinholeCamera.from_dict(info["camera"])
@@ -84,8 +93,14 @@ def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", s
             if mask is not None:
                 g = patch_geometry(mask, depth, camera, T)
                 if g.valid:
+                    truth_outline = np.asarray(o["boundary"])
+                    outline = g.boundary
+                    if memory and f.sequence is not None:
+                        outline = memories.setdefault((f.sequence, o["instance_id"]), OutlineMemory()).complete(g)
                     rec["centroid_error_mm"] = float(np.linalg.norm(g.centroid - np.asarray(o["centroid"])) * 1e3)
-                    rec["chamfer_mm"] = chamfer_distance(g.boundary, np.asarray(o["boundary"])) * 1e3
+                    rec["chamfer_mm"] = chamfer_distance(outline, truth_outline) * 1e3
+                    rec["chamfer_visible_mm"] = chamfer_distance(g.boundary, truth_outline) * 1e3
+                    rec["occluded_points"] = int(g.occluded.sum())
             records.append(rec)
     return BurnEval(records, summarize(records) | {"frames": len(frames), "masks": masks, "data": str(data)})
 
@@ -114,19 +129,22 @@ def summarize(records: list[dict]) -> dict:
             continue
         out[name] = {"burns": len(rs), "matched": sum(r["matched"] for r in rs),
                      "centroid_error_mm": _stats([r["centroid_error_mm"] for r in rs if "centroid_error_mm" in r]),
-                     "chamfer_mm": _stats([r["chamfer_mm"] for r in rs if "chamfer_mm" in r])}
+                     "chamfer_mm": _stats([r["chamfer_mm"] for r in rs if "chamfer_mm" in r]),
+                     "chamfer_visible_mm": _stats([r["chamfer_visible_mm"] for r in rs if "chamfer_visible_mm" in r])}
     return {"groups": out}
 
 
 def format_table(summary: dict, title: str) -> str:
-    rows = [title, f"{'group':>14} {'burns':>6} {'matched':>7} {'centroid med':>12} {'p90':>6} {'chamfer med':>11} {'p90':>6}"]
+    rows = [title, f"{'group':>14} {'burns':>6} {'matched':>7} {'centroid med':>12} {'p90':>6} {'chamfer med':>11} {'p90':>6} "
+                   f"{'visible-only med':>16} {'p90':>6}"]
     for name, g in summary["groups"].items():
-        c, b = g["centroid_error_mm"], g["chamfer_mm"]
+        c, b, v = g["centroid_error_mm"], g["chamfer_mm"], g.get("chamfer_visible_mm", {})
         fmt = lambda s, k: f"{s[k]:.2f}" if s.get("n") else "-"  # noqa: E731
         rows.append(f"{name:>14} {g['burns']:>6} {g['matched']:>7} {fmt(c, 'median'):>12} {fmt(c, 'p90'):>6} "
-                    f"{fmt(b, 'median'):>11} {fmt(b, 'p90'):>6}")
+                    f"{fmt(b, 'median'):>11} {fmt(b, 'p90'):>6} {fmt(v, 'median'):>16} {fmt(v, 'p90'):>6}")
     rows.append("errors in mm; centroid = area centroid of the burn's surface, chamfer = symmetric mean "
-                "distance between boundaries")
+                "distance between boundaries (sequences: outlines an occluder hides completed from the burn's "
+                "last whole outline; visible-only: the visible mask's outline as it is)")
     return "\n".join(rows)
 
 

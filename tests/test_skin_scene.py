@@ -192,9 +192,10 @@ def test_cli_generate_skin(tmp_path):
     assert json.loads((tmp_path / "d" / "meta.json").read_text())["task"] == "skin"
 
 
-def test_patch_geometry_of_a_disc_seen_from_above():
+def _camera_above_the_plane():
+    """A 320x240 camera 0.3 m above the z = 0 plane looking down: (camera, T_world_cam, the
+    world xy (240, 320, 2) m each pixel sees on the plane)."""
     from calibration.camera import PinholeCamera
-    from vision.burn_geometry import chamfer_distance, patch_geometry
 
     cam = PinholeCamera.from_fovy(42.0, 320, 240)
     T = np.eye(4)
@@ -203,6 +204,13 @@ def test_patch_geometry_of_a_disc_seen_from_above():
     yy, xx = np.mgrid[0:240, 0:320]
     rays = cam.normalized_rays(np.stack([xx, yy], axis=-1).astype(float))
     world_xy = np.stack([rays[..., 0] * 0.3, -rays[..., 1] * 0.3], axis=-1)
+    return cam, T, world_xy
+
+
+def test_patch_geometry_of_a_disc_seen_from_above():
+    from vision.burn_geometry import chamfer_distance, patch_geometry
+
+    cam, T, world_xy = _camera_above_the_plane()
     centre, radius = np.array([0.01, -0.005]), 0.012
     mask = np.linalg.norm(world_xy - centre, axis=-1) < radius
     depth = np.full((240, 320), 0.3, np.float32)
@@ -216,6 +224,41 @@ def test_patch_geometry_of_a_disc_seen_from_above():
     assert chamfer_distance(truth, truth + [0.002, 0, 0]) == pytest.approx(0.002 * 2 / np.pi, rel=0.15)
     empty = patch_geometry(np.zeros_like(mask), depth, cam, T)
     assert not empty.valid and np.isnan(empty.centroid).all()
+
+
+def test_an_outline_a_tool_hides_in_part_is_flagged_and_completed_from_the_last_whole_one():
+    from vision.burn_geometry import OutlineMemory, chamfer_distance, patch_geometry
+
+    cam, T, world_xy = _camera_above_the_plane()
+    radius = 0.012
+    ang = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+
+    def view(centre, bar_x=None):
+        """The disc's visible mask and the depth: a tool's bar 5 cm nearer hides x > bar_x."""
+        mask = np.linalg.norm(world_xy - centre, axis=-1) < radius
+        depth = np.full((240, 320), 0.3, np.float32)
+        if bar_x is not None:
+            bar = (world_xy[..., 0] > bar_x) & (world_xy[..., 0] < bar_x + 0.01)
+            depth[bar] = 0.25
+            mask &= ~bar
+        truth = np.c_[centre + radius * np.c_[np.cos(ang), np.sin(ang)], np.zeros(64)]
+        return patch_geometry(mask, depth, cam, T), truth
+
+    memory = OutlineMemory()
+    whole, truth0 = view(np.array([0.0, 0.0]))
+    assert whole.whole and not whole.occluded.any()
+    assert chamfer_distance(memory.complete(whole), truth0) < 8e-4      # whole: itself (a pixel is ~1 mm), remembered
+    # next frame: the patch slid 2 mm and the bar hides its right third
+    hidden, truth = view(np.array([0.002, 0.001]), bar_x=0.006)
+    assert not hidden.whole
+    on_bar = hidden.boundary[:, 0] > 0.0045           # the bar's edge (pixels are ~1 mm)
+    assert hidden.occluded[on_bar].all()              # and only the disc's own outline near the bar's corners:
+    assert (hidden.boundary[hidden.occluded & ~on_bar, 0] > 0.006 - 0.005).all()
+    visible_only = chamfer_distance(hidden.boundary, truth)
+    completed = chamfer_distance(memory.complete(hidden), truth)
+    assert visible_only > 1.5e-3 and completed < 8e-4
+    # nothing whole seen yet: the visible outline as it is
+    assert chamfer_distance(OutlineMemory().complete(hidden), truth) == pytest.approx(visible_only)
 
 
 def test_eval_burns_with_true_masks_on_visible_burns(skin_sequence):
