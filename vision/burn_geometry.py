@@ -111,9 +111,10 @@ class OutlineMemory:
 
     ``complete(g)`` returns ``g.boundary`` when it is whole (and remembers it), or when nothing
     whole was seen yet, or too few of its points are the patch's own to place the memory
-    (``min_own`` of them); otherwise the remembered outline, fitted rigidly (ICP, point to
-    point) to the own points, supplies the part farther than ``gap_m`` from every own point,
-    and the flagged points are dropped. Points are returned in order around the centroid in the
+    (``min_own`` of them); otherwise the remembered outline, fitted rigidly to the own points
+    (trimmed ICP; or left as it was when the own points sit on it better: the patch has not
+    moved), supplies the part farther than ``gap_m`` from every own point, and the flagged
+    points are dropped. The memory is not updated from completed outlines (that drifts). Points are returned in order around the centroid in the
     patch's plane (burn outlines are star-shaped about it).
     """
 
