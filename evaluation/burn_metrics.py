@@ -3,7 +3,8 @@
 exact ground truth (``poses/``: the burn piece's area centroid and its outline vertices).
 
 Masks are the ground truth's (the geometry step alone) or the segmenter's (the whole stack: a
-predicted burn matched to a true one by mask IoU >= 0.5; a true burn with no match is a miss).
+predicted burn's edge sharpened by colour, :func:`vision.mask_refine.refine_edge_by_colour`,
+then matched to a true one by mask IoU >= 0.5; a true burn with no match is a miss).
 "Deforming" frames are those where the burn's centroid is lifted more than 3 mm off the bed;
 burns a tool hides in part (visible fraction < 0.9) are grouped apart: their visible mask has
 a different outline and centroid. In sequences the outline an occluder hides is completed from
@@ -22,6 +23,7 @@ from calibration.camera import PinholeCamera
 from common.dataset_format import open_dataset
 from common.stats import mean_ci95
 from vision.burn_geometry import OutlineMemory, chamfer_distance, patch_geometry
+from vision.mask_refine import refine_edge_by_colour
 
 LIFTED_M = 0.003       # a burn's centroid this far above the bed counts as deforming
 MATCH_IOU = 0.5
@@ -50,14 +52,16 @@ def _match(pred_masks: np.ndarray, truth: np.ndarray) -> int | None:
 
 
 def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", segmenter=None,
-                   max_frames: int | None = None, memory: bool = True, progress: bool = False) -> BurnEval:
+                   max_frames: int | None = None, memory: bool = True, refine: bool = True,
+                   progress: bool = False) -> BurnEval:
     """Per annotated burn of every frame: centroid error and boundary chamfer (mm).
 
     ``memory`` (sequence datasets): each burn's outline is completed where an occluder hides it
     from the last outline of it seen whole (:class:`vision.burn_geometry.OutlineMemory`, one per
     burn and sequence, in frame order; with predicted masks the burn is the true one its mask
     matched, i.e. a tracker that keeps identities, as ``--track`` measures). ``chamfer_visible_mm``
-    keeps the uncompleted outline's error beside it."""
+    keeps the uncompleted outline's error beside it. ``refine``: the segmenter's masks get their
+    edges sharpened by colour first (:func:`vision.mask_refine.refine_edge_by_colour`)."""
     from tqdm import tqdm
 
     ds = open_dataset(data, split=split)
@@ -77,8 +81,11 @@ def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", s
         ids = f.instance_ids()
         pred = None
         if masks == "pred":
-            dets = segmenter.predict(f.rgb())
+            rgb = f.rgb()
+            dets = segmenter.predict(rgb)
             pred = dets.masks[dets.classes == burn_class] if dets.masks is not None else np.zeros((0, *ids.shape), bool)
+            if refine and len(pred):
+                pred = np.array([refine_edge_by_colour(rgb, m) for m in pred])
         for o in info["objects"]:
             if o["category"] != "burn" or not o["annotated"]:
                 continue
@@ -102,7 +109,8 @@ def evaluate_burns(data: Path, *, split: str | None = None, masks: str = "gt", s
                     rec["chamfer_visible_mm"] = chamfer_distance(g.boundary, truth_outline) * 1e3
                     rec["occluded_points"] = int(g.occluded.sum())
             records.append(rec)
-    return BurnEval(records, summarize(records) | {"frames": len(frames), "masks": masks, "data": str(data)})
+    return BurnEval(records, summarize(records) | {"frames": len(frames), "masks": masks, "data": str(data),
+                                                 "refined": refine and masks == "pred"})
 
 
 def _stats(values: list[float]) -> dict:

@@ -271,6 +271,35 @@ def test_eval_burns_with_true_masks_on_visible_burns(skin_sequence):
     assert seen["centroid_error_mm"]["median"] < 1.0 and seen["chamfer_mm"]["median"] < 2.5
 
 
+def test_eval_burns_sharpens_the_segmenters_masks_unless_told_not_to(skin_sequence, monkeypatch):
+    """The --masks pred path: each predicted burn mask goes through the colour refinement
+    (its quality: tests/test_mask_refine.py) before the match, and --no-refine skips it."""
+    import evaluation.burn_metrics as bm
+    from common.dataset_format import open_dataset
+    from vision.detections import Detections
+
+    ds = open_dataset(skin_sequence)
+    frames = iter(ds.frames("test"))
+
+    class TrueBurnMasks:                 # stand-in segmenter: the frame's true burn masks
+        def predict(self, _rgb):
+            f = next(frames)
+            ids = f.instance_ids()
+            burns = [o["instance_id"] for o in f.poses()["objects"] if o["category"] == "burn" and o["annotated"]]
+            masks = np.array([ids == i for i in burns]).reshape(-1, *ids.shape)
+            return Detections(boxes=np.zeros((len(burns), 4)), scores=np.ones(len(burns)),
+                              classes=np.full(len(burns), 4), masks=masks)
+
+    calls = []
+    monkeypatch.setattr(bm, "refine_edge_by_colour", lambda rgb, m: calls.append(m.sum()) or m)
+    result = bm.evaluate_burns(skin_sequence, masks="pred", segmenter=TrueBurnMasks(), max_frames=3)
+    assert result.summary["refined"] and len(calls) == result.summary["groups"]["all"]["matched"] > 0
+    frames, calls[:] = iter(ds.frames("test")), []
+    result = bm.evaluate_burns(skin_sequence, masks="pred", segmenter=TrueBurnMasks(), max_frames=3, refine=False)
+    assert not result.summary["refined"] and calls == []
+    assert result.summary["groups"]["all"]["matched"] == result.summary["groups"]["all"]["burns"]
+
+
 def test_cli_eval_pose_on_a_skin_dataset_measures_the_burns(skin_sequence, tmp_path, capsys):
     from pipeline.cli.main import main
 

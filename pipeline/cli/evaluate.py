@@ -155,7 +155,7 @@ def _run_pose(args: argparse.Namespace) -> int:
                   f"`asap eval burns`); got {len(args.data)} folders ({', '.join(sorted(tasks))})", file=sys.stderr)
             return 2
         return _run_burns(argparse.Namespace(data=args.data[0], split=args.split, masks=args.masks,
-                                             segmenter=args.segmenter, max_frames=args.max_frames, track=False,
+                                             segmenter=args.segmenter, max_frames=args.max_frames, no_refine=False, track=False,
                                              weights=None, tracker_config=None, json=args.json))
     plot = args.plot or (args.json.with_suffix(".png") if args.json is not None else Path("pose_errors.png"))
     try:
@@ -307,6 +307,9 @@ def _register_burns(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--segmenter", type=Path, default=None,
                    help="with --masks pred: segmenter weights (default: the shipped skin ones)")
     p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames")
+    p.add_argument("--no-refine", action="store_true",
+                   help="with --masks pred: use the segmenter's masks as they are (default: their edges "
+                   "sharpened by colour, vision.mask_refine)")
     p.add_argument("--track", action="store_true",
                    help="sequence datasets: also run detector -> tracker on each sequence and count the burns' "
                    "identity switches (goal: none in >= 95 %% of sequences)")
@@ -334,7 +337,8 @@ def _run_burns(args: argparse.Namespace) -> int:
 
             segmenter = Segmenter(args.segmenter or default_segmenter_weights("skin"))
         result = evaluate_burns(args.data, split=args.split, masks=args.masks, segmenter=segmenter,
-                                max_frames=args.max_frames, progress=sys.stderr.isatty())
+                                max_frames=args.max_frames, refine=not args.no_refine,
+                                progress=sys.stderr.isatty())
         tracking = None
         if args.track:
             from evaluation.burn_metrics import burn_detector_conf, burn_tracker_config, evaluate_burn_tracking
@@ -348,7 +352,8 @@ def _run_burns(args: argparse.Namespace) -> int:
     except (ValueError, WeightsError) as exc:        # a bad --tracker-config is a ConfigError (ValueError)
         print(f"asap eval burns: error: {exc}", file=sys.stderr)
         return 2
-    print(format_table(result.summary, title=f"burns: {args.data} ({args.masks} masks; "
+    refined = ", edges sharpened by colour" if result.summary["refined"] else ""
+    print(format_table(result.summary, title=f"burns: {args.data} ({args.masks} masks{refined}; "
                                                f"{result.summary['frames']} frames)"))
     if tracking is not None:
         lo, hi = tracking["no_id_switch_ci95"]

@@ -1,0 +1,76 @@
+"""Sharpen a predicted instance mask's edge along the colour edge it approximates.
+
+Mask R-CNN's mask head predicts 28 x 28 cells per box and pastes them bilinearly: a burn 100 px
+across gets its edge to about a cell (3-4 px, 1-2 mm at the skin scene's 0.2-0.3 m), which is
+most of the boundary error of the burns' outlines with the segmenter's masks. A burn's edge is a
+colour edge (dark eschar against the red inflamed rim and the skin), so the pixels of a band
+around the predicted edge are reassigned by colour: a two-class Gaussian model (scikit-learn's
+:class:`~sklearn.discriminant_analysis.QuadraticDiscriminantAnalysis`, equal priors) in CIELAB,
+fitted to the ring just inside the band (the patch) and the ring just outside it (its
+surroundings) of this mask in this image. The pixels deeper inside stay in, those farther out
+stay out, so the edge moves by at most the band's width.
+
+Where the two rings do not tell the patch from its surroundings (a tool fills the outer ring, the
+patch is too small for an inner ring), the reassignment goes astray: a result whose IoU with the
+input mask is below ``min_iou`` is not trusted, and the input is returned; so it is when a ring
+is too small or of one colour exactly (no model of it).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import cv2
+import numpy as np
+
+
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def refine_edge_by_colour(rgb: np.ndarray, mask: np.ndarray, *, band_px: int = 4, min_iou: float = 0.7,
+                          min_ring_px: int = 10) -> np.ndarray:
+    """``mask`` (bool (H, W)) with the pixels within ``band_px`` of its edge reassigned by
+    colour in ``rgb`` (uint8 (H, W, 3)); the largest connected part is kept.
+
+    The colour models come from the rings ``band_px``-``2 band_px`` inside and outside the edge;
+    with fewer than ``min_ring_px`` pixels in either ring, or a result of IoU < ``min_iou`` with
+    ``mask``, ``mask`` is returned unchanged (a copy)."""
+    from sklearn.discriminant_analysis import QuadraticDiscriminantAnalysis
+
+    mask = np.asarray(mask, bool)
+    if rgb.shape[:2] != mask.shape:
+        raise ValueError(f"mask shape {mask.shape} does not match image shape {rgb.shape[:2]}")
+    ys, xs = np.nonzero(mask)
+    if len(ys) == 0:
+        return mask.copy()
+    h, w = mask.shape
+    pad = 3 * band_px
+    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
+    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
+    crop = mask[y0:y1, x0:x1].astype(np.uint8)
+    inner = cv2.erode(crop, _disk(band_px)) > 0
+    outer = cv2.dilate(crop, _disk(band_px)) > 0
+    ring_in = inner & ~(cv2.erode(crop, _disk(2 * band_px)) > 0)
+    ring_out = (cv2.dilate(crop, _disk(2 * band_px)) > 0) & ~outer
+    if ring_in.sum() < min_ring_px or ring_out.sum() < min_ring_px:
+        return mask.copy()
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2LAB).astype(np.float64)
+    band = outer & ~inner
+    refined = inner.copy()
+    with warnings.catch_warnings():      # near-constant rings (saturated black) warn of collinearity
+        warnings.simplefilter("ignore")
+        model = QuadraticDiscriminantAnalysis(priors=[0.5, 0.5])
+        try:
+            model.fit(np.r_[lab[ring_out], lab[ring_in]], np.r_[np.zeros(ring_out.sum()), np.ones(ring_in.sum())])
+        except np.linalg.LinAlgError:    # a ring of one colour exactly: no model of it, keep the mask
+            return mask.copy()
+        refined[band] = model.predict(lab[band]) > 0.5
+    refined = cv2.morphologyEx(refined.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(refined, connectivity=8)
+    if n < 2:
+        return mask.copy()
+    out = np.zeros_like(mask)
+    out[y0:y1, x0:x1] = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    iou = np.count_nonzero(out & mask) / np.count_nonzero(out | mask)
+    return out if iou >= min_iou else mask.copy()
