@@ -252,8 +252,9 @@ def test_an_outline_a_tool_hides_in_part_is_flagged_and_completed_from_the_last_
     hidden, truth = view(np.array([0.002, 0.001]), bar_x=0.006)
     assert not hidden.whole
     on_bar = hidden.boundary[:, 0] > 0.0045           # the bar's edge (pixels are ~1 mm)
-    assert hidden.occluded[on_bar].all()              # and only the disc's own outline near the bar's corners:
-    assert (hidden.boundary[hidden.occluded & ~on_bar, 0] > 0.006 - 0.005).all()
+    assert hidden.occluded[on_bar].all()              # and only the disc's own outline near the bar's corners
+    # (within the 8 px occluder radius, ~8 mm at this camera's ~1 mm pixels):
+    assert (hidden.boundary[hidden.occluded & ~on_bar, 0] > 0.006 - 0.009).all()
     visible_only = chamfer_distance(hidden.boundary, truth)
     completed = chamfer_distance(memory.complete(hidden), truth)
     assert visible_only > 1.5e-3 and completed < 8e-4

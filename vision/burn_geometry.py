@@ -56,12 +56,15 @@ class PatchGeometry:
 
 def patch_geometry(mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera, T_world_cam: np.ndarray, *,
                    fill_kernel: int = 5, contour_step_px: int = 2, min_points: int = 20,
-                   occluder_radius_px: int = 4, occluder_margin_m: float = 0.004) -> PatchGeometry:
+                   occluder_radius_px: int = 8, occluder_margin_m: float = 0.004) -> PatchGeometry:
     """The patch of ``mask`` (bool (H, W)) in ``depth`` (float32 (H, W) m, 0 = none).
 
     A boundary point is ``occluded`` when a pixel outside the mask within
     ``occluder_radius_px`` reads at least ``occluder_margin_m`` nearer than the point's own
-    depth, or the point lies on the image's edge."""
+    depth, or the point lies on the image's edge. The radius reaches past the band of missing
+    depth the sensor leaves along a nearer object's edge and past a predicted mask's standoff
+    from it (8 px: lifted burns' chamfer median 2.69 -> 1.92 mm with true masks, 2.73 -> 1.90
+    with the segmenter's on dev seed 2404; 4 px missed them, 10 px flags too much)."""
     mask = np.asarray(mask, bool)
     if mask.shape != depth.shape:
         raise ValueError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
