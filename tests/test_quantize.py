@@ -11,7 +11,7 @@ import pytest
 
 from vision import onnx_backend
 from vision.detector import DEFAULT_WEIGHTS, Detector, WeightsError
-from vision.quantize import find_twin, twin_paths
+from vision.quantize import find_twin, int8_is_exact, twin_paths
 
 pytestmark = pytest.mark.skipif(not onnx_backend.available(), reason="onnx / onnxruntime not installed")
 
@@ -40,6 +40,13 @@ def test_the_shipped_int8_twin_finds_what_the_float32_twin_finds(fresh_frame):
         pytest.skip("no int8 twin shipped beside the default detector")
     f32, auto = Detector(backend="onnxruntime"), Detector()
     a, b = f32.predict(fresh_frame), auto.predict(fresh_frame)
+    exact, why = int8_is_exact()
+    if not exact:           # auto keeps float32's detections; the twin's are not comparable here
+        assert auto.backend_in_use == "onnxruntime (float32)"
+        np.testing.assert_array_equal(a.rows(), b.rows())
+        with pytest.warns(RuntimeWarning, match="saturate"):
+            Detector(backend="int8").predict(fresh_frame)
+        pytest.skip(f"int8 accuracy not checked: {why}")
     assert f32.backend_in_use == "onnxruntime (float32)" and auto.backend_in_use == "onnxruntime (int8)"
     confident = a.scores >= 0.5
     assert confident.sum() >= 8
@@ -56,6 +63,18 @@ def test_the_shipped_int8_twin_finds_what_the_float32_twin_finds(fresh_frame):
     for m32, m8 in zip(ft32.maps, ft8.maps):
         assert m32.shape == m8.shape
         assert np.corrcoef(m32.ravel(), m8.ravel())[0, 1] > 0.98
+
+
+def test_the_cpu_check_reads_the_int8_dot_product_flags(monkeypatch):
+    import platform
+
+    monkeypatch.setattr(platform, "machine", lambda: "x86_64")
+    avx2 = "processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma f16c\n"
+    assert int8_is_exact(avx2) == (False, int8_is_exact(avx2)[1]) and "VNNI" in int8_is_exact(avx2)[1]
+    assert int8_is_exact(avx2.replace("avx2", "avx2 avx512f avx512_vnni"))[0]
+    assert int8_is_exact(avx2.replace("avx2", "avx2 avx_vnni"))[0]
+    monkeypatch.setattr(platform, "machine", lambda: "aarch64")
+    assert int8_is_exact(avx2)[0]                  # ARM's dot products do not saturate
 
 
 def test_an_int8_twin_of_other_weights_or_another_shape_is_never_run(fresh_frame, tmp_path):

@@ -38,7 +38,8 @@ def task_of_classes(names: tuple[str, ...]) -> str | None:
     """The task whose dataset class list is ``names`` (global ids), or None."""
     return next((t for t in TASK_CATEGORIES if dataset_categories(t) == tuple(names)), None)
 MODEL_YAMLS = {"yolov3-tiny": str(MODELS_DIR / "yolov3-tiny-asap.yaml"), "yolov3": "yolov3u.yaml"}
-#: ``Detector(backend=...)``: "auto" is onnxruntime when installed (the int8 twin where the weights have one), else torch.
+#: ``Detector(backend=...)``: "auto" is onnxruntime when installed (the int8 twin where the weights have one and the
+#: CPU runs it exactly, :func:`vision.quantize.int8_is_exact`), else torch.
 BACKENDS = ("auto", "torch", "onnxruntime", "int8")
 TRAIN_HINT = ("train them with `asap train detector --data DATASET --out RUN --install` "
               "(see README, 'Default weights')")
@@ -95,7 +96,8 @@ class Detector:
             faster on CPU, the same detections), "int8" (the int8 twin made by ``asap quantize
             detector`` and kept beside the weights, :mod:`vision.quantize`: ~1.3-1.8x faster
             than float32 on a VNNI CPU, AP50 within 0.001) or "auto" (int8 when the weights have
-            a twin made from them, for input shapes it takes, else the float32 twin; onnxruntime
+            a twin made from them, for input shapes it takes, on a CPU with VNNI/AMX or not x86,
+            else the float32 twin; onnxruntime
             needs its packages and a size that is a multiple of 32, else torch; torch too if
             the twin cannot be made, with a warning). Pre- and post-processing are
             ultralytics' either way.

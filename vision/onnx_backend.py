@@ -215,7 +215,9 @@ class OnnxRunner:
     """The forward pass of one weights file on ONNX Runtime, with ultralytics' own letterbox,
     NMS and box scaling around it (``DetectionPredictor``'s steps, so the detections match the
     torch path's). ``int8``: "off" runs the float32 twin, "prefer" the int8 twin beside the
-    weights where one matches the input shape (float32 elsewhere), "require" only the int8 twin.
+    weights where one matches the input shape and the CPU runs it exactly
+    (:func:`vision.quantize.int8_is_exact`; float32 elsewhere), "require" only the int8 twin
+    (with a warning on a CPU where it saturates).
     Sessions are made per input shape and thread count: ``threads`` follows
     torch's setting at each call, which the parallel workers pin (common.parallel), since ONNX
     Runtime would otherwise take every core in every worker."""
@@ -233,9 +235,15 @@ class OnnxRunner:
         (:mod:`vision.quantize`) when ``int8`` is "prefer" or "require" and one matches, else the
         float32 twin ("require" raises :class:`~vision.detector.WeightsError` instead)."""
         if self.int8 != "off":
-            from vision.quantize import find_twin
+            from vision.quantize import find_twin, int8_is_exact
 
             twin, why = find_twin(self.weights, shape)
+            exact, inexact_why = int8_is_exact()
+            if twin is not None and not exact:
+                if self.int8 == "prefer":           # auto: float32's detections rather than drifted ones
+                    twin, why = None, inexact_why
+                elif shape not in self.models:
+                    warnings.warn(f"int8 backend: {inexact_why}", RuntimeWarning, stacklevel=2)
             if twin is not None:
                 self.models[shape] = "int8"
                 return twin

@@ -2,7 +2,9 @@
 
 On this project's CPUs (x86-64 with AVX-512 VNNI) ONNX Runtime runs int8 convolutions ~1.3-1.8x
 faster than float32 ones, and the shipped detector's AP50 on 300 fresh frames at turbulence 1
-stays within 0.001 per class (README, "Default weights"). The quantization is ONNX Runtime's
+stays within 0.001 per class (README, "Default weights"). On an x86 CPU without VNNI (AVX2
+alone) its uint8 x int8 kernels saturate and the detections drift: the detector's ``auto``
+backend then runs the float32 twin (:func:`int8_is_exact`). The quantization is ONNX Runtime's
 own (``quantize_static``, QDQ format, weights int8 per output channel, activations uint8 per
 tensor), calibrated on frames of the detector's training recipe with the percentile method
 (99.999 %: a glint's few saturated activations do not stretch the scale of every other pixel).
@@ -64,6 +66,38 @@ def find_twin(weights: Path, shape: tuple[int, int]) -> tuple[Path | None, str]:
     if twin_shape != tuple(shape):
         return None, f"{model} takes {twin_shape[0]}x{twin_shape[1]} inputs, this image needs {shape[0]}x{shape[1]}"
     return model, ""
+
+
+#: CPU flags (Linux /proc/cpuinfo) of x86 integer dot-product instructions: with one of them ONNX
+#: Runtime's uint8 x int8 kernels accumulate exactly; without (AVX2 alone) they use VPMADDUBSW,
+#: whose int16 pair sums saturate (ONNX Runtime's quantization docs), and the twin's detections
+#: drift from float32's (seen on an AVX2-only AMD EPYC, thirty-fourth session)
+EXACT_INT8_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
+
+
+def int8_is_exact(cpuinfo: str | None = None) -> tuple[bool, str]:
+    """(whether this CPU runs the int8 twin without saturating, why not).
+
+    True on an x86 CPU with one of ``EXACT_INT8_FLAGS``, and on other architectures (ARM's dot
+    products accumulate in int32); False on x86 without them. ``cpuinfo``: the text of
+    /proc/cpuinfo (read when None; where there is none, the architecture decides)."""
+    import platform
+
+    if platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686"):
+        return True, ""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False, "this CPU's instruction set is unknown (no /proc/cpuinfo)"
+    flags = set()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.partition(":")[2].split())
+    if flags & set(EXACT_INT8_FLAGS):
+        return True, ""
+    return False, ("this CPU has no VNNI/AMX int8 instructions: ONNX Runtime's int8 kernels saturate on it "
+                   "(detections drift from float32's)")
 
 
 def nodes_left_in_float(graph_nodes, head: int) -> list[str]:
