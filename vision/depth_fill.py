@@ -85,7 +85,9 @@ def dilate_mask(mask: np.ndarray, kernel: int, *, shape: str = "ellipse") -> np.
     return cv2.dilate(mask.view(np.uint8), element).astype(bool)
 
 
-def _crop(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+def crop_around(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+    """(rows, cols) slices of the bool (H, W) ``mask``'s bounding box grown by ``pad`` pixels
+    (clipped to the image), or None for an empty mask."""
     rows = np.flatnonzero(mask.any(axis=1))
     if len(rows) == 0:
         return None
@@ -176,7 +178,7 @@ def fill_depth_holes(depth: np.ndarray, mask: np.ndarray, *, kernel: int = 5, ke
         return float(np.count_nonzero(v & where)) / n if n else 0.0
 
     before, before_mask = fraction(valid, region, n_region), fraction(valid, mask, n_mask)
-    box = _crop(region, 1)
+    box = crop_around(region, 1)
     if box is not None:
         r, v = region[box], valid[box]
         source, target = r & v, r & ~v

@@ -23,6 +23,8 @@ import warnings
 import cv2
 import numpy as np
 
+from vision.depth_fill import crop_around
+
 
 def _disk(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
@@ -41,21 +43,17 @@ def refine_edge_by_colour(rgb: np.ndarray, mask: np.ndarray, *, band_px: int = 4
     mask = np.asarray(mask, bool)
     if rgb.shape[:2] != mask.shape:
         raise ValueError(f"mask shape {mask.shape} does not match image shape {rgb.shape[:2]}")
-    ys, xs = np.nonzero(mask)
-    if len(ys) == 0:
+    box = crop_around(mask, 3 * band_px)
+    if box is None:
         return mask.copy()
-    h, w = mask.shape
-    pad = 3 * band_px
-    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
-    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
-    crop = mask[y0:y1, x0:x1].astype(np.uint8)
+    crop = mask[box].astype(np.uint8)
     inner = cv2.erode(crop, _disk(band_px)) > 0
     outer = cv2.dilate(crop, _disk(band_px)) > 0
     ring_in = inner & ~(cv2.erode(crop, _disk(2 * band_px)) > 0)
     ring_out = (cv2.dilate(crop, _disk(2 * band_px)) > 0) & ~outer
     if ring_in.sum() < min_ring_px or ring_out.sum() < min_ring_px:
         return mask.copy()
-    lab = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2LAB).astype(np.float64)
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb[box]), cv2.COLOR_RGB2LAB).astype(np.float64)
     band = outer & ~inner
     refined = inner.copy()
     with warnings.catch_warnings():      # near-constant rings (saturated black) warn of collinearity
@@ -71,6 +69,6 @@ def refine_edge_by_colour(rgb: np.ndarray, mask: np.ndarray, *, band_px: int = 4
     if n < 2:
         return mask.copy()
     out = np.zeros_like(mask)
-    out[y0:y1, x0:x1] = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    out[box] = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     iou = np.count_nonzero(out & mask) / np.count_nonzero(out | mask)
     return out if iou >= min_iou else mask.copy()

@@ -232,14 +232,15 @@ class OnnxRunner:
 
     def model_for(self, shape: tuple[int, int]) -> Path:
         """The graph this runner runs for input ``shape``: the int8 twin beside the weights
-        (:mod:`vision.quantize`) when ``int8`` is "prefer" or "require" and one matches, else the
-        float32 twin ("require" raises :class:`~vision.detector.WeightsError` instead)."""
+        (:mod:`vision.quantize`) when ``int8`` is "prefer" or "require" and one matches ("prefer":
+        and the CPU runs it exactly, :func:`vision.quantize.int8_is_exact`), else the float32 twin
+        ("require" raises :class:`~vision.detector.WeightsError` instead)."""
         if self.int8 != "off":
             from vision.quantize import find_twin, int8_is_exact
 
             twin, why = find_twin(self.weights, shape)
-            exact, inexact_why = int8_is_exact()
-            if twin is not None and not exact:
+            exact, inexact_why = int8_is_exact() if twin is not None else (True, "")
+            if not exact:
                 if self.int8 == "prefer":           # auto: float32's detections rather than drifted ones
                     twin, why = None, inexact_why
                 elif shape not in self.models:
