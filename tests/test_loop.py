@@ -714,6 +714,75 @@ def test_a_refused_approach_is_judged_by_its_stand_in_not_at_its_steps_end():
     assert station._refusal_stands() is s3
 
 
+def test_a_grasp_whose_refusal_no_view_showed_still_counts_against_its_ring():
+    # while S1 looks for its ring before refusing, S2-S4 queue behind it and are refused at once:
+    # the view that reaches the station names only the last refusal (S4). The ring is still the
+    # one the robot would not take, so the surgeon's give-up rule counts it (world 39854 at 1 s:
+    # 11 redos of a ring standing on its edge, none counted)
+    import types
+
+    from pipeline.operator.station import OperatorStation
+
+    L = m.SurgemeLabel
+    ring, meet = (0.21, 0.06, 0.01), (0.20, 0.0, 0.015)
+
+    def station_after(outcomes):
+        resets = []
+        st = OperatorStation(types.SimpleNamespace(), None, None, send_surgeme=None,
+                             send_reset=lambda reason: resets.append(reason) or types.SimpleNamespace(seq=6))
+        st.sender.sent = [types.SimpleNamespace(seq=k, segment=k - 1, label=label, target=target)
+                          for k, (label, target) in enumerate([(L.APPROACH_PEG, ring), (L.ALIGN_GRASP, ring),
+                                                              (L.LIFT, ring), (L.BRING_TOGETHER, meet)], start=1)]
+        st.human = types.SimpleNamespace(current=types.SimpleNamespace(index=4), refused_at=[], done=False,
+                                         pause=lambda: None)
+        st.state = "working"
+        for k, (seq, outcome) in enumerate(outcomes, start=1):
+            st.feedback = m.Feedback(seq=k, stamp=float(k), executor=m.ExecutorStatus(
+                state=m.ExecutorState.EXECUTING if k < len(outcomes) else m.ExecutorState.IDLE, last_seq=seq,
+                last_outcome=outcome))
+            st._check_feedback(float(k))
+        return st, resets
+
+    st, resets = station_after([(4, m.Outcome.REFUSED)])            # S1-S3's refusals never shown
+    assert resets == [m.ResetReason.RESYNC] and st.stats.error_recoveries == 1
+    assert st.human.refused_at == [ring[:2]]
+    # the grasp was reported done: the S4's refusal is not the ring's (it slipped, or was dropped)
+    st, resets = station_after([(2, m.Outcome.SUCCESS), (4, m.Outcome.REFUSED)])
+    assert resets == [m.ResetReason.RESYNC] and st.human.refused_at == []
+
+
+def test_a_ring_the_surgeon_gave_up_brings_no_resync(world):
+    # once the surgeon has left a ring alone (refused there give_up_refusals times), its place in
+    # the replica is no reason to resync: world 39854 at 1 s, a ring on its edge reported a few mm
+    # elsewhere in each view, brought a "diverged" reset every 5 s until the cap
+    import types
+
+    from pipeline.operator.human import HumanConfig, HumanOperator
+    from pipeline.operator.station import OperatorStation
+
+    world.reset(5, turbulence=0.0)
+    fb = _feedback_of(world)
+    ring = next(o for o in fb.objects if o.category == "peg")
+    off = dataclasses.replace(ring, position=tuple(np.add(ring.position, (0.008, 0.0, 0.0))))   # 8 mm off: > 5 mm
+    view = dataclasses.replace(fb, seq=2, objects=tuple(off if o is ring else o for o in fb.objects))
+
+    def station(refusals: int):
+        replica = Replica()
+        replica.sync(fb)
+        h = HumanOperator(draw_subject(0, 0, "eval"), np.random.default_rng(0), (0, 1, 2, 3, 4, 5))
+        h.refused_at = [tuple(ring.position[:2])] * refusals
+        h.done, h.gave_up = True, refusals >= h.cfg.give_up_refusals
+        st = OperatorStation(replica, None, None, send_surgeme=None,
+                             send_reset=lambda reason: types.SimpleNamespace(seq=1))
+        st.human, st.state, st.feedback = h, "working", view
+        st._check_feedback(1.0)
+        return st
+
+    assert station(refusals=1).state == "resetting"                  # a ring still tried: resync
+    given_up = station(refusals=HumanConfig().give_up_refusals)
+    assert given_up.state == "done" and given_up.stats.resyncs == 0
+
+
 def test_a_remote_jaw_still_closed_is_a_divergence(world):
     import types
 

@@ -56,9 +56,10 @@ JAW_OPEN = math.radians(25.0)
 JAW_CLOSED = math.radians(2.0)
 
 
-def _near(peg, points, radius: float) -> int:
-    """How many of ``points`` (x, y each, m) lie within ``radius`` (x-y) of ring ``peg``'s centre."""
-    return sum(float(np.linalg.norm(peg.centre[:2] - np.asarray(xy))) < radius for xy in points)
+def _near(centre, points, radius: float) -> int:
+    """How many of ``points`` (x, y each, m) lie within ``radius`` (x-y) of ``centre`` (x, y[, z], m)."""
+    centre = np.asarray(centre, float)[:2]
+    return sum(float(np.linalg.norm(centre - np.asarray(xy))) < radius for xy in points)
 
 
 @dataclass(frozen=True)
@@ -407,14 +408,19 @@ class HumanOperator:
     # ---------------------------------------------------------------------------- the task
     def refusals(self, peg) -> int:
         """How often the robot refused to grasp the ring ``peg`` is (by where it lies)."""
-        return _near(peg, self.refused_at, self.cfg.refused_m)
+        return _near(peg.centre, self.refused_at, self.cfg.refused_m)
+
+    def left_alone(self, position) -> bool:
+        """Has the person given up a ring at ``position`` (x, y[, z], m): refused there
+        ``give_up_refusals`` times?"""
+        return _near(position, self.refused_at, self.cfg.refused_m) >= self.cfg.give_up_refusals
 
     def unshown(self, peg) -> bool:
         """Does the remote view (the overlay) show no ring where the replica has ``peg``? (False
         without an overlay.)"""
         if self.remote_rings is None:
             return False
-        return _near(peg, self.remote_rings, self.cfg.shown_m) == 0
+        return _near(peg.centre, self.remote_rings, self.cfg.shown_m) == 0
 
     def _plan(self, v: Scene):
         # a ring the robot has refused to grasp (it cannot see it at rest: fallen against a pole,
@@ -425,7 +431,7 @@ class HumanOperator:
         # 5 s delay each refusal costs two round trips (world 38900: +48 s, nineteenth session)
         self.gave_up = False
         todo = [p for p in v.pegs if p.pole not in self.targets]
-        reachable = [p for p in todo if self.refusals(p) < self.cfg.give_up_refusals]
+        reachable = [p for p in todo if not self.left_alone(p.centre)]
         free = [k for k in self.targets if v.free_pole(k)]
         if not reachable or not free or len(v.pegs) - len(todo) >= self.goal:
             self.gave_up = bool(free) and len(reachable) < len(todo) and len(v.pegs) - len(todo) < self.goal

@@ -254,6 +254,8 @@ class Replica:
         rows, cols = linear_sum_assignment(cost)
         return cost[rows, cols]
 
-    def divergence(self, fb: m.Feedback) -> np.ndarray:
-        """Distances (m) from each reported ring to a distinct replica ring (:meth:`distances_to`)."""
-        return self.distances_to(np.array([o.position for o in fb.objects if o.category == "peg"]))
+    def divergence(self, fb: m.Feedback, *, ignore=None) -> np.ndarray:
+        """Distances (m) from each reported ring to a distinct replica ring (:meth:`distances_to`);
+        ``ignore``: an optional ``position -> bool`` naming reported rings to leave out."""
+        return self.distances_to(np.array([o.position for o in fb.objects
+                                           if o.category == "peg" and not (ignore and ignore(o.position))]))

@@ -89,6 +89,7 @@ class OperatorStation:
         self._caught_up_since: float | None = None
         self._first_feedback_at: float | None = None
         self._refused: set[int] = set()     # refused surgemes not yet judged (see _refusal_stands)
+        self._succeeded: set[int] = set()   # surgemes a feedback reported done (its last outcome)
         self.see_all_s = 10.0
         self.last_error = ""
 
@@ -168,10 +169,13 @@ class OperatorStation:
                 return
             if e.last_outcome is m.Outcome.REFUSED and e.last_seq > self.handled_seq:
                 self._refused.add(e.last_seq)
+            elif e.last_outcome is m.Outcome.SUCCESS:
+                self._succeeded.add(e.last_seq)
             refused = self._refusal_stands()
             if refused is not None:
-                if refused.label in (m.SurgemeLabel.APPROACH_PEG, m.SurgemeLabel.ALIGN_GRASP):
-                    self.human.refused_at.append(tuple(float(v) for v in refused.target[:2]))
+                grasp = self._failed_grasp(refused)
+                if grasp is not None:
+                    self.human.refused_at.append(tuple(float(v) for v in grasp.target[:2]))
                 self.stats.error_recoveries += 1
                 self._reset(now, "error")
                 return
@@ -180,7 +184,10 @@ class OperatorStation:
                 self._caught_up_since = now if self._caught_up_since is None else self._caught_up_since
                 if self._still_looking(fb, since=self._caught_up_since, now=now):
                     return
-                div = self.replica.divergence(fb)
+                # a ring the surgeon gave up is left where it is: where the replica has it is no
+                # reason to resync (world 39854 at 1 s: a ring on its edge, reported a few mm
+                # elsewhere in each view, brought a resync every 5 s until the cap)
+                div = self.replica.divergence(fb, ignore=self.human.left_alone if self.human.gave_up else None)
                 worst = float(div.max()) if len(div) else 0.0
                 if worst > self.divergence_m or self._jaw_mismatch(fb):
                     self.stats.resyncs += 1
@@ -225,6 +232,30 @@ class OperatorStation:
         e.g. the robot still holds a ring it does not see, which the surgeon has put down."""
         replica_jaws = scene_of_world(self.replica.world).jaws
         return any(abs(t.jaw - float(j)) > JAW_MISMATCH_RAD for t, j in zip(fb.tools, replica_jaws))
+
+    def _failed_grasp(self, refused):
+        """The grasp (a sent S1 or S2, :class:`SentSurgeme`) that the standing refusal
+        ``refused`` says never happened, or None: ``refused`` itself when it is one; for the
+        transfer's later steps (S3-S5: "nothing grasped", "nothing held"), the transfer's last S1
+        or S2 before it, unless a feedback reported that one done.
+
+        A feedback carries only the executor's last outcome: while S1 looks for the ring before
+        refusing it, the surgeon's S2-S4 queue behind it and are refused at once, and the view
+        that reaches the station may name only the last of them (world 39854 at 1 s: the S4's
+        refusals stood, the ring was never counted as refused and the surgeon tried it 11 times)."""
+        L = m.SurgemeLabel
+        if refused.label in (L.APPROACH_PEG, L.ALIGN_GRASP):
+            return refused
+        if refused.label not in (L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
+            return None
+        for s in reversed(self.sender.sent):
+            if s.seq >= refused.seq or s.seq <= self.handled_seq:
+                continue
+            if s.label in (L.APPROACH_PEG, L.ALIGN_GRASP):
+                return None if s.seq in self._succeeded else s
+            if s.label not in (L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
+                return None         # another step between: not this transfer's grasp
+        return None
 
     def _refusal_stands(self):
         """A refused surgeme (its :class:`SentSurgeme`) whose step is over and that no later
