@@ -80,7 +80,7 @@ def int8_is_exact(cpuinfo: str | None = None) -> tuple[bool, str]:
 
     True on an x86 CPU with one of ``EXACT_INT8_FLAGS``, and on other architectures (ARM's dot
     products accumulate in int32); False on x86 without them. ``cpuinfo``: the text of
-    /proc/cpuinfo (read when None; where there is none, the architecture decides)."""
+    /proc/cpuinfo (read when None; on x86 without one: False, the instruction set unknown)."""
     import platform
 
     if platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686"):

@@ -46,6 +46,9 @@ from pipeline.robot.task_order import STANDS_IN_FOR
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
 JAW_MISMATCH_RAD = 0.175        # 10 deg: a jaw open in one view and closed in the other
+#: a transfer's grasp (S1, S2) and the steps that need what it grasped (S3-S5) (:meth:`OperatorStation._failed_grasp`)
+GRASP_LABELS = (m.SurgemeLabel.APPROACH_PEG, m.SurgemeLabel.ALIGN_GRASP)
+HOLDING_LABELS = (m.SurgemeLabel.LIFT, m.SurgemeLabel.BRING_TOGETHER, m.SurgemeLabel.TRANSFER)
 
 
 @dataclass
@@ -243,17 +246,16 @@ class OperatorStation:
         refusing it, the surgeon's S2-S4 queue behind it and are refused at once, and the view
         that reaches the station may name only the last of them (world 39854 at 1 s: the S4's
         refusals stood, the ring was never counted as refused and the surgeon tried it 11 times)."""
-        L = m.SurgemeLabel
-        if refused.label in (L.APPROACH_PEG, L.ALIGN_GRASP):
+        if refused.label in GRASP_LABELS:
             return refused
-        if refused.label not in (L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
+        if refused.label not in HOLDING_LABELS:
             return None
         for s in reversed(self.sender.sent):
             if s.seq >= refused.seq or s.seq <= self.handled_seq:
                 continue
-            if s.label in (L.APPROACH_PEG, L.ALIGN_GRASP):
+            if s.label in GRASP_LABELS:
                 return None if s.seq in self._succeeded else s
-            if s.label not in (L.LIFT, L.BRING_TOGETHER, L.TRANSFER):
+            if s.label not in HOLDING_LABELS:
                 return None         # another step between: not this transfer's grasp
         return None
 
