@@ -45,6 +45,27 @@ def test_round_trip_is_exact_for_float32_values(msg):
         assert back == msg
 
 
+def test_a_status_names_the_outcomes_before_the_last():
+    O = m.Outcome
+    e = m.ExecutorStatus(m.ExecutorState.IDLE, 0, None, 9, O.REFUSED, earlier=(O.SUCCESS, O.NONE, O.FAILED, O.NONE))
+    assert e.earlier == (O.SUCCESS, O.NONE, O.FAILED)          # trailing NONEs carry nothing
+    assert e.outcomes() == {9: O.REFUSED, 8: O.SUCCESS, 6: O.FAILED}
+    fb = m.Feedback(seq=3, stamp=1.0, executor=e)
+    assert m.decode(m.message_type(fb), m.encode(fb)) == fb
+    assert len(m.encode(fb)) == len(m.encode(m.Feedback(seq=3, stamp=1.0))) # two bits a command in one u16
+    # from the executed commands: seqs before the first are none
+    finished = {1: O.SUCCESS, 2: O.REFUSED, 3: O.SUCCESS}
+    assert m.ExecutorStatus(last_seq=3, last_outcome=O.SUCCESS,
+                            earlier=m.ExecutorStatus.earlier_of(finished, 3)).outcomes() == finished
+    full = m.ExecutorStatus(last_seq=20, last_outcome=O.SUCCESS, earlier=(O.REFUSED,) * m.EARLIER_OUTCOMES)
+    assert sorted(full.outcomes()) == list(range(20 - m.EARLIER_OUTCOMES, 21))
+    assert m.decode(5, m.encode(m.Feedback(seq=1, stamp=0.0, executor=full))).executor == full
+    with pytest.raises(m.MessageError, match="at most 8"):
+        m.ExecutorStatus(earlier=(O.SUCCESS,) * 9)
+    with pytest.raises(m.MessageError, match="earlier outcome"):
+        m.ExecutorStatus(earlier=(7,))
+
+
 def test_confidence_of_exactly_tau_arrives_at_tau():
     s = m.Surgeme(seq=1, label=m.SurgemeLabel.APPROACH_PEG, confidence=0.7, params=P, sent_at=0.0)
     assert m.decode(1, m.encode(s)).confidence >= m.SURGEME_THRESHOLDS[s.label]
@@ -90,8 +111,8 @@ def test_invalid_fields_are_refused_with_the_field_named(build, fragment):
     (1, b"\x00" * 10, "expected 43"),
     (3, b"\x00" * 5, "expected 4"),
     (5, b"\x00" * 3, "shorter than its header"),
-    (5, struct.pack("<IdBIBIBBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 200), "at most"),
-    (5, struct.pack("<IdBIBIBBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 1), "expected"),
+    (5, struct.pack("<IdBIBIBHBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 0, 200), "at most"),
+    (5, struct.pack("<IdBIBIBHBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 0, 1), "expected"),
 ])
 def test_decoder_refuses_malformed_payloads(kind, payload, fragment):
     with pytest.raises(m.MessageError, match=fragment):
@@ -104,7 +125,7 @@ _f32 = st.one_of(st.floats(width=32), st.sampled_from([math.nan, math.inf, -math
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(tid=st.integers(0, 2**32 - 1), cls=st.integers(0, 255), x=_f32, y=_f32, z=_f32, yaw=_f32, conf=_f32)
 def test_feedback_fast_decode_accepts_exactly_what_the_checked_constructor_accepts(tid, cls, x, y, z, yaw, conf):
-    head = struct.pack("<IdBIBIBBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 1)
+    head = struct.pack("<IdBIBIBHBB", 1, 0.0, 0, 0, 0, 0, 0, 0, 0, 1)
     payload = head + struct.pack("<IB3fff", tid, cls, x, y, z, yaw, conf)
     try:
         expected = m.FeedbackObject(tid, m.CATEGORIES[cls & 15] if cls & 15 < 3 else "?", (x, y, z), yaw, conf,

@@ -615,6 +615,9 @@ def test_robot_halts_at_a_failure_and_drops_what_followed_until_the_reset(world,
     assert st.state is m.ExecutorState.IDLE and (st.last_seq, st.last_outcome) == (6, m.Outcome.SUCCESS)
     robot.step()                                   # after the reset, surgemes run again (this one is refused)
     assert robot.log[7].status == "REFUSED" and robot.status().last_seq == 7
+    # the feedback names the outcomes before the last too; a dropped surgeme has none
+    O = m.Outcome
+    assert robot.status().outcomes() == {7: O.REFUSED, 6: O.SUCCESS, 3: O.FAILED, 2: O.REFUSED, 1: O.REFUSED}
 
 
 @pytest.mark.slow
@@ -736,10 +739,10 @@ def test_a_grasp_whose_refusal_no_view_showed_still_counts_against_its_ring():
         st.human = types.SimpleNamespace(current=types.SimpleNamespace(index=4), refused_at=[], done=False,
                                          pause=lambda: None)
         st.state = "working"
-        for k, (seq, outcome) in enumerate(outcomes, start=1):
+        for k, (seq, outcome, *earlier) in enumerate(outcomes, start=1):
             st.feedback = m.Feedback(seq=k, stamp=float(k), executor=m.ExecutorStatus(
                 state=m.ExecutorState.EXECUTING if k < len(outcomes) else m.ExecutorState.IDLE, last_seq=seq,
-                last_outcome=outcome))
+                last_outcome=outcome, earlier=earlier[0] if earlier else ()))
             st._check_feedback(float(k))
         return st, resets
 
@@ -749,6 +752,14 @@ def test_a_grasp_whose_refusal_no_view_showed_still_counts_against_its_ring():
     # the grasp was reported done: the S4's refusal is not the ring's (it slipped, or was dropped)
     st, resets = station_after([(2, m.Outcome.SUCCESS), (4, m.Outcome.REFUSED)])
     assert resets == [m.ResetReason.RESYNC] and st.human.refused_at == []
+    # a view names the outcomes before the last too: the grasp's success (S1, S2 done, the lift
+    # refused: the ring slipped) is known without a view of its own, and the ring is not blamed
+    R, S = m.Outcome.REFUSED, m.Outcome.SUCCESS
+    st, resets = station_after([(4, R, (R, S, S))])
+    assert resets == [m.ResetReason.RESYNC] and st.human.refused_at == []
+    # and the grasp's own refusal (S1 refused, then its stand-in S2) counts against the ring
+    st, resets = station_after([(4, R, (R, R, R))])
+    assert resets == [m.ResetReason.RESYNC] and st.human.refused_at == [ring[:2]]
 
 
 def test_a_ring_the_surgeon_gave_up_brings_no_resync(world):

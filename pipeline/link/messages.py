@@ -7,7 +7,7 @@ State travels robot -> operator (best effort, latest wins): :class:`Feedback`.
 Every message validates its fields when it is built, so a message that decodes is a message
 that could have been built: finite numbers, known labels, bounded counts, positions inside
 :data:`MAX_COORD_M`. The codec is plain little-endian ``struct`` (a surgeme is 43 bytes, a
-feedback with 12 objects 357: see ``asap link bench``); msgpack measured 2.5x larger and 2x
+feedback with 12 objects 359: see ``asap link bench``); msgpack measured 2.5x larger and 2x
 slower for the same surgeme, and JSON 10x slower. Encryption, sequence numbers of records and
 the transmission time are the record layer's (``pipeline/link/records.py``), not the message's.
 
@@ -17,6 +17,7 @@ Units: metres (robot base frame), seconds (the sender's clock), radians.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import struct
 from dataclasses import dataclass, field
@@ -280,15 +281,27 @@ class ToolState:
             raise MessageError(f"tool.jaw must be in [0, pi] rad, got {self.jaw!r}")
 
 
+#: how many commands before the last one an :class:`ExecutorStatus` reports the outcome of
+EARLIER_OUTCOMES = 8
+
+
 @dataclass(frozen=True)
 class ExecutorStatus:
-    """The executor's state: what it is doing, and how the last surgeme ended."""
+    """The executor's state: what it is doing, how the last command ended, and how the
+    :data:`EARLIER_OUTCOMES` before it ended.
+
+    ``earlier[k]`` is the outcome of command ``last_seq - 1 - k`` (NONE: not executed, dropped,
+    or before the first). A feedback is best effort and the latest wins, so without them an
+    outcome that another followed within one feedback period never reached the operator (world
+    39854 at 1 s: an S1 refused after looking for its ring, the S2-S4 queued behind it refused at
+    once; the view that arrived named only the S4)."""
 
     state: ExecutorState = ExecutorState.IDLE
     current_seq: int = 0                  # 0: none
     current_label: SurgemeLabel | None = None
     last_seq: int = 0
     last_outcome: Outcome = Outcome.NONE
+    earlier: tuple[Outcome, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "state", _enum(ExecutorState, int(self.state), "executor state"))
@@ -297,6 +310,43 @@ class ExecutorStatus:
         if self.current_label is not None:
             object.__setattr__(self, "current_label", _enum(SurgemeLabel, int(self.current_label), "surgeme label"))
         object.__setattr__(self, "last_outcome", _enum(Outcome, int(self.last_outcome), "outcome"))
+        if self.earlier:
+            object.__setattr__(self, "earlier", _normal_earlier(tuple(self.earlier)))
+
+    def outcomes(self) -> dict[int, Outcome]:
+        """{seq: outcome} of every command this status reports finished (the last and the earlier ones)."""
+        out = {self.last_seq - 1 - k: o for k, o in enumerate(self.earlier)
+               if o is not Outcome.NONE and self.last_seq - 1 - k >= 1}
+        if self.last_seq >= 1 and self.last_outcome is not Outcome.NONE:
+            out[self.last_seq] = self.last_outcome
+        return out
+
+    def packed_earlier(self) -> int:
+        """:attr:`earlier` as the wire's u16, two bits per command (bits 2k, 2k + 1: ``last_seq - 1 - k``)."""
+        return sum(int(o) << (2 * k) for k, o in enumerate(self.earlier))
+
+    @staticmethod
+    @functools.lru_cache(maxsize=4096)       # the decoder's hot path
+    def unpack_earlier(bits: int) -> tuple[Outcome, ...]:
+        """The wire's u16 as :attr:`earlier`."""
+        return _normal_earlier(tuple(Outcome((bits >> (2 * k)) & 3) for k in range(EARLIER_OUTCOMES)))
+
+    @staticmethod
+    def earlier_of(finished, last_seq: int) -> tuple[Outcome, ...]:
+        """:attr:`earlier` from ``finished`` ({seq: outcome} of the commands executed so far)."""
+        return tuple(finished.get(last_seq - 1 - k, Outcome.NONE) for k in range(EARLIER_OUTCOMES))
+
+
+@functools.lru_cache(maxsize=4096)       # on the decoder's hot path: a trial shows a few hundred patterns
+def _normal_earlier(earlier: tuple) -> tuple[Outcome, ...]:
+    """``earlier`` checked, as Outcomes, trailing NONEs left off (one form per status: the
+    wire cannot tell them apart)."""
+    if len(earlier) > EARLIER_OUTCOMES:
+        raise MessageError(f"executor.earlier holds {len(earlier)} outcomes, at most {EARLIER_OUTCOMES}")
+    out = tuple(_enum(Outcome, o, "earlier outcome") for o in earlier)
+    while out and out[-1] is Outcome.NONE:
+        out = out[:-1]
+    return out
 
 
 @dataclass(frozen=True)
@@ -350,7 +400,7 @@ _SURGEME = struct.Struct("<IBBBidd3ff")      # seq, label, arm, class, object id
 _RESET = struct.Struct("<IBd")
 _ACK = struct.Struct("<I")
 _HEARTBEAT = struct.Struct("<ddd")
-_FEEDBACK_HEAD = struct.Struct("<Id BIBIB BB")  # seq, stamp, executor (5 fields), n_tools, n_objects
+_FEEDBACK_HEAD = struct.Struct("<Id BIBIBH BB")  # seq, stamp, executor (6 fields), n_tools, n_objects
 _TOOL = struct.Struct("<3ff")
 _OBJECT = struct.Struct("<IB3fff")
 _NONE_U8 = 255
@@ -381,7 +431,8 @@ def encode(msg: Message) -> bytes:
         e = msg.executor
         parts = [_FEEDBACK_HEAD.pack(msg.seq, msg.stamp, int(e.state), e.current_seq,
                                      0 if e.current_label is None else int(e.current_label),
-                                     e.last_seq, int(e.last_outcome), len(msg.tools), len(msg.objects))]
+                                     e.last_seq, int(e.last_outcome), e.packed_earlier(), len(msg.tools),
+                                     len(msg.objects))]
         parts += [_TOOL.pack(*t.tip, t.jaw) for t in msg.tools]
         parts += [_OBJECT.pack(o.track_id, CATEGORIES.index(o.category) | SHAPES.index(o.shape) << 4, *o.position,
                                o.yaw, o.confidence)
@@ -443,7 +494,7 @@ def decode(kind: int, payload: bytes) -> Message:
 def _decode_feedback(payload: bytes) -> Feedback:
     if len(payload) < _FEEDBACK_HEAD.size:
         raise MessageError(f"feedback payload is {len(payload)} bytes, shorter than its header")
-    seq, stamp, state, cur_seq, cur_label, last_seq, outcome, n_tools, n_obj = _FEEDBACK_HEAD.unpack_from(payload)
+    seq, stamp, state, cur_seq, cur_label, last_seq, outcome, earlier, n_tools, n_obj = _FEEDBACK_HEAD.unpack_from(payload)
     if n_tools > MAX_TOOLS or n_obj > MAX_OBJECTS:
         raise MessageError(f"feedback claims {n_tools} tools / {n_obj} objects, at most {MAX_TOOLS} / {MAX_OBJECTS}")
     _exact(payload, _FEEDBACK_HEAD.size + n_tools * _TOOL.size + n_obj * _OBJECT.size, "feedback")
@@ -469,7 +520,8 @@ def _decode_feedback(payload: bytes) -> Feedback:
         objects.append(_trusted(FeedbackObject, track_id=tid, category=CATEGORIES[cls & 15], position=(x, y, z),
                                 yaw=yaw, confidence=conf, shape=SHAPES[cls >> 4]))
     executor = ExecutorStatus(state=state, current_seq=cur_seq, current_label=cur_label or None,
-                              last_seq=last_seq, last_outcome=outcome)
+                              last_seq=last_seq, last_outcome=outcome,
+                              earlier=ExecutorStatus.unpack_earlier(earlier) if earlier else ())
     _check_seq("feedback.seq", seq)
     _check_finite("feedback.stamp", stamp)
     return _trusted(Feedback, seq=seq, stamp=stamp, objects=tuple(objects), tools=tuple(tools), executor=executor)

@@ -13,7 +13,8 @@ queue: the surgemes queued before it are dropped (the operator re-plans them), t
 go of what they hold and rise, the executor forgets its plan, and once a fresh view has been
 processed the reset is reported as done (``last_seq`` = the reset's seq). Feedback goes out
 at ``feedback_hz`` from the vision service's fresh poses, the tools' own readings and the
-executor's status.
+executor's status, which names the outcomes of the 8 commands before the last too (a refusal
+that a later one followed within one feedback period is not lost).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ class RobotSide:
         self.queue: deque = deque()
         self.log: dict[int, Executed] = {}
         self._last_seq, self._last_outcome = 0, m.Outcome.NONE
+        self._finished: dict[int, m.Outcome] = {}    # seq -> outcome of every command executed
         self._busy: m.Command | None = None
         self.halted_after: int | None = None    # seq of the FAILED surgeme the robot stopped at
 
@@ -83,7 +85,8 @@ class RobotSide:
         return m.ExecutorStatus(state=m.ExecutorState.EXECUTING if executing else idle,
                                 current_seq=cur.seq if executing else 0,
                                 current_label=cur.label if executing and isinstance(cur, m.Surgeme) else None,
-                                last_seq=self._last_seq, last_outcome=self._last_outcome)
+                                last_seq=self._last_seq, last_outcome=self._last_outcome,
+                                earlier=m.ExecutorStatus.earlier_of(self._finished, self._last_seq))
 
     def feedback_fields(self, now: float) -> dict:
         tools = []
@@ -117,6 +120,7 @@ class RobotSide:
         rec.end = self.clock()
         self._busy = None
         self._last_seq, self._last_outcome = cmd.seq, outcome
+        self._finished[cmd.seq] = outcome
 
     def _reset(self) -> None:
         """Let go, rise 2 cm, forget the plan, look again."""

@@ -166,14 +166,18 @@ class OperatorStation:
             return
         e = fb.executor
         if self.state == "working":
-            if e.last_outcome is m.Outcome.FAILED and e.last_seq > self.handled_seq:
+            # every outcome the view names (the last command's and the 8 before it): one that
+            # another followed within a feedback period would be lost with the last alone
+            finished = {seq: o for seq, o in e.outcomes().items() if seq > self.handled_seq}
+            if m.Outcome.FAILED in finished.values():
                 self.stats.error_recoveries += 1
                 self._reset(now, "error")
                 return
-            if e.last_outcome is m.Outcome.REFUSED and e.last_seq > self.handled_seq:
-                self._refused.add(e.last_seq)
-            elif e.last_outcome is m.Outcome.SUCCESS:
-                self._succeeded.add(e.last_seq)
+            for seq, outcome in finished.items():
+                if outcome is m.Outcome.REFUSED:
+                    self._refused.add(seq)
+                elif outcome is m.Outcome.SUCCESS:
+                    self._succeeded.add(seq)
             refused = self._refusal_stands()
             if refused is not None:
                 grasp = self._failed_grasp(refused)
@@ -242,10 +246,12 @@ class OperatorStation:
         transfer's later steps (S3-S5: "nothing grasped", "nothing held"), the transfer's last S1
         or S2 before it, unless a feedback reported that one done.
 
-        A feedback carries only the executor's last outcome: while S1 looks for the ring before
-        refusing it, the surgeon's S2-S4 queue behind it and are refused at once, and the view
-        that reaches the station may name only the last of them (world 39854 at 1 s: the S4's
-        refusals stood, the ring was never counted as refused and the surgeon tried it 11 times)."""
+        While S1 looks for the ring before refusing it, the surgeon's S2-S4 queue behind it and
+        are refused at once. When feedback carried only the executor's last outcome, the view
+        that reached the station could name only the last of them (world 39854 at 1 s: the S4's
+        refusals stood, the ring was never counted as refused and the surgeon tried it 11
+        times); a view now names the 8 outcomes before the last too, and this still covers the
+        grasp's refusal when more than that went by unseen (feedback lost)."""
         if refused.label in GRASP_LABELS:
             return refused
         if refused.label not in HOLDING_LABELS:
