@@ -991,6 +991,29 @@ def test_reports_record_the_command_as_typed_also_under_python_m(monkeypatch):
     assert invoked_command("asap run robot") == "asap run robot"
 
 
+def test_a_sweep_killed_outright_keeps_its_runs_time_up_to_its_last_finished_trial(tmp_path, monkeypatch):
+    # a lost session kills the sweep with no ``finally``: sweep.json must already hold this run's
+    # trials and wall time after each finished trial, or the published sweep's wall time is lost
+    from pipeline.cli.main import main
+    from pipeline.loop import resume
+
+    out = tmp_path / "sweep"
+    seen = []
+
+    def killed_after_one(tasks, *, on_result, **kw):
+        cfg, seed, trial = tasks[0]
+        on_result(0, {"mode": cfg.mode, "delay_s": cfg.delay_s, "trial": trial, "success": True})
+        seen.append(json.loads((out / resume.SWEEP_FILE).read_text())["runs"])    # what a kill now leaves
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("pipeline.loop.sweep.run_sweep", killed_after_one)
+    assert main(["eval", "loop", "--delays", "0", "--modes", "teleop", "--trials", "2", "--truth-poses",
+                 "--out", str(out)]) != 0                        # interrupted, said so
+    (runs,) = seen
+    assert [(r["trials_run"], r["complete"]) for r in runs] == [(1, False)] and runs[0]["wall_s"] >= 0
+    assert len((out / resume.PARTIAL_FILE).read_text().splitlines()) == 1
+
+
 def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tmp_path, capsys):
     # real (short) teleoperated trials: a sweep of two, then left as a sweep interrupted after
     # its first trial leaves its folder, then resumed: the resumed sweep's records are the

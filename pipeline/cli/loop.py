@@ -310,14 +310,18 @@ def _eval_loop(args: argparse.Namespace) -> int:
     fresh: list[dict] = []
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="trials", unit="trial")
 
+    run = resume.open_run(args.out, header, command=invoked_command())
+    wall0, complete = time.perf_counter(), False
+
     def on_result(i: int, r: dict) -> None:
         with partial.open("a") as f:
             f.write(json.dumps(r, default=str) + "\n")
         fresh.append(r)
+        resume.record_run(args.out, header, run, trials_run=len(fresh), wall_s=time.perf_counter() - wall0,
+                          complete=False)
         bar.update(1)
         bar.set_postfix(last=f"{r['mode']} {r['delay_s']:g}s {'ok' if r['success'] else 'fail'}")
 
-    wall0, complete = time.perf_counter(), False
     try:
         run_sweep(todo, workers=args.workers, perception=perception, on_result=on_result, backend=args.backend,
                   ray_address=args.ray_address, live_rate=live_rate)
@@ -330,7 +334,7 @@ def _eval_loop(args: argparse.Namespace) -> int:
         return 1
     finally:
         bar.close()
-        sweep_wall_s = resume.record_run(args.out, header, command=invoked_command(), trials_run=len(fresh),
+        sweep_wall_s = resume.record_run(args.out, header, run, trials_run=len(fresh),
                                          wall_s=time.perf_counter() - wall0, complete=complete)
     by_key = {**done, **{resume.record_key(r): r for r in fresh}}
     results = [by_key[resume.task_key(cfg, trial)] for cfg, _, trial in tasks]

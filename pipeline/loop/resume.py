@@ -3,7 +3,8 @@
 A sweep writes ``sweep.json`` when it starts: the settings every trial shares (the base
 :class:`~pipeline.loop.trial.LoopConfig` less mode and delay, the seed, the perception, the live
 rate), the fingerprint of the code and weights (:func:`common.fingerprint.code_fingerprint`) and
-one entry per run of the command (its command line, trials finished, wall seconds). Finished
+one entry per run of the command (its command line, trials finished, wall seconds; brought up to
+date after each finished trial, so a run killed outright keeps them). Finished
 trials go to ``trials.partial.jsonl`` as they end, and to ``trials.jsonl`` (with
 ``summary.json``) when the sweep completes. A resume keeps every finished trial that the new
 command asks for and runs the rest, so an interrupted sweep loses no finished trial, and a
@@ -159,9 +160,19 @@ def begin(out: Path, header: dict, done: dict, previous: dict | None) -> dict:
     return header
 
 
-def record_run(out: Path, header: dict, *, command: str, trials_run: int, wall_s: float, complete: bool) -> float:
-    """Add this run of the command to ``sweep.json``; the wall seconds of all its runs so far."""
-    header["runs"].append({"command": command, "trials_run": int(trials_run), "wall_s": round(float(wall_s), 1),
-                           "complete": bool(complete)})
+def open_run(out: Path, header: dict, *, command: str) -> dict:
+    """Add this run of the command to ``sweep.json`` (no trial run yet, not complete); its entry,
+    for :func:`record_run` to bring up to date."""
+    run = {"command": command, "trials_run": 0, "wall_s": 0.0, "complete": False}
+    header["runs"].append(run)
+    atomic_write_json(out / SWEEP_FILE, header)
+    return run
+
+
+def record_run(out: Path, header: dict, run: dict, *, trials_run: int, wall_s: float, complete: bool) -> float:
+    """Bring this run's entry (:func:`open_run`) in ``sweep.json`` up to date; the wall seconds of
+    all the sweep's runs so far. Called after every finished trial, so that a run killed outright
+    (a lost session: no ``finally`` runs) still leaves its time up to its last finished trial."""
+    run.update(trials_run=int(trials_run), wall_s=round(float(wall_s), 1), complete=bool(complete))
     atomic_write_json(out / SWEEP_FILE, header)
     return sum(r["wall_s"] for r in header["runs"])
