@@ -52,7 +52,6 @@ def test_a_status_names_the_outcomes_before_the_last():
     assert e.outcomes() == {9: O.REFUSED, 8: O.SUCCESS, 6: O.FAILED}
     fb = m.Feedback(seq=3, stamp=1.0, executor=e)
     assert m.decode(m.message_type(fb), m.encode(fb)) == fb
-    assert len(m.encode(fb)) == len(m.encode(m.Feedback(seq=3, stamp=1.0))) # two bits a command in one u16
     # from the executed commands: seqs before the first are none
     finished = {1: O.SUCCESS, 2: O.REFUSED, 3: O.SUCCESS}
     assert m.ExecutorStatus(last_seq=3, last_outcome=O.SUCCESS,
@@ -62,8 +61,21 @@ def test_a_status_names_the_outcomes_before_the_last():
     assert m.decode(5, m.encode(m.Feedback(seq=1, stamp=0.0, executor=full))).executor == full
     with pytest.raises(m.MessageError, match="at most 8"):
         m.ExecutorStatus(earlier=(O.SUCCESS,) * 9)
-    with pytest.raises(m.MessageError, match="earlier outcome"):
-        m.ExecutorStatus(earlier=(7,))
+    for bad in ((7,), (True,), (1.0,), [[1]], 3):
+        with pytest.raises(m.MessageError, match="earlier"):
+            m.ExecutorStatus(earlier=bad)
+    assert m.ExecutorStatus(earlier=[]) == m.ExecutorStatus() == m.ExecutorStatus(earlier=[O.NONE, O.NONE])
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(bits=st.integers(0, 2**16 - 1), last=st.integers(0, 20))
+def test_any_earlier_outcomes_field_decodes_to_what_the_checked_constructor_builds(bits, last):
+    payload = struct.pack("<IdBIBIBHBB", 1, 0.0, 0, 0, 0, last, 1, bits, 0, 0)
+    e = m.decode(5, payload).executor
+    expected = m.ExecutorStatus(last_seq=last, last_outcome=m.Outcome.SUCCESS,
+                                earlier=[m.Outcome((bits >> (2 * k)) & 3) for k in range(m.EARLIER_OUTCOMES)])
+    assert e == expected and m.encode(m.Feedback(seq=1, stamp=0.0, executor=e)) == payload
+    assert all(1 <= seq < last for seq in e.outcomes() if seq != last)
 
 
 def test_confidence_of_exactly_tau_arrives_at_tau():

@@ -310,8 +310,7 @@ class ExecutorStatus:
         if self.current_label is not None:
             object.__setattr__(self, "current_label", _enum(SurgemeLabel, int(self.current_label), "surgeme label"))
         object.__setattr__(self, "last_outcome", _enum(Outcome, int(self.last_outcome), "outcome"))
-        if self.earlier:
-            object.__setattr__(self, "earlier", _normal_earlier(tuple(self.earlier)))
+        object.__setattr__(self, "earlier", _normal_earlier(self.earlier))
 
     def outcomes(self) -> dict[int, Outcome]:
         """{seq: outcome} of every command this status reports finished (the last and the earlier ones)."""
@@ -326,10 +325,10 @@ class ExecutorStatus:
         return sum(int(o) << (2 * k) for k, o in enumerate(self.earlier))
 
     @staticmethod
-    @functools.lru_cache(maxsize=4096)       # the decoder's hot path
+    @functools.lru_cache(maxsize=4096)       # the decoder's hot path: a trial shows a few hundred patterns
     def unpack_earlier(bits: int) -> tuple[Outcome, ...]:
-        """The wire's u16 as :attr:`earlier`."""
-        return _normal_earlier(tuple(Outcome((bits >> (2 * k)) & 3) for k in range(EARLIER_OUTCOMES)))
+        """The wire's u16 as :attr:`earlier` (every 2-bit code is an Outcome: any u16 is valid)."""
+        return _normal_earlier(Outcome((bits >> (2 * k)) & 3) for k in range(EARLIER_OUTCOMES))
 
     @staticmethod
     def earlier_of(finished, last_seq: int) -> tuple[Outcome, ...]:
@@ -337,16 +336,23 @@ class ExecutorStatus:
         return tuple(finished.get(last_seq - 1 - k, Outcome.NONE) for k in range(EARLIER_OUTCOMES))
 
 
-@functools.lru_cache(maxsize=4096)       # on the decoder's hot path: a trial shows a few hundred patterns
-def _normal_earlier(earlier: tuple) -> tuple[Outcome, ...]:
-    """``earlier`` checked, as Outcomes, trailing NONEs left off (one form per status: the
-    wire cannot tell them apart)."""
-    if len(earlier) > EARLIER_OUTCOMES:
-        raise MessageError(f"executor.earlier holds {len(earlier)} outcomes, at most {EARLIER_OUTCOMES}")
-    out = tuple(_enum(Outcome, o, "earlier outcome") for o in earlier)
+def _normal_earlier(earlier) -> tuple[Outcome, ...]:
+    """``earlier`` checked, as a tuple of Outcomes, trailing NONEs left off (one form per
+    status: the wire cannot tell them apart)."""
+    try:
+        out = tuple(earlier)
+    except TypeError:
+        raise MessageError(f"executor.earlier must be a sequence of outcomes, got {earlier!r}") from None
+    if len(out) > EARLIER_OUTCOMES:
+        raise MessageError(f"executor.earlier holds {len(out)} outcomes, at most {EARLIER_OUTCOMES}")
+    out = tuple(_enum(Outcome, o, "earlier outcome") for o in out)
     while out and out[-1] is Outcome.NONE:
         out = out[:-1]
     return out
+
+
+# two bits a command on the wire (ExecutorStatus.packed_earlier): a fifth outcome would not fit
+assert max(Outcome) < 4, "Outcome codes must fit two bits"
 
 
 @dataclass(frozen=True)
@@ -520,8 +526,9 @@ def _decode_feedback(payload: bytes) -> Feedback:
         objects.append(_trusted(FeedbackObject, track_id=tid, category=CATEGORIES[cls & 15], position=(x, y, z),
                                 yaw=yaw, confidence=conf, shape=SHAPES[cls >> 4]))
     executor = ExecutorStatus(state=state, current_seq=cur_seq, current_label=cur_label or None,
-                              last_seq=last_seq, last_outcome=outcome,
-                              earlier=ExecutorStatus.unpack_earlier(earlier) if earlier else ())
+                              last_seq=last_seq, last_outcome=outcome)
+    if earlier:     # already normal (unpack_earlier): set as is, not checked again on the hot path
+        object.__setattr__(executor, "earlier", ExecutorStatus.unpack_earlier(earlier))
     _check_seq("feedback.seq", seq)
     _check_finite("feedback.stamp", stamp)
     return _trusted(Feedback, seq=seq, stamp=stamp, objects=tuple(objects), tools=tuple(tools), executor=executor)
