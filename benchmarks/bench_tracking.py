@@ -34,7 +34,10 @@ from evaluation.tracking_metrics import evaluate_tracking  # noqa: E402
 from tracking import MotTable, Sort, detections_by_frame, read_mot  # noqa: E402
 
 TUD_GT = ROOT / "tests" / "data" / "mot15" / "TUD-Campus-gt.txt"
-SORT_SETTINGS = dict(max_age=1, min_hits=3, iou_threshold=0.3, presence=False)
+# SORT's own: a matched track reported with its Kalman state (report_box "filter"); without it
+# (our default since the thirteenth session is the matched detection's box) "SORT settings" read
+# MOTA 0.591 on TUD-Campus instead of 0.641 (thirty-sixth session)
+SORT_SETTINGS = dict(max_age=1, min_hits=3, iou_threshold=0.3, presence=False, report_box="filter")
 # SORT README, "Main Results", TUD-Campus row (MOT devkit, FrRCNN detections).
 PUBLISHED_SORT_TUD_CAMPUS = {"MOTA": 0.627, "Recall": 0.685, "Precision": 0.943, "FP": 15, "FN": 113,
                              "IDSW": 6, "MT": 6, "PT": 2, "ML": 0}
@@ -123,11 +126,16 @@ def tud_noisy(seeds: range) -> list[dict]:
 
 
 def tud_sort_det(path: Path) -> dict:
-    gt = read_mot(TUD_GT)
-    res, fps = track_table(read_mot(path), gt.num_frames, **SORT_SETTINGS)
-    m = evaluate_tracking(gt, res)
-    return {"det": str(path), "fps": fps, "ours": {k: m[k] for k in (*KEYS, *PUBLISHED_SORT_TUD_CAMPUS)},
-            "published_sort": PUBLISHED_SORT_TUD_CAMPUS}
+    """Our tracker on SORT's detections of TUD-Campus, with SORT's settings (``ours``) and with
+    our defaults (``defaults``, tracking/sort.yaml), beside SORT's published row."""
+    gt, det = read_mot(TUD_GT), read_mot(path)
+    out = {"det": str(path), "published_sort": PUBLISHED_SORT_TUD_CAMPUS}
+    for name, config in (("ours", SORT_SETTINGS), ("defaults", {})):
+        res, fps = track_table(det, gt.num_frames, **config)
+        m = evaluate_tracking(gt, res)
+        out[name] = {k: m[k] for k in (*KEYS, *PUBLISHED_SORT_TUD_CAMPUS)}
+        out.setdefault("fps", fps)
+    return out
 
 
 def _fmt(k: str, v: float) -> str:
@@ -160,10 +168,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.tud_det is not None:
         r = result["tud_campus_sort_det"] = tud_sort_det(args.tud_det)
         keys = ("MOTA", "Recall", "Precision", "FP", "FN", "IDSW", "MT", "PT", "ML")
-        print(f"\nTUD-Campus, SORT's FrRCNN detections, SORT settings ({r['fps']:.0f} frames/s)")
-        print(f"{'':<16}" + "".join(f"{k:>10}" for k in keys))
-        for name, row in (("ours", r["ours"]), ("published SORT", r["published_sort"])):
-            print(f"{name:<16}" + "".join(f"{_fmt(k, row[k]):>10}" for k in keys))
+        print(f"\nTUD-Campus, SORT's FrRCNN detections ({r['fps']:.0f} frames/s)")
+        print(f"{'':<26}" + "".join(f"{k:>10}" for k in keys) + f"{'HOTA':>10}{'IDF1':>10}")
+        for name, row in (("ours, SORT settings", r["ours"]), ("ours, defaults", r["defaults"]),
+                          ("published SORT", r["published_sort"])):
+            print(f"{name:<26}" + "".join(f"{_fmt(k, row[k]):>10}" for k in keys)
+                  + "".join(f"{_fmt(k, row[k]) if k in row else '-':>10}" for k in ("HOTA", "IDF1")))
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, result)
