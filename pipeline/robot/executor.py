@@ -368,10 +368,11 @@ class Executor:
     def status(self) -> m.ExecutorStatus:
         last = self.outcomes[-1] if self.outcomes else None
         last_seq = last.seq if last else 0
+        recent = {o.seq: o.status for o in self.outcomes[-m.EARLIER_OUTCOMES - 1:]}
         return m.ExecutorStatus(state=self.state, current_seq=self.current.seq if self.current else 0,
                                 current_label=self.current.label if self.current else None,
                                 last_seq=last_seq, last_outcome=last.status if last else m.Outcome.NONE,
-                                earlier=m.ExecutorStatus.earlier_of({o.seq: o.status for o in self.outcomes[-9:]}, last_seq))
+                                earlier=m.ExecutorStatus.earlier_of(recent, last_seq))
 
     def _ok(self, s, started, recoveries=0) -> Outcome:
         return Outcome(s.seq, s.label, m.Outcome.SUCCESS, "", started, self.rt.now, recoveries)
