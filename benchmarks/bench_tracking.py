@@ -1,6 +1,7 @@
-"""Tracker benchmark: updates per second, and accuracy on MOT15 TUD-Campus.
+"""Tracker benchmark: updates per second, and accuracy on MOT15 TUD-Campus and TUD-Stadtmitte.
 
-    .venv/bin/python benchmarks/bench_tracking.py [--json bench/tracking.json] [--tud-det det.txt]
+    .venv/bin/python benchmarks/bench_tracking.py [--json bench/tracking.json]
+        [--tud-det sort/data/TUD-Campus/det.txt --tud-det sort/data/TUD-Stadtmitte/det.txt]
 
 1. Speed: synthetic frames with 5, 20 and 100 moving boxes per frame (seeded), timed for our
    tracker (batched numpy Kalman bank) and the baseline, the same tracker with one filterpy
@@ -9,9 +10,12 @@
 2. TUD-Campus, noisy ground truth as detections (2 px jitter, 10 % missed, one random false
    positive every other frame; seeds 0-4): HOTA / MOTA / IDF1 / IDSW with SORT's settings and
    presence off, versus the defaults (presence on, max_age 10).
-3. With ``--tud-det``, the Faster R-CNN detections shipped with the SORT repository
-   (``data/TUD-Campus/det.txt`` of abewley/sort, not vendored here: GPL repository) run with
-   SORT's settings and compared with the row the SORT README publishes.
+3. With ``--tud-det`` (once per sequence), the Faster R-CNN detections shipped with the SORT
+   repository (``data/<sequence>/det.txt`` of abewley/sort, not vendored here: GPL repository;
+   the sequence is named by the file's folder) run with SORT's settings, with our defaults and
+   with the defaults plus a ByteTrack score split, per sequence and over the sequences together
+   (counts summed, as the MOTChallenge devkit does); TUD-Campus beside the row the SORT README
+   publishes. The ground truth is vendored (tests/data/mot15, from py-motmetrics).
 
 Prints a table and writes JSON (the seed and versions included).
 """
@@ -19,6 +23,7 @@ Prints a table and writes JSON (the seed and versions included).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import sys
 import time
@@ -33,7 +38,10 @@ from common.files import atomic_write_json  # noqa: E402
 from evaluation.tracking_metrics import evaluate_tracking  # noqa: E402
 from tracking import MotTable, Sort, detections_by_frame, read_mot  # noqa: E402
 
-TUD_GT = ROOT / "tests" / "data" / "mot15" / "TUD-Campus-gt.txt"
+MOT15_DIR = ROOT / "tests" / "data" / "mot15"
+TUD_GT = MOT15_DIR / "TUD-Campus-gt.txt"
+TUD_SEQUENCES = ("TUD-Campus", "TUD-Stadtmitte")
+TUD_WIDTH_PX = 640        # both TUD sequences are 640 x 480
 # SORT's own: a matched track reported with its Kalman state (report_box "filter"); without it
 # (our default since the thirteenth session is the matched detection's box) "SORT settings" read
 # MOTA 0.591 on TUD-Campus instead of 0.641 (thirty-sixth session)
@@ -41,6 +49,10 @@ SORT_SETTINGS = dict(max_age=1, min_hits=3, iou_threshold=0.3, presence=False, r
 # SORT README, "Main Results", TUD-Campus row (MOT devkit, FrRCNN detections).
 PUBLISHED_SORT_TUD_CAMPUS = {"MOTA": 0.627, "Recall": 0.685, "Precision": 0.943, "FP": 15, "FN": 113,
                              "IDSW": 6, "MT": 6, "PT": 2, "ML": 0}
+# ByteTrack's split (detections under 0.9 only extend confirmed tracks), the threshold picked on
+# TUD-Campus alone (thirty-seventh session): not a default, because it is the detector's
+# calibration, not the tracker's; on our synthetic sequences it removes 3/4 of the recall (docs/tracking.md)
+BYTE_SPLIT = dict(low_below=0.9)
 
 
 def synthetic_frames(n_objects: int, n_frames: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -125,21 +137,78 @@ def tud_noisy(seeds: range) -> list[dict]:
     return rows
 
 
-def tud_sort_det(path: Path) -> dict:
-    """Our tracker on SORT's detections of TUD-Campus, with SORT's settings (``ours``) and with
-    our defaults (``defaults``, tracking/sort.yaml), beside SORT's published row."""
-    gt, det = read_mot(TUD_GT), read_mot(path)
-    out = {"det": str(path), "published_sort": PUBLISHED_SORT_TUD_CAMPUS}
-    for name, config in (("ours", SORT_SETTINGS), ("defaults", {})):
-        res, fps = track_table(det, gt.num_frames, **config)
-        m = evaluate_tracking(gt, res)
-        out[name] = {k: m[k] for k in (*KEYS, *PUBLISHED_SORT_TUD_CAMPUS)}
-        out.setdefault("fps", fps)
+def read_sort_det(path: Path) -> tuple[MotTable, bool]:
+    """A SORT repository det.txt as MOT rows, and whether it held corners.
+
+    The repository's files are MOT rows ``[x, y, w, h]``, except TUD-Stadtmitte's at commit
+    d415d6e, whose columns 3-6 hold ``[x1, y1, x2, y2]``; a file is read as corners when some box
+    read as a width would reach past 1.1 x the 640 px frame (impossible for this detector, whose
+    boxes are clipped to the frame), and then every row must be a valid corner box.
+    """
+    det = read_mot(path)
+    xywh = det.xywh
+    if not len(det) or (xywh[:, 0] + xywh[:, 2]).max() <= 1.1 * TUD_WIDTH_PX:
+        return det, False
+    x1y1, x2y2 = xywh[:, :2], xywh[:, 2:]
+    if not (x2y2 > x1y1).all():
+        raise ValueError(f"{path}: boxes reach past the {TUD_WIDTH_PX} px frame as [x, y, w, h], and are "
+                         "not [x1, y1, x2, y2] either (some x2 <= x1 or y2 <= y1)")
+    return dataclasses.replace(det, xywh=np.column_stack([x1y1, x2y2 - x1y1])), True
+
+
+def _sequence_of(path: Path) -> str:
+    for part in reversed(path.resolve().parts):
+        if part in TUD_SEQUENCES:
+            return part
+    raise ValueError(f"{path}: name its sequence by its folder, as the SORT repository does "
+                     f"(data/<sequence>/det.txt, <sequence> one of {', '.join(TUD_SEQUENCES)})")
+
+
+def _together(per_sequence: list[dict]) -> dict:
+    """Counts summed over sequences and the CLEAR / identity rates recomputed from them."""
+    tot = {k: sum(m[k] for m in per_sequence) for k in ("FP", "FN", "IDSW", "TP", "MT", "PT", "ML", "GT_Dets",
+                                                        "Tracker_Dets")}
+    idtp = sum(m["IDR"] * m["GT_Dets"] for m in per_sequence)
+    return {**tot, "MOTA": 1.0 - (tot["FN"] + tot["FP"] + tot["IDSW"]) / tot["GT_Dets"],
+            "IDF1": 2.0 * idtp / (tot["GT_Dets"] + tot["Tracker_Dets"]),
+            "Recall": tot["TP"] / tot["GT_Dets"], "Precision": tot["TP"] / max(tot["Tracker_Dets"], 1)}
+
+
+TUD_SETTINGS = (("ours, SORT settings", SORT_SETTINGS), ("ours, defaults", {}),
+                ("defaults + ByteTrack split 0.9", BYTE_SPLIT))
+TUD_KEYS = ("MOTA", "IDF1", "HOTA", "Recall", "Precision", "FP", "FN", "IDSW", "MT", "PT", "ML")
+
+
+def tud_sort_det(paths: list[Path]) -> dict:
+    """Our tracker on SORT's detections of the TUD sequences: every setting of TUD_SETTINGS per
+    sequence and over them together, beside SORT's published TUD-Campus row."""
+    seqs = {}
+    for path in paths:
+        name = _sequence_of(path)
+        if name in seqs:
+            raise ValueError(f"{path}: {name} given twice")
+        det, corners = read_sort_det(path)
+        seqs[name] = (read_mot(MOT15_DIR / f"{name}-gt.txt"), det, str(path), corners)
+    out: dict = {"published_sort": {"TUD-Campus": PUBLISHED_SORT_TUD_CAMPUS},
+                 "det": {n: {"path": p, "read_as_corners": c} for n, (_, _, p, c) in seqs.items()},
+                 "settings": {}}
+    for label, config in TUD_SETTINGS:
+        row = {}
+        for name, (gt, det, _, _) in sorted(seqs.items()):
+            res, fps = track_table(det, gt.num_frames, **config)
+            m = evaluate_tracking(gt, res)
+            row[name] = {k: m[k] for k in (*TUD_KEYS, "TP", "GT_Dets", "Tracker_Dets", "IDR")}
+            out.setdefault("fps", fps)
+        if len(row) > 1:
+            row["together"] = _together(list(row.values()))
+        out["settings"][label] = {"config": config, **row}
     return out
 
 
 def _fmt(k: str, v: float) -> str:
-    return f"{100 * v:6.1f}" if k in ("HOTA", "MOTA", "IDF1", "Recall", "Precision") else f"{v:6.1f}"
+    if k in ("HOTA", "MOTA", "IDF1", "Recall", "Precision"):
+        return f"{100 * v:6.1f}"
+    return f"{int(v)}" if float(v).is_integer() else f"{v:6.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=300, help="frames per speed run")
     p.add_argument("--repeats", type=int, default=3, help="speed runs per tracker (best is kept)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tud-det", type=Path, default=None, help="SORT repo's data/TUD-Campus/det.txt")
+    p.add_argument("--tud-det", type=Path, action="append", default=[],
+                   help="SORT repo's data/TUD-Campus/det.txt or data/TUD-Stadtmitte/det.txt (repeat for both)")
     args = p.parse_args(argv)
 
     result: dict = {"seed": args.seed, "python": platform.python_version(), "numpy": np.__version__,
@@ -165,15 +235,16 @@ def main(argv: list[str] | None = None) -> int:
     for r in result["tud_campus_noisy_gt"]:
         print(f"{r['setting']:<30}" + "".join(f"{_fmt(k, r[k]):>7}" for k in KEYS) + f"{r['fps']:>7.0f}")
 
-    if args.tud_det is not None:
-        r = result["tud_campus_sort_det"] = tud_sort_det(args.tud_det)
-        keys = ("MOTA", "Recall", "Precision", "FP", "FN", "IDSW", "MT", "PT", "ML")
-        print(f"\nTUD-Campus, SORT's FrRCNN detections ({r['fps']:.0f} frames/s)")
-        print(f"{'':<26}" + "".join(f"{k:>10}" for k in keys) + f"{'HOTA':>10}{'IDF1':>10}")
-        for name, row in (("ours, SORT settings", r["ours"]), ("ours, defaults", r["defaults"]),
-                          ("published SORT", r["published_sort"])):
-            print(f"{name:<26}" + "".join(f"{_fmt(k, row[k]):>10}" for k in keys)
-                  + "".join(f"{_fmt(k, row[k]) if k in row else '-':>10}" for k in ("HOTA", "IDF1")))
+    if args.tud_det:
+        r = result["tud_sort_det"] = tud_sort_det(args.tud_det)
+        print(f"\nTUD, SORT's FrRCNN detections ({r['fps']:.0f} frames/s)")
+        print(f"{'':<34}{'sequence':<16}" + "".join(f"{k:>10}" for k in TUD_KEYS))
+        for label, row in r["settings"].items():
+            for name, m in ((n, m) for n, m in row.items() if n != "config"):
+                print(f"{label:<34}{name:<16}" + "".join(f"{_fmt(k, m[k]) if k in m else '-':>10}" for k in TUD_KEYS))
+        pub = r["published_sort"]["TUD-Campus"]
+        print(f"{'published SORT (README)':<34}{'TUD-Campus':<16}"
+              + "".join(f"{_fmt(k, pub[k]) if k in pub else '-':>10}" for k in TUD_KEYS))
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, result)

@@ -10,7 +10,10 @@ presence confidence: what confirmed tracks report). Definitions, per level, stag
 * ``fp_ratio`` = FP / all detections (0 when there are none); ``fp_per_frame`` = FP / frames;
 * ``recall`` = TP / ground-truth instances; ``precision`` = TP / detections (1 when none);
 * ``fp_ratio_ci95``, ``recall_ci95``: 95 % bootstrap intervals, the sequences resampled with
-  replacement (the frames of one sequence are not independent); None with fewer than 2.
+  replacement (the frames of one sequence are not independent); None with fewer than 2;
+* ``fp_kinds``: why each false positive is one (:data:`FP_KINDS`, :func:`fp_kinds`): a second box
+  on a taken instance, a near miss in localisation, a partial overlap, a box on an instance of
+  another class, or a box on no instance at all.
 
 The board ROI of the area stage is the union of the per-frame pole ROIs seen so far in the
 sequence (the camera is fixed): one frame's poles may be partly missed.
@@ -50,6 +53,38 @@ def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_
     return tp
 
 
+#: Why a false positive is one, from its overlaps with the frame's visible instances:
+#: ``duplicate`` IoU >= the match threshold with a same-class instance another detection took;
+#: ``loose`` 0.3 <= IoU < the threshold (a near miss: localisation of a small box);
+#: ``partial`` 0 < IoU < 0.3 with a same-class instance; ``other_class`` no same-class overlap
+#: but IoU >= the threshold with an instance of another class; ``stray`` none of these (a ghost,
+#: or an object with too few visible pixels to be annotated).
+FP_KINDS = ("duplicate", "loose", "partial", "other_class", "stray")
+LOOSE_IOU = 0.3
+
+
+def fp_kinds(dets: np.ndarray, tp: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray,
+             iou_threshold: float = 0.5) -> np.ndarray:
+    """int64 (N,): for each detection (N, 6) its index in :data:`FP_KINDS`, or -1 for a true
+    positive (``tp``, bool (N,), from :func:`match_frame` with the same threshold)."""
+    kind = np.full(len(dets), -1, np.int64)
+    fp = np.flatnonzero(~tp)
+    if not len(fp):
+        return kind
+    if not len(gt_boxes):
+        kind[fp] = FP_KINDS.index("stray")
+        return kind
+    iou = iou_matrix(dets[fp, :4], gt_boxes)
+    same = dets[fp, 5][:, None].astype(int) == gt_cls[None].astype(int)
+    best_same = np.where(same, iou, 0.0).max(axis=1)
+    best_other = np.where(same, 0.0, iou).max(axis=1)
+    kind[fp] = np.select([best_same >= iou_threshold, best_same >= LOOSE_IOU, best_same > 0.0,
+                          best_other >= iou_threshold],
+                         [FP_KINDS.index(k) for k in ("duplicate", "loose", "partial", "other_class")],
+                         FP_KINDS.index("stray"))
+    return kind
+
+
 BOOTSTRAP_RESAMPLES = 2000
 
 
@@ -60,13 +95,20 @@ class Counts:
 
     frames: int = 0
     units: dict = field(default_factory=dict)     # sequence -> (3, 3) int64 rows dets, tp, gt; columns classes
+    kinds: np.ndarray = field(default_factory=lambda: np.zeros((3, len(FP_KINDS)), np.int64))  # class x FP kind
 
-    def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray, unit: int = 0) -> None:
+    def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray, unit: int = 0,
+            kinds: np.ndarray | None = None) -> None:
+        """One frame: detections (N, 6), their TP flags (N,), the instances' classes and, if
+        given, the detections' :func:`fp_kinds`."""
         cls = dets[:, 5].astype(int) if len(dets) else np.zeros(0, int)
         row = np.stack([np.bincount(cls, minlength=3)[:3], np.bincount(cls[tp], minlength=3)[:3],
                         np.bincount(gt_cls.astype(int), minlength=3)[:3]])
         self.frames += 1
         self.units[unit] = self.units.get(unit, np.zeros((3, 3), np.int64)) + row
+        if kinds is not None:
+            fp = kinds >= 0
+            np.add.at(self.kinds, (cls[fp], kinds[fp]), 1)
 
     def _totals(self) -> np.ndarray:
         """(3 rows dets, tp, gt; 3 classes) summed over the sequences."""
@@ -103,6 +145,10 @@ class Counts:
         dets, tp, gt = self._totals()
         out = self._metrics(dets.sum(), tp.sum(), gt.sum(), self.frames)
         out["per_class"] = {n: self._metrics(dets[i], tp[i], gt[i], self.frames) for i, n in enumerate(CLASS_NAMES)}
+        if self.kinds.any():
+            out["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds.sum(axis=0))))
+            for i, n in enumerate(CLASS_NAMES):
+                out["per_class"][n]["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[i])))
         if rng is not None:
             ci = self.intervals(rng)
             out["sequences"] = len(self.units)
@@ -175,7 +221,8 @@ def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filte
         outs = stage_outputs(dets, filter_cfg, tracker, roi)
         for s in STAGES:
             rows = outs.by_stage[s]
-            counts[s].add(rows, match_frame(rows, truth.boxes, truth.cls), truth.cls, unit=truth.sequence)
+            tp = match_frame(rows, truth.boxes, truth.cls)
+            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=fp_kinds(rows, tp, truth.boxes, truth.cls))
         tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs.tracks))
     rng = np.random.default_rng(seed)
     return {s: c.summary(rng) for s, c in counts.items()}, tracks
@@ -301,6 +348,17 @@ def report_markdown(result: dict) -> str:
             lines.append(f"| {lv} | {name} | {x['fp_ratio']:.3f} ({_ends(x.get('fp_ratio_ci95'))}) | "
                          f"{x['fp_per_frame']:.3f} | {x['recall']:.3f} ({_ends(x.get('recall_ci95'))}) | "
                          f"{x['precision']:.3f} |")
+    if any("fp_kinds" in result["metrics"][lv][last] for lv in result["levels"]):
+        lines += ["", f"Why the full stack's false positives are false ({last} stage; duplicate: a second box on a "
+                  "taken instance; loose: IoU 0.3-0.5 with one, a near miss; partial: IoU under 0.3; other class: "
+                  "a box on another class's instance; stray: on no instance):", "",
+                  "| turbulence | class | FP | " + " | ".join(k.replace("_", " ") for k in FP_KINDS) + " |",
+                  "|---|---|---|" + "---|" * len(FP_KINDS)]
+        for lv in result["levels"]:
+            m = result["metrics"][lv][last]
+            for name, x in [("all", m), *m["per_class"].items()]:
+                k = x.get("fp_kinds") or dict.fromkeys(FP_KINDS, 0)
+                lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(k[n]) for n in FP_KINDS) + " |")
     if result.get("tracking"):
         lines += ["", "Tracking (all classes, trackeval):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",
                   "|---|---|---|---|---|---|"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vision.detections import Detections
-from evaluation.fp_rates import STAGES, FrameTruth, evaluate_level, match_frame, write_outputs
+from evaluation.fp_rates import FP_KINDS, STAGES, FrameTruth, evaluate_level, fp_kinds, match_frame, write_outputs
 from tracking import Sort
 from vision.filters import FilterConfig
 
@@ -92,6 +92,33 @@ def test_matching_is_one_to_one_and_class_aware():
     gt = np.array([[0, 0, 10, 10]], float)
     dets = np.array([[0, 0, 10, 10, 0.9, 0], [0, 0, 10, 10, 0.8, 0], [0, 0, 10, 10, 0.95, 1]])
     np.testing.assert_array_equal(match_frame(dets, gt, np.array([0])), [True, False, False])
+
+
+def test_each_false_positive_is_told_why_it_is_one():
+    gt = np.array([[0, 0, 10, 10], [100, 0, 110, 10]], float)     # a peg, then a pole
+    gt_cls = np.array([0, 1])
+    dets = np.array([[0, 0, 10, 10, 0.9, 0],       # TP
+                     [0, 0, 10, 10, 0.8, 0],       # a second box on the taken peg: duplicate
+                     [0, 0, 10, 16, 0.7, 0],       # IoU 100/160 = 0.625 but the peg is taken: duplicate
+                     [0, 0, 10, 25, 0.6, 0],       # IoU 0.4: loose
+                     [5, 5, 25, 25, 0.5, 0],       # IoU 25/475: partial
+                     [100, 0, 110, 10, 0.4, 0],    # a peg box on the pole: other class
+                     [300, 300, 310, 310, 0.3, 1]])  # on nothing: stray
+    tp = match_frame(dets, gt, gt_cls)
+    kinds = fp_kinds(dets, tp, gt, gt_cls)
+    assert [FP_KINDS[k] if k >= 0 else "tp" for k in kinds] == [
+        "tp", "duplicate", "duplicate", "loose", "partial", "other_class", "stray"]
+    # with no instance in the frame every box is stray
+    assert (fp_kinds(dets, np.zeros(len(dets), bool), np.zeros((0, 4)), np.zeros(0, int))
+            == FP_KINDS.index("stray")).all()
+
+
+def test_the_flicker_counts_as_a_stray_false_positive_stage_by_stage():
+    flicker = np.array([[300, 300, 320, 340, 0.9, 0]])
+    m = _run(_perfect(lambda k: flicker if k % 5 == 0 else None))
+    for s in ("raw", "score"):
+        assert m[s]["fp_kinds"] == {**dict.fromkeys(FP_KINDS, 0), "stray": m[s]["fp"]} and m[s]["fp"] == 4
+        assert m[s]["per_class"]["peg"]["fp_kinds"]["stray"] == 4
 
 
 def test_outputs_and_json_schema(tmp_path):

@@ -60,15 +60,27 @@ def test_perfect_result_scores_one_and_low_iou_is_a_miss():
     assert (m["TP"], m["FP"], m["FN"]) == (0, 1, 1) and m["MOTA"] == -1.0
 
 
-def test_reproduces_devkit_scores_of_motmetrics_example():
-    # py-motmetrics' README quotes the MOTChallenge devkit on this pair (see data/mot15/README.md).
-    gt = read_mot(DATA / "TUD-Campus-gt.txt")
-    res = read_mot(DATA / "TUD-Campus-motmetrics-test.txt")
+# The MOTChallenge devkit's scores of the CEM tracker's results shipped with py-motmetrics, as its
+# README quotes them (see data/mot15/README.md): counts, then percentages to one decimal.
+DEVKIT = {
+    "TUD-Campus": ((13, 150, 7, 7), (1, 6, 1, 8),
+                   {"MOTA": 52.6, "IDF1": 55.8, "IDP": 73.0, "IDR": 45.1, "Recall": 58.2, "Precision": 94.1,
+                    "MOTP": 72.3}),
+    "TUD-Stadtmitte": ((45, 452, 7, 6), (5, 4, 1, 10),
+                       {"MOTA": 56.4, "IDF1": 64.5, "IDP": 82.0, "IDR": 53.1, "Recall": 60.9, "Precision": 94.0,
+                        "MOTP": 65.4}),
+}
+
+
+@pytest.mark.parametrize("sequence", sorted(DEVKIT))
+def test_reproduces_devkit_scores_of_motmetrics_example(sequence):
+    gt = read_mot(DATA / f"{sequence}-gt.txt")
+    res = read_mot(DATA / f"{sequence}-motmetrics-test.txt")
     m = evaluate_tracking(gt, res)
-    assert (m["FP"], m["FN"], m["IDSW"], m["Frag"]) == (13, 150, 7, 7)
-    assert (m["MT"], m["PT"], m["ML"], m["GT_IDs"]) == (1, 6, 1, 8)
-    for key, devkit in [("MOTA", 52.6), ("IDF1", 55.8), ("IDP", 73.0), ("IDR", 45.1),
-                        ("Recall", 58.2), ("Precision", 94.1), ("MOTP", 72.3)]:
+    counts, ids, percent = DEVKIT[sequence]
+    assert (m["FP"], m["FN"], m["IDSW"], m["Frag"]) == counts
+    assert (m["MT"], m["PT"], m["ML"], m["GT_IDs"]) == ids
+    for key, devkit in percent.items():
         assert round(100 * m[key], 1) == devkit, key
 
 

@@ -1,0 +1,54 @@
+"""The tracking benchmark's readers of SORT's TUD detection files and its two-sequence totals."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("bench_tracking", ROOT / "benchmarks" / "bench_tracking.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+def _write(path: Path, rows: list[str]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(r + "\n" for r in rows))
+    return path
+
+
+def test_a_corner_file_is_read_as_corners_and_a_mot_file_as_it_is(tmp_path):
+    # TUD-Stadtmitte's det.txt at abewley/sort d415d6e: x1, y1, x2, y2 (a box clipped at x2 = 639)
+    corners = _write(tmp_path / "TUD-Stadtmitte" / "det.txt", ["1,-1,570.789,80.8348,639,284.425,0.998,-1,-1,-1",
+                                                               "1,-1,100.5,87.25,157.0,311.5,0.995,-1,-1,-1"])
+    det, as_corners = bench.read_sort_det(corners)
+    assert as_corners
+    np.testing.assert_allclose(det.xywh[0], [570.789, 80.8348, 68.211, 203.5902], atol=1e-9)
+    mot = _write(tmp_path / "TUD-Campus" / "det.txt", ["1,-1,281.931,187.466,79.93,209.537,0.997,-1,-1,-1"])
+    det, as_corners = bench.read_sort_det(mot)
+    assert not as_corners and det.xywh[0, 2] == pytest.approx(79.93)
+
+
+def test_a_file_that_is_neither_layout_is_refused(tmp_path):
+    bad = _write(tmp_path / "TUD-Campus" / "det.txt", ["1,-1,600,80,700,200,0.9,-1,-1,-1",
+                                                       "1,-1,300,80,100,200,0.9,-1,-1,-1"])   # x2 < x1 as corners
+    with pytest.raises(ValueError, match="not \\[x1, y1, x2, y2\\] either"):
+        bench.read_sort_det(bad)
+
+
+def test_the_sequence_is_named_by_the_folder(tmp_path):
+    assert bench._sequence_of(tmp_path / "sort" / "data" / "TUD-Stadtmitte" / "det.txt") == "TUD-Stadtmitte"
+    with pytest.raises(ValueError, match="name its sequence by its folder"):
+        bench._sequence_of(tmp_path / "det.txt")
+
+
+def test_totals_over_sequences_sum_counts_as_the_devkit_does():
+    a = {"FP": 10, "FN": 20, "IDSW": 2, "TP": 80, "MT": 1, "PT": 1, "ML": 0, "GT_Dets": 100, "Tracker_Dets": 90, "IDR": 0.5}
+    b = {"FP": 0, "FN": 100, "IDSW": 0, "TP": 200, "MT": 2, "PT": 0, "ML": 1, "GT_Dets": 300, "Tracker_Dets": 200, "IDR": 0.6}
+    t = bench._together([a, b])
+    assert t["MOTA"] == pytest.approx(1 - (120 + 10 + 2) / 400)    # not the mean of the two MOTAs
+    assert t["IDF1"] == pytest.approx(2 * (50 + 180) / (400 + 290))
+    assert t["Recall"] == pytest.approx(280 / 400) and (t["MT"], t["ML"]) == (3, 1)
