@@ -145,10 +145,9 @@ class Counts:
         dets, tp, gt = self._totals()
         out = self._metrics(dets.sum(), tp.sum(), gt.sum(), self.frames)
         out["per_class"] = {n: self._metrics(dets[i], tp[i], gt[i], self.frames) for i, n in enumerate(CLASS_NAMES)}
-        if self.kinds.any():
-            out["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds.sum(axis=0))))
-            for i, n in enumerate(CLASS_NAMES):
-                out["per_class"][n]["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[i])))
+        out["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds.sum(axis=0))))
+        for i, n in enumerate(CLASS_NAMES):
+            out["per_class"][n]["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[i])))
         if rng is not None:
             ci = self.intervals(rng)
             out["sequences"] = len(self.units)

@@ -130,6 +130,7 @@ def test_outputs_and_json_schema(tmp_path):
     for s in STAGES:
         assert {"fp_ratio", "fp_per_frame", "recall", "precision"} <= set(fp["metrics"]["0.50"][s])
         assert set(fp["metrics"]["0.50"][s]["per_class"]) == {"peg", "pole", "tool"}
+        assert fp["metrics"]["0.50"][s]["fp_kinds"] == dict.fromkeys(FP_KINDS, 0)     # a perfect detector
     assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 21
     assert not (tmp_path / "fp_compare.png").exists()
     assert "FP ratio" in (tmp_path / "report.md").read_text()
