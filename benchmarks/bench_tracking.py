@@ -12,8 +12,8 @@
    presence off, versus the defaults (presence on, max_age 10).
 3. With ``--tud-det`` (once per sequence), the Faster R-CNN detections shipped with the SORT
    repository (``data/<sequence>/det.txt`` of abewley/sort, not vendored here: GPL repository;
-   the sequence is named by the file's folder) run with SORT's settings, with our defaults and
-   with the defaults plus a ByteTrack score split, per sequence and over the sequences together
+   the sequence is named by the file's folder) run with SORT's settings, with our defaults
+   (presence on and off) and with the defaults plus a ByteTrack score split, per sequence and over the sequences together
    (counts summed, as the MOTChallenge devkit does); TUD-Campus beside the row the SORT README
    publishes. The ground truth is vendored (tests/data/mot15, from py-motmetrics).
 
@@ -175,7 +175,7 @@ def _together(per_sequence: list[dict]) -> dict:
 
 
 TUD_SETTINGS = (("ours, SORT settings", SORT_SETTINGS), ("ours, defaults", {}),
-                ("defaults + ByteTrack split 0.9", BYTE_SPLIT))
+                ("defaults, presence off", dict(presence=False)), ("defaults + ByteTrack split 0.9", BYTE_SPLIT))
 TUD_KEYS = ("MOTA", "IDF1", "HOTA", "Recall", "Precision", "FP", "FN", "IDSW", "MT", "PT", "ML")
 
 
