@@ -33,6 +33,7 @@ lights:
 tools:
   p_second_tool: 0.4                # (float)
   p_holds_peg: 0.3                  # (float) single frames: tool 1 holds a lifted peg
+  p_at_peg: 0.0                     # (float) single frames: else tool 1's jaws at a seated peg's wall, a grasp (0: off)
   tip_height: [0.01, 0.08]          # (tuple[float, float]) above the board (m)
   shaft_elevation_deg: [35.0, 70.0] # (tuple[float, float])
   jaw_open_deg: [0.0, 35.0]         # (tuple[float, float])

@@ -122,6 +122,19 @@ def grasp_offset(cfg: GeneratorConfig, tool: ToolState) -> np.ndarray:
     return -x_tool * 0.75 * b.peg_outer_radius - np.array([0.0, 0.0, 0.5 * b.peg_height - 0.002])
 
 
+def place_jaws_at_peg(rng: np.random.Generator, cfg: GeneratorConfig, tool: ToolState,
+                      pegs: list[PegState]) -> None:
+    """Move ``tool``'s tip to a random seated peg's wall, where a grasp closes on it, up to 2 cm
+    above (arriving or leaving), the jaws open 3 deg (closed on the wall) to the config's widest.
+    Nothing moves when no peg is seated."""
+    seated = [p for p in pegs if p.pole >= 0]
+    if not seated:
+        return
+    peg = seated[int(rng.integers(len(seated)))]
+    tool.tip = peg.position - grasp_offset(cfg, tool) + np.array([0.0, 0.0, rng.uniform(0.0, 0.02)])
+    tool.jaw_open = float(np.radians(rng.uniform(3.0, max(3.0, cfg.tools.jaw_open_deg[1]))))
+
+
 def sample_frame_state(rng: np.random.Generator, cfg: GeneratorConfig, turbulence: float,
                        pole_xy: np.ndarray) -> tuple[SceneState, BloodParams]:
     """One independent frame: everything random, the liquid caught at a random instant."""
@@ -139,6 +152,8 @@ def sample_frame_state(rng: np.random.Generator, cfg: GeneratorConfig, turbulenc
         tools[0].jaw_open = float(np.radians(3.0))
         pegs[j].position = tools[0].tip + grasp_offset(cfg, tools[0])
         pegs[j].pole = -1
+    elif cfg.tools.p_at_peg > 0 and rng.random() < cfg.tools.p_at_peg:
+        place_jaws_at_peg(rng, cfg, tools[0], pegs)
     blood = sample_blood(rng, cfg.blood, cfg.board, turbulence)
     t = float(rng.uniform(0.0, 100.0))
     state = SceneState(

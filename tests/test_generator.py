@@ -283,3 +283,37 @@ def test_config_rejects_wrong_types():
                 {"dataset": {"sequence_fps": None}}):
         with pytest.raises(ConfigError):
             from_dict(GeneratorConfig, bad)
+
+
+def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
+    """tools.p_at_peg puts tool 1's jaws where a grasp closes on a seated peg's wall; at its
+    default 0 it takes no random draw, so every later draw (the liquid, the clock) is unchanged."""
+    import dataclasses
+
+    from synthetic.config import GeneratorConfig
+    from synthetic.mjcf import pole_positions
+    from synthetic.randomization import FRAME, grasp_offset, sample_frame_state, unit_rng
+
+    cfg = GeneratorConfig()
+    at_peg = dataclasses.replace(cfg, tools=dataclasses.replace(cfg.tools, p_holds_peg=0.0, p_at_peg=1.0))
+    poles = pole_positions(cfg)
+    placed = 0
+    for frame in range(20):
+        s, _ = sample_frame_state(unit_rng(7, FRAME, frame), at_peg, 1.0, poles)
+        tool = s.tools[0]
+        wall = [p.position - grasp_offset(at_peg, tool) for p in s.pegs if p.pole >= 0]
+        gaps = [tool.tip - w for w in wall]
+        near = [g for g in gaps if np.linalg.norm(g[:2]) < 1e-9 and 0.0 <= g[2] <= 0.02]
+        assert near, f"frame {frame}: tool tip {tool.tip} is at no seated peg's wall"
+        assert np.radians(3.0) <= tool.jaw_open <= np.radians(cfg.tools.jaw_open_deg[1])
+        placed += 1
+    assert placed == 20
+    # the defaults' draws as the code before p_at_peg made them (commit 040dfea, the same calls)
+    before = [(99.61357194896088, [0.041223639027, -0.031932786963, 0.032283437201], 8),
+              (88.98208858027267, [0.071431415001, 0.01137991318, 0.047240331638], 12),
+              (60.351018844693094, [0.043763585368, 0.007638717139, 0.044960223863], 12),
+              (3.3528507793253226, [0.009339564641, -0.02521497414, 0.080194968388], 10)]
+    for frame, (time, tip, clots) in enumerate(before):
+        s, _ = sample_frame_state(unit_rng(7, FRAME, frame), cfg, 1.0, poles)
+        assert s.time == pytest.approx(time, abs=1e-12) and len(s.blood.clots) == clots
+        np.testing.assert_allclose(s.tools[0].tip, tip, atol=1e-11)
