@@ -13,7 +13,9 @@ presence confidence: what confirmed tracks report). Definitions, per level, stag
   replacement (the frames of one sequence are not independent); None with fewer than 2;
 * ``fp_kinds``: why each false positive is one (:data:`FP_KINDS`, :func:`fp_kinds`): a second box
   on a taken instance, a near miss in localisation, a partial overlap, a box on an instance of
-  another class, or a box on no instance at all.
+  another class, or a box on no instance at all;
+* ``recall_by_contact``: recall of the instances whose box touches an instance of another class
+  (``touching``: a pole with a peg on it, jaws at a peg) and of the rest (``clear``).
 
 The board ROI of the area stage is the union of the per-frame pole ROIs seen so far in the
 sequence (the camera is fixed): one frame's poles may be partly missed.
@@ -38,19 +40,38 @@ STAGES = ("raw", "score", "area", "shape", "presence")
 
 def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
     """bool (N,): which detections (N, 6) are true positives, greedy by score, same class, 1-to-1."""
+    return match_frame_both(dets, gt_boxes, gt_cls, iou_threshold)[0]
+
+
+def match_frame_both(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray,
+                     iou_threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`match_frame`'s matching seen from both sides: bool (N,) true-positive detections
+    and bool (G,) matched ground-truth instances."""
     tp = np.zeros(len(dets), bool)
+    taken = np.zeros(len(gt_boxes), bool)
     if len(dets) == 0 or len(gt_boxes) == 0:
-        return tp
+        return tp, taken
     iou = iou_matrix(dets[:, :4], gt_boxes)
     iou[dets[:, 5][:, None].astype(int) != gt_cls[None].astype(int)] = 0.0
-    taken = np.zeros(len(gt_boxes), bool)
     for i in np.argsort(-dets[:, 4], kind="stable"):
         cand = np.where(taken, -1.0, iou[i])
         j = int(np.argmax(cand))
         if cand[j] >= iou_threshold:
             tp[i] = True
             taken[j] = True
-    return tp
+    return tp, taken
+
+
+def touching_other_class(gt_boxes: np.ndarray, gt_cls: np.ndarray) -> np.ndarray:
+    """bool (G,): which instances' boxes overlap a box of an instance of another class (a pole
+    with a peg on it, jaws at a peg): where occlusion and clutter make detection hardest."""
+    if len(gt_boxes) < 2:
+        return np.zeros(len(gt_boxes), bool)
+    b = np.asarray(gt_boxes, float)
+    w = np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0])
+    h = np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1])
+    other = gt_cls[:, None].astype(int) != gt_cls[None, :].astype(int)
+    return ((w > 0) & (h > 0) & other).any(axis=1)
 
 
 #: Why a false positive is one, from its overlaps with the frame's visible instances:
@@ -88,6 +109,13 @@ def fp_kinds(dets: np.ndarray, tp: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.
 BOOTSTRAP_RESAMPLES = 2000
 
 
+def _recall_by_contact(row: np.ndarray) -> dict:
+    """{"touching"|"clear": {"gt", "tp", "recall"}} from (touching gt, tp, clear gt, tp) counts."""
+    return {name: {"gt": int(row[i]), "tp": int(row[i + 1]),
+                   "recall": float(row[i + 1] / row[i]) if row[i] else float("nan")}
+            for name, i in (("touching", 0), ("clear", 2))}
+
+
 @dataclass
 class Counts:
     """Running counts of detections, true positives and ground truth per sequence (for the
@@ -96,11 +124,15 @@ class Counts:
     frames: int = 0
     units: dict = field(default_factory=dict)     # sequence -> (3, 3) int64 rows dets, tp, gt; columns classes
     kinds: np.ndarray = field(default_factory=lambda: np.zeros((3, len(FP_KINDS)), np.int64))  # class x FP kind
+    # class x (instances touching another class's, of them matched, instances clear, of them matched)
+    by_contact: np.ndarray = field(default_factory=lambda: np.zeros((3, 4), np.int64))
 
     def add(self, dets: np.ndarray, tp: np.ndarray, gt_cls: np.ndarray, unit: int = 0,
-            kinds: np.ndarray | None = None) -> None:
+            kinds: np.ndarray | None = None, matched: np.ndarray | None = None,
+            touching: np.ndarray | None = None) -> None:
         """One frame: detections (N, 6), their TP flags (N,), the instances' classes and, if
-        given, the detections' :func:`fp_kinds`."""
+        given, the detections' :func:`fp_kinds` and the instances' matched and
+        :func:`touching_other_class` flags (bool (G,) each)."""
         cls = dets[:, 5].astype(int) if len(dets) else np.zeros(0, int)
         row = np.stack([np.bincount(cls, minlength=3)[:3], np.bincount(cls[tp], minlength=3)[:3],
                         np.bincount(gt_cls.astype(int), minlength=3)[:3]])
@@ -109,6 +141,10 @@ class Counts:
         if kinds is not None:
             fp = kinds >= 0
             np.add.at(self.kinds, (cls[fp], kinds[fp]), 1)
+        if matched is not None and touching is not None:
+            g = gt_cls.astype(int)
+            for col, sel in ((0, touching), (1, touching & matched), (2, ~touching), (3, ~touching & matched)):
+                np.add.at(self.by_contact, (g[sel], col), 1)
 
     def _totals(self) -> np.ndarray:
         """(3 rows dets, tp, gt; 3 classes) summed over the sequences."""
@@ -148,6 +184,8 @@ class Counts:
         out["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds.sum(axis=0))))
         for i, n in enumerate(CLASS_NAMES):
             out["per_class"][n]["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[i])))
+            out["per_class"][n]["recall_by_contact"] = _recall_by_contact(self.by_contact[i])
+        out["recall_by_contact"] = _recall_by_contact(self.by_contact.sum(axis=0))
         if rng is not None:
             ci = self.intervals(rng)
             out["sequences"] = len(self.units)
@@ -218,10 +256,12 @@ def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filte
         if truth.sequence != current:
             tracker, roi, current = tracker_factory(), RoiAccumulator(filter_cfg), truth.sequence
         outs = stage_outputs(dets, filter_cfg, tracker, roi)
+        touching = touching_other_class(truth.boxes, truth.cls)
         for s in STAGES:
             rows = outs.by_stage[s]
-            tp = match_frame(rows, truth.boxes, truth.cls)
-            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=fp_kinds(rows, tp, truth.boxes, truth.cls))
+            tp, matched = match_frame_both(rows, truth.boxes, truth.cls)
+            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=fp_kinds(rows, tp, truth.boxes, truth.cls),
+                          matched=matched, touching=touching)
         tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs.tracks))
     rng = np.random.default_rng(seed)
     return {s: c.summary(rng) for s, c in counts.items()}, tracks
@@ -358,6 +398,18 @@ def report_markdown(result: dict) -> str:
             for name, x in [("all", m), *m["per_class"].items()]:
                 k = x.get("fp_kinds") or dict.fromkeys(FP_KINDS, 0)
                 lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(k[n]) for n in FP_KINDS) + " |")
+    if any("recall_by_contact" in result["metrics"][lv][last] for lv in result["levels"]):
+        lines += ["", f"Full stack recall ({last} stage) of instances whose box touches another class's "
+                  "(a pole with a peg on it, jaws at a peg) and of those clear of every other class:", "",
+                  "| turbulence | class | touching: recall (TP / instances) | clear: recall (TP / instances) |",
+                  "|---|---|---|---|"]
+        for lv in result["levels"]:
+            m = result["metrics"][lv][last]
+            for name, x in [("all", m), *m["per_class"].items()]:
+                c = x.get("recall_by_contact")
+                if c:
+                    lines.append(f"| {lv} | {name} | " + " | ".join(
+                        f"{c[k]['recall']:.3f} ({c[k]['tp']} / {c[k]['gt']})" for k in ("touching", "clear")) + " |")
     if result.get("tracking"):
         lines += ["", "Tracking (all classes, trackeval):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",
                   "|---|---|---|---|---|---|"]

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from vision.detections import Detections
-from evaluation.fp_rates import FP_KINDS, STAGES, FrameTruth, evaluate_level, fp_kinds, match_frame, write_outputs
+from evaluation.fp_rates import (FP_KINDS, STAGES, Counts, FrameTruth, evaluate_level, fp_kinds, match_frame,
+                                 match_frame_both, touching_other_class, write_outputs)
 from tracking import Sort
 from vision.filters import FilterConfig
 
@@ -121,6 +122,24 @@ def test_the_flicker_counts_as_a_stray_false_positive_stage_by_stage():
         assert m[s]["per_class"]["peg"]["fp_kinds"]["stray"] == 4
 
 
+def test_recall_is_split_by_contact_with_another_class():
+    gt = np.array([[0, 0, 10, 30], [-5, 10, 15, 20], [100, 0, 110, 30]], float)   # pole, peg on it, a pole alone
+    gt_cls = np.array([1, 0, 1])
+    touching = touching_other_class(gt, gt_cls)
+    np.testing.assert_array_equal(touching, [True, True, False])
+    dets = np.array([[-5, 10, 15, 20, 0.9, 0], [100, 0, 110, 30, 0.8, 1]])         # the peg and the lone pole
+    tp, matched = match_frame_both(dets, gt, gt_cls)
+    np.testing.assert_array_equal(tp, [True, True])
+    np.testing.assert_array_equal(matched, [False, True, True])
+    c = Counts()
+    c.add(dets, tp, gt_cls, matched=matched, touching=touching)
+    pole = c.summary()["per_class"]["pole"]["recall_by_contact"]
+    assert pole["touching"] == {"gt": 1, "tp": 0, "recall": 0.0} and pole["clear"] == {"gt": 1, "tp": 1, "recall": 1.0}
+    assert c.summary()["recall_by_contact"]["touching"]["recall"] == 0.5
+    # two instances of one class side by side do not count as touching
+    assert not touching_other_class(np.array([[0, 0, 10, 10], [5, 0, 15, 10]], float), np.array([1, 1])).any()
+
+
 def test_outputs_and_json_schema(tmp_path):
     m = _run(_perfect())
     result = {"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "tracking": {}, "seed": 1}
@@ -131,6 +150,7 @@ def test_outputs_and_json_schema(tmp_path):
         assert {"fp_ratio", "fp_per_frame", "recall", "precision"} <= set(fp["metrics"]["0.50"][s])
         assert set(fp["metrics"]["0.50"][s]["per_class"]) == {"peg", "pole", "tool"}
         assert fp["metrics"]["0.50"][s]["fp_kinds"] == dict.fromkeys(FP_KINDS, 0)     # a perfect detector
+        assert fp["metrics"]["0.50"][s]["recall_by_contact"]["touching"]["recall"] == 1.0
     assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 21
     assert not (tmp_path / "fp_compare.png").exists()
     assert "FP ratio" in (tmp_path / "report.md").read_text()
