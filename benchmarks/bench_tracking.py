@@ -157,7 +157,7 @@ def read_sort_det(path: Path) -> tuple[MotTable, bool]:
 
 
 def _sequence_of(path: Path) -> str:
-    for part in reversed(path.resolve().parts):
+    for part in reversed(path.absolute().parts):
         if part in TUD_SEQUENCES:
             return part
     raise ValueError(f"{path}: name its sequence by its folder, as the SORT repository does "
@@ -168,10 +168,11 @@ def _together(per_sequence: list[dict]) -> dict:
     """Counts summed over sequences and the CLEAR / identity rates recomputed from them."""
     tot = {k: sum(m[k] for m in per_sequence) for k in ("FP", "FN", "IDSW", "TP", "MT", "PT", "ML", "GT_Dets",
                                                         "Tracker_Dets")}
-    idtp = sum(m["IDR"] * m["GT_Dets"] for m in per_sequence)
-    return {**tot, "MOTA": 1.0 - (tot["FN"] + tot["FP"] + tot["IDSW"]) / tot["GT_Dets"],
-            "IDF1": 2.0 * idtp / (tot["GT_Dets"] + tot["Tracker_Dets"]),
-            "Recall": tot["TP"] / tot["GT_Dets"], "Precision": tot["TP"] / max(tot["Tracker_Dets"], 1)}
+    idtp = sum(m["IDR"] * m["GT_Dets"] for m in per_sequence)     # IDR = IDTP / GT_Dets per sequence
+    gt, found = max(tot["GT_Dets"], 1), max(tot["TP"] + tot["FP"], 1)
+    return {**tot, "MOTA": 1.0 - (tot["FN"] + tot["FP"] + tot["IDSW"]) / gt,
+            "IDF1": 2.0 * idtp / max(tot["GT_Dets"] + tot["Tracker_Dets"], 1),
+            "Recall": tot["TP"] / gt, "Precision": tot["TP"] / found}
 
 
 TUD_SETTINGS = (("ours, SORT settings", SORT_SETTINGS), ("ours, defaults", {}),
@@ -237,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.tud_det:
         r = result["tud_sort_det"] = tud_sort_det(args.tud_det)
-        print(f"\nTUD, SORT's FrRCNN detections ({r['fps']:.0f} frames/s)")
+        print(f"\nTUD, SORT's FrRCNN detections ({r['fps']:.0f} frames/s: SORT settings on the first sequence)")
         print(f"{'':<34}{'sequence':<16}" + "".join(f"{k:>10}" for k in TUD_KEYS))
         for label, row in r["settings"].items():
             for name, m in ((n, m) for n, m in row.items() if n != "config"):

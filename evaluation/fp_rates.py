@@ -12,10 +12,11 @@ presence confidence: what confirmed tracks report). Definitions, per level, stag
 * ``fp_ratio_ci95``, ``recall_ci95``: 95 % bootstrap intervals, the sequences resampled with
   replacement (the frames of one sequence are not independent); None with fewer than 2;
 * ``fp_kinds``: why each false positive is one (:data:`FP_KINDS`, :func:`fp_kinds`): a second box
-  on a taken instance, a near miss in localisation, a partial overlap, a box on an instance of
-  another class, or a box on no instance at all;
-* ``recall_by_contact``: recall of the instances whose box touches an instance of another class
-  (``touching``: a pole with a peg on it, jaws at a peg) and of the rest (``clear``).
+  on a taken instance, a loose box (IoU 0.3-0.5), a partial overlap, a box on an instance of
+  another class, or none of these;
+* ``recall_by_contact``: recall of the instances whose box overlaps (shares area with) the box of
+  an instance of another class (``touching``: a pole with a peg on it, jaws at a peg) and of the
+  rest (``clear``).
 
 The board ROI of the area stage is the union of the per-frame pole ROIs seen so far in the
 sequence (the camera is fixed): one frame's poles may be partly missed.
@@ -63,8 +64,9 @@ def match_frame_both(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray,
 
 
 def touching_other_class(gt_boxes: np.ndarray, gt_cls: np.ndarray) -> np.ndarray:
-    """bool (G,): which instances' boxes overlap a box of an instance of another class (a pole
-    with a peg on it, jaws at a peg): where occlusion and clutter make detection hardest."""
+    """bool (G,): which instances' boxes (G, 4) xyxy share area with a box of an instance of
+    another class (a pole with a peg on it, jaws at a peg; boxes that only meet at an edge do
+    not): where occlusion and clutter make detection hardest."""
     if len(gt_boxes) < 2:
         return np.zeros(len(gt_boxes), bool)
     b = np.asarray(gt_boxes, float)
@@ -76,7 +78,8 @@ def touching_other_class(gt_boxes: np.ndarray, gt_cls: np.ndarray) -> np.ndarray
 
 #: Why a false positive is one, from its overlaps with the frame's visible instances:
 #: ``duplicate`` IoU >= the match threshold with a same-class instance another detection took;
-#: ``loose`` 0.3 <= IoU < the threshold (a near miss: localisation of a small box);
+#: ``loose`` 0.3 <= IoU < the threshold with a same-class instance (mostly a near miss in the
+#: localisation of a small box; also a loose second box on an instance another detection took);
 #: ``partial`` 0 < IoU < 0.3 with a same-class instance; ``other_class`` no same-class overlap
 #: but IoU >= the threshold with an instance of another class; ``stray`` none of these (a ghost,
 #: or an object with too few visible pixels to be annotated).
@@ -388,9 +391,9 @@ def report_markdown(result: dict) -> str:
                          f"{x['fp_per_frame']:.3f} | {x['recall']:.3f} ({_ends(x.get('recall_ci95'))}) | "
                          f"{x['precision']:.3f} |")
     if any("fp_kinds" in result["metrics"][lv][last] for lv in result["levels"]):
-        lines += ["", f"Why the full stack's false positives are false ({last} stage; duplicate: a second box on a "
-                  "taken instance; loose: IoU 0.3-0.5 with one, a near miss; partial: IoU under 0.3; other class: "
-                  "a box on another class's instance; stray: on no instance):", "",
+        lines += ["", f"Why the full stack's false positives are false ({last} stage; duplicate: IoU >= 0.5 with a "
+                  "same-class instance another box took; loose: IoU 0.3-0.5 with one, mostly a near miss; partial: "
+                  "IoU under 0.3; other class: IoU >= 0.5 with another class's instance only; stray: none of these):", "",
                   "| turbulence | class | FP | " + " | ".join(k.replace("_", " ") for k in FP_KINDS) + " |",
                   "|---|---|---|" + "---|" * len(FP_KINDS)]
         for lv in result["levels"]:
@@ -399,7 +402,7 @@ def report_markdown(result: dict) -> str:
                 k = x.get("fp_kinds") or dict.fromkeys(FP_KINDS, 0)
                 lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(k[n]) for n in FP_KINDS) + " |")
     if any("recall_by_contact" in result["metrics"][lv][last] for lv in result["levels"]):
-        lines += ["", f"Full stack recall ({last} stage) of instances whose box touches another class's "
+        lines += ["", f"Full stack recall ({last} stage) of instances whose box overlaps another class's "
                   "(a pole with a peg on it, jaws at a peg) and of those clear of every other class:", "",
                   "| turbulence | class | touching: recall (TP / instances) | clear: recall (TP / instances) |",
                   "|---|---|---|---|"]

@@ -53,7 +53,7 @@ def _level_dir(root: Path, level: float) -> Path:
 def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
     """One test dataset per level; reused when an earlier run made the same one (same seed,
     counts, size, generator config and package version)."""
-    from common.config import load_yaml, to_dict
+    from common.config import load_yaml
     from synthetic.config import DEFAULT_CONFIG, GeneratorConfig
     from synthetic.generate import GenerateRequest, generate
 
@@ -82,7 +82,7 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
         meta = read_json(d / "meta.json") if (d / "meta.json").is_file() else {}
         same = (meta.get("seed") == req.seed and meta.get("sequences") == req.sequences
                 and meta.get("frames_per_sequence") == req.frames and meta.get("turbulence") == [level, level]
-                and meta.get("size") == list(req.size) and meta.get("config") == to_dict(gen_config)
+                and meta.get("size") == list(req.size) and _same_config(meta.get("config"), gen_config)
                 and meta.get("versions", {}).get("asap-vision") == importlib.metadata.version("asap-vision"))
         if not same:
             generate(GenerateRequest(out=d, frames=req.frames, seed=req.seed, turbulence=(level, level),
@@ -91,6 +91,18 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
                                      workers=req.workers, overwrite=True, progress=req.progress))
         out[f"{level:.2f}"] = d
     return out
+
+
+def _same_config(recorded: dict | None, config) -> bool:
+    """Whether a dataset's recorded generator config is ``config``: read back with the defaults
+    for keys it predates (a key added with a default that changes nothing, such as
+    ``tools.p_at_peg``, leaves the datasets made before it valid)."""
+    from common.config import ConfigError, from_dict
+
+    try:
+        return recorded is not None and from_dict(type(config), recorded) == config
+    except (ConfigError, TypeError):
+        return False
 
 
 def detector_label(weights: Path) -> str:

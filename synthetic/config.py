@@ -54,8 +54,8 @@ class ToolConfig:
     p_second_tool: float = 0.4
     p_holds_peg: float = 0.3                       # single frames: tool 1 holds a lifted peg
     # single frames: else tool 1's jaws at a seated peg's wall, as in a grasp (the test sequences
-    # and the robot's views have them there most of the time; 0: off, no random draw, so the
-    # datasets made before it keep their bytes)
+    # and the robot's views have them there most of the time; 0: off, with no random draw, so
+    # images, labels and annotations keep their bytes; meta.json's config records the key)
     p_at_peg: float = 0.0
     tip_height: tuple[float, float] = (0.01, 0.08) # above the board (m)
     shaft_elevation_deg: tuple[float, float] = (35.0, 70.0)

@@ -126,7 +126,9 @@ def place_jaws_at_peg(rng: np.random.Generator, cfg: GeneratorConfig, tool: Tool
                       pegs: list[PegState]) -> None:
     """Move ``tool``'s tip to a random seated peg's wall, where a grasp closes on it, up to 2 cm
     above (arriving or leaving), the jaws open 3 deg (closed on the wall) to the config's widest.
-    Nothing moves when no peg is seated."""
+    Nothing moves when no peg is seated. The spot is :func:`grasp_offset`'s, 0.75 of the outer
+    radius from the centre: on a triangle's wall at a vertex, up to ~1.4 mm outside it at the
+    middle of an edge, as in the test sequences' grasps."""
     seated = [p for p in pegs if p.pole >= 0]
     if not seated:
         return

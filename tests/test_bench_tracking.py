@@ -52,3 +52,24 @@ def test_totals_over_sequences_sum_counts_as_the_devkit_does():
     assert t["MOTA"] == pytest.approx(1 - (120 + 10 + 2) / 400)    # not the mean of the two MOTAs
     assert t["IDF1"] == pytest.approx(2 * (50 + 180) / (400 + 290))
     assert t["Recall"] == pytest.approx(280 / 400) and (t["MT"], t["ML"]) == (3, 1)
+
+
+def test_tud_sort_det_runs_every_setting_per_sequence_and_together(tmp_path):
+    # the ground truth itself as the detections: the layout and the totals, not the tracker, are under test
+    paths = []
+    for seq in ("TUD-Campus", "TUD-Stadtmitte"):
+        rows = (bench.MOT15_DIR / f"{seq}-gt.txt").read_text().splitlines()
+        paths.append(_write(tmp_path / seq / "det.txt", [",".join(["-1" if i == 1 else v for i, v in enumerate(r.split(","))])
+                                                          for r in rows]))
+    r = bench.tud_sort_det(paths)
+    assert list(r["settings"]) == [label for label, _ in bench.TUD_SETTINGS]
+    assert not any(d["read_as_corners"] for d in r["det"].values())
+    for label, row in r["settings"].items():
+        assert set(row) == {"config", "TUD-Campus", "TUD-Stadtmitte", "together"}
+        a, b, t = row["TUD-Campus"], row["TUD-Stadtmitte"], row["together"]
+        assert t["GT_Dets"] == a["GT_Dets"] + b["GT_Dets"] == 359 + 1156
+        assert t["MOTA"] == pytest.approx(1 - (t["FN"] + t["FP"] + t["IDSW"]) / t["GT_Dets"])
+        assert min(a["MOTA"], b["MOTA"]) <= t["MOTA"] <= max(a["MOTA"], b["MOTA"])
+        assert t["MOTA"] > 0.8, label          # perfect detections
+    with pytest.raises(ValueError, match="TUD-Campus given twice"):
+        bench.tud_sort_det([paths[0], paths[0]])

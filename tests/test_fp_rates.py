@@ -122,6 +122,20 @@ def test_the_flicker_counts_as_a_stray_false_positive_stage_by_stage():
         assert m[s]["per_class"]["peg"]["fp_kinds"]["stray"] == 4
 
 
+def test_every_false_positive_has_one_kind_per_class_and_stage():
+    boxes, cls, _ = _scene()
+    loose = np.column_stack([boxes[:3] + [0, 0, 0, 24], np.full(3, 0.95), cls[:3]])        # IoU 16/40 with their poles
+    extra = np.vstack([loose, [[300, 300, 320, 340, 0.9, 0]], [[90, 90, 112, 112, 0.5, 0]]])  # a stray, a duplicate peg
+    m = _run(_perfect(lambda k: extra))
+    for s in STAGES:
+        for name, x in m[s]["per_class"].items():
+            assert sum(x["fp_kinds"].values()) == x["fp"], (s, name)
+        assert sum(m[s]["fp_kinds"].values()) == m[s]["fp"]
+    raw = m["raw"]
+    assert raw["per_class"]["pole"]["fp_kinds"]["loose"] == 3 * N_FRAMES
+    assert raw["per_class"]["peg"]["fp_kinds"] == {**dict.fromkeys(FP_KINDS, 0), "stray": N_FRAMES, "duplicate": N_FRAMES}
+
+
 def test_recall_is_split_by_contact_with_another_class():
     gt = np.array([[0, 0, 10, 30], [-5, 10, 15, 20], [100, 0, 110, 30]], float)   # pole, peg on it, a pole alone
     gt_cls = np.array([1, 0, 1])
@@ -153,7 +167,9 @@ def test_outputs_and_json_schema(tmp_path):
         assert fp["metrics"]["0.50"][s]["recall_by_contact"]["touching"]["recall"] == 1.0
     assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 21
     assert not (tmp_path / "fp_compare.png").exists()
-    assert "FP ratio" in (tmp_path / "report.md").read_text()
+    report = (tmp_path / "report.md").read_text()
+    assert "FP ratio" in report and "Why the full stack's false positives" in report
+    assert "| 0.50 | pole | 1.000 (" in report              # recall by contact: the poles touching pegs
 
 
 def test_compared_detector_is_written_side_by_side(tmp_path):
@@ -206,3 +222,17 @@ def test_intervals_come_from_resampling_the_sequences():
     assert again["raw"]["fp_ratio_ci95"] == raw["fp_ratio_ci95"]                  # seeded
     one = _run(_perfect())                                                        # one sequence: no interval
     assert one["raw"]["fp_ratio_ci95"] is None and one["raw"]["sequences"] == 1
+
+
+def test_a_dataset_recorded_before_a_config_key_existed_is_the_same_config():
+    from common.config import to_dict
+    from evaluation.fp_sweep import _same_config
+    from synthetic.config import GeneratorConfig
+
+    cfg = GeneratorConfig()
+    recorded = to_dict(cfg)
+    del recorded["tools"]["p_at_peg"]                  # as meta.json read before the key was added
+    assert _same_config(recorded, cfg)
+    recorded["tools"]["p_holds_peg"] = 0.5
+    assert not _same_config(recorded, cfg)
+    assert not _same_config(None, cfg) and not _same_config({"no_such_key": 1}, cfg)

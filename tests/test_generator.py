@@ -297,7 +297,6 @@ def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
     cfg = GeneratorConfig()
     at_peg = dataclasses.replace(cfg, tools=dataclasses.replace(cfg.tools, p_holds_peg=0.0, p_at_peg=1.0))
     poles = pole_positions(cfg)
-    placed = 0
     for frame in range(20):
         s, _ = sample_frame_state(unit_rng(7, FRAME, frame), at_peg, 1.0, poles)
         tool = s.tools[0]
@@ -306,13 +305,20 @@ def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
         near = [g for g in gaps if np.linalg.norm(g[:2]) < 1e-9 and 0.0 <= g[2] <= 0.02]
         assert near, f"frame {frame}: tool tip {tool.tip} is at no seated peg's wall"
         assert np.radians(3.0) <= tool.jaw_open <= np.radians(cfg.tools.jaw_open_deg[1])
-        placed += 1
-    assert placed == 20
-    # the defaults' draws as the code before p_at_peg made them (commit 040dfea, the same calls)
+    # the defaults' draws as the code before p_at_peg made them (commit 040dfea, the same calls);
+    # frames 0, 2 and 3 take the p_holds_peg branch, the other nine reach the p_at_peg test
     before = [(99.61357194896088, [0.041223639027, -0.031932786963, 0.032283437201], 8),
               (88.98208858027267, [0.071431415001, 0.01137991318, 0.047240331638], 12),
               (60.351018844693094, [0.043763585368, 0.007638717139, 0.044960223863], 12),
-              (3.3528507793253226, [0.009339564641, -0.02521497414, 0.080194968388], 10)]
+              (3.3528507793253226, [0.009339564641, -0.02521497414, 0.080194968388], 10),
+              (40.71283367964873, [0.106794433209, 0.051713284108, 0.040637467695], 10),
+              (88.33119608817762, [0.101590790205, -0.001588170842, 0.013426091934], 11),
+              (35.523146825155216, [-0.032460052133, 0.00815039406, 0.079184749993], 10),
+              (36.21733368828832, [0.012601451917, -0.027499717765, 0.028417183626], 12),
+              (51.302067656517636, [0.087379897622, -0.039778010459, 0.052808692857], 13),
+              (34.33701740613739, [-0.085328699132, -0.034396028994, 0.023102560321], 12),
+              (96.45988691198542, [0.003045919894, -0.026020622469, 0.012999059514], 14),
+              (5.576873126947612, [-0.08865703671, -0.019433471012, 0.056628514259], 8)]
     for frame, (time, tip, clots) in enumerate(before):
         s, _ = sample_frame_state(unit_rng(7, FRAME, frame), cfg, 1.0, poles)
         assert s.time == pytest.approx(time, abs=1e-12) and len(s.blood.clots) == clots
