@@ -10,7 +10,10 @@ replica's rings follow the reports only as ``Replica.follow_resting`` allows). T
 for scoring only, as the trial itself does.
 
     python benchmarks/probe_replica_sync.py [--seed 39920] [--trial 5] [--delay 0] [--feedbacks 40]
-        [--vision-latency 0.6]
+        [--vision-latency 0.6] [--follow-min-mm D]
+
+``--follow-min-mm D``: a what-if, the replica's ``FOLLOW_MIN_M`` (a resting ring follows a report
+standing farther than this from it; 5 mm) set to D mm for this run only.
 
 (Thirty-seventh session: world 39925 of the one-piece sweep, one ring 3.7 mm off at the sync;
 its reports settle under 1 mm within 2 s and the replica keeps it 2.5 mm off.)
@@ -38,7 +41,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--delay", type=float, default=0.0, help="one-way delay (s)")
     p.add_argument("--feedbacks", type=int, default=40, help="feedback messages to follow after the first sync")
     p.add_argument("--vision-latency", type=float, default=0.6, help="the robot's vision latency per frame (s)")
+    p.add_argument("--follow-min-mm", type=float, default=None,
+                   help="what-if: the replica's FOLLOW_MIN_M for this run (mm; default the code's 5)")
     args = p.parse_args(argv)
+
+    import pipeline.operator.replica as replica_module
+
+    if args.follow_min_mm is not None:
+        replica_module.FOLLOW_MIN_M = args.follow_min_mm / 1000.0
 
     from pipeline.loop.sweep import run_one
     from pipeline.loop.trial import LoopConfig
@@ -70,9 +80,17 @@ def main(argv: list[str] | None = None) -> int:
         target = seen["truth"][seen["worst"]]
         reports = np.array([o.position for o in fb.objects if o.category == "peg"]).reshape(-1, 3)
         report = np.min(np.linalg.norm(reports - target, axis=1)) if len(reports) else float("nan")
-        replica = np.min(np.linalg.norm(station.replica.peg_positions_base() - target, axis=1))
+        mine = station.replica.peg_positions_base()
+        k = int(np.argmin(np.linalg.norm(mine - target, axis=1)))
+        replica = np.linalg.norm(mine[k] - target)
+        # what keeps follow_resting from moving that replica ring: held since the sync, a tool near
+        w = station.replica.world
+        ring_w = w.truth()[k].T_world_peg[:3, 3]
+        tool_m = min(np.linalg.norm(w._tool_pose_world(t)[0] - ring_w) for t in w._tools)
+        held = k in station.replica._held_since_sync
         print(f"feedback {fb.seq} (stamp {fb.stamp:.2f} s): ring {seen['worst']}'s nearest report "
-              f"{1000 * report:.2f} mm from the truth, the replica's nearest ring {1000 * replica:.2f} mm")
+              f"{1000 * report:.2f} mm from the truth, the replica's nearest ring {1000 * replica:.2f} mm "
+              f"(held since the sync: {held}; nearest replica tool pivot {1000 * tool_m:.0f} mm)")
         seen["after"] += 1
         if seen["after"] >= args.feedbacks:
             raise _Enough
