@@ -13,8 +13,9 @@
 3. With ``--tud-det`` (once per sequence), the Faster R-CNN detections shipped with the SORT
    repository (``data/<sequence>/det.txt`` of abewley/sort, not vendored here: GPL repository;
    the sequence is named by the file's folder) run with SORT's settings, with our defaults
-   (presence on and off) and with the defaults plus a ByteTrack score split, per sequence and over the sequences together
-   (counts summed, as the MOTChallenge devkit does); TUD-Campus beside the row the SORT README
+   (presence on and off) and with the defaults plus a ByteTrack score split, per sequence and
+   over the sequences together (trackeval's combine_sequences: counts summed, as the MOTChallenge
+   devkit does); TUD-Campus beside the row the SORT README
    publishes. The ground truth is vendored (tests/data/mot15, from py-motmetrics).
 
 Prints a table and writes JSON (the seed and versions included).
@@ -35,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 from common.files import atomic_write_json  # noqa: E402
-from evaluation.tracking_metrics import evaluate_tracking  # noqa: E402
+from evaluation.tracking_metrics import evaluate_tracking, evaluate_tracking_together  # noqa: E402
 from tracking import MotTable, Sort, detections_by_frame, read_mot  # noqa: E402
 
 MOT15_DIR = ROOT / "tests" / "data" / "mot15"
@@ -164,17 +165,6 @@ def _sequence_of(path: Path) -> str:
                      f"(data/<sequence>/det.txt, <sequence> one of {', '.join(TUD_SEQUENCES)})")
 
 
-def _together(per_sequence: list[dict]) -> dict:
-    """Counts summed over sequences and the CLEAR / identity rates recomputed from them."""
-    tot = {k: sum(m[k] for m in per_sequence) for k in ("FP", "FN", "IDSW", "TP", "MT", "PT", "ML", "GT_Dets",
-                                                        "Tracker_Dets")}
-    idtp = sum(m["IDR"] * m["GT_Dets"] for m in per_sequence)     # IDR = IDTP / GT_Dets per sequence
-    gt, found = max(tot["GT_Dets"], 1), max(tot["TP"] + tot["FP"], 1)
-    return {**tot, "MOTA": 1.0 - (tot["FN"] + tot["FP"] + tot["IDSW"]) / gt,
-            "IDF1": 2.0 * idtp / max(tot["GT_Dets"] + tot["Tracker_Dets"], 1),
-            "Recall": tot["TP"] / gt, "Precision": tot["TP"] / found}
-
-
 TUD_SETTINGS = (("ours, SORT settings", SORT_SETTINGS), ("ours, defaults", {}),
                 ("defaults, presence off", dict(presence=False)), ("defaults + ByteTrack split 0.9", BYTE_SPLIT))
 TUD_KEYS = ("MOTA", "IDF1", "HOTA", "Recall", "Precision", "FP", "FN", "IDSW", "MT", "PT", "ML")
@@ -193,15 +183,18 @@ def tud_sort_det(paths: list[Path]) -> dict:
     out: dict = {"published_sort": {"TUD-Campus": PUBLISHED_SORT_TUD_CAMPUS},
                  "det": {n: {"path": p, "read_as_corners": c} for n, (_, _, p, c) in seqs.items()},
                  "settings": {}}
+    keep = (*TUD_KEYS, "TP", "GT_Dets", "Tracker_Dets")
     for label, config in TUD_SETTINGS:
-        row = {}
+        row, pairs = {}, []
         for name, (gt, det, _, _) in sorted(seqs.items()):
             res, fps = track_table(det, gt.num_frames, **config)
             m = evaluate_tracking(gt, res)
-            row[name] = {k: m[k] for k in (*TUD_KEYS, "TP", "GT_Dets", "Tracker_Dets", "IDR")}
+            row[name] = {k: m[k] for k in keep}
+            pairs.append((gt, res, gt.num_frames))
             out.setdefault("fps", fps)
-        if len(row) > 1:
-            row["together"] = _together(list(row.values()))
+        if len(row) > 1:            # trackeval's combine_sequences: counts summed, as the devkit does
+            t = evaluate_tracking_together(pairs)
+            row["together"] = {k: t[k] for k in keep}
         out["settings"][label] = {"config": config, **row}
     return out
 

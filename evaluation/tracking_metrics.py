@@ -1,4 +1,4 @@
-"""Tracking metrics (HOTA, CLEAR-MOT, identity) of one sequence, computed by ``trackeval``.
+"""Tracking metrics (HOTA, CLEAR-MOT, identity) of one sequence or several together, by ``trackeval``.
 
 We build trackeval's per-frame data (ids relabelled to 0..n-1 and an IoU similarity matrix per
 frame) ourselves, so no MOTChallenge folder layout or seqinfo.ini is needed, and call its
@@ -81,13 +81,47 @@ def evaluate_tracking(gt: MotTable, res: MotTable, *, num_frames: int | None = N
         averaged over trackeval's 19 IoU thresholds; MOTP is the mean IoU of CLEAR matches),
         counts as ints.
     """
+    return _summary(*_scores(trackeval_data(gt, res, num_frames=num_frames)))
+
+
+def evaluate_tracking_together(sequences: list[tuple[MotTable, MotTable, int | None]]) -> dict[str, float | int]:
+    """The metrics of several sequences taken together, as the MOTChallenge devkit reports a
+    benchmark: trackeval's ``combine_sequences`` (CLEAR and identity counts summed, HOTA's per
+    threshold), not the mean of the sequences' scores.
+
+    Args:
+        sequences: ``(gt, res, num_frames)`` per sequence, as :func:`evaluate_tracking` takes them.
+
+    Returns:
+        dict with the keys of :data:`METRIC_KEYS` (ids, detections and frames summed).
+    """
+    if not sequences:
+        raise ValueError("no sequences to evaluate")
+    datas = [trackeval_data(gt, res, num_frames=n) for gt, res, n in sequences]
+    per = [_scores(d) for d in datas]
+    hota_m, clear_m, ident_m = _metric_objects()
+    combined = (hota_m.combine_sequences({i: p[0] for i, p in enumerate(per)}),
+                clear_m.combine_sequences({i: p[1] for i, p in enumerate(per)}),
+                ident_m.combine_sequences({i: p[2] for i, p in enumerate(per)}))
+    totals = {k: sum(d[k] for d in datas) for k in ("num_gt_ids", "num_tracker_ids", "num_gt_dets",
+                                                     "num_tracker_dets", "sequence_frames")}
+    return _summary(*combined, totals)
+
+
+def _metric_objects():
     from trackeval.metrics import CLEAR, HOTA, Identity  # heavy; only needed here
 
-    data = trackeval_data(gt, res, num_frames=num_frames)
     quiet = {"PRINT_CONFIG": False}
-    hota = HOTA().eval_sequence(data)
-    clear = CLEAR(quiet).eval_sequence(data)
-    ident = Identity(quiet).eval_sequence(data)
+    return HOTA(), CLEAR(quiet), Identity(quiet)
+
+
+def _scores(data: dict[str, Any]) -> tuple[dict, dict, dict, dict]:
+    """trackeval's raw HOTA, CLEAR and identity results of one sequence's data, and the data."""
+    hota_m, clear_m, ident_m = _metric_objects()
+    return hota_m.eval_sequence(data), clear_m.eval_sequence(data), ident_m.eval_sequence(data), data
+
+
+def _summary(hota: dict, clear: dict, ident: dict, data: dict) -> dict[str, float | int]:
     out: dict[str, float | int] = {
         "HOTA": float(np.mean(hota["HOTA"])),
         "DetA": float(np.mean(hota["DetA"])),

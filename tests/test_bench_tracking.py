@@ -1,4 +1,4 @@
-"""The tracking benchmark's readers of SORT's TUD detection files and its two-sequence totals."""
+"""The tracking benchmark's readers of SORT's TUD detection files and its runs over both sequences."""
 
 from __future__ import annotations
 
@@ -43,15 +43,6 @@ def test_the_sequence_is_named_by_the_folder(tmp_path):
     assert bench._sequence_of(tmp_path / "sort" / "data" / "TUD-Stadtmitte" / "det.txt") == "TUD-Stadtmitte"
     with pytest.raises(ValueError, match="name its sequence by its folder"):
         bench._sequence_of(tmp_path / "det.txt")
-
-
-def test_totals_over_sequences_sum_counts_as_the_devkit_does():
-    a = {"FP": 10, "FN": 20, "IDSW": 2, "TP": 80, "MT": 1, "PT": 1, "ML": 0, "GT_Dets": 100, "Tracker_Dets": 90, "IDR": 0.5}
-    b = {"FP": 0, "FN": 100, "IDSW": 0, "TP": 200, "MT": 2, "PT": 0, "ML": 1, "GT_Dets": 300, "Tracker_Dets": 200, "IDR": 0.6}
-    t = bench._together([a, b])
-    assert t["MOTA"] == pytest.approx(1 - (120 + 10 + 2) / 400)    # not the mean of the two MOTAs
-    assert t["IDF1"] == pytest.approx(2 * (50 + 180) / (400 + 290))
-    assert t["Recall"] == pytest.approx(280 / 400) and (t["MT"], t["ML"]) == (3, 1)
 
 
 def test_tud_sort_det_runs_every_setting_per_sequence_and_together(tmp_path):

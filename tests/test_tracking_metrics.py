@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.tracking_metrics import METRIC_KEYS, evaluate_tracking, format_table
+from evaluation.tracking_metrics import METRIC_KEYS, evaluate_tracking, evaluate_tracking_together, format_table
 from tracking import MotTable, read_mot
 
 DATA = Path(__file__).parent / "data" / "mot15"
@@ -82,6 +82,22 @@ def test_reproduces_devkit_scores_of_motmetrics_example(sequence):
     assert (m["MT"], m["PT"], m["ML"], m["GT_IDs"]) == ids
     for key, devkit in percent.items():
         assert round(100 * m[key], 1) == devkit, key
+
+
+def test_sequences_together_sum_the_counts_as_the_devkit_does():
+    pairs = [(read_mot(DATA / f"{seq}-gt.txt"), read_mot(DATA / f"{seq}-motmetrics-test.txt"), None) for seq in sorted(DEVKIT)]
+    alone = [evaluate_tracking(gt, res) for gt, res, _ in pairs]
+    t = evaluate_tracking_together(pairs)
+    assert (t["FP"], t["FN"], t["IDSW"]) == (13 + 45, 150 + 452, 7 + 7)
+    assert t["GT_Dets"] == 359 + 1156 and t["Frames"] == 71 + 179 and t["GT_IDs"] == 8 + 10
+    assert t["MOTA"] == pytest.approx(1 - (t["FN"] + t["FP"] + t["IDSW"]) / t["GT_Dets"])
+    idtp = sum(m["IDR"] * m["GT_Dets"] for m in alone)
+    assert t["IDF1"] == pytest.approx(2 * idtp / (t["GT_Dets"] + t["Tracker_Dets"]))
+    assert 0 < t["HOTA"] < 1 and t["HOTA"] != pytest.approx(np.mean([m["HOTA"] for m in alone]))   # not a mean
+    one = evaluate_tracking_together(pairs[:1])
+    assert all(one[k] == pytest.approx(alone[0][k]) for k in METRIC_KEYS)
+    with pytest.raises(ValueError, match="no sequences"):
+        evaluate_tracking_together([])
 
 
 def test_empty_result_and_ignored_gt_rows():
