@@ -70,10 +70,8 @@ def touching_other_class(gt_boxes: np.ndarray, gt_cls: np.ndarray) -> np.ndarray
     if len(gt_boxes) < 2:
         return np.zeros(len(gt_boxes), bool)
     b = np.asarray(gt_boxes, float)
-    w = np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0])
-    h = np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1])
     other = gt_cls[:, None].astype(int) != gt_cls[None, :].astype(int)
-    return ((w > 0) & (h > 0) & other).any(axis=1)
+    return ((iou_matrix(b, b) > 0) & other).any(axis=1)
 
 
 #: Why a false positive is one, from its overlaps with the frame's visible instances:
@@ -384,35 +382,25 @@ def report_markdown(result: dict) -> str:
               "- with fewer than 2), overall and per class:", "",
               "| turbulence | class | FP ratio (95 % CI) | FP/frame | recall (95 % CI) | precision |",
               "|---|---|---|---|---|---|"]
-    for lv in result["levels"]:
-        m = result["metrics"][lv][last]
-        for name, x in [("all", m), *m["per_class"].items()]:
-            lines.append(f"| {lv} | {name} | {x['fp_ratio']:.3f} ({_ends(x.get('fp_ratio_ci95'))}) | "
-                         f"{x['fp_per_frame']:.3f} | {x['recall']:.3f} ({_ends(x.get('recall_ci95'))}) | "
-                         f"{x['precision']:.3f} |")
-    if any("fp_kinds" in result["metrics"][lv][last] for lv in result["levels"]):
-        lines += ["", f"Why the full stack's false positives are false ({last} stage; duplicate: IoU >= 0.5 with a "
-                  "same-class instance another box took; loose: IoU 0.3-0.5 with one, mostly a near miss; partial: "
-                  "IoU under 0.3; other class: IoU >= 0.5 with another class's instance only; stray: none of these):", "",
-                  "| turbulence | class | FP | " + " | ".join(k.replace("_", " ") for k in FP_KINDS) + " |",
-                  "|---|---|---|" + "---|" * len(FP_KINDS)]
-        for lv in result["levels"]:
-            m = result["metrics"][lv][last]
-            for name, x in [("all", m), *m["per_class"].items()]:
-                k = x.get("fp_kinds") or dict.fromkeys(FP_KINDS, 0)
-                lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(k[n]) for n in FP_KINDS) + " |")
-    if any("recall_by_contact" in result["metrics"][lv][last] for lv in result["levels"]):
-        lines += ["", f"Full stack recall ({last} stage) of instances whose box overlaps another class's "
-                  "(a pole with a peg on it, jaws at a peg) and of those clear of every other class:", "",
-                  "| turbulence | class | touching: recall (TP / instances) | clear: recall (TP / instances) |",
-                  "|---|---|---|---|"]
-        for lv in result["levels"]:
-            m = result["metrics"][lv][last]
-            for name, x in [("all", m), *m["per_class"].items()]:
-                c = x.get("recall_by_contact")
-                if c:
-                    lines.append(f"| {lv} | {name} | " + " | ".join(
-                        f"{c[k]['recall']:.3f} ({c[k]['tp']} / {c[k]['gt']})" for k in ("touching", "clear")) + " |")
+    for lv, name, x in _full_stack_rows(result, last):
+        lines.append(f"| {lv} | {name} | {x['fp_ratio']:.3f} ({_ends(x.get('fp_ratio_ci95'))}) | "
+                     f"{x['fp_per_frame']:.3f} | {x['recall']:.3f} ({_ends(x.get('recall_ci95'))}) | "
+                     f"{x['precision']:.3f} |")
+    lines += ["", f"Why the full stack's false positives are false ({last} stage; duplicate: IoU >= 0.5 with a "
+              "same-class instance another box took; loose: IoU 0.3-0.5 with one, mostly a near miss; partial: "
+              "IoU under 0.3; other class: IoU >= 0.5 with another class's instance only; stray: none of these):", "",
+              "| turbulence | class | FP | " + " | ".join(k.replace("_", " ") for k in FP_KINDS) + " |",
+              "|---|---|---|" + "---|" * len(FP_KINDS)]
+    for lv, name, x in _full_stack_rows(result, last):
+        lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(x["fp_kinds"][n]) for n in FP_KINDS) + " |")
+    lines += ["", f"Full stack recall ({last} stage) of instances whose box overlaps another class's "
+              "(a pole with a peg on it, jaws at a peg) and of those clear of every other class:", "",
+              "| turbulence | class | touching: recall (TP / instances) | clear: recall (TP / instances) |",
+              "|---|---|---|---|"]
+    for lv, name, x in _full_stack_rows(result, last):
+        c = x["recall_by_contact"]
+        lines.append(f"| {lv} | {name} | " + " | ".join(
+            f"{c[k]['recall']:.3f} ({c[k]['tp']} / {c[k]['gt']})" for k in ("touching", "clear")) + " |")
     if result.get("tracking"):
         lines += ["", "Tracking (all classes, trackeval):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",
                   "|---|---|---|---|---|---|"]
@@ -423,6 +411,14 @@ def report_markdown(result: dict) -> str:
     if result.get("compare"):
         lines += _comparison_markdown(result)
     return "\n".join(lines)
+
+
+def _full_stack_rows(result: dict, stage: str):
+    """(level, "all" or a class name, metrics) for every level of ``result``'s ``stage``."""
+    for lv in result["levels"]:
+        m = result["metrics"][lv][stage]
+        for name, x in [("all", m), *m["per_class"].items()]:
+            yield lv, name, x
 
 
 def _comparison_markdown(result: dict) -> list[str]:
