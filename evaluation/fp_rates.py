@@ -402,7 +402,9 @@ def report_markdown(result: dict) -> str:
         lines.append(f"| {lv} | {name} | " + " | ".join(
             f"{c[k]['recall']:.3f} ({c[k]['tp']} / {c[k]['gt']})" for k in ("touching", "clear")) + " |")
     if result.get("tracking"):
-        lines += ["", "Tracking (all classes, trackeval):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",
+        scored = ("the sequences taken together, as the MOTChallenge devkit" if result.get("tracking_scored") == "together"
+                  else "the mean of the sequences' scores")
+        lines += ["", f"Tracking (all classes, trackeval; {scored}):", "", "| turbulence | presence | HOTA | MOTA | IDF1 | IDSW |",
                   "|---|---|---|---|---|---|"]
         for lv, t in result["tracking"].items():
             for mode, m in t.items():

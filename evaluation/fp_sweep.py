@@ -16,8 +16,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from common.dataset_format import open_dataset
 from common.files import read_json
 from evaluation.fp_rates import STAGES, evaluate_level, load_truth, write_outputs
@@ -118,10 +116,13 @@ def detector_label(weights: Path) -> str:
 
 def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool, tracker_cfg=None) -> tuple[dict, dict]:
     """Stage metrics and tracking scores of one detector: ({level: {stage: metrics}},
-    {level: {"on"|"off": HOTA, MOTA, IDF1, IDSW}}). ``levels``: {level: (dataset, paths, truths)}."""
+    {level: {"on"|"off": HOTA, MOTA, IDF1, IDSW}}), the tracking scores of a level's sequences
+    taken together as the MOTChallenge devkit scores a benchmark (trackeval's
+    ``combine_sequences``; before the thirty-eighth session, the mean of the sequences' scores).
+    ``levels``: {level: (dataset, paths, truths)}."""
     from tqdm import tqdm
 
-    from evaluation.tracking_metrics import evaluate_tracking
+    from evaluation.tracking_metrics import evaluate_tracking_together
     from tracking import MotTable, Sort, read_mot
     from common.images import read_rgb
 
@@ -133,13 +134,9 @@ def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool, tracker_
         _, tracks_off = evaluate_level(truths, dets, filter_cfg, lambda: Sort(tracker_cfg, presence=False))
         per_mode = {}
         for mode, tracks in (("on", tracks_on), ("off", tracks_off)):
-            scores = []
-            for seq, frames in sorted(tracks.items()):
-                gt = read_mot(d.mot_gt_path(seq))
-                res = MotTable.from_tracks(frames, with_class=False)
-                scores.append(evaluate_tracking(gt, res, num_frames=len(frames)))
-            per_mode[mode] = {k: (float(np.mean([s[k] for s in scores])) if k != "IDSW" else int(sum(s[k] for s in scores)))
-                              for k in ("HOTA", "MOTA", "IDF1", "IDSW")}
+            together = evaluate_tracking_together([(read_mot(d.mot_gt_path(seq)), MotTable.from_tracks(frames, with_class=False),
+                                                    len(frames)) for seq, frames in sorted(tracks.items())])
+            per_mode[mode] = {k: together[k] for k in ("HOTA", "MOTA", "IDF1", "IDSW")}
         tracking[level] = per_mode
     return metrics, tracking
 
@@ -182,6 +179,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
 
         result["tracker"] = {"path": str(req.tracker), "config": to_dict(tracker_cfg)}
     result["metrics"], result["tracking"] = _sweep_detector(detector, levels, filter_cfg, req.progress, tracker_cfg)
+    result["tracking_scored"] = "together"
     if other is not None:
         metrics, tracking = _sweep_detector(other, levels, filter_cfg, req.progress, tracker_cfg)
         result["compare"] = {"weights": str(other.weights), "label": detector_label(other.weights),

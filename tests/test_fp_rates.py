@@ -156,7 +156,9 @@ def test_recall_is_split_by_contact_with_another_class():
 
 def test_outputs_and_json_schema(tmp_path):
     m = _run(_perfect())
-    result = {"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "tracking": {}, "seed": 1}
+    scores = {"HOTA": 0.9, "MOTA": 0.8, "IDF1": 0.85, "IDSW": 3}
+    result = {"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "seed": 1,
+              "tracking": {"0.50": {"on": scores, "off": scores}}, "tracking_scored": "together"}
     write_outputs(result, tmp_path)
     fp = json.loads((tmp_path / "fp.json").read_text())
     assert fp["levels"] == ["0.50"] and fp["stages"] == list(STAGES)
@@ -170,6 +172,11 @@ def test_outputs_and_json_schema(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "FP ratio" in report and "Why the full stack's false positives" in report
     assert "| 0.50 | pole | 1.000 (" in report              # recall by contact: the poles touching pegs
+    assert "sequences taken together" in report and "| 0.50 | on | 0.900 | 0.800 | 0.850 | 3 |" in report
+    # an fp.json of before the thirty-eighth session averaged the sequences: its report says so
+    del result["tracking_scored"]
+    write_outputs(result, tmp_path)
+    assert "the mean of the sequences' scores" in (tmp_path / "report.md").read_text()
 
 
 def test_compared_detector_is_written_side_by_side(tmp_path):
