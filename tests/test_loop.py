@@ -475,29 +475,81 @@ def _trial(world, vision, **kw):
 def test_the_surgeon_starts_on_a_view_of_every_ring_or_after_see_all_s(world):
     # a ring the robot has not yet reported would keep the replica's made-up place (worlds 38804,
     # 38815: the first grasp went to such places and was refused)
-    from pipeline.link.session import FeedbackReceived
     from pipeline.operator.station import OperatorStation
 
     world.reset(5, turbulence=0.0)
     full = _feedback_of(world)
-    short = [dataclasses.replace(full, seq=k, objects=tuple(o for o in full.objects if o.track_id != 1)) for k in (1, 2, 3)]
+    short = [dataclasses.replace(full, objects=tuple(o for o in full.objects if o.track_id != 1))]
     started = []
     station = OperatorStation(Replica(), lambda targets: started.append(targets) or _Idle(), None,
                               send_surgeme=None, send_reset=None)
     station._start_human = lambda now: None
-    for fb, t in zip(short[:2], (0.0, 9.0)):
-        station.on_events([FeedbackReceived(fb, t, t)])
-        station.tick(t)
+    for seq, t in enumerate((0.0, 9.0), 1):
+        _show(station, short[0], seq, t)
         assert station.state == "waiting" and not started
-    station.on_events([FeedbackReceived(dataclasses.replace(full, seq=4), 9.5, 9.5)])
-    station.tick(9.5)                              # every ring reported: start
+    _show(station, full, 4, 9.5)                    # every ring reported (after SETTLE_S of views): start
     assert station.state == "working" and station.stats.start_wait_s == pytest.approx(9.5)
     late = OperatorStation(Replica(), lambda targets: _Idle(), None, send_surgeme=None, send_reset=None)
     late._start_human = lambda now: None
-    for fb, t in zip(short, (0.0, 5.0, 10.0)):
-        late.on_events([FeedbackReceived(fb, t, t)])
-        late.tick(t)
+    for seq, t in enumerate((0.0, 5.0, 10.0), 1):
+        _show(late, short[0], seq, t)
     assert late.state == "working" and late.stats.start_wait_s == pytest.approx(10.0)   # see_all_s: start anyway
+
+
+def _show(station, fb, seq: int, t: float) -> None:
+    """Deliver ``fb`` to a waiting ``station`` as view ``seq`` stamped (and received) at ``t``,
+    and tick it (once it has started, its stand-in surgeon cannot work: the test is over)."""
+    from pipeline.link.session import FeedbackReceived
+
+    assert station.state == "waiting", f"started before the view at {t} s"
+    station.on_events([FeedbackReceived(dataclasses.replace(fb, seq=seq, stamp=t), t, t)])
+    station.tick(t)
+
+
+def _moved_ring(fb, track_id: int, dx_m: float):
+    """``fb`` with ring ``track_id`` reported ``dx_m`` further along base x."""
+    return dataclasses.replace(fb, objects=tuple(
+        dataclasses.replace(o, position=(o.position[0] + dx_m, *o.position[1:])) if o.track_id == track_id else o
+        for o in fb.objects))
+
+
+def test_the_first_sync_waits_for_the_rings_reports_to_stand(world):
+    # world 39925 (thirty-seventh session): ring 5 reported 3.5-3.7 mm off for its first 1.3 s
+    # of views, then within 1 mm; the replica synced on the first view kept it off until the end
+    from pipeline.operator.station import SETTLE_S, OperatorStation
+
+    world.reset(5, turbulence=0.0)
+    full = _feedback_of(world)
+    true_x = next(o.position[0] for o in full.objects if o.track_id == 5)
+    off = _moved_ring(full, 5, 0.0035)
+    hidden = dataclasses.replace(full, objects=tuple(o for o in full.objects if o.track_id != 2))
+
+    def station():
+        st = OperatorStation(Replica(), lambda targets: _Idle(), None, send_surgeme=None, send_reset=None)
+        st._start_human = lambda now: None
+        return st
+
+    def replica_x(st):
+        return min(st.replica.peg_positions_base()[:, 0], key=lambda x: abs(x - true_x))
+
+    # off for 1.2 s, a view missing a ring (passed over), then standing: the start waits for
+    # SETTLE_S of agreeing views, on the true place
+    settling = station()
+    views = [(off, 0.0), (off, 0.6), (off, 1.2), (full, 1.8), (hidden, 2.4), (full, 3.0), (full, 3.6)]
+    for seq, (fb, t) in enumerate(views, 1):
+        _show(settling, fb, seq, t)
+        if t < 1.2 + SETTLE_S:
+            assert settling.state == "waiting", t
+    assert settling.state == "working" and settling.stats.start_wait_s == pytest.approx(3.6)
+    assert abs(replica_x(settling) - true_x) < 1e-4
+    # a ring that never stands: after see_all_s, the newest view of every ring (not a later one missing a ring)
+    jumpy = station()
+    hidden_off = dataclasses.replace(off, objects=tuple(o for o in off.objects if o.track_id != 2))
+    views = [(off if k % 2 == 0 else full, 0.6 * k) for k in range(16)] + [(hidden_off, 9.5), (hidden_off, 10.1)]
+    for seq, (fb, t) in enumerate(views, 1):
+        _show(jumpy, fb, seq, t)
+    assert jumpy.state == "working" and jumpy.stats.start_wait_s == pytest.approx(10.1)
+    assert abs(replica_x(jumpy) - true_x) < 1e-4          # on the view at 9.0 s (full), not the one at 10.1
 
 
 class _Idle:

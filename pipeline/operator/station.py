@@ -12,10 +12,14 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
   sends a RESYNC reset (the robot drops its queue, releases what it holds and reports back), and
   once the robot reports the reset done the replica is reset to the remote state and the
   surgeon carries on from there (re-planning: the ring that fell is picked up again);
-- the first feedback that reports enough of the board (4 poles) and every ring builds the
-  replica; until then the surgeon waits (a view without every ring only after ``see_all_s``:
-  a ring the robot has not reported would keep the replica's own made-up place, and the
-  surgeon's grasp there is refused; completion time runs from the first motion);
+- the replica is first built from a view that reports enough of the board (4 poles) and every
+  ring, once the reports have **stood**: every complete view of the last ``SETTLE_S`` (feedback
+  stamps) puts each ring within ``SETTLE_AGREE_M`` of where the newest does (a tracker's first
+  fixes move: world 39925, ring 5 reported 3.5-3.7 mm off for 1.3 s, then within 1 mm). Until
+  then the surgeon waits; after ``see_all_s`` they start on the newest complete view, or on a
+  view without every ring when there is none (a ring the robot has not reported would keep the
+  replica's own made-up place, and the surgeon's grasp there is refused; completion time runs
+  from the first motion);
 - between syncs, a ring the surgeon has left alone follows the remote view (the replica's
   ``follow_resting``: resting, unheld since the last sync, no tool near, the report standing
   1 s): a ring the first sync placed off no longer waits for the end to be corrected;
@@ -35,6 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from pipeline.link import messages as m
 from pipeline.link.session import FeedbackReceived
@@ -45,6 +50,10 @@ from pipeline.operator.scene import scene_of_world
 from pipeline.robot.task_order import STANDS_IN_FOR
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
 
+#: the first sync waits until the complete views of this long (s, feedback stamps) agree ...
+SETTLE_S = 2.0
+#: ... with the newest to within this (m, x-y, each ring)
+SETTLE_AGREE_M = 0.001
 JAW_MISMATCH_RAD = 0.175        # 10 deg: a jaw open in one view and closed in the other
 #: a transfer's grasp (S1, S2) and the steps that need what it grasped (S3-S5) (:meth:`OperatorStation._failed_grasp`)
 GRASP_LABELS = (m.SurgemeLabel.APPROACH_PEG, m.SurgemeLabel.ALIGN_GRASP)
@@ -57,7 +66,7 @@ class StationStats:
     resyncs: int = 0
     wait_s: float = 0.0            # the surgeon idle, waiting for the robot (resets, the final check)
     incomplete_views: int = 0      # first feedbacks that could not place the replica (waited for the next)
-    start_wait_s: float = 0.0      # from the first feedback to the replica's first sync (rings unreported)
+    start_wait_s: float = 0.0      # from the first feedback to the replica's first sync (rings unreported or unsettled)
     followed: int = 0              # untouched resting rings moved to the remote view between syncs
     syncs: list = field(default_factory=list)   # (time, reason, max divergence m before)
 
@@ -91,6 +100,8 @@ class OperatorStation:
         self._shown_seq = -1
         self._caught_up_since: float | None = None
         self._first_feedback_at: float | None = None
+        self._first_stamp: float | None = None
+        self._complete_views: list[m.Feedback] = []     # views of every ring, while waiting (last SETTLE_S)
         self._refused: set[int] = set()     # refused surgemes not yet judged (see _refusal_stands)
         self._succeeded: set[int] = set()   # surgemes a feedback reported done (its last outcome)
         self.see_all_s = 10.0
@@ -108,12 +119,12 @@ class OperatorStation:
         if self.state == "waiting":
             if self.feedback is not None and self.feedback.seq != self._tried_seq:
                 self._tried_seq = self.feedback.seq
-                self._first_feedback_at = now if self._first_feedback_at is None else self._first_feedback_at
-                if self._still_looking(self.feedback, since=self._first_feedback_at, now=now):
+                view = self._view_to_start_on(self.feedback, now)
+                if view is None:
                     return
                 self.stats.start_wait_s = now - self._first_feedback_at
                 try:
-                    self._first_sync(now)
+                    self._first_sync(now, view)
                 except ReplicaError as exc:       # an incomplete view (poles not yet tracked): wait for the next
                     self.stats.incomplete_views += 1
                     self.last_error = str(exc)
@@ -125,7 +136,7 @@ class OperatorStation:
         h = self.human
         if self.feedback.seq != self._shown_seq:          # the overlay the surgeon sees
             self._shown_seq = self.feedback.seq
-            h.remote_rings = np.array([o.position[:2] for o in self.feedback.objects if o.category == "peg"]).reshape(-1, 2)
+            h.remote_rings = _ring_xy(self.feedback)
             self.replica.observe(self.feedback)
             if self.state == "working":
                 self.stats.followed += len(self.replica.follow_resting(self.feedback))
@@ -142,8 +153,46 @@ class OperatorStation:
             self.stats.wait_s += self.tick_s
         self._check_feedback(now)
 
-    def _first_sync(self, now: float) -> None:
-        self.replica.sync(self.feedback)
+    def _view_to_start_on(self, fb: m.Feedback, now: float) -> m.Feedback | None:
+        """The view to build the replica from, now that ``fb`` came in, or None to wait for more.
+
+        Within ``see_all_s`` of the first feedback: ``fb`` itself, once it reports every ring
+        and the views stand (:meth:`_views_stand`); after it: the newest view of every ring,
+        else ``fb``."""
+        if self._first_feedback_at is None:
+            self._first_feedback_at, self._first_stamp = now, fb.stamp
+        if self._reports_every_ring(fb):
+            self._complete_views.append(fb)
+            self._complete_views = [v for v in self._complete_views if v.stamp >= fb.stamp - SETTLE_S]
+        if now - self._first_feedback_at >= self.see_all_s:
+            return self._complete_views[-1] if self._complete_views else fb
+        if self._reports_every_ring(fb) and self._views_stand():
+            return fb
+        return None
+
+    def _views_stand(self) -> bool:
+        """Have the ring reports stood for ``SETTLE_S``: feedback has come in for that long (by
+        its stamps) and every complete view of that span puts each ring within
+        ``SETTLE_AGREE_M`` (x-y) of where the newest does? Rings are matched one to one by
+        distance; a ring one view has beyond the other's count is left out."""
+        newest = self._complete_views[-1]
+        if newest.stamp - self._first_stamp < SETTLE_S:
+            return False
+        ref = _ring_xy(newest)
+        for view in self._complete_views[:-1]:
+            xy = _ring_xy(view)
+            d = np.linalg.norm(ref[:, None, :] - xy[None, :, :], axis=2)
+            rows, cols = linear_sum_assignment(d)
+            if len(rows) and d[rows, cols].max() > SETTLE_AGREE_M:
+                return False
+        return True
+
+    def _reports_every_ring(self, fb: m.Feedback) -> bool:
+        """Does ``fb`` report as many rings as the replica has?"""
+        return len(_ring_xy(fb)) >= len(self.replica.world.truth())
+
+    def _first_sync(self, now: float, view: m.Feedback) -> None:
+        self.replica.sync(view)
         seated = [t.pole for t in self.replica.world.truth() if t.pole >= 0]
         left = sum(p in LEFT_POLES for p in seated)
         targets = RIGHT_POLES if left >= len(seated) - left else LEFT_POLES
@@ -221,8 +270,7 @@ class OperatorStation:
     def _still_looking(self, fb: m.Feedback, *, since: float, now: float) -> bool:
         """Does ``fb`` report fewer rings than the replica has, with less than ``see_all_s`` spent
         looking since ``since``? (A ring the robot does not report keeps its replica place unchecked.)"""
-        reported = sum(o.category == "peg" for o in fb.objects)
-        return reported < len(self.replica.world.truth()) and now - since < self.see_all_s
+        return not self._reports_every_ring(fb) and now - since < self.see_all_s
 
     def _start_human(self, now: float) -> None:
         """The surgeon (re)starts from the replica as it is now, forgetting earlier views."""
@@ -302,3 +350,8 @@ class OperatorStation:
     def positions_error(self, truth_base: np.ndarray) -> np.ndarray:
         """Distances (m) from each true ring (base frame, scoring only) to a distinct replica ring."""
         return self.replica.distances_to(truth_base)
+
+
+def _ring_xy(fb: m.Feedback) -> np.ndarray:
+    """(K, 2) float: the x-y (m, base) of every ring ``fb`` reports."""
+    return np.array([o.position[:2] for o in fb.objects if o.category == "peg"], dtype=float).reshape(-1, 2)
