@@ -79,17 +79,20 @@ def test_reset_to_sync_restores_the_replica(world):
 def test_a_seated_ring_keeps_its_reported_offset_from_the_axis_within_the_hole(world):
     # a seated ring sits up to ~1.8 mm off its pole's axis; the replica places it as reported
     # (it used to snap every seated ring onto the axis), capped at what the hole leaves
-    from pipeline.geometry import RING_GEOMETRY
+    from pipeline.geometry import RING_GEOMETRY, nearest_off_pole
     from pipeline.operator.replica import SEAT_MARGIN
 
     world.reset(5, turbulence=0.0)
     fb = _feedback_of(world)
     seated = [t for t in world.truth() if t.pole >= 0]
-    assert len(seated) >= 2
-    ring_a, ring_b = seated[0], seated[1]
+    assert len(seated) >= 3
+    ring_a, ring_b, ring_c = seated[0], seated[1], seated[2]
     axis = {t.index: np.array([*mjcf.pole_positions(world.config)[t.pole], 0.0]) for t in seated}
     moved = {ring_a.index: axis[ring_a.index] + np.array([0.0010, 0.0, 0.0]),      # within the hole
-             ring_b.index: axis[ring_b.index] + np.array([0.0, 0.0030, 0.0])}      # more than it allows
+             ring_b.index: axis[ring_b.index] + np.array([0.0, 0.0030, 0.0]),      # more than it allows
+             # nowhere a flat ring could rest (it would stand in the pole): on it (world 39925's
+             # ring 5, reported 4.1 mm off, was placed flat until the thirty-ninth session)
+             ring_c.index: axis[ring_c.index] + np.array([-0.0045, 0.0, 0.0])}
     objs = []
     for o in fb.objects:
         k = o.track_id - 1
@@ -112,6 +115,13 @@ def test_a_seated_ring_keeps_its_reported_offset_from_the_axis_within_the_hole(w
     sides, _, inner = RING_GEOMETRY[ring_b.shape]
     room = inner * math.cos(math.pi / sides) - world.config.board.pole_radius - SEAT_MARGIN
     assert abs(np.linalg.norm(offset(ring_b.index)) - room) < 2e-4 and offset(ring_b.index)[1] > 0
+    room_c = RING_GEOMETRY[ring_c.shape][2] * math.cos(math.pi / RING_GEOMETRY[ring_c.shape][0]) \
+        - world.config.board.pole_radius - SEAT_MARGIN
+    assert np.allclose(offset(ring_c.index), [-room_c, 0.0], atol=2e-4)
+    # a ring reported where one can lie flat beside a pole stays there
+    pole = mjcf.pole_positions(replica.world.config)[0]
+    beside = pole + np.array([nearest_off_pole(ring_a.shape) + 0.0005, 0.0])
+    assert np.allclose(replica._seat_xy(beside, ring_a.shape), beside)
 
 
 def test_replica_refuses_feedback_without_enough_poles(world):

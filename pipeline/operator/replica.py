@@ -11,10 +11,13 @@ Its objects come from the robot's reports, never from the remote world's truth:
   reported centres, rigid, trimmed: ``calibration.registration.register_points``), which puts
   the replica's world frame where the robot's base frame says the board is;
 - each reported ring is placed at its reported position and yaw with the reported shape: flat
-  on the board, or, within ``SEAT_RADIUS`` of a pole, around that pole at the reported offset
-  from its axis, capped at what the hole leaves (a seated ring is off its pole's axis by up to
-  ~1.8 mm; placing every seated ring on the axis made that offset replica error, fifteenth
-  session);
+  on the board, or, nearer a pole than a ring lying beside it can be (``geometry.nearest_off_pole``:
+  9.4 mm for a triangle, 12.0 for a hexagon) less ``SEAT_POSE_MARGIN_M`` for the pose's error
+  (the executor's rule for "seated"), around that pole at the reported offset from its axis,
+  capped at what the hole leaves (a seated ring is off its pole's axis by up to ~1.8 mm;
+  placing every seated ring on the axis made that offset replica error, fifteenth session).
+  Until the thirty-ninth session only within 4 mm: a ring reported 4.1 mm off its pole (world
+  39925, ring 5 under the blood) was placed flat, standing in the pole, and scored so at the sync;
   a ring the robot did not report keeps its place in the replica (the operator's memory) if
   the remote view has shown a ring there since the last sync (:meth:`Replica.observe`: the
   robot did it too, e.g. a transfer, and has lost sight of it since); otherwise it goes back
@@ -49,12 +52,12 @@ from scipy.optimize import linear_sum_assignment
 
 from calibration.registration import RegistrationError, register_points
 from calibration.transforms import make_transform, rotation_about_z
-from pipeline.geometry import PEG_HEIGHT, POLE_HEIGHT, RING_GEOMETRY
+from pipeline.geometry import PEG_HEIGHT, POLE_HEIGHT, RING_GEOMETRY, nearest_off_pole
 from pipeline.link import messages as m
 from synthetic import mjcf
 from synthetic.peg_world import PegWorld, ToolLimits, WorldConfig
 
-SEAT_RADIUS = 0.004          # a reported ring this close (xy) to a pole is placed on it
+SEAT_POSE_MARGIN_M = 0.002   # a reported ring nearer a pole than nearest_off_pole less this (xy) is placed on it
 SEAT_MARGIN = 0.0003         # ... its centre at most the hole's inscribed radius less the pole's and this off the axis
 SHOWN_M = 0.005              # a remote ring seen this near (x-y) a replica ring's place showed a ring there
 FOLLOW_MIN_M = 0.005         # an untouched resting ring this far (x-y) from its remote report is moved there ...
@@ -137,13 +140,14 @@ class Replica:
 
     def _seat_xy(self, xy: np.ndarray, shape: str) -> np.ndarray:
         """Where a ring of ``shape`` reported at ``xy`` (replica world, m) goes: there, unless it
-        is within ``SEAT_RADIUS`` of a pole; then around that pole, at the reported offset from
-        its axis capped at the room the hole leaves (its inscribed radius less the pole's and
-        ``SEAT_MARGIN``), so that the ring never stands in the pole."""
+        is nearer a pole than a flat ring beside it can be (``nearest_off_pole`` less
+        ``SEAT_POSE_MARGIN_M``: it can only be on it); then around that pole, at the reported
+        offset from its axis capped at the room the hole leaves (its inscribed radius less the
+        pole's and ``SEAT_MARGIN``), so that the ring never stands in the pole."""
         poles = mjcf.pole_positions(self.world.config)
         d = np.linalg.norm(poles - xy, axis=1)
         k = int(np.argmin(d))
-        if d[k] >= SEAT_RADIUS:
+        if d[k] >= nearest_off_pole(shape) - SEAT_POSE_MARGIN_M:
             return np.asarray(xy, float)
         sides, _, inner = RING_GEOMETRY[shape]
         room = max(inner * math.cos(math.pi / sides) - self.world.config.board.pole_radius - SEAT_MARGIN, 0.0)
