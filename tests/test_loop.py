@@ -524,8 +524,9 @@ def _moved_ring(fb, track_id: int, dx_m: float):
 
 
 def test_the_first_sync_waits_for_the_rings_reports_to_stand(world):
-    # world 39925 (thirty-seventh session): ring 5 reported 3.5-3.7 mm off for its first 1.3 s
-    # of views, then within 1 mm; the replica synced on the first view kept it off until the end
+    # a track's first fixes move (on 7 of the 20 fresh worlds 39940-39959 a ring's report moved
+    # more than 1 mm in the first 2 s of views): the replica synced on the first view kept the
+    # ring where the first fix put it
     from pipeline.operator.station import SETTLE_S, OperatorStation
 
     world.reset(5, turbulence=0.0)
