@@ -524,9 +524,8 @@ def _moved_ring(fb, track_id: int, dx_m: float):
 
 
 def test_the_first_sync_waits_for_the_rings_reports_to_stand(world):
-    # a track's first fixes move (on 7 of the 20 fresh worlds 39940-39959 a ring's report moved
-    # more than 1 mm in the first 2 s of views): the replica synced on the first view kept the
-    # ring where the first fix put it
+    # a track's first fixes move: the replica synced on the first view kept the ring where the
+    # first fix put it (the start waited 3.1-10.1 s on 8 of the 20 fresh worlds 39940-39959)
     from pipeline.operator.station import SETTLE_S, OperatorStation
 
     world.reset(5, turbulence=0.0)

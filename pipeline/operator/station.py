@@ -15,8 +15,8 @@ sender sends a surgeme when its confidence first crosses tau. Feedback from the 
 - the replica is first built from a view that reports enough of the board (4 poles) and every
   ring, once the reports have **stood**: every complete view of the last ``SETTLE_S`` (feedback
   stamps) puts each ring within ``SETTLE_AGREE_M`` of where the newest does (a track's first
-  fixes move: on 7 of the 20 fresh worlds 39940-39959 a ring's report moved more than 1 mm in
-  the first 2 s, and the start waited 3.1-10.1 s of views instead of 2.5). Until
+  fixes move: on 8 of the 20 fresh worlds 39940-39959 the start waited 3.1-10.1 s instead of
+  2.5, a ring's report moving more than 1 mm or a ring unreported). Until
   then the surgeon waits; after ``see_all_s`` they start on the newest complete view, or on a
   view without every ring when there is none (a ring the robot has not reported would keep the
   replica's own made-up place, and the surgeon's grasp there is refused; completion time runs
