@@ -1,0 +1,80 @@
+"""What the robot reports of each ring, view by view, from the trial's first feedback on.
+
+Runs one ASAP loop trial of a sweep (world seed ``--seed`` + ``--trial``, in one process on the
+virtual clock, as ``asap eval loop`` runs it) and, for each feedback view with a new camera
+stamp that reaches the operator's station, prints: the station's state before it acts on the
+view (``waiting`` until its first sync), how long it waited to start, how many rings the view
+reports and, per true ring, the x-y distance (mm) from the truth to the nearest reported ring
+(the truth in the frame the robot acts in, ``asap.rings_in_robot_frame``, as the trial scores
+the replica; read for scoring only). A ring the view does not report shows as the distance
+to another ring (tens of mm). Stops at camera stamp ``--until``.
+
+    python benchmarks/probe_first_views.py [--seed 39960] [--trial 11] [--delay 0] [--until 45]
+        [--vision-latency 0.6]
+
+(Thirty-ninth session: world 39971, every ring reported 0.8-2.3 mm off for 15 s and one never;
+world 39925, ring 5 reported 3.9-4.1 mm off for 3 s, 5.2 mm for 1.2 s, then 1.2 mm.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+
+class _Enough(Exception):
+    """Raised from inside the trial once the probe has seen what it asked for."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seed", type=int, default=39960, help="the sweep's seed (world seed = seed + trial)")
+    p.add_argument("--trial", type=int, default=11)
+    p.add_argument("--delay", type=float, default=0.0, help="one-way delay (s)")
+    p.add_argument("--until", type=float, default=45.0, help="stop after the view of this camera stamp (s)")
+    p.add_argument("--vision-latency", type=float, default=0.6, help="the robot's vision latency per frame (s)")
+    args = p.parse_args(argv)
+
+    from pipeline.loop.asap import rings_in_robot_frame
+    from pipeline.loop.sweep import run_one
+    from pipeline.loop.trial import LoopConfig
+    from pipeline.operator.station import OperatorStation
+    from pipeline.robot.assemble import world_and_vision
+
+    world, vision = world_and_vision("vision")
+    received = OperatorStation.on_events
+    last_stamp = [None]
+
+    def on_events(station, events):
+        received(station, events)
+        fb = station.feedback
+        if fb is None or fb.stamp == last_stamp[0]:
+            return
+        last_stamp[0] = fb.stamp
+        truth = rings_in_robot_frame(world)
+        rep = np.array([o.position for o in fb.objects if o.category == "peg"]).reshape(-1, 3)
+        near = [1000 * float(np.min(np.linalg.norm(rep[:, :2] - t[:2], axis=1))) if len(rep) else float("nan")
+                for t in truth]
+        print(f"stamp {fb.stamp:6.2f} s  {station.state:8s} start wait {station.stats.start_wait_s:5.2f} s  "
+              f"{len(rep)} rings reported; per true ring, nearest report (mm): {np.round(near, 2).tolist()}", flush=True)
+        if fb.stamp >= args.until:
+            raise _Enough
+
+    OperatorStation.on_events = on_events
+    try:
+        run_one(LoopConfig(mode="asap", delay_s=args.delay, vision_latency_s=args.vision_latency),
+                seed=args.seed, trial=args.trial, world=world, vision=vision)
+    except _Enough:
+        pass
+    finally:
+        OperatorStation.on_events = received
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
