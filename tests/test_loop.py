@@ -112,12 +112,13 @@ def test_a_seated_ring_keeps_its_reported_offset_from_the_axis_within_the_hole(w
         nearest = got[np.argmin(np.linalg.norm(got[:, :2] - axis_xy, axis=1))]
         return nearest[:2] - axis_xy
     assert np.allclose(offset(ring_a.index), [0.0010, 0.0], atol=2e-4)
-    sides, _, inner = RING_GEOMETRY[ring_b.shape]
-    room = inner * math.cos(math.pi / sides) - world.config.board.pole_radius - SEAT_MARGIN
-    assert abs(np.linalg.norm(offset(ring_b.index)) - room) < 2e-4 and offset(ring_b.index)[1] > 0
-    room_c = RING_GEOMETRY[ring_c.shape][2] * math.cos(math.pi / RING_GEOMETRY[ring_c.shape][0]) \
-        - world.config.board.pole_radius - SEAT_MARGIN
-    assert np.allclose(offset(ring_c.index), [-room_c, 0.0], atol=2e-4)
+
+    def room(shape):                           # the hole's inscribed radius less the pole's and the margin
+        sides, _, inner = RING_GEOMETRY[shape]
+        return inner * math.cos(math.pi / sides) - world.config.board.pole_radius - SEAT_MARGIN
+
+    assert abs(np.linalg.norm(offset(ring_b.index)) - room(ring_b.shape)) < 2e-4 and offset(ring_b.index)[1] > 0
+    assert np.allclose(offset(ring_c.index), [-room(ring_c.shape), 0.0], atol=2e-4)
     # a ring reported where one can lie flat beside a pole stays there
     pole = mjcf.pole_positions(replica.world.config)[0]
     beside = pole + np.array([nearest_off_pole(ring_a.shape) + 0.0005, 0.0])

@@ -253,13 +253,18 @@ class Replica:
         pts = np.asarray(points_base, float).reshape(-1, 3)
         if not len(pts):
             return np.zeros(0)
-        mine = self.peg_positions_base()
-        cost = np.linalg.norm(mine[:, None, :] - pts[None, :, :], axis=2)
-        rows, cols = linear_sum_assignment(cost)
-        return cost[rows, cols]
+        return matched_distances(self.peg_positions_base(), pts)
 
     def divergence(self, fb: m.Feedback, *, ignore=None) -> np.ndarray:
         """Distances (m) from each reported ring to a distinct replica ring (:meth:`distances_to`);
         ``ignore``: an optional ``position -> bool`` naming reported rings to leave out."""
         return self.distances_to(np.array([o.position for o in fb.objects
                                            if o.category == "peg" and not (ignore and ignore(o.position))]))
+
+
+def matched_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distances (m) between the points of ``a`` ((N, D)) and ``b`` ((M, D)) paired one to one
+    so that their sum is least: min(N, M) of them, the points beyond the other's count left out."""
+    cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    rows, cols = linear_sum_assignment(cost)
+    return cost[rows, cols]

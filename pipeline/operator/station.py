@@ -40,13 +40,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from pipeline.link import messages as m
 from pipeline.link.session import FeedbackReceived
 from pipeline.operator.human import HumanOperator
 from pipeline.operator.recognition import LEARNED_SEND_HOLD, SurgemeSender
-from pipeline.operator.replica import Replica, ReplicaError
+from pipeline.operator.replica import Replica, ReplicaError, matched_distances
 from pipeline.operator.scene import scene_of_world
 from pipeline.robot.task_order import STANDS_IN_FOR
 from synthetic.peg_world import LEFT_POLES, RIGHT_POLES
@@ -162,12 +161,13 @@ class OperatorStation:
         else ``fb``."""
         if self._first_feedback_at is None:
             self._first_feedback_at, self._first_stamp = now, fb.stamp
-        if self._reports_every_ring(fb):
+        complete = self._reports_every_ring(fb)
+        if complete:
             self._complete_views.append(fb)
             self._complete_views = [v for v in self._complete_views if v.stamp >= fb.stamp - SETTLE_S]
         if now - self._first_feedback_at >= self.see_all_s:
             return self._complete_views[-1] if self._complete_views else fb
-        if self._reports_every_ring(fb) and self._views_stand():
+        if complete and self._views_stand():
             return fb
         return None
 
@@ -181,10 +181,8 @@ class OperatorStation:
             return False
         ref = _ring_xy(newest)
         for view in self._complete_views[:-1]:
-            xy = _ring_xy(view)
-            d = np.linalg.norm(ref[:, None, :] - xy[None, :, :], axis=2)
-            rows, cols = linear_sum_assignment(d)
-            if len(rows) and d[rows, cols].max() > SETTLE_AGREE_M:
+            d = matched_distances(ref, _ring_xy(view))
+            if len(d) and d.max() > SETTLE_AGREE_M:
                 return False
         return True
 
