@@ -9,15 +9,19 @@ benchmark on dev seeds 9520-9527). Also reports the calibration's own residual a
 calibrated base frame puts the true rings (the error the robot and the operator's replica then
 carry, along the board's normal and across it, and the 3-D error's p95 over every ring).
 ``--spans A,B``: the same seeds calibrated with each hand-eye station span in turn (m to each
-side of tool 0's start, ``calibrate.station_grid``), in one process. Writes JSON (default
-bench/tool_pivot.json).
+side of tool 0's start, ``calibrate.station_grid``), in one process; ``--tip-beyond-mask 0,1``
+likewise with the sightings' tip read from the mask alone (0) and followed along the shaft in
+the depth (1, ``VisionConfig.tip_beyond_mask``). Writes JSON (default bench/tool_pivot.json).
 
     python benchmarks/bench_tool_pivot.py [--seeds 9530-9537] [--turbulence 1.0] [--spans 0.05,0.07]
+        [--tip-beyond-mask 0,1]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -36,8 +40,11 @@ def main(argv=None) -> int:
     ap.add_argument("--spans", default=None, help="hand-eye station spans (m) to compare, comma-separated "
                     "(default: the calibration's own)")
     ap.add_argument("--json", type=Path, default=Path("bench/tool_pivot.json"))
+    ap.add_argument("--tip-beyond-mask", default=None, help="sightings' tip from the mask alone (0) or followed "
+                    "along the shaft (1), comma-separated (default: the vision config's)")
     args = ap.parse_args(argv)
     spans = [float(x) for x in args.spans.split(",")] if args.spans else [None]
+    tips = [bool(int(x)) for x in args.tip_beyond_mask.split(",")] if args.tip_beyond_mask else [None]
     from vision.torch_env import import_torch
 
     import_torch()
@@ -60,9 +67,12 @@ def main(argv=None) -> int:
     vision.tool_sightings = observed
     runs = []
     try:
-        for span in spans:
+        for span, tip in itertools.product(spans, tips):
+            if tip is not None:
+                vision.config = dataclasses.replace(vision.config, tip_beyond_mask=tip)
+                print(f"tip_beyond_mask {tip}:")
             trials = _trials(world, vision, stations, span, args)
-            runs.append(_summary(trials, stations, span))
+            runs.append({**_summary(trials, stations, span), "tip_beyond_mask": vision.config.tip_beyond_mask})
     finally:
         world.close()
     out = {"benchmark": "tool_pivot", "seeds": args.seeds, "turbulence": args.turbulence,

@@ -7,7 +7,10 @@ view (``waiting`` until its first sync), how long it waited to start, how many r
 reports and, per true ring, the x-y distance (mm) from the truth to the nearest reported ring
 (the truth in the frame the robot acts in, ``asap.rings_in_robot_frame``, as the trial scores
 the replica; read for scoring only). A ring the view does not report shows as the distance
-to another ring (tens of mm). Stops at camera stamp ``--until``.
+to another ring (tens of mm). Before the first view: the hand-eye calibration's own error at
+each true ring (the truth carried through the calibrated ``T_base_cam``,
+``asap.rings_through_calibration``), the part of a report's error no pose estimate can mend.
+Stops at camera stamp ``--until``.
 
     python benchmarks/probe_first_views.py [--seed 39960] [--trial 11] [--delay 0] [--until 45]
         [--vision-latency 0.6]
@@ -40,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vision-latency", type=float, default=0.6, help="the robot's vision latency per frame (s)")
     args = p.parse_args(argv)
 
-    from pipeline.loop.asap import rings_in_robot_frame
+    from pipeline.loop.asap import rings_in_robot_frame, rings_through_calibration
     from pipeline.loop.sweep import run_one
     from pipeline.loop.trial import LoopConfig
     from pipeline.operator.station import OperatorStation
@@ -49,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     world, vision = world_and_vision("vision")
     received = OperatorStation.on_events
     last_stamp = [None]
+    printed_calibration = [False]
 
     def on_events(station, events):
         received(station, events)
@@ -60,6 +64,12 @@ def main(argv: list[str] | None = None) -> int:
         rep = np.array([o.position for o in fb.objects if o.category == "peg"]).reshape(-1, 3)
         near = [1000 * float(np.min(np.linalg.norm(rep[:, :2] - t[:2], axis=1))) if len(rep) else float("nan")
                 for t in truth]
+        if last_stamp[0] is not None and not printed_calibration[0] and vision.T_base_cam is not None:
+            printed_calibration[0] = True
+            calib = rings_through_calibration(world, vision.T_base_cam) - truth
+            print("calibration's own error at each true ring (x, y mm; a perfect pose through T_base_cam): "
+                  f"{np.round(1000 * calib[:, :2], 2).tolist()}; |xy| {np.round(1000 * np.linalg.norm(calib[:, :2], axis=1), 2).tolist()}",
+                  flush=True)
         print(f"stamp {fb.stamp:6.2f} s  {station.state:8s} start wait {station.stats.start_wait_s:5.2f} s  "
               f"{len(rep)} rings reported; per true ring, nearest report (mm): {np.round(near, 2).tolist()}", flush=True)
         if fb.stamp >= args.until:

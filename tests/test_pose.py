@@ -268,3 +268,56 @@ def test_eval_pred_masks_path(scenes, monkeypatch):
     monkeypatch.setitem(sys.modules, "vision.segmenter", None)
     with pytest.raises(PoseEvalError, match="segmenter"):
         evaluate_pose(scenes, masks="pred", max_frames=1)
+
+
+def _rendered_cylinders(cam, T, tip, axis, radius, spans):
+    """Depth (H, W) float32 of capped-free cylinders of ``radius`` along ``axis`` (world, unit)
+    from ``tip`` + s0 * axis to ``tip`` + s1 * axis for each (s0, s1) of ``spans``, over a board
+    at z = 0; and per pixel the hit's distance along ``axis`` from ``tip`` (NaN: the board)."""
+    ys, xs = np.mgrid[0:cam.height, 0:cam.width]
+    rays = cam.normalized_rays(np.stack([xs, ys], axis=-1).astype(float))
+    r = np.concatenate([rays, np.ones(rays.shape[:2] + (1,))], axis=-1)        # camera frame, z = 1
+    R, t = T[:3, :3], T[:3, 3]
+    board = (0.0 - t[2]) / (r @ R.T)[..., 2]                                     # depth to z = 0
+    depth, along = board.copy(), np.full(board.shape, np.nan)
+    d = R.T @ axis
+    for s0, s1 in spans:
+        a_cam = R.T @ (tip + s0 * axis - t)
+        w = -a_cam
+        rp = r - (r @ d)[..., None] * d
+        wp = w - (w @ d) * d
+        a, b, c = (rp * rp).sum(-1), 2 * (rp @ wp), wp @ wp - radius ** 2
+        disc = b * b - 4 * a * c
+        hit_t = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 1e3)   # a miss: far away
+        s = (w + hit_t[..., None] * r) @ d
+        ok = (disc >= 0) & (s >= 0) & (s <= s1 - s0) & (hit_t < depth)
+        depth = np.where(ok, hit_t, depth)
+        along = np.where(ok, s + s0, along)
+    return depth.astype(np.float32), along
+
+
+def test_a_tool_tip_is_followed_along_the_shaft_past_a_short_mask(estimator):
+    # A tool over the board, its mask stopping 9 mm short of the jaws' end (a dark tool over
+    # dark blood, world 39971): read from the mask, the tip is 9 mm up the shaft; followed
+    # along the axis in the depth, it is where the full mask puts it. A ring-like piece 4 mm
+    # past the tip (a gap over tool.tip_search_gap) is not taken for the tool.
+    cam = PinholeCamera.from_fovy(42.0, 640, 480)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[2, 3] = 0.4
+    tip = np.array([0.0, 0.0, 0.05])
+    axis = np.array([math.cos(math.radians(45)), 0.0, math.sin(math.radians(45))])
+    depth, along = _rendered_cylinders(cam, T, tip, axis, 0.0035, [(0.0, 0.08), (-0.008, -0.004)])
+    full = np.nan_to_num(along, nan=-1) >= 0
+    short = np.nan_to_num(along, nan=-1) >= 0.009
+    whole = estimator.estimate(full, depth, cam, T, category="tool")
+    cut = estimator.estimate(short, depth, cam, T, category="tool")
+    followed = estimator.estimate(short, depth, cam, T, category="tool", tip_beyond_mask=True)
+    assert whole.valid and cut.valid and followed.valid
+    assert np.linalg.norm(whole.tip - tip) < 0.0025, whole.tip
+    assert (cut.tip - whole.tip) @ axis > 0.007
+    assert np.linalg.norm(followed.tip - whole.tip) < 0.001, (followed.tip, whole.tip)
+    assert np.linalg.norm(followed.position - whole.position) < 0.001
+    # the full mask followed further finds nothing past the tip but the piece beyond the gap
+    again = estimator.estimate(full, depth, cam, T, category="tool", tip_beyond_mask=True)
+    assert np.linalg.norm(again.tip - whole.tip) < 0.0005

@@ -173,7 +173,8 @@ class PoseEstimator:
     # ------------------------------------------------------------------ public API
     def estimate(self, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera, T_world_cam: np.ndarray, *,
                  category: str, shape: str | None = None, occluders: np.ndarray | None = None,
-                 track_id: int | None = None, timestamp: float = 0.0, fill: bool | None = None) -> ObjectPose:
+                 track_id: int | None = None, timestamp: float = 0.0, fill: bool | None = None,
+                 tip_beyond_mask: bool = False) -> ObjectPose:
         """Pose of one object.
 
         Args:
@@ -186,6 +187,10 @@ class PoseEstimator:
             occluders: optional bool (H, W) pixels of other objects that may hide this one.
             track_id, timestamp: copied into the result.
             fill: override ``config.fill.enabled`` for this call.
+            tip_beyond_mask: tools only: follow the shaft's axis in the depth past the mask's
+                end to find the jaw tip (:meth:`_shaft_past_mask`). For a tool that holds
+                nothing (the hand-eye sweep): a held ring touching the jaws would carry the
+                tip into the ring.
         Returns:
             :class:`ObjectPose`; ``valid`` is False (with a reason) when the input cannot give a
             pose: empty or tiny mask, no depth and no prior, a fit that does not converge.
@@ -227,7 +232,7 @@ class PoseEstimator:
             # Raw readings only: the shaft is a few pixels wide, so filled holes copy the
             # background behind it and bend the PCA axis (measured: p95 pivot error 11 mm with
             # filling, 5 mm without).
-            return self._estimate_tool(mask, raw, camera, T, meta)
+            return self._estimate_tool(mask, raw, camera, T, meta, tip_beyond_mask=tip_beyond_mask)
         if category == "pole":
             return self._estimate_prism(mask, filled, raw, camera, T, occluders, names=["pole"], meta=meta)
         choice = shape or self.config.shape
@@ -398,7 +403,30 @@ class PoseEstimator:
         return np.eye(3) + s * Kx + (1 - cth) * Kx @ Kx
 
     # ------------------------------------------------------------------ tools
-    def _estimate_tool(self, mask, depth, camera, T, meta) -> ObjectPose:
+    def _shaft_past_mask(self, s_end: float, line: np.ndarray, axis: np.ndarray, mask: np.ndarray,
+                         depth: np.ndarray, camera: PinholeCamera, T: np.ndarray) -> np.ndarray:
+        """The tool's depth readings past the mask's end along its shaft: (K,) float64, their
+        distances (m) along ``axis`` from ``line`` (a point on the axis, world frame; the tip is
+        on the low side).
+
+        ``s_end``: where the mask's cloud ends (its 1st percentile). Every depth reading of the
+        window outside ``mask`` within ``tool.tip_search_radius`` of the axis and at most
+        ``tool.tip_search_length`` below ``s_end`` is a candidate; walking down the shaft from
+        ``s_end``, the run ends at the first gap over ``tool.tip_search_gap``. The tool hangs
+        centimetres above anything else in the hand-eye sweep, so a reading that near its axis
+        is the tool: the jaws the mask left out."""
+        tc = self.config.tool
+        ys, xs = np.nonzero((depth > 0) & ~mask)
+        pts = camera.backproject(np.stack([xs, ys], axis=1), depth[ys, xs]) @ T[:3, :3].T + T[:3, 3]
+        rel = pts - line
+        along = rel @ axis
+        across = np.linalg.norm(rel - np.outer(along, axis), axis=1)
+        run = np.sort(along[(across <= tc.tip_search_radius) & (along < s_end)
+                            & (along >= s_end - tc.tip_search_length)])[::-1]
+        gaps = np.diff(np.concatenate([[s_end], run])) < -tc.tip_search_gap
+        return run[:int(np.argmax(gaps))] if gaps.any() else run
+
+    def _estimate_tool(self, mask, depth, camera, T, meta, *, tip_beyond_mask: bool = False) -> ObjectPose:
         tc, c = self.config.tool, self.config.confidence
         ys, xs = np.nonzero(mask & (depth > 0))
         if len(ys) < tc.min_points:
@@ -430,7 +458,11 @@ class PoseEstimator:
         view /= max(np.linalg.norm(view), 1e-12)
         line = mean + view * (2 * tc.shaft_radius / math.pi)
         s = (pts - line) @ axis
-        s_min = float(np.percentile(s, 1)) - tc.tip_offset
+        if tip_beyond_mask:
+            past = self._shaft_past_mask(float(np.percentile(s, 1)), line, axis, mask, depth, camera, T)
+            s_min = float(np.percentile(np.concatenate([s, past]), 1)) - tc.followed_tip_offset
+        else:
+            s_min = float(np.percentile(s, 1)) - tc.tip_offset
         tip = line + s_min * axis
         pivot = tip + tc.jaw_length * axis
         perp = pts - line - np.outer(s, axis)

@@ -31,6 +31,10 @@ tool:
   jaw_length: 0.013        # (float) jaw pivot to jaw tip along the shaft (m)
   tip_offset: 0.0012       # (float) the jaw tip beyond the depth cloud's 1st percentile along the shaft (m; benchmarks/bench_tool_pivot.py)
   shaft_radius: 0.0035     # (float) shaft radius, to move the surface points' line onto the axis (m)
+  tip_search_length: 0.015 # (float) tip_beyond_mask: how far past the mask's end along the shaft the depth is followed (m)
+  tip_search_radius: 0.005 # (float) tip_beyond_mask: a depth reading this near the shaft's axis counts as the tool (m)
+  tip_search_gap: 0.002    # (float) tip_beyond_mask: the run of readings along the shaft ends at a gap over this (m)
+  followed_tip_offset: 0.0008 # (float) tip_beyond_mask: the jaw tip beyond the followed cloud's 1st percentile (m; benchmarks/bench_tool_pivot.py)
   min_points: 30           # (int) fewer valid depth points: invalid tool pose
   submerged_below: 0.012   # (float) a lowest visible point under this world height may be the liquid line (m)
   outlier_neighbors: 16    # (int) open3d statistical outlier removal: neighbours

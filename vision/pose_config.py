@@ -77,6 +77,19 @@ class ToolConfig:
     # constant offset, ~1.4 mm low and ~0.8 mm aside for everything the robot saw
     tip_offset: float = 0.0012
     shaft_radius: float = 0.0035
+    # Following the shaft beyond the mask (``estimate(..., tip_beyond_mask=True)``, the hand-eye
+    # sweep's sightings): depth readings within tip_search_radius of the axis, at most
+    # tip_search_length past the mask's end, in a run with no gap along the shaft over
+    # tip_search_gap, carry the tip on. The segmenter's mask of a dark tool over dark blood can
+    # stop millimetres short of the jaws' end (world 39971, fortieth session: 11 of 17 stations
+    # read 1.7-8.9 mm up the shaft, the calibrated frame 3 mm off at every ring).
+    tip_search_length: float = 0.015
+    tip_search_radius: float = 0.005
+    tip_search_gap: float = 0.002
+    # ... and the jaw tip then lies this far beyond the followed cloud's 1st percentile (its
+    # tip_offset: the median error up the shaft of the followed pivots was -0.38 mm with 1.2 mm,
+    # 269 stations of dev worlds 39960-39979; python benchmarks/bench_tool_pivot.py --tip-beyond-mask 1)
+    followed_tip_offset: float = 0.0008
     min_points: int = 30
     submerged_below: float = 0.012
     outlier_neighbors: int = 16

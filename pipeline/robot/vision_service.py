@@ -139,6 +139,10 @@ class VisionConfig:
     board_pole_dilate_px: int = 2
     pole_height_tolerance_m: float = 0.005
     tool_max_height_m: float = 0.15          # the working volume's top above the board (calibration stations 3-10 cm)
+    # tool_sightings (the hand-eye sweep) follow the shaft in the depth past the mask's end to
+    # the jaw tip (``PoseEstimator.estimate(tip_beyond_mask=)``): a mask stopping short of the
+    # jaws read the pivot up to 9 mm up the shaft, and the calibration took the bias whole
+    tip_beyond_mask: bool = True
     # A ring in the air (centre higher than a ring on a pole's top) is in a tool's jaws or it is
     # not there: the feedback reports one only this close to the tip of a tool that holds a
     # ring (the robot's own account, ``feedback_fields(holding=)``). At the start of worlds
@@ -496,7 +500,7 @@ class VisionService:
             if mask is None:
                 continue
             pose = self.estimator.estimate(mask, frame.depth, frame.camera, invert(self.T_cam_board), category="tool",
-                                           timestamp=frame.timestamp)
+                                           timestamp=frame.timestamp, tip_beyond_mask=self.config.tip_beyond_mask)
             if not pose.valid or pose.position[2] > self.config.tool_max_height_m:
                 continue
             x1, y1, x2, y2 = tools.boxes[k]
