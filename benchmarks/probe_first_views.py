@@ -10,6 +10,7 @@ the replica; read for scoring only). A ring the view does not report shows as th
 to another ring (tens of mm). Before the first view: the hand-eye calibration's own error at
 each true ring (the truth carried through the calibrated ``T_base_cam``,
 ``asap.rings_through_calibration``), the part of a report's error no pose estimate can mend.
+After the first sync: where the replica put each true ring (x, y, z against the truth).
 Stops at camera stamp ``--until``.
 
     python benchmarks/probe_first_views.py [--seed 39960] [--trial 11] [--delay 0] [--until 45]
@@ -26,6 +27,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
@@ -43,7 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vision-latency", type=float, default=0.6, help="the robot's vision latency per frame (s)")
     args = p.parse_args(argv)
 
+    from pipeline.geometry import POLE_HEIGHT
     from pipeline.loop.asap import rings_in_robot_frame, rings_through_calibration
+    from synthetic import mjcf
     from pipeline.loop.sweep import run_one
     from pipeline.loop.trial import LoopConfig
     from pipeline.operator.station import OperatorStation
@@ -53,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     received = OperatorStation.on_events
     last_stamp = [None]
     printed_calibration = [False]
+    printed_sync = [False]
 
     def on_events(station, events):
         received(station, events)
@@ -72,6 +77,20 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         print(f"stamp {fb.stamp:6.2f} s  {station.state:8s} start wait {station.stats.start_wait_s:5.2f} s  "
               f"{len(rep)} rings reported; per true ring, nearest report (mm): {np.round(near, 2).tolist()}", flush=True)
+        if station.state != "waiting" and not printed_sync[0]:
+            printed_sync[0] = True
+            placed = station.replica.peg_positions_base()
+            rows, cols = linear_sum_assignment(np.linalg.norm(truth[:, None] - placed[None], axis=2))
+            off = 1000 * (placed[cols] - truth[rows])
+            print("the first sync's replica rings against the truth, per true ring (dx, dy, dz mm): "
+                  f"{np.round(off, 2).tolist()}", flush=True)
+            poles = np.array([o.position for o in fb.objects if o.category == "pole"]).reshape(-1, 3)
+            true_poles = np.array([world.world_to_base(np.array([x, y, POLE_HEIGHT / 2]) - world.bias_world)
+                                   for x, y in mjcf.pole_positions(world.config)])
+            rows, cols = linear_sum_assignment(np.linalg.norm(true_poles[:, None] - poles[None], axis=2))
+            off = 1000 * (poles[cols] - true_poles[rows])
+            print(f"the view's {len(poles)} poles against the truth (dx, dy, dz mm): mean {np.round(off.mean(axis=0), 2).tolist()}, "
+                  f"each {np.round(off[:, :2], 2).tolist()}", flush=True)
         if fb.stamp >= args.until:
             raise _Enough
 

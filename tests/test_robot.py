@@ -469,7 +469,7 @@ def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
 
     def placed(weight: float) -> np.ndarray:
         _, vision = _executor(now=10.0)
-        vision.config = dataclasses.replace(vision.config, layout_occupied_weight=weight)
+        vision.config = dataclasses.replace(vision.config, layout_occupied_weight=weight, layout_occupied_from="pole")
         for k, xy in enumerate(true):
             seen = xy + (np.array([0.001, 0.0]) if k in occupied else 0.0)
             vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*seen, 0.0175]),
@@ -484,6 +484,38 @@ def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
 
     assert placed(1.0).mean() == pytest.approx(0.0005, abs=0.0001)       # weighed alike: half the lean
     assert placed(0.1).max() < 0.0001 < placed(0.25).max()              # the default: under 0.1 mm
+
+
+def test_the_pole_layout_takes_a_seated_rings_centre_for_its_pole():
+    # world 39965: the six occupied poles' own fits ~2 mm off one way, the free group's small
+    # errors turning the layout: on those fits it was 2.6 mm off where the rings sat (where the
+    # operator's replica seats them). Here: occupied fits 2 mm off, the free group's turned 1 deg
+    from synthetic import mjcf
+    from synthetic.config import GeneratorConfig
+
+    nominal = mjcf.pole_positions(GeneratorConfig())
+    true = nominal + np.array([0.2, 0.0])
+    occupied = range(6)
+    centre = true[6:].mean(axis=0)
+    turn = rotation_about_z(np.radians(1.0))[:2, :2]            # the free group's own fits, a little turned
+
+    def error_at_the_rings(**config) -> float:
+        _, vision = _executor(now=10.0)
+        vision.config = dataclasses.replace(vision.config, **config)
+        for k, xy in enumerate(true):
+            seen = xy + np.array([0.002, 0.001 * (k % 3 - 1)]) if k in occupied else centre + (xy - centre) @ turn.T
+            vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*seen, 0.0175]),
+                                           rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
+            if k in occupied:
+                vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]),
+                                               rotation=np.eye(3), confidence=0.9, timestamp=9.0, shape="hex",
+                                               track_id=10 + k, height_source="board"))
+        assert vision.fit_pole_layout(nominal)["used"]
+        layout = vision.pole_layout[:, :2]
+        return max(np.linalg.norm(layout - xy, axis=1).min() for xy in true[:6])
+
+    assert error_at_the_rings(layout_occupied_from="pole") > 0.0008         # 0.95 mm
+    assert error_at_the_rings(layout_occupied_from="ring") < 0.0003         # 0.13 mm
 
 
 def test_no_ring_lies_under_the_hand_over_point_unless_one_is_seen_to_fall_there():

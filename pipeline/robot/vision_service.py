@@ -126,6 +126,19 @@ class VisionConfig:
     # shared (fresh runs 39720/39740: the pole estimate (+0.50, +0.25) mm, the held ring's
     # (+0.11, -0.01)). The occupied poles still steady the layout's rotation.
     layout_occupied_weight: float = 0.1
+    # What stands for a pole with a ring at rest on it in the layout's fit: "pole", its own fit
+    # (weighed layout_occupied_weight, before the fortieth session); "ring", the ring's centre
+    # (weighed layout_ring_weight): a ring on its pole lies around the axis, off it by the
+    # seat's play either way, not one way. The occupied poles' own fits, 1-2 mm off one way,
+    # turned the layout with their long lever: world 39965's was 0.74 deg off, 2.6 mm where
+    # the rings sat, and the operator's replica seated them there. Fresh worlds 40040-40063
+    # (`python benchmarks/bench_pole_layout.py --seeds 40040-40063 --variants default
+    # layout_occupied_from=ring`): pole error mean 0.58 -> 0.47 mm, p95 1.28 -> 0.96, each
+    # world's worst -0.24 mm (95 % -0.39 to -0.10; 20 of 24 better), the free poles unchanged
+    # (0.49 -> 0.49). Weight 1 chosen on dev worlds 39960-39971 (0.1 / 0.3 / 1: p95 0.97 /
+    # 0.99 / 0.81 mm; the pole fits' own 1.62)
+    layout_occupied_from: str = "ring"
+    layout_ring_weight: float = 1.0
     min_plane_points: int = 6
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     # The board fit reads a ring's top outside the pole masks grown by this (px): a pole's mask
@@ -155,6 +168,8 @@ class VisionConfig:
     def __post_init__(self) -> None:
         if self.masks not in MASK_SOURCES:
             raise ValueError(f"VisionConfig.masks must be 'boxes' or 'instances', got {self.masks!r}")
+        if self.layout_occupied_from not in ("pole", "ring"):
+            raise ValueError(f"VisionConfig.layout_occupied_from must be 'pole' or 'ring', got {self.layout_occupied_from!r}")
         if self.mask_features not in ("detector", "segmenter"):
             raise ValueError(f"VisionConfig.mask_features must be 'detector' or 'segmenter', got {self.mask_features!r}")
 
@@ -635,6 +650,10 @@ class VisionService:
         rings = board_xy("peg")
         occupied = (cdist(seen, rings).min(axis=1) <= self.config.seated_axis_m) if len(rings) else np.zeros(len(seen), bool)
         weight = np.where(occupied, self.config.layout_occupied_weight, 1.0)
+        if self.config.layout_occupied_from == "ring" and occupied.any():
+            seen = seen.copy()
+            seen[occupied] = rings[cdist(seen[occupied], rings).argmin(axis=1)]
+            weight = np.where(occupied, self.config.layout_ring_weight, 1.0)
         best = None
         for theta in np.radians(np.arange(0.0, 360.0, 5.0)):
             R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
