@@ -93,6 +93,57 @@ def test_the_board_fit_reads_a_rings_top_clear_of_its_poles_edge():
         vision.fit_board(frame)
 
 
+def test_the_board_fit_pools_the_tops_of_several_frames():
+    # The rings, the plane's reference, stand on one side at the task's start, and the pole
+    # tops read low by a shared bias: a plane through both took that step for a tilt (1.1 deg
+    # for 3 mm here, with no noise at all). And each pole top's reading changes from frame to
+    # frame (world 40017: one frame's fit tilted 6.5 deg): five frames' tops pooled.
+    from calibration.camera import PinholeCamera
+    from calibration.frame import RGBDFrame
+    from vision.detections import Detections
+
+    camera = PinholeCamera(fx=600.0, fy=600.0, cx=100.0, cy=100.0, width=200, height=200)
+    v, u = np.mgrid[0:200, 0:200]
+    rings = [(30, 40), (30, 100), (30, 160), (60, 70), (60, 130)]            # the source group, one side
+    poles = [(cx, cy) for cx in (30, 60, 140, 170) for cy in (40, 100, 160)]
+    rng = np.random.default_rng(5)
+    shown = {}
+
+    def frame(noise_m: float):
+        depth = np.full((200, 200), 0.400, np.float32)
+        masks = []
+        for cx, cy in rings:
+            r = np.hypot(u - cx, v - cy)
+            depth[(r > 6) & (r < 12)] = 0.400 - 0.012
+            masks.append((r > 6) & (r < 12))
+        for cx, cy in poles:
+            r = np.hypot(u - cx, v - cy)
+            depth[r < 3] = 0.400 - 0.035 + 0.003 + rng.normal(0.0, noise_m)     # a thin top reads ~3 mm low
+            masks.append(r < 3)
+        f = RGBDFrame(rgb=np.zeros((200, 200, 3), np.uint8), depth=depth, camera=camera, T_world_cam=np.eye(4))
+        classes = np.array([0] * len(rings) + [1] * len(poles))
+        shown[id(f.rgb)] = (Detections(boxes=np.zeros((len(masks), 4), np.float32),
+                                       scores=np.ones(len(masks), np.float32), classes=classes), masks)
+        return f
+
+    vision = VisionService(detector=None, segmenter=None)
+    vision._detect = lambda rgb, conf=None: (shown[id(rgb)][0], None)
+    vision._masks = lambda rgb, d, feats=None: shown[id(rgb)][1]
+    vision.config = dataclasses.replace(vision.config, board_pole_dilate_px=0)
+
+    def tilt_deg(T):
+        return math.degrees(math.acos(min(1.0, float(T[:3, 2] @ [0, 0, -1]))))
+
+    exact = vision.fit_board(frame(0.0))
+    assert tilt_deg(exact) < 0.01 and abs(exact[2, 3] - 0.400) < 1e-4
+    one, pooled = [], []
+    for _ in range(8):                                          # eight trials' starts, five frames each
+        views = [frame(0.0015) for _ in range(5)]
+        one += [tilt_deg(vision.fit_board(f)) for f in views]
+        pooled.append(tilt_deg(vision.fit_board(views)))
+    assert np.mean(pooled) < 0.7 * np.mean(one), (np.mean(one), np.mean(pooled))
+
+
 def test_registration_recovers_the_transform_and_trims_outliers():
     rng = np.random.default_rng(1)
     T = make_transform(rotation_about_z(1.1), np.array([0.2, -0.1, 0.3]))

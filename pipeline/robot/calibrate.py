@@ -51,6 +51,11 @@ MIN_STATIONS_USED = 9
 # (`python benchmarks/bench_release_budget.py --seeds 9589-9604 --along-shaft-weight 1,0.1`).
 ALONG_SHAFT_WEIGHT = 0.1
 SHAFT_ELEVATION = ExecutorConfig.elevation     # the tool's shaft over the board plane (the arm's)
+# The board plane from the ring and pole tops of this many frames BOARD_GAP_S apart, pooled
+# (VisionService.fit_board: a pole top's reading changes from frame to frame, and one frame's
+# tops set the plane's tilt to ~1 deg)
+BOARD_VIEWS = 5
+BOARD_GAP_S = 0.25
 
 
 class CalibrationError(RuntimeError):
@@ -83,14 +88,15 @@ def station_grid(home: np.ndarray, up: np.ndarray | None = None, *, span: float 
 
 def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarray] | None = None,
                        span: float = STATION_SPAN_M, settle_s: float = 0.3, attempts: int = 3,
-                       along_shaft_weight: float = ALONG_SHAFT_WEIGHT) -> CalibrationReport:
+                       along_shaft_weight: float = ALONG_SHAFT_WEIGHT, board_views: int = BOARD_VIEWS) -> CalibrationReport:
     """Fit the board plane, then T_base_cam; sets both on ``vision``.
 
     ``world`` is used as the robot sees it: ``command``/``tool_reading`` (its arm) and
     ``render`` (its camera). Each step is tried up to ``attempts`` times (the blood moves: a
     frame with too few dry ring tops, or a sweep with mis-detected tips, is followed by another
     a second later); the last failure is raised. ``along_shaft_weight``: the registration's
-    weight of a sighting's error up the shaft (``ALONG_SHAFT_WEIGHT``).
+    weight of a sighting's error up the shaft (``ALONG_SHAFT_WEIGHT``); ``board_views``: the
+    frames whose ring and pole tops are pooled for the board plane (``BOARD_VIEWS``).
 
     Raises:
         CalibrationError: the hand-eye sweep failed ``attempts`` times.
@@ -106,7 +112,7 @@ def calibrate_in_world(world, vision, *, tool: int = 0, stations: list[np.ndarra
     _wait(world, tool)
     for attempt in range(attempts):
         try:
-            vision.fit_board(world.render())
+            vision.fit_board(board_frames(world, frames=board_views))
             break
         except VisionError:
             if attempt == attempts - 1:
@@ -190,6 +196,16 @@ def static_sightings(believed: list[np.ndarray], centres: list[list[np.ndarray]]
         far = [j for j in range(len(centres)) if j != i and np.linalg.norm(believed[j] - believed[i]) >= apart_m]
         out.append([sum(any(np.linalg.norm(np.asarray(o) - np.asarray(c)) <= px for o in centres[j]) for j in far) >= repeats
                     for c in mine])
+    return out
+
+
+def board_frames(world, *, frames: int = BOARD_VIEWS, gap_s: float = BOARD_GAP_S) -> list:
+    """``frames`` camera frames of ``world`` ``gap_s`` of world time apart (the first now)."""
+    out = []
+    for k in range(frames):
+        if k:
+            world.step(gap_s)
+        out.append(world.render())
     return out
 
 

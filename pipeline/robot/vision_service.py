@@ -21,6 +21,7 @@ import dataclasses
 import math
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -239,8 +240,12 @@ def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: n
             raise VisionError(f"only {int(keep.sum())} object tops agree on a board plane (need 3)")
         expected = h + np.where(ref, 0.0, bias)
         q = P[keep] - expected[keep, None] * n
-        centre = q.mean(axis=0)
-        n = np.linalg.svd(q - centre)[2][-1]
+        # the normal from each group centred on its own mean: the others' bias is a step
+        # between the groups, which one plane through both would take for a tilt (the rings,
+        # the reference, stand on one side of the board at the task's start: 1.1 deg for a
+        # 3 mm pole bias, fortieth session), and a step between means has no say here
+        groups = [g for g in (ref[keep], ~ref[keep]) if g.any()]
+        n = np.linalg.svd(np.concatenate([q[g] - q[g].mean(axis=0) for g in groups]))[2][-1]
         if n[2] > 0:   # the board faces the camera: its up normal points back towards it (-z_cam)
             n = -n
         s_ = P @ n - h                     # = -d for reference points, -d + bias for the others
@@ -375,9 +380,32 @@ class VisionService:
         """The calibrated camera pose in the robot base frame (hand-eye result)."""
         self.T_base_cam = np.asarray(T_base_cam, float)
 
-    def fit_board(self, frame: RGBDFrame) -> np.ndarray:
-        """Estimate the board plane from the tops of the pegs and poles in ``frame``; returns
-        T_cam_board. Call with the pegs seated (the task's start)."""
+    def fit_board(self, frames: RGBDFrame | Sequence[RGBDFrame]) -> np.ndarray:
+        """Estimate the board plane from the tops of the pegs and poles in ``frames`` (one
+        frame or several of a still camera, their tops pooled); returns T_cam_board. Call with
+        the pegs seated (the task's start).
+
+        A thin pole's top reads a few mm low, by an amount that changes from frame to frame
+        (and a ring's under the churning blood may not be dry in every frame): one frame's dozen
+        tops set the plane's tilt to ~1 deg (world 40017: 1.6 deg, the plane 5 mm low at the
+        rings), several frames' pooled tops average that out."""
+        frames = [frames] if isinstance(frames, RGBDFrame) else list(frames)
+        pts, hs = [], []
+        for frame in frames:
+            p, h = self._board_tops(frame)
+            pts += p
+            hs += h
+        if len(pts) < self.config.min_plane_points:
+            raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
+                              "to fit the board plane")
+        self.T_cam_board = board_plane_from_tops(np.array(pts), np.array(hs) == self.config.peg_top_m,
+                                                 peg_top_m=self.config.peg_top_m, pole_top_m=self.config.pole_top_m,
+                                                 max_pole_bias_m=self.config.max_pole_bias_m)
+        return self.T_cam_board
+
+    def _board_tops(self, frame: RGBDFrame) -> tuple[list[np.ndarray], list[float]]:
+        """The camera-frame (3,) top points of the rings and poles seen in ``frame`` and their
+        known heights above the board (m)."""
         dets, feats = self._detect(frame.rgb)
         masks = self._masks(frame.rgb, dets, feats)
         # a seated ring's mask may take in the pole standing through its hole, whose top is
@@ -399,13 +427,7 @@ class VisionService:
             if p is not None:
                 pts.append(p)
                 hs.append(self.config.peg_top_m if cls == CLASS_PEG else self.config.pole_top_m)
-        if len(pts) < self.config.min_plane_points:
-            raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
-                              "to fit the board plane")
-        self.T_cam_board = board_plane_from_tops(np.array(pts), np.array(hs) == self.config.peg_top_m,
-                                                 peg_top_m=self.config.peg_top_m, pole_top_m=self.config.pole_top_m,
-                                                 max_pole_bias_m=self.config.max_pole_bias_m)
-        return self.T_cam_board
+        return pts, hs
 
     # ---------------------------------------------------------------------------- per frame
     def _detect(self, rgb: np.ndarray, conf: float | None = None):
