@@ -508,6 +508,22 @@ def test_the_pole_layout_is_placed_on_the_poles_seen_despite_misses_and_a_ghost(
     assert len(vision.free_poles()) == 11
 
 
+def _placed_layout(nominal: np.ndarray, true: np.ndarray, seen: np.ndarray, occupied, **config) -> np.ndarray:
+    """The (12, 2) pole layout a vision (``config``: VisionConfig changes) places on poles seen at
+    ``seen`` (N, 2), with a ring at rest at the ``true`` centre of each pole of ``occupied``."""
+    _, vision = _executor(now=10.0)
+    vision.config = dataclasses.replace(vision.config, **config)
+    for k, xy in enumerate(seen):
+        vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*xy, 0.0175]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
+    for k in occupied:
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*true[k], 0.006]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=9.0, shape="hex",
+                                       track_id=10 + k, height_source="board"))
+    assert vision.fit_pole_layout(nominal)["used"]
+    return vision.pole_layout[:, :2]
+
+
 def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
     # a pole with a ring seated on it shows only its top, and its fit is off ~1 mm one way (dev
     # worlds 9647-9652); weighed alike, those six dragged the free target poles ~0.5 mm with them
@@ -519,18 +535,8 @@ def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
     occupied = range(6)                                          # the source group, a ring on each
 
     def placed(weight: float) -> np.ndarray:
-        _, vision = _executor(now=10.0)
-        vision.config = dataclasses.replace(vision.config, layout_occupied_weight=weight, layout_occupied_from="pole")
-        for k, xy in enumerate(true):
-            seen = xy + (np.array([0.001, 0.0]) if k in occupied else 0.0)
-            vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*seen, 0.0175]),
-                                           rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
-            if k in occupied:
-                vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]),
-                                               rotation=np.eye(3), confidence=0.9, timestamp=9.0, shape="hex",
-                                               track_id=10 + k, height_source="board"))
-        assert vision.fit_pole_layout(nominal)["used"]
-        layout = vision.pole_layout[:, :2]
+        seen = true + np.array([[0.001, 0.0] if k in occupied else [0.0, 0.0] for k in range(len(true))])
+        layout = _placed_layout(nominal, true, seen, occupied, layout_occupied_weight=weight, layout_occupied_from="pole")
         return np.array([np.linalg.norm(layout - xy, axis=1).min() for xy in true[6:]])   # the free poles' error
 
     assert placed(1.0).mean() == pytest.approx(0.0005, abs=0.0001)       # weighed alike: half the lean
@@ -550,19 +556,11 @@ def test_the_pole_layout_takes_a_seated_rings_centre_for_its_pole():
     centre = true[6:].mean(axis=0)
     turn = rotation_about_z(np.radians(1.0))[:2, :2]            # the free group's own fits, a little turned
 
+    seen = np.array([xy + np.array([0.002, 0.001 * (k % 3 - 1)]) if k in occupied else centre + (xy - centre) @ turn.T
+                     for k, xy in enumerate(true)])
+
     def error_at_the_rings(**config) -> float:
-        _, vision = _executor(now=10.0)
-        vision.config = dataclasses.replace(vision.config, **config)
-        for k, xy in enumerate(true):
-            seen = xy + np.array([0.002, 0.001 * (k % 3 - 1)]) if k in occupied else centre + (xy - centre) @ turn.T
-            vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*seen, 0.0175]),
-                                           rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
-            if k in occupied:
-                vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]),
-                                               rotation=np.eye(3), confidence=0.9, timestamp=9.0, shape="hex",
-                                               track_id=10 + k, height_source="board"))
-        assert vision.fit_pole_layout(nominal)["used"]
-        layout = vision.pole_layout[:, :2]
+        layout = _placed_layout(nominal, true, seen, occupied, **config)
         return max(np.linalg.norm(layout - xy, axis=1).min() for xy in true[:6])
 
     assert error_at_the_rings(layout_occupied_from="pole") > 0.0008         # 0.95 mm
