@@ -1,6 +1,6 @@
 """How far off the robot's pole layout is at the start of a trial, pole by pole, and why.
 
-Per seed this opens a loop trial as ``asap eval loop`` does (``asap.open_robot``'s steps: reset,
+Per seed this opens a loop trial as ``asap eval loop`` does (``asap.prepare_robot``'s steps: reset,
 ``calibrate_for_trial``, 3 s of the vision at the trial's latency, ``place_pole_layout``) and
 measures against the truth, in the frame the robot acts in (``asap.rings_in_robot_frame``'s
 convention: the base frame shifted by the arm's bias), x-y in mm:
@@ -15,8 +15,8 @@ convention: the base frame shifted by the arm's bias), x-y in mm:
 
 ``--variants V [V ...]``: the layout refitted on the same views with each variant of the
 ``VisionConfig``, in one process; a variant is ``key=value[,key=value...]`` (e.g.
-``layout_occupied_weight=0.03``; ``default`` for the config as it is). The truth is read for scoring only. Writes JSON (default
-bench/pole_layout.json).
+``layout_occupied_weight=0.03``; ``default`` for the config as it is). The truth is read for
+scoring only. Writes JSON (default bench/pole_layout.json).
 
     python benchmarks/bench_pole_layout.py [--seeds 39960-39979] [--turbulence 1.0] [--variants default layout_occupied_from=ring]
 """
