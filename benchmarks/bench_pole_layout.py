@@ -70,19 +70,6 @@ def main(argv=None) -> int:
     return 0
 
 
-def _world_poles(world) -> np.ndarray:
-    """(12, 3) the true pole centres, world frame (scoring only)."""
-    from pipeline.geometry import POLE_HEIGHT
-    from synthetic import mjcf
-
-    return np.column_stack([mjcf.pole_positions(world.config), np.full(mjcf.N_POLES, POLE_HEIGHT / 2)])
-
-
-def _true_poles(world) -> np.ndarray:
-    """(12, 3) the true pole centres in the frame the robot acts in (scoring only)."""
-    return np.array([world.world_to_base(p - world.bias_world) for p in _world_poles(world)])
-
-
 def _variant(base, text: str):
     """``base`` (a VisionConfig) with the ``key=value,...`` of ``text`` (``default``: as it is)."""
     if text == "default":
@@ -99,7 +86,7 @@ def _trial(world, vision, seed: int, args, variants: list[str]) -> dict:
     from scipy.optimize import linear_sum_assignment
     from scipy.spatial.distance import cdist
 
-    from pipeline.loop.asap import rings_in_robot_frame
+    from pipeline.loop.asap import pole_centres_world, poles_in_robot_frame, rings_in_robot_frame, through_calibration
     from pipeline.robot.run import calibrate_for_trial, place_pole_layout
     from pipeline.robot.runtime import RobotRuntime
 
@@ -107,7 +94,7 @@ def _trial(world, vision, seed: int, args, variants: list[str]) -> dict:
     vision.reset()
     calibrate_for_trial(world, vision)
     RobotRuntime(world, vision, latency_s=args.vision_latency).advance(3.0)
-    truth = _true_poles(world)
+    truth = poles_in_robot_frame(world)
     rings = rings_in_robot_frame(world)
     occupied = cdist(truth[:, :2], rings[:, :2]).min(axis=1) <= 0.003
     seen = np.array([s.pose.position for s in vision.usable_poses("pole")]).reshape(-1, 3)
@@ -117,10 +104,7 @@ def _trial(world, vision, seed: int, args, variants: list[str]) -> dict:
         j = int(np.argmin(d))
         if d[j] <= 0.006:
             seen_err.append((j, 1000.0 * (p[:2] - truth[j, :2])))
-    T_cam_world = np.linalg.inv(world._state.T_world_cam)
-    T_base_cam = vision.T_base_cam
-    through = (_world_poles(world) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]) @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
-    calib = 1000.0 * (through - truth)[:, :2]
+    calib = 1000.0 * (through_calibration(world, vision.T_base_cam, pole_centres_world(world)) - truth)[:, :2]
     out = {"seed": seed, "occupied": occupied.astype(int).tolist(),
            "seen_mm": {str(j): np.round(e, 2).tolist() for j, e in seen_err},
            "calibration_mm": np.round(calib, 2).tolist(), "variants": []}

@@ -45,9 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vision-latency", type=float, default=0.6, help="the robot's vision latency per frame (s)")
     args = p.parse_args(argv)
 
-    from pipeline.geometry import POLE_HEIGHT
-    from pipeline.loop.asap import rings_in_robot_frame, rings_through_calibration
-    from synthetic import mjcf
+    from pipeline.loop.asap import poles_in_robot_frame, rings_in_robot_frame, rings_through_calibration
     from pipeline.loop.sweep import run_one
     from pipeline.loop.trial import LoopConfig
     from pipeline.operator.station import OperatorStation
@@ -69,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         rep = np.array([o.position for o in fb.objects if o.category == "peg"]).reshape(-1, 3)
         near = [1000 * float(np.min(np.linalg.norm(rep[:, :2] - t[:2], axis=1))) if len(rep) else float("nan")
                 for t in truth]
-        if last_stamp[0] is not None and not printed_calibration[0] and vision.T_base_cam is not None:
+        if not printed_calibration[0] and vision.T_base_cam is not None:
             printed_calibration[0] = True
             calib = rings_through_calibration(world, vision.T_base_cam) - truth
             print("calibration's own error at each true ring (x, y mm; a perfect pose through T_base_cam): "
@@ -85,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             print("the first sync's replica rings against the truth, per true ring (dx, dy, dz mm): "
                   f"{np.round(off, 2).tolist()}", flush=True)
             poles = np.array([o.position for o in fb.objects if o.category == "pole"]).reshape(-1, 3)
-            true_poles = np.array([world.world_to_base(np.array([x, y, POLE_HEIGHT / 2]) - world.bias_world)
-                                   for x, y in mjcf.pole_positions(world.config)])
+            true_poles = poles_in_robot_frame(world)
             rows, cols = linear_sum_assignment(np.linalg.norm(true_poles[:, None] - poles[None], axis=2))
             off = 1000 * (poles[cols] - true_poles[rows])
             print(f"the view's {len(poles)} poles against the truth (dx, dy, dz mm): mean {np.round(off.mean(axis=0), 2).tolist()}, "

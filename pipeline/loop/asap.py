@@ -149,15 +149,41 @@ def rings_in_robot_frame(world) -> np.ndarray:
     is built from the robot's reports, and the operator's targets go back in it); scored against
     the unshifted base frame, the per-trial 1-2 mm bias, which nothing in the loop can see or
     needs to, counted as replica error (fourteenth session and before)."""
-    return np.array([world.world_to_base(t.T_world_peg[:3, 3] - world.bias_world) for t in world.truth()])
+    return in_robot_frame(world, np.array([t.T_world_peg[:3, 3] for t in world.truth()]))
 
 
 def rings_through_calibration(world, T_base_cam: np.ndarray) -> np.ndarray:
     """(N, 3) the remote rings' true centres carried into the base frame through a calibrated
     ``T_base_cam`` (scoring only): where a perfect pose estimate would put them for the robot;
     against :func:`rings_in_robot_frame`, the calibration's own error at the rings."""
+    return through_calibration(world, T_base_cam, np.array([t.T_world_peg[:3, 3] for t in world.truth()]))
+
+
+def poles_in_robot_frame(world) -> np.ndarray:
+    """(12, 3) the true pole centres in the frame the robot acts in (scoring only; as
+    :func:`rings_in_robot_frame`)."""
+    return in_robot_frame(world, pole_centres_world(world))
+
+
+def pole_centres_world(world) -> np.ndarray:
+    """(12, 3) the true pole centres, world frame (m; scoring only)."""
+    from pipeline.geometry import POLE_HEIGHT
+    from synthetic import mjcf
+
+    return np.column_stack([mjcf.pole_positions(world.config), np.full(mjcf.N_POLES, POLE_HEIGHT / 2)])
+
+
+def in_robot_frame(world, points_world: np.ndarray) -> np.ndarray:
+    """(N, 3) world points in the robot's base frame shifted by the arm's bias (scoring only:
+    :func:`rings_in_robot_frame`'s convention)."""
+    return np.array([world.world_to_base(p - world.bias_world) for p in np.asarray(points_world, float)])
+
+
+def through_calibration(world, T_base_cam: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+    """(N, 3) world points seen perfectly by the camera and carried into the base frame through
+    ``T_base_cam`` (scoring only); against :func:`in_robot_frame`, the calibration's own error there."""
     T_cam_world = np.linalg.inv(world._state.T_world_cam)
-    cam = np.array([t.T_world_peg[:3, 3] for t in world.truth()]) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    cam = np.asarray(points_world, float) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     return cam @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
 
 

@@ -671,11 +671,12 @@ class VisionService:
         # a seen pole with a ring seated on it fits worse (layout_occupied_weight)
         rings = board_xy("peg")
         occupied = (cdist(seen, rings).min(axis=1) <= self.config.seated_axis_m) if len(rings) else np.zeros(len(seen), bool)
-        weight = np.where(occupied, self.config.layout_occupied_weight, 1.0)
+        occupied_weight = self.config.layout_occupied_weight
         if self.config.layout_occupied_from == "ring" and occupied.any():
             seen = seen.copy()
             seen[occupied] = rings[cdist(seen[occupied], rings).argmin(axis=1)]
-            weight = np.where(occupied, self.config.layout_ring_weight, 1.0)
+            occupied_weight = self.config.layout_ring_weight
+        weight = np.where(occupied, occupied_weight, 1.0)
         best = None
         for theta in np.radians(np.arange(0.0, 360.0, 5.0)):
             R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
