@@ -23,15 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _args import seeds  # noqa: E402 (benchmarks/, the script's own folder)
 from common.files import atomic_write_json
-
-
-def _seeds(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi or lo) + 1))
-    return out
 
 
 def _key(px: int, views: int) -> str:
@@ -64,7 +57,7 @@ def main(argv=None) -> int:
     config = vision.config
     trials = []
     try:
-        for seed in _seeds(args.seeds):
+        for seed in seeds(args.seeds):
             world.reset(seed, turbulence=args.turbulence)
             vision.reset()
             for tool in (1, 0):

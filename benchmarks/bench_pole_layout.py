@@ -24,7 +24,6 @@ scoring only. Writes JSON (default bench/pole_layout.json).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -33,12 +32,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+from _args import config_variant, seeds  # noqa: E402 (benchmarks/, the script's own folder)
 from common.files import atomic_write_json  # noqa: E402
-
-
-def _seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def main(argv=None) -> int:
@@ -59,7 +54,7 @@ def main(argv=None) -> int:
     variants = args.variants
     trials = []
     try:
-        for seed in _seeds(args.seeds):
+        for seed in seeds(args.seeds):
             trials.append(_trial(world, vision, seed, args, variants))
     finally:
         world.close()
@@ -68,18 +63,6 @@ def main(argv=None) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, out)
     return 0
-
-
-def _variant(base, text: str):
-    """``base`` (a VisionConfig) with the ``key=value,...`` of ``text`` (``default``: as it is)."""
-    if text == "default":
-        return base
-    changes = {}
-    for item in text.split(","):
-        key, _, value = item.partition("=")
-        old = getattr(base, key)        # AttributeError names an unknown key
-        changes[key] = type(old)(value) if not isinstance(old, bool) else value.lower() in ("1", "true")
-    return dataclasses.replace(base, **changes)
 
 
 def _trial(world, vision, seed: int, args, variants: list[str]) -> dict:
@@ -110,7 +93,7 @@ def _trial(world, vision, seed: int, args, variants: list[str]) -> dict:
            "calibration_mm": np.round(calib, 2).tolist(), "variants": []}
     base = vision.config
     for variant in variants:
-        vision.config = _variant(base, variant)
+        vision.config = config_variant(base, variant)
         vision.pole_layout = None
         report = place_pole_layout(world, vision)
         if vision.pole_layout is None:

@@ -32,14 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from _args import seeds  # noqa: E402 (benchmarks/, the script's own folder)
 from common.files import atomic_write_json
 
 RELEASE_HEIGHT_M = 0.036        # the held ring's centre over a pole's top at the release (m above the board)
-
-
-def _seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def main(argv=None) -> int:
@@ -73,7 +69,7 @@ def main(argv=None) -> int:
     vp.PoseEstimator._estimate_prism = recorded
     trials = []
     try:
-        for seed in _seeds(args.seeds):
+        for seed in seeds(args.seeds):
             first = {k: len(v) for k, v in fits.items()}
             variants = []
             for weight in weights:

@@ -27,10 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
+from _args import seeds  # noqa: E402 (benchmarks/, the script's own folder)
 
 
 def main(argv=None) -> int:
@@ -90,7 +87,7 @@ def _trials(world, vision, stations: list, span: float | None, args) -> list[dic
 
     trials = []
     stations.clear()
-    for seed in _seeds(args.seeds):
+    for seed in seeds(args.seeds):
         world.reset(seed, turbulence=args.turbulence)
         vision.reset()
         first = len(stations)

@@ -1,4 +1,5 @@
-"""Sharpening a coarse mask's edge along the colour edge (vision.mask_refine)."""
+"""Sharpening a coarse mask's edge along the colour edge, and redrawing a ring's mask by GrabCut
+(vision.mask_refine)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.mask_refine import refine_edge_by_colour
+from vision.mask_refine import refine_by_grabcut, refine_edge_by_colour
 
 
 def _burn_image(rng: np.random.Generator, h: int = 200, w: int = 240):
@@ -82,3 +83,53 @@ def test_empty_mismatched_and_flat_coloured_masks():
     assert np.array_equal(refine_edge_by_colour(rgb, square), square)     # one colour: no model, kept
     with pytest.raises(ValueError, match="does not match image shape"):
         refine_edge_by_colour(rgb, np.zeros((40, 49), bool))
+
+
+def _ring_on_blood(rng: np.random.Generator, h: int = 80, w: int = 80):
+    """A pink hexagonal ring (~30 px across) on mottled blood, a grey pole with a pale cap through
+    its hole: (rgb uint8, the ring's visible truth, the pole's mask), all (H, W)."""
+    yy, xx = np.mgrid[:h, :w].astype(np.float64)
+    cy, cx = h / 2, w / 2
+    ang, r = np.arctan2(yy - cy, xx - cx), np.hypot(yy - cy, xx - cx)
+    hexagon = r * np.cos((ang % (np.pi / 3)) - np.pi / 6) <= 15
+    pole = r <= 5
+    ring = hexagon & ~(r <= 7)
+    rgb = np.empty((h, w, 3), np.float64)
+    rgb[:] = (150, 15, 20)
+    rgb += 25 * np.sin(xx / 5.0)[..., None] * np.cos(yy / 7.0)[..., None]       # the blood's mottling
+    rgb[hexagon] = (125, 20, 25)                                               # the hole's blood
+    rgb[ring] = (215, 120, 170)
+    rgb[pole] = (70, 70, 70)
+    rgb[r <= 3.5] = (215, 125, 170)                                            # the pole's cap, the ring's pink in this light
+    rgb += rng.normal(0, 6, rgb.shape)
+    return np.clip(rgb, 0, 255).astype(np.uint8), ring, pole
+
+
+def test_grabcut_gives_a_ring_back_the_band_the_mask_head_left_out():
+    rgb, truth, pole = _ring_on_blood(np.random.default_rng(7))
+    short = truth.copy()
+    short[:, 49:] = False                   # one side's band left out (world 40086: 25 % short)
+    short[52:, :] = False
+    refined = refine_by_grabcut(rgb, short, exclude=pole)
+    assert _iou(short, truth) < 0.75
+    assert _iou(refined, truth) > 0.93
+    centroid = lambda m: np.argwhere(m).mean(axis=0)  # noqa: E731 (a one-line helper)
+    assert np.linalg.norm(centroid(refined) - centroid(truth)) < 0.3 * np.linalg.norm(centroid(short) - centroid(truth))
+    assert not (refined & pole).any()       # the excluded pole, its pale cap too, stays out
+    assert np.array_equal(refine_by_grabcut(rgb, short, exclude=pole), refined)    # seeded: the same again
+
+
+def test_grabcut_keeps_the_input_where_it_cannot_help():
+    rgb, truth, pole = _ring_on_blood(np.random.default_rng(8))
+    assert not refine_by_grabcut(rgb, np.zeros_like(truth)).any()
+    speck = np.zeros_like(truth)
+    speck[40, 40:43] = True                 # too thin to erode: no certain object to start from
+    assert np.array_equal(refine_by_grabcut(rgb, speck), speck)
+    # a cut that would change the area past area_ratio is not trusted
+    short = truth.copy()
+    short[:, 49:] = False
+    assert refine_by_grabcut(rgb, short, exclude=pole).sum() > 1.1 * short.sum()
+    out = refine_by_grabcut(rgb, short, exclude=pole, area_ratio=(0.5, 1.02))
+    assert np.array_equal(out, short) and out is not short
+    with pytest.raises(ValueError, match="does not match image shape"):
+        refine_by_grabcut(rgb, truth[:, :-1])

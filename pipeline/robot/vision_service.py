@@ -117,6 +117,13 @@ class VisionConfig:
     # of them per frame instead of two (when the segmenter's layers are the detector's, else
     # "segmenter" anyway); "segmenter": its own backbone pass at the frame's size
     mask_features: str = "detector"
+    # A ring's mask redrawn by GrabCut in its box before the pose (``vision.mask_refine.
+    # refine_by_grabcut``; the poles' and tools' masks of the frame are certain background):
+    # "grabcut", or "none" (before the forty-first session). In some worlds' light the mask head
+    # leaves out a band of every ring's top face on one side (world 40086: masks 25 % short, IoU
+    # 0.64 with the truth, every ring 2.1 mm off one way with the true board plane; 0.4 mm after
+    # the cut, 0.38 with the true masks: `python benchmarks/bench_ring_poses.py`)
+    ring_mask_refine: str = "grabcut"
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     # The pole layout's fit weighs a pole seen with a ring seated on it (a ring at rest within
@@ -171,6 +178,8 @@ class VisionConfig:
             raise ValueError(f"VisionConfig.masks must be 'boxes' or 'instances', got {self.masks!r}")
         if self.layout_occupied_from not in ("pole", "ring"):
             raise ValueError(f"VisionConfig.layout_occupied_from must be 'pole' or 'ring', got {self.layout_occupied_from!r}")
+        if self.ring_mask_refine not in ("grabcut", "none"):
+            raise ValueError(f"VisionConfig.ring_mask_refine must be 'grabcut' or 'none', got {self.ring_mask_refine!r}")
         if self.mask_features not in ("detector", "segmenter"):
             raise ValueError(f"VisionConfig.mask_features must be 'detector' or 'segmenter', got {self.mask_features!r}")
 
@@ -453,6 +462,20 @@ class VisionService:
             return [m if m.any() else None for m in self.segmenter.masks_in_boxes(rgb, dets, **extra)]
         return self._paired_masks(self.segmenter.predict(rgb), dets)
 
+    def _refined(self, rgb: np.ndarray, masks: list[np.ndarray | None], classes) -> list[np.ndarray | None]:
+        """``masks`` with the rings' redrawn by GrabCut (``config.ring_mask_refine``), the other
+        classes' masks of the frame (poles, tools) as certain background."""
+        if self.config.ring_mask_refine == "none":
+            return masks
+        from vision.mask_refine import refine_by_grabcut
+
+        others = np.zeros(rgb.shape[:2], bool)
+        for mk, cls in zip(masks, classes):
+            if mk is not None and CATEGORIES[cls] != "peg":
+                others |= mk
+        return [refine_by_grabcut(rgb, mk, exclude=others) if mk is not None and CATEGORIES[cls] == "peg" else mk
+                for mk, cls in zip(masks, classes)]
+
     def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
         """:meth:`_masks` on an instance segmentation already made."""
         return [seg.masks[j] if j >= 0 else None for j in seg.owners(dets, self.config.mask_min_iou)]
@@ -558,7 +581,7 @@ class VisionService:
         tracks = result.tracks
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
-        masks = self._masks(frame.rgb, dets, feats)
+        masks = self._refined(frame.rgb, self._masks(frame.rgb, dets, feats), dets.classes)
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
         T_base_board = self.T_base_board if self.T_base_cam is not None else None
         union = np.zeros(frame.depth.shape, bool)
