@@ -47,3 +47,21 @@ def mean_ci95(x, seed: int = 0, resamples: int = 10_000) -> tuple[float, float]:
     r = stats.bootstrap((x,), np.mean, n_resamples=resamples, confidence_level=0.95, method="percentile",
                         rng=np.random.default_rng(seed))
     return float(r.confidence_interval.low), float(r.confidence_interval.high)
+
+
+def pooled_percentile_ci95(groups, q: float = 95.0, seed: int = 0, resamples: int = 10_000) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of the ``q``-th percentile of the values of ``groups``
+    pooled, resampling whole groups (e.g. the replica errors of each trial's world: the worlds
+    are the independent units, a world's rings are not); seeded. NaNs with no values, the point
+    value itself with one group."""
+    groups = [np.asarray(g, float) for g in groups if len(g)]
+    if not groups:
+        return math.nan, math.nan
+    if len(groups) == 1:
+        v = float(np.percentile(groups[0], q))
+        return v, v
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(groups), (resamples, len(groups)))
+    values = np.array([np.percentile(np.concatenate([groups[i] for i in row]), q) for row in picks])
+    lo, hi = np.percentile(values, [2.5, 97.5])
+    return float(lo), float(hi)

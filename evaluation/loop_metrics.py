@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_write_text
-from common.stats import mean_ci95, unpaired_t_test, wilson_interval
+from common.stats import mean_ci95, pooled_percentile_ci95, unpaired_t_test, wilson_interval
 
 STREAM_FPS = 30.0
 
@@ -65,6 +65,10 @@ def summarise(results: list[dict]) -> dict:
                                                                                        for x in d)))
             err = [v for x in d for v in x.get("replica_error_mm", [])]
             e["replica_error_mm_p95"] = float(np.percentile(err, 95)) if err else None
+            # each trial is its own world: resampled by world, not by ring (a world's rings share
+            # its calibration and light)
+            lo, hi = pooled_percentile_ci95([x.get("replica_error_mm", []) for x in d], resamples=2000)
+            e["replica_error_mm_p95_ci95"] = [lo, hi] if err else None
         else:
             lags = [r["details"].get("observed_lag_s") for r in rs if r.get("details")]
             e["observed_lag_s"] = _mean_sd(lags)["mean"]
@@ -82,6 +86,11 @@ def summarise(results: list[dict]) -> dict:
     return {"results": entries, "t_tests": tests, "delay_cost": delay_cost(cells),
             "teleop_vs_own_time": teleop_vs_own_time(cells),
             "rgbd_stream_bytes_per_s": stream_bps, "stream_fps": STREAM_FPS}
+
+
+def _interval(ci) -> str:
+    """`` (lo-hi)`` for a report cell, or nothing (a summary written before it had one)."""
+    return f" ({ci[0]:.2f}-{ci[1]:.2f})" if ci and all(v is not None and math.isfinite(v) for v in ci) else ""
 
 
 def teleop_vs_own_time(cells: dict) -> dict | None:
@@ -235,13 +244,13 @@ def report(summary: dict, meta: dict) -> str:
     if asap:
         lines += ["", "ASAP per delay (the paper's Table V columns, mean s per executed surgeme; recoveries):", "",
                   "| delay s | recognition | robot | user | wait | error recoveries | resyncs | wrong object | "
-                  "wrong label | replica p95 mm |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "wrong label | replica p95 mm (95 % bootstrap over worlds) |", "|---|---|---|---|---|---|---|---|---|---|"]
         for e in asap:
             tv = e["table_v"]
             f = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
             lines.append(f"| {e['delay_s']:g} | {f(tv['recognition_s'])} | {f(tv['robot_s'])} | {f(tv['user_s'])} | "
                          f"{f(tv['wait_s'])} | {e['error_recoveries']} | {e['resyncs']} | {f(e['wrong_object_rate'])} | "
-                         f"{f(e['wrong_label_rate'])} | {f(e['replica_error_mm_p95'])} |")
+                         f"{f(e['wrong_label_rate'])} | {f(e['replica_error_mm_p95'])}{_interval(e.get('replica_error_mm_p95_ci95'))} |")
     tele = [e for e in summary["results"] if e["mode"] == "teleop"]
     if tele:
         lines += ["", "Teleoperation: the lag the person observed and how it homed in (submovements):", "",

@@ -922,6 +922,7 @@ def test_summary_schema_and_report(tmp_path):
     write_report(tmp_path, s, {"command": "asap eval loop", "seed": 1, "trials": 2})
     assert (tmp_path / "fig11_success.png").stat().st_size > 0 and (tmp_path / "fig12_time.png").exists()
     assert "| asap | 0 | 2 |" in (tmp_path / "report.md").read_text()
+    assert a0["replica_error_mm_p95_ci95"] == [a0["replica_error_mm_p95"]] * 2 == [2.0, 2.0]   # two alike worlds
 
 
 def test_delay_cost_pairs_trials_by_seed_and_counts_those_within_the_budget(tmp_path):
@@ -1041,6 +1042,20 @@ def test_wilson_intervals_hold_the_proportion_with_exact_ends():
         assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
     lo, hi = wilson_interval(6, 6)
     assert hi == 1.0 and abs(lo - 0.6097) < 1e-3
+
+
+def test_a_pooled_percentiles_interval_resamples_whole_worlds():
+    # one world of 20 holds every large error: resampled ring by ring the pooled p95 looks sure
+    # of itself; resampled world by world (the independent units) it may be that world or not
+    from common.stats import pooled_percentile_ci95
+
+    worlds = [[0.5] * 6 for _ in range(19)] + [[3.0] * 6]
+    lo, hi = pooled_percentile_ci95(worlds, resamples=2000)
+    assert lo == 0.5 and hi == 3.0
+    assert pooled_percentile_ci95(worlds, resamples=2000) == (lo, hi)      # seeded
+    lo, hi = pooled_percentile_ci95([[1.0, 2.0, 3.0]])
+    assert lo == hi == pytest.approx(2.9)
+    assert all(math.isnan(v) for v in pooled_percentile_ci95([[], []]))
 
 
 def test_reports_record_the_command_as_typed_also_under_python_m(monkeypatch):
