@@ -852,6 +852,35 @@ def test_the_vision_mask_path_is_checked():
     assert VisionConfig().mask_features == "detector"
     with pytest.raises(ValueError, match="mask_features must be 'detector' or 'segmenter'"):
         VisionConfig(mask_features="onnx")
+    with pytest.raises(ValueError, match="ring_mask_refine must be 'grabcut' or 'none'"):
+        VisionConfig(ring_mask_refine="qda")
+
+
+def test_the_rings_masks_are_redrawn_with_the_poles_and_tools_as_background():
+    # VisionService._refined: a ring's mask that leaves out a side comes back whole; the pole's
+    # and the tool's masks pass unchanged (and keep the cut off the pole); "none" changes nothing
+    from pipeline.robot.vision_service import VisionConfig, VisionService
+
+    yy, xx = np.mgrid[:80, :80].astype(np.float64)
+    r = np.hypot(yy - 40, xx - 40)
+    ring, pole = (r <= 15) & (r > 7), r <= 5
+    rgb = np.empty((80, 80, 3))
+    rgb[:] = (150, 15, 20)
+    rgb[r <= 7] = (125, 20, 25)
+    rgb[ring] = (215, 120, 170)
+    rgb[pole] = (70, 70, 70)
+    rgb[r <= 3.5] = (215, 125, 170)                    # the pole's top, as pink as the ring
+    rgb = np.clip(rgb + np.random.default_rng(3).normal(0, 6, rgb.shape), 0, 255).astype(np.uint8)
+    short = ring & (xx < 49)
+    tool = np.zeros_like(ring)
+    tool[2:6, 2:40] = True
+    masks, classes = [short, pole, tool, None], [0, 1, 2, 0]
+    iou = lambda a, b: (a & b).sum() / (a | b).sum()  # noqa: E731 (a one-line helper)
+    out = VisionService._refined(types.SimpleNamespace(config=VisionConfig()), rgb, masks, classes)
+    assert iou(short, ring) < 0.8 < 0.93 < iou(out[0], ring) and not (out[0] & pole).any()
+    assert out[1] is pole and out[2] is tool and out[3] is None
+    off = VisionService._refined(types.SimpleNamespace(config=VisionConfig(ring_mask_refine="none")), rgb, masks, classes)
+    assert off is masks
 
 
 
