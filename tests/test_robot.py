@@ -858,7 +858,10 @@ def test_the_vision_mask_path_is_checked():
 
 def test_the_rings_masks_are_redrawn_with_the_poles_and_tools_as_background():
     # VisionService._refined: a ring's mask that leaves out a side comes back whole; the pole's
-    # and the tool's masks pass unchanged (and keep the cut off the pole); "none" changes nothing
+    # and the tool's masks pass unchanged (and keep the cut off the pole); a ring whose depth
+    # puts it in the air (in the jaws: world 40262) keeps its mask; "none" changes nothing
+    from calibration.camera import PinholeCamera
+    from calibration.frame import RGBDFrame
     from pipeline.robot.vision_service import VisionConfig, VisionService
 
     yy, xx = np.mgrid[:80, :80].astype(np.float64)
@@ -875,11 +878,24 @@ def test_the_rings_masks_are_redrawn_with_the_poles_and_tools_as_background():
     tool = np.zeros_like(ring)
     tool[2:6, 2:40] = True
     masks, classes = [short, pole, tool, None], [0, 1, 2, 0]
+    camera = PinholeCamera(fx=100.0, fy=100.0, cx=40.0, cy=40.0, width=80, height=80)
+    T_board_cam = np.diag([1.0, -1.0, -1.0, 1.0])     # looking straight down...
+    T_board_cam[2, 3] = 0.40                           # ...from 40 cm over the board
+
+    def frame(ring_height_m):
+        depth = np.full((80, 80), 0.40, np.float32)
+        depth[ring] = 0.40 - ring_height_m
+        return RGBDFrame(rgb=rgb, depth=depth, camera=camera, T_world_cam=T_board_cam)
+
     iou = lambda a, b: (a & b).sum() / (a | b).sum()  # noqa: E731 (a one-line helper)
-    out = VisionService._refined(types.SimpleNamespace(config=VisionConfig()), rgb, masks, classes)
+    service = types.SimpleNamespace(config=VisionConfig())
+    out = VisionService._refined(service, frame(0.012), masks, classes)
     assert iou(short, ring) < 0.8 < 0.93 < iou(out[0], ring) and not (out[0] & pole).any()
     assert out[1] is pole and out[2] is tool and out[3] is None
-    off = VisionService._refined(types.SimpleNamespace(config=VisionConfig(ring_mask_refine="none")), rgb, masks, classes)
+    in_the_air = VisionService._refined(service, frame(0.07), masks, classes)
+    assert in_the_air[0] is short
+    off = VisionService._refined(types.SimpleNamespace(config=VisionConfig(ring_mask_refine="none")), frame(0.012),
+                                 masks, classes)
     assert off is masks
 
 

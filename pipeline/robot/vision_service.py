@@ -124,6 +124,12 @@ class VisionConfig:
     # 0.64 with the truth, every ring 2.1 mm off one way with the true board plane; 0.4 mm after
     # the cut, 0.38 with the true masks: `python benchmarks/bench_ring_poses.py`)
     ring_mask_refine: str = "grabcut"
+    # ... for rings on the board only: a mask whose depth readings' median lies higher above the
+    # board than this is a ring in the air, in the jaws, and keeps the mask head's mask. There the
+    # cut, with the jaws often undetected (so not background), took in the blood 8 cm below; the
+    # pose's height came from the board, and S5 called the ring the partner held "not in its
+    # jaws" (world 40262, transfer 1: 2 of 2 with the gate, 1 of 2 without)
+    ring_refine_max_height_m: float = 0.03
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     # The pole layout's fit weighs a pole seen with a ring seated on it (a ring at rest within
@@ -216,6 +222,16 @@ def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None
     near = z <= np.percentile(z, 5)
     pts = camera.backproject(np.stack([xs[near], ys[near]], axis=1).astype(np.float64), z[near].astype(np.float64))
     return np.median(pts, axis=0)
+
+
+def _median_height(mask: np.ndarray, depth: np.ndarray, camera, T_board_cam: np.ndarray) -> float | None:
+    """The median height (m) above the board of the depth readings inside ``mask`` (bool (H, W);
+    ``depth`` float32 (H, W) m, 0 = none), or None with no reading."""
+    ys, xs = np.nonzero(mask & (depth > 0))
+    if len(ys) == 0:
+        return None
+    pts = camera.backproject(np.stack([xs, ys], axis=1).astype(np.float64), depth[ys, xs].astype(np.float64))
+    return float(np.median(pts @ T_board_cam[2, :3] + T_board_cam[2, 3]))
 
 
 def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: np.ndarray | None = None,
@@ -462,18 +478,27 @@ class VisionService:
             return [m if m.any() else None for m in self.segmenter.masks_in_boxes(rgb, dets, **extra)]
         return self._paired_masks(self.segmenter.predict(rgb), dets)
 
-    def _refined(self, rgb: np.ndarray, masks: list[np.ndarray | None], classes) -> list[np.ndarray | None]:
-        """``masks`` with the rings' redrawn by GrabCut (``config.ring_mask_refine``), the other
-        classes' masks of the frame (poles, tools) as certain background."""
-        if self.config.ring_mask_refine == "none":
+    def _refined(self, frame: RGBDFrame, masks: list[np.ndarray | None], classes) -> list[np.ndarray | None]:
+        """``masks`` with those of the rings on the board redrawn by GrabCut
+        (``config.ring_mask_refine``, ``ring_refine_max_height_m``), the other classes' masks of
+        the frame (poles, tools) as certain background. ``frame``: its ``T_world_cam`` the
+        board's pose in the camera's frame inverted (``T_board_cam``)."""
+        cfg = self.config
+        if cfg.ring_mask_refine == "none":
             return masks
         from vision.mask_refine import refine_by_grabcut
 
-        others = np.zeros(rgb.shape[:2], bool)
+        others = np.zeros(frame.rgb.shape[:2], bool)
         for mk, cls in zip(masks, classes):
             if mk is not None and CATEGORIES[cls] != "peg":
                 others |= mk
-        return [refine_by_grabcut(rgb, mk, exclude=others) if mk is not None and CATEGORIES[cls] == "peg" else mk
+
+        def on_the_board(mk: np.ndarray) -> bool:
+            h = _median_height(mk, frame.depth, frame.camera, frame.T_world_cam)
+            return h is None or h <= cfg.ring_refine_max_height_m
+
+        return [refine_by_grabcut(frame.rgb, mk, exclude=others)
+                if mk is not None and CATEGORIES[cls] == "peg" and on_the_board(mk) else mk
                 for mk, cls in zip(masks, classes)]
 
     def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
@@ -581,8 +606,8 @@ class VisionService:
         tracks = result.tracks
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
-        masks = self._refined(frame.rgb, self._masks(frame.rgb, dets, feats), dets.classes)
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
+        masks = self._refined(board_frame, self._masks(frame.rgb, dets, feats), dets.classes)
         T_base_board = self.T_base_board if self.T_base_cam is not None else None
         union = np.zeros(frame.depth.shape, bool)
         for mk in masks:
