@@ -130,6 +130,11 @@ class VisionConfig:
     # pose's height came from the board, and S5 called the ring the partner held "not in its
     # jaws" (world 40262, transfer 1: 2 of 2 with the gate, 1 of 2 without)
     ring_refine_max_height_m: float = 0.03
+    # ... and what the cut adds must lie no higher above the board than a ring's top plus this:
+    # jaws hovering over a ring (often undetected, so not background) joined its mask, and the
+    # pose took their height or moved toward them (world 40280, transfer 2: the grasp planned on a
+    # pose 4.5 mm off, missed)
+    ring_refine_added_margin_m: float = 0.005
     peg_top_m: float = 0.012         # known object heights above the board (the board config's)
     pole_top_m: float = 0.035
     # The pole layout's fit weighs a pole seen with a ring seated on it (a ring at rest within
@@ -224,14 +229,11 @@ def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None
     return np.median(pts, axis=0)
 
 
-def _median_height(mask: np.ndarray, depth: np.ndarray, camera, T_board_cam: np.ndarray) -> float | None:
-    """The median height (m) above the board of the depth readings inside ``mask`` (bool (H, W);
-    ``depth`` float32 (H, W) m, 0 = none), or None with no reading."""
-    ys, xs = np.nonzero(mask & (depth > 0))
-    if len(ys) == 0:
-        return None
-    pts = camera.backproject(np.stack([xs, ys], axis=1).astype(np.float64), depth[ys, xs].astype(np.float64))
-    return float(np.median(pts @ T_board_cam[2, :3] + T_board_cam[2, 3]))
+def _heights(depth: np.ndarray, camera, T_board_cam: np.ndarray) -> np.ndarray:
+    """float (H, W): each depth reading's height (m) above the board (``depth`` float32 (H, W) m;
+    ``T_board_cam`` the camera-to-board transform); -inf where there is no reading."""
+    h = camera.backproject_depth(depth) @ T_board_cam[2, :3] + T_board_cam[2, 3]
+    return np.where(depth > 0, h, -np.inf)
 
 
 def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: np.ndarray | None = None,
@@ -493,13 +495,18 @@ class VisionService:
             if mk is not None and CATEGORIES[cls] != "peg":
                 others |= mk
 
-        def on_the_board(mk: np.ndarray) -> bool:
-            h = _median_height(mk, frame.depth, frame.camera, frame.T_world_cam)
-            return h is None or h <= cfg.ring_refine_max_height_m
+        if not any(mk is not None and CATEGORIES[cls] == "peg" for mk, cls in zip(masks, classes)):
+            return masks
+        heights = _heights(frame.depth, frame.camera, frame.T_world_cam)
+        too_high = heights > cfg.peg_top_m + cfg.ring_refine_added_margin_m
 
-        return [refine_by_grabcut(frame.rgb, mk, exclude=others)
-                if mk is not None and CATEGORIES[cls] == "peg" and on_the_board(mk) else mk
-                for mk, cls in zip(masks, classes)]
+        def redrawn(mk: np.ndarray) -> np.ndarray:
+            seen = mk & (frame.depth > 0)
+            if seen.any() and float(np.median(heights[seen])) > cfg.ring_refine_max_height_m:
+                return mk                                   # a ring in the air: keep the mask head's
+            return refine_by_grabcut(frame.rgb, mk, exclude=others) & ~(too_high & ~mk)
+
+        return [redrawn(mk) if mk is not None and CATEGORIES[cls] == "peg" else mk for mk, cls in zip(masks, classes)]
 
     def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
         """:meth:`_masks` on an instance segmentation already made."""
