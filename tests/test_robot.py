@@ -859,7 +859,8 @@ def test_the_vision_mask_path_is_checked():
 def test_the_rings_masks_are_redrawn_with_the_poles_and_tools_as_background():
     # VisionService._refined: a ring's mask that leaves out a side comes back whole; the pole's
     # and the tool's masks pass unchanged (and keep the cut off the pole); a ring whose depth
-    # puts it in the air (in the jaws: world 40262) keeps its mask; "none" changes nothing
+    # puts it in the air (in the jaws: world 40262) keeps its mask, and the cut adds nothing
+    # higher than a ring's top (world 40280); "none" changes nothing
     from calibration.camera import PinholeCamera
     from calibration.frame import RGBDFrame
     from pipeline.robot.vision_service import VisionConfig, VisionService
@@ -894,6 +895,11 @@ def test_the_rings_masks_are_redrawn_with_the_poles_and_tools_as_background():
     assert out[1] is pole and out[2] is tool and out[3] is None
     in_the_air = VisionService._refined(service, frame(0.07), masks, classes)
     assert in_the_air[0] is short
+    # what the cut would add lies 5 cm over the board (jaws over the ring, world 40280): left out
+    jaws = frame(0.012)
+    jaws.depth[ring & ~short] = 0.40 - 0.05
+    grown = VisionService._refined(service, jaws, masks, classes)[0]
+    assert np.array_equal(grown & ~short, np.zeros_like(short)) and (grown & short).sum() >= 0.9 * short.sum()
     off = VisionService._refined(types.SimpleNamespace(config=VisionConfig(ring_mask_refine="none")), frame(0.012),
                                  masks, classes)
     assert off is masks
