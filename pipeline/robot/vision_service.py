@@ -483,10 +483,12 @@ class VisionService:
     def _refined(self, frame: RGBDFrame, masks: list[np.ndarray | None], classes) -> list[np.ndarray | None]:
         """``masks`` with those of the rings on the board redrawn by GrabCut
         (``config.ring_mask_refine``, ``ring_refine_max_height_m``), the other classes' masks of
-        the frame (poles, tools) as certain background. ``frame``: its ``T_world_cam`` the
-        board's pose in the camera's frame inverted (``T_board_cam``)."""
+        the frame (poles, tools) as certain background, and nothing added higher than a ring's
+        top (``ring_refine_added_margin_m``). ``frame``: its ``T_world_cam`` is ``T_board_cam``
+        (the board frame's, as the pose estimator is given it)."""
         cfg = self.config
-        if cfg.ring_mask_refine == "none":
+        if cfg.ring_mask_refine == "none" or not any(
+                mk is not None and CATEGORIES[cls] == "peg" for mk, cls in zip(masks, classes)):
             return masks
         from vision.mask_refine import refine_by_grabcut
 
@@ -494,9 +496,7 @@ class VisionService:
         for mk, cls in zip(masks, classes):
             if mk is not None and CATEGORIES[cls] != "peg":
                 others |= mk
-
-        if not any(mk is not None and CATEGORIES[cls] == "peg" for mk, cls in zip(masks, classes)):
-            return masks
+        # heights above the board of every reading (-inf: none), for both guards below
         heights = _heights(frame.depth, frame.camera, frame.T_world_cam)
         too_high = heights > cfg.peg_top_m + cfg.ring_refine_added_margin_m
 
