@@ -103,7 +103,7 @@ def _trial(world, vision, seed: int, args, variant: str) -> dict:
     from scipy.spatial.distance import cdist
 
     from calibration.transforms import invert
-    from pipeline.loop.asap import in_robot_frame, rings_in_robot_frame, through_calibration
+    from pipeline.loop.asap import in_robot_frame, rings_in_robot_frame, rings_through_calibration
     from pipeline.robot.run import calibrate_for_trial
     from pipeline.robot.runtime import RobotRuntime
 
@@ -111,9 +111,8 @@ def _trial(world, vision, seed: int, args, variant: str) -> dict:
     vision.reset()
     calibrate_for_trial(world, vision)
     RobotRuntime(world, vision, latency_s=args.vision_latency).advance(3.0)
-    truth_world = np.array([t.T_world_peg[:3, 3] for t in world.truth()])
     truth = rings_in_robot_frame(world)
-    calib = 1000.0 * (through_calibration(world, vision.T_base_cam, truth_world) - truth)
+    calib = 1000.0 * (rings_through_calibration(world, vision.T_base_cam) - truth)
     reported = np.array([s.pose.position for s in vision.usable_poses("peg")]).reshape(-1, 3)
     T_world_cam = world._state.T_world_cam
     calls = _views(world, vision)

@@ -114,8 +114,6 @@ def refine_by_grabcut(rgb: np.ndarray, mask: np.ndarray, *, exclude: np.ndarray 
     if exclude is not None:
         seeds[np.asarray(exclude, bool)[box] & ~inner] = cv2.GC_BGD
     seeds[:2], seeds[-2:], seeds[:, :2], seeds[:, -2:] = cv2.GC_BGD, cv2.GC_BGD, cv2.GC_BGD, cv2.GC_BGD
-    if not np.isin(seeds, (cv2.GC_BGD, cv2.GC_PR_BGD)).any():
-        return mask.copy()
     cv2.setRNGSeed(0)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     crop = np.ascontiguousarray(rgb[box])       # the colour models do not care whether it is RGB or BGR

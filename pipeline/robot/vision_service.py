@@ -229,11 +229,14 @@ def _top_point(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray | None
     return np.median(pts, axis=0)
 
 
-def _heights(depth: np.ndarray, camera, T_board_cam: np.ndarray) -> np.ndarray:
-    """float (H, W): each depth reading's height (m) above the board (``depth`` float32 (H, W) m;
-    ``T_board_cam`` the camera-to-board transform); -inf where there is no reading."""
-    h = camera.backproject_depth(depth) @ T_board_cam[2, :3] + T_board_cam[2, 3]
-    return np.where(depth > 0, h, -np.inf)
+def _heights_at(where: np.ndarray, depth: np.ndarray, camera, T_board_cam: np.ndarray):
+    """(rows, cols, heights): the pixels of bool (H, W) ``where`` that have a depth reading
+    (``depth`` float32 (H, W) m, 0 = none) and each one's height (m) above the board
+    (``T_board_cam`` the camera-to-board transform). Only those pixels are back-projected: the
+    whole frame's would cost ~17 ms a processed frame."""
+    ys, xs = np.nonzero(where & (depth > 0))
+    pts = camera.backproject(np.stack([xs, ys], axis=1).astype(np.float64), depth[ys, xs])
+    return ys, xs, pts @ T_board_cam[2, :3] + T_board_cam[2, 3]
 
 
 def fit_board_plane(points_cam: np.ndarray, heights: np.ndarray, *, reference: np.ndarray | None = None,
@@ -496,15 +499,16 @@ class VisionService:
         for mk, cls in zip(masks, classes):
             if mk is not None and CATEGORIES[cls] != "peg":
                 others |= mk
-        # heights above the board of every reading (-inf: none), for both guards below
-        heights = _heights(frame.depth, frame.camera, frame.T_world_cam)
-        too_high = heights > cfg.peg_top_m + cfg.ring_refine_added_margin_m
 
         def redrawn(mk: np.ndarray) -> np.ndarray:
-            seen = mk & (frame.depth > 0)
-            if seen.any() and float(np.median(heights[seen])) > cfg.ring_refine_max_height_m:
+            _, _, h = _heights_at(mk, frame.depth, frame.camera, frame.T_world_cam)
+            if len(h) and float(np.median(h)) > cfg.ring_refine_max_height_m:
                 return mk                                   # a ring in the air: keep the mask head's
-            return refine_by_grabcut(frame.rgb, mk, exclude=others) & ~(too_high & ~mk)
+            cut = refine_by_grabcut(frame.rgb, mk, exclude=others)
+            ys, xs, h = _heights_at(cut & ~mk, frame.depth, frame.camera, frame.T_world_cam)
+            high = h > cfg.peg_top_m + cfg.ring_refine_added_margin_m
+            cut[ys[high], xs[high]] = False                 # added, and higher than a ring's top
+            return cut
 
         return [redrawn(mk) if mk is not None and CATEGORIES[cls] == "peg" else mk for mk, cls in zip(masks, classes)]
 
