@@ -1100,6 +1100,34 @@ def test_a_fused_resting_pose_stands_against_weaker_views_until_a_tool_acts_ther
     assert vision.store.get(19).pose.timestamp == 13.0             # after the tool acted, what is seen stands
 
 
+def test_a_view_that_saw_less_of_the_ring_is_weaker_though_the_depth_fill_gave_it_more_points():
+    # world 40315 (forty-second session): a ring seated on its pole, the partner's resting shaft
+    # across two thirds of it; one view's two depth readings filled to 210 points (the whole
+    # views: 130-160 points, ~600 mask pixels) and its fit flipped 8.3 mm off (here 10 mm, past
+    # rest_fuse_m, so that a whole view there stands alone)
+    clock = types.SimpleNamespace(now=0.0)
+    vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+
+    def view(t, x, points, pixels):
+        return ObjectPose(category="peg", valid=True, position=np.array([x, 0.0, 0.006]), rotation=np.eye(3), yaw=0.0,
+                          symmetry=3, shape="tri", confidence=0.8, timestamp=t, track_id=31, point_count=points,
+                          mask_pixels=pixels, height_source="board")
+
+    def commit(pose):
+        clock.now = pose.timestamp
+        vision.commit(types.SimpleNamespace(poses=[pose]))
+
+    for k, (n, px) in enumerate(((163, 618), (132, 613), (153, 594), (150, 605), (143, 551))):
+        commit(view(1.0 + k, 0.2000 + 1e-4 * k, n, px))
+    commit(view(6.0, 0.2100, 210, 249))                  # a third of the ring seen: the fused pose stands
+    stored = vision.store.get(31).pose
+    assert stored.timestamp == 6.0 and abs(stored.position[0] - 0.2002) < 2e-4
+    commit(view(7.0, 0.2100, 210, 600))                  # the ring seen whole there: that view stands
+    assert abs(vision.store.get(31).pose.position[0] - 0.2100) < 1e-6
+
+
 def test_clearing_the_sight_of_a_ring_moves_the_free_tools_that_cover_it_in_the_image_and_no_other():
     # world 38957 at 5 s: the old clear-out (4 cm up and back) moved the tool's image over the
     # seated ring; now each free tool moves the least that uncovers the ring in the image

@@ -87,12 +87,18 @@ class VisionConfig:
     # so its error is the drop's (seed 38520: a 2.5 mm pose at the grasp, the ring misplaced)
     rest_fuse_views: int = 5
     rest_fuse_m: float = 0.008
-    # views that saw less than this share of the best view's depth points are left out of the
-    # fusion: a ring half hidden (a tool over it) fits off-centre, and three such views outvoted
-    # two whole ones at seed 38613 (7.8 mm off vs 1.2 mm; the grasp closed beside the wall)
+    # views that saw less than this share of the best view's depth points, or of its mask
+    # pixels, are left out of the fusion: a ring half hidden (a tool over it) fits off-centre,
+    # and three such views outvoted two whole ones at seed 38613 (7.8 mm off vs 1.2 mm; the
+    # grasp closed beside the wall). The mask too, since the depth points count filled depth
+    # where the raw readings are few: world 40315 (forty-second session), a ring seated on its
+    # pole with the partner's resting shaft across two thirds of it (its mask 250 px against
+    # 600 whole), two readings filled to 210 "points" against the whole views' 130-160; that
+    # view's fit flipped 8.3 mm and 40 deg off, replaced the fused pose, the resync put the ring
+    # beside its pole, and its needless second transfer dropped it
     rest_fuse_min_share: float = 0.5
     # A ring's fused resting pose stands against a weaker view of its track (no depth, or less
-    # than ``rest_fuse_min_share`` of the fused views' depth points) within this distance, while
+    # than ``rest_fuse_min_share`` of the fused views' depth points or mask pixels) within this distance, while
     # no tool has acted there: such a view, taken with the jaws hovering over the ring, publishes
     # the fused pose again at its time instead, or nothing without depth (seed 38764: five views
     # of 26-35 points, 8-12 mm off, replaced a pose fused from views of 157-185 points, 1 mm off;
@@ -547,8 +553,8 @@ class VisionService:
     def _half_seen(self, pose: ObjectPose) -> ObjectPose | None:
         """The fused resting pose of ``pose``'s ring if ``pose`` is a weaker view of it, else
         None. Weaker: a view at rest (by its numbers) within ``half_seen_m`` of the fused pose,
-        with no depth under it ("prior" height) or fewer than ``rest_fuse_min_share`` of the depth
-        points of the views fused into it, while the fused pose still stands (no tool acted
+        with no depth under it ("prior" height) or less of the ring seen than the views fused into
+        it (:meth:`_saw_less`), while the fused pose still stands (no tool acted
         there since its newest view: :meth:`usable` on its own timestamp). A view of a ring in
         the air, or farther off (another ring on the track's id), is no weaker view."""
         if pose.category != "peg" or pose.track_id is None or not pose.valid:
@@ -561,9 +567,16 @@ class VisionService:
             return None
         if not self.usable(StoredPose(pose=kept, key=track, age=0.0, stale=False)):
             return None
-        best = max((p.point_count for p in self._rest_views.get(track, [])), default=kept.point_count)
-        weaker = pose.height_source == "prior" or pose.point_count < self.config.rest_fuse_min_share * best
+        weaker = pose.height_source == "prior" or self._saw_less(pose, self._rest_views.get(track) or [kept])
         return kept if weaker else None
+
+    def _saw_less(self, pose: ObjectPose, views: list[ObjectPose]) -> bool:
+        """Did ``pose`` see less of its ring than the best of ``views`` did: fewer than
+        ``rest_fuse_min_share`` of their most depth points, or of their most mask pixels? (The
+        points alone miss a ring half hidden whose few readings the depth fill multiplied.)"""
+        share = self.config.rest_fuse_min_share
+        return (pose.point_count < share * max(p.point_count for p in views)
+                or pose.mask_pixels < share * max(p.mask_pixels for p in views))
 
     def observe_tool(self, frame: RGBDFrame) -> np.ndarray | None:
         """Camera-frame (3,) jaw pivot of the most confident tool in ``frame`` that is inside the
@@ -781,8 +794,8 @@ class VisionService:
         rotation and yaw of the view of that shape whose yaw lies nearest the others' under the
         shape's symmetry (a median on the circle; ties: the newest). One outlier among five
         views moves none of it. Keeps the newest ``rest_fuse_views`` views, and fuses those
-        with at least ``rest_fuse_min_share`` of the most depth points among them (the others
-        saw the ring half hidden); ``pose``'s timestamp stands, the confidence is the highest."""
+        that saw as much of the ring as the best of them (:meth:`_saw_less`; the others saw it
+        half hidden); ``pose``'s timestamp stands, the confidence is the highest."""
         from vision.prism_fit import yaw_error
 
         track = int(pose.track_id)
@@ -793,8 +806,7 @@ class VisionService:
         self._rest_views[track] = views
         if pose.shape:
             self._shape_votes[pose.shape] += 1
-        most = max(p.point_count for p in views)
-        views = [p for p in views if p.point_count >= self.config.rest_fuse_min_share * most]
+        views = [p for p in views if not self._saw_less(p, views)]
         counts = {s: sum(p.shape == s for p in views) for s in {p.shape for p in views}}
         board = self.board_ring_shape()
         if board is not None and counts.get(board):
