@@ -605,6 +605,41 @@ def test_a_ring_under_the_blood_on_a_pole_rests_at_its_seated_height():
     assert vision.nearest("peg", np.array([0.25, 0.0, 0.0]), resting=True).key == 1   # ring 2 is not at rest
 
 
+def test_a_ring_lost_at_the_drop_may_be_found_where_the_hand_over_was_kept_clear(monkeypatch):
+    # world 40315 at 0 s (before 48d9633): S5 called a ring held that had fallen at the hand-over;
+    # S7 found it on no pole and nowhere near, and the ring, lying in the zone kept clear of rings
+    # (keep_clear), was never reported again: the operator's replica kept it on its pole
+    from pipeline.robot.executor import ExecutorConfig, _Hold
+
+    ex, vision = _executor(now=100.0)
+    ex.cfg = ExecutorConfig(handover_xy_board=(0.2, 0.0), max_redrops=0)  # the fake's board frame is the base's
+    tips = {0: np.array([0.26, -0.06, 0.06]), 1: np.array([0.2, 0.03, 0.06])}
+    ex.arm = types.SimpleNamespace(tool_reading=lambda k: (tips[k].copy(), 0.0, 0.4, False), command=lambda tool, **kw: None)
+    monkeypatch.setattr(ex, "_move", lambda tool, tip, **_: tips.__setitem__(tool, np.asarray(tip, float)) or True)
+    monkeypatch.setattr(ex, "_move_through", lambda tool, points, **_: tips.__setitem__(tool, np.asarray(points[-1], float)) or True)
+    monkeypatch.setattr(ex, "_jaw", lambda tool, angle: None)
+    monkeypatch.setattr(ex, "_settle", lambda s: None)
+    monkeypatch.setattr(ex, "_clear_sight", lambda *a, **k: False)
+    monkeypatch.setattr(ex, "_seated_seen", lambda *a, **k: False)          # nothing on the pole
+    meet = ex._handover_point()
+    vision.keep_clear(meet, 90.0, radius_m=ex.cfg.clear_radius_m)
+    ex.hold[0] = _Hold(track=3, offset=np.zeros(3), shape="tri", R_peg=np.eye(3))
+    ex.plan[0] = {"pole": 100, "pole_xy": np.array([0.26, -0.06])}
+    ex.order.executed(m.SurgemeLabel.APPROACH_POLE)
+
+    def fallen(t):      # the ring at rest 10 mm from the hand-over point, in a view taken at t
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([0.21, 0.0, 0.006]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=t, shape="tri", track_id=8,
+                                       height_source="depth"))
+        return vision.store.get(8)
+
+    assert not vision.usable(fallen(99.0))                   # before: a ghost in the zone kept clear
+    out = ex.execute(_s(m.SurgemeLabel.DROP, target=(0.26, -0.06, 0.0), arm=0))
+    assert out.status is m.Outcome.FAILED and out.failure == "misplaced", out
+    vision._clock = lambda: ex.rt.now + 0.5
+    assert vision.usable(fallen(ex.rt.now + 0.4))            # after: a ring, to be reported and picked up
+
+
 def test_a_ring_that_bounced_off_the_pole_is_found_for_the_re_drop_not_its_seated_neighbour():
     # world 39020 at 0 s: released 2.8 mm off the axis, the ring bounced off the pole's top and
     # lay flat 35 mm away; the ring seated on the next pole, 32 mm away, was the nearest ring

@@ -949,4 +949,9 @@ class Executor:
                                  pole=self.plan[tool]["pole"], pole_xy=pole_xy):
                 break
         self.plan.pop(tool, None)
+        # the ring is lost, and may have fallen anywhere on its way: at the hand-over too, where a
+        # ring seen at rest is taken for none (keep_clear). World 40315 at 0 s (before 48d9633): S5
+        # called a ring held that had fallen there, this drop found nothing, and the ring, never
+        # reported again, stayed on its pole in the replica: the operator called the task done
+        self.vision.disturb(self._handover_point(), self.rt.now, radius_m=self.cfg.fall_radius_m)
         return self._fail(s, started, "the ring is not on the pole", "misplaced", recoveries=attempt)
