@@ -1065,6 +1065,8 @@ def test_reports_record_the_command_as_typed_also_under_python_m(monkeypatch):
     assert invoked_command() == "asap eval loop --out 'a b'"
     monkeypatch.setattr("sys.argv", ["/venv/bin/asap", "run", "loop"])
     assert invoked_command() == "asap run loop"
+    monkeypatch.setattr("sys.argv", ["/repo/pipeline/cli/main.py", "eval", "loop"])       # python -m pipeline.cli.main
+    assert invoked_command() == "asap eval loop"
     monkeypatch.setattr("sys.argv", ["/venv/bin/pytest", "-q"])          # a test calling main: not pytest's arguments
     assert invoked_command("asap run robot") == "asap run robot"
 

@@ -133,10 +133,10 @@ def _recogniser_weights_problems(args) -> list[str]:
 
 def invoked_command(fallback: str = "asap") -> str:
     """The command line as typed (``asap ...``) when this process is the ``asap`` command (its
-    console script, or ``python -m pipeline.cli``), else ``fallback`` (a test calling ``main``
-    would otherwise record pytest's arguments)."""
+    console script, ``python -m pipeline.cli`` or ``python -m pipeline.cli.main``), else
+    ``fallback`` (a test calling ``main`` would otherwise record pytest's arguments)."""
     prog = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path()
-    if "asap" in str(prog) or prog.parts[-3:] == ("pipeline", "cli", "__main__.py"):
+    if "asap" in str(prog) or prog.parts[-3:] in (("pipeline", "cli", "__main__.py"), ("pipeline", "cli", "main.py")):
         return "asap " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     return fallback
 
