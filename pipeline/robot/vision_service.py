@@ -98,11 +98,11 @@ class VisionConfig:
     # beside its pole, and its needless second transfer dropped it
     rest_fuse_min_share: float = 0.5
     # A ring's fused resting pose stands against a weaker view of its track (no depth, or less
-    # than ``rest_fuse_min_share`` of the fused views' depth points or mask pixels) within this distance, while
-    # no tool has acted there: such a view, taken with the jaws hovering over the ring, publishes
-    # the fused pose again at its time instead, or nothing without depth (seed 38764: five views
-    # of 26-35 points, 8-12 mm off, replaced a pose fused from views of 157-185 points, 1 mm off;
-    # the grasp closed beside the wall, the drop missed by 11 mm)
+    # than ``rest_fuse_min_share`` of the fused views' depth points or mask pixels) within this
+    # distance, while no tool has acted there: such a view, taken with the jaws hovering over
+    # the ring, publishes the fused pose again at its time instead, or nothing without depth
+    # (seed 38764: five views of 26-35 points, 8-12 mm off, replaced a pose fused from views of
+    # 157-185 points, 1 mm off; the grasp closed beside the wall, the drop missed by 11 mm)
     half_seen_m: float = 0.015
     # The FLS kit's six rings are one kind (the world draws one shape per board, as the kit
     # has): once ``board_shape_min_views`` resting views are in and one shape has
