@@ -57,6 +57,11 @@ class ToolConfig:
     # and the robot's views have them there most of the time; 0: off, with no random draw, so
     # images, labels and annotations keep their bytes; meta.json's config records the key)
     p_at_peg: float = 0.0
+    # a laparoscopic grasper's shaft is insulated (black or dark grey, matte) and only its wrist
+    # and jaws are bare metal, the cue that tells the tip from the shaft; the probability that a
+    # tool is drawn so (else all metal). 0: off, with no random draw (bytes unchanged)
+    p_insulated_shaft: float = 0.0
+    shaft_value: tuple[float, float] = (0.03, 0.22)   # the insulated shaft's grey level
     tip_height: tuple[float, float] = (0.01, 0.08) # above the board (m)
     shaft_elevation_deg: tuple[float, float] = (35.0, 70.0)
     jaw_open_deg: tuple[float, float] = (0.0, 35.0)

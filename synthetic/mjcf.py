@@ -82,11 +82,12 @@ def pole_positions(cfg: GeneratorConfig) -> np.ndarray:
     return np.asarray(pts)
 
 
-def grasper_body(name: str, material: str) -> str:
+def grasper_body(name: str, material: str, shaft_material: str | None = None) -> str:
     """A grasper as a mocap body: shaft (an occluder), wrist and two jaws, its origin at the jaw
-    pivot with +z up the shaft; geoms ``<name>_shaft|wrist|jaw0|jaw1``. Both scenes use it."""
+    pivot with +z up the shaft; geoms ``<name>_shaft|wrist|jaw0|jaw1``. Both scenes use it. The
+    shaft takes ``shaft_material`` (an insulated shaft) or, without one, the tip's ``material``."""
     return (f'<body name="{name}" mocap="true" pos="0 0 -1">'
-            f'<geom name="{name}_shaft" type="cylinder" size="0.0035 0.15" pos="0 0 0.162" material="{material}" group="{GROUP_SCENE}"/>'
+            f'<geom name="{name}_shaft" type="cylinder" size="0.0035 0.15" pos="0 0 0.162" material="{shaft_material or material}" group="{GROUP_SCENE}"/>'
             f'<geom name="{name}_wrist" type="cylinder" size="0.0028 0.006" pos="0 0 0.006" material="{material}" group="{GROUP_SCENE}"/>'
             f'<geom name="{name}_jaw0" type="box" size="0.0011 0.0018 0.0065" pos="0.0013 0 -0.0065" material="{material}" group="{GROUP_SCENE}"/>'
             f'<geom name="{name}_jaw1" type="box" size="0.0011 0.0018 0.0065" pos="-0.0013 0 -0.0065" material="{material}" group="{GROUP_SCENE}"/>'
@@ -137,7 +138,8 @@ def build_mjcf(cfg: GeneratorConfig, width: int, height: int) -> str:
                   '<material name="pole_mat" specular="0.3" shininess="0.4" rgba="0.9 0.9 0.9 1"/>'
                   '<material name="wall_mat" specular="0.1" rgba="0.8 0.8 0.78 1"/>')
     for t in range(N_TOOLS):
-        assets.append(f'<material name="metal{t}" specular="0.9" shininess="0.8" rgba="0.6 0.6 0.62 1"/>')
+        assets.append(f'<material name="metal{t}" specular="0.9" shininess="0.8" rgba="0.6 0.6 0.62 1"/>'
+                      f'<material name="shaft{t}" specular="0.9" shininess="0.8" rgba="0.6 0.6 0.62 1"/>')
     for i in range(b.n_pegs):
         assets.append(f'<material name="peg_mat{i}" specular="0.3" shininess="0.3" rgba="0.9 0.3 0.1 1"/>')
     for name, sides in zip(PEG_SHAPES, (3, 6)):
@@ -182,7 +184,7 @@ def build_mjcf(cfg: GeneratorConfig, width: int, height: int) -> str:
         geoms = "".join(f'<geom name="peg{i}_{s}" type="mesh" mesh="peg_{s}" material="peg_mat{i}" group="{GROUP_SCENE}"/>' for s in PEG_SHAPES)
         bodies.append(f'<body name="peg{i}" mocap="true" pos="0 0 -1">{geoms}</body>')
     for t in range(N_TOOLS):
-        bodies.append(grasper_body(f"tool{t}", f"metal{t}"))
+        bodies.append(grasper_body(f"tool{t}", f"metal{t}", f"shaft{t}"))
     return f"""<mujoco model="asap_peg_transfer">
   <compiler angle="radian"/>
 {render_settings(width, height, r)}

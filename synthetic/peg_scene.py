@@ -181,6 +181,10 @@ class PegBoardScene:
             d.mocap_pos[self._tool_mocap[t]] = tool.tip if tool.present else (0.0, 0.0, -1.0)
             d.mocap_quat[self._tool_mocap[t]] = matrix_to_quat(tool.rotation)
             m.mat_rgba[self._mat(f"metal{t}")] = tool.rgba
+            shaft, insulated = self._mat(f"shaft{t}"), tool.shaft_rgba is not None
+            m.mat_rgba[shaft] = tool.shaft_rgba if insulated else tool.rgba
+            # the metal's gloss, or a matte polymer's faint sheen
+            m.mat_specular[shaft], m.mat_shininess[shaft] = (0.25, 0.3) if insulated else (0.9, 0.8)
             open_jaws(m, self._jaw_geoms[t], self._jaw_pos0, tool.jaw_open)
         self._apply_blood(s)
         mj.mj_forward(m, d)

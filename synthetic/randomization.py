@@ -158,6 +158,12 @@ def sample_frame_state(rng: np.random.Generator, cfg: GeneratorConfig, turbulenc
         place_jaws_at_peg(rng, cfg, tools[0], pegs)
     blood = sample_blood(rng, cfg.blood, cfg.board, turbulence)
     t = float(rng.uniform(0.0, 100.0))
+    if cfg.tools.p_insulated_shaft > 0:
+        # drawn after everything else, so the key changes the shafts' look and nothing more
+        for tool in tools:
+            value = rng.uniform(*cfg.tools.shaft_value)
+            if rng.random() < cfg.tools.p_insulated_shaft:
+                tool.shaft_rgba = np.array([value, value, value * rng.uniform(0.9, 1.1), 1.0])
     state = SceneState(
         T_world_cam=T_world_cam, fovy_deg=cfg.camera.fovy_deg, light_pos=light_pos,
         light_diffuse=light_diffuse, headlight=float(rng.uniform(*L.headlight)),

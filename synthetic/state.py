@@ -28,7 +28,8 @@ class ToolState:
     tip: np.ndarray            # (3,) jaw pivot (m)
     rotation: np.ndarray       # (3, 3) world from tool; tool +z runs up the shaft
     jaw_open: float            # opening half-angle (rad)
-    rgba: np.ndarray           # (4,)
+    rgba: np.ndarray           # (4,) the wrist's and jaws' metal
+    shaft_rgba: np.ndarray | None = None   # (4,) an insulated shaft; None: the shaft is metal too
 
 
 @dataclass

@@ -323,3 +323,51 @@ def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
         s, _ = sample_frame_state(unit_rng(7, FRAME, frame), cfg, 1.0, poles)
         assert s.time == pytest.approx(time, abs=1e-12) and len(s.blood.clots) == clots
         np.testing.assert_allclose(s.tools[0].tip, tip, atol=1e-11)
+
+
+def test_insulated_shafts_darken_the_shaft_and_nothing_else():
+    """tools.p_insulated_shaft draws last, so the scene (layout, liquid, clock, tips) is the one
+    the key's default makes; the shafts' pixels turn dark while the jaws and wrist keep their
+    metal, and at the default 0 no tool has an insulated shaft."""
+    import dataclasses
+
+    from synthetic import generate as gen
+    from synthetic.config import GeneratorConfig
+    from synthetic.peg_scene import SHAFT
+    from synthetic.randomization import FRAME, sample_frame_state, unit_rng
+
+    cfg = GeneratorConfig()
+    insulated = dataclasses.replace(cfg, tools=dataclasses.replace(cfg.tools, p_insulated_shaft=1.0))
+    scene, renderer = gen._scene_for(cfg, (320, 240))
+    tool_ids = [spec.instance_id for spec in scene.instances if spec.category == "tool"]
+    shaft_means, tip_means = [], []
+    for frame in range(4):
+        metal, _ = sample_frame_state(unit_rng(11, FRAME, frame), cfg, 0.5, scene.pole_xy)
+        dark, _ = sample_frame_state(unit_rng(11, FRAME, frame), insulated, 0.5, scene.pole_xy)
+        assert metal.time == dark.time and [p.pole for p in metal.pegs] == [p.pole for p in dark.pegs]
+        for a, b in zip(metal.tools, dark.tools):
+            assert a.shaft_rgba is None and b.shaft_rgba is not None
+            np.testing.assert_array_equal(a.tip, b.tip)
+            np.testing.assert_array_equal(a.rgba, b.rgba)
+            assert cfg.tools.shaft_value[0] <= b.shaft_rgba[0] <= cfg.tools.shaft_value[1]
+        layers = []
+        for state in (metal, dark):
+            scene.apply(state)
+            layers.append(renderer.render(amodal=False))
+            for t, tool in enumerate(state.tools):
+                np.testing.assert_allclose(scene.model.mat_rgba[scene._mat(f"metal{t}")], tool.rgba, rtol=1e-6)
+        np.testing.assert_array_equal(layers[0].labels, layers[1].labels)
+        # interiors only: an edge pixel blends with its neighbour (a dark shaft darkens the tip's rim)
+        kernel = np.ones((3, 3), np.uint8)
+        shaft = cv2.erode((layers[0].labels == SHAFT).astype(np.uint8), kernel) > 0
+        tip = cv2.erode(np.isin(layers[0].labels, tool_ids).astype(np.uint8), kernel) > 0
+        if shaft.sum() < 50 or tip.sum() < 10:
+            continue
+        grey = [lay.rgb.astype(float).mean(axis=2) for lay in layers]
+        shaft_means.append((grey[0][shaft].mean(), grey[1][shaft].mean()))
+        tip_means.append((grey[0][tip].mean(), grey[1][tip].mean()))
+    assert len(shaft_means) >= 2
+    for (metal_shaft, dark_shaft), (metal_tip, dark_tip) in zip(shaft_means, tip_means):
+        assert dark_shaft < 0.6 * metal_shaft and dark_shaft < dark_tip
+        # the tip keeps its metal (what little changes is light the shaft scattered before)
+        assert metal_shaft - dark_shaft > 5 * abs(metal_tip - dark_tip)
