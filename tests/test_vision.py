@@ -25,6 +25,41 @@ def test_training_writes_weights_and_provenance(tiny_detector, tiny_dataset):
     assert rec["model_yaml"] == "yolov3-tiny-asap.yaml"
 
 
+class _Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_training_resumes_and_only_then_looks_complete(tiny_dataset, tmp_path, monkeypatch):
+    """A 2-epoch run stopped after its first epoch leaves no train.json; ``resume`` with another
+    request is refused naming what differs, the same request trains the second epoch (not the
+    first again) and writes train.json with both commands."""
+    import dataclasses
+
+    from ultralytics.utils.callbacks import base
+
+    from vision.training.detector import TrainRequest, train_detector
+
+    def stop_after_first_epoch(trainer):
+        raise _Interrupted
+
+    run = tmp_path / "run"
+    req = TrainRequest(data=tiny_dataset, out=run, epochs=2, imgsz=96, batch=2, workers=0, command="asap train A")
+    monkeypatch.setitem(base.default_callbacks, "on_fit_epoch_end", [stop_after_first_epoch])
+    with pytest.raises(_Interrupted):
+        train_detector(req)
+    monkeypatch.undo()
+    assert (run / "weights" / "last.pt").is_file() and not (run / "train.json").exists()
+    with pytest.raises(ValueError, match=r"imgsz 96 \(asked 128\)"):
+        train_detector(dataclasses.replace(req, imgsz=128, resume=True))
+    rec = train_detector(dataclasses.replace(req, resume=True, command="asap train A --resume"))
+    epochs = [line.split(",")[0].strip() for line in (run / "results.csv").read_text().splitlines()[1:]]
+    assert epochs == ["1", "2"]
+    assert json.loads((run / "train.json").read_text()) == json.loads(json.dumps(rec))
+    assert rec["command"] == "asap train A" and rec["resumed_by"] == ["asap train A --resume"]
+    with pytest.raises(ValueError, match="complete"):
+        train_detector(dataclasses.replace(req, resume=True))
+
+
 def test_predict_contract(tiny_detector, tiny_dataset):
     det = Detector(tiny_detector / "weights" / "best.pt", imgsz=96, conf=0.0)
     rgb = _first_image(tiny_dataset)

@@ -43,6 +43,9 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=2, help="data-loader workers")
     p.add_argument("--fraction", type=float, default=1.0, help="fraction of the train split to use")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning) instead of scratch")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with the interrupted run in --out from its last saved epoch (repeat "
+                   "the run's own command with --resume; train.json is written only when all epochs ran)")
     p.add_argument("--install", action="store_true",
                    help="copy the best weights and their provenance to vision/weights/ (the default weights)")
     p.add_argument("--inference-imgsz", type=int, default=None,
@@ -129,7 +132,7 @@ def run_train_detector(args: argparse.Namespace) -> int:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,
                                              workers=args.workers, fraction=args.fraction, init=args.init,
-                                             command=" ".join(["asap", *sys.argv[1:]])))
+                                             resume=args.resume, command=" ".join(["asap", *sys.argv[1:]])))
     except (FileNotFoundError, ValueError) as exc:
         print(f"asap train detector: error: {exc}", file=sys.stderr)
         return 2

@@ -29,6 +29,7 @@ class TrainRequest:
     warmup_epochs: float = 1.0
     init: Path | None = None       # start from these weights (a previous run) instead of the YAML
     command: str | None = None     # the command line that asked for this run (provenance)
+    resume: bool = False           # go on with the interrupted run in ``out`` (its weights/last.pt)
 
 
 def _dataset_meta(data: Path) -> dict:
@@ -40,12 +41,42 @@ def _dataset_meta(data: Path) -> dict:
     return meta
 
 
+# what an interrupted run must share with the request that resumes it (ultralytics' train_args)
+_RESUME_KEYS = ("epochs", "imgsz", "batch", "seed", "fraction", "close_mosaic", "warmup_epochs")
+
+
+def _check_resumable(req: TrainRequest, data: Path, out: Path) -> Path:
+    """The interrupted run's ``last.pt`` in ``out``, after checking that ``req`` asks for the
+    same training (data, epochs, size, batch, seed...). ValueError/FileNotFoundError name what
+    differs or is missing."""
+    import torch
+
+    last = out / "weights" / "last.pt"
+    if not last.is_file():
+        raise FileNotFoundError(f"--resume: {last} does not exist (no interrupted run in {out})")
+    if (out / "train.json").is_file():
+        raise ValueError(f"--resume: the run in {out} is complete (train.json written); nothing to resume")
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    if ckpt.get("optimizer") is None or int(ckpt.get("epoch", -1)) < 0:
+        raise ValueError(f"--resume: {last} holds no training state (the run finished)")
+    args = ckpt.get("train_args", {})
+    wanted = {k: getattr(req, k) for k in _RESUME_KEYS}
+    wanted["data"] = str(data / "data.yaml")
+    differ = [f"{k} {args.get(k)!r} (asked {v!r})" for k, v in wanted.items() if args.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: the interrupted run in {out} differs from this command: " + ", ".join(differ)
+                         + "; repeat the run's own command with --resume")
+    return last
+
+
 def train_detector(req: TrainRequest) -> dict:
     """Train with ultralytics from the model YAML; returns the provenance record.
 
     Writes ``req.out/weights/best.pt`` (fp16, ultralytics' format), the ultralytics run files
     (results.csv, plots) and ``req.out/train.json`` (command, seed, dataset meta and config,
-    final metrics, versions).
+    final metrics, versions), the last only when every epoch has run. ``req.resume`` goes on
+    from the epoch an interrupted run (same request) last saved, as if it had not stopped;
+    ``train.json`` then keeps the first command as ``command`` and the later ones in ``resumed_by``.
     """
     if req.model not in MODEL_YAMLS:
         raise ValueError(f"unknown model {req.model!r}; choose one of {', '.join(MODEL_YAMLS)}")
@@ -61,13 +92,23 @@ def train_detector(req: TrainRequest) -> dict:
     from ultralytics import YOLO
 
     out = Path(req.out).resolve()
-    # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
-    model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
-    model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
-                seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
-                project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
-                amp=False, plots=True, verbose=False, fraction=req.fraction,
-                close_mosaic=req.close_mosaic, warmup_epochs=req.warmup_epochs)
+    commands_file = out / "commands.txt"   # every command that trained this run, for the provenance
+    if req.resume:
+        last = _check_resumable(req, data, out)
+        _log_command(commands_file, req)
+        YOLO(str(last), task="detect").train(resume=True, data=str(data / "data.yaml"), workers=req.workers)
+    else:
+        # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
+        model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train.json").unlink(missing_ok=True)     # a rerun in the same folder is not complete yet
+        commands_file.write_text("")
+        _log_command(commands_file, req)
+        model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
+                    seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
+                    project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
+                    amp=False, plots=True, verbose=False, fraction=req.fraction,
+                    close_mosaic=req.close_mosaic, warmup_epochs=req.warmup_epochs)
     best = out / "weights" / "best.pt"
     if not best.is_file():
         raise RuntimeError(f"training finished without {best}")
@@ -76,8 +117,9 @@ def train_detector(req: TrainRequest) -> dict:
     if csv.is_file():
         lines = [ln.split(",") for ln in csv.read_text().strip().splitlines()]
         metrics = {k.strip(): float(v) for k, v in zip(lines[0], lines[-1])}
+    commands = _logged_commands(commands_file) or [req.command]
     record = {
-        "command": req.command,
+        "command": commands[0],
         "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
         "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
         "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs,
@@ -87,6 +129,7 @@ def train_detector(req: TrainRequest) -> dict:
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},
         "final_metrics": metrics, "task": meta.get("task", "peg"),
+        "resumed_by": commands[1:],
         "classes": list(dataset_categories(meta.get("task", "peg"))),
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "ultralytics": __import__("ultralytics").__version__},
@@ -95,6 +138,15 @@ def train_detector(req: TrainRequest) -> dict:
 
     atomic_write_json(out / "train.json", record)
     return record
+
+
+def _log_command(path: Path, req: TrainRequest) -> None:
+    with open(path, "a") as f:
+        f.write((req.command or "(called from Python)") + "\n")
+
+
+def _logged_commands(path: Path) -> list[str]:
+    return path.read_text().splitlines() if path.is_file() else []
 
 
 def install_weights(run: Path, target: Path | None = None, *, inference_imgsz: int | None = None) -> Path:
