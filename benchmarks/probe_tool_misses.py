@@ -1,4 +1,4 @@
-"""Which tool tips the shipped detector misses, and how it boxes the ones it half finds.
+"""Which tool tips a detector (the shipped one by default) misses, and how it boxes the ones it half finds.
 
 Runs the detector (score >= 0.01) on every frame of a dataset split and matches each
 ground-truth tool (COCO box; pose from ``poses/``) to the best-scored tool detection at IoU >=
@@ -9,7 +9,11 @@ For the detections that overlap a tool only at IoU 0.1-0.5, and for those at 0.5
 their score, box area against the truth's, and centre shift up the shaft's image (px; the
 shaft's direction from the tool's pose) and across it.
 
-    python benchmarks/probe_tool_misses.py --data DIR [--split test] [--json bench/tool_misses.json]
+Also: for the tips with >= 75 % visible, their best IoU-0.5 score's percentiles, and how many
+of those missed at the threshold carry another class's box (IoU >= 0.3, at the threshold).
+
+    python benchmarks/probe_tool_misses.py --data DIR [--split test] [--weights W [--imgsz S]]
+        [--json bench/tool_misses.json]
 
 A dataset of fresh frames: ``asap generate peg --frames 300 --seed 9740 --turbulence 1 --split
 test --out DIR``.
@@ -33,6 +37,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="a dataset written by `asap generate peg`")
     ap.add_argument("--split", default="test")
+    ap.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
+    ap.add_argument("--imgsz", type=int, default=None, help="inference size (default: the weights' own)")
     ap.add_argument("--json", type=Path, default=Path("bench/tool_misses.json"))
     args = ap.parse_args(argv)
     ann_file = args.data / "annotations" / f"{args.split}.json"
@@ -45,7 +51,7 @@ def main(argv=None) -> int:
     import_torch()
     from vision.detector import Detector
 
-    detector = Detector()
+    detector = Detector(args.weights, imgsz=args.imgsz)
     coco = json.loads(ann_file.read_text())
     board = None
     tools: dict[int, list[dict]] = {}
@@ -65,6 +71,7 @@ def main(argv=None) -> int:
         dets = detector.predict(rgb, conf=0.01)
         keep = dets.classes == 2
         det_boxes, scores = dets.boxes[keep], dets.scores[keep]
+        others = dets.boxes[~keep & (dets.scores >= detector.conf)]
         for a in tools[im["id"]]:
             x, y, w, h = a["bbox"]
             gt = np.array([x, y, x + w, y + h])
@@ -76,7 +83,8 @@ def main(argv=None) -> int:
             hit = T_world_cam[:3, 3] - ray * T_world_cam[2, 3] / ray[2] if ray[2] < 0 else np.full(3, np.inf)
             rows.append({"score_iou50": best[0.5], "score_iou30": best[0.3], "score_iou10": best[0.1],
                          "visible_fraction": a["visible_fraction"], "area_px": a["area"], "tip_height_m": float(tip[2]),
-                         "behind_is_board": bool(np.all(np.abs(hit[:2]) < board))})
+                         "behind_is_board": bool(np.all(np.abs(hit[:2]) < board)),
+                         "other_class_there": bool(len(others) and iou_matrix(gt[None], others)[0].max() >= 0.3)})
             if len(ious) and ious.max() >= 0.1:
                 k = int(np.argmax(np.where(ious >= 0.1, scores + 1e-3, 0.0)))
                 p0 = K @ T_cam_obj[:3, 3]
@@ -104,6 +112,11 @@ def main(argv=None) -> int:
            "score_histogram_iou50": np.histogram([r["score_iou50"] for r in rows],
                                                  [0, 0.01, 0.05, 0.1, 0.15, 0.25, 0.4, 0.6, 0.8, 1])[0].tolist(),
            "boxes": {}}
+    seen = [r for r in rows if r["visible_fraction"] >= 0.75]
+    missed = [r for r in seen if r["score_iou50"] < conf]
+    out["visible_75"] = {"n": len(seen), "score_iou50_p10_25_50_75_90": np.round(np.percentile(
+        [r["score_iou50"] for r in seen], [10, 25, 50, 75, 90]), 3).tolist() if seen else [],
+        "missed": len(missed), "missed_with_another_class_there": sum(r["other_class_there"] for r in missed)}
     for name, lo, hi in (("iou 0.1-0.5", 0.1, 0.5), ("iou >= 0.5", 0.5, 1.01)):
         sel = [b for b in boxes if lo <= b["iou"] < hi]
         out["boxes"][name] = {"n": len(sel), **{k: np.round(np.percentile([b[k] for b in sel], [10, 50, 90]), 2).tolist()
@@ -113,6 +126,7 @@ def main(argv=None) -> int:
         print(f"{name:28s} recall at {conf}: IoU 0.5 {r['iou50']}, 0.3 {r['iou30']}, 0.1 {r['iou10']}")
     for name, b in out["boxes"].items():
         print(f"detections at {name}: {b} (p10, median, p90)")
+    print(f"tips >= 75 % visible: {out['visible_75']}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, out)
     return 0
