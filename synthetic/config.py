@@ -57,6 +57,9 @@ class ToolConfig:
     # and the robot's views have them there most of the time; 0: off, with no random draw, so
     # images, labels and annotations keep their bytes; meta.json's config records the key)
     p_at_peg: float = 0.0
+    # there: how high the jaw pivot is over the grasp's own height (m); a grasp dwells at 0, where
+    # the jaws are half hidden in the ring and the liquid
+    at_peg_height: tuple[float, float] = (0.0, 0.02)
     # a laparoscopic grasper's shaft is insulated (black or dark grey, matte) and only its wrist
     # and jaws are bare metal, the cue that tells the tip from the shaft; the probability that a
     # tool is drawn so (else all metal). 0: off, with no random draw (bytes unchanged)

@@ -124,8 +124,9 @@ def grasp_offset(cfg: GeneratorConfig, tool: ToolState) -> np.ndarray:
 
 def place_jaws_at_peg(rng: np.random.Generator, cfg: GeneratorConfig, tool: ToolState,
                       pegs: list[PegState]) -> None:
-    """Move ``tool``'s tip to a random seated peg's wall, where a grasp closes on it, up to 2 cm
-    above (arriving or leaving), the jaws open 3 deg (closed on the wall) to the config's widest.
+    """Move ``tool``'s tip to a random seated peg's wall, where a grasp closes on it, or above it
+    (arriving or leaving; ``tools.at_peg_height``, up to 2 cm by default), the jaws open 3 deg
+    (closed on the wall) to the config's widest.
     Nothing moves when no peg is seated. The spot is :func:`grasp_offset`'s, 0.75 of the outer
     radius from the centre: on a triangle's wall at a vertex, up to ~1.4 mm outside it at the
     middle of an edge, as in the test sequences' grasps."""
@@ -133,7 +134,7 @@ def place_jaws_at_peg(rng: np.random.Generator, cfg: GeneratorConfig, tool: Tool
     if not seated:
         return
     peg = seated[int(rng.integers(len(seated)))]
-    tool.tip = peg.position - grasp_offset(cfg, tool) + np.array([0.0, 0.0, rng.uniform(0.0, 0.02)])
+    tool.tip = peg.position - grasp_offset(cfg, tool) + np.array([0.0, 0.0, rng.uniform(*cfg.tools.at_peg_height)])
     tool.jaw_open = float(np.radians(rng.uniform(3.0, max(3.0, cfg.tools.jaw_open_deg[1]))))
 
 

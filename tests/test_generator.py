@@ -305,6 +305,13 @@ def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
         near = [g for g in gaps if np.linalg.norm(g[:2]) < 1e-9 and 0.0 <= g[2] <= 0.02]
         assert near, f"frame {frame}: tool tip {tool.tip} is at no seated peg's wall"
         assert np.radians(3.0) <= tool.jaw_open <= np.radians(cfg.tools.jaw_open_deg[1])
+    # tools.at_peg_height (0, 0): the jaws at the grasp's own height, where a grasp dwells
+    at_grasp = dataclasses.replace(at_peg, tools=dataclasses.replace(at_peg.tools, at_peg_height=(0.0, 0.0)))
+    for frame in range(5):
+        s, _ = sample_frame_state(unit_rng(7, FRAME, frame), at_grasp, 1.0, poles)
+        tool = s.tools[0]
+        gaps = [tool.tip - (p.position - grasp_offset(at_grasp, tool)) for p in s.pegs if p.pole >= 0]
+        assert min(np.linalg.norm(g) for g in gaps) < 1e-12
     # the defaults' draws as the code before p_at_peg made them (commit 040dfea, the same calls);
     # frames 0, 2 and 3 take the p_holds_peg branch, the other nine reach the p_at_peg test
     before = [(99.61357194896088, [0.041223639027, -0.031932786963, 0.032283437201], 8),
