@@ -1,7 +1,8 @@
 """How much of the tool tips a dataset shows, at pegs and clear of them (annotations only).
 
 For each dataset's split, the tool boxes are split into those overlapping another class's box
-in the same image (jaws at a peg or a pole) and those clear of every other class; prints the
+in the same image (jaws at a peg or a pole; ``evaluation.fp_rates.touching_other_class``, the FP
+sweep's ``recall_by_contact`` definition) and those clear of every other class; prints the
 count, the median visible fraction and the median visible area (px) of each group. No detector
 runs: it tells whether two test sets ask the same of a detector.
 
@@ -19,12 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common.boxes import xywh_to_xyxy
+from evaluation.fp_rates import touching_other_class
+
 TOOL_CATEGORY_ID = 3            # COCO id of the tool class (class 2 + 1)
-
-
-def _overlap(a: list[float], b: list[float]) -> bool:
-    """Whether two COCO boxes (x, y, w, h) share any area."""
-    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
 
 
 def main(argv=None) -> int:
@@ -41,11 +40,11 @@ def main(argv=None) -> int:
             by_image.setdefault(a["image_id"], []).append(a)
         groups: dict[str, list[tuple[float, float]]] = {"touching": [], "clear": []}
         for anns in by_image.values():
-            others = [o["bbox"] for o in anns if o["category_id"] != TOOL_CATEGORY_ID]
-            for a in anns:
+            touching = touching_other_class(xywh_to_xyxy([a["bbox"] for a in anns]),
+                                            np.array([a["category_id"] for a in anns]))
+            for a, t in zip(anns, touching):
                 if a["category_id"] == TOOL_CATEGORY_ID:
-                    touching = any(_overlap(a["bbox"], o) for o in others)
-                    groups["touching" if touching else "clear"].append((a["visible_fraction"], a["area"]))
+                    groups["touching" if t else "clear"].append((a["visible_fraction"], a["area"]))
         parts = []
         for name, rows in groups.items():
             r = np.array(rows).reshape(-1, 2)
