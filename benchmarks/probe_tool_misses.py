@@ -9,6 +9,12 @@ For the detections that overlap a tool only at IoU 0.1-0.5, and for those at 0.5
 their score, box area against the truth's, and centre shift up the shaft's image (px; the
 shaft's direction from the tool's pose) and across it.
 
+On a dataset of sequences (``asap generate peg --sequence``, the FP sweep's test sets) also
+per phase of the pick-and-place (approach, descend, close jaws, lift, transfer, lower, open
+jaws, retreat: ``synthetic.sequence.PHASES``), and on any dataset per contact: the tip's box
+touching another class's true box (at a peg or a pole; the FP sweep's ``recall_by_contact``)
+or clear of them, and, touching, per phase.
+
 Also: for the tips with >= 75 % visible, their best IoU-0.5 score's percentiles, and how many
 of those missed at the threshold carry another class's box (IoU >= 0.3, at the threshold).
 
@@ -27,8 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.boxes import iou_matrix
+from common.boxes import iou_matrix, xywh_to_xyxy
 from common.files import atomic_write_json
+from evaluation.fp_rates import touching_other_class
+from synthetic.sequence import PHASES, phase_index
 
 TOOL_CATEGORY_ID = 3            # COCO id of the tool class (class 2 + 1)
 
@@ -55,10 +63,17 @@ def main(argv=None) -> int:
     coco = json.loads(ann_file.read_text())
     board = None
     tools: dict[int, list[dict]] = {}
+    touching: dict[int, bool] = {}          # annotation id -> its box touches another class's
+    by_image: dict[int, list[dict]] = {}
     for a in coco["annotations"]:
+        by_image.setdefault(a["image_id"], []).append(a)
         if a["category_id"] == TOOL_CATEGORY_ID:
             tools.setdefault(a["image_id"], []).append(a)
+    for anns in by_image.values():
+        near = touching_other_class(xywh_to_xyxy([a["bbox"] for a in anns]), np.array([a["category_id"] for a in anns]))
+        touching.update({a["id"]: bool(t) for a, t in zip(anns, near)})
     meta = json.loads((args.data / "meta.json").read_text())
+    n_seq = meta.get("frames_per_sequence") if meta.get("sequence") else None
     board = np.array(meta["config"]["board"]["size"]) / 2
     rows, boxes = [], []
     for im in coco["images"]:
@@ -84,6 +99,8 @@ def main(argv=None) -> int:
             rows.append({"score_iou50": best[0.5], "score_iou30": best[0.3], "score_iou10": best[0.1],
                          "visible_fraction": a["visible_fraction"], "area_px": a["area"], "tip_height_m": float(tip[2]),
                          "behind_is_board": bool(np.all(np.abs(hit[:2]) < board)),
+                         "touching": touching[a["id"]],
+                         "phase": PHASES[phase_index(im["frame_in_sequence"], n_seq)] if n_seq else None,
                          "other_class_there": bool(len(others) and iou_matrix(gt[None], others)[0].max() >= 0.3)})
             if len(ious) and ious.max() >= 0.1:
                 k = int(np.argmax(np.where(ious >= 0.1, scores + 1e-3, 0.0)))
@@ -99,14 +116,23 @@ def main(argv=None) -> int:
     conf = detector.conf
 
     def recall(group):
-        return {f"iou{t}": f"{sum(r[f'score_iou{t}'] >= conf for r in group)}/{len(group)}" for t in (50, 30, 10)}
+        return {**{f"iou{t}": f"{sum(r[f'score_iou{t}'] >= conf for r in group)}/{len(group)}" for t in (50, 30, 10)},
+                "visible_median": round(float(np.median([r["visible_fraction"] for r in group])), 2) if group else None}
 
     groups = {"all": lambda r: True, "visible < 0.5": lambda r: r["visible_fraction"] < 0.5,
               "visible >= 0.5": lambda r: r["visible_fraction"] >= 0.5, "area < 200 px": lambda r: r["area_px"] < 200,
               "area 200-600 px": lambda r: 200 <= r["area_px"] < 600, "area >= 600 px": lambda r: r["area_px"] >= 600,
               "tip < 3 cm over the board": lambda r: r["tip_height_m"] < 0.03,
               "tip >= 3 cm": lambda r: r["tip_height_m"] >= 0.03,
-              "board behind the tip": lambda r: r["behind_is_board"], "beyond the board behind it": lambda r: not r["behind_is_board"]}
+              "board behind the tip": lambda r: r["behind_is_board"], "beyond the board behind it": lambda r: not r["behind_is_board"],
+              "touching another class": lambda r: r["touching"], "clear of other classes": lambda r: not r["touching"],
+              "touching, tip < 3 cm": lambda r: r["touching"] and r["tip_height_m"] < 0.03,
+              "touching, tip >= 3 cm (carrying?)": lambda r: r["touching"] and r["tip_height_m"] >= 0.03}
+    if n_seq:
+        for name in PHASES:
+            groups[f"phase {name}"] = lambda r, name=name: r["phase"] == name
+        for name in PHASES:
+            groups[f"touching, phase {name}"] = lambda r, name=name: r["touching"] and r["phase"] == name
     out = {"benchmark": "tool_misses", "data": str(args.data), "split": args.split, "detector_conf": conf,
            "tools": len(rows), "recall_at_conf": {name: recall([r for r in rows if f(r)]) for name, f in groups.items()},
            "score_histogram_iou50": np.histogram([r["score_iou50"] for r in rows],
@@ -123,7 +149,8 @@ def main(argv=None) -> int:
                                                 for k in ("score", "area_ratio", "shift_up_shaft_px", "shift_across_px")}
                               } if sel else {"n": 0}
     for name, r in out["recall_at_conf"].items():
-        print(f"{name:28s} recall at {conf}: IoU 0.5 {r['iou50']}, 0.3 {r['iou30']}, 0.1 {r['iou10']}")
+        print(f"{name:30s} recall at {conf}: IoU 0.5 {r['iou50']}, 0.3 {r['iou30']}, 0.1 {r['iou10']}; "
+              f"visible median {r['visible_median']}")
     for name, b in out["boxes"].items():
         print(f"detections at {name}: {b} (p10, median, p90)")
     print(f"tips >= 75 % visible: {out['visible_75']}")

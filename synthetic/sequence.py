@@ -17,9 +17,15 @@ from synthetic.config import GeneratorConfig
 from synthetic.randomization import grasp_offset, sample_frame_state
 from synthetic.state import SceneState
 
-# Phase boundaries as fractions of the sequence: approach, descend, close jaws, lift,
-# transfer, lower, open jaws, retreat.
+# Phase boundaries as fractions of the sequence, and the phases between them
 _KEYS = np.array([0.0, 0.18, 0.28, 0.34, 0.48, 0.72, 0.84, 0.90, 1.0])
+PHASES = ("approach", "descend", "close jaws", "lift", "transfer", "lower", "open jaws", "retreat")
+
+
+def phase_index(k: int, n_frames: int) -> int:
+    """The phase (index into :data:`PHASES`) that frame ``k`` (0-based) of ``n_frames`` lies in."""
+    u = k / max(n_frames - 1, 1)
+    return int(np.clip(np.searchsorted(_KEYS, u, side="right") - 1, 0, len(_KEYS) - 2))
 
 
 def _smooth(u: float) -> float:
@@ -64,7 +70,7 @@ class PickAndPlace:
     def state(self, k: int) -> SceneState:
         """The scene at frame ``k`` (0-based)."""
         u = k / max(self.n_frames - 1, 1)
-        seg = int(np.clip(np.searchsorted(_KEYS, u, side="right") - 1, 0, len(_KEYS) - 2))
+        seg = phase_index(k, self.n_frames)
         a = _smooth((u - _KEYS[seg]) / (_KEYS[seg + 1] - _KEYS[seg]))
         tip = (1 - a) * self.waypoints[seg] + a * self.waypoints[seg + 1]
         s = copy.deepcopy(self.base)

@@ -23,6 +23,23 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def labelled_tiny_dataset(tmp_path_factory) -> Path:
+    """6 independent frames at 128x96, seed 3, with every instance of >= 4 visible pixels
+    labelled (at 96x72 and the default 25 px, ``tiny_dataset`` has none): for training tests
+    whose loss must see boxes."""
+    import dataclasses
+
+    from synthetic.config import GeneratorConfig
+    from synthetic.generate import GenerateRequest, generate
+
+    cfg = GeneratorConfig()
+    cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, min_visible_pixels=4))
+    out = tmp_path_factory.mktemp("ds") / "labelled"
+    generate(GenerateRequest(out=out, frames=6, seed=3, size=(128, 96), progress=False, config=cfg))
+    return out
+
+
+@pytest.fixture(scope="session")
 def tiny_sequence(tmp_path_factory) -> Path:
     """One pick-and-place sequence of 12 frames at 128x96, turbulence 0.5."""
     from synthetic.generate import GenerateRequest, generate

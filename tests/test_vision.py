@@ -29,35 +29,82 @@ class _Interrupted(Exception):
     pass
 
 
-def test_an_interrupted_training_resumes_and_only_then_looks_complete(tiny_dataset, tmp_path, monkeypatch):
-    """A 2-epoch run stopped after its first epoch leaves no train.json; ``resume`` with another
-    request is refused naming what differs, the same request trains the second epoch (not the
-    first again) and writes train.json with both commands."""
+def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_tiny_dataset, tmp_path, monkeypatch):
+    """A 2-epoch run (FCOS's smallest-box assignment) stopped after its first epoch leaves no
+    train.json; ``resume`` with another request (size, assigner) is refused naming what differs,
+    the same request trains the second epoch (not the first again), with the run's assigner in
+    both runs' losses, and writes train.json with both commands."""
     import dataclasses
 
     from ultralytics.utils.callbacks import base
 
+    from vision.training import assignment
     from vision.training.detector import TrainRequest, train_detector
+
+    contests = []
+    smallest = assignment.smallest_box_assigner()
+
+    class Counted(smallest):
+        def select_highest_overlaps(self, *args):
+            contests.append(1)
+            return super().select_highest_overlaps(*args)
+
+    monkeypatch.setattr(assignment, "smallest_box_assigner", lambda: Counted)
 
     def stop_after_first_epoch(trainer):
         raise _Interrupted
 
     run = tmp_path / "run"
-    req = TrainRequest(data=tiny_dataset, out=run, epochs=2, imgsz=96, batch=2, workers=0, command="asap train A")
-    monkeypatch.setitem(base.default_callbacks, "on_fit_epoch_end", [stop_after_first_epoch])
-    with pytest.raises(_Interrupted):
-        train_detector(req)
-    monkeypatch.undo()
+    req = TrainRequest(data=labelled_tiny_dataset, out=run, epochs=2, imgsz=96, batch=2, workers=0,
+                       command="asap train A", assign="smallest")
+    with monkeypatch.context() as m:
+        m.setitem(base.default_callbacks, "on_fit_epoch_end", [stop_after_first_epoch])
+        with pytest.raises(_Interrupted):
+            train_detector(req)
+    first = len(contests)
+    assert first > 0                    # every training batch's assignment was ours
     assert (run / "weights" / "last.pt").is_file() and not (run / "train.json").exists()
     with pytest.raises(ValueError, match=r"imgsz 96 \(asked 128\)"):
         train_detector(dataclasses.replace(req, imgsz=128, resume=True))
+    with pytest.raises(ValueError, match=r"assign 'smallest' \(asked 'tal'\)"):
+        train_detector(dataclasses.replace(req, assign="tal", resume=True))
     rec = train_detector(dataclasses.replace(req, resume=True, command="asap train A --resume"))
+    assert len(contests) > first        # and the resumed epoch's too
     epochs = [line.split(",")[0].strip() for line in (run / "results.csv").read_text().splitlines()[1:]]
     assert epochs == ["1", "2"]
     assert json.loads((run / "train.json").read_text()) == json.loads(json.dumps(rec))
     assert rec["command"] == "asap train A" and rec["resumed_by"] == ["asap train A --resume"]
+    assert rec["assign"] == "smallest"
     with pytest.raises(ValueError, match="complete"):
         train_detector(dataclasses.replace(req, resume=True))
+
+
+def test_smallest_box_assigner_gives_a_point_two_boxes_claim_to_the_smaller():
+    """A tool-tip-like box inside a peg-like box, and every predicted box the big one: ultralytics'
+    task-aligned assigner gives the points both claim to the big box (it overlaps the prediction
+    most), so the small box keeps none; FCOS's rule gives them to the small box, and the big one
+    keeps its other points."""
+    import torch
+    from ultralytics.utils.tal import TaskAlignedAssigner
+
+    from vision.training.assignment import smallest_box_assigner
+
+    c = torch.arange(4.0, 64.0, 8.0)                                 # stride-8 anchor points of a 64x64 image
+    anchors = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1).reshape(-1, 2)
+    big, small = [0.0, 0.0, 64.0, 64.0], [16.0, 16.0, 32.0, 32.0]
+    inside_small = ((anchors > 16) & (anchors < 32)).all(1)         # the 4 points both boxes contain
+    # the prediction is the big box itself at the shared points, a little off elsewhere: the big
+    # box's top 10 include the shared points
+    pred = torch.tensor([big]).repeat(len(anchors), 1)
+    pred[~inside_small] += torch.tensor([2.0, 2.0, 2.0, 2.0])
+    args = (torch.full((1, len(anchors), 2), 0.5), pred[None], anchors, torch.tensor([[[0.0], [1.0]]]),
+            torch.tensor([[big, small]]), torch.ones(1, 2, 1))
+    kwargs = dict(topk=10, num_classes=2, alpha=0.5, beta=6.0)
+    _, _, _, fg, gt_idx = TaskAlignedAssigner(**kwargs)(*args)
+    assert fg[0, inside_small].all() and (gt_idx[0, inside_small] == 0).all()      # all to the big box
+    _, _, _, fg, gt_idx = smallest_box_assigner()(**kwargs)(*args)
+    assert fg[0, inside_small].all() and (gt_idx[0, inside_small] == 1).all()      # all to the small one
+    assert int((fg[0] & (gt_idx[0] == 0)).sum()) == 10 - 4                          # the big box's others
 
 
 def test_predict_contract(tiny_detector, tiny_dataset):

@@ -46,6 +46,10 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="go on with the interrupted run in --out from its last saved epoch (repeat "
                    "the run's own command with --resume; train.json is written only when all epochs ran)")
+    p.add_argument("--assign", choices=("tal", "smallest"), default="tal",
+                   help="label assignment: tal, ultralytics' task-aligned assigner; smallest, the same "
+                   "with an anchor point two boxes claim given to the smaller box (FCOS's rule: tool "
+                   "tips inside peg boxes, poles under rings; vision/training/assignment.py)")
     p.add_argument("--install", action="store_true",
                    help="copy the best weights and their provenance to vision/weights/ (the default weights)")
     p.add_argument("--inference-imgsz", type=int, default=None,
@@ -132,7 +136,8 @@ def run_train_detector(args: argparse.Namespace) -> int:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,
                                              workers=args.workers, fraction=args.fraction, init=args.init,
-                                             resume=args.resume, command=" ".join(["asap", *sys.argv[1:]])))
+                                             resume=args.resume, assign=args.assign,
+                                             command=" ".join(["asap", *sys.argv[1:]])))
     except (FileNotFoundError, ValueError) as exc:
         print(f"asap train detector: error: {exc}", file=sys.stderr)
         return 2

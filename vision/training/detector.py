@@ -30,6 +30,7 @@ class TrainRequest:
     init: Path | None = None       # start from these weights (a previous run) instead of the YAML
     command: str | None = None     # the command line that asked for this run (provenance)
     resume: bool = False           # go on with the interrupted run in ``out`` (its weights/last.pt)
+    assign: str = "tal"            # label assignment (vision.training.assignment.ASSIGNERS)
 
 
 def _dataset_meta(data: Path) -> dict:
@@ -45,10 +46,19 @@ def _dataset_meta(data: Path) -> dict:
 _RESUME_KEYS = ("epochs", "imgsz", "batch", "seed", "fraction", "close_mosaic", "warmup_epochs")
 
 
+# our own settings of a run, which ultralytics' train_args cannot hold (its keys are fixed)
+_OPTIONS_FILE = "options.json"
+
+
+def _run_options(out: Path) -> dict:
+    """A run's own settings (``assign``); a run from before they were recorded used the defaults."""
+    return {"assign": "tal", **(read_json(out / _OPTIONS_FILE) if (out / _OPTIONS_FILE).is_file() else {})}
+
+
 def _check_resumable(req: TrainRequest, data: Path, out: Path) -> Path:
     """The interrupted run's ``last.pt`` in ``out``, after checking that ``req`` asks for the
-    same training (data, epochs, size, batch, seed...). ValueError/FileNotFoundError name what
-    differs or is missing."""
+    same training (data, epochs, size, batch, seed, assigner...). ValueError/FileNotFoundError
+    name what differs or is missing."""
     import torch
 
     last = out / "weights" / "last.pt"
@@ -63,6 +73,9 @@ def _check_resumable(req: TrainRequest, data: Path, out: Path) -> Path:
     wanted = {k: getattr(req, k) for k in _RESUME_KEYS}
     wanted["data"] = str(data / "data.yaml")
     differ = [f"{k} {args.get(k)!r} (asked {v!r})" for k, v in wanted.items() if args.get(k) != v]
+    options = _run_options(out)
+    if options["assign"] != req.assign:
+        differ.append(f"assign {options['assign']!r} (asked {req.assign!r})")
     if differ:
         raise ValueError(f"--resume: the interrupted run in {out} differs from this command: " + ", ".join(differ)
                          + "; repeat the run's own command with --resume")
@@ -78,8 +91,12 @@ def train_detector(req: TrainRequest) -> dict:
     from the epoch an interrupted run (same request) last saved, as if it had not stopped;
     ``train.json`` then keeps the first command as ``command`` and the later ones in ``resumed_by``.
     """
+    from vision.training.assignment import ASSIGNERS, install_assigner
+
     if req.model not in MODEL_YAMLS:
         raise ValueError(f"unknown model {req.model!r}; choose one of {', '.join(MODEL_YAMLS)}")
+    if req.assign not in ASSIGNERS:
+        raise ValueError(f"unknown assigner {req.assign!r}; choose one of {', '.join(ASSIGNERS)}")
     if req.epochs < 1 or req.imgsz < 32 or req.imgsz % 32 or req.batch < 1:
         raise ValueError(f"need --epochs >= 1, --batch >= 1 and --imgsz a positive multiple of 32, got "
                          f"{req.epochs}, {req.batch} and {req.imgsz}")
@@ -91,19 +108,30 @@ def train_detector(req: TrainRequest) -> dict:
     import torch
     from ultralytics import YOLO
 
+    from common.files import atomic_write_json
+
     out = Path(req.out).resolve()
     commands_file = out / "commands.txt"   # every command that trained this run, for the provenance
+
+    def with_assigner(yolo):
+        # after the trainer's setup (its EMA copy taken, a resumed state loaded), before the first batch
+        yolo.add_callback("on_pretrain_routine_end", lambda trainer: install_assigner(trainer.model, req.assign))
+        return yolo
+
     if req.resume:
         last = _check_resumable(req, data, out)
         _log_command(commands_file, req)
-        YOLO(str(last), task="detect").train(resume=True, data=str(data / "data.yaml"), workers=req.workers)
+        with_assigner(YOLO(str(last), task="detect")).train(resume=True, data=str(data / "data.yaml"),
+                                                             workers=req.workers)
     else:
         # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
         model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
         out.mkdir(parents=True, exist_ok=True)
         (out / "train.json").unlink(missing_ok=True)     # a rerun in the same folder is not complete yet
+        atomic_write_json(out / _OPTIONS_FILE, {"assign": req.assign})
         commands_file.write_text("")
         _log_command(commands_file, req)
+        with_assigner(model)
         model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                     seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                     project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
@@ -122,7 +150,7 @@ def train_detector(req: TrainRequest) -> dict:
         "command": commands[0],
         "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
         "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
-        "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs,
+        "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs, "assign": req.assign,
         "init": str(req.init) if req.init else None,
         "init_provenance": provenance(req.init) if req.init is not None else None,
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
@@ -134,8 +162,6 @@ def train_detector(req: TrainRequest) -> dict:
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "ultralytics": __import__("ultralytics").__version__},
     }
-    from common.files import atomic_write_json
-
     atomic_write_json(out / "train.json", record)
     return record
 
