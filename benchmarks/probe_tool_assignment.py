@@ -101,7 +101,7 @@ def main(argv=None) -> int:
         bgr = cv2.imread(str(args.data / im["file_name"]))
         h0, w0 = bgr.shape[:2]
         r = min(args.imgsz / h0, args.imgsz / w0)
-        pad = ((args.imgsz - round(w0 * r)) / 2, (args.imgsz - round(h0 * r)) / 2)
+        pad = (round((args.imgsz - round(w0 * r)) / 2 - 0.1), round((args.imgsz - round(h0 * r)) / 2 - 0.1))  # LetterBox's
         img = letterbox(image=bgr)
         xyxy = xywh_to_xyxy([a["bbox"] for a in anns]) * r + np.array([*pad, *pad])
         xywh = np.concatenate([(xyxy[:, :2] + xyxy[:, 2:]) / 2, xyxy[:, 2:] - xyxy[:, :2]], 1) / args.imgsz

@@ -54,6 +54,15 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
     def stop_after_first_epoch(trainer):
         raise _Interrupted
 
+    trained_with = []                   # the assigner of the loss each training batch used
+
+    def record_assigner(trainer):
+        from ultralytics.utils.torch_utils import unwrap_model
+
+        trained_with.append(type(unwrap_model(trainer.model).criterion.assigner))
+
+    monkeypatch.setitem(base.default_callbacks, "on_train_batch_end",
+                        [*base.default_callbacks["on_train_batch_end"], record_assigner])
     run = tmp_path / "run"
     req = TrainRequest(data=labelled_tiny_dataset, out=run, epochs=2, imgsz=96, batch=2, workers=0,
                        command="asap train A", assign="smallest")
@@ -61,15 +70,15 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
         m.setitem(base.default_callbacks, "on_fit_epoch_end", [stop_after_first_epoch])
         with pytest.raises(_Interrupted):
             train_detector(req)
-    first = len(contests)
-    assert first > 0                    # every training batch's assignment was ours
+    first, batches = len(contests), len(trained_with)
+    assert first > 0 and batches > 0 and set(trained_with) == {Counted}    # every training batch's was ours
     assert (run / "weights" / "last.pt").is_file() and not (run / "train.json").exists()
     with pytest.raises(ValueError, match=r"imgsz 96 \(asked 128\)"):
         train_detector(dataclasses.replace(req, imgsz=128, resume=True))
     with pytest.raises(ValueError, match=r"assign 'smallest' \(asked 'tal'\)"):
         train_detector(dataclasses.replace(req, assign="tal", resume=True))
     rec = train_detector(dataclasses.replace(req, resume=True, command="asap train A --resume"))
-    assert len(contests) > first        # and the resumed epoch's too
+    assert len(contests) > first and len(trained_with) > batches and set(trained_with) == {Counted}  # resumed too
     epochs = [line.split(",")[0].strip() for line in (run / "results.csv").read_text().splitlines()[1:]]
     assert epochs == ["1", "2"]
     assert json.loads((run / "train.json").read_text()) == json.loads(json.dumps(rec))

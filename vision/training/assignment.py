@@ -67,6 +67,8 @@ def install_assigner(model, name: str) -> None:
         return
     model.criterion = model.init_criterion()
     old = model.criterion.assigner
+    if old.topk2 != old.topk:       # TAL's second top-k filter, which the override leaves out
+        raise NotImplementedError(f"the {name!r} assigner has no second top-k (topk2 {old.topk2} != topk {old.topk})")
     model.criterion.assigner = smallest_box_assigner()(topk=old.topk, num_classes=old.num_classes, alpha=old.alpha,
                                                        beta=old.beta, stride=old.stride, eps=old.eps,
                                                        topk2=old.topk2)

@@ -115,7 +115,15 @@ def train_detector(req: TrainRequest) -> dict:
 
     def with_assigner(yolo):
         # after the trainer's setup (its EMA copy taken, a resumed state loaded), before the first batch
-        yolo.add_callback("on_pretrain_routine_end", lambda trainer: install_assigner(trainer.model, req.assign))
+        # (the EMA copy too, which computes the validation losses: train and val columns alike)
+        def install(trainer):
+            from ultralytics.utils.torch_utils import unwrap_model
+
+            for model in (unwrap_model(trainer.model), getattr(trainer.ema, "ema", None)):
+                if model is not None:
+                    install_assigner(model, req.assign)
+
+        yolo.add_callback("on_pretrain_routine_end", install)
         return yolo
 
     if req.resume:
@@ -128,6 +136,7 @@ def train_detector(req: TrainRequest) -> dict:
         model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
         out.mkdir(parents=True, exist_ok=True)
         (out / "train.json").unlink(missing_ok=True)     # a rerun in the same folder is not complete yet
+        (out / "weights" / "last.pt").unlink(missing_ok=True)   # nor may --resume take an older run's state
         atomic_write_json(out / _OPTIONS_FILE, {"assign": req.assign})
         commands_file.write_text("")
         _log_command(commands_file, req)
