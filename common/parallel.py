@@ -4,11 +4,18 @@
 (any order); callers that write files sort by index, so the bytes never depend on the backend
 or the worker count. Backends:
 
-- ``local``: ``workers`` spawned processes (serially in this process when ``workers`` is 1);
+- ``local``: ``workers`` spawned processes (serially in this process when ``workers`` is 1),
+  one task at a time each. A task whose worker process dies (a segfault in a native library,
+  the OOM killer) is run again in a fresh worker, up to ``max_retries`` times; one that raises
+  fails the run at once with its error (:class:`TaskFailed`).
 - ``ray``: one Ray task per item on a local Ray instance started here with ``workers`` CPUs,
   or on a running cluster (``ray_address``, e.g. ``auto`` or ``10.0.0.5:6379``). A task whose
   worker dies (a crash, a lost node) or that raises is retried ``max_retries`` times; one that
   fails for good fails the run with its error (:class:`TaskFailed`), the others cancelled.
+
+Before the forty-fifth session the local backend was a ``multiprocessing.Pool``, which replaces
+a dead worker but loses the task it ran: a loop sweep whose worker segfaulted in libc (one
+teleoperation trial of 40) waited for that trial for ever, both cores idle.
 
 Ray stays optional: it is imported only for ``backend="ray"``; without it that backend raises
 :class:`BackendUnavailable` saying how to install it. Its usage statistics are switched off
@@ -101,32 +108,143 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
         for i, item in enumerate(items):
             yield i, fn(item)
         return
-    import multiprocessing as mp
-
     per_worker = threads or max(1, (os.cpu_count() or 1) // workers)
-    # the thread variables must be in a worker's environment when it starts: OpenBLAS and
-    # OpenMP read them once, when numpy or torch loads, which unpickling the initializer
-    # already does (a Ray worker gets them from its runtime_env the same way)
-    saved = {k: os.environ.get(k) for k in thread_env(per_worker)}
-    os.environ.update(thread_env(per_worker))
+    yield from _run_local(fn, items, workers=min(workers, len(items)), threads=per_worker,
+                          initializer=initializer, initargs=initargs, max_retries=max_retries)
+
+
+# ---------------------------------------------------------------------------- local processes
+class WorkerDied(RuntimeError):
+    """A worker process ended while it ran a task (a signal or an exit code, no exception)."""
+
+
+def _worker_main(conn, threads: int, initializer, initargs) -> None:
+    """A local worker: its initializer once, then ``(fn, i, item)`` tasks from ``conn`` one at a
+    time, each answered ``("result", i, ok, fn(item) or its exception)``, until ``None``. An
+    initializer that raises is answered ``("init_failed", exc)`` and ends the worker."""
     try:
-        pool = mp.get_context("spawn").Pool(min(workers, len(items)), initializer=_local_init,
-                                            initargs=(per_worker, initializer, initargs))
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        _local_init(threads, initializer, initargs)
+    except Exception as exc:
+        conn.send(("init_failed", exc))
+        return
+    while True:
+        task = conn.recv()
+        if task is None:
+            return
+        i, ok, out = _indexed_call(task)
+        try:
+            conn.send(("result", i, ok, out))
+        except Exception as exc:         # a result (or an exception) that does not pickle
+            conn.send(("result", i, False, RuntimeError(f"its result could not be sent back: {exc}")))
+
+
+def _run_local(fn, items: list, *, workers: int, threads: int, initializer, initargs,
+               max_retries: int) -> Iterator[tuple[int, object]]:
+    """``workers`` spawned processes, each given the next task when it is free; a worker that
+    dies is replaced and its task run again (``max_retries`` times at most)."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    todo = list(range(len(items)))           # task indices not yet sent, in order
+    retries = [0] * len(items)
+    running: dict = {}                        # worker process -> (its connection, task index or None)
+
+    def start_worker():
+        parent, child = ctx.Pipe()
+        # the thread variables must be in a worker's environment when it starts: OpenBLAS and
+        # OpenMP read them once, when numpy or torch loads, which unpickling the initializer
+        # already does (a Ray worker gets them from its runtime_env the same way)
+        saved = {k: os.environ.get(k) for k in thread_env(threads)}
+        os.environ.update(thread_env(threads))
+        try:
+            proc = ctx.Process(target=_worker_main, args=(child, threads, initializer, initargs), daemon=True)
+            proc.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        child.close()
+        running[proc] = (parent, None)
+        return proc
+
+    def give_work(proc) -> None:
+        """The next task to ``proc``, if any; one that cannot be sent (the worker has just
+        ended) stays first in line, and the worker's sentinel has it replaced."""
+        conn, _ = running[proc]
+        running[proc] = (conn, None)
+        if todo and proc.is_alive():
+            i = todo.pop(0)
+            try:
+                conn.send((fn, i, items[i]))
+            except OSError:
+                todo.insert(0, i)
+                return
+            running[proc] = (conn, i)
+
+    def reap(proc) -> None:
+        """``proc`` ended: run its task again in a fresh worker, or fail the run."""
+        conn, i = running.pop(proc)
+        conn.close()
+        proc.join()
+        if i is not None:
+            if retries[i] >= max_retries:
+                raise TaskFailed(i, WorkerDied(f"its worker process died (exit code {proc.exitcode}) "
+                                               f"{retries[i] + 1} time(s)"))
+            retries[i] += 1
+            todo.insert(0, i)
+        if todo:
+            give_work(start_worker())
+
     try:
-        for i, ok, out in pool.imap_unordered(_indexed_call, [(fn, i, item) for i, item in enumerate(items)]):
-            if not ok:
-                raise TaskFailed(i, out) from out
-            yield i, out
-        pool.close()
+        for _ in range(workers):
+            start_worker()
+        for proc in list(running):
+            give_work(proc)
+        left = len(items)
+        while left:
+            by_handle = {}
+            for proc, (conn, _) in running.items():
+                by_handle[conn] = proc
+                by_handle[proc.sentinel] = proc
+            for handle in wait(list(by_handle)):
+                proc = by_handle[handle]
+                if proc not in running:
+                    continue                  # its connection and its sentinel both woke us
+                conn, i = running[proc]
+                msg = None
+                if conn.poll():               # what it sent before it ended comes first
+                    try:
+                        msg = conn.recv()
+                    except (EOFError, OSError):
+                        msg = None
+                if msg is None:               # it ended (its connection closed, or its sentinel)
+                    proc.join(timeout=10)
+                    if not proc.is_alive():
+                        reap(proc)
+                    continue
+                if msg[0] == "init_failed":
+                    raise msg[1]
+                _, i, ok, out = msg
+                if not ok:
+                    raise TaskFailed(i, out) from out
+                left -= 1
+                give_work(proc)
+                yield i, out
     finally:
-        pool.terminate()
-        pool.join()
+        for proc, (conn, _) in running.items():
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+            conn.close()
+        for proc in running:
+            proc.join(timeout=0.5)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
 
 
 # ---------------------------------------------------------------------------- Ray
