@@ -32,6 +32,7 @@ import numpy as np
 from common.boxes import xywh_to_xyxy
 from common.files import atomic_write_json
 from evaluation.fp_rates import touching_other_class
+from vision.training.assignment import ASSIGNERS
 
 NAMES = {1: "peg", 2: "pole", 3: "tool"}       # COCO category ids
 
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="test")
     ap.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
     ap.add_argument("--imgsz", type=int, default=576, help="training size the frames are letterboxed to")
-    ap.add_argument("--assign", choices=("tal", "smallest"), default="tal",
+    ap.add_argument("--assign", choices=ASSIGNERS, default="tal",
                     help="the assigner whose contests are counted (vision/training/assignment.py)")
     ap.add_argument("--images", type=int, default=100, help="frames to look at (the first N with a tool)")
     ap.add_argument("--json", type=Path, default=Path("bench/tool_assignment.json"))

@@ -62,13 +62,11 @@ def main(argv=None) -> int:
     detector = Detector(args.weights, imgsz=args.imgsz)
     coco = json.loads(ann_file.read_text())
     board = None
-    tools: dict[int, list[dict]] = {}
-    touching: dict[int, bool] = {}          # annotation id -> its box touches another class's
     by_image: dict[int, list[dict]] = {}
     for a in coco["annotations"]:
         by_image.setdefault(a["image_id"], []).append(a)
-        if a["category_id"] == TOOL_CATEGORY_ID:
-            tools.setdefault(a["image_id"], []).append(a)
+    tools = {i: t for i, anns in by_image.items() if (t := [a for a in anns if a["category_id"] == TOOL_CATEGORY_ID])}
+    touching: dict[int, bool] = {}          # annotation id -> its box touches another class's
     for anns in by_image.values():
         near = touching_other_class(xywh_to_xyxy([a["bbox"] for a in anns]), np.array([a["category_id"] for a in anns]))
         touching.update({a["id"]: bool(t) for a, t in zip(anns, near)})

@@ -213,7 +213,7 @@ def _run_local(fn, items: list, *, workers: int, threads: int, initializer, init
                 proc = by_handle[handle]
                 if proc not in running:
                     continue                  # its connection and its sentinel both woke us
-                conn, i = running[proc]
+                conn, _ = running[proc]
                 msg = None
                 if conn.poll():               # what it sent before it ended comes first
                     try:

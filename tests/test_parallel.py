@@ -167,17 +167,14 @@ def test_a_dataset_is_the_same_bytes_locally_and_on_ray_with_1_or_4_workers(tmp_
             assert (tmp_path / name / f).read_bytes() == (tmp_path / "local" / f).read_bytes(), f
 
 
-def _dies_on_two_once(marker: str, x: int) -> int:
-    """Item 2 kills its worker process the first time it runs (``marker`` remembers)."""
+def _dies_on_two_once(item: tuple[str, int]) -> int:
+    """Item ``(marker, 2)`` kills its worker process the first time it runs (``marker`` remembers)."""
+    marker, x = item
     m = Path(marker)
     if x == 2 and not m.exists():
         m.write_text("died once")
         os._exit(3)
     return x * 10
-
-
-def _dies_on_two_once_item(args: tuple[str, int]) -> int:
-    return _dies_on_two_once(*args)
 
 
 def _init_fails() -> None:
@@ -190,11 +187,11 @@ def test_local_workers_run_again_a_task_whose_worker_died(tmp_path):
     waited for such a task for ever.)"""
     marker = str(tmp_path / "died")
     items = [(marker, x) for x in range(5)]
-    got = dict(run_tasks(_dies_on_two_once_item, items, workers=2, max_retries=1))
+    got = dict(run_tasks(_dies_on_two_once, items, workers=2, max_retries=1))
     assert got == {x: 10 * x for x in range(5)} and Path(marker).read_text() == "died once"
     Path(marker).unlink()
     with pytest.raises(TaskFailed, match=r"task 2 failed: WorkerDied: .*exit code 3"):
-        list(run_tasks(_dies_on_two_once_item, items, workers=2, max_retries=0))
+        list(run_tasks(_dies_on_two_once, items, workers=2, max_retries=0))
 
 
 def test_a_local_worker_whose_initializer_fails_fails_the_run_with_its_error():

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from pipeline.cli import recognition
 from vision.detector import DEFAULT_CONF
+from vision.training.assignment import ASSIGNERS
 
 
 def add_detector_run_options(p: argparse.ArgumentParser) -> None:
@@ -46,7 +47,7 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="go on with the interrupted run in --out from its last saved epoch (repeat "
                    "the run's own command with --resume; train.json is written only when all epochs ran)")
-    p.add_argument("--assign", choices=("tal", "smallest"), default="tal",
+    p.add_argument("--assign", choices=ASSIGNERS, default="tal",
                    help="label assignment: tal, ultralytics' task-aligned assigner; smallest, the same "
                    "with an anchor point two boxes claim given to the smaller box (FCOS's rule: tool "
                    "tips inside peg boxes, poles under rings; vision/training/assignment.py)")

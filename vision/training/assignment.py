@@ -22,6 +22,12 @@ from __future__ import annotations
 ASSIGNERS = ("tal", "smallest")
 
 
+def check_assigner(name: str) -> None:
+    """ValueError naming the choices unless ``name`` is one of :data:`ASSIGNERS`."""
+    if name not in ASSIGNERS:
+        raise ValueError(f"unknown assigner {name!r}; choose one of {', '.join(ASSIGNERS)}")
+
+
 def smallest_box_assigner():
     """The class :class:`SmallestBoxAssigner` (built on ultralytics' TAL, imported here, offline)."""
     from vision.ultralytics_env import import_ultralytics
@@ -61,8 +67,7 @@ def install_assigner(model, name: str) -> None:
     """Give ``model`` (an ultralytics DetectionModel, being trained) a loss whose assigner is
     ``name`` (:data:`ASSIGNERS`; ``tal``: leave ultralytics' own). The new assigner keeps the old
     one's settings (top-k, alpha, beta, strides)."""
-    if name not in ASSIGNERS:
-        raise ValueError(f"unknown assigner {name!r}; choose one of {', '.join(ASSIGNERS)}")
+    check_assigner(name)
     if name == "tal":
         return
     model.criterion = model.init_criterion()

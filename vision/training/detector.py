@@ -82,6 +82,23 @@ def _check_resumable(req: TrainRequest, data: Path, out: Path) -> Path:
     return last
 
 
+def _with_assigner(yolo, assign: str):
+    """``yolo`` (an ultralytics YOLO about to train), its losses to use the assigner ``assign``:
+    installed after the trainer's setup (its EMA copy taken, a resumed state loaded), before the
+    first batch, in the EMA copy too (it computes the validation losses: train and val alike)."""
+    from vision.training.assignment import install_assigner
+
+    def install(trainer):
+        from ultralytics.utils.torch_utils import unwrap_model
+
+        for model in (unwrap_model(trainer.model), getattr(trainer.ema, "ema", None)):
+            if model is not None:
+                install_assigner(model, assign)
+
+    yolo.add_callback("on_pretrain_routine_end", install)
+    return yolo
+
+
 def train_detector(req: TrainRequest) -> dict:
     """Train with ultralytics from the model YAML; returns the provenance record.
 
@@ -91,12 +108,11 @@ def train_detector(req: TrainRequest) -> dict:
     from the epoch an interrupted run (same request) last saved, as if it had not stopped;
     ``train.json`` then keeps the first command as ``command`` and the later ones in ``resumed_by``.
     """
-    from vision.training.assignment import ASSIGNERS, install_assigner
+    from vision.training.assignment import check_assigner
 
     if req.model not in MODEL_YAMLS:
         raise ValueError(f"unknown model {req.model!r}; choose one of {', '.join(MODEL_YAMLS)}")
-    if req.assign not in ASSIGNERS:
-        raise ValueError(f"unknown assigner {req.assign!r}; choose one of {', '.join(ASSIGNERS)}")
+    check_assigner(req.assign)
     if req.epochs < 1 or req.imgsz < 32 or req.imgsz % 32 or req.batch < 1:
         raise ValueError(f"need --epochs >= 1, --batch >= 1 and --imgsz a positive multiple of 32, got "
                          f"{req.epochs}, {req.batch} and {req.imgsz}")
@@ -113,24 +129,11 @@ def train_detector(req: TrainRequest) -> dict:
     out = Path(req.out).resolve()
     commands_file = out / "commands.txt"   # every command that trained this run, for the provenance
 
-    def with_assigner(yolo):
-        # after the trainer's setup (its EMA copy taken, a resumed state loaded), before the first batch
-        # (the EMA copy too, which computes the validation losses: train and val columns alike)
-        def install(trainer):
-            from ultralytics.utils.torch_utils import unwrap_model
-
-            for model in (unwrap_model(trainer.model), getattr(trainer.ema, "ema", None)):
-                if model is not None:
-                    install_assigner(model, req.assign)
-
-        yolo.add_callback("on_pretrain_routine_end", install)
-        return yolo
-
     if req.resume:
         last = _check_resumable(req, data, out)
         _log_command(commands_file, req)
-        with_assigner(YOLO(str(last), task="detect")).train(resume=True, data=str(data / "data.yaml"),
-                                                             workers=req.workers)
+        _with_assigner(YOLO(str(last), task="detect"), req.assign).train(resume=True, data=str(data / "data.yaml"),
+                                                                          workers=req.workers)
     else:
         # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
         model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
@@ -140,7 +143,7 @@ def train_detector(req: TrainRequest) -> dict:
         atomic_write_json(out / _OPTIONS_FILE, {"assign": req.assign})
         commands_file.write_text("")
         _log_command(commands_file, req)
-        with_assigner(model)
+        _with_assigner(model, req.assign)
         model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                     seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                     project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
