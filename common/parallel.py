@@ -5,7 +5,8 @@
 or the worker count. Backends:
 
 - ``local``: ``workers`` spawned processes (serially in this process when ``workers`` is 1),
-  one task at a time each. A task whose worker process dies (a segfault in a native library,
+  one task at a time each; a single item with ``workers`` above 1 still goes to a worker, so
+  that it runs with the threads a worker of a larger run gets (its numbers can depend on them). A task whose worker process dies (a segfault in a native library,
   the OOM killer) is run again in a fresh worker, up to ``max_retries`` times; one that raises
   fails the run at once with its error (:class:`TaskFailed`).
 - ``ray``: one Ray task per item on a local Ray instance started here with ``workers`` CPUs,
@@ -49,6 +50,9 @@ class TaskFailed(RuntimeError):
         super().__init__(f"task {index} failed: {type(cause).__name__}: {cause}")
         self.index, self.cause = index, cause
 
+    def __reduce__(self):
+        return TaskFailed, (self.index, self.cause)
+
 
 def thread_env(threads: int) -> dict[str, str]:
     """Environment variables that pin a process to ``threads`` compute threads."""
@@ -72,12 +76,32 @@ def _local_init(threads: int, initializer, initargs) -> None:
         initializer(*initargs)
 
 
+def _portable(exc: BaseException) -> BaseException:
+    """``exc`` with its traceback as a note, as it can travel to the parent: itself if it
+    survives a pickle round trip (a custom ``__init__`` often does not unpickle), else a
+    ``RuntimeError`` naming its type and message."""
+    import pickle
+    import traceback
+
+    note = "in the worker process:\n" + "".join(traceback.format_exception(exc)).rstrip()
+    try:
+        exc.add_note(note)
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:
+        plain = RuntimeError(f"{type(exc).__name__}: {exc}")
+        plain.add_note(note)
+        return plain
+
+
 def _indexed_call(payload):
     fn, i, item = payload
     try:
         return i, True, fn(item)
-    except Exception as exc:         # back to the parent, which names the task
-        return i, False, exc
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:     # back to the parent, which names the task (SystemExit too:
+        return i, False, _portable(exc)    # a task that exits has failed, not died)
 
 
 def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers: int = 1,
@@ -102,7 +126,7 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
         yield from _run_ray(fn, items, workers=workers, address=ray_address, initializer=initializer,
                             initargs=initargs, threads=threads or 1, max_retries=max_retries)
         return
-    if workers == 1 or len(items) <= 1:
+    if workers == 1 or not items:
         if initializer is not None:
             initializer(*initargs)
         for i, item in enumerate(items):
@@ -124,8 +148,10 @@ def _worker_main(conn, threads: int, initializer, initargs) -> None:
     initializer that raises is answered ``("init_failed", exc)`` and ends the worker."""
     try:
         _local_init(threads, initializer, initargs)
-    except Exception as exc:
-        conn.send(("init_failed", exc))
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:
+        conn.send(("init_failed", _portable(exc)))
         return
     while True:
         task = conn.recv()
@@ -209,10 +235,13 @@ def _run_local(fn, items: list, *, workers: int, threads: int, initializer, init
             for proc, (conn, _) in running.items():
                 by_handle[conn] = proc
                 by_handle[proc.sentinel] = proc
-            for handle in wait(list(by_handle)):
-                proc = by_handle[handle]
+            # the timeout: a process the task forked may hold the worker's pipe and sentinel
+            # open after the worker died, so that neither wakes us; its exit code still tells
+            ready = list(dict.fromkeys(by_handle[h] for h in wait(list(by_handle), timeout=5)))
+            ready += [p for p in running if p.exitcode is not None and p not in ready]
+            for proc in ready:
                 if proc not in running:
-                    continue                  # its connection and its sentinel both woke us
+                    continue                  # reaped already
                 conn, _ = running[proc]
                 msg = None
                 if conn.poll():               # what it sent before it ended comes first
@@ -221,7 +250,7 @@ def _run_local(fn, items: list, *, workers: int, threads: int, initializer, init
                     except (EOFError, OSError):
                         msg = None
                 if msg is None:               # it ended (its connection closed, or its sentinel)
-                    proc.join(timeout=10)
+                    proc.join(timeout=1)
                     if not proc.is_alive():
                         reap(proc)
                     continue
@@ -244,6 +273,9 @@ def _run_local(fn, items: list, *, workers: int, threads: int, initializer, init
             proc.join(timeout=0.5)
             if proc.is_alive():
                 proc.terminate()
+                proc.join(timeout=5)
+            if proc.is_alive():              # one that ignores SIGTERM
+                proc.kill()
                 proc.join()
 
 

@@ -197,3 +197,84 @@ def test_local_workers_run_again_a_task_whose_worker_died(tmp_path):
 def test_a_local_worker_whose_initializer_fails_fails_the_run_with_its_error():
     with pytest.raises(RuntimeError, match="no weights here"):
         list(run_tasks(_square, range(4), workers=2, initializer=_init_fails))
+
+
+class _TwoArgError(Exception):
+    """Pickles but does not unpickle (its ``__init__`` wants two arguments): a common kind."""
+
+    def __init__(self, path: str, why: str) -> None:
+        super().__init__(f"{path}: {why}")
+
+
+def _raises_two_arg_error(x: int) -> int:
+    if x == 1:
+        raise _TwoArgError("frame_1.png", "unreadable")
+    return x
+
+
+def _init_raises_two_arg_error() -> None:
+    raise _TwoArgError("weights.pt", "missing")
+
+
+def _exits_on_two(x: int) -> int:
+    if x == 2:
+        sys.exit(0)
+    return x
+
+
+def _pid(_) -> tuple[int, str]:
+    return os.getpid(), os.environ.get("OMP_NUM_THREADS", "")
+
+
+def _dies_leaving_a_child(item: tuple[str, int]) -> int:
+    """Its worker dies while a process it forked (its pid in ``pidfile``) still holds the
+    worker's pipe and sentinel."""
+    import time
+
+    pidfile, x = item
+    if x == 0:
+        child = os.fork()
+        if child == 0:
+            time.sleep(60)
+            os._exit(0)
+        Path(pidfile).write_text(str(child))
+        os._exit(3)
+    return x
+
+
+def test_a_task_error_that_does_not_unpickle_still_fails_the_run_naming_it_with_its_traceback():
+    with pytest.raises(TaskFailed, match=r"task 1 failed: RuntimeError: _TwoArgError: frame_1.png: unreadable") as info:
+        list(run_tasks(_raises_two_arg_error, range(3), workers=2))
+    notes = "\n".join(getattr(info.value.cause, "__notes__", []))
+    assert "in the worker process" in notes and "_raises_two_arg_error" in notes
+    with pytest.raises(RuntimeError, match=r"_TwoArgError: weights.pt: missing"):
+        list(run_tasks(_square, range(4), workers=2, initializer=_init_raises_two_arg_error))
+
+
+def test_a_task_that_exits_fails_the_run_at_once_instead_of_being_run_again():
+    with pytest.raises(TaskFailed, match=r"task 2 failed: SystemExit"):
+        list(run_tasks(_exits_on_two, range(4), workers=2))
+
+
+def test_a_single_item_still_runs_in_a_worker_with_a_workers_threads():
+    """A resumed sweep's last trial runs as its siblings did (its numbers depend on threads)."""
+    (i, (pid, omp)), = run_tasks(_pid, [0], workers=2)
+    assert i == 0 and pid != os.getpid() and omp == str(max(1, (os.cpu_count() or 1) // 2))
+
+
+def test_a_dead_worker_is_noticed_while_a_process_it_forked_holds_its_pipe(tmp_path):
+    import signal
+    import time
+
+    pidfile = tmp_path / "child.pid"
+    start = time.monotonic()
+    try:
+        with pytest.raises(TaskFailed, match=r"task 0 failed: WorkerDied: .*exit code 3"):
+            list(run_tasks(_dies_leaving_a_child, [(str(pidfile), x) for x in range(3)], workers=2, max_retries=0))
+        assert time.monotonic() - start < 40      # not when the child ends, 60 s on
+    finally:
+        if pidfile.exists():
+            try:
+                os.kill(int(pidfile.read_text()), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
