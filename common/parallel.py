@@ -61,6 +61,17 @@ def thread_env(threads: int) -> dict[str, str]:
             "RAY_USAGE_STATS_ENABLED": "0"}
 
 
+def threads_per_task(backend: str, workers: int, threads: int | None = None) -> int | None:
+    """The compute threads each task of :func:`run_tasks` gets: ``threads`` if given, else 1 on
+    Ray and the cores shared out among local workers; None for one local worker (this process,
+    its threads left as they are)."""
+    if threads:
+        return threads
+    if backend == "ray":
+        return 1
+    return max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
+
+
 def _pin_threads(threads: int) -> None:
     os.environ.update(thread_env(threads))
     # torch reads OMP_NUM_THREADS when imported; one imported already is told (the generator's
@@ -124,7 +135,7 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
     items = list(items)
     if backend == "ray":
         yield from _run_ray(fn, items, workers=workers, address=ray_address, initializer=initializer,
-                            initargs=initargs, threads=threads or 1, max_retries=max_retries)
+                            initargs=initargs, threads=threads_per_task("ray", workers, threads), max_retries=max_retries)
         return
     if workers == 1 or not items:
         if initializer is not None:
@@ -132,8 +143,7 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
         for i, item in enumerate(items):
             yield i, fn(item)
         return
-    per_worker = threads or max(1, (os.cpu_count() or 1) // workers)
-    yield from _run_local(fn, items, workers=min(workers, len(items)), threads=per_worker,
+    yield from _run_local(fn, items, workers=min(workers, len(items)), threads=threads_per_task("local", workers, threads),
                           initializer=initializer, initargs=initargs, max_retries=max_retries)
 
 

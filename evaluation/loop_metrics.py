@@ -34,6 +34,12 @@ def _mean_sd(xs) -> dict:
     return {"mean": float(np.mean(xs)), "sd": float(np.std(xs, ddof=1)) if len(xs) > 1 else 0.0, "n": len(xs)}
 
 
+def _timed(r: dict) -> bool:
+    """A trial whose completion time counts: a success that has one (a success always should;
+    one without is left out of the times rather than breaking the summary)."""
+    return bool(r["success"]) and r.get("completion_time_s") is not None
+
+
 def summarise(results: list[dict]) -> dict:
     cells: dict = defaultdict(list)
     for r in results:
@@ -48,7 +54,7 @@ def summarise(results: list[dict]) -> dict:
         down = float(np.mean([r["bytes_per_s"][1] for r in rs]))
         e = {"mode": mode, "delay_s": delay, "trials": len(rs), "success_rate": k / len(rs),
              "success_ci95": [lo, hi],
-             "completion_time_s": _mean_sd([r["completion_time_s"] for r in rs if r["success"]]),
+             "completion_time_s": _mean_sd([r["completion_time_s"] for r in rs if _timed(r)]),
              "bytes_per_s": {"up": up, "down": down},
              "traffic_ratio": (up + down) / stream_bps if stream_bps else None,
              "failures": _count(r["failure"] or "none" for r in rs if not r["success"]),
@@ -76,8 +82,8 @@ def summarise(results: list[dict]) -> dict:
         entries.append(e)
     tests = []
     for delay in sorted({d for _, d in cells}):
-        a = [r["completion_time_s"] for r in cells.get(("asap", delay), []) if r["success"]]
-        t = [r["completion_time_s"] for r in cells.get(("teleop", delay), []) if r["success"]]
+        a = [r["completion_time_s"] for r in cells.get(("asap", delay), []) if _timed(r)]
+        t = [r["completion_time_s"] for r in cells.get(("teleop", delay), []) if _timed(r)]
         if a or t:
             test = unpaired_t_test(a, t)
             ma, mt = (np.mean(a) if a else math.nan), (np.mean(t) if t else math.nan)
@@ -105,7 +111,7 @@ def teleop_vs_own_time(cells: dict) -> dict | None:
     d = delays[0]
     own = {(r["seed"], r.get("subject")): (r.get("details") or {}).get("operator_done_s") for r in cells[("asap", d)]}
     pairs = [(r["completion_time_s"], own[(r["seed"], r.get("subject"))]) for r in cells[("teleop", d)]
-             if r["success"] and own.get((r["seed"], r.get("subject"))) is not None]
+             if _timed(r) and own.get((r["seed"], r.get("subject"))) is not None]
     if not pairs:
         return {"delay_s": d, "pairs": 0, "teleop_mean_s": None, "own_mean_s": None, "ratio": None}
     tele, mine = (float(np.mean([p[i] for p in pairs])) for i in (0, 1))
@@ -136,10 +142,10 @@ def delay_cost(cells: dict) -> list[dict]:
         delays = sorted(d for mo, d in cells if mo == mode)
         if len(delays) < 2:
             continue
-        ref = {k: r["completion_time_s"] for k, r in once(cells[(mode, delays[0])]).items() if r["success"]}
+        ref = {k: r["completion_time_s"] for k, r in once(cells[(mode, delays[0])]).items() if _timed(r)}
         for d in delays[1:]:
             rs = cells[(mode, d)]
-            diffs = [r["completion_time_s"] - ref[k] for k, r in once(rs).items() if r["success"] and k in ref]
+            diffs = [r["completion_time_s"] - ref[k] for k, r in once(rs).items() if _timed(r) and k in ref]
             lo, hi = mean_ci95(diffs)
             budget = d - delays[0] + DELAY_BUDGET_S
             out.append({"mode": mode, "delay_s": d, "reference_delay_s": delays[0], "pairs": len(diffs),

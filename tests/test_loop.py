@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -925,6 +926,29 @@ def test_summary_schema_and_report(tmp_path):
     assert a0["replica_error_mm_p95_ci95"] == [a0["replica_error_mm_p95"]] * 2 == [2.0, 2.0]   # two alike worlds
 
 
+def test_a_success_without_a_time_and_a_t_test_of_one_trial_still_give_a_valid_summary(tmp_path):
+    # a success should always have its time; one without (its last ring seated after the last
+    # check) is left out of the times, not the end of the sweep; and a t-test with one side
+    # empty is NaN, which JSON cannot hold: null in summary.json
+    from pipeline.cli.loop import _write_sweep
+
+    results = [_trial_record("asap", 0.0, True, 90.0), _trial_record("teleop", 0.0, True, None),
+               _trial_record("asap", 1.0, True, 95.0), _trial_record("teleop", 1.0, True, 150.0)]
+    for r in results:
+        r["trial"] = 0
+    meta = {"command": "asap eval loop", "seed": 1, "trials": 1, "turbulence": 1.0, "recogniser": "perfect",
+            "perception": "vision service", "versions": {}}
+    assert _write_sweep("asap eval loop", tmp_path, results, meta) == 0
+
+    def no_nan(token):
+        raise AssertionError(f"summary.json holds {token}")
+
+    summary = json.loads((tmp_path / "summary.json").read_text(), parse_constant=no_nan)
+    t0 = next(e for e in summary["results"] if e["mode"] == "teleop" and e["delay_s"] == 0.0)
+    assert t0["success_rate"] == 1.0 and t0["completion_time_s"]["n"] == 0
+    assert next(t for t in summary["t_tests"] if t["delay_s"] == 0.0)["p"] is None
+
+
 def test_delay_cost_pairs_trials_by_seed_and_counts_those_within_the_budget(tmp_path):
     from evaluation.loop_metrics import report, summarise
 
@@ -1138,6 +1162,19 @@ def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tm
     assert summary["runs"] == 2 and summary["code"] == header["code"] and summary["sweep_wall_s"] > 0
     assert "kept 1 trials finished by earlier runs" in summary["command"]
     assert not (part / resume.PARTIAL_FILE).exists()
+    # each run says where it ran; a folder another run holds is refused, and so is another stack
+    assert all(r["machine"]["cores"] == os.cpu_count() and r["machine"]["cpu"] for r in header["runs"])
+    held = resume.hold(part)
+    try:
+        assert main(["eval", "loop", *flags, "--trials", "3", "--out", str(part), "--resume"]) == 2
+        assert "another run of this sweep is using it" in capsys.readouterr().err
+    finally:
+        held.close()
+    stack = json.loads(json.dumps(header))
+    stack["versions"]["numpy"] = "0.0"
+    (part / resume.SWEEP_FILE).write_text(json.dumps(stack))
+    assert main(["eval", "loop", *flags, "--trials", "3", "--out", str(part), "--resume"]) == 2
+    assert "ran on numpy 0.0" in capsys.readouterr().err
     # a finished sweep can be extended, but not on other code
     header["code"] = "0" * 16
     (part / resume.SWEEP_FILE).write_text(json.dumps(header))

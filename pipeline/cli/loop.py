@@ -303,14 +303,23 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     import time
 
-    args.out.mkdir(parents=True, exist_ok=True)
+    from common.parallel import threads_per_task
+
+    try:
+        _lock = resume.hold(args.out)    # kept open until the process ends
+    except BlockingIOError:
+        return _fail(prog, [f"--out {args.out}: another run of this sweep is using it (it holds "
+                            f"{args.out / resume.LOCK_FILE}); wait for it to end, or stop it"])
+    except OSError as exc:
+        return _fail(prog, [f"--out {args.out}: cannot use it ({exc})"])
     header = resume.begin(args.out, header, done, previous)
     partial = args.out / resume.PARTIAL_FILE
     todo = [t for t in tasks if resume.task_key(t[0], t[2]) not in done]
     fresh: list[dict] = []
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="trials", unit="trial")
 
-    run = resume.open_run(args.out, header, command=invoked_command())
+    threads = None if live_rate is not None else threads_per_task(args.backend, args.workers)
+    run = resume.open_run(args.out, header, command=invoked_command(), threads_per_trial=threads)
     wall0, complete = time.perf_counter(), False
 
     def on_result(i: int, r: dict) -> None:
@@ -357,7 +366,7 @@ def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
     # an interrupted sweep leaves its finished trials (trials.partial.jsonl) and no summary
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep",
                                 is_ours=lambda d: any((d / f).exists() for f in ("summary.json", "trials.partial.jsonl",
-                                                                                 "sweep.json")))
+                                                                                 "sweep.json", ".sweep.lock")))
     return [bad] if bad else []
 
 
@@ -414,7 +423,7 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
 def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
     """trials.jsonl, report.md, the figures and summary.json (written last) of a sweep's trials;
     a line per cell."""
-    from common.files import atomic_write_json, atomic_write_text
+    from common.files import atomic_write_json, atomic_write_text, json_safe
     from evaluation.loop_metrics import summarise, write_report
 
     atomic_write_text(out / "trials.jsonl", "".join(json.dumps(r, default=str) + "\n" for r in results))
@@ -426,7 +435,7 @@ def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
         if k in meta:
             summary[k] = meta[k]
     write_report(out, summary, meta)
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(out / "summary.json", json_safe(summary))    # a t-test of one trial: NaN -> null
     for e in summary["results"]:
         c = e["completion_time_s"]
         print(f"{prog}: {e['mode']:6s} {e['delay_s']:5g} s: success {e['success_rate']:.2f} "

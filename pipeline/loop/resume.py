@@ -9,13 +9,16 @@ trials go to ``trials.partial.jsonl`` as they end, and to ``trials.jsonl`` (with
 ``summary.json``) when the sweep completes. A resume keeps every finished trial that the new
 command asks for and runs the rest, so an interrupted sweep loses no finished trial, and a
 finished one can be extended (more trials, delays or modes) without rerunning what it has. It is
-refused when the settings or the code differ (the trials would not be comparable) or when the
-folder holds trials the command does not ask for (they would silently leave the table).
+refused when the settings, the code or the stack's versions differ (the trials would not be
+comparable), when the folder holds trials the command does not ask for (they would silently
+leave the table), or while another run holds the folder (:func:`hold`). Each run's entry also
+records the machine it ran on and the threads each trial had, which the numbers can depend on.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict
 from pathlib import Path
 
@@ -65,7 +68,7 @@ def _versions() -> dict:
     from importlib import metadata
 
     out = {"python": platform.python_version()}
-    for name in ("torch", "mujoco"):
+    for name in ("torch", "mujoco", "numpy", "ultralytics", "onnxruntime", "opencv-python-headless"):
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -102,11 +105,16 @@ def _records(path: Path, problems: list[str]) -> list[dict]:
     for i, line in enumerate(lines):
         try:
             r = json.loads(line)
-            record_key(r)
-            out.append(r)
-        except (ValueError, KeyError, TypeError) as exc:
-            if i < len(lines) - 1:
+        except ValueError as exc:
+            if i < len(lines) - 1:      # only the last line can be torn
                 problems.append(f"--resume: {path} line {i + 1} is not a trial record ({exc})")
+            continue
+        try:
+            record_key(r)
+        except (KeyError, TypeError, ValueError) as exc:
+            problems.append(f"--resume: {path} line {i + 1} is not a trial record (no or a bad {exc})")
+            continue
+        out.append(r)
     return out
 
 
@@ -129,6 +137,11 @@ def finished_trials(out: Path, header: dict, tasks) -> tuple[dict, dict | None, 
         if old_settings.get(k) != new_settings.get(k):
             problems.append(f"--resume: the sweep in {out} was run with {_FLAG_OF.get(k, k)} = "
                             f"{old_settings.get(k)!r}, this command asks for {new_settings.get(k)!r}")
+    old_versions, new_versions = old.get("versions", {}), header.get("versions", {})
+    for k in sorted(set(old_versions) & set(new_versions)):
+        if old_versions[k] != new_versions[k]:
+            problems.append(f"--resume: the sweep in {out} ran on {k} {old_versions[k]}, this one has "
+                            f"{new_versions[k]}: its trials and new ones would not be comparable")
     if old_code != header["code"]:
         problems.append(f"--resume: the sweep in {out} ran on other code or weights (fingerprint {old_code}, this "
                         f"code {header['code']}): its trials and new ones would not be comparable; start a new sweep "
@@ -154,16 +167,17 @@ def begin(out: Path, header: dict, done: dict, previous: dict | None) -> dict:
     if previous:     # the command that began the sweep stays its name; this one joins its runs
         header = dict(header, command=previous.get("command", header["command"]), runs=list(previous.get("runs", [])))
     atomic_write_text(out / PARTIAL_FILE, "".join(json.dumps(r, default=str) + "\n" for r in done.values()))
-    (out / "summary.json").unlink(missing_ok=True)
-    (out / FINISHED_FILE).unlink(missing_ok=True)
+    for name in ("summary.json", FINISHED_FILE, "report.md", "fig11_success.png", "fig12_time.png"):
+        (out / name).unlink(missing_ok=True)          # nothing left that looks complete
     atomic_write_json(out / SWEEP_FILE, header)
     return header
 
 
-def open_run(out: Path, header: dict, *, command: str) -> dict:
+def open_run(out: Path, header: dict, *, command: str, threads_per_trial: int | None = None) -> dict:
     """Add this run of the command to ``sweep.json`` (no trial run yet, not complete); its entry,
     for :func:`record_run` to bring up to date."""
-    run = {"command": command, "trials_run": 0, "wall_s": 0.0, "complete": False}
+    run = {"command": command, "trials_run": 0, "wall_s": 0.0, "complete": False, "machine": _machine(),
+           "threads_per_trial": threads_per_trial}
     header["runs"].append(run)
     atomic_write_json(out / SWEEP_FILE, header)
     return run
@@ -176,3 +190,38 @@ def record_run(out: Path, header: dict, run: dict, *, trials_run: int, wall_s: f
     run.update(trials_run=int(trials_run), wall_s=round(float(wall_s), 1), complete=bool(complete))
     atomic_write_json(out / SWEEP_FILE, header)
     return sum(r["wall_s"] for r in header["runs"])
+
+
+def _machine() -> dict:
+    """The CPU a run's trials ran on (its model and cores), from /proc/cpuinfo where there is one."""
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count()}
+
+
+LOCK_FILE = ".sweep.lock"
+
+
+def hold(out: Path):
+    """Hold ``out`` for this run (an exclusive lock on its ``.sweep.lock``, released when the
+    process ends, however it ends); the open lock file, to be kept. Raises BlockingIOError when
+    another run holds it: two runs in one folder would run the same trials and lose each
+    other's entries in ``sweep.json``."""
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    f = (out / LOCK_FILE).open("a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise
+    return f

@@ -107,6 +107,10 @@ def run_teleop_trial(world, cfg: LoopConfig, *, seed: int, subject: Subject, on_
     first = human.first_motion if human.first_motion is not None else t_start
     seated, _ = seated_on_targets(world)
     success = seated >= cfg.transfers and human.done
+    if success and seated_at is None:
+        # the last ring came to rest after the last 25-tick check (the person saw it before
+        # that check came round): the end of the trial bounds it, at most 0.5 s late
+        seated_at = world.time
     completion = (seated_at - first) if success and seated_at is not None else None
     active = world.time - first
     hs = human.stats
