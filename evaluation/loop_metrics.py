@@ -229,7 +229,8 @@ def report(summary: dict, meta: dict) -> str:
                            "per wall s (not deterministic)" if meta.get("live_rate") else
                            "simulated, one process on the virtual clock (deterministic)"),
              f"- versions: {json.dumps(meta.get('versions', {}))}"
-             + (f"; code fingerprint {meta['code']}" if meta.get("code") else ""),
+             + (f"; code fingerprint {meta['code']}" if meta.get("code") else "")
+             + (f"; merged from code fingerprints {', '.join(meta['codes'])}" if meta.get("codes") else ""),
              *([f"- wall time: {meta['sweep_wall_s'] / 60:.1f} min over {meta['runs']} run(s) of the command"]
                if meta.get("sweep_wall_s") is not None else []),
              f"- RGB-D stream (JPEG-90 + PNG depth at {summary['stream_fps']:.0f} frames/s): "

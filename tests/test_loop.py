@@ -984,7 +984,7 @@ def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_togeth
         (d / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         (d / "summary.json").write_text(json.dumps({"command": f"asap eval loop --modes {mode}", "seed": seeds[0],
                                                     "trials": len(seeds), "turbulence": 1.0, "recogniser": recogniser,
-                                                    "perception": "vision service"}))
+                                                    "perception": "vision service", "code": f"code-{mode}"}))
         return d
 
     a, t = sweep("a", "asap", [10, 11]), sweep("t", "teleop", [10, 11])
@@ -992,6 +992,7 @@ def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_togeth
     s = json.loads((tmp_path / "m" / "summary.json").read_text())
     assert {(e["mode"], e["trials"]) for e in s["results"]} == {("asap", 2), ("teleop", 2)}
     assert "--modes asap" in s["command"] and "--modes teleop" in s["command"]
+    assert s["codes"] == ["code-asap", "code-teleop"]          # the merge says it spans two codes
     assert len((tmp_path / "m" / "trials.jsonl").read_text().splitlines()) == 4
     capsys.readouterr()
     assert main(["eval", "loop", "--merge", str(a), str(a), "--out", str(tmp_path / "m2")]) == 2

@@ -416,7 +416,9 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
     meta = {"command": invoked_command() + " (of: " + "; ".join(f"`{mt.get('command')}`" for mt in metas) + ")",
             "seed": sorted({mt.get("seed") for mt in metas}, key=str), "trials": sorted({mt.get("trials") for mt in metas}, key=str),
             **{k: first.get(k) for k in _SAME_IN_A_MERGE}, "versions": first.get("versions", {}),
-            "delays": sorted({r["delay_s"] for r in results}), "modes": sorted({r["mode"] for r in results})}
+            "delays": sorted({r["delay_s"] for r in results}), "modes": sorted({r["mode"] for r in results}),
+            # which code made the trials: one fingerprint, or the merge spans several (said so)
+            "codes": sorted({str(mt.get("code")) for mt in metas})}
     return _write_sweep(prog, args.out, results, meta)
 
 
@@ -431,7 +433,7 @@ def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:
     summary = summarise(results)
     summary.update({k: meta[k] for k in ("command", "seed", "trials", "turbulence", "recogniser", "perception", "versions")})
     summary["live_rate"] = meta.get("live_rate")       # None: in one process on the virtual clock
-    for k in ("code", "sweep_wall_s", "runs"):          # a merge has none of these
+    for k in ("code", "sweep_wall_s", "runs", "codes"):  # a merge has codes and none of the others
         if k in meta:
             summary[k] = meta[k]
     write_report(out, summary, meta)
