@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -55,11 +57,14 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
         raise _Interrupted
 
     trained_with = []                   # the assigner of the loss each training batch used
+    threads = []                        # and torch's threads then
 
     def record_assigner(trainer):
+        import torch
         from ultralytics.utils.torch_utils import unwrap_model
 
         trained_with.append(type(unwrap_model(trainer.model).criterion.assigner))
+        threads.append(torch.get_num_threads())
 
     monkeypatch.setitem(base.default_callbacks, "on_train_batch_end",
                         [*base.default_callbacks["on_train_batch_end"], record_assigner])
@@ -77,15 +82,27 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
         train_detector(dataclasses.replace(req, imgsz=128, resume=True))
     with pytest.raises(ValueError, match=r"assign 'smallest' \(asked 'tal'\)"):
         train_detector(dataclasses.replace(req, assign="tal", resume=True))
-    rec = train_detector(dataclasses.replace(req, resume=True, command="asap train A --resume"))
+    with pytest.raises(ValueError, match="holds an interrupted run .* --resume, or replace it with --overwrite"):
+        train_detector(req)                                   # --resume forgotten: the epoch is kept
+    # the run and its dataset moved (another machine, another path): the resume goes on there
+    moved, data = tmp_path / "elsewhere" / "run", tmp_path / "elsewhere" / "data"
+    shutil.move(run, moved)
+    shutil.copytree(labelled_tiny_dataset, data)
+    rec = train_detector(dataclasses.replace(req, data=data, out=moved, resume=True, command="asap train A --resume"))
+    assert not run.exists()                                   # nothing written where it was
     assert len(contests) > first and len(trained_with) > batches and set(trained_with) == {Counted}  # resumed too
-    epochs = [line.split(",")[0].strip() for line in (run / "results.csv").read_text().splitlines()[1:]]
+    assert set(threads) == {os.cpu_count()} and rec["threads"] == os.cpu_count()   # not ultralytics' cores - 1
+    epochs = [line.split(",")[0].strip() for line in (moved / "results.csv").read_text().splitlines()[1:]]
     assert epochs == ["1", "2"]
-    assert json.loads((run / "train.json").read_text()) == json.loads(json.dumps(rec))
+    assert json.loads((moved / "train.json").read_text()) == json.loads(json.dumps(rec))
     assert rec["command"] == "asap train A" and rec["resumed_by"] == ["asap train A --resume"]
-    assert rec["assign"] == "smallest"
+    assert rec["assign"] == "smallest" and rec["best_metrics"]["fitness"] is not None
     with pytest.raises(ValueError, match="complete"):
-        train_detector(dataclasses.replace(req, resume=True))
+        train_detector(dataclasses.replace(req, data=data, out=moved, resume=True))
+    # stopped in its wrap-up (every epoch trained, train.json not yet written): the resume writes it
+    (moved / "train.json").unlink()
+    again = train_detector(dataclasses.replace(req, data=data, out=moved, resume=True, command="asap train A --resume"))
+    assert again["final_metrics"] == rec["final_metrics"] and len(again["resumed_by"]) == 2
 
 
 def test_smallest_box_assigner_gives_a_point_two_boxes_claim_to_the_smaller():

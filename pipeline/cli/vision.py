@@ -47,6 +47,10 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="go on with the interrupted run in --out from its last saved epoch (repeat "
                    "the run's own command with --resume; train.json is written only when all epochs ran)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an interrupted run in --out (without it a fresh run refuses to: its epochs would be lost)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: every core; ultralytics alone would leave one idle)")
     p.add_argument("--assign", choices=ASSIGNERS, default="tal",
                    help="label assignment: tal, ultralytics' task-aligned assigner; smallest, the same "
                    "with an anchor point two boxes claim given to the smaller box (FCOS's rule: tool "
@@ -137,7 +141,8 @@ def run_train_detector(args: argparse.Namespace) -> int:
         record = train_detector(TrainRequest(data=args.data, out=args.out, model=args.model, epochs=args.epochs,
                                              imgsz=args.imgsz, batch=args.batch, seed=args.seed,
                                              workers=args.workers, fraction=args.fraction, init=args.init,
-                                             resume=args.resume, assign=args.assign,
+                                             resume=args.resume, assign=args.assign, overwrite=args.overwrite,
+                                             threads=args.threads,
                                              command=" ".join(["asap", *sys.argv[1:]])))
     except (FileNotFoundError, ValueError) as exc:
         print(f"asap train detector: error: {exc}", file=sys.stderr)

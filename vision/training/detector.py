@@ -4,6 +4,7 @@ never imports this module."""
 
 from __future__ import annotations
 
+import os
 import platform
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,8 @@ class TrainRequest:
     command: str | None = None     # the command line that asked for this run (provenance)
     resume: bool = False           # go on with the interrupted run in ``out`` (its weights/last.pt)
     assign: str = "tal"            # label assignment (vision.training.assignment.ASSIGNERS)
+    overwrite: bool = False        # a fresh run may replace an interrupted one in ``out``
+    threads: int | None = None     # torch threads (default: every core; ultralytics' own is cores - 1)
 
 
 def _dataset_meta(data: Path) -> dict:
@@ -51,14 +54,45 @@ _OPTIONS_FILE = "options.json"
 
 
 def _run_options(out: Path) -> dict:
-    """A run's own settings (``assign``); a run from before they were recorded used the defaults."""
+    """A run's own settings, recorded when it began (``assign``, the dataset's identity, the model,
+    the init weights and their provenance, the threads); a run from before they were recorded
+    used the defaults and has no others."""
     return {"assign": "tal", **(read_json(out / _OPTIONS_FILE) if (out / _OPTIONS_FILE).is_file() else {})}
 
 
-def _check_resumable(req: TrainRequest, data: Path, out: Path) -> Path:
-    """The interrupted run's ``last.pt`` in ``out``, after checking that ``req`` asks for the
-    same training (data, epochs, size, batch, seed, assigner...). ValueError/FileNotFoundError
-    name what differs or is missing."""
+def _dataset_identity(meta: dict) -> dict:
+    """What makes a dataset the same wherever its folder is (a resume on another machine finds it
+    at another path): its seed, frames, size, turbulence, splits and generator config."""
+    return _json_roundtrip({k: meta.get(k) for k in ("seed", "frames", "size", "turbulence", "splits", "config", "task")})
+
+
+def _json_roundtrip(obj):
+    """``obj`` as it reads back from JSON (tuples as lists), for comparing with a stored copy."""
+    import json
+
+    return json.loads(json.dumps(obj))
+
+
+def _interrupted_state(out: Path) -> dict | None:
+    """The training state of an interrupted run in ``out`` (its last.pt's epoch and optimizer:
+    ``{"epoch": E}``), None when there is none or the run completed (train.json written)."""
+    import torch
+
+    last = out / "weights" / "last.pt"
+    if not last.is_file() or (out / "train.json").is_file():
+        return None
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    if ckpt.get("optimizer") is None or int(ckpt.get("epoch", -1)) < 0:
+        return None
+    return {"epoch": int(ckpt["epoch"])}
+
+
+def _check_resumable(req: TrainRequest, data: Path, meta: dict, out: Path) -> tuple[Path, bool]:
+    """(the interrupted run's ``last.pt`` in ``out``, whether its epochs have all run), after
+    checking that ``req`` asks for the same training (the same dataset, wherever it now is;
+    epochs, size, batch, seed, assigner, model). All epochs run but no train.json: the run was
+    stopped in its wrap-up (validating best.pt, stripping the optimizer), which only the record
+    is missing from. ValueError/FileNotFoundError name what differs or is missing."""
     import torch
 
     last = out / "weights" / "last.pt"
@@ -67,25 +101,39 @@ def _check_resumable(req: TrainRequest, data: Path, out: Path) -> Path:
     if (out / "train.json").is_file():
         raise ValueError(f"--resume: the run in {out} is complete (train.json written); nothing to resume")
     ckpt = torch.load(last, map_location="cpu", weights_only=False)
-    if ckpt.get("optimizer") is None or int(ckpt.get("epoch", -1)) < 0:
-        raise ValueError(f"--resume: {last} holds no training state (the run finished)")
     args = ckpt.get("train_args", {})
+    stripped = ckpt.get("optimizer") is None or int(ckpt.get("epoch", -1)) < 0
+    trained_all = stripped or int(ckpt["epoch"]) + 1 >= int(args.get("epochs", req.epochs))
+    if trained_all and not (out / "weights" / "best.pt").is_file():
+        raise ValueError(f"--resume: {last} holds no training state to go on from and {out} has no best.pt")
     wanted = {k: getattr(req, k) for k in _RESUME_KEYS}
-    wanted["data"] = str(data / "data.yaml")
     differ = [f"{k} {args.get(k)!r} (asked {v!r})" for k, v in wanted.items() if args.get(k) != v]
     options = _run_options(out)
+    if "dataset" in options:        # the dataset's identity: its folder may have moved
+        if options["dataset"] != _dataset_identity(meta):
+            differ.append(f"the dataset (its seed, frames or config; {data} is seed {meta.get('seed')}, "
+                          f"{meta.get('frames')} frames, the run's was seed {options['dataset'].get('seed')}, "
+                          f"{options['dataset'].get('frames')} frames)")
+    elif args.get("data") != str(data / "data.yaml"):
+        differ.append(f"data {args.get('data')!r} (asked {str(data / 'data.yaml')!r})")
     if options["assign"] != req.assign:
         differ.append(f"assign {options['assign']!r} (asked {req.assign!r})")
+    if options.get("model", req.model) != req.model:
+        differ.append(f"model {options['model']!r} (asked {req.model!r})")
     if differ:
         raise ValueError(f"--resume: the interrupted run in {out} differs from this command: " + ", ".join(differ)
                          + "; repeat the run's own command with --resume")
-    return last
+    return last, trained_all
 
 
-def _with_assigner(yolo, assign: str):
-    """``yolo`` (an ultralytics YOLO about to train), its losses to use the assigner ``assign``:
-    installed after the trainer's setup (its EMA copy taken, a resumed state loaded), before the
-    first batch, in the EMA copy too (it computes the validation losses: train and val alike)."""
+def _with_callbacks(yolo, assign: str, threads: int):
+    """``yolo`` (an ultralytics YOLO about to train), its losses to use the assigner ``assign``
+    and torch ``threads`` threads. The assigner is installed after the trainer's setup (its EMA
+    copy taken, a resumed state loaded), before the first batch, in the EMA copy too (it computes
+    the validation losses: train and val alike). The threads: ultralytics' CPU set-up leaves
+    ``cores - 1`` (one thread on 2 cores: half the machine idle), reset after it and each epoch."""
+    import torch
+
     from vision.training.assignment import install_assigner
 
     def install(trainer):
@@ -95,6 +143,11 @@ def _with_assigner(yolo, assign: str):
             if model is not None:
                 install_assigner(model, assign)
 
+    def pin_threads(trainer):
+        torch.set_num_threads(threads)
+
+    yolo.add_callback("on_pretrain_routine_start", pin_threads)
+    yolo.add_callback("on_train_epoch_start", pin_threads)
     yolo.add_callback("on_pretrain_routine_end", install)
     return yolo
 
@@ -104,15 +157,21 @@ def train_detector(req: TrainRequest) -> dict:
 
     Writes ``req.out/weights/best.pt`` (fp16, ultralytics' format), the ultralytics run files
     (results.csv, plots) and ``req.out/train.json`` (command, seed, dataset meta and config,
-    final metrics, versions), the last only when every epoch has run. ``req.resume`` goes on
-    from the epoch an interrupted run (same request) last saved, as if it had not stopped;
-    ``train.json`` then keeps the first command as ``command`` and the later ones in ``resumed_by``.
+    final metrics, best.pt's own metrics, versions, threads), the last only when every epoch has
+    run. ``req.resume`` goes on from the epoch an interrupted run (same request; its folder and
+    dataset may have moved) last saved, with the optimizer, learning-rate schedule and EMA as
+    they were; not bit for bit as if it had not stopped (ultralytics seeds its random draws
+    afresh when it resumes), so ``train.json`` keeps the first command as ``command`` and the
+    later ones in ``resumed_by``. A fresh run refuses to replace an interrupted one in ``out``
+    unless ``req.overwrite`` (forgetting ``--resume`` would lose its epochs).
     """
     from vision.training.assignment import check_assigner
 
     if req.model not in MODEL_YAMLS:
         raise ValueError(f"unknown model {req.model!r}; choose one of {', '.join(MODEL_YAMLS)}")
     check_assigner(req.assign)
+    if req.threads is not None and req.threads < 1:
+        raise ValueError(f"need --threads >= 1, got {req.threads}")
     if req.epochs < 1 or req.imgsz < 32 or req.imgsz % 32 or req.batch < 1:
         raise ValueError(f"need --epochs >= 1, --batch >= 1 and --imgsz a positive multiple of 32, got "
                          f"{req.epochs}, {req.batch} and {req.imgsz}")
@@ -128,22 +187,37 @@ def train_detector(req: TrainRequest) -> dict:
 
     out = Path(req.out).resolve()
     commands_file = out / "commands.txt"   # every command that trained this run, for the provenance
+    threads = req.threads or os.cpu_count() or 1
 
     if req.resume:
-        last = _check_resumable(req, data, out)
+        last, trained_all = _check_resumable(req, data, meta, out)
         _log_command(commands_file, req)
-        _with_assigner(YOLO(str(last), task="detect"), req.assign).train(resume=True, data=str(data / "data.yaml"),
-                                                                          workers=req.workers)
+        if not trained_all:
+            # save_dir: last.pt holds the folder it was written in, which may have moved since
+            _with_callbacks(YOLO(str(last), task="detect"), req.assign, threads).train(
+                resume=True, data=str(data / "data.yaml"), workers=req.workers, save_dir=str(out))
+        elif torch.load(out / "weights" / "best.pt", map_location="cpu", weights_only=False).get("optimizer") is not None:
+            from ultralytics.utils.torch_utils import strip_optimizer
+
+            strip_optimizer(out / "weights" / "best.pt")    # stopped before ultralytics' own wrap-up did it
     else:
+        state = _interrupted_state(out)
+        if state is not None and not req.overwrite:
+            raise ValueError(f"{out} holds an interrupted run ({state['epoch'] + 1} epoch(s) trained, no "
+                             "train.json): go on with it with --resume, or replace it with --overwrite")
         # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
         model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
         out.mkdir(parents=True, exist_ok=True)
         (out / "train.json").unlink(missing_ok=True)     # a rerun in the same folder is not complete yet
         (out / "weights" / "last.pt").unlink(missing_ok=True)   # nor may --resume take an older run's state
-        atomic_write_json(out / _OPTIONS_FILE, {"assign": req.assign})
+        atomic_write_json(out / _OPTIONS_FILE, {
+            "assign": req.assign, "dataset": _dataset_identity(meta), "model": req.model, "threads": threads,
+            "init": str(req.init) if req.init else None,
+            # read now: the init file may be gone or replaced when a resumed run ends elsewhere
+            "init_provenance": provenance(req.init) if req.init is not None else None})
         commands_file.write_text("")
         _log_command(commands_file, req)
-        _with_assigner(model, req.assign)
+        _with_callbacks(model, req.assign, threads)
         model.train(data=str(data / "data.yaml"), epochs=req.epochs, imgsz=req.imgsz, batch=req.batch,
                     seed=req.seed, deterministic=True, device="cpu", workers=req.workers,
                     project=str(out.parent), name=out.name, exist_ok=True, patience=req.patience,
@@ -158,17 +232,22 @@ def train_detector(req: TrainRequest) -> dict:
         lines = [ln.split(",") for ln in csv.read_text().strip().splitlines()]
         metrics = {k.strip(): float(v) for k, v in zip(lines[0], lines[-1])}
     commands = _logged_commands(commands_file) or [req.command]
+    options = _run_options(out)
+    best_metrics = torch.load(best, map_location="cpu", weights_only=False).get("train_metrics")
     record = {
         "command": commands[0],
-        "model": req.model, "model_yaml": Path(MODEL_YAMLS[req.model]).name, "epochs": req.epochs,
+        "model": options.get("model", req.model), "model_yaml": Path(MODEL_YAMLS[options.get("model", req.model)]).name,
+        "epochs": req.epochs,
         "imgsz": req.imgsz, "batch": req.batch, "seed": req.seed, "fraction": req.fraction,
         "close_mosaic": req.close_mosaic, "warmup_epochs": req.warmup_epochs, "assign": req.assign,
-        "init": str(req.init) if req.init else None,
-        "init_provenance": provenance(req.init) if req.init is not None else None,
+        "init": options["init"] if "init" in options else (str(req.init) if req.init else None),
+        "init_provenance": (options["init_provenance"] if "init_provenance" in options
+                            else provenance(req.init) if req.init is not None else None),
+        "threads": options.get("threads"),
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},
-        "final_metrics": metrics, "task": meta.get("task", "peg"),
+        "final_metrics": metrics, "best_metrics": best_metrics, "task": meta.get("task", "peg"),
         "resumed_by": commands[1:],
         "classes": list(dataset_categories(meta.get("task", "peg"))),
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
