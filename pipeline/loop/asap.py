@@ -56,6 +56,9 @@ class RobotReport:
     truth_probe: dict
     calibration_rms_mm: float | None
     rgbd_frame_bytes: int
+    # who ran the detector network ("onnxruntime (int8)", "torch", ...; None: the world's truth):
+    # "auto" picks by machine, and a trial's numbers can depend on it
+    detector_backend: str | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> "RobotReport":
@@ -83,7 +86,8 @@ class RobotEnd:
             frames_processed=rt.stats.frames_processed,
             vision_latency_s=float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
             truth_probe=asdict(self.probe_log), calibration_rms_mm=self.calib.get("residual_rms_mm"),
-            rgbd_frame_bytes=self.frame_bytes["n"])
+            rgbd_frame_bytes=self.frame_bytes["n"],
+            detector_backend=getattr(getattr(rt.vision, "detector", None), "backend_in_use", None))
 
 
 def prepare_robot(world, vision, cfg: LoopConfig, *, seed: int, on_frame=None) -> RobotEnd:
@@ -207,6 +211,7 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
     failure = "" if success else ("timeout" if not done else f"{cfg.transfers - report.seated} rings not on target poles")
     details = {
         "calibration_rms_mm": report.calibration_rms_mm,
+        "detector_backend": report.detector_backend,
         "recogniser": cfg.recogniser,
         "surgemes_sent": len(sent),
         "surgemes_executed": sum(s.outcome == "SUCCESS" for s in sent),
