@@ -6,9 +6,10 @@ or the worker count. Backends:
 
 - ``local``: ``workers`` spawned processes (serially in this process when ``workers`` is 1),
   one task at a time each; a single item with ``workers`` above 1 still goes to a worker, so
-  that it runs with the threads a worker of a larger run gets (its numbers can depend on them). A task whose worker process dies (a segfault in a native library,
-  the OOM killer) is run again in a fresh worker, up to ``max_retries`` times; one that raises
-  fails the run at once with its error (:class:`TaskFailed`).
+  that it runs with the threads a worker of a larger run gets (its numbers can depend on
+  them). A task whose worker process dies (a segfault in a native library, the OOM killer) is
+  run again in a fresh worker, up to ``max_retries`` times; one that raises (or exits) fails
+  the run at once with its error (:class:`TaskFailed`), the worker's traceback as a note.
 - ``ray``: one Ray task per item on a local Ray instance started here with ``workers`` CPUs,
   or on a running cluster (``ray_address``, e.g. ``auto`` or ``10.0.0.5:6379``). A task whose
   worker dies (a crash, a lost node) or that raises is retried ``max_retries`` times; one that
@@ -135,7 +136,8 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
     items = list(items)
     if backend == "ray":
         yield from _run_ray(fn, items, workers=workers, address=ray_address, initializer=initializer,
-                            initargs=initargs, threads=threads_per_task("ray", workers, threads), max_retries=max_retries)
+                            initargs=initargs, threads=threads_per_task("ray", workers, threads),
+                            max_retries=max_retries)
         return
     if workers == 1 or not items:
         if initializer is not None:
@@ -143,7 +145,8 @@ def run_tasks(fn: Callable, items: Sequence, *, backend: str = "local", workers:
         for i, item in enumerate(items):
             yield i, fn(item)
         return
-    yield from _run_local(fn, items, workers=min(workers, len(items)), threads=threads_per_task("local", workers, threads),
+    yield from _run_local(fn, items, workers=min(workers, len(items)),
+                          threads=threads_per_task("local", workers, threads),
                           initializer=initializer, initargs=initargs, max_retries=max_retries)
 
 

@@ -363,10 +363,12 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
 
 def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
+    from pipeline.loop.resume import LOCK_FILE, PARTIAL_FILE, SWEEP_FILE
+
     # an interrupted sweep leaves its finished trials (trials.partial.jsonl) and no summary
     bad = output_folder_problem(args.out, overwrite=args.overwrite, marker="summary.json", what="loop sweep",
-                                is_ours=lambda d: any((d / f).exists() for f in ("summary.json", "trials.partial.jsonl",
-                                                                                 "sweep.json", ".sweep.lock")))
+                                is_ours=lambda d: any((d / f).exists() for f in ("summary.json", PARTIAL_FILE,
+                                                                                 SWEEP_FILE, LOCK_FILE)))
     return [bad] if bad else []
 
 
