@@ -891,6 +891,13 @@ def test_teleoperator_sees_the_lag_and_switches_to_move_and_wait(world):
     assert r["details"]["observed_lag_s"] == pytest.approx(2.0, abs=0.4)    # the round trip, as seen
     assert r["details"]["homing"]["move_and_wait"] > 0
     assert r["bytes_per_s"][1] > 1e6                                        # video down, real frames
+    # the ring lands, then the person still has to see it through the lag: a cap in between is a
+    # success (the robot-side definition), with the same completion time
+    assert r["success"] and r["active_s"] > r["completion_time_s"] + 0.5
+    capped = run_one(dataclasses.replace(cfg, cap_s=r["completion_time_s"] + 0.3), seed=40, trial=0, world=world,
+                     vision=None)
+    assert capped["success"] and capped["completion_time_s"] == pytest.approx(r["completion_time_s"])
+    assert capped["active_s"] < r["active_s"]
 
 
 def _trial_record(mode, delay, ok, t, seed=0):

@@ -200,8 +200,10 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
     h = station.human
     first = h.first_motion if h is not None and h.first_motion is not None else t_start
     done = station.state == "done"
-    end = report.last_end if done else None
-    success = done and report.seated >= cfg.transfers
+    # the robot-side definition (the issue's), as teleoperation's: every ring on a target pole
+    # when the trial ends, whether or not the operator's station has seen the last one land yet
+    success = report.seated >= cfg.transfers
+    end = report.last_end
     completion = (end - first) if (success and end is not None) else None
     sent = station.sender.sent
     for s in sent:

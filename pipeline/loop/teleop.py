@@ -106,10 +106,12 @@ def run_teleop_trial(world, cfg: LoopConfig, *, seed: int, subject: Subject, on_
             progress(world.time - t_start)
     first = human.first_motion if human.first_motion is not None else t_start
     seated, _ = seated_on_targets(world)
-    success = seated >= cfg.transfers and human.done
+    # the robot-side definition (the issue's): every ring on a target pole when the trial ends,
+    # whether or not the person has seen the last one land yet (the cap can come in between)
+    success = seated >= cfg.transfers
     if success and seated_at is None:
-        # the last ring came to rest after the last 25-tick check (the person saw it before
-        # that check came round): the end of the trial bounds it, at most 0.5 s late
+        # the last ring came to rest after the last 25-tick check: the end of the trial bounds
+        # it, at most 0.5 s late
         seated_at = world.time
     completion = (seated_at - first) if success and seated_at is not None else None
     active = world.time - first
