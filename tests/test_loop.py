@@ -1009,7 +1009,20 @@ def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_togeth
     assert "differ in recogniser" in capsys.readouterr().err
     assert main(["eval", "loop", "--merge", str(tmp_path), "--out", str(tmp_path / "m4")]) == 2
     assert "not a finished sweep" in capsys.readouterr().err
-    assert not (tmp_path / "m2").exists() and not (tmp_path / "m3").exists()
+    # the trial settings that sweep.json records (cap, vision latency...) must agree as well
+    shared = {"seed": 10, "cap_s": 300.0, "vision_latency_s": 0.6, "turbulence": 1.0}
+    (a / "sweep.json").write_text(json.dumps({"settings": shared}))
+    (t / "sweep.json").write_text(json.dumps({"settings": {**shared, "seed": 99}}))   # seeds may differ
+    assert main(["eval", "loop", "--merge", str(a), str(t), "--out", str(tmp_path / "m5")]) == 0
+    (t / "sweep.json").write_text(json.dumps({"settings": {**shared, "cap_s": 200.0, "vision_latency_s": 0.3}}))
+    assert main(["eval", "loop", "--merge", str(a), str(t), "--out", str(tmp_path / "m6")]) == 2
+    err = capsys.readouterr().err
+    assert "differ in --cap (a: 300.0, t: 200.0)" in err and "differ in --vision-latency" in err
+    (t / "sweep.json").write_text("{not json")
+    assert main(["eval", "loop", "--merge", str(a), str(t), "--out", str(tmp_path / "m7")]) == 2
+    assert "sweep.json is unreadable" in capsys.readouterr().err
+    for name in ("m2", "m3", "m6", "m7"):
+        assert not (tmp_path / name).exists()
 
 
 def test_loop_commands_refuse_an_output_folder_that_is_not_theirs(tmp_path, capsys):

@@ -96,7 +96,8 @@ def register_eval(esub: argparse._SubParsersAction) -> None:
                         "settings or code differ from this command's")
     e.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
                    help="run no trials: combine sweeps (their trials.jsonl, or an interrupted one's finished "
-                        "trials; same turbulence, recogniser and perception, no trial twice) into one summary and "
+                        "trials; the same settings but the seed, as sweep.json records them, no trial twice) into "
+                        "one summary and "
                         "report in --out, e.g. an ASAP and a teleoperation sweep run apart")
     _common(e)
     e.set_defaults(func=_eval_loop)
@@ -381,8 +382,13 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
     from common.files import read_json
     from pipeline.loop import resume
 
-    problems, results, metas = [], [], []
+    problems, results, metas, settings = [], [], [], []
     for d in args.merge:
+        try:    # every trial setting (cap, vision latency, link...) where the sweep recorded them
+            if (d / resume.SWEEP_FILE).is_file():
+                settings.append((d, dict(read_json(d / resume.SWEEP_FILE)["settings"])))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            problems.append(f"--merge {d}: its {resume.SWEEP_FILE} is unreadable ({exc})")
         try:
             if not (d / "summary.json").is_file() and (d / resume.SWEEP_FILE).is_file():
                 rows, meta = resume.interrupted(d)
@@ -402,6 +408,7 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
         if len(values) > 1:
             problems.append(f"--merge: the sweeps differ in {key} ({', '.join(sorted(values))}): their cells "
                             "cannot share one report")
+    problems += resume.settings_differences(settings, skip=("seed", *_SAME_IN_A_MERGE))  # those said above
     seen = set()
     for r in results:
         cell = (r.get("mode"), r.get("delay_s"), r.get("seed"))

@@ -118,6 +118,21 @@ def _records(path: Path, problems: list[str]) -> list[dict]:
     return out
 
 
+def settings_differences(settings: list[tuple[Path, dict]], skip=("seed",)) -> list[str]:
+    """Problems that forbid ``--merge`` from putting sweeps in one report: a trial setting of
+    ``sweep.json`` (all but ``skip``) on which the (folder, settings) pairs differ. A setting that
+    one sweep does not record (made before it existed) is not compared."""
+    problems = []
+    shared = set.intersection(*(set(s) for _, s in settings)) - set(skip) if settings else set()
+    for k in sorted(shared):
+        values = {json.dumps(s[k], sort_keys=True) for _, s in settings}
+        if len(values) > 1:
+            said = ", ".join(f"{d.name}: {s[k]!r}" for d, s in settings)
+            problems.append(f"--merge: the sweeps differ in {_FLAG_OF.get(k, k)} ({said}): their cells cannot "
+                            "share one report")
+    return problems
+
+
 def finished_trials(out: Path, header: dict, tasks) -> tuple[dict, dict | None, list[str]]:
     """(finished records by task key, the folder's ``sweep.json``, problems that forbid the resume)
     for continuing the sweep in ``out`` with a command of ``header`` over ``tasks`` ((cfg, seed, trial))."""
