@@ -66,8 +66,16 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
         trained_with.append(type(unwrap_model(trainer.model).criterion.assigner))
         threads.append(torch.get_num_threads())
 
+    def record_val_threads(validator):
+        import torch
+
+        val_threads.append(torch.get_num_threads())
+
+    val_threads = []                    # torch's threads in each validation batch (the final one's too)
     monkeypatch.setitem(base.default_callbacks, "on_train_batch_end",
                         [*base.default_callbacks["on_train_batch_end"], record_assigner])
+    monkeypatch.setitem(base.default_callbacks, "on_val_batch_end",
+                        [*base.default_callbacks["on_val_batch_end"], record_val_threads])
     run = tmp_path / "run"
     req = TrainRequest(data=labelled_tiny_dataset, out=run, epochs=2, imgsz=96, batch=2, workers=0,
                        command="asap train A", assign="smallest")
@@ -92,6 +100,7 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
     assert not run.exists()                                   # nothing written where it was
     assert len(contests) > first and len(trained_with) > batches and set(trained_with) == {Counted}  # resumed too
     assert set(threads) == {os.cpu_count()} and rec["threads"] == os.cpu_count()   # not ultralytics' cores - 1
+    assert val_threads and set(val_threads) == {os.cpu_count()}     # best.pt's final validation included
     epochs = [line.split(",")[0].strip() for line in (moved / "results.csv").read_text().splitlines()[1:]]
     assert epochs == ["1", "2"]
     assert json.loads((moved / "train.json").read_text()) == json.loads(json.dumps(rec))

@@ -131,7 +131,8 @@ def _with_callbacks(yolo, assign: str, threads: int):
     and torch ``threads`` threads. The assigner is installed after the trainer's setup (its EMA
     copy taken, a resumed state loaded), before the first batch, in the EMA copy too (it computes
     the validation losses: train and val alike). The threads: ultralytics' CPU set-up leaves
-    ``cores - 1`` (one thread on 2 cores: half the machine idle), reset after it and each epoch."""
+    ``cores - 1`` (one thread on 2 cores: half the machine idle), reset after it, each epoch and
+    each validation."""
     import torch
 
     from vision.training.assignment import install_assigner
@@ -148,6 +149,7 @@ def _with_callbacks(yolo, assign: str, threads: int):
 
     yolo.add_callback("on_pretrain_routine_start", pin_threads)
     yolo.add_callback("on_train_epoch_start", pin_threads)
+    yolo.add_callback("on_val_start", pin_threads)      # the final validation of best.pt sets them up again
     yolo.add_callback("on_pretrain_routine_end", install)
     return yolo
 
