@@ -54,6 +54,12 @@ class TaskFailed(RuntimeError):
     def __reduce__(self):
         return TaskFailed, (self.index, self.cause)
 
+    def with_traceback_text(self) -> str:
+        """The message and, below it, the worker's traceback (the cause's notes), for a
+        command's error output: where in the worker it failed."""
+        notes = getattr(self.cause, "__notes__", None) or []
+        return "\n".join([str(self), *notes])
+
 
 def thread_env(threads: int) -> dict[str, str]:
     """Environment variables that pin a process to ``threads`` compute threads."""
@@ -262,12 +268,20 @@ def _run_local(fn, items: list, *, workers: int, threads: int, initializer, init
                         msg = conn.recv()
                     except (EOFError, OSError):
                         msg = None
+                    except Exception as exc:  # it came, and does not unpickle here (a result's class)
+                        i = running[proc][1]
+                        why = RuntimeError(f"what its worker sent back could not be read: {type(exc).__name__}: {exc}")
+                        if i is None:
+                            raise why from exc
+                        raise TaskFailed(i, why) from exc
                 if msg is None:               # it ended (its connection closed, or its sentinel)
                     proc.join(timeout=1)
                     if not proc.is_alive():
                         reap(proc)
                     continue
                 if msg[0] == "init_failed":
+                    if not isinstance(msg[1], Exception):   # SystemExit: not this process's exit code
+                        raise RuntimeError(f"a worker's initializer raised {type(msg[1]).__name__}: {msg[1]}")
                     raise msg[1]
                 _, i, ok, out = msg
                 if not ok:

@@ -984,22 +984,24 @@ def test_merge_combines_sweeps_run_apart_and_refuses_what_does_not_belong_togeth
 
     from pipeline.cli.main import main
 
-    def sweep(name, mode, seeds, recogniser="perfect"):
+    def sweep(name, mode, seeds, recogniser="perfect", torch="2.14.1"):
         d = tmp_path / name
         d.mkdir()
         rows = [_trial_record(mode, 0.5, True, 90.0 + s % 7, seed=s) for s in seeds]
         (d / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         (d / "summary.json").write_text(json.dumps({"command": f"asap eval loop --modes {mode}", "seed": seeds[0],
                                                     "trials": len(seeds), "turbulence": 1.0, "recogniser": recogniser,
-                                                    "perception": "vision service", "code": f"code-{mode}"}))
+                                                    "perception": "vision service", "code": f"code-{mode}",
+                                                    "versions": {"torch": torch, "python": "3.11.7"}}))
         return d
 
-    a, t = sweep("a", "asap", [10, 11]), sweep("t", "teleop", [10, 11])
+    a, t = sweep("a", "asap", [10, 11]), sweep("t", "teleop", [10, 11], torch="2.13.0")
     assert main(["eval", "loop", "--merge", str(a), str(t), "--out", str(tmp_path / "m")]) == 0
     s = json.loads((tmp_path / "m" / "summary.json").read_text())
     assert {(e["mode"], e["trials"]) for e in s["results"]} == {("asap", 2), ("teleop", 2)}
     assert "--modes asap" in s["command"] and "--modes teleop" in s["command"]
     assert s["codes"] == ["code-asap", "code-teleop"]          # the merge says it spans two codes
+    assert s["versions"] == {"python": "3.11.7", "torch": "2.14.1 / 2.13.0"}      # and two stacks
     assert len((tmp_path / "m" / "trials.jsonl").read_text().splitlines()) == 4
     capsys.readouterr()
     assert main(["eval", "loop", "--merge", str(a), str(a), "--out", str(tmp_path / "m2")]) == 2
@@ -1189,6 +1191,10 @@ def test_a_sweep_goes_on_where_it_stopped_and_refuses_to_mix_settings_or_code(tm
     try:
         assert main(["eval", "loop", *flags, "--trials", "3", "--out", str(part), "--resume"]) == 2
         assert "another run of this sweep is using it" in capsys.readouterr().err
+        # held first, read after: the folder is not read while another run may still write it
+        assert main(["eval", "loop", *flags, "--trials", "3", "--cap", "2", "--out", str(part), "--resume"]) == 2
+        err = capsys.readouterr().err
+        assert "another run of this sweep is using it" in err and "--cap" not in err
     finally:
         held.close()
     stack = json.loads(json.dumps(header))
@@ -1223,3 +1229,22 @@ def test_teleoperation_is_set_against_the_same_subjects_own_time_on_the_same_boa
     assert own["ratio"] == pytest.approx(120.5 / 105.0)
     assert "120.5 s vs 105.0 s, +15% over 2 pairs" in report(summarise(results), {"command": "asap eval loop"})
     assert summarise([r for r in results if r["mode"] == "teleop"])["teleop_vs_own_time"] is None
+
+
+def test_a_trial_stopped_in_a_surgeme_ends_when_it_stopped_not_at_the_surgeme_before():
+    # --live stops the robot at the cap in the middle of a surgeme, which may already have seated
+    # the last ring: the completion then runs to the stop, not to the previous surgeme's end
+    from pipeline.link import messages as m
+    from pipeline.loop.robot_side import Executed, RobotSide
+
+    robot = RobotSide.__new__(RobotSide)          # its log and command in hand are all this reads
+    robot.log = {1: Executed(seq=1, kind="surgeme", label="S1", delivered_at=0.0, start=1.0, end=2.0,
+                             status="SUCCESS"),
+                 2: Executed(seq=2, kind="surgeme", label="S2", delivered_at=0.5, start=2.0)}
+    robot._busy = None
+    assert robot.last_end == 2.0 and robot.last_end_at(9.0) == 2.0
+    robot._busy = m.Surgeme(seq=2, label=m.SurgemeLabel.LIFT, confidence=1.0,
+                            params=m.SurgemeParams(target=(0, 0, 0)), sent_at=0.0)
+    assert robot.last_end_at(9.0) == 9.0
+    robot._busy = m.Reset(seq=3, reason=m.ResetReason.RESYNC, sent_at=0.0)   # a reset seats nothing
+    assert robot.last_end_at(9.0) == 2.0

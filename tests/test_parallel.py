@@ -247,6 +247,8 @@ def test_a_task_error_that_does_not_unpickle_still_fails_the_run_naming_it_with_
         list(run_tasks(_raises_two_arg_error, range(3), workers=2))
     notes = "\n".join(getattr(info.value.cause, "__notes__", []))
     assert "in the worker process" in notes and "_raises_two_arg_error" in notes
+    said = info.value.with_traceback_text()          # what the commands print: message, then where
+    assert said.startswith("task 1 failed") and notes in said
     with pytest.raises(RuntimeError, match=r"_TwoArgError: weights.pt: missing"):
         list(run_tasks(_square, range(4), workers=2, initializer=_init_raises_two_arg_error))
 
@@ -254,6 +256,35 @@ def test_a_task_error_that_does_not_unpickle_still_fails_the_run_naming_it_with_
 def test_a_task_that_exits_fails_the_run_at_once_instead_of_being_run_again():
     with pytest.raises(TaskFailed, match=r"task 2 failed: SystemExit"):
         list(run_tasks(_exits_on_two, range(4), workers=2))
+
+
+def _init_exits() -> None:
+    sys.exit(0)
+
+
+def _refuse_to_unpickle():
+    raise TypeError("this result's class is not known here")
+
+
+class _UnreadableHere:
+    """Pickles in the worker; its unpickling (in the parent) raises."""
+
+    def __reduce__(self):
+        return _refuse_to_unpickle, ()
+
+
+def _unreadable_on_one(x: int):
+    return _UnreadableHere() if x == 1 else x
+
+
+def test_an_initializer_that_exits_or_a_result_that_does_not_unpickle_fail_the_run_naming_it():
+    # an initializer's SystemExit(0) re-raised here would end the command with exit code 0
+    with pytest.raises(RuntimeError, match=r"initializer raised SystemExit") as info:
+        list(run_tasks(_square, range(4), workers=2, initializer=_init_exits))
+    assert not isinstance(info.value, SystemExit)
+    with pytest.raises(TaskFailed, match=r"task 1 failed: RuntimeError: what its worker sent back could not be "
+                                         r"read: TypeError: this result's class is not known here"):
+        list(run_tasks(_unreadable_on_one, range(3), workers=2))
 
 
 def test_a_single_item_still_runs_in_a_worker_with_a_workers_threads():

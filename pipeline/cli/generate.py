@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"asap generate: error while writing: {exc}", file=sys.stderr)
         return 1
     except TaskFailed as exc:  # a worker's shard failed for good; the partial folder was removed
-        print(f"asap generate: error: {exc} (nothing was written to {args.out})", file=sys.stderr)
+        print(f"asap generate: error: {exc.with_traceback_text()}\n(nothing was written to {args.out})",
+              file=sys.stderr)
         return 1
     splits = ", ".join(f"{k} {v['images']}" for k, v in meta["splits"].items())
     print(f"wrote {meta['frames']} frames to {args.out} ({splits}); seed {meta['seed']}")

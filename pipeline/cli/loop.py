@@ -285,9 +285,14 @@ def _eval_loop(args: argparse.Namespace) -> int:
                                   plan={"delays": delays, "modes": modes, "trials": args.trials})
         except ValueError as exc:
             problems.append(flag_names(str(exc), delay_s="--delays"))
+    lock = None
     if args.resume and header is not None:
-        done, previous, more = resume.finished_trials(args.out, header, tasks)
-        problems += more
+        if args.out.is_dir():       # held before its trials are read: a run ending meanwhile is not undone
+            lock, busy = _hold_sweep(args.out)
+            problems += busy
+        if lock is not None or not args.out.is_dir():
+            done, previous, more = resume.finished_trials(args.out, header, tasks)
+            problems += more
     elif not args.resume:
         problems += _sweep_out_problems(args)
     if problems:
@@ -306,13 +311,10 @@ def _eval_loop(args: argparse.Namespace) -> int:
 
     from common.parallel import threads_per_task
 
-    try:
-        _lock = resume.hold(args.out)    # kept open until the process ends
-    except BlockingIOError:
-        return _fail(prog, [f"--out {args.out}: another run of this sweep is using it (it holds "
-                            f"{args.out / resume.LOCK_FILE}); wait for it to end, or stop it"])
-    except OSError as exc:
-        return _fail(prog, [f"--out {args.out}: cannot use it ({exc})"])
+    if lock is None:
+        lock, busy = _hold_sweep(args.out)     # kept open (held) until this command returns
+        if busy:
+            return _fail(prog, busy)
     header = resume.begin(args.out, header, done, previous)
     partial = args.out / resume.PARTIAL_FILE
     todo = [t for t in tasks if resume.task_key(t[0], t[2]) not in done]
@@ -339,7 +341,8 @@ def _eval_loop(args: argparse.Namespace) -> int:
     except (WeightsError, GLBackendError, BackendUnavailable) as exc:
         return _fail(prog, [str(exc)])
     except (TaskFailed, LiveError) as exc:
-        print(f"{prog}: error: {exc}; the trials that finished are in {partial} (no summary written; "
+        said = exc.with_traceback_text() if isinstance(exc, TaskFailed) else str(exc)
+        print(f"{prog}: error: {said}\nthe trials that finished are in {partial} (no summary written; "
               "--resume goes on with them)", file=sys.stderr)
         return 1
     finally:
@@ -361,6 +364,20 @@ def _eval_loop(args: argparse.Namespace) -> int:
     code = _write_sweep(prog, args.out, results, meta)
     partial.unlink(missing_ok=True)
     return code
+
+
+def _hold_sweep(out: Path):
+    """(the open lock file holding the sweep folder ``out``, or None; problems): refused while
+    another run holds it."""
+    from pipeline.loop import resume
+
+    try:
+        return resume.hold(out), []
+    except BlockingIOError:
+        return None, [f"--out {out}: another run of this sweep is using it (it holds {out / resume.LOCK_FILE}); "
+                      "wait for it to end, or stop it"]
+    except OSError as exc:
+        return None, [f"--out {out}: cannot use it ({exc})"]
 
 
 def _sweep_out_problems(args: argparse.Namespace) -> list[str]:
@@ -424,11 +441,22 @@ def _merge_sweeps(prog: str, args: argparse.Namespace) -> int:
     first = metas[0]
     meta = {"command": invoked_command() + " (of: " + "; ".join(f"`{mt.get('command')}`" for mt in metas) + ")",
             "seed": sorted({mt.get("seed") for mt in metas}, key=str), "trials": sorted({mt.get("trials") for mt in metas}, key=str),
-            **{k: first.get(k) for k in _SAME_IN_A_MERGE}, "versions": first.get("versions", {}),
+            **{k: first.get(k) for k in _SAME_IN_A_MERGE}, "versions": _merged_versions(metas),
             "delays": sorted({r["delay_s"] for r in results}), "modes": sorted({r["mode"] for r in results}),
             # which code made the trials: one fingerprint, or the merge spans several (said so)
             "codes": sorted({str(mt.get("code")) for mt in metas})}
     return _write_sweep(prog, args.out, results, meta)
+
+
+def _merged_versions(metas: list[dict]) -> dict:
+    """The stack's versions of merged sweeps: each package's version, or its versions joined by
+    " / " where the sweeps ran on several (as ``codes`` names several fingerprints)."""
+    names = sorted({k for mt in metas for k in mt.get("versions", {})})
+    out = {}
+    for k in names:
+        seen = list(dict.fromkeys(str(mt.get("versions", {}).get(k, "?")) for mt in metas))
+        out[k] = " / ".join(seen)
+    return out
 
 
 def _write_sweep(prog: str, out: Path, results: list[dict], meta: dict) -> int:

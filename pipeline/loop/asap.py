@@ -80,7 +80,7 @@ class RobotEnd:
         seated, _ = seated_on_targets(self.world)
         rt = self.rt
         return RobotReport(
-            world_s=float(self.world.time), seated=seated, last_end=self.robot.last_end,
+            world_s=float(self.world.time), seated=seated, last_end=self.robot.last_end_at(self.world.time),
             log={seq: asdict(r) for seq, r in self.robot.log.items()}, rings_at_end=rings_at_end(self.world),
             link=session.stats.as_dict(), bytes_sent=int(sum(session.stats.bytes_sent.values())),
             frames_processed=rt.stats.frames_processed,

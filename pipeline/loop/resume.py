@@ -227,7 +227,8 @@ LOCK_FILE = ".sweep.lock"
 
 def hold(out: Path):
     """Hold ``out`` for this run (an exclusive lock on its ``.sweep.lock``, released when the
-    process ends, however it ends); the open lock file, to be kept. Raises BlockingIOError when
+    returned file is closed or collected, or the process ends, however it ends); the open lock
+    file, to be kept while the run lasts. Raises BlockingIOError when
     another run holds it: two runs in one folder would run the same trials and lose each
     other's entries in ``sweep.json``."""
     import fcntl

@@ -139,6 +139,14 @@ class RobotSide:
         ends = [r.end for r in self.log.values() if r.kind == "surgeme" and r.end is not None and r.status != "REFUSED"]
         return max(ends) if ends else None
 
+    def last_end_at(self, now: float) -> float | None:
+        """:attr:`last_end`, or ``now`` (world s) when a surgeme is still running: a trial stopped
+        in the middle of one (``--live``, at the cap) may already have its last ring seated by it,
+        and the previous surgeme's end would put the completion too early."""
+        if self._busy is not None and not isinstance(self._busy, m.Reset):
+            return float(now)
+        return self.last_end
+
     def surgeme_durations(self) -> np.ndarray:
         return np.array([r.end - r.start for r in self.log.values()
                          if r.kind == "surgeme" and r.end is not None and r.status == "SUCCESS"])
