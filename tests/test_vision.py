@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -36,7 +37,6 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
     train.json; ``resume`` with another request (size, assigner) is refused naming what differs,
     the same request trains the second epoch (not the first again), with the run's assigner in
     both runs' losses, and writes train.json with both commands."""
-    import dataclasses
 
     from ultralytics.utils.callbacks import base
 
@@ -101,6 +101,7 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
     assert len(contests) > first and len(trained_with) > batches and set(trained_with) == {Counted}  # resumed too
     assert set(threads) == {os.cpu_count()} and rec["threads"] == os.cpu_count()   # not ultralytics' cores - 1
     assert val_threads and set(val_threads) == {os.cpu_count()}     # best.pt's final validation included
+    assert rec["resumed_threads"] == [os.cpu_count()]                # each resume's own, apart from the first run's
     epochs = [line.split(",")[0].strip() for line in (moved / "results.csv").read_text().splitlines()[1:]]
     assert epochs == ["1", "2"]
     assert json.loads((moved / "train.json").read_text()) == json.loads(json.dumps(rec))
@@ -112,6 +113,29 @@ def test_an_interrupted_training_resumes_and_only_then_looks_complete(labelled_t
     (moved / "train.json").unlink()
     again = train_detector(dataclasses.replace(req, data=data, out=moved, resume=True, command="asap train A --resume"))
     assert again["final_metrics"] == rec["final_metrics"] and len(again["resumed_by"]) == 2
+
+
+def test_a_run_stopped_in_its_wrap_up_or_torn_while_saving_is_still_an_interrupted_run(labelled_tiny_dataset,
+                                                                                        tmp_path):
+    """ultralytics strips last.pt before it validates best.pt, and saves it in place: a kill then
+    leaves a last.pt without its optimizer, or a torn one, and no train.json. A fresh run must not
+    silently replace either (only --overwrite does); a resume of a torn one says what it is."""
+    import torch
+
+    from vision.training.detector import TrainRequest, train_detector
+
+    run = tmp_path / "run"
+    (run / "weights").mkdir(parents=True)
+    req = TrainRequest(data=labelled_tiny_dataset, out=run, epochs=1, imgsz=96, batch=2, workers=0, command="asap train")
+    torch.save({"epoch": -1, "optimizer": None, "train_args": {}}, run / "weights" / "last.pt")   # stripped
+    with pytest.raises(ValueError, match=r"interrupted run \(every epoch trained, stopped in its wrap-up"):
+        train_detector(req)
+    (run / "weights" / "last.pt").write_bytes(b"PK\x03\x04 torn")
+    with pytest.raises(ValueError, match=r"interrupted run \(its last.pt does not load: torn"):
+        train_detector(req)
+    with pytest.raises(ValueError, match=r"--resume: .*last.pt does not load .* with --overwrite"):
+        train_detector(dataclasses.replace(req, resume=True))
+    assert (run / "weights" / "last.pt").read_bytes() == b"PK\x03\x04 torn"     # refused: nothing touched
 
 
 def test_smallest_box_assigner_gives_a_point_two_boxes_claim_to_the_smaller():

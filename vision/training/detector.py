@@ -73,18 +73,34 @@ def _json_roundtrip(obj):
     return json.loads(json.dumps(obj))
 
 
-def _interrupted_state(out: Path) -> dict | None:
-    """The training state of an interrupted run in ``out`` (its last.pt's epoch and optimizer:
-    ``{"epoch": E}``), None when there is none or the run completed (train.json written)."""
+def _load_checkpoint(path: Path) -> dict | None:
+    """An ultralytics checkpoint, or None when it does not load (ultralytics saves it in place,
+    not atomically: a kill then leaves it torn)."""
+    import pickle
+    import zipfile
+
     import torch
 
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except (OSError, EOFError, RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile):
+        return None
+
+
+def _interrupted_state(out: Path) -> str | None:
+    """What the interrupted run in ``out`` has (its last.pt and no train.json), in words; None
+    when there is none or the run completed (train.json written). A last.pt without its
+    optimizer is a run stopped in its wrap-up (ultralytics strips last.pt before it validates
+    best.pt), one that does not load was torn by a kill while being saved: both are interrupted."""
     last = out / "weights" / "last.pt"
     if not last.is_file() or (out / "train.json").is_file():
         return None
-    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    ckpt = _load_checkpoint(last)
+    if ckpt is None:
+        return "its last.pt does not load: torn while being saved"
     if ckpt.get("optimizer") is None or int(ckpt.get("epoch", -1)) < 0:
-        return None
-    return {"epoch": int(ckpt["epoch"])}
+        return "every epoch trained, stopped in its wrap-up"
+    return f"{int(ckpt['epoch']) + 1} epoch(s) trained"
 
 
 def _check_resumable(req: TrainRequest, data: Path, meta: dict, out: Path) -> tuple[Path, bool]:
@@ -93,14 +109,16 @@ def _check_resumable(req: TrainRequest, data: Path, meta: dict, out: Path) -> tu
     epochs, size, batch, seed, assigner, model). All epochs run but no train.json: the run was
     stopped in its wrap-up (validating best.pt, stripping the optimizer), which only the record
     is missing from. ValueError/FileNotFoundError name what differs or is missing."""
-    import torch
 
     last = out / "weights" / "last.pt"
     if not last.is_file():
         raise FileNotFoundError(f"--resume: {last} does not exist (no interrupted run in {out})")
     if (out / "train.json").is_file():
         raise ValueError(f"--resume: the run in {out} is complete (train.json written); nothing to resume")
-    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    ckpt = _load_checkpoint(last)
+    if ckpt is None:
+        raise ValueError(f"--resume: {last} does not load (torn while being saved, the run killed then): "
+                         "nothing to go on from; start the run again with --overwrite")
     args = ckpt.get("train_args", {})
     stripped = ckpt.get("optimizer") is None or int(ckpt.get("epoch", -1)) < 0
     trained_all = stripped or int(ckpt["epoch"]) + 1 >= int(args.get("epochs", req.epochs))
@@ -194,6 +212,9 @@ def train_detector(req: TrainRequest) -> dict:
     if req.resume:
         last, trained_all = _check_resumable(req, data, meta, out)
         _log_command(commands_file, req)
+        options = _run_options(out)        # a resume on another machine may train with other threads
+        atomic_write_json(out / _OPTIONS_FILE, {**options, "resumed_threads": [*options.get("resumed_threads", []),
+                                                                             threads]})
         if not trained_all:
             # save_dir: last.pt holds the folder it was written in, which may have moved since
             _with_callbacks(YOLO(str(last), task="detect"), req.assign, threads).train(
@@ -203,10 +224,10 @@ def train_detector(req: TrainRequest) -> dict:
 
             strip_optimizer(out / "weights" / "best.pt")    # stopped before ultralytics' own wrap-up did it
     else:
-        state = _interrupted_state(out)
-        if state is not None and not req.overwrite:
-            raise ValueError(f"{out} holds an interrupted run ({state['epoch'] + 1} epoch(s) trained, no "
-                             "train.json): go on with it with --resume, or replace it with --overwrite")
+        state = None if req.overwrite else _interrupted_state(out)
+        if state is not None:
+            raise ValueError(f"{out} holds an interrupted run ({state}, no train.json): go on with it with "
+                             "--resume, or replace it with --overwrite")
         # fine-tuning starts from weights that pass the same checks (exist, our classes) as for prediction
         model = load_yolo(Path(req.init)) if req.init is not None else YOLO(MODEL_YAMLS[req.model], task="detect")
         out.mkdir(parents=True, exist_ok=True)
@@ -245,7 +266,7 @@ def train_detector(req: TrainRequest) -> dict:
         "init": options["init"] if "init" in options else (str(req.init) if req.init else None),
         "init_provenance": (options["init_provenance"] if "init_provenance" in options
                             else provenance(req.init) if req.init is not None else None),
-        "threads": options.get("threads"),
+        "threads": options.get("threads"), "resumed_threads": options.get("resumed_threads", []),
         "dataset": {"path": str(data), "seed": meta.get("seed"), "frames": meta.get("frames"),
                     "turbulence": meta.get("turbulence"), "size": meta.get("size"),
                     "splits": meta.get("splits"), "config": meta.get("config")},
