@@ -287,10 +287,10 @@ def _eval_loop(args: argparse.Namespace) -> int:
             problems.append(flag_names(str(exc), delay_s="--delays"))
     lock = None
     if args.resume and header is not None:
-        if args.out.is_dir():       # held before its trials are read: a run ending meanwhile is not undone
-            lock, busy = _hold_sweep(args.out)
-            problems += busy
-        if lock is not None or not args.out.is_dir():
+        # held before its trials are read: a run ending meanwhile is not undone (no folder: said below)
+        lock, busy = _hold_sweep(args.out) if args.out.is_dir() else (None, [])
+        problems += busy
+        if not busy:
             done, previous, more = resume.finished_trials(args.out, header, tasks)
             problems += more
     elif not args.resume:

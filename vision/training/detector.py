@@ -109,7 +109,6 @@ def _check_resumable(req: TrainRequest, data: Path, meta: dict, out: Path) -> tu
     epochs, size, batch, seed, assigner, model). All epochs run but no train.json: the run was
     stopped in its wrap-up (validating best.pt, stripping the optimizer), which only the record
     is missing from. ValueError/FileNotFoundError name what differs or is missing."""
-
     last = out / "weights" / "last.pt"
     if not last.is_file():
         raise FileNotFoundError(f"--resume: {last} does not exist (no interrupted run in {out})")
