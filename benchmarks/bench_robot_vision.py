@@ -8,7 +8,8 @@ returns them; ``VisionConfig.mask_features``); ``int8``: the same on the detecto
 The services are calibrated once in the
 world (board plane, hand-eye), then see the same frames of a trial's opening (the board at
 rest, tools parked, blood moving); each keeps its own tracker. Reports the median and p90
-milliseconds per frame of each and their ratio, and the OpenMP wait policy in effect (torch's
+milliseconds per frame of each and their ratio, each stage's median (detect, filters, track,
+masks, refine, pose: ``Observation.stages_s``, where the time goes), and the OpenMP wait policy in effect (torch's
 threads sleep when idle unless ``OMP_WAIT_POLICY`` says otherwise: vision/torch_env.py; run
 with ``OMP_WAIT_POLICY=ACTIVE`` to measure the spinning threads). Writes JSON (default
 bench/robot_vision.json).
@@ -54,6 +55,8 @@ def main(argv=None) -> int:
     services = {w: VisionService(detector=det, segmenter=segmenter, clock=lambda: world.time,
                                  config=VisionConfig(mask_features=feats)) for w, (det, feats) in ways.items()}
     spent: dict[str, list[float]] = {w: [] for w in ways}
+    stages: dict[str, list[dict[str, float]]] = {w: [] for w in ways}
+    n_poses: list[int] = []
     try:
         world.reset(args.seed, turbulence=args.turbulence)
         first = services["detector"]
@@ -69,25 +72,33 @@ def main(argv=None) -> int:
             frame = world.render()
             for w in (ways if k % 2 else ways[::-1]):      # interleaved: the machine's noise falls on both
                 t0 = time.perf_counter()
-                services[w].commit(services[w].process(dataclasses.replace(frame)))
+                obs = services[w].process(dataclasses.replace(frame))
+                services[w].commit(obs)
                 if k:                                        # frame 0 warms both up
                     spent[w].append(time.perf_counter() - t0)
+                    stages[w].append(obs.stages_s)
+                    if w == ways[-1]:
+                        n_poses.append(len(obs.poses))
     finally:
         world.close()
     rows = {w: {"median_ms": round(1000 * float(np.median(v)), 1), "p90_ms": round(1000 * float(np.percentile(v, 90)), 1)}
             for w, v in spent.items()}
+    for w in ways:      # where the time goes: each stage's median (the medians need not sum to the step's)
+        rows[w]["stage_median_ms"] = {st: round(1000 * float(np.median([d[st] for d in stages[w]])), 1)
+                                      for st in stages[w][0]}
     ratio = rows["segmenter"]["median_ms"] / rows["detector"]["median_ms"]
     int8 = rows["detector"]["median_ms"] / rows["int8"]["median_ms"] if "int8" in rows else None
     out = {"benchmark": "robot_vision", "frames": args.frames, "seed": args.seed, "turbulence": args.turbulence,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch_threads": torch.get_num_threads(),
-           "features_shared": shared, "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
+           "features_shared": shared, "poses_per_frame_median": float(np.median(n_poses)), "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
            "speedup_int8_vs_float32": None if int8 is None else round(int8, 3)}
     print(f"robot vision step per frame, {args.frames} frames, torch threads {torch.get_num_threads()}, "
           f"OMP_WAIT_POLICY={out['omp_wait_policy']}")
     said = {"segmenter": "masks on the segmenter's features", "detector": "masks on the detector's features (float32)",
             "int8": "masks on the detector's features (int8 twin)"}
     for w in ways:
-        print(f"  {said[w]}: median {rows[w]['median_ms']:.0f} ms, p90 {rows[w]['p90_ms']:.0f} ms")
+        print(f"  {said[w]}: median {rows[w]['median_ms']:.0f} ms, p90 {rows[w]['p90_ms']:.0f} ms; stages (median ms): "
+              + ", ".join(f"{st} {v:.1f}" for st, v in rows[w]["stage_median_ms"].items()))
     print(f"  speed-up, shared features: {ratio:.2f}x" + ("" if shared else " (features NOT shared: the torch backend, or other layers)"))
     if int8 is not None:
         print(f"  speed-up, int8 twin over float32: {int8:.2f}x")

@@ -1068,6 +1068,10 @@ def test_once_the_boards_shape_is_known_every_ring_is_fitted_as_that_shape():
     assert vision.board_ring_shape() == "tri"
     assert {s for c, s in calls if c == "peg"} == {"tri"} and {s for c, s in calls if c == "pole"} == {None}
     assert all(p.shape == "tri" for p in vision.last.poses if p.category == "peg")
+    # where the step's time went: every stage in order, summing to the whole
+    stages = vision.last.stages_s
+    assert list(stages) == ["detect", "filters", "track", "masks", "refine", "pose"]
+    assert all(v >= 0.0 for v in stages.values()) and abs(sum(stages.values()) - vision.last.compute_s) < 1e-9
 
 
 def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():

@@ -22,7 +22,7 @@ import math
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -211,6 +211,9 @@ class Observation:
     detections: int
     tracks: np.ndarray
     camera: object = None      # the frame's PinholeCamera
+    # seconds of ``compute_s`` per stage, in order: detect, filters, track, masks (the mask
+    # head), refine (GrabCut on the rings), pose (every tracked object's); they sum to it
+    stages_s: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -624,14 +627,27 @@ class VisionService:
         if self.T_cam_board is None:
             raise VisionError("fit the board plane first (fit_board on a frame with the pegs seated)")
         t0 = time.perf_counter()
+        stages: dict[str, float] = {}
+        clock = [t0]
+
+        def lap(stage: str) -> None:
+            now = time.perf_counter()
+            stages[stage], clock[0] = now - clock[0], now
+
         raw, feats = self._detect(frame.rgb)
+        lap("detect")
         kept = apply_filters(raw, self.filters, roi_accumulator=self._roi).kept
+        lap("filters")
         result = self.tracker.update(kept.rows())
         tracks = result.tracks
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
+        lap("track")
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
-        masks = self._refined(board_frame, self._masks(frame.rgb, dets, feats), dets.classes)
+        masks = self._masks(frame.rgb, dets, feats)
+        lap("masks")
+        masks = self._refined(board_frame, masks, dets.classes)
+        lap("refine")
         T_base_board = self.T_base_board if self.T_base_cam is not None else None
         union = np.zeros(frame.depth.shape, bool)
         for mk in masks:
@@ -662,8 +678,9 @@ class VisionService:
             if T_base_board is not None:
                 pose = _to_frame(pose, T_base_board)
             poses.append(pose)
-        obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=time.perf_counter() - t0,
-                          detections=len(raw), tracks=tracks, camera=frame.camera)
+        lap("pose")
+        obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=clock[0] - t0,
+                          detections=len(raw), tracks=tracks, camera=frame.camera, stages_s=stages)
         self.frames_processed += 1
         return obs
 
