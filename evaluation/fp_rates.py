@@ -16,7 +16,9 @@ presence confidence: what confirmed tracks report). Definitions, per level, stag
   another class, or none of these;
 * ``recall_by_contact``: recall of the instances whose box overlaps (shares area with) the box of
   an instance of another class (``touching``: a pole with a peg on it, jaws at a peg) and of the
-  rest (``clear``).
+  rest (``clear``);
+* ``goal_classes``: the same figures for pegs and poles together (:data:`GOAL_CLASSES`), the
+  classes of issue 16's full-stack goal (FP ratio <= 0.01, recall >= 0.95), with intervals.
 
 The board ROI of the area stage is the union of the per-frame pole ROIs seen so far in the
 sequence (the camera is fixed): one frame's poles may be partly missed.
@@ -37,6 +39,9 @@ from vision.detections import Detections
 from vision.detector import CLASS_NAMES
 
 STAGES = ("raw", "score", "area", "shape", "presence")
+#: The classes whose full-stack FP ratio and recall the project's goal names, taken together.
+GOAL_CLASSES = ("peg", "pole")
+_GOAL_INDEX = [CLASS_NAMES.index(n) for n in GOAL_CLASSES]
 
 
 def match_frame(dets: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
@@ -152,17 +157,18 @@ class Counts:
         return sum(self.units.values(), np.zeros((3, 3), np.int64))
 
     def intervals(self, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES) -> dict | None:
-        """95 % bootstrap intervals over the sequences: {"all"|class: {"fp_ratio": [lo, hi],
-        "recall": [lo, hi] or None}}; None with fewer than 2 sequences."""
+        """95 % bootstrap intervals over the sequences: {"all"|class|"goal_classes": {"fp_ratio":
+        [lo, hi], "recall": [lo, hi] or None}}; None with fewer than 2 sequences."""
         if len(self.units) < 2:
             return None
         table = np.stack([self.units[u] for u in sorted(self.units)]).astype(float)      # (U, 3 rows, 3 classes)
         n = len(table)
         draws = np.stack([np.bincount(rng.integers(0, n, n), minlength=n) for _ in range(resamples)]).astype(float)
         sums = np.einsum("ru,uqc->rqc", draws, table)                                     # (R, 3 rows, 3 classes)
-        sums = np.concatenate([sums.sum(axis=2, keepdims=True), sums], axis=2)            # "all" first
+        sums = np.concatenate([sums.sum(axis=2, keepdims=True), sums,                      # "all" first,
+                               sums[:, :, _GOAL_INDEX].sum(axis=2, keepdims=True)], axis=2)  # the goal's last
         out = {}
-        for c, name in enumerate(["all", *CLASS_NAMES]):
+        for c, name in enumerate(["all", *CLASS_NAMES, "goal_classes"]):
             dets, tp, gt = sums[:, 0, c], sums[:, 1, c], sums[:, 2, c]
             fp_ratio = np.where(dets > 0, (dets - tp) / np.maximum(dets, 1), 0.0)
             recall = tp[gt > 0] / gt[gt > 0]
@@ -187,10 +193,16 @@ class Counts:
             out["per_class"][n]["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[i])))
             out["per_class"][n]["recall_by_contact"] = _recall_by_contact(self.by_contact[i])
         out["recall_by_contact"] = _recall_by_contact(self.by_contact.sum(axis=0))
+        g = _GOAL_INDEX
+        goal = self._metrics(dets[g].sum(), tp[g].sum(), gt[g].sum(), self.frames)
+        goal["classes"] = list(GOAL_CLASSES)
+        goal["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[g].sum(axis=0))))
+        goal["recall_by_contact"] = _recall_by_contact(self.by_contact[g].sum(axis=0))
+        out["goal_classes"] = goal
         if rng is not None:
             ci = self.intervals(rng)
             out["sequences"] = len(self.units)
-            for name, x in [("all", out), *out["per_class"].items()]:
+            for name, x in _rows(out):
                 x["fp_ratio_ci95"] = ci[name]["fp_ratio"] if ci else None
                 x["recall_ci95"] = ci[name]["recall"] if ci else None
         return out
@@ -348,7 +360,7 @@ def write_outputs(result: dict, out: Path) -> None:
         for lv in result["levels"]:
             for s in result["stages"]:
                 m = metrics[lv][s]
-                for name, x in [("all", m), *m["per_class"].items()]:
+                for name, x in _rows(m):
                     ends = [f"{v:.4f}" for key in ("fp_ratio_ci95", "recall_ci95")
                             for v in (x.get(key) or (float("nan"),) * 2)]
                     rows.append(f"{which},{lv},{s},{name},{x['detections']},{x['tp']},{x['fp']},{x['gt']},"
@@ -415,12 +427,18 @@ def report_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _rows(m: dict) -> list[tuple[str, dict]]:
+    """("all", m), each class's, then the goal's classes together ("goal_classes"; results
+    written before it have none) of one level and stage's metrics ``m``."""
+    return [("all", m), *m["per_class"].items(), *([("goal_classes", m["goal_classes"])] if "goal_classes" in m else [])]
+
+
 def _full_stack_rows(result: dict, stage: str):
-    """(level, "all" or a class name, metrics) for every level of ``result``'s ``stage``."""
+    """(level, row name, metrics) of :func:`_rows` for every level of ``result``'s ``stage``;
+    the goal's row named as its classes ("peg + pole")."""
     for lv in result["levels"]:
-        m = result["metrics"][lv][stage]
-        for name, x in [("all", m), *m["per_class"].items()]:
-            yield lv, name, x
+        for name, x in _rows(result["metrics"][lv][stage]):
+            yield lv, " + ".join(x["classes"]) if name == "goal_classes" else name, x
 
 
 def _comparison_markdown(result: dict) -> list[str]:

@@ -167,11 +167,12 @@ def test_outputs_and_json_schema(tmp_path):
         assert set(fp["metrics"]["0.50"][s]["per_class"]) == {"peg", "pole", "tool"}
         assert fp["metrics"]["0.50"][s]["fp_kinds"] == dict.fromkeys(FP_KINDS, 0)     # a perfect detector
         assert fp["metrics"]["0.50"][s]["recall_by_contact"]["touching"]["recall"] == 1.0
-    assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 21
+    assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 26
     assert not (tmp_path / "fp_compare.png").exists()
     report = (tmp_path / "report.md").read_text()
     assert "FP ratio" in report and "Why the full stack's false positives" in report
     assert "| 0.50 | pole | 1.000 (" in report              # recall by contact: the poles touching pegs
+    assert "| 0.50 | peg + pole | 0.000 (" in report       # the goal's classes together
     assert "sequences taken together" in report and "| 0.50 | on | 0.900 | 0.800 | 0.850 | 3 |" in report
     # an fp.json of before the thirty-eighth session averaged the sequences: its report says so
     del result["tracking_scored"]
@@ -187,7 +188,7 @@ def test_compared_detector_is_written_side_by_side(tmp_path):
               "compare": {"weights": "calm.pt", "label": "trained on turbulence 0-0.2", "metrics": {"0.50": noisy}}}
     write_outputs(result, tmp_path)
     rows = (tmp_path / "fp.csv").read_text().splitlines()
-    assert rows[0].startswith("detector,") and len(rows) == 1 + 2 * 20
+    assert rows[0].startswith("detector,") and len(rows) == 1 + 2 * 25
     raw_b = next(r for r in rows if r.startswith("compare,0.50,raw,all,")).split(",")
     assert int(raw_b[6]) == 2                                  # the planted flicker: 2 raw FPs for B only
     report = (tmp_path / "report.md").read_text()
@@ -225,6 +226,12 @@ def test_intervals_come_from_resampling_the_sequences():
     assert raw["per_class"]["peg"]["recall_ci95"][0] < raw["per_class"]["peg"]["recall"] == 0.75
     assert raw["per_class"]["tool"]["recall_ci95"] is None                      # no tool in the truth
     assert raw["per_class"]["pole"]["recall_ci95"] == [1.0, 1.0]
+    # pegs and poles together, the goal's figure: the classes' counts summed, its own interval
+    goal, peg, pole = raw["goal_classes"], raw["per_class"]["peg"], raw["per_class"]["pole"]
+    assert goal["classes"] == ["peg", "pole"]
+    assert (goal["fp"], goal["tp"], goal["gt"]) == (peg["fp"] + pole["fp"], peg["tp"] + pole["tp"], peg["gt"] + pole["gt"])
+    assert goal["fp_ratio_ci95"][0] < goal["fp_ratio"] < goal["fp_ratio_ci95"][1]
+    assert goal["recall_ci95"][0] < goal["recall"] < goal["recall_ci95"][1] == 1.0
     again, _ = evaluate_level(truths, dets, FilterConfig(), lambda: Sort())
     assert again["raw"]["fp_ratio_ci95"] == raw["fp_ratio_ci95"]                  # seeded
     one = _run(_perfect())                                                        # one sequence: no interval
