@@ -14,7 +14,7 @@ threads sleep when idle unless ``OMP_WAIT_POLICY`` says otherwise: vision/torch_
 with ``OMP_WAIT_POLICY=ACTIVE`` to measure the spinning threads). Writes JSON (default
 bench/robot_vision.json).
 
-    python benchmarks/bench_robot_vision.py [--frames 20] [--seed 39600] [--turbulence 1.0]
+    python benchmarks/bench_robot_vision.py [--frames 20] [--warmup 8] [--seed 39600] [--turbulence 1.0]
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ import numpy as np
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--warmup", type=int, default=8,
+                    help="frames before the timed ones (0.2 s apart): the tracker confirms the objects, then "
+                         "the pole layout is placed, as a trial does before it acts (default 8)")
     ap.add_argument("--seed", type=int, default=39600)
     ap.add_argument("--turbulence", type=float, default=1.0)
     ap.add_argument("--json", type=Path, default=Path("bench/robot_vision.json"))
@@ -40,6 +43,7 @@ def main(argv=None) -> int:
 
     torch = import_torch()      # first: the OpenMP policy is read when torch loads
     from pipeline.robot.calibrate import calibrate_in_world
+    from pipeline.robot.run import place_pole_layout
     from pipeline.robot.vision_service import VisionConfig, VisionService
     from synthetic.peg_world import PegWorld
     from vision.detector import Detector
@@ -67,14 +71,17 @@ def main(argv=None) -> int:
                 services[w].set_extrinsics(first.T_base_cam)
         shared = bool(first._detect(world.render().rgb)[1] is not None)
         ways = tuple(ways)
-        for k in range(args.frames + 1):
+        layouts = {}
+        for k in range(args.warmup + args.frames):
+            if k == args.warmup:          # a trial's steady state: the poles are the placed layout's, no pose
+                layouts = {w: place_pole_layout(world, services[w]) for w in ways}
             world.step(0.2)
             frame = world.render()
             for w in (ways if k % 2 else ways[::-1]):      # interleaved: the machine's noise falls on both
                 t0 = time.perf_counter()
                 obs = services[w].process(dataclasses.replace(frame))
                 services[w].commit(obs)
-                if k:                                        # frame 0 warms both up
+                if k >= args.warmup:
                     spent[w].append(time.perf_counter() - t0)
                     stages[w].append(obs.stages_s)
                     if w == ways[-1]:
@@ -90,10 +97,12 @@ def main(argv=None) -> int:
     int8 = rows["detector"]["median_ms"] / rows["int8"]["median_ms"] if "int8" in rows else None
     out = {"benchmark": "robot_vision", "frames": args.frames, "seed": args.seed, "turbulence": args.turbulence,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch_threads": torch.get_num_threads(),
-           "features_shared": shared, "poses_per_frame_median": float(np.median(n_poses)), "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
+           "features_shared": shared,
+           "pole_layout_placed": {w: bool(r.get("used")) for w, r in layouts.items()}, "poses_per_frame_median": float(np.median(n_poses)), "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
            "speedup_int8_vs_float32": None if int8 is None else round(int8, 3)}
-    print(f"robot vision step per frame, {args.frames} frames, torch threads {torch.get_num_threads()}, "
-          f"OMP_WAIT_POLICY={out['omp_wait_policy']}")
+    print(f"robot vision step per frame, {args.frames} frames after {args.warmup}, torch threads "
+          f"{torch.get_num_threads()}, OMP_WAIT_POLICY={out['omp_wait_policy']}; pole layout placed: "
+          f"{out['pole_layout_placed']}; poses per frame (median) {out['poses_per_frame_median']:g}")
     said = {"segmenter": "masks on the segmenter's features", "detector": "masks on the detector's features (float32)",
             "int8": "masks on the detector's features (int8 twin)"}
     for w in ways:
