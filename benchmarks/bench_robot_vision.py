@@ -39,6 +39,8 @@ def main(argv=None) -> int:
     ap.add_argument("--turbulence", type=float, default=1.0)
     ap.add_argument("--json", type=Path, default=Path("bench/robot_vision.json"))
     args = ap.parse_args(argv)
+    if args.warmup < 1 or args.frames < 1:
+        ap.error("--warmup and --frames must be >= 1 (the layout is placed from the warm-up's tracks)")
     from vision.torch_env import import_torch
 
     torch = import_torch()      # first: the OpenMP policy is read when torch loads
@@ -95,10 +97,11 @@ def main(argv=None) -> int:
                                       for st in stages[w][0]}
     ratio = rows["segmenter"]["median_ms"] / rows["detector"]["median_ms"]
     int8 = rows["detector"]["median_ms"] / rows["int8"]["median_ms"] if "int8" in rows else None
-    out = {"benchmark": "robot_vision", "frames": args.frames, "seed": args.seed, "turbulence": args.turbulence,
+    out = {"benchmark": "robot_vision", "frames": args.frames, "warmup": args.warmup, "seed": args.seed, "turbulence": args.turbulence,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch_threads": torch.get_num_threads(),
            "features_shared": shared,
-           "pole_layout_placed": {w: bool(r.get("used")) for w, r in layouts.items()}, "poses_per_frame_median": float(np.median(n_poses)), "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
+           "pole_layout_placed": {w: bool(r.get("used")) for w, r in layouts.items()}, "poses_per_frame_median": float(np.median(n_poses)),
+           "poses_counted_on": ways[-1], "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
            "speedup_int8_vs_float32": None if int8 is None else round(int8, 3)}
     print(f"robot vision step per frame, {args.frames} frames after {args.warmup}, torch threads "
           f"{torch.get_num_threads()}, OMP_WAIT_POLICY={out['omp_wait_policy']}; pole layout placed: "

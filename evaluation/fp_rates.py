@@ -184,7 +184,8 @@ class Counts:
                 "recall": tp / gt if gt else float("nan"), "precision": tp / dets if dets else 1.0}
 
     def summary(self, rng: np.random.Generator | None = None) -> dict:
-        """Totals and rates, overall and per class; with ``rng``, their 95 % intervals too."""
+        """Totals and rates, overall, per class and for the goal's classes together
+        (``goal_classes``); with ``rng``, their 95 % intervals too."""
         dets, tp, gt = self._totals()
         out = self._metrics(dets.sum(), tp.sum(), gt.sum(), self.frames)
         out["per_class"] = {n: self._metrics(dets[i], tp[i], gt[i], self.frames) for i, n in enumerate(CLASS_NAMES)}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vision.detections import Detections
-from evaluation.fp_rates import (FP_KINDS, STAGES, Counts, FrameTruth, evaluate_level, fp_kinds, match_frame,
+from evaluation.fp_rates import (FP_KINDS, STAGES, Counts, FrameTruth, _rows, evaluate_level, fp_kinds, match_frame,
                                  match_frame_both, touching_other_class, write_outputs)
 from tracking import Sort
 from vision.filters import FilterConfig
@@ -236,6 +236,27 @@ def test_intervals_come_from_resampling_the_sequences():
     assert again["raw"]["fp_ratio_ci95"] == raw["fp_ratio_ci95"]                  # seeded
     one = _run(_perfect())                                                        # one sequence: no interval
     assert one["raw"]["fp_ratio_ci95"] is None and one["raw"]["sequences"] == 1
+
+
+def test_goal_classes_leave_the_tools_out_of_their_figures_and_intervals():
+    # pegs and poles found perfectly in 4 sequences; tools: a false box every frame and half the
+    # tips missed, in two of them. The goal's row must show none of the tools' errors.
+    c = Counts()
+    gt_cls = np.array([0, 1, 2, 2])
+    for seq in range(4):
+        for _ in range(5):
+            dets = np.array([[0, 0, 10, 10, 0.9, 0], [20, 0, 30, 10, 0.9, 1], [40, 0, 50, 10, 0.9, 2]]
+                            + ([[60, 0, 70, 10, 0.9, 2]] if seq < 2 else []), float)
+            tp = np.array([True, True, seq >= 2] + ([False] if seq < 2 else []))
+            c.add(dets, tp, gt_cls, unit=seq)
+    out = c.summary(np.random.default_rng(0))
+    goal, every = out["goal_classes"], out
+    assert (goal["fp"], goal["tp"], goal["gt"]) == (0, 40, 40) and goal["recall"] == 1.0
+    assert goal["fp_ratio_ci95"] == [0.0, 0.0] and goal["recall_ci95"] == [1.0, 1.0]
+    assert every["fp"] == 20 and every["fp_ratio_ci95"][1] > 0.0 and every["recall_ci95"][0] < 1.0
+    # results written before the row existed still make a report
+    del out["goal_classes"]
+    assert [n for n, _ in _rows(out)] == ["all", "peg", "pole", "tool"]
 
 
 def test_a_dataset_recorded_before_a_config_key_existed_is_the_same_config():
