@@ -183,23 +183,21 @@ class Counts:
                 "fp_ratio": fp / dets if dets else 0.0, "fp_per_frame": fp / frames if frames else 0.0,
                 "recall": tp / gt if gt else float("nan"), "precision": tp / dets if dets else 1.0}
 
+    def _figures(self, classes: list[int]) -> dict:
+        """Counts, rates, FP kinds and recall by contact of the classes ``classes`` (indices
+        into :data:`CLASS_NAMES`) taken together."""
+        dets, tp, gt = self._totals()[:, classes].sum(axis=1)
+        out = self._metrics(dets, tp, gt, self.frames)
+        out["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[classes].sum(axis=0))))
+        out["recall_by_contact"] = _recall_by_contact(self.by_contact[classes].sum(axis=0))
+        return out
+
     def summary(self, rng: np.random.Generator | None = None) -> dict:
         """Totals and rates, overall, per class and for the goal's classes together
         (``goal_classes``); with ``rng``, their 95 % intervals too."""
-        dets, tp, gt = self._totals()
-        out = self._metrics(dets.sum(), tp.sum(), gt.sum(), self.frames)
-        out["per_class"] = {n: self._metrics(dets[i], tp[i], gt[i], self.frames) for i, n in enumerate(CLASS_NAMES)}
-        out["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds.sum(axis=0))))
-        for i, n in enumerate(CLASS_NAMES):
-            out["per_class"][n]["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[i])))
-            out["per_class"][n]["recall_by_contact"] = _recall_by_contact(self.by_contact[i])
-        out["recall_by_contact"] = _recall_by_contact(self.by_contact.sum(axis=0))
-        g = _GOAL_INDEX
-        goal = self._metrics(dets[g].sum(), tp[g].sum(), gt[g].sum(), self.frames)
-        goal["classes"] = list(GOAL_CLASSES)
-        goal["fp_kinds"] = dict(zip(FP_KINDS, (int(v) for v in self.kinds[g].sum(axis=0))))
-        goal["recall_by_contact"] = _recall_by_contact(self.by_contact[g].sum(axis=0))
-        out["goal_classes"] = goal
+        out = self._figures(list(range(len(CLASS_NAMES))))
+        out["per_class"] = {n: self._figures([i]) for i, n in enumerate(CLASS_NAMES)}
+        out["goal_classes"] = {**self._figures(_GOAL_INDEX), "classes": list(GOAL_CLASSES)}
         if rng is not None:
             ci = self.intervals(rng)
             out["sequences"] = len(self.units)

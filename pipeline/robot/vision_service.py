@@ -628,11 +628,12 @@ class VisionService:
             raise VisionError("fit the board plane first (fit_board on a frame with the pegs seated)")
         t0 = time.perf_counter()
         stages: dict[str, float] = {}
-        clock = [t0]
+        last = t0
 
         def lap(stage: str) -> None:
+            nonlocal last
             now = time.perf_counter()
-            stages[stage], clock[0] = now - clock[0], now
+            stages[stage], last = now - last, now
 
         raw, feats = self._detect(frame.rgb)
         lap("detect")
@@ -679,7 +680,7 @@ class VisionService:
                 pose = _to_frame(pose, T_base_board)
             poses.append(pose)
         lap("pose")
-        obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=clock[0] - t0,
+        obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=last - t0,
                           detections=len(raw), tracks=tracks, camera=frame.camera, stages_s=stages)
         self.frames_processed += 1
         return obs
