@@ -91,14 +91,26 @@ def ensure_datasets(req: FpSweepRequest) -> dict[str, Path]:
     return out
 
 
+# Keys whose default changed after datasets were made without them: a recorded config that
+# predates the key was made with the value here, not with today's default.
+_PREDATED_VALUES = {("tools", "p_insulated_shaft"): 0.0}   # the default was 0 until session 49
+
+
 def _same_config(recorded: dict | None, config) -> bool:
     """Whether a dataset's recorded generator config is ``config``: read back with the defaults
     for keys it predates (a key added with a default that changes nothing, such as
-    ``tools.p_at_peg``, leaves the datasets made before it valid)."""
+    ``tools.p_at_peg``, leaves the datasets made before it valid), except the keys of
+    ``_PREDATED_VALUES``, read back with the value they had then."""
     from common.config import ConfigError, from_dict
 
+    if recorded is None:
+        return False
+    recorded = {k: dict(v) if isinstance(v, dict) else v for k, v in recorded.items()}
+    for (section, key), value in _PREDATED_VALUES.items():
+        if isinstance(recorded.get(section), dict):
+            recorded[section].setdefault(key, value)
     try:
-        return recorded is not None and from_dict(type(config), recorded) == config
+        return from_dict(type(config), recorded) == config
     except (ConfigError, TypeError):
         return False
 

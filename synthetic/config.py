@@ -62,8 +62,9 @@ class ToolConfig:
     at_peg_height: tuple[float, float] = (0.0, 0.02)
     # a laparoscopic grasper's shaft is insulated (black or dark grey, matte) and only its wrist
     # and jaws are bare metal, the cue that tells the tip from the shaft; the probability that a
-    # tool is drawn so (else all metal). 0: off, with no random draw (bytes unchanged)
-    p_insulated_shaft: float = 0.0
+    # tool is drawn so (else all metal). 0: off, with no random draw; datasets made before the
+    # forty-ninth session, when the default was 0, keep their bytes with 0 in their config
+    p_insulated_shaft: float = 0.9
     shaft_value: tuple[float, float] = (0.03, 0.22)   # the insulated shaft's grey level
     tip_height: tuple[float, float] = (0.01, 0.08) # above the board (m)
     shaft_elevation_deg: tuple[float, float] = (35.0, 70.0)

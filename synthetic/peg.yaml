@@ -35,7 +35,7 @@ tools:
   p_holds_peg: 0.3                  # (float) single frames: tool 1 holds a lifted peg
   p_at_peg: 0.0                     # (float) single frames: else tool 1's jaws at a seated peg's wall, a grasp (0: off)
   at_peg_height: [0.0, 0.02]        # (tuple[float, float]) there: the jaw pivot over the grasp's height (m)
-  p_insulated_shaft: 0.0            # (float) a dark insulated shaft, metal wrist and jaws (else all metal; 0: off)
+  p_insulated_shaft: 0.9            # (float) a dark insulated shaft, metal wrist and jaws (else all metal; 0: off)
   shaft_value: [0.03, 0.22]         # (tuple[float, float]) the insulated shaft's grey level
   tip_height: [0.01, 0.08]          # (tuple[float, float]) above the board (m)
   shaft_elevation_deg: [35.0, 70.0] # (tuple[float, float])

@@ -271,3 +271,21 @@ def test_a_dataset_recorded_before_a_config_key_existed_is_the_same_config():
     recorded["tools"]["p_holds_peg"] = 0.5
     assert not _same_config(recorded, cfg)
     assert not _same_config(None, cfg) and not _same_config({"no_such_key": 1}, cfg)
+
+
+def test_a_dataset_recorded_before_the_insulated_shafts_default_has_metal_shafts():
+    """tools.p_insulated_shaft was 0 by default until its key's default turned 0.9: a meta.json
+    without the key was made with metal shafts, so it is not today's default config."""
+    import dataclasses
+
+    from common.config import to_dict
+    from evaluation.fp_sweep import _same_config
+    from synthetic.config import GeneratorConfig
+
+    cfg = GeneratorConfig()
+    recorded = to_dict(cfg)
+    del recorded["tools"]["p_insulated_shaft"]
+    assert not _same_config(recorded, cfg)
+    metal = dataclasses.replace(cfg, tools=dataclasses.replace(cfg.tools, p_insulated_shaft=0.0))
+    assert _same_config(recorded, metal)
+    assert "p_insulated_shaft" not in recorded["tools"]       # the caller's dict is not changed

@@ -335,7 +335,7 @@ def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
 def test_insulated_shafts_darken_the_shaft_and_nothing_else():
     """tools.p_insulated_shaft draws last, so the scene (layout, liquid, clock, tips) is the one
     the key's default makes; the shafts' pixels turn dark while the jaws and wrist keep their
-    metal, and at the default 0 no tool has an insulated shaft."""
+    metal, and at 0 no tool has an insulated shaft (the default draws 90 % of shafts so)."""
     import dataclasses
 
     from synthetic import generate as gen
@@ -343,7 +343,9 @@ def test_insulated_shafts_darken_the_shaft_and_nothing_else():
     from synthetic.peg_scene import SHAFT
     from synthetic.randomization import FRAME, sample_frame_state, unit_rng
 
-    cfg = GeneratorConfig()
+    default = GeneratorConfig()
+    assert default.tools.p_insulated_shaft == 0.9
+    cfg = dataclasses.replace(default, tools=dataclasses.replace(default.tools, p_insulated_shaft=0.0))
     insulated = dataclasses.replace(cfg, tools=dataclasses.replace(cfg.tools, p_insulated_shaft=1.0))
     scene, renderer = gen._scene_for(cfg, (320, 240))
     tool_ids = [spec.instance_id for spec in scene.instances if spec.category == "tool"]
