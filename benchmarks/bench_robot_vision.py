@@ -4,8 +4,9 @@ in one process on the same frames, interleaved.
 ``segmenter``: the mask head on the segmenter's own backbone pass over the frame (before the
 fifteenth session); ``detector``: on the detector's own feature maps (its float32 ONNX twin
 returns them; ``VisionConfig.mask_features``); ``int8``: the same on the detector's int8 twin
-(the default since the thirty-second session, where the weights have one: vision/quantize.py).
-The services are calibrated once in the
+(the default since the thirty-second session, where the weights have one: vision/quantize.py);
+``int8_float32_masks``: the same with the segmenter's FPN and mask head in float32 (where the
+default runs them in bfloat16, ``Segmenter.precision``: the forty-ninth session). The services are calibrated once in the
 world (board plane, hand-eye), then see the same frames of a trial's opening (the board at
 rest, tools parked, blood moving); each keeps its own tracker. Reports the median and p90
 milliseconds per frame of each and their ratio, each stage's median (detect, filters, track,
@@ -55,11 +56,13 @@ def main(argv=None) -> int:
 
     world = PegWorld()
     float32, segmenter = Detector(backend="onnxruntime"), Segmenter.load_default()
-    ways = {"segmenter": (float32, "segmenter"), "detector": (float32, "detector")}
+    ways = {"segmenter": (float32, "segmenter", segmenter), "detector": (float32, "detector", segmenter)}
     if twin_paths(float32.weights)[0].is_file():
-        ways["int8"] = (Detector(backend="int8"), "detector")
-    services = {w: VisionService(detector=det, segmenter=segmenter, clock=lambda: world.time,
-                                 config=VisionConfig(mask_features=feats)) for w, (det, feats) in ways.items()}
+        ways["int8"] = (Detector(backend="int8"), "detector", segmenter)
+        if segmenter.precision != "float32":
+            ways["int8_float32_masks"] = (ways["int8"][0], "detector", Segmenter(precision="float32"))
+    services = {w: VisionService(detector=det, segmenter=seg, clock=lambda: world.time,
+                                 config=VisionConfig(mask_features=feats)) for w, (det, feats, seg) in ways.items()}
     spent: dict[str, list[float]] = {w: [] for w in ways}
     stages: dict[str, list[dict[str, float]]] = {w: [] for w in ways}
     n_poses: list[int] = []
@@ -97,23 +100,28 @@ def main(argv=None) -> int:
                                       for st in stages[w][0]}
     ratio = rows["segmenter"]["median_ms"] / rows["detector"]["median_ms"]
     int8 = rows["detector"]["median_ms"] / rows["int8"]["median_ms"] if "int8" in rows else None
+    half = (rows["int8_float32_masks"]["median_ms"] / rows["int8"]["median_ms"]) if "int8_float32_masks" in rows else None
     out = {"benchmark": "robot_vision", "frames": args.frames, "warmup": args.warmup, "seed": args.seed, "turbulence": args.turbulence,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch_threads": torch.get_num_threads(),
-           "features_shared": shared,
+           "features_shared": shared, "segmenter_precision": segmenter.precision,
            "pole_layout_placed": {w: bool(r.get("used")) for w, r in layouts.items()}, "poses_per_frame_median": float(np.median(n_poses)),
            "poses_counted_on": ways[-1], "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
-           "speedup_int8_vs_float32": None if int8 is None else round(int8, 3)}
+           "speedup_int8_vs_float32": None if int8 is None else round(int8, 3),
+           "speedup_masks_in_precision_vs_float32": None if half is None else round(half, 3)}
     print(f"robot vision step per frame, {args.frames} frames after {args.warmup}, torch threads "
           f"{torch.get_num_threads()}, OMP_WAIT_POLICY={out['omp_wait_policy']}; pole layout placed: "
           f"{out['pole_layout_placed']}; poses per frame (median) {out['poses_per_frame_median']:g}")
     said = {"segmenter": "masks on the segmenter's features", "detector": "masks on the detector's features (float32)",
-            "int8": "masks on the detector's features (int8 twin)"}
+            "int8": f"masks on the detector's features (int8 twin), mask head in {segmenter.precision}",
+            "int8_float32_masks": "the same, mask head in float32"}
     for w in ways:
         print(f"  {said[w]}: median {rows[w]['median_ms']:.0f} ms, p90 {rows[w]['p90_ms']:.0f} ms; stages (median ms): "
               + ", ".join(f"{st} {v:.1f}" for st, v in rows[w]["stage_median_ms"].items()))
     print(f"  speed-up, shared features: {ratio:.2f}x" + ("" if shared else " (features NOT shared: the torch backend, or other layers)"))
     if int8 is not None:
         print(f"  speed-up, int8 twin over float32: {int8:.2f}x")
+    if half is not None:
+        print(f"  speed-up of the whole step, mask head in {segmenter.precision} over float32: {half:.2f}x")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0

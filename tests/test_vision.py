@@ -472,3 +472,33 @@ def test_default_segmenter_masks_the_ground_truth_boxes_of_the_pegs(calm_frame):
         ious.append(mask_utils.iou([a["segmentation"]], [mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))], [0])[0, 0])
     assert np.mean(np.array(ious) >= 0.5) >= 0.8, ious
     assert Segmenter().masks_in_boxes(_first_image(calm_frame), dets.select([])) == []
+
+
+def test_segmenter_masks_in_bfloat16_agree_with_float32_on_both_feature_paths(calm_frame, monkeypatch):
+    """``precision="bfloat16"`` runs the FPN and mask head in bfloat16 (the default where the CPU
+    has it natively): on the detector's own boxes its masks are float32's to within a few edge
+    pixels, on the detector's feature maps and on the segmenter's own pass alike; "auto" falls
+    back to float32 without native bfloat16, and an unknown precision is refused."""
+    from vision import segmenter as seg_mod
+    from vision.detector import Detector
+    from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter
+
+    if not SEG_WEIGHTS.is_file():
+        pytest.skip("no default segmenter weights shipped")
+    rgb = _first_image(calm_frame)
+    detector = Detector()
+    dets, features = detector.predict_with_features(rgb)
+    full, half = Segmenter(precision="float32"), Segmenter(precision="bfloat16")
+    assert len(dets.boxes) >= 5 and (full.precision, half.precision) == ("float32", "bfloat16")
+    ious = []
+    for extra in ({"features": features} if features is not None and half.shares_layers_with(detector.weights) else {}, {}):
+        for a, b in zip(full.masks_in_boxes(rgb, dets, **extra), half.masks_in_boxes(rgb, dets, **extra)):
+            union = (a | b).sum()
+            ious.append((a & b).sum() / union if union else 1.0)
+    assert len(ious) >= 2 * len(dets.boxes) - (0 if features is not None else len(dets.boxes))
+    assert np.median(ious) >= 0.98 and np.min(ious) >= 0.85, sorted(ious)[:5]
+    assert full.model.roi_heads.mask_head[0][0].weight.dtype == half.model.roi_heads.mask_head[0][0].weight.dtype
+    monkeypatch.setattr(seg_mod, "native_bfloat16", lambda: False)
+    assert Segmenter().precision == "float32"
+    with pytest.raises(ValueError, match="precision"):
+        Segmenter(precision="float16")

@@ -104,10 +104,15 @@ def _make_backbone_class():
             self.layers.eval()     # frozen: never in training mode
             return self
 
-        def forward(self, x):
+        def detector_maps(self, x):
+            """The frozen detector layers' feature maps of ``x`` (B, 3, H, W) in 0..1, in its
+            Detect head's order (what the FPN reads, ``self.order`` sorting them)."""
             torch, _ = _import_nn()
             with torch.no_grad():
-                feats = self._detector_features(x)
+                return self._detector_features(x)
+
+        def forward(self, x):
+            feats = self.detector_maps(x)
             return self.fpn(OrderedDict((str(n), feats[k]) for n, k in enumerate(self.order)))
 
     return DetectorBackbone

@@ -12,6 +12,11 @@ The service runs it on demand (``--masks``, pose estimation), not on every frame
 is the per-frame model; ``masks_for_boxes`` gives each detector box a mask, by default from the
 mask head run on the detector's boxes (``masks_in_boxes``), or (``source="instances"``) that of
 its best-IoU Mask R-CNN instance.
+
+``masks_in_boxes`` runs the FPN and the mask head in bfloat16 where the CPU computes it natively
+(``precision="auto"``: AVX512-BF16 or AMX; 1.7x faster on this EPYC, masks at median IoU 1.00
+with float32's, docs/segmenter.md), else in float32. RoIAlign and the mask logits' sigmoid stay
+in float32.
 """
 
 from __future__ import annotations
@@ -28,6 +33,18 @@ from vision.detector import CLASS_NAMES, WEIGHTS_DIR, WeightsError, task_of_clas
 from common.images import check_rgb
 
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "segmenter.pt"
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def native_bfloat16() -> bool:
+    """Whether torch's CPU kernels (oneDNN) compute bfloat16 natively here (AVX512-BF16, AMX);
+    elsewhere bfloat16 is emulated and slower than float32."""
+    import torch
+
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):      # a private torch hook: absent means no
+        return False
 
 
 def default_segmenter_weights(task: str = "peg") -> Path:
@@ -127,10 +144,14 @@ class Segmenter:
     """A trained Mask R-CNN."""
 
     def __init__(self, weights: str | Path | None = None, *, score_threshold: float = 0.3,
-                 mask_threshold: float = 0.5) -> None:
+                 mask_threshold: float = 0.5, precision: str = "auto") -> None:
+        """``precision``: what :meth:`masks_in_boxes` runs the FPN and mask head in; "auto" is
+        bfloat16 where :func:`native_bfloat16`, else float32 (``self.precision`` says which)."""
         from vision.torch_env import import_torch
 
         torch = import_torch()
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown segmenter precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
 
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
         if not self.weights.is_file():
@@ -159,6 +180,23 @@ class Segmenter:
         self.model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
         self.model.eval()
         self.score_threshold, self.mask_threshold = score_threshold, mask_threshold
+        self.precision = ("bfloat16" if native_bfloat16() else "float32") if precision == "auto" else precision
+        self._mask_layers = self._layers_in_precision()
+
+    def _layers_in_precision(self) -> dict:
+        """The FPN (detector backbone only; None otherwise), mask head and mask predictor that
+        :meth:`masks_in_boxes` runs, in ``self.precision``: copies in bfloat16, so that
+        :meth:`predict` keeps the float32 model."""
+        import copy
+
+        import torch
+
+        roi = self.model.roi_heads
+        fpn = getattr(self.model.backbone, "fpn", None) if self.meta.get("backbone") == "detector" else None
+        layers = {"fpn": fpn, "head": roi.mask_head, "predictor": roi.mask_predictor}
+        if self.precision == "float32":
+            return layers
+        return {k: None if v is None else copy.deepcopy(v).to(torch.bfloat16) for k, v in layers.items()}
 
     @classmethod
     def load_default(cls) -> "Segmenter":
@@ -216,29 +254,43 @@ class Segmenter:
         if n == 0:
             return []
         model, heads = self.model, self.model.roi_heads
+        layers = self._mask_layers
+        dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
         labels = torch.as_tensor(np.asarray(dets.classes, np.int64) + 1)
         h0, w0 = rgb.shape[:2]
         with torch.inference_mode():
             if features is not None:
-                from collections import OrderedDict
-
-                body = model.backbone
                 maps = [torch.from_numpy(np.asarray(m, np.float32)) for m in features.maps]
-                pyramid = body.fpn(OrderedDict((str(k), maps[j]) for k, j in enumerate(body.order)))
+                pyramid = self._pyramid(maps, dtype)
                 on_input = torch.from_numpy(features.to_input(dets.boxes))
-                pooled = heads.mask_roi_pool(pyramid, [on_input], [features.input_hw])
+                input_sizes = [features.input_hw]
                 boxes = torch.as_tensor(np.asarray(dets.boxes, np.float32))
             else:
                 x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
                 images, _ = model.transform([x])
-                pyramid = model.backbone(images.tensors)
+                if layers["fpn"] is not None:
+                    pyramid = self._pyramid(model.backbone.detector_maps(images.tensors), dtype)
+                else:
+                    pyramid = model.backbone(images.tensors)
                 h1, w1 = images.image_sizes[0]
                 scale = torch.tensor([w1 / w0, h1 / h0, w1 / w0, h1 / h0])
                 on_input = torch.as_tensor(np.asarray(dets.boxes, np.float32)) * scale
-                pooled = heads.mask_roi_pool(pyramid, [on_input], images.image_sizes)
+                input_sizes = images.image_sizes
                 boxes = resize_boxes(on_input, images.image_sizes[0], (h0, w0))
-            probs = maskrcnn_inference(heads.mask_predictor(heads.mask_head(pooled)), [labels])[0]
+            # RoIAlign has no bfloat16 kernel on CPU: it pools float32 maps
+            pooled = heads.mask_roi_pool(pyramid, [on_input], input_sizes).to(dtype)
+            logits = layers["predictor"](layers["head"](pooled)).float()
+            probs = maskrcnn_inference(logits, [labels])[0]
             return list(_paste_binary(probs, boxes, (h0, w0), self.mask_threshold))
+
+    def _pyramid(self, maps: list, dtype) -> dict:
+        """float32 FPN maps {"0", "1", ...} from the detector's float32 feature maps ``maps``
+        (in its head's order), the FPN run in ``dtype``."""
+        from collections import OrderedDict
+
+        order = self.model.backbone.order
+        pyramid = self._mask_layers["fpn"](OrderedDict((str(k), maps[j].to(dtype)) for k, j in enumerate(order)))
+        return OrderedDict((k, v.float()) for k, v in pyramid.items())
 
     def masks_for_boxes(self, image: np.ndarray, dets: Detections, *, source: str = "boxes",
                         min_iou: float = 0.3) -> list[dict]:

@@ -59,6 +59,8 @@ class RobotReport:
     # who ran the detector network ("onnxruntime (int8)", "torch", ...; None: the world's truth):
     # "auto" picks by machine, and a trial's numbers can depend on it
     detector_backend: str | None = None
+    # what the segmenter's mask head ran in ("bfloat16", "float32"; None: the world's truth), the same
+    segmenter_precision: str | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> "RobotReport":
@@ -87,7 +89,8 @@ class RobotEnd:
             vision_latency_s=float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
             truth_probe=asdict(self.probe_log), calibration_rms_mm=self.calib.get("residual_rms_mm"),
             rgbd_frame_bytes=self.frame_bytes["n"],
-            detector_backend=getattr(getattr(rt.vision, "detector", None), "backend_in_use", None))
+            detector_backend=getattr(getattr(rt.vision, "detector", None), "backend_in_use", None),
+            segmenter_precision=getattr(getattr(rt.vision, "segmenter", None), "precision", None))
 
 
 def prepare_robot(world, vision, cfg: LoopConfig, *, seed: int, on_frame=None) -> RobotEnd:
@@ -214,6 +217,7 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
     details = {
         "calibration_rms_mm": report.calibration_rms_mm,
         "detector_backend": report.detector_backend,
+        "segmenter_precision": report.segmenter_precision,
         "recogniser": cfg.recogniser,
         "surgemes_sent": len(sent),
         "surgemes_executed": sum(s.outcome == "SUCCESS" for s in sent),
