@@ -31,6 +31,18 @@ def scenes(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def tool_scenes(tmp_path_factory):
+    """4 frames at 640x480, turbulence 0.5: a tool's shaft is a few pixels wide at 320x240, and
+    the sensor's edge dropout leaves too few depth points on it in most views there."""
+    from synthetic.generate import GenerateRequest, generate
+
+    out = tmp_path_factory.mktemp("pose_tools") / "ds"
+    generate(GenerateRequest(out=out, frames=4, seed=9100, size=(640, 480), turbulence=(0.5, 0.5), split="test",
+                             progress=False))
+    return out
+
+
 def load(root, name):
     meta = json.loads((root / "poses" / "test" / f"{name}.json").read_text())
     depth = cv2.imread(str(root / "depth" / "test" / f"{name}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
@@ -70,10 +82,10 @@ def test_rendered_pegs_and_poles_within_goal(scenes, estimator):
     assert np.median(poles) <= 2.0
 
 
-def test_tool_pose_is_near_the_pivot(scenes, estimator):
+def test_tool_pose_is_near_the_pivot(tool_scenes, estimator):
     seen = 0
     for k in range(4):
-        meta, cam, T, depth, ids = load(scenes, f"{k:06d}")
+        meta, cam, T, depth, ids = load(tool_scenes, f"{k:06d}")
         for o in meta["objects"]:
             if o["category"] != "tool":
                 continue
@@ -88,7 +100,7 @@ def test_tool_pose_is_near_the_pivot(scenes, estimator):
             assert np.linalg.norm(pose.position - Tg[:3, 3]) < 0.03
             assert pose.tip is not None and pose.tip[2] < pose.position[2]
             seen += 1
-    assert seen >= 1
+    assert seen >= 3
 
 
 def test_bad_input_is_an_error_or_an_invalid_pose(estimator):
