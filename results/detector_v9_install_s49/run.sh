@@ -25,3 +25,11 @@ for b in int8 onnxruntime; do
   $A eval detection --data out/datasets/test_9755 --backend $b --out $D/det_v9_${b}_9755 --quiet
 done
 $A eval detection --data out/datasets/test_9755 --weights out/prev/detector.pt --backend int8 --out $D/det_v4_int8_9755 --quiet
+# masks: each pair's segmenter on its own detector's boxes (the mask head, in bfloat16 here)
+$A eval detection --data out/datasets/test_9755 --masks --out $D/masks_v9_9755 --quiet
+$A eval detection --data out/datasets/test_9755 --masks --weights out/prev/detector.pt --segmenter out/prev/segmenter.pt --out $D/masks_v4_9755 --quiet
+# the loop on fresh worlds, ASAP at 0 and 5 s (results/loop_cells_s49/)
+$A eval loop --delays 0,5 --modes asap --trials 20 --seed 40400 --workers 2 --vision-latency 0.6 --out results/loop_cells_s49/s40400
+# the full stack on fresh sequences of the default look (seed 9756, 10 x 60 frames at turbulence 1), v9 against v4
+$A eval fp --turbulence 1 --seed 9756 --compare out/prev/detector.pt --workers 1 --out out/eval_fp_9756 --quiet
+$A eval loop --delays 5 --modes asap --trials 20 --seed 40420 --workers 2 --vision-latency 0.6 --out results/loop_cells_s49/s40420
