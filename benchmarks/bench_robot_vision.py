@@ -76,6 +76,7 @@ def main(argv=None) -> int:
                 services[w].set_extrinsics(first.T_base_cam)
         shared = bool(first._detect(world.render().rgb)[1] is not None)
         ways = tuple(ways)
+        counted = "int8" if "int8" in ways else ways[-1]      # the default way's poses
         layouts = {}
         for k in range(args.warmup + args.frames):
             if k == args.warmup:          # a trial's steady state: the poles are the placed layout's, no pose
@@ -89,7 +90,7 @@ def main(argv=None) -> int:
                 if k >= args.warmup:
                     spent[w].append(time.perf_counter() - t0)
                     stages[w].append(obs.stages_s)
-                    if w == ways[-1]:
+                    if w == counted:
                         n_poses.append(len(obs.poses))
     finally:
         world.close()
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch_threads": torch.get_num_threads(),
            "features_shared": shared, "segmenter_precision": segmenter.precision,
            "pole_layout_placed": {w: bool(r.get("used")) for w, r in layouts.items()}, "poses_per_frame_median": float(np.median(n_poses)),
-           "poses_counted_on": ways[-1], "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
+           "poses_counted_on": counted, "ms_per_frame": rows, "speedup_detector_vs_segmenter": round(ratio, 3),
            "speedup_int8_vs_float32": None if int8 is None else round(int8, 3),
            "speedup_masks_in_precision_vs_float32": None if half is None else round(half, 3)}
     print(f"robot vision step per frame, {args.frames} frames after {args.warmup}, torch threads "

@@ -103,7 +103,7 @@ def _same_config(recorded: dict | None, config) -> bool:
     ``_PREDATED_VALUES``, read back with the value they had then."""
     from common.config import ConfigError, from_dict
 
-    if recorded is None:
+    if not isinstance(recorded, dict):        # none recorded, or a damaged meta.json
         return False
     recorded = {k: dict(v) if isinstance(v, dict) else v for k, v in recorded.items()}
     for (section, key), value in _PREDATED_VALUES.items():

@@ -160,7 +160,8 @@ def sample_frame_state(rng: np.random.Generator, cfg: GeneratorConfig, turbulenc
     blood = sample_blood(rng, cfg.blood, cfg.board, turbulence)
     t = float(rng.uniform(0.0, 100.0))
     if cfg.tools.p_insulated_shaft > 0:
-        # drawn after everything else, so the key changes the shafts' look and nothing more
+        # drawn after the scene (layout, tools, liquid, clock), so the key keeps it; the draws
+        # after these (the headlight, the board's material, the depth sensor's noise) differ
         for tool in tools:
             value = rng.uniform(*cfg.tools.shaft_value)
             if rng.random() < cfg.tools.p_insulated_shaft:

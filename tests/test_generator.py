@@ -333,8 +333,9 @@ def test_jaws_at_a_seated_peg_when_asked_and_no_draw_when_not():
 
 
 def test_insulated_shafts_darken_the_shaft_and_nothing_else():
-    """tools.p_insulated_shaft draws last, so the scene (layout, liquid, clock, tips) is the one
-    the key's default makes; the shafts' pixels turn dark while the jaws and wrist keep their
+    """tools.p_insulated_shaft draws after the scene, so the scene (layout, liquid, clock, tips)
+    is the one p_insulated_shaft 0 makes (the headlight, board material and sensor noise, drawn
+    after it, differ); the shafts' pixels turn dark while the jaws and wrist keep their
     metal, and at 0 no tool has an insulated shaft (the default draws 90 % of shafts so)."""
     import dataclasses
 

@@ -479,6 +479,8 @@ def test_segmenter_masks_in_bfloat16_agree_with_float32_on_both_feature_paths(ca
     has it natively): on the detector's own boxes its masks are float32's to within a few edge
     pixels, on the detector's feature maps and on the segmenter's own pass alike; "auto" falls
     back to float32 without native bfloat16, and an unknown precision is refused."""
+    import torch
+
     from vision import segmenter as seg_mod
     from vision.detector import Detector
     from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter
@@ -495,7 +497,10 @@ def test_segmenter_masks_in_bfloat16_agree_with_float32_on_both_feature_paths(ca
         for a, b in zip(full.masks_in_boxes(rgb, dets, **extra), half.masks_in_boxes(rgb, dets, **extra)):
             union = (a | b).sum()
             ious.append((a & b).sum() / union if union else 1.0)
-    assert len(ious) >= 2 * len(dets.boxes) - (0 if features is not None else len(dets.boxes))
+    if features is not None:      # the shipped pair: both paths ran, the detector's maps and the segmenter's own
+        assert half.shares_layers_with(detector.weights) and len(ious) == 2 * len(dets.boxes)
+    assert next(half._mask_layers["head"].parameters()).dtype == torch.bfloat16
+    assert next(full._mask_layers["head"].parameters()).dtype == torch.float32
     assert np.median(ious) >= 0.98 and np.min(ious) >= 0.85, sorted(ious)[:5]
     assert full.model.roi_heads.mask_head[0][0].weight.dtype == half.model.roi_heads.mask_head[0][0].weight.dtype
     monkeypatch.setattr(seg_mod, "native_bfloat16", lambda: False)

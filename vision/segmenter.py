@@ -13,10 +13,10 @@ is the per-frame model; ``masks_for_boxes`` gives each detector box a mask, by d
 mask head run on the detector's boxes (``masks_in_boxes``), or (``source="instances"``) that of
 its best-IoU Mask R-CNN instance.
 
-``masks_in_boxes`` runs the FPN and the mask head in bfloat16 where the CPU computes it natively
-(``precision="auto"``: AVX512-BF16 or AMX; 1.7x faster on this EPYC, masks at median IoU 1.00
-with float32's, docs/segmenter.md), else in float32. RoIAlign and the mask logits' sigmoid stay
-in float32.
+``masks_in_boxes`` runs the mask head (and, on the detector backbone, the FPN) in bfloat16 where
+the CPU computes it natively (``precision="auto"``: AVX512-BF16 or AMX; the mask stage 1.4-1.8x
+faster on an EPYC with AVX512-BF16, masks at median IoU 1.00 with float32's, docs/segmenter.md),
+else in float32. RoIAlign and the mask logits' sigmoid stay in float32.
 """
 
 from __future__ import annotations
@@ -41,9 +41,12 @@ def native_bfloat16() -> bool:
     elsewhere bfloat16 is emulated and slower than float32."""
     import torch
 
+    # not torch.ops.mkldnn._is_mkldnn_bf16_supported: that is true on any AVX-512 CPU, where
+    # oneDNN emulates bfloat16 without the instructions (Skylake-X, Cascade Lake)
     try:
-        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):      # a private torch hook: absent means no
+        return bool(torch.backends.mkldnn.is_available()
+                    and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()))
+    except (AttributeError, RuntimeError):      # private torch hooks: absent means no
         return False
 
 
@@ -260,6 +263,9 @@ class Segmenter:
         h0, w0 = rgb.shape[:2]
         with torch.inference_mode():
             if features is not None:
+                if layers["fpn"] is None:
+                    raise ValueError("features= needs a segmenter on the detector backbone "
+                                     f"(this one's is {self.meta.get('backbone')!r}): shares_layers_with says which")
                 maps = [torch.from_numpy(np.asarray(m, np.float32)) for m in features.maps]
                 pyramid = self._pyramid(maps, dtype)
                 on_input = torch.from_numpy(features.to_input(dets.boxes))

@@ -59,7 +59,8 @@ class RobotReport:
     # who ran the detector network ("onnxruntime (int8)", "torch", ...; None: the world's truth):
     # "auto" picks by machine, and a trial's numbers can depend on it
     detector_backend: str | None = None
-    # what the segmenter's mask head ran in ("bfloat16", "float32"; None: the world's truth), the same
+    # what the segmenter's mask head ran in on boxes ("bfloat16", "float32"; None: the world's
+    # truth; its whole-model instances, VisionConfig.masks "instances" and the tools', are float32)
     segmenter_precision: str | None = None
 
     @classmethod
