@@ -190,6 +190,26 @@ def test_heartbeats_give_a_round_trip_estimate():
     assert op.rtt == pytest.approx(0.1, abs=1e-6)
 
 
+def test_a_crowded_feedback_leaves_out_its_least_confident_objects_and_still_fits_one_datagram():
+    """80 objects (21 bytes each) do not fit a 1200-byte datagram: the least confident are left
+    out, the rest keep their order, and the operator receives it (it used to raise and end the
+    trial)."""
+    from pipeline.link.records import MAX_RECORD
+
+    op, rb = connected_pair()
+    objects = tuple(m.FeedbackObject(k + 1, "peg", (0.01 * k, 0.0, 0.0), 0.0, ((k * 37) % 80) / 80)
+                    for k in range(80))
+    fb, data = rb.feedback_datagram(NOW, stamp=NOW, objects=objects, tools=(m.ToolState((0.0, 0.0, 0.125), 0.25),))
+    assert len(data) <= MAX_RECORD and 40 <= len(fb.objects) < 80
+    kept = [o.track_id for o in fb.objects]
+    assert kept == sorted(kept)                                  # in their order
+    assert min(o.confidence for o in fb.objects) >= max(o.confidence for o in objects if o.track_id not in kept)
+    ev = op.receive_datagram(data, NOW + 0.1)
+    assert isinstance(ev[0], FeedbackReceived) and len(ev[0].feedback.objects) == len(fb.objects)
+    few, _ = rb.feedback_datagram(NOW, stamp=NOW, objects=objects[:5])
+    assert few.objects == objects[:5]                            # nothing left out when it fits
+
+
 def test_feedback_latest_wins_and_stale_never_overwrites():
     op, rb = connected_pair()
     d1, d2, d3 = (feedback_datagram(rb, now=NOW + i) for i in range(3))

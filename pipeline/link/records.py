@@ -255,6 +255,9 @@ class DatagramSealer:
         self._aead = ChaCha20Poly1305(datagram_key(key, self.epoch))
         self.counter = 0
 
+    #: the largest payload a datagram carries within MAX_RECORD (head, inner header and tag around it)
+    MAX_PAYLOAD = MAX_RECORD - _DATAGRAM_HEAD.size - _INNER.size - TAG_BYTES
+
     def seal(self, tx_time: float, kind: int, payload: bytes) -> bytes:
         head = _DATAGRAM_HEAD.pack(VERSION, RecordKind.DATAGRAM, self.epoch, self.counter)
         self.counter += 1      # consumed even if the datagram is refused: a nonce is never reused

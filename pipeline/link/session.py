@@ -556,11 +556,23 @@ class RobotSession:
     def feedback_datagram(self, now: float, *, stamp: float, objects: tuple[m.FeedbackObject, ...] = (),
                           tools: tuple[m.ToolState, ...] = (),
                           executor: m.ExecutorStatus | None = None) -> tuple[m.Feedback, bytes]:
-        """A sealed feedback datagram for the operator (the transport sends it over UDP)."""
+        """A sealed feedback datagram for the operator (the transport sends it over UDP).
+
+        Objects past the message's ``MAX_OBJECTS`` or that would take it past one datagram
+        (``DatagramSealer.MAX_PAYLOAD``; ~50 at 21 bytes each) are left out, the least confident first, the rest in their order: a view
+        that crowded (ghosts) once raised here and ended the trial (forty-ninth session)."""
         self._fb_seq += 1
-        fb = m.Feedback(seq=self._fb_seq, stamp=stamp, objects=tuple(objects), tools=tuple(tools),
-                        executor=executor or m.ExecutorStatus())
-        data = self._fb_sealer.seal(now, m.MessageType.FEEDBACK, m.encode(fb))
+        objects = tuple(objects)
+        while True:
+            if len(objects) <= m.MAX_OBJECTS:
+                fb = m.Feedback(seq=self._fb_seq, stamp=stamp, objects=objects, tools=tuple(tools),
+                                executor=executor or m.ExecutorStatus())
+                payload = m.encode(fb)
+                if len(payload) <= r.DatagramSealer.MAX_PAYLOAD or not objects:
+                    break
+            weakest = min(range(len(objects)), key=lambda i: (objects[i].confidence, -i))
+            objects = objects[:weakest] + objects[weakest + 1:]
+        data = self._fb_sealer.seal(now, m.MessageType.FEEDBACK, payload)
         self.stats.sent["Feedback"] += 1
         self.stats.bytes_sent["datagram"] += len(data)
         return fb, data
