@@ -492,13 +492,14 @@ def test_segmenter_masks_in_bfloat16_agree_with_float32_on_both_feature_paths(ca
     dets, features = detector.predict_with_features(rgb)
     full, half = Segmenter(precision="float32"), Segmenter(precision="bfloat16")
     assert len(dets.boxes) >= 5 and (full.precision, half.precision) == ("float32", "bfloat16")
+    shared = features is not None and half.shares_layers_with(detector.weights)
     ious = []
-    for extra in ({"features": features} if features is not None and half.shares_layers_with(detector.weights) else {}, {}):
+    for extra in ({"features": features} if shared else {}, {}):
         for a, b in zip(full.masks_in_boxes(rgb, dets, **extra), half.masks_in_boxes(rgb, dets, **extra)):
             union = (a | b).sum()
             ious.append((a & b).sum() / union if union else 1.0)
     if features is not None:      # the shipped pair: both paths ran, the detector's maps and the segmenter's own
-        assert half.shares_layers_with(detector.weights) and len(ious) == 2 * len(dets.boxes)
+        assert shared and len(ious) == 2 * len(dets.boxes)
     assert next(half._mask_layers["head"].parameters()).dtype == torch.bfloat16
     assert next(full._mask_layers["head"].parameters()).dtype == torch.float32
     assert np.median(ious) >= 0.98 and np.min(ious) >= 0.85, sorted(ious)[:5]

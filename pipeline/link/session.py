@@ -559,8 +559,9 @@ class RobotSession:
         """A sealed feedback datagram for the operator (the transport sends it over UDP).
 
         Objects past the message's ``MAX_OBJECTS`` or that would take it past one datagram
-        (``DatagramSealer.MAX_PAYLOAD``; ~50 at 21 bytes each) are left out, the least confident first, the rest in their order: a view
-        that crowded (ghosts) once raised here and ended the trial (forty-ninth session)."""
+        (``DatagramSealer.MAX_PAYLOAD``; ~50 at 21 bytes each) are left out, the least confident
+        first, the rest in their order: a view that crowded (ghosts) once raised here and ended
+        the trial (forty-ninth session)."""
         self._fb_seq += 1
         objects = tuple(objects)
         while True:
