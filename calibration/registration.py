@@ -5,8 +5,8 @@ its base frame, the camera's vision measures the pivot at each; the rigid transf
 two point sets is T_base_cam. Unlike AX = XB (``handeye.py``) this needs no target orientation,
 only positions, which is what a detected tool tip gives. Outliers (a mis-detected tip) are
 dropped by iterative trimming; where each station has several candidate sightings and many
-are wrong, :func:`register_candidates` first finds the ones that agree (open3d's RANSAC over
-every station-candidate pair).
+are wrong, :func:`register_candidates` first finds the ones that agree (a consensus search over
+triples of station-candidate pairs: every triple when they are few, a seeded sample otherwise).
 """
 
 from __future__ import annotations
@@ -104,36 +104,37 @@ def refine_anisotropic(points_a: np.ndarray, points_b: np.ndarray, directions_a:
     return T
 
 
+MAX_HYPOTHESES = 60_000     # triples scored by register_candidates before it samples instead
+
+
 def register_candidates(points_a: np.ndarray, candidates_b: list[list[np.ndarray]], *, inlier_m: float = 0.003,
                         min_points: int = 4, seed: int = 0) -> tuple[Registration, list[int]]:
     """:func:`register_points` when station ``i`` (``points_a[i]``, (3,), m) has several
     candidate matches ``candidates_b[i]`` (each (3,), m; possibly none), of which at most one
-    is right: open3d's RANSAC over every (station, candidate) pair finds the rigid transform
-    most of them agree with (within ``inlier_m``), each station then takes its candidate
-    nearest that transform's prediction if it is an inlier, and :func:`register_points` fits
-    those. Returns (the registration, per station the index of the candidate used or -1).
-    ``seed`` fixes open3d's RANSAC sampling (deterministic results).
+    is right: a consensus search over triples of (station, candidate) pairs from three stations
+    finds the rigid transform the most stations agree with (one candidate within ``inlier_m``;
+    ties: the smaller truncated residual), each station then takes its candidate nearest that
+    transform's prediction if it is an inlier, and :func:`register_points` fits those. Returns
+    (the registration, per station the index of the candidate used or -1).
+
+    Every triple is tried when there are at most ``MAX_HYPOTHESES``, else that many drawn with
+    ``seed``: the result is a function of the arguments only. (open3d's
+    ``registration_ransac_based_on_correspondence``, used here before, is not: seeded or not,
+    the same call gives different transforms from one call to the next, open3d issues #6169 and
+    #7475; a robot's hand-eye and every trial after it depended on what ran before.)
 
     Raises:
         RegistrationError: fewer than ``min_points`` stations agree, or the points are degenerate.
     """
-    import open3d as o3d
-
     a = np.asarray(points_a, float).reshape(-1, 3)
     pairs = [(i, j) for i, cands in enumerate(candidates_b) for j in range(len(cands))]
     if len({i for i, _ in pairs}) < min_points:
         raise RegistrationError(f"need at least {min_points} stations with a candidate, got {len({i for i, _ in pairs})}")
+    station = np.array([i for i, _ in pairs])
     flat = np.array([np.asarray(candidates_b[i][j], float) for i, j in pairs])
-    source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
-    source.points = o3d.utility.Vector3dVector(flat)
-    target.points = o3d.utility.Vector3dVector(a)
-    corr = o3d.utility.Vector2iVector(np.array([[k, i] for k, (i, _) in enumerate(pairs)], dtype=np.int32))
-    o3d.utility.random.seed(seed)
-    reg = o3d.pipelines.registration
-    result = reg.registration_ransac_based_on_correspondence(
-        source, target, corr, inlier_m, reg.TransformationEstimationPointToPoint(False), 3, [],
-        reg.RANSACConvergenceCriteria(100000, 0.9999))
-    T = np.asarray(result.transformation)
+    T = _consensus_transform(a[station], flat, station, inlier_m=inlier_m, seed=seed)
+    if T is None:
+        raise RegistrationError("no three stations' candidates are consistent with one rigid transform")
     choice = []
     for i, cands in enumerate(candidates_b):
         if not cands:
@@ -151,3 +152,70 @@ def register_candidates(points_a: np.ndarray, candidates_b: list[list[np.ndarray
         if not fit.used[k]:
             choice[i] = -1
     return fit, choice
+
+
+def _consensus_transform(a: np.ndarray, b: np.ndarray, station: np.ndarray, *, inlier_m: float, seed: int,
+                         chunk: int = 8192) -> np.ndarray | None:
+    """The rigid T (4, 4) with ``a ~= T b`` that the most stations agree with, from triples of
+    pairs (``a``, ``b`` (P, 3) m, pair k from station ``station[k]``); None when no triple of
+    three stations is rigid-consistent and spread out. A triple is fitted only when its three
+    edge lengths agree in both sets within 2 ``inlier_m`` (a rigid motion keeps them)."""
+    triples = _station_triples(station, seed=seed)
+    best, best_key = None, None
+    for lo in range(0, len(triples), chunk):
+        tri = triples[lo:lo + chunk]
+        ta, tb = a[tri], b[tri]                                           # (K, 3, 3)
+        edges = [(0, 1), (1, 2), (0, 2)]
+        ok = np.ones(len(tri), bool)
+        for u, v in edges:
+            ok &= np.abs(np.linalg.norm(ta[:, u] - ta[:, v], axis=1) - np.linalg.norm(tb[:, u] - tb[:, v], axis=1)) \
+                <= 2 * inlier_m
+        # a spread triple: its points do not lie (nearly) on one line (the rotation about it is free)
+        cb = tb - tb.mean(axis=1, keepdims=True)
+        sv = np.linalg.svd(cb, compute_uv=False)
+        ok &= sv[:, 1] >= max(inlier_m, 1e-3 * float(sv[:, 0].max(initial=0.0)))
+        if not ok.any():
+            continue
+        idx = np.flatnonzero(ok)
+        R, t = _rigid_triples(ta[idx], tb[idx])
+        res = np.linalg.norm(a[None] - (np.einsum("kij,pj->kpi", R, b) + t[:, None]), axis=2)   # (K, P)
+        inlier = res <= inlier_m
+        agree = np.zeros((len(idx), int(station.max()) + 1), bool)
+        np.logical_or.at(agree, (slice(None), station), inlier)          # a station agrees by any candidate
+        count = agree.sum(axis=1)
+        cost = np.minimum(res, inlier_m).sum(axis=1)                    # truncated: an outlier costs inlier_m
+        k = int(np.lexsort((cost, -count))[0])
+        key = (-int(count[k]), float(cost[k]))
+        if best_key is None or key < best_key:
+            best_key = key
+            best = np.eye(4)
+            best[:3, :3], best[:3, 3] = R[k], t[k]
+    return best
+
+
+def _station_triples(station: np.ndarray, *, seed: int) -> np.ndarray:
+    """(K, 3) int indices of pair triples from three different stations: all of them (in order)
+    when at most ``MAX_HYPOTHESES``, else ``MAX_HYPOTHESES`` drawn with ``seed``."""
+    from itertools import combinations
+    from math import comb
+
+    n = len(station)
+    if comb(n, 3) <= MAX_HYPOTHESES:
+        tri = np.array(list(combinations(range(n), 3)), dtype=np.int64).reshape(-1, 3)
+    else:
+        tri = np.random.default_rng(seed).integers(0, n, (MAX_HYPOTHESES, 3))   # a repeated pair: its station repeats
+    s = station[tri]
+    return tri[(s[:, 0] != s[:, 1]) & (s[:, 1] != s[:, 2]) & (s[:, 0] != s[:, 2])]
+
+
+def _rigid_triples(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid (R (K, 3, 3), t (K, 3)) with ``a[k] ~= R[k] b[k] + t[k]`` for point
+    sets ``a``, ``b`` (K, n, 3) (Kabsch, batched; a reflection is turned into a rotation)."""
+    ca, cb = a.mean(axis=1), b.mean(axis=1)
+    H = np.einsum("kni,knj->kij", b - cb[:, None], a - ca[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+    V[:, :, 2] *= np.where(d == 0, 1.0, d)[:, None]
+    R = V @ np.swapaxes(U, 1, 2)
+    return R, ca - np.einsum("kij,kj->ki", R, cb)

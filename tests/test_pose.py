@@ -149,6 +149,17 @@ def test_bad_input_is_an_error_or_an_invalid_pose(estimator):
     assert "min_mask_pixels" in estimator.estimate(tiny, depth, cam, T, category="pole").reason
 
 
+def test_fitted_axis_depends_on_its_points_only(estimator):
+    """axis "fit" (open3d RANSAC): the same top-face points give the same axis, whatever was fitted
+    before (open3d's process-wide generator, unseeded, gave a different plane on every call)."""
+    rng = np.random.default_rng(5)
+    top = np.column_stack([rng.normal(0, 0.01, (300, 2)), 0.012 + rng.normal(0, 0.0008, 300)])
+    first = estimator._fit_axis(top, 0.012)
+    estimator._fit_axis(top[::-1] + [0.0, 0.0, 0.0001], 0.012)
+    assert np.array_equal(estimator._fit_axis(top, 0.012), first)
+    assert first[:, 2] @ [0.0, 0.0, 1.0] > 0.99          # a level top face: the axis stays near world z
+
+
 def test_camera_file_that_does_not_parse(tmp_path):
     bad = tmp_path / "camera.json"
     bad.write_text("{\"fx\": 500")

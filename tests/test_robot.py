@@ -186,6 +186,40 @@ def test_registration_finds_the_candidates_that_agree_when_most_are_wrong():
         register_candidates(base[:3], [[c] for c in cam[:3]])
 
 
+def test_registration_of_candidates_is_a_function_of_its_arguments(monkeypatch):
+    # open3d's correspondence RANSAC, seeded, gave different hand-eyes for the same sightings
+    # from one call to the next (seed 40442: 3.9 or 1.4 mm apart at the camera), so a sweep's
+    # trial depended on the trials its worker ran before; stations here have a second sighting
+    # 1-2.5 mm off the right one (both inliers: which is nearest depends on the transform)
+    import calibration.registration as registration
+
+    rng = np.random.default_rng(11)
+    T = make_transform(rotation_about_z(0.9), np.array([0.2, 0.0, 0.45]))
+    cam = rng.uniform(-0.05, 0.05, (18, 3)) + [0.0, 0.0, 0.4]
+    base = cam @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0007, (18, 3))
+    candidates = [[cam[i] + rng.normal(0, 0.0012, 3), cam[i] + rng.uniform(-0.15, 0.15, 3)]
+                  + ([cam[i] + rng.uniform(0.001, 0.0025) * _unit(rng)] if i % 2 else []) for i in range(18)]
+    first, choice = registration.register_candidates(base, candidates)
+    for _ in range(8):
+        again, again_choice = registration.register_candidates(base, candidates)
+        assert np.array_equal(again.T, first.T) and again_choice == choice
+    mapped, truth = cam @ first.T[:3, :3].T + first.T[:3, 3], cam @ T[:3, :3].T + T[:3, 3]
+    assert np.linalg.norm(mapped - truth, axis=1).max() < 0.002
+    assert all(j != 1 for j in choice)                        # never the far-off sighting
+    # past MAX_HYPOTHESES triples it draws them with the seed: the same seed, the same answer
+    monkeypatch.setattr(registration, "MAX_HYPOTHESES", 300)
+    drawn = registration.register_candidates(base, candidates, seed=3)[0].T
+    assert np.array_equal(drawn, registration.register_candidates(base, candidates, seed=3)[0].T)
+    assert np.linalg.norm(cam @ drawn[:3, :3].T + drawn[:3, 3] - truth, axis=1).max() < 0.002
+    with pytest.raises(RegistrationError, match="consistent with one rigid transform"):
+        registration.register_candidates(base[:5], [[c] for c in rng.uniform(-0.2, 0.2, (5, 3))])
+
+
+def _unit(rng) -> np.ndarray:
+    v = rng.standard_normal(3)
+    return v / np.linalg.norm(v)
+
+
 def test_anisotropic_refinement_discounts_the_error_along_each_pairs_own_axis():
     # the tool's pivot errs most up its shaft; a fit that weighs that part less recovers the
     # transform the plain rigid fit gets wrong, and at weight 1 it is the plain fit

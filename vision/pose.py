@@ -388,6 +388,9 @@ class PoseEstimator:
         if len(top) < 10:
             return np.eye(3)
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(top))
+        # open3d's RANSAC draws from one process-wide generator, seeded from the clock unless
+        # set: seeded per call, a pose depends on its points only, not on the calls before it
+        o3d.utility.random.seed(0)
         plane, _ = pc.segment_plane(distance_threshold=0.001, ransac_n=3, num_iterations=100,
                                     probability=0.9999)
         n = np.asarray(plane[:3], dtype=np.float64)
