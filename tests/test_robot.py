@@ -601,6 +601,50 @@ def test_the_pole_layout_takes_a_seated_rings_centre_for_its_pole():
     assert error_at_the_rings(layout_occupied_from="ring") < 0.0003         # 0.13 mm
 
 
+def test_a_ring_still_on_its_start_pole_is_centred_on_the_layouts_pole():
+    # world 40442 (5 s): the fifth grasp was planned on views 2.5 mm off a ring still on its
+    # source pole, the release missed the target pole by 2.6 mm (the play is 2.5) and the ring
+    # fell on its side. At the start every ring sits on its pole's axis; the layout, one rigid
+    # fit to twelve poles, knows that axis better than one ring's views do
+    from synthetic import mjcf
+    from synthetic.config import GeneratorConfig
+
+    _, vision = _executor(now=10.0)
+    nominal = mjcf.pole_positions(GeneratorConfig())
+    true = nominal + np.array([0.2, 0.0])
+    for k, xy in enumerate(true):
+        vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*xy, 0.0175]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
+    off = np.array([0.0018, -0.0017])                           # ring 0's views, 2.5 mm off its pole
+    for k in range(6):
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*(true[k] + (off if k == 0 else 0)), 0.006]),
+                                       rotation=np.eye(3), confidence=0.9, timestamp=9.5, shape="tri",
+                                       track_id=10 + k, height_source="depth"))
+    assert vision.fit_pole_layout(nominal)["seats_taken"] == 6
+    layout_at_0 = vision.pole_layout[np.linalg.norm(vision.pole_layout[:, :2] - true[0], axis=1).argmin()]
+
+    def planned(**config) -> np.ndarray:
+        vision.config = dataclasses.replace(vision.config, **config)
+        return vision.nearest("peg", np.array([*true[0], 0.0]), resting=True).position
+
+    p = planned(seat_prior=True)
+    assert np.allclose(p[:2], layout_at_0[:2]) and p[2] == pytest.approx(0.006)   # on the axis, at its height
+    assert np.allclose(planned(seat_prior=False)[:2], true[0] + off)              # the views alone
+    # a free pole gets no prior: a ring put there is off the axis by what the release did
+    vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*(true[8] + off), 0.006]),
+                                   rotation=np.eye(3), confidence=0.9, timestamp=10.5, shape="tri", track_id=30,
+                                   height_source="depth"))
+    vision.disturb(np.array([*true[8], 0.0]), 10.2)             # released there
+    vision._clock = lambda: 11.0
+    assert np.allclose(vision.nearest("peg", np.array([*true[8], 0.0]), resting=True).position[:2], true[8] + off)
+    # nor a start pole a tool has acted at since (a grasp there: the jaws may have pushed the ring)
+    vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*(true[1] + off), 0.006]),
+                                   rotation=np.eye(3), confidence=0.9, timestamp=11.0, shape="tri", track_id=11,
+                                   height_source="depth"))
+    vision.disturb(np.array([*true[1], 0.0]), 10.8)
+    assert np.allclose(vision.nearest("peg", np.array([*true[1], 0.0]), resting=True).position[:2], true[1] + off)
+
+
 def test_no_ring_lies_under_the_hand_over_point_unless_one_is_seen_to_fall_there():
     # world 39819: the ring held at the hand-over, under a new track id, got one view fitted at
     # the board's height 8 mm from the hand-over point; kept at rest, the next S1 went for it

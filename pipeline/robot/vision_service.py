@@ -164,6 +164,16 @@ class VisionConfig:
     # 0.99 / 0.81 mm; the pole fits' own 1.62)
     layout_occupied_from: str = "ring"
     layout_ring_weight: float = 1.0
+    # A ring at rest within seated_axis_m of a pole that held a ring when the layout was placed
+    # (the task's start: every ring seated on its source pole, on the axis), with no tool acting
+    # there since (:meth:`disturb`), is centred on that layout pole: the layout, one rigid fit of
+    # the board's design to twelve poles, is steadier than any one ring's views. Fresh worlds
+    # 9776-9807 (`python benchmarks/bench_seat_prior.py --seeds 9776-9807`; rule chosen on
+    # 9760-9775), 187 rings: centre error median 0.32 -> 0.25 mm, p95 0.81 -> 0.72, worst 4.88
+    # -> 0.84, over 1 mm 7 -> 0. World 40442 (5 s, the forty-ninth session's failure): its fifth
+    # grasp planned on views 2.5 mm off, the release missed the pole by 2.6 mm (the play is
+    # 2.5), the ring fell on its side out of reach.
+    seat_prior: bool = True
     min_plane_points: int = 6
     max_pole_bias_m: float = 0.006   # pole tops read this close to their height (a few mm low), or the fit is wrong
     # The board fit reads a ring's top outside the pole masks grown by this (px): a pole's mask
@@ -385,6 +395,7 @@ class VisionService:
         self.pole_layout: np.ndarray | None = None     # (12, 3) pole centres, base frame (fit_pole_layout)
         self.frames_committed = 0
         self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
+        self._start_seats: tuple[np.ndarray, float] | None = None   # ((S, 3) layout poles with a ring, base; when)
         self._features_shared: bool | None = None      # decided on first use (_detect)
 
     def reset(self) -> None:
@@ -407,6 +418,7 @@ class VisionService:
         self.pole_layout = None
         self.frames_committed = 0
         self._pole_axes_cache = None
+        self._start_seats = None
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -801,7 +813,12 @@ class VisionService:
             # the target pole, free, "taken" at S6 by a 0.17-confidence ring seen 25 mm up it
             # (its top, 3.6 s old, as a tool passed), and S6 refused
             now = self._clock()
-            self._emptied += [(q.position[:2].copy(), now) for q in self.free_poles()]
+            free = self.free_poles()
+            self._emptied += [(q.position[:2].copy(), now) for q in free]
+            free_keys = {q.key for q in free}
+            taken = [p for k, p in enumerate(self.pole_layout) if LAYOUT_ID + k not in free_keys]
+            self._start_seats = (np.array(taken).reshape(-1, 3), now)
+            report["seats_taken"] = len(taken)
         return report
 
     def _fuse_at_rest(self, pose: ObjectPose) -> ObjectPose:
@@ -914,7 +931,8 @@ class VisionService:
         At rest: lying flat on the board (centre within ``rest_height_tolerance_m`` of half a
         ring's height), or flat on a pole's axis (within ``seated_axis_m``) reading up to
         ``submerged_max_m`` higher: depth sees the blood's surface over a ring under it, and a
-        ring on a pole that no tool holds has slid down it.
+        ring on a pole that no tool holds has slid down it. A ring on a pole it sat on when the
+        layout was placed, untouched since, is centred on that pole's axis (``seat_prior``).
         """
         if s.pose.category != "peg":
             return None
@@ -927,8 +945,26 @@ class VisionService:
         if abs(z - rest) > self.config.rest_height_tolerance_m:
             if not (self.on_a_pole(s.position) and rest < z <= rest + self.config.submerged_max_m):
                 return None
-        pose = dataclasses.replace(s.pose, position=s.position - up * (z - rest))
+        position = s.position - up * (z - rest)
+        seat = self._start_seat(position)
+        if seat is not None:                # on the axis of the pole it sat on at the start (seat_prior)
+            d = seat - position
+            position = position + d - up * float(up @ d)
+        pose = dataclasses.replace(s.pose, position=position)
         return dataclasses.replace(s, pose=pose)
+
+    def _start_seat(self, p_base: np.ndarray) -> np.ndarray | None:
+        """The layout pole (3,) base frame whose seat held a ring when the layout was placed and
+        no tool has acted at since, within ``seated_axis_m`` (x-y) of ``p_base``; None when there
+        is none or ``seat_prior`` is off."""
+        if not self.config.seat_prior or self._start_seats is None or not len(self._start_seats[0]):
+            return None
+        seats, since = self._start_seats
+        d = np.linalg.norm(seats[:, :2] - np.asarray(p_base)[:2], axis=1)
+        k = int(np.argmin(d))
+        if d[k] > self.config.seated_axis_m or not self._left_alone_since(seats[k, :2], since):
+            return None
+        return seats[k]
 
     def fair(self, s: StoredPose) -> bool:
         """Is ``s`` a fair sighting of a ring, confidence at least ``rest_min_confidence``? Only a
