@@ -165,15 +165,14 @@ def _consensus_transform(a: np.ndarray, b: np.ndarray, station: np.ndarray, *, i
     for lo in range(0, len(triples), chunk):
         tri = triples[lo:lo + chunk]
         ta, tb = a[tri], b[tri]                                           # (K, 3, 3)
-        edges = [(0, 1), (1, 2), (0, 2)]
         ok = np.ones(len(tri), bool)
-        for u, v in edges:
+        for u, v in ((0, 1), (1, 2), (0, 2)):
             ok &= np.abs(np.linalg.norm(ta[:, u] - ta[:, v], axis=1) - np.linalg.norm(tb[:, u] - tb[:, v], axis=1)) \
                 <= 2 * inlier_m
         # a spread triple: its points do not lie (nearly) on one line (the rotation about it is free)
         cb = tb - tb.mean(axis=1, keepdims=True)
         sv = np.linalg.svd(cb, compute_uv=False)
-        ok &= sv[:, 1] >= max(inlier_m, 1e-3 * float(sv[:, 0].max(initial=0.0)))
+        ok &= sv[:, 1] >= np.maximum(inlier_m, 1e-3 * sv[:, 0])
         if not ok.any():
             continue
         idx = np.flatnonzero(ok)
