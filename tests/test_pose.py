@@ -150,8 +150,9 @@ def test_bad_input_is_an_error_or_an_invalid_pose(estimator):
 
 
 def test_fitted_axis_depends_on_its_points_only(estimator):
-    """axis "fit" (open3d RANSAC): the same top-face points give the same axis, whatever was fitted
-    before (open3d's process-wide generator, unseeded, gave a different plane on every call)."""
+    """axis "fit" (a RANSAC plane): the same top-face points give the same axis, whatever was
+    fitted before (open3d's segment_plane, seeded or not, gave another plane from call to call:
+    its threads share one process-wide generator)."""
     rng = np.random.default_rng(5)
     top = np.column_stack([rng.normal(0, 0.01, (300, 2)), 0.012 + rng.normal(0, 0.0008, 300)])
     first = estimator._fit_axis(top, 0.012)

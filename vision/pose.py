@@ -381,19 +381,27 @@ class PoseEstimator:
         return pts[np.abs(z - med) <= max(4 * mad, 0.015)]
 
     def _fit_axis(self, pts_world: np.ndarray, h: float) -> np.ndarray:
-        """Rotation taking world z onto the RANSAC normal of the top-face points (open3d)."""
-        import open3d as o3d
-
+        """Rotation taking world z onto the normal of the top-face points' plane: RANSAC (100
+        draws of 3 points, 1 mm), then a least-squares plane through the best draw's inliers.
+        Its own generator, seeded per call: open3d's ``segment_plane``, used before, draws from
+        one process-wide generator across its threads, so even seeded the same points gave
+        another plane from call to call (the axis then depended on the calls before it)."""
         top = pts_world[np.abs(pts_world[:, 2] - h) <= self.config.top_band]
         if len(top) < 10:
             return np.eye(3)
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(top))
-        # open3d's RANSAC draws from one process-wide generator, seeded from the clock unless
-        # set: seeded per call, a pose depends on its points only, not on the calls before it
-        o3d.utility.random.seed(0)
-        plane, _ = pc.segment_plane(distance_threshold=0.001, ransac_n=3, num_iterations=100,
-                                    probability=0.9999)
-        n = np.asarray(plane[:3], dtype=np.float64)
+        draws = np.random.default_rng(0).integers(0, len(top), (100, 3))
+        p0, p1, p2 = top[draws[:, 0]], top[draws[:, 1]], top[draws[:, 2]]
+        normals = np.cross(p1 - p0, p2 - p0)
+        norm = np.linalg.norm(normals, axis=1)
+        good = norm > 1e-12                     # three distinct, not collinear points
+        if not good.any():
+            return np.eye(3)
+        normals, p0 = normals[good] / norm[good, None], p0[good]
+        inliers = np.abs((top[None] - p0[:, None]) @ normals[..., None])[..., 0] <= 0.001    # (D, N)
+        best = inliers[int(np.argmax(inliers.sum(axis=1)))]
+        pts = top[best]
+        n = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)[2][2] if len(pts) >= 3 else normals[0]
+        n = np.asarray(n, dtype=np.float64)
         n /= np.linalg.norm(n)
         if n[2] < 0:
             n = -n
