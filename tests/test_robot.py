@@ -542,20 +542,28 @@ def test_the_pole_layout_is_placed_on_the_poles_seen_despite_misses_and_a_ghost(
     assert len(vision.free_poles()) == 11
 
 
-def _placed_layout(nominal: np.ndarray, true: np.ndarray, seen: np.ndarray, occupied, **config) -> np.ndarray:
-    """The (12, 2) pole layout a vision (``config``: VisionConfig changes) places on poles seen at
-    ``seen`` (N, 2), with a ring at rest at the ``true`` centre of each pole of ``occupied``."""
+def _vision_with_layout(nominal: np.ndarray, seen: np.ndarray, rings: dict, **config) -> tuple[VisionService, dict]:
+    """(a vision, its layout report): the vision (``config``: VisionConfig changes) placed the
+    pole layout ``nominal`` on poles seen at ``seen`` (N, 2), with a ring at rest at each centre
+    of ``rings`` ({k: (2,) x-y}, track 10 + k)."""
     _, vision = _executor(now=10.0)
     vision.config = dataclasses.replace(vision.config, **config)
     for k, xy in enumerate(seen):
         vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*xy, 0.0175]),
                                        rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
-    for k in occupied:
-        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*true[k], 0.006]),
+    for k, xy in rings.items():
+        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*xy, 0.006]),
                                        rotation=np.eye(3), confidence=0.9, timestamp=9.0, shape="hex",
                                        track_id=10 + k, height_source="board"))
-    assert vision.fit_pole_layout(nominal)["used"]
-    return vision.pole_layout[:, :2]
+    report = vision.fit_pole_layout(nominal)
+    assert report["used"]
+    return vision, report
+
+
+def _placed_layout(nominal: np.ndarray, true: np.ndarray, seen: np.ndarray, occupied, **config) -> np.ndarray:
+    """The (12, 2) pole layout a vision (``config``: VisionConfig changes) places on poles seen at
+    ``seen`` (N, 2), with a ring at rest at the ``true`` centre of each pole of ``occupied``."""
+    return _vision_with_layout(nominal, seen, {k: true[k] for k in occupied}, **config)[0].pole_layout[:, :2]
 
 
 def test_the_pole_layout_leans_on_the_free_poles_not_on_those_a_ring_sits_on():
@@ -609,18 +617,11 @@ def test_a_ring_still_on_its_start_pole_is_centred_on_the_layouts_pole():
     from synthetic import mjcf
     from synthetic.config import GeneratorConfig
 
-    _, vision = _executor(now=10.0)
     nominal = mjcf.pole_positions(GeneratorConfig())
     true = nominal + np.array([0.2, 0.0])
-    for k, xy in enumerate(true):
-        vision.store.update(ObjectPose(category="pole", valid=True, position=np.array([*xy, 0.0175]),
-                                       rotation=np.eye(3), confidence=0.9, timestamp=9.0, track_id=50 + k))
     off = np.array([0.0018, -0.0017])                           # ring 0's views, 2.5 mm off its pole
-    for k in range(6):
-        vision.store.update(ObjectPose(category="peg", valid=True, position=np.array([*(true[k] + (off if k == 0 else 0)), 0.006]),
-                                       rotation=np.eye(3), confidence=0.9, timestamp=9.5, shape="tri",
-                                       track_id=10 + k, height_source="depth"))
-    assert vision.fit_pole_layout(nominal)["seats_taken"] == 6
+    vision, report = _vision_with_layout(nominal, true, {k: true[k] + (off if k == 0 else 0) for k in range(6)})
+    assert report["seats_taken"] == 6
     layout_at_0 = vision.pole_layout[np.linalg.norm(vision.pole_layout[:, :2] - true[0], axis=1).argmin()]
 
     def planned(**config) -> np.ndarray:
