@@ -2,8 +2,9 @@
 
 For each turbulence level the detector runs on test sequences, then each stage of the stack in
 order: ``raw`` (detector at a permissive threshold), ``score`` (+ per-class score threshold),
-``area`` (+ board-ROI filter), ``shape`` (+ aspect-ratio filter), ``presence`` (+ the tracker's
-presence confidence: what confirmed tracks report). Definitions, per level, stage and class:
+``area`` (+ board-ROI filter), ``shape`` (+ aspect-ratio filter), ``overlap`` (+ one box per
+object of the classes whose objects cannot overlap: :func:`vision.filters.overlap_filter`),
+``presence`` (+ the tracker's presence confidence: what confirmed tracks report). Definitions, per level, stage and class:
 
 * a detection is a true positive if it matches a visible ground-truth instance of its class with
   IoU >= 0.5, one to one (greedy in order of decreasing score); otherwise a false positive;
@@ -38,7 +39,7 @@ from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.detections import Detections
 from vision.detector import CLASS_NAMES
 
-STAGES = ("raw", "score", "area", "shape", "presence")
+STAGES = ("raw", "score", "area", "shape", "overlap", "presence")
 #: The classes whose full-stack FP ratio and recall the project's goal names, taken together.
 GOAL_CLASSES = ("peg", "pole")
 _GOAL_INDEX = [CLASS_NAMES.index(n) for n in GOAL_CLASSES]
@@ -249,7 +250,7 @@ def stage_outputs(dets: Detections, filter_cfg, tracker, roi_accumulator) -> Sta
     for r in reports:
         alive[r.removed_index] = False
         out[r.name] = d[alive]
-    t = tracker.update(out["shape"]).tracks
+    t = tracker.update(out[reports[-1].name]).tracks      # what every filter kept
     # what a confirmed track reports: its box, the score of its last detection, its class
     out["presence"] = np.column_stack([t[:, :4], t[:, 5], t[:, 6]]) if len(t) else np.zeros((0, 6))
     return StageOutputs(by_stage=out, tracks=t)

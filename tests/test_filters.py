@@ -88,3 +88,34 @@ def test_roi_accumulates_over_a_sequence():
     assert acc.update(np.zeros((0, 6))) is not None      # a frame with no poles keeps the ROI
     acc.reset()
     assert acc.roi is None
+
+
+def test_a_second_box_on_one_peg_or_pole_is_removed_by_the_overlap_filter_and_crossing_tools_are_kept():
+    pole = [96, 92, 104, 108, 0.9, 1]              # _grid_poles' first pole, again
+    pole_twice = [97, 95, 105, 111, 0.6, 1]        # IoU ~0.6 with it, lower score
+    peg = [200, 200, 240, 240, 0.8, 0]
+    peg_twice = [205, 200, 245, 240, 0.85, 0]      # IoU ~0.78, higher score: it stays, the first goes
+    peg_beside = [230, 200, 270, 240, 0.7, 0]      # IoU 0.14 with the first: another peg
+    tool = [150, 150, 170, 170, 0.9, 2]
+    tool_crossing = [152, 150, 172, 170, 0.8, 2]   # tools are not exclusive
+    dets = np.vstack([_grid_poles(), [pole, pole_twice, peg, peg_twice, peg_beside, tool, tool_crossing]])
+    kept, reports, _ = apply_filters(dets)
+    overlap = {r.name: r for r in reports}["overlap"]
+    assert overlap.removed == {"peg": 1, "pole": 2, "tool": 0}
+    # the grid's own first pole scores 0.9 like `pole` (earlier in the input: it stays); both others go
+    assert sorted(overlap.removed_index) == [12, 13, 14]
+    assert len(kept) == len(dets) - 3
+
+
+def test_the_overlap_filter_is_greedy_by_score_and_its_threshold_is_checked():
+    from vision.filters import overlap_filter
+
+    a = [0, 0, 10, 10, 0.9, 1]
+    b = [5, 0, 15, 10, 0.8, 1]      # IoU 1/3 with a: removed
+    c = [10, 0, 20, 10, 0.7, 1]     # IoU 1/3 with b, none with a: kept, since b went first
+    other_class = [0, 0, 10, 10, 0.5, 0]
+    drop = overlap_filter(np.array([c, a, b, other_class], float), FilterConfig())
+    assert drop.tolist() == [False, False, True, False]
+    assert not overlap_filter(np.array([a, b], float), FilterConfig(exclusive_iou=0.5)).any()
+    with pytest.raises(ValueError, match="exclusive_iou"):
+        FilterConfig(exclusive_iou=0.0)

@@ -167,7 +167,7 @@ def test_outputs_and_json_schema(tmp_path):
         assert set(fp["metrics"]["0.50"][s]["per_class"]) == {"peg", "pole", "tool"}
         assert fp["metrics"]["0.50"][s]["fp_kinds"] == dict.fromkeys(FP_KINDS, 0)     # a perfect detector
         assert fp["metrics"]["0.50"][s]["recall_by_contact"]["touching"]["recall"] == 1.0
-    assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 26
+    assert (tmp_path / "fp.png").stat().st_size > 1000 and (tmp_path / "fp.csv").read_text().count("\n") == 1 + 5 * len(STAGES)   # a header, then all, 3 classes and the goal row per stage
     assert not (tmp_path / "fp_compare.png").exists()
     report = (tmp_path / "report.md").read_text()
     assert "FP ratio" in report and "Why the full stack's false positives" in report
@@ -188,7 +188,7 @@ def test_compared_detector_is_written_side_by_side(tmp_path):
               "compare": {"weights": "calm.pt", "label": "trained on turbulence 0-0.2", "metrics": {"0.50": noisy}}}
     write_outputs(result, tmp_path)
     rows = (tmp_path / "fp.csv").read_text().splitlines()
-    assert rows[0].startswith("detector,") and len(rows) == 1 + 2 * 25
+    assert rows[0].startswith("detector,") and len(rows) == 1 + 2 * 5 * len(STAGES)
     raw_b = next(r for r in rows if r.startswith("compare,0.50,raw,all,")).split(",")
     assert int(raw_b[6]) == 2                                  # the planted flicker: 2 raw FPs for B only
     report = (tmp_path / "report.md").read_text()

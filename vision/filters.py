@@ -1,5 +1,6 @@
 """False-positive filters of the paper: score threshold, board-ROI area filter, aspect-ratio
-shape filter. Each is configurable per class and reports what it removed.
+shape filter; and ours, the overlap filter (one box per object of the classes whose objects
+cannot overlap one another). Each is configurable per class and reports what it removed.
 
 :func:`apply_filters` takes and returns :class:`~vision.detections.Detections`; the single
 filters work on its (N, 6) rows ``[x1, y1, x2, y2, score, class]`` (class 0 peg, 1 pole, 2 tool).
@@ -30,17 +31,23 @@ class ClassLimits:
     min_score: float = 0.25
     in_roi: bool = True                                    # must lie inside the board ROI
     aspect: tuple[float, float] | None = None              # allowed w/h range, exclusive; None = any
+    exclusive: bool = False                                # its objects never overlap one another
 
 
 @dataclass(frozen=True)
 class FilterConfig:
-    peg: ClassLimits = field(default_factory=lambda: ClassLimits(aspect=(0.5, 1.5)))
-    pole: ClassLimits = field(default_factory=ClassLimits)
+    peg: ClassLimits = field(default_factory=lambda: ClassLimits(aspect=(0.5, 1.5), exclusive=True))
+    pole: ClassLimits = field(default_factory=lambda: ClassLimits(exclusive=True))
     tool: ClassLimits = field(default_factory=lambda: ClassLimits(in_roi=False))
     roi_min_score: float = 0.5       # poles trusted to span the ROI
     roi_min_poles: int = 4           # fewer confident poles: no ROI, the area filter passes all
     roi_margin: float = 0.12         # ROI growth, as a fraction of its larger side
     roi_isolation: float = 3.0       # pole ignored if its nearest pole is > this x the median spacing
+    exclusive_iou: float = 0.3       # overlap filter: same-class boxes of an exclusive class above this IoU are one object
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.exclusive_iou <= 1.0:
+            raise ValueError(f"exclusive_iou must lie in (0, 1], got {self.exclusive_iou}")
 
     def limits(self, cls: int) -> ClassLimits:
         return getattr(self, CLASS_NAMES[cls])
@@ -158,7 +165,36 @@ def shape_filter(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray:
     return out
 
 
-STAGES = ("score", "area", "shape")
+def overlap_filter(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray:
+    """bool (N,): rows of an ``exclusive`` class that overlap a higher-scoring box of their
+    class by IoU > ``cfg.exclusive_iou`` (greedy by score, as NMS).
+
+    Pegs and poles are rigid and stand one per place: two of them never cover the same pixels
+    in the way two boxes at IoU 0.3 do (poles stand 3.4 cm apart in groups, a peg sits on one
+    pole), so two such boxes are one object seen twice. The detector's own NMS is class-wise at
+    IoU 0.6, so such a second box gets through, becomes a second track and is confirmed like the
+    first (`asap eval fp --seed 9756`, the forty-ninth session: 76 of the full stack's 402 false
+    positives of pegs and poles were such duplicates). Tools are not exclusive: two jaws may
+    cross.
+    """
+    from common.boxes import iou_matrix
+
+    d = _check(dets)
+    drop = np.zeros(len(d), bool)
+    exclusive = np.array([cfg.limits(int(k)).exclusive for k in d[:, 5]], bool)
+    if exclusive.sum() < 2:
+        return drop
+    iou = iou_matrix(d[:, :4], d[:, :4])
+    for i in np.argsort(-d[:, 4], kind="stable"):
+        if drop[i] or not exclusive[i]:
+            continue
+        rival = exclusive & ~drop & (d[:, 5] == d[i, 5]) & (iou[i] > cfg.exclusive_iou)
+        rival[i] = False
+        drop |= rival           # each scores no higher than box i (visited by score)
+    return drop
+
+
+STAGES = ("score", "area", "shape", "overlap")
 
 
 class FilterResult(NamedTuple):
@@ -197,6 +233,8 @@ def apply_filters(dets: Detections, cfg: FilterConfig | None = None, *, roi: np.
             drop = area_filter(cur, cfg, used_roi)
         elif name == "shape":
             drop = shape_filter(cur, cfg)
+        elif name == "overlap":
+            drop = overlap_filter(cur, cfg)
         else:
             raise ValueError(f"unknown filter stage {name!r}; stages are {', '.join(STAGES)}")
         full = np.zeros(len(d), bool)

@@ -204,7 +204,7 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fp", help="false-positive rates under blood turbulence, stage by stage",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                        description="Generate (or read) test sequences per turbulence level, run the "
-                       "detector and each stage (raw, score threshold, area filter, shape filter, "
+                       "detector and each stage (raw, score threshold, area filter, shape filter, overlap filter, "
                        "tracker presence), and report FP ratio, FP per frame, recall and precision.")
     p.add_argument("--weights", type=Path, default=None, help="detector weights (default: the shipped ones)")
     p.add_argument("--compare", type=Path, default=None,
