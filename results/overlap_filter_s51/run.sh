@@ -1,0 +1,13 @@
+#!/bin/sh
+# The overlap filter (fifty-first session), judged on fresh sequences (seed 9808, 20 x 60, turbulence 1)
+# after its threshold (IoU 0.3) and place (between the shape filter and the tracker) were chosen on
+# dev seeds 9753 and 9756. Run from the repository root.
+set -e
+A=.venv/bin/asap
+export MUJOCO_GL=egl
+$A eval fp --turbulence 1 --seed 9808 --sequences 20 --workers 2 --out out/eval_fp_9808_overlap --quiet
+D=out/eval_fp_9808_overlap/data/turb_1.00
+# the same frames without the filter: every class `exclusive: false`
+sed 's/exclusive: true /exclusive: false/' vision/filters.yaml > out/filters_no_overlap.yaml
+$A eval fp --data $D --filters out/filters_no_overlap.yaml --out out/eval_fp_9808_no_overlap --quiet
+.venv/bin/python benchmarks/probe_pole_fp.py --data $D --json results/overlap_filter_s51/pole_fp_9808.json
