@@ -389,6 +389,7 @@ def report_markdown(result: dict) -> str:
         cells = [f"{result['metrics'][lv][s]['fp_ratio']:.3f} / {result['metrics'][lv][s]['recall']:.3f}"
                  for s in result["stages"]]
         lines.append(f"| {lv} | " + " | ".join(cells) + " |")
+    lines += _presence_share_markdown(result)
     last = result["stages"][-1]
     lines += ["", f"Full stack ({last} stage) with 95 % intervals (bootstrap over the level's sequences; "
               "- with fewer than 2), overall and per class:", "",
@@ -425,6 +426,34 @@ def report_markdown(result: dict) -> str:
     if result.get("compare"):
         lines += _comparison_markdown(result)
     return "\n".join(lines)
+
+
+def presence_share(metrics: dict, stages: list[str]) -> dict[str, dict]:
+    """What the presence stage removes of the false positives that reach it (the stage before
+    it), per row of :func:`_rows` of one level's ``metrics``: {row: {"reach", "left", "removed"}};
+    ``removed`` is the fraction (NaN when none reach it). Empty without a presence stage."""
+    if "presence" not in stages or stages.index("presence") == 0:
+        return {}
+    before = stages[stages.index("presence") - 1]
+    out = {}
+    for (name, b), (_, a) in zip(_rows(metrics[before]), _rows(metrics["presence"])):
+        out[name] = {"reach": int(b["fp"]), "left": int(a["fp"]),
+                     "removed": 1.0 - a["fp"] / b["fp"] if b["fp"] else float("nan")}
+    return out
+
+
+def _presence_share_markdown(result: dict) -> list[str]:
+    stages = result["stages"]
+    if "presence" not in stages or stages.index("presence") == 0:
+        return []
+    lines = ["", f"What the presence stage removes of the false positives that reach it (from the "
+             f"{stages[stages.index('presence') - 1]} stage):", "",
+             "| turbulence | class | FP reaching it | FP left | removed |", "|---|---|---|---|---|"]
+    for lv in result["levels"]:
+        for name, x in presence_share(result["metrics"][lv], stages).items():
+            label = " + ".join(GOAL_CLASSES) if name == "goal_classes" else name
+            lines.append(f"| {lv} | {label} | {x['reach']} | {x['left']} | {100 * x['removed']:.1f} % |")
+    return lines
 
 
 def _rows(m: dict) -> list[tuple[str, dict]]:

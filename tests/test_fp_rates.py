@@ -289,3 +289,21 @@ def test_a_dataset_recorded_before_the_insulated_shafts_default_has_metal_shafts
     metal = dataclasses.replace(cfg, tools=dataclasses.replace(cfg.tools, p_insulated_shaft=0.0))
     assert _same_config(recorded, metal)
     assert "p_insulated_shaft" not in recorded["tools"]       # the caller's dict is not changed
+
+
+def test_a_planted_second_box_on_a_peg_goes_at_the_overlap_stage_and_flickers_at_presence():
+    from evaluation.fp_rates import presence_share, report_markdown
+
+    second_box = np.array([[91, 90, 113, 112, 0.6, 0]])        # the first peg again, IoU 0.92
+    flicker = np.array([[250, 140, 270, 160, 0.4, 0]])          # a ghost on the board every fifth frame
+    m = _run(_perfect(lambda k: np.vstack([second_box, flicker]) if k % 5 == 0 else second_box))
+    assert m["shape"]["per_class"]["peg"]["fp_kinds"]["duplicate"] == N_FRAMES
+    assert m["overlap"]["per_class"]["peg"]["fp_kinds"]["duplicate"] == 0
+    assert m["overlap"]["fp"] == N_FRAMES // 5 and m["overlap"]["recall"] == 1.0
+    share = presence_share(m, list(STAGES))
+    assert share["all"]["reach"] == N_FRAMES // 5 and share["all"]["left"] == m["presence"]["fp"]
+    assert share["all"]["removed"] == 1 - m["presence"]["fp"] / (N_FRAMES // 5) and share["all"]["removed"] > 0.5
+    assert share["goal_classes"]["reach"] == N_FRAMES // 5
+    report = report_markdown({"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "seed": 1})
+    assert f"| 0.50 | peg + pole | {N_FRAMES // 5} | {m['presence']['fp']} |" in report
+    assert presence_share(m, ["raw", "score"]) == {}

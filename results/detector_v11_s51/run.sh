@@ -1,0 +1,24 @@
+#!/bin/sh
+# Detector v11 candidate (fifty-first session): is the input size the tool class's lever? The
+# shipped detector (v9, trained at 576, predicting at 608) fine-tuned 3 epochs at 768 on 2400
+# frames of its own look (seed 1009, the v10 set of the forty-eighth session), judged against
+# v9 on fresh seeds: 300 single frames (seed 9810, default config, turbulence 1) and the
+# 20 x 60 sequences of seed 9808 (made for the overlap filter; no detector choice was made on
+# them). Run from the repository root.
+set -e
+A=.venv/bin/asap
+export MUJOCO_GL=egl
+CFG=results/detector_v6_s44/peg_v8_at_grasp.yaml
+[ -f out/datasets/peg_train_s1009/meta.json ] || $A generate peg --frames 2400 --seed 1009 --config $CFG --out out/datasets/peg_train_s1009 --workers 2
+[ -f runs/detector_v11_768/train.json ] || $A train detector --data out/datasets/peg_train_s1009 --out runs/detector_v11_768 --init vision/weights/detector.pt --epochs 3 --imgsz 768 --batch 16 --seed 14 --workers 2 $RESUME
+[ -f out/datasets/test_9810/meta.json ] || $A generate peg --frames 300 --seed 9810 --turbulence 1 --split test --out out/datasets/test_9810 --workers 1
+[ -f out/eval_fp_9808_overlap/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9808 --sequences 20 --workers 2 --out out/eval_fp_9808_overlap --quiet
+mkdir -p out/cand_v11
+cp runs/detector_v11_768/weights/best.pt out/cand_v11/detector.pt
+.venv/bin/python -c "import json; d = json.load(open('runs/detector_v11_768/train.json')); d['inference_imgsz'] = 768; json.dump(d, open('out/cand_v11/detector.json', 'w'), indent=2)"
+for run in "v9 vision/weights/detector.pt 608" "v9 vision/weights/detector.pt 768" "v11 out/cand_v11/detector.pt 768" "v11 out/cand_v11/detector.pt 608"; do
+  set -- $run
+  $A eval detection --data out/datasets/test_9810 --weights $2 --backend onnxruntime --imgsz $3 --out out/eval_det_$1_$3_9810 --quiet
+done
+$A eval fp --data out/eval_fp_9808_overlap/data/turb_1.00 --weights out/cand_v11/detector.pt --compare vision/weights/detector.pt --out out/eval_fp_9808_v11_vs_v9 --quiet
+echo ALLDONE
