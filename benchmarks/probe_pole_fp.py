@@ -79,7 +79,7 @@ def main(argv=None) -> int:
             tracker, roi, current = Sort(), RoiAccumulator(cfg), truth.sequence
         rows = stage_outputs(detector.predict(read_rgb(path)), cfg, tracker, roi).by_stage["presence"]
         is_tp, matched = match_frame_both(rows, truth.boxes, truth.cls)
-        kinds = fp_kinds(rows, is_tp, truth.boxes, truth.cls)
+        kinds = fp_kinds(rows, is_tp, truth.boxes, truth.cls, faint_boxes=truth.faint, faint_cls=truth.faint_cls)
         poles = rows[:, 5] == 1 if len(rows) else np.zeros(0, bool)
         where = place_of(rows[poles, :4], truth.boxes, truth.cls)
         np.add.at(tp, where[is_tp[poles]], 1)

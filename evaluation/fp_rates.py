@@ -14,7 +14,8 @@ object of the classes whose objects cannot overlap: :func:`vision.filters.overla
   replacement (the frames of one sequence are not independent); None with fewer than 2;
 * ``fp_kinds``: why each false positive is one (:data:`FP_KINDS`, :func:`fp_kinds`): a second box
   on a taken instance, a loose box (IoU 0.3-0.5), a partial overlap, a box on an instance of
-  another class, or none of these;
+  another class, a box on an object seen with too few pixels to be annotated (``faint``), or none
+  of these (``stray``: a ghost);
 * ``recall_by_contact``: recall of the instances whose box overlaps (shares area with) the box of
   an instance of another class (``touching``: a pole with a peg on it, jaws at a peg) and of the
   rest (``clear``);
@@ -85,30 +86,41 @@ def touching_other_class(gt_boxes: np.ndarray, gt_cls: np.ndarray) -> np.ndarray
 #: ``loose`` 0.3 <= IoU < the threshold with a same-class instance (mostly a near miss in the
 #: localisation of a small box; also a loose second box on an instance another detection took);
 #: ``partial`` 0 < IoU < 0.3 with a same-class instance; ``other_class`` no same-class overlap
-#: but IoU >= the threshold with an instance of another class; ``stray`` none of these (a ghost,
-#: or an object with too few visible pixels to be annotated).
-FP_KINDS = ("duplicate", "loose", "partial", "other_class", "stray")
+#: but IoU >= the threshold with an instance of another class; ``faint`` none of these, but it
+#: overlaps a same-class object seen with too few pixels to be annotated (under the generator's
+#: ``min_visible_pixels``: a real object, not a ghost); ``stray`` none of these (a ghost).
+FP_KINDS = ("duplicate", "loose", "partial", "other_class", "faint", "stray")
 LOOSE_IOU = 0.3
 
 
+def _best_overlaps(dets: np.ndarray, boxes: np.ndarray, cls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each detection's (N, 6) best IoU with an instance of its class and of another class among
+    ``boxes`` (G, 4) of classes ``cls`` (G,): two float (N,) arrays (0 with no instance)."""
+    if not len(boxes) or not len(dets):
+        return np.zeros(len(dets)), np.zeros(len(dets))
+    iou = iou_matrix(dets[:, :4], boxes)
+    same = dets[:, 5][:, None].astype(int) == np.asarray(cls)[None].astype(int)
+    return np.where(same, iou, 0.0).max(axis=1), np.where(same, 0.0, iou).max(axis=1)
+
+
 def fp_kinds(dets: np.ndarray, tp: np.ndarray, gt_boxes: np.ndarray, gt_cls: np.ndarray,
-             iou_threshold: float = 0.5) -> np.ndarray:
+             iou_threshold: float = 0.5, *, faint_boxes: np.ndarray | None = None,
+             faint_cls: np.ndarray | None = None) -> np.ndarray:
     """int64 (N,): for each detection (N, 6) its index in :data:`FP_KINDS`, or -1 for a true
-    positive (``tp``, bool (N,), from :func:`match_frame` with the same threshold)."""
+    positive (``tp``, bool (N,), from :func:`match_frame` with the same threshold).
+    ``faint_boxes`` (F, 4) and ``faint_cls`` (F,): the frame's objects seen with too few pixels
+    to be annotated (:attr:`FrameTruth.faint`); without them no false positive is ``faint``."""
     kind = np.full(len(dets), -1, np.int64)
     fp = np.flatnonzero(~tp)
     if not len(fp):
         return kind
-    if not len(gt_boxes):
-        kind[fp] = FP_KINDS.index("stray")
-        return kind
-    iou = iou_matrix(dets[fp, :4], gt_boxes)
-    same = dets[fp, 5][:, None].astype(int) == gt_cls[None].astype(int)
-    best_same = np.where(same, iou, 0.0).max(axis=1)
-    best_other = np.where(same, 0.0, iou).max(axis=1)
+    best_same, best_other = _best_overlaps(dets[fp], gt_boxes, gt_cls)
+    faint = np.zeros(len(fp), bool)
+    if faint_boxes is not None and len(faint_boxes):
+        faint = _best_overlaps(dets[fp], faint_boxes, faint_cls)[0] > 0.0
     kind[fp] = np.select([best_same >= iou_threshold, best_same >= LOOSE_IOU, best_same > 0.0,
-                          best_other >= iou_threshold],
-                         [FP_KINDS.index(k) for k in ("duplicate", "loose", "partial", "other_class")],
+                          best_other >= iou_threshold, faint],
+                         [FP_KINDS.index(k) for k in ("duplicate", "loose", "partial", "other_class", "faint")],
                          FP_KINDS.index("stray"))
     return kind
 
@@ -214,6 +226,19 @@ class FrameTruth:
     frame: int            # 0-based within its sequence
     boxes: np.ndarray     # (G, 4) xyxy visible boxes
     cls: np.ndarray       # (G,) 0 peg, 1 pole, 2 tool
+    # objects in sight with too few pixels to be annotated (the generator's min_visible_pixels):
+    # not to be found, but a box on one is a real object's (FP kind "faint"), not a ghost's
+    faint: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))     # (F, 4) xyxy visible boxes
+    faint_cls: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # (F,)
+
+
+def _faint_objects(frame) -> list[dict]:
+    """The frame's objects (its ``poses/`` record) in sight but not annotated: too few visible
+    pixels. None without the record (a dataset of only images and COCO boxes)."""
+    if not frame.pose_path.is_file():
+        return []
+    return [o for o in frame.poses()["objects"]
+            if not o.get("annotated", True) and o.get("visible_pixels", 0) > 0 and o.get("category") in CLASS_NAMES]
 
 
 def load_truth(ds: Dataset, split: str = "test") -> tuple[list[Path], list[FrameTruth], list[float]]:
@@ -223,8 +248,11 @@ def load_truth(ds: Dataset, split: str = "test") -> tuple[list[Path], list[Frame
     for seq, frames in ds.sequences(split).items():
         for f in frames:
             a = anns.get(f.image_id, [])
+            faint = _faint_objects(f)
             truths.append(FrameTruth(seq, f.frame_in_sequence or 0, xywh_to_xyxy([b["bbox"] for b in a]),
-                                     np.array([b["category_id"] - 1 for b in a], int)))
+                                     np.array([b["category_id"] - 1 for b in a], int),
+                                     xywh_to_xyxy([o["bbox"] for o in faint]).reshape(-1, 4),
+                                     np.array([CLASS_NAMES.index(o["category"]) for o in faint], int)))
             paths.append(f.image_path)
             turb.append(f.turbulence)
     return paths, truths, turb
@@ -273,7 +301,8 @@ def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filte
         for s in STAGES:
             rows = outs.by_stage[s]
             tp, matched = match_frame_both(rows, truth.boxes, truth.cls)
-            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=fp_kinds(rows, tp, truth.boxes, truth.cls),
+            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=fp_kinds(rows, tp, truth.boxes, truth.cls, faint_boxes=truth.faint,
+                                                                          faint_cls=truth.faint_cls),
                           matched=matched, touching=touching)
         tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs.tracks))
     rng = np.random.default_rng(seed)
@@ -405,7 +434,8 @@ def report_markdown(result: dict) -> str:
               "| turbulence | class | FP | " + " | ".join(k.replace("_", " ") for k in FP_KINDS) + " |",
               "|---|---|---|" + "---|" * len(FP_KINDS)]
     for lv, name, x in _full_stack_rows(result, last):
-        lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(x["fp_kinds"][n]) for n in FP_KINDS) + " |")
+        # results written before a kind existed show "-" for it
+        lines.append(f"| {lv} | {name} | {x['fp']} | " + " | ".join(str(x["fp_kinds"].get(n, "-")) for n in FP_KINDS) + " |")
     lines += ["", f"Full stack recall ({last} stage) of instances whose box overlaps another class's "
               "(a pole with a peg on it, jaws at a peg) and of those clear of every other class:", "",
               "| turbulence | class | touching: recall (TP / instances) | clear: recall (TP / instances) |",

@@ -307,3 +307,32 @@ def test_a_planted_second_box_on_a_peg_goes_at_the_overlap_stage_and_flickers_at
     report = report_markdown({"levels": ["0.50"], "stages": list(STAGES), "metrics": {"0.50": m}, "seed": 1})
     assert f"| 0.50 | peg + pole | {N_FRAMES // 5} | {m['presence']['fp']} |" in report
     assert presence_share(m, ["raw", "score"]) == {}
+
+
+def test_a_box_on_an_object_too_faint_to_annotate_is_a_faint_false_positive_not_a_stray_one():
+    faint, faint_cls = np.array([[300, 300, 306, 304]], float), np.array([1])       # a pole, 4 x 6 px in sight
+    gt, gt_cls = np.array([[0, 0, 10, 30]], float), np.array([1])
+    dets = np.array([[299, 299, 307, 305, 0.6, 1],      # on the faint pole
+                     [299, 299, 307, 305, 0.6, 0],      # a peg there: no same-class object, a ghost
+                     [0, 0, 10, 14, 0.7, 1],            # IoU 14/30 with the annotated pole: loose
+                     [500, 0, 510, 10, 0.5, 1]])        # on nothing
+    kinds = fp_kinds(dets, np.zeros(4, bool), gt, gt_cls, faint_boxes=faint, faint_cls=faint_cls)
+    assert [FP_KINDS[k] for k in kinds] == ["faint", "stray", "loose", "stray"]
+    assert [FP_KINDS[k] for k in fp_kinds(dets, np.zeros(4, bool), gt, gt_cls)] == ["stray", "stray", "loose", "stray"]
+
+
+def test_load_truth_reads_the_objects_too_faint_to_annotate_from_the_pose_records(tiny_sequence):
+    import json
+
+    from common.dataset_format import open_dataset
+    from evaluation.fp_rates import load_truth
+
+    ds = open_dataset(tiny_sequence, split="test")
+    _, truths, _ = load_truth(ds)
+    records = [json.loads(p.read_text()) for p in sorted((tiny_sequence / "poses" / "test").glob("*.json"))]
+    expected = [[o for o in r["objects"] if not o["annotated"] and o["visible_pixels"] > 0] for r in records]
+    assert sum(map(len, expected)) > 0          # at 128 x 96 many objects show under 25 px
+    for truth, objs, record in zip(truths, expected, records):
+        assert truth.faint.shape == (len(objs), 4) and len(truth.faint_cls) == len(objs)
+        assert sorted(truth.faint_cls.tolist()) == sorted(["peg", "pole", "tool"].index(o["category"]) for o in objs)
+        assert len(truth.boxes) == sum(o["annotated"] for o in record["objects"])
