@@ -4,7 +4,8 @@ For each turbulence level the detector runs on test sequences, then each stage o
 order: ``raw`` (detector at a permissive threshold), ``score`` (+ per-class score threshold),
 ``area`` (+ board-ROI filter), ``shape`` (+ aspect-ratio filter), ``overlap`` (+ one box per
 object of the classes whose objects cannot overlap: :func:`vision.filters.overlap_filter`),
-``presence`` (+ the tracker's presence confidence: what confirmed tracks report). Definitions, per level, stage and class:
+``presence`` (+ the tracker's presence confidence: what confirmed tracks report). Definitions,
+per level, stage and class:
 
 * a detection is a true positive if it matches a visible ground-truth instance of its class with
   IoU >= 0.5, one to one (greedy in order of decreasing score); otherwise a false positive;
@@ -234,7 +235,7 @@ class FrameTruth:
 
 def _faint_objects(frame) -> list[dict]:
     """The frame's objects (its ``poses/`` record) in sight but not annotated: too few visible
-    pixels. None without the record (a dataset of only images and COCO boxes)."""
+    pixels. Empty without the record (a dataset of only images and COCO boxes)."""
     if not frame.pose_path.is_file():
         return []
     return [o for o in frame.poses()["objects"]
@@ -301,9 +302,8 @@ def evaluate_level(truths: list[FrameTruth], detections: list[Detections], filte
         for s in STAGES:
             rows = outs.by_stage[s]
             tp, matched = match_frame_both(rows, truth.boxes, truth.cls)
-            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=fp_kinds(rows, tp, truth.boxes, truth.cls, faint_boxes=truth.faint,
-                                                                          faint_cls=truth.faint_cls),
-                          matched=matched, touching=touching)
+            kinds = fp_kinds(rows, tp, truth.boxes, truth.cls, faint_boxes=truth.faint, faint_cls=truth.faint_cls)
+            counts[s].add(rows, tp, truth.cls, unit=truth.sequence, kinds=kinds, matched=matched, touching=touching)
         tracks.setdefault(truth.sequence, []).append((truth.frame + 1, outs.tracks))
     rng = np.random.default_rng(seed)
     return {s: c.summary(rng) for s, c in counts.items()}, tracks
