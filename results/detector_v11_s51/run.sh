@@ -17,6 +17,7 @@ mkdir -p out/cand_v11
 cp runs/detector_v11_768/weights/best.pt out/cand_v11/detector.pt
 cp runs/detector_v11_768/weights/best.pt results/detector_v11_s51/detector_v11.pt
 .venv/bin/python -c "import json; d = json.load(open('runs/detector_v11_768/train.json')); d['inference_imgsz'] = 768; json.dump(d, open('out/cand_v11/detector.json', 'w'), indent=2)"
+cp out/cand_v11/detector.json results/detector_v11_s51/detector_v11.json
 for run in "v9 vision/weights/detector.pt 608" "v9 vision/weights/detector.pt 768" "v11 out/cand_v11/detector.pt 768" "v11 out/cand_v11/detector.pt 608"; do
   set -- $run
   $A eval detection --data out/datasets/test_9810 --weights $2 --backend onnxruntime --imgsz $3 --out out/eval_det_$1_$3_9810 --quiet
