@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -90,21 +92,24 @@ def test_roi_accumulates_over_a_sequence():
     assert acc.roi is None
 
 
-def test_a_second_box_on_one_peg_or_pole_is_removed_by_the_overlap_filter_and_crossing_tools_are_kept():
+def test_a_second_box_on_one_pole_is_removed_by_the_overlap_filter_and_overlapping_pegs_and_tools_are_kept():
     pole = [96, 92, 104, 108, 0.9, 1]              # _grid_poles' first pole, again
     pole_twice = [97, 95, 105, 111, 0.6, 1]        # IoU ~0.6 with it, lower score
     peg = [200, 200, 240, 240, 0.8, 0]
-    peg_twice = [205, 200, 245, 240, 0.85, 0]      # IoU ~0.78, higher score: it stays, the first goes
-    peg_beside = [230, 200, 270, 240, 0.7, 0]      # IoU 0.14 with the first: another peg
+    peg_over = [205, 200, 245, 240, 0.85, 0]       # IoU ~0.78: a carried ring over a seated one
     tool = [150, 150, 170, 170, 0.9, 2]
-    tool_crossing = [152, 150, 172, 170, 0.8, 2]   # tools are not exclusive
-    dets = np.vstack([_grid_poles(), [pole, pole_twice, peg, peg_twice, peg_beside, tool, tool_crossing]])
+    tool_crossing = [152, 150, 172, 170, 0.8, 2]   # two jaws crossing
+    dets = np.vstack([_grid_poles(), [pole, pole_twice, peg, peg_over, tool, tool_crossing]])
     kept, reports, _ = apply_filters(dets)
     overlap = {r.name: r for r in reports}["overlap"]
-    assert overlap.removed == {"peg": 1, "pole": 2, "tool": 0}
+    assert overlap.removed == {"peg": 0, "pole": 2, "tool": 0}
     # the grid's own first pole scores 0.9 like `pole` (earlier in the input: it stays); both others go
-    assert sorted(overlap.removed_index) == [12, 13, 14]
-    assert len(kept) == len(dets) - 3
+    assert sorted(overlap.removed_index) == [12, 13]
+    assert len(kept) == len(dets) - 2
+    # a class made exclusive keeps its higher-scoring box only
+    exclusive_pegs = FilterConfig(peg=dataclasses.replace(FilterConfig().peg, exclusive=True))
+    overlap = {r.name: r for r in _apply_filters(Detections.from_rows(dets), exclusive_pegs).reports}["overlap"]
+    assert overlap.removed["peg"] == 1 and 14 in overlap.removed_index
 
 
 def test_the_overlap_filter_is_greedy_by_score_and_its_threshold_is_checked():

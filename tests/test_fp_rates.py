@@ -291,14 +291,14 @@ def test_a_dataset_recorded_before_the_insulated_shafts_default_has_metal_shafts
     assert "p_insulated_shaft" not in recorded["tools"]       # the caller's dict is not changed
 
 
-def test_a_planted_second_box_on_a_peg_goes_at_the_overlap_stage_and_flickers_at_presence():
+def test_a_planted_second_box_on_a_pole_goes_at_the_overlap_stage_and_flickers_at_presence():
     from evaluation.fp_rates import presence_share, report_markdown
 
-    second_box = np.array([[91, 90, 113, 112, 0.6, 0]])        # the first peg again, IoU 0.92
+    second_box = np.array([[96, 93, 104, 109, 0.6, 1]])        # the first pole again, IoU 0.88
     flicker = np.array([[250, 140, 270, 160, 0.4, 0]])          # a ghost on the board every fifth frame
     m = _run(_perfect(lambda k: np.vstack([second_box, flicker]) if k % 5 == 0 else second_box))
-    assert m["shape"]["per_class"]["peg"]["fp_kinds"]["duplicate"] == N_FRAMES
-    assert m["overlap"]["per_class"]["peg"]["fp_kinds"]["duplicate"] == 0
+    assert m["shape"]["per_class"]["pole"]["fp_kinds"]["duplicate"] == N_FRAMES
+    assert m["overlap"]["per_class"]["pole"]["fp_kinds"]["duplicate"] == 0
     assert m["overlap"]["fp"] == N_FRAMES // 5 and m["overlap"]["recall"] == 1.0
     share = presence_share(m, list(STAGES))
     assert share["all"]["reach"] == N_FRAMES // 5 and share["all"]["left"] == m["presence"]["fp"]

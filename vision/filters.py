@@ -1,6 +1,6 @@
 """False-positive filters of the paper: score threshold, board-ROI area filter, aspect-ratio
 shape filter; and ours, the overlap filter (one box per object of the classes whose objects
-cannot overlap one another). Each is configurable per class and reports what it removed.
+cannot overlap one another: the poles). Each is configurable per class and reports what it removed.
 
 :func:`apply_filters` takes and returns :class:`~vision.detections.Detections`; the single
 filters work on its (N, 6) rows ``[x1, y1, x2, y2, score, class]`` (class 0 peg, 1 pole, 2 tool).
@@ -36,7 +36,7 @@ class ClassLimits:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    peg: ClassLimits = field(default_factory=lambda: ClassLimits(aspect=(0.5, 1.5), exclusive=True))
+    peg: ClassLimits = field(default_factory=lambda: ClassLimits(aspect=(0.5, 1.5)))
     pole: ClassLimits = field(default_factory=lambda: ClassLimits(exclusive=True))
     tool: ClassLimits = field(default_factory=lambda: ClassLimits(in_roi=False))
     roi_min_score: float = 0.5       # poles trusted to span the ROI
@@ -169,13 +169,14 @@ def overlap_filter(dets: np.ndarray, cfg: FilterConfig) -> np.ndarray:
     """bool (N,): rows of an ``exclusive`` class that overlap a higher-scoring box of their
     class by IoU > ``cfg.exclusive_iou`` (greedy by score, as NMS).
 
-    Pegs and poles are rigid and stand one per place: two of them never cover the same pixels
-    in the way two boxes at IoU 0.3 do (poles stand 3.4 cm apart in groups, a peg sits on one
-    pole), so two such boxes are one object seen twice. The detector's own NMS is class-wise at
-    IoU 0.6, so such a second box gets through, becomes a second track and is confirmed like the
-    first (`asap eval fp --seed 9756`, the forty-ninth session: 76 of the full stack's 402 false
-    positives of pegs and poles were such duplicates). Tools are not exclusive: two jaws may
-    cross.
+    Poles are fixed 3.4 cm apart: two of them never cover the same pixels (the largest IoU
+    between two true pole boxes in 1500 fresh frames is 0.000), so two pole boxes at IoU 0.3 are
+    one pole seen twice. The detector's own NMS is class-wise at IoU 0.6, so such a second box
+    gets through, becomes a second track and is confirmed like the first (`asap eval fp --seed
+    9756`: 59 of the full stack's 363 pole false positives were such duplicates). Pegs are not
+    exclusive by default: a carried ring passes over seated ones (true peg boxes reach IoU 0.41),
+    and in the robot's loop suppressing one cost a transfer (world 40502 at 0 s, the fifty-first
+    session); tools neither: two jaws may cross.
     """
     from common.boxes import iou_matrix
 

@@ -7,7 +7,7 @@ peg:
   min_score: 0.25     # (float)
   in_roi: true        # (bool)
   aspect: [0.5, 1.5]  # (tuple[float, float] | None)
-  exclusive: true     # (bool) one peg per place
+  exclusive: false    # (bool) a carried ring passes over seated ones
 pole:
   min_score: 0.25     # (float)
   in_roi: true        # (bool)
