@@ -33,4 +33,8 @@ $A eval detection --data out/datasets/test_9810 --weights out/cand_v11/detector.
 $A eval detection --data out/datasets/test_9810 --weights vision/weights/detector.pt --backend onnxruntime --imgsz 608 --masks --out out/eval_masks_v9_608_9810 --quiet
 # for installing v11: a segmenter on its layers (the robot runs the mask head on the detector's own maps)
 [ -f runs/seg_det_v11/train.json ] || $A train segmenter --data out/datasets/peg_train_s1009 --out runs/seg_det_v11 --detector-weights results/detector_v11_s51/detector_v11.pt --epochs 3 --lr 0.02 --seed 15 --max-images 2400 --quiet
+cp runs/seg_det_v11/segmenter.pt results/detector_v11_s51/segmenter_v11.pt
+cp runs/seg_det_v11/train.json results/detector_v11_s51/segmenter_v11_train.json
+# the v11 pair: its boxes, its segmenter's masks
+$A eval detection --data out/datasets/test_9810 --weights out/cand_v11/detector.pt --segmenter runs/seg_det_v11/segmenter.pt --backend onnxruntime --imgsz 768 --masks --out out/eval_masks_v11pair_768_9810 --quiet
 echo ALLDONE
