@@ -1153,6 +1153,129 @@ def test_once_the_boards_shape_is_known_every_ring_is_fitted_as_that_shape():
     assert all(v >= 0.0 for v in stages.values()) and abs(sum(stages.values()) - vision.last.compute_s) < 1e-9
 
 
+def _static_scene_vision(reuse: int, tool_box, shape_views: int = 0):
+    """A VisionService on a scripted scene (three rings and a pole that stay put, a tool whose
+    box is ``tool_box(k)`` (4,) px in frame k; ``shape_views``: the board shape vote's views, 0 none) whose
+    estimator and mask head count their calls, and a frame
+    maker: (vision, frame(k), calls {"estimate": [(k, category, box x1)], "masks": [(k, n)]})."""
+    from calibration.camera import PinholeCamera
+    from calibration.frame import RGBDFrame
+    from vision.detections import Detections
+
+    clock = types.SimpleNamespace(now=0.0, k=0)
+    still = np.array([[100, 100, 130, 130], [200, 100, 230, 130], [300, 100, 330, 130], [150, 300, 160, 320]], float)
+    calls = {"estimate": [], "masks": []}
+
+    def predict(rgb):
+        boxes = np.vstack([still, np.asarray(tool_box(clock.k), float)[None]])
+        return Detections(boxes, np.full(5, 0.95), np.array([0, 0, 0, 1, 2]))
+
+    def masks_in_boxes(rgb, dets):
+        calls["masks"].append((clock.k, len(dets)))
+        out = []
+        for x1, y1, x2, y2 in dets.boxes.astype(int):
+            mk = np.zeros(rgb.shape[:2], bool)
+            mk[y1:y2, x1:x2] = True
+            out.append(mk)
+        return out
+
+    def estimate(mask, depth, camera, T_world_cam, *, category, track_id=None, timestamp=0.0, **_):
+        ys, xs = np.nonzero(mask)
+        calls["estimate"].append((clock.k, category, int(xs.min())))
+        z = {"pole": 0.0175, "peg": 0.006, "tool": 0.05}[category]
+        return ObjectPose(category=category, valid=True, position=np.array([0.001 * xs.mean(), 0.001 * ys.mean(), z]),
+                          rotation=np.eye(3), yaw=0.2, symmetry=6, shape="hex" if category == "peg" else "",
+                          confidence=0.9, point_count=150, mask_pixels=int(mask.sum()),
+                          height_source="depth" if category == "peg" else "", timestamp=timestamp, track_id=track_id)
+
+    vision = VisionService(detector=types.SimpleNamespace(predict=predict),
+                           segmenter=types.SimpleNamespace(masks_in_boxes=masks_in_boxes),
+                           estimator=types.SimpleNamespace(estimate=estimate), clock=lambda: clock.now)
+    vision.config = dataclasses.replace(vision.config, mask_features="segmenter", ring_mask_refine="none",
+                                        reuse_static_frames=reuse, board_shape_min_views=shape_views)
+    vision.T_cam_board = np.eye(4)
+    vision.T_base_cam = np.eye(4)
+    camera = PinholeCamera(fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
+
+    def frame(k):
+        clock.k, clock.now = k, 0.5 * k
+        return RGBDFrame(rgb=np.zeros((480, 640, 3), np.uint8), depth=np.full((480, 640), 0.4, np.float32),
+                         camera=camera, T_world_cam=np.eye(4), timestamp=clock.now)
+
+    return vision, frame, calls
+
+
+def test_static_objects_keep_their_last_tool_free_view_and_a_tool_near_one_is_seen_afresh():
+    # the tool sweeps right along y = 200-240 px at 10 px a frame, far from the rings (y 100-130)
+    # and the pole (y 300-320)
+    frames, counts = 24, {}
+    for reuse in (0, 3):
+        vision, frame, calls = _static_scene_vision(reuse, lambda k: [10.0 * k, 200, 10.0 * k + 20, 240])
+        for k in range(frames):
+            obs = vision.process(frame(k))
+            vision.commit(obs)
+            if k >= 2:      # tracks confirmed: every object has a pose in every frame, reused or not
+                assert sorted(p.category for p in obs.poses) == ["peg", "peg", "peg", "pole", "tool"]
+                assert "tool" not in {p.category for p in obs.poses if p.track_id in obs.reused}
+                assert bool(obs.reused) == (reuse > 0)
+        counts[reuse] = len(calls["estimate"]), sum(n for _, n in calls["masks"])
+        if reuse:
+            # the tool is seen afresh every frame; each still object at least every (reuse + 1)-th
+            tool_calls = [k for k, c, _ in calls["estimate"] if c == "tool"]
+            assert len(tool_calls) == len(set(tool_calls)) and set(range(2, frames)) <= set(tool_calls)
+            for x in (100, 150, 200, 300):
+                ks = sorted(k for k, c, xx in calls["estimate"] if xx == x and c != "tool")
+                assert ks and all(b - a <= reuse + 1 for a, b in zip(ks, ks[1:])) and frames - 1 - ks[-1] <= reuse
+    # fewer poses made, and the mask head ran on the fresh boxes only
+    assert counts[3][0] < 0.6 * counts[0][0] and counts[3][1] < 0.6 * counts[0][1]
+
+
+def test_a_ring_with_a_tool_near_it_is_seen_afresh_and_its_views_then_are_not_kept():
+    # the tool lies 5 px below the middle ring (within the 12 px margin) in frames 6-11, else far
+    def tool_box(k):
+        return [205, 135, 225, 175] if 6 <= k <= 11 else [500, 200, 520, 240]
+
+    vision, frame, calls = _static_scene_vision(4, tool_box)
+    for k in range(18):
+        vision.commit(vision.process(frame(k)))
+        if k == 14:
+            vision.disturb(np.array([0.1, 0.1, 0.0]), t=7.0)    # a tool acted: everything seen afresh next
+    seen = {x: {k for k, c, xx in calls["estimate"] if c == "peg" and xx == x} for x in (100, 200, 300)}
+    assert set(range(6, 12)) <= seen[200]                   # the tool near it: every frame
+    assert 12 in seen[200]                                  # its views with the tool near are not kept
+    assert all(15 in seen[x] for x in seen)                 # after a tool acted
+    assert not set(range(6, 12)) <= seen[100]               # the others kept theirs meanwhile
+    # a reused pose is its fresh view's: the store keeps that view's timestamp
+    obs = vision.last
+    assert obs.reused
+    for p in obs.poses:
+        if p.track_id in obs.reused:
+            assert p.timestamp < obs.frame_time
+            assert vision.store.get(int(p.track_id)).pose.timestamp == p.timestamp
+
+
+def test_rings_are_seen_afresh_every_frame_until_the_boards_shape_vote_stands():
+    vision, frame, calls = _static_scene_vision(4, lambda k: [500, 200, 520, 240], shape_views=30)
+    voted = None
+    for k in range(20):
+        vision.commit(vision.process(frame(k)))
+        if voted is None and vision.board_ring_shape() is not None:
+            voted = k
+    assert voted is not None                                # 3 rings: 30 views by the eleventh frame
+    rings = [k for k, c, _ in calls["estimate"] if c == "peg"]
+    assert all(rings.count(k) == 3 for k in range(1, voted + 1))
+    assert sum(rings.count(k) for k in range(voted + 1, 20)) < 3 * (19 - voted)
+
+
+def test_the_static_view_reuse_settings_are_checked():
+    from pipeline.robot.vision_service import VisionConfig
+
+    with pytest.raises(ValueError, match="reuse_static_frames"):
+        VisionConfig(reuse_static_frames=-1)
+    with pytest.raises(ValueError, match="reuse_min_iou"):
+        VisionConfig(reuse_min_iou=0.0)
+
+
 def test_views_of_a_ring_half_hidden_are_left_out_of_its_fusion():
     clock = types.SimpleNamespace(now=0.0)
     vision = VisionService(detector=None, segmenter=None, clock=lambda: clock.now)

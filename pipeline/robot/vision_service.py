@@ -199,6 +199,21 @@ class VisionConfig:
     # surgeon's first grasp went there, and the robot refused it every time (5 s delay: 39 and
     # 45 refusals, both trials timed out)
     held_ring_m: float = 0.03
+    # A static object's mask and pose are not made again every frame: a tracked ring or pole
+    # whose box has not moved since its last view made with no tool near it (IoU >= 
+    # ``reuse_min_iou`` with that view's box, the same class), with no tool box within
+    # ``reuse_tool_margin_px`` of it now, keeps that view's mask (for the others' occluders and
+    # GrabCut's background) and its pose stands in the store, for up to ``reuse_static_frames``
+    # frames (each track's fresh view due on its own frame, staggered by its id, so that the
+    # work of a frame stays even). Tools, and anything a tool acts near (``disturb``), are seen
+    # afresh; rings every frame until the board's ring shape vote stands (``board_ring_shape``). The mask head, GrabCut and the pose are per-object work, ~80 % of the step with
+    # ~20 tracked objects of which one or two move (docs/robot.md). 0: every object every frame
+    # (before the fifty-second session). 4, not more: a fresh view every 5 frames is 3 s apart at
+    # the loop cells' 0.6 s a frame, inside ``max_pose_age_s`` (8 reused 70 % of the objects
+    # against 4's 62 %, a step 1.60x against 1.51x faster: `python benchmarks/bench_robot_vision.py`)
+    reuse_static_frames: int = 4
+    reuse_min_iou: float = 0.85
+    reuse_tool_margin_px: float = 12.0
 
     def __post_init__(self) -> None:
         if self.masks not in MASK_SOURCES:
@@ -209,6 +224,10 @@ class VisionConfig:
             raise ValueError(f"VisionConfig.ring_mask_refine must be 'grabcut' or 'none', got {self.ring_mask_refine!r}")
         if self.mask_features not in ("detector", "segmenter"):
             raise ValueError(f"VisionConfig.mask_features must be 'detector' or 'segmenter', got {self.mask_features!r}")
+        if self.reuse_static_frames < 0:
+            raise ValueError(f"VisionConfig.reuse_static_frames must be >= 0, got {self.reuse_static_frames}")
+        if not 0.0 < self.reuse_min_iou <= 1.0:
+            raise ValueError(f"VisionConfig.reuse_min_iou must be in (0, 1], got {self.reuse_min_iou}")
 
 
 @dataclass
@@ -224,6 +243,20 @@ class Observation:
     # seconds of ``compute_s`` per stage, in order: detect, filters, track, masks (the mask
     # head), refine (GrabCut on the rings), pose (every tracked object's); they sum to it
     stages_s: dict[str, float] = field(default_factory=dict)
+    # track ids whose mask and pose are their last fresh view's (``VisionConfig.
+    # reuse_static_frames``): their poses are in ``poses`` with that view's timestamp, and
+    # :meth:`VisionService.commit` publishes nothing new for them
+    reused: frozenset = frozenset()
+
+
+@dataclass
+class _StaticView:
+    """A tracked object's last view made with no tool near it (``VisionService._static``)."""
+
+    box: np.ndarray                 # (4,) its detection box then, xyxy px
+    cls: int
+    mask: np.ndarray                # bool (H, W), after GrabCut where refined
+    pose: ObjectPose | None         # board frame, before the track's score; None: no pose was made
 
 
 @dataclass
@@ -397,6 +430,7 @@ class VisionService:
         self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
         self._start_seats: tuple[np.ndarray, float] | None = None   # ((S, 3) layout poles with a ring, base; when)
         self._features_shared: bool | None = None      # decided on first use (_detect)
+        self._static: dict[int, _StaticView] = {}      # track id -> its last tool-free view (reuse_static_frames)
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -419,6 +453,7 @@ class VisionService:
         self.frames_committed = 0
         self._pole_axes_cache = None
         self._start_seats = None
+        self._static = {}
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -449,6 +484,7 @@ class VisionService:
         if len(pts) < self.config.min_plane_points:
             raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
                               "to fit the board plane")
+        self._static = {}           # views kept in the old board frame
         self.T_cam_board = board_plane_from_tops(np.array(pts), np.array(hs) == self.config.peg_top_m,
                                                  peg_top_m=self.config.peg_top_m, pole_top_m=self.config.pole_top_m,
                                                  max_pole_bias_m=self.config.max_pole_bias_m)
@@ -504,15 +540,17 @@ class VisionService:
             return [m if m.any() else None for m in self.segmenter.masks_in_boxes(rgb, dets, **extra)]
         return self._paired_masks(self.segmenter.predict(rgb), dets)
 
-    def _refined(self, frame: RGBDFrame, masks: list[np.ndarray | None], classes) -> list[np.ndarray | None]:
-        """``masks`` with those of the rings on the board redrawn by GrabCut
+    def _refined(self, frame: RGBDFrame, masks: list[np.ndarray | None], classes,
+                 fresh: np.ndarray | None = None) -> list[np.ndarray | None]:
+        """``masks`` (those where bool ``fresh`` is True; default all) with those of the rings on the board redrawn by GrabCut
         (``config.ring_mask_refine``, ``ring_refine_max_height_m``), the other classes' masks of
         the frame (poles, tools) as certain background, and nothing added higher than a ring's
         top (``ring_refine_added_margin_m``). ``frame``: its ``T_world_cam`` is ``T_board_cam``
         (the board frame's, as the pose estimator is given it)."""
         cfg = self.config
+        fresh = np.ones(len(masks), bool) if fresh is None else np.asarray(fresh, bool)
         if cfg.ring_mask_refine == "none" or not any(
-                mk is not None and CATEGORIES[cls] == "peg" for mk, cls in zip(masks, classes)):
+                mk is not None and CATEGORIES[cls] == "peg" and f for mk, cls, f in zip(masks, classes, fresh)):
             return masks
         from vision.mask_refine import refine_by_grabcut
 
@@ -531,7 +569,8 @@ class VisionService:
             cut[ys[high], xs[high]] = False                 # added, and higher than a ring's top
             return cut
 
-        return [redrawn(mk) if mk is not None and CATEGORIES[cls] == "peg" else mk for mk, cls in zip(masks, classes)]
+        return [redrawn(mk) if mk is not None and CATEGORIES[cls] == "peg" and f else mk
+                for mk, cls, f in zip(masks, classes, fresh)]
 
     def _paired_masks(self, seg: Detections, dets: Detections) -> list[np.ndarray | None]:
         """:meth:`_masks` on an instance segmentation already made."""
@@ -545,7 +584,10 @@ class VisionService:
             # (its timestamp is the view's, so "seen at rest since t" holds: ``_at_rest_since``),
             # or, with no depth under the view, nothing (such a view never counted as at rest)
             poses = []
+            reused = getattr(obs, "reused", frozenset())      # an observation made elsewhere may say none
             for p in obs.poses:
+                if p.track_id is not None and int(p.track_id) in reused:
+                    continue        # its last fresh view, published then (reuse_static_frames)
                 kept = self._half_seen(p)
                 if kept is None:
                     poses.append(p)
@@ -655,11 +697,17 @@ class VisionService:
         tracks = result.tracks
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
+        ids = matched[:, 4].astype(int)
+        near_tool = self._near_tool(dets.boxes, kept.boxes[kept.classes == CLASS_TOOL])
+        reuse = self._reusable(ids, dets, near_tool)
         lap("track")
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
-        masks = self._masks(frame.rgb, dets, feats)
+        masks: list[np.ndarray | None] = [self._static[t].mask if r else None for t, r in zip(ids, reuse)]
+        fresh = np.flatnonzero(~reuse)
+        for k, mk in zip(fresh, self._masks(frame.rgb, dets.select(fresh), feats)):
+            masks[k] = mk
         lap("masks")
-        masks = self._refined(board_frame, masks, dets.classes)
+        masks = self._refined(board_frame, masks, dets.classes, fresh=~reuse)
         lap("refine")
         T_base_board = self.T_base_board if self.T_base_cam is not None else None
         union = np.zeros(frame.depth.shape, bool)
@@ -672,30 +720,88 @@ class VisionService:
         # the blood) got its centre 2 mm off and a grasp planned for the wrong prism that
         # missed 15 times in a row (world 38997, twenty-second session: a timeout at 0 and 5 s)
         board_shape = self.board_ring_shape()
-        for row, cls, mask in zip(matched, dets.classes, masks):
+        for k, (row, cls, mask) in enumerate(zip(matched, dets.classes, masks)):
             if mask is None:
                 continue
-            category = CATEGORIES[cls]
+            category, track = CATEGORIES[cls], int(ids[k])
             if category == "pole" and self.pole_layout is not None:
-                continue        # the poles are the placed layout's now (usable_poses): no pose needed
-            pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
-                                           category=category, occluders=union & ~mask, track_id=int(row[4]),
-                                           timestamp=frame.timestamp, shape=board_shape if category == "peg" else None)
-            if not pose.valid:
+                pose = None     # the poles are the placed layout's now (usable_poses): no pose needed
+            elif reuse[k]:
+                pose = self._static[track].pose
+            else:
+                pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
+                                               category=category, occluders=union & ~mask, track_id=track,
+                                               timestamp=frame.timestamp, shape=board_shape if category == "peg" else None)
+                # poles stand on the board: a "pole" whose centre floats above it is something
+                # else (a tool's shaft, a glint): the board plane rules it out
+                if not pose.valid or (category == "pole" and abs(pose.position[2] - self.config.pole_top_m / 2)
+                                      > self.config.pole_height_tolerance_m):
+                    pose = None
+            if not reuse[k]:
+                self._remember(track, dets.boxes[k], int(cls), mask, pose, near_tool[k])
+            if pose is None:
                 continue
             pose = dataclasses.replace(pose, confidence=float(pose.confidence * row[5]))
-            # poles stand on the board: a "pole" whose centre floats above it is something else
-            # (a tool's shaft, a glint): the board plane rules it out
-            if category == "pole" and abs(pose.position[2] - self.config.pole_top_m / 2) > self.config.pole_height_tolerance_m:
-                continue
             if T_base_board is not None:
                 pose = _to_frame(pose, T_base_board)
             poses.append(pose)
+        alive = set(ids.tolist())
+        self._static = {t: v for t, v in self._static.items() if t in alive}
         lap("pose")
         obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=last - t0,
-                          detections=len(raw), tracks=tracks, camera=frame.camera, stages_s=stages)
+                          detections=len(raw), tracks=tracks, camera=frame.camera, stages_s=stages,
+                          reused=frozenset(int(t) for t in ids[reuse]))
         self.frames_processed += 1
         return obs
+
+    def _near_tool(self, boxes: np.ndarray, tool_boxes: np.ndarray) -> np.ndarray:
+        """bool (N,): which of ``boxes`` (N, 4) lie within ``reuse_tool_margin_px`` of one of
+        ``tool_boxes`` (T, 4) (xyxy px; a tool's own box is near itself)."""
+        if len(boxes) == 0 or len(tool_boxes) == 0:
+            return np.zeros(len(boxes), bool)
+        g = self.config.reuse_tool_margin_px
+        grown = np.asarray(tool_boxes, float) + np.array([-g, -g, g, g])
+        b = np.asarray(boxes, float)
+        apart = ((b[:, None, 0] > grown[None, :, 2]) | (b[:, None, 2] < grown[None, :, 0])
+                 | (b[:, None, 1] > grown[None, :, 3]) | (b[:, None, 3] < grown[None, :, 1]))
+        return ~apart.all(axis=1)
+
+    def _reusable(self, ids: np.ndarray, dets: Detections, near_tool: np.ndarray) -> np.ndarray:
+        """bool (N,): which tracked detections (track ``ids`` (N,), ``dets``) keep their last
+        tool-free view this frame (``VisionConfig.reuse_static_frames``): one is kept, the
+        same class, its box's IoU with that view's >= ``reuse_min_iou``, no tool near it now,
+        and this is not the track's frame for a fresh view (every ``reuse_static_frames``-th,
+        offset by its id); rings once the board's ring shape is known."""
+        n = self.config.reuse_static_frames
+        out = np.zeros(len(ids), bool)
+        if n <= 0 or not self._static:
+            return out
+        from common.boxes import iou_matrix
+
+        # rings only once the board's shape vote stands: it counts fresh resting views (30),
+        # which reuse would make ~5x rarer, and a ring fitted as the wrong shape meanwhile is
+        # gripped wrong (world 38997)
+        rings_too = self.config.board_shape_min_views <= 0 or self.board_ring_shape() is not None
+        for k, track in enumerate(ids.tolist()):
+            v = self._static.get(track)
+            if (v is None or near_tool[k] or v.cls != int(dets.classes[k]) or CATEGORIES[v.cls] == "tool"
+                    or (CATEGORIES[v.cls] == "peg" and not rings_too) or (self.frames_processed + track) % (n + 1) == 0):
+                continue
+            if v.pose is None and not (CATEGORIES[v.cls] == "pole" and self.pole_layout is not None):
+                continue        # its last view gave no pose: try again
+            out[k] = iou_matrix(dets.boxes[k:k + 1], v.box[None])[0, 0] >= self.config.reuse_min_iou
+        return out
+
+    def _remember(self, track: int, box: np.ndarray, cls: int, mask: np.ndarray, pose: ObjectPose | None,
+                  near_tool: bool) -> None:
+        """Keep a fresh view of ``track`` for :meth:`_reusable`, if no tool was near it (a view
+        with jaws over a ring is no view to repeat); a view with a tool near forgets the last."""
+        if self.config.reuse_static_frames <= 0:
+            return
+        if near_tool or CATEGORIES[cls] == "tool":
+            self._static.pop(track, None)
+        else:
+            self._static[track] = _StaticView(box=np.asarray(box, float).copy(), cls=cls, mask=mask, pose=pose)
 
     # ---------------------------------------------------------------------------- queries
     def tracks_covering(self, category: str, p_base: np.ndarray, *, margin_px: float = 4.0) -> set[int]:
@@ -750,6 +856,7 @@ class VisionService:
         drop): peg poses within ``radius_m`` (x-y) taken before ``t`` no longer say where a ring is."""
         r = self.config.disturb_radius_m if radius_m is None else float(radius_m)
         self._disturbed.append((np.asarray(p_base, float)[:2].copy(), float(t), r))
+        self._static = {}           # what a tool acted near is seen afresh (reuse_static_frames)
 
     def fit_pole_layout(self, layout_xy: np.ndarray, *, min_matched: int = 6, max_rms_m: float = 0.003) -> dict:
         """Place the board's known pole layout (``layout_xy`` (N, 2), m, its design frame) on the
