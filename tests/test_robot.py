@@ -1091,6 +1091,16 @@ def test_a_ring_takes_the_boards_shape_when_some_of_its_views_saw_it():
     assert fused.shape == "tri" and fused.symmetry == 3 and yaw_error(fused.yaw, 0.3, 3) < 1e-9
 
 
+def _box_masks(rgb, dets) -> list[np.ndarray]:
+    """A stand-in mask head: each detection's box filled (bool (H, W) each)."""
+    out = []
+    for x1, y1, x2, y2 in dets.boxes.astype(int):
+        mk = np.zeros(rgb.shape[:2], bool)
+        mk[y1:y2, x1:x2] = True
+        out.append(mk)
+    return out
+
+
 def test_once_the_boards_shape_is_known_every_ring_is_fitted_as_that_shape():
     # world 38997: a triangle fitted as a hexagon in every view under the blood, its centre 2 mm
     # off; the board's vote (other rings) must reach the fit itself, not only the fusion
@@ -1104,14 +1114,7 @@ def test_once_the_boards_shape_is_known_every_ring_is_fitted_as_that_shape():
     classes = np.array([0, 0, 0, 0, 1])          # four rings, one pole
     detector = types.SimpleNamespace(predict=lambda rgb: Detections(boxes, np.full(5, 0.95), classes))
 
-    def masks_in_boxes(rgb, dets):
-        out = []
-        for x1, y1, x2, y2 in dets.boxes.astype(int):
-            mk = np.zeros(rgb.shape[:2], bool)
-            mk[y1:y2, x1:x2] = True
-            out.append(mk)
-        return out
-
+    masks_in_boxes = _box_masks
     calls = []                                    # (category, shape asked for)
 
     def estimate(mask, depth, camera, T_world_cam, *, category, shape=None, track_id=None, timestamp=0.0, **_):
@@ -1172,12 +1175,7 @@ def _static_scene_vision(reuse: int, tool_box, shape_views: int = 0):
 
     def masks_in_boxes(rgb, dets):
         calls["masks"].append((clock.k, len(dets)))
-        out = []
-        for x1, y1, x2, y2 in dets.boxes.astype(int):
-            mk = np.zeros(rgb.shape[:2], bool)
-            mk[y1:y2, x1:x2] = True
-            out.append(mk)
-        return out
+        return _box_masks(rgb, dets)
 
     def estimate(mask, depth, camera, T_world_cam, *, category, track_id=None, timestamp=0.0, **_):
         ys, xs = np.nonzero(mask)
@@ -1219,6 +1217,8 @@ def test_static_objects_keep_their_last_tool_free_view_and_a_tool_near_one_is_se
                 assert "tool" not in {p.category for p in obs.poses if p.track_id in obs.reused}
                 assert bool(obs.reused) == (reuse > 0)
         counts[reuse] = len(calls["estimate"]), sum(n for _, n in calls["masks"])
+        # each fresh resting view of a ring fused once, a reused one never
+        assert sum(vision._shape_votes.values()) == sum(c == "peg" for _, c, _ in calls["estimate"])
         if reuse:
             # the tool is seen afresh every frame; each still object at least every (reuse + 1)-th
             tool_calls = [k for k, c, _ in calls["estimate"] if c == "tool"]
@@ -1230,28 +1230,34 @@ def test_static_objects_keep_their_last_tool_free_view_and_a_tool_near_one_is_se
     assert counts[3][0] < 0.6 * counts[0][0] and counts[3][1] < 0.6 * counts[0][1]
 
 
-def test_a_ring_with_a_tool_near_it_is_seen_afresh_and_its_views_then_are_not_kept():
-    # the tool lies 5 px below the middle ring (within the 12 px margin) in frames 6-11, else far
+def test_a_ring_with_a_moving_tool_near_it_is_seen_afresh_and_its_views_then_are_not_kept():
+    # 5 px below the middle ring (within the 12 px margin), the tool jiggles 4 px a frame in
+    # frames 6-11 (moving: box IoU 0.67 with the last), is parked there in 12-17, else far
     def tool_box(k):
-        return [205, 135, 225, 175] if 6 <= k <= 11 else [500, 200, 520, 240]
+        if 6 <= k <= 11:
+            return [205 + 4 * (k % 2), 135, 225 + 4 * (k % 2), 175]
+        return [205, 135, 225, 175] if 12 <= k <= 17 else [500, 200, 520, 240]
 
     vision, frame, calls = _static_scene_vision(4, tool_box)
-    for k in range(18):
+    for k in range(24):
         vision.commit(vision.process(frame(k)))
-        if k == 14:
-            vision.disturb(np.array([0.1, 0.1, 0.0]), t=7.0)    # a tool acted: everything seen afresh next
+        if k == 20:
+            vision.disturb(np.array([0.1, 0.1, 0.0]), t=10.0)    # a tool acted: everything seen afresh next
     seen = {x: {k for k, c, xx in calls["estimate"] if c == "peg" and xx == x} for x in (100, 200, 300)}
-    assert set(range(6, 12)) <= seen[200]                   # the tool near it: every frame
-    assert 12 in seen[200]                                  # its views with the tool near are not kept
-    assert all(15 in seen[x] for x in seen)                 # after a tool acted
+    assert set(range(6, 13)) <= seen[200]                   # a moving tool near it (12: it moved in)
+    assert 13 in seen[200]                                  # its views with a moving tool near are not kept
+    assert not set(range(14, 18)) <= seen[200]              # a parked tool moves nothing
     assert not set(range(6, 12)) <= seen[100]               # the others kept theirs meanwhile
-    # a reused pose is its fresh view's: the store keeps that view's timestamp
+    assert all(21 in seen[x] for x in seen)                 # after a tool acted
+    # a reused view publishes again what its fresh view published (a ring at rest: its fused
+    # pose), seen now
     obs = vision.last
     assert obs.reused
     for p in obs.poses:
         if p.track_id in obs.reused:
-            assert p.timestamp < obs.frame_time
-            assert vision.store.get(int(p.track_id)).pose.timestamp == p.timestamp
+            stored = vision.store.get(int(p.track_id)).pose
+            assert p.timestamp == stored.timestamp == obs.frame_time
+            assert stored is not p and np.allclose(stored.position, vision._published[int(p.track_id)].position)
 
 
 def test_rings_are_seen_afresh_every_frame_until_the_boards_shape_vote_stands():

@@ -438,6 +438,60 @@ def test_default_segmenter_masks_from_the_detectors_features(calm_frame):
     assert np.median(ious) > 0.8, ious
 
 
+def test_an_fpn_level_convolved_around_the_boxes_equals_the_whole_maps_there():
+    # the mask head reads the FPN only inside its boxes: the 3x3 output convolution run on crops
+    # around them (one cell further, or the map's edge) gives the same cells, and zero elsewhere
+    import torch
+
+    from vision.segmenter import _REGION_MARGIN_CELLS, _conv_in_regions, _merged
+
+    torch.manual_seed(0)
+    block = torch.nn.Sequential(torch.nn.Conv2d(8, 6, 3, padding=1))
+    inner = torch.randn(1, 8, 60, 76)
+    boxes = np.array([[0, 0, 30, 20], [300, 200, 340, 236], [590, 440, 608, 480], [310, 210, 330, 230]], float)
+    with torch.inference_mode():
+        whole = block(inner)
+        part = _conv_in_regions(block, inner, boxes, (480, 608))
+    s, m = 60 / 480, _REGION_MARGIN_CELLS
+    inside = np.zeros((60, 76), bool)
+    for x1, y1, x2, y2 in boxes:
+        inside[max(int(np.floor(y1 * s)) - m, 0):int(np.ceil(y2 * s)) + m, max(int(np.floor(x1 * s)) - m, 0):int(np.ceil(x2 * s)) + m] = True
+    np.testing.assert_allclose(part[0][:, inside].numpy(), whole[0][:, inside].numpy(), atol=1e-5)
+    assert not part[0][:, ~inside].any()
+    # many boxes, a small level, or a box list that covers most of the map: the whole map
+    with torch.inference_mode():
+        many = np.array([[150 * (k % 4), 150 * (k // 4), 150 * (k % 4) + 8, 150 * (k // 4) + 8] for k in range(12)], float)
+        assert torch.equal(_conv_in_regions(block, inner, many, (480, 608)), whole)
+        assert torch.equal(_conv_in_regions(block, inner, np.array([[0, 0, 600, 470]], float), (480, 608)), whole)
+        small = inner[:, :, :30, :38]
+        assert torch.equal(_conv_in_regions(block, small, boxes, (240, 304)), block(small))
+    # overlapping rectangles merge; apart ones stay apart
+    np.testing.assert_array_equal(_merged(np.array([[0, 10, 0, 10], [2, 9, 2, 9], [20, 30, 20, 30]])),
+                                  [[0, 10, 0, 10], [20, 30, 20, 30]])
+
+
+def test_the_shipped_segmenters_masks_on_the_cropped_fpn_are_the_whole_fpns(calm_frame):
+    from vision import onnx_backend
+    from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter
+
+    if not SEG_WEIGHTS.is_file() or not onnx_backend.available():
+        pytest.skip("no default segmenter weights shipped, or no ONNX Runtime")
+    seg, det = Segmenter(precision="float32"), Detector()
+    rgb = _first_image(calm_frame)
+    dets, feats = det.predict_with_features(rgb)
+    assert feats is not None and len(dets.boxes) >= 6
+    cropped = seg._pyramid
+    for n in (1, 3, len(dets.boxes)):
+        some = dets.select(np.arange(n))
+        a = seg.masks_in_boxes(rgb, some, features=feats)
+        seg._pyramid = lambda maps, dtype, **_: cropped(maps, dtype)      # the whole FPN
+        try:
+            b = seg.masks_in_boxes(rgb, some, features=feats)
+        finally:
+            seg._pyramid = cropped
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
 def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector, tiny_dataset, tmp_path):
     from pipeline.cli.main import main
 

@@ -119,6 +119,75 @@ def build_maskrcnn(*, backbone: str = "detector", num_classes: int = len(CLASS_N
                     **PROPOSALS)
 
 
+# cells kept around a box on each FPN level: RoIAlign's bilinear samples reach one cell past
+# the box's own cells, and the 'pool' level subsamples the last map by 2
+_REGION_MARGIN_CELLS = 3
+# a level smaller than this (cells), or needing more crops than this after merging, is run whole:
+# a convolution call on a few cells costs about as much as on a few hundred
+_REGION_MIN_CELLS = 2000
+_REGION_MAX_CROPS = 8
+
+
+def _merged(rects: np.ndarray) -> np.ndarray:
+    """(K, 4) int [y0, y1, x0, x1) rectangles with every two whose bounding rectangle is no
+    larger than their two areas together merged into it, until none are (K <= R)."""
+    rects = [list(map(int, q)) for q in rects]
+
+    def area(q):
+        return (q[1] - q[0]) * (q[3] - q[2])
+
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(rects)):
+            for j in range(i + 1, len(rects)):
+                a, b = rects[i], rects[j]
+                u = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
+                if area(u) <= area(a) + area(b):
+                    rects[i] = u
+                    del rects[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return np.array(rects, int).reshape(-1, 4)
+
+
+def _conv_in_regions(block, inner, regions: np.ndarray, input_hw: tuple[int, int]):
+    """``block(inner)`` (an FPN level's 3x3, stride 1, padding 1 output convolution on its
+    (1, C, H, W) inner map) at the cells within ``_REGION_MARGIN_CELLS`` of the ``regions``
+    (R, 4) xyxy boxes on the network input of size ``input_hw`` (h, w), zero elsewhere: one
+    convolution per rectangle after overlapping ones merge (:func:`_merged`). The whole map for a
+    level under ``_REGION_MIN_CELLS``, more than ``_REGION_MAX_CROPS`` rectangles, or rectangles
+    covering more than half of it. Each cell computed is exact: its input crop reaches one cell
+    further, or the map's edge (the same zero padding)."""
+    import torch
+
+    conv = block[0] if isinstance(block, torch.nn.Sequential) else block
+    h, w = inner.shape[-2:]
+    if (len(regions) == 0 or not isinstance(conv, torch.nn.Conv2d) or conv.kernel_size != (3, 3)
+            or conv.padding != (1, 1) or conv.stride != (1, 1) or inner.shape[0] != 1):
+        return block(inner)
+    if h * w < _REGION_MIN_CELLS:
+        return block(inner)
+    sy, sx = h / float(input_hw[0]), w / float(input_hw[1])
+    m = _REGION_MARGIN_CELLS
+    r = np.asarray(regions, np.float64)
+    rects = np.stack([np.clip(np.floor(r[:, 1] * sy).astype(int) - m, 0, h),
+                      np.clip(np.ceil(r[:, 3] * sy).astype(int) + m, 0, h),
+                      np.clip(np.floor(r[:, 0] * sx).astype(int) - m, 0, w),
+                      np.clip(np.ceil(r[:, 2] * sx).astype(int) + m, 0, w)], axis=1)
+    rects = _merged(rects[(rects[:, 1] > rects[:, 0]) & (rects[:, 3] > rects[:, 2])])
+    if len(rects) > _REGION_MAX_CROPS or int(((rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])).sum()) * 2 > h * w:
+        return block(inner)
+    out = inner.new_zeros((1, conv.out_channels, h, w))
+    for a0, a1, b0, b1 in rects.tolist():
+        c0, c1, d0, d1 = max(a0 - 1, 0), min(a1 + 1, h), max(b0 - 1, 0), min(b1 + 1, w)
+        part = block(inner[:, :, c0:c1, d0:d1])
+        out[:, :, a0:a1, b0:b1] = part[:, :, a0 - c0:a1 - c0, b0 - d0:b1 - d0]
+    return out
+
+
 def _paste_binary(probs, boxes, image_size: tuple[int, int], threshold: float) -> np.ndarray:
     """bool (N, H, W) masks: each (1, M, M) mask probability of ``probs`` (N, 1, M, M) pasted
     into its box (``boxes`` (N, 4) xyxy px, float tensor) of an ``image_size`` (H, W) image and
@@ -267,8 +336,8 @@ class Segmenter:
                     raise ValueError("features= needs a segmenter on the detector backbone "
                                      f"(this one's is {self.meta.get('backbone')!r}): shares_layers_with says which")
                 maps = [torch.from_numpy(np.asarray(m, np.float32)) for m in features.maps]
-                pyramid = self._pyramid(maps, dtype)
                 on_input = torch.from_numpy(features.to_input(dets.boxes))
+                pyramid = self._pyramid(maps, dtype, regions=on_input.numpy(), input_hw=features.input_hw)
                 input_sizes = [features.input_hw]
                 boxes = torch.as_tensor(np.asarray(dets.boxes, np.float32))
             else:
@@ -289,14 +358,37 @@ class Segmenter:
             probs = maskrcnn_inference(logits, [labels])[0]
             return list(_paste_binary(probs, boxes, (h0, w0), self.mask_threshold))
 
-    def _pyramid(self, maps: list, dtype) -> dict:
+    def _pyramid(self, maps: list, dtype, *, regions: np.ndarray | None = None,
+                 input_hw: tuple[int, int] | None = None) -> dict:
         """float32 FPN maps {"0", "1", ...} from the detector's float32 feature maps ``maps``
-        (in its head's order), the FPN run in ``dtype``."""
+        (in its head's order), the FPN run in ``dtype``.
+
+        ``regions`` (R, 4), xyxy boxes on the network input of size ``input_hw`` (h, w): the
+        boxes the mask head will pool. Each level's 3x3 output convolution is then run only on
+        the cells around them (:func:`_conv_in_regions`) and the rest of the map is zero: what
+        RoIAlign reads of those boxes is the same (to float rounding), and with a handful of
+        boxes that convolution, most of the FPN's work on the finest map, is a few percent of
+        the cells (the mask stage on 6 boxes 29 -> 23 ms, on 1 box 18 -> 11 ms: docs/segmenter.md)."""
         from collections import OrderedDict
 
+        import torch.nn.functional as F
+
+        fpn = self._mask_layers["fpn"]
         order = self.model.backbone.order
-        pyramid = self._mask_layers["fpn"](OrderedDict((str(k), maps[j].to(dtype)) for k, j in enumerate(order)))
-        return OrderedDict((k, v.float()) for k, v in pyramid.items())
+        x = [maps[j].to(dtype) for j in order]
+        if regions is None:
+            pyramid = fpn(OrderedDict((str(k), v) for k, v in enumerate(x)))
+            return OrderedDict((k, v.float()) for k, v in pyramid.items())
+        last_inner = fpn.get_result_from_inner_blocks(x[-1], -1)
+        results = [_conv_in_regions(fpn.layer_blocks[-1], last_inner, regions, input_hw)]
+        for idx in range(len(x) - 2, -1, -1):
+            lateral = fpn.get_result_from_inner_blocks(x[idx], idx)
+            last_inner = lateral + F.interpolate(last_inner, size=lateral.shape[-2:], mode="nearest")
+            results.insert(0, _conv_in_regions(fpn.layer_blocks[idx], last_inner, regions, input_hw))
+        names = [str(k) for k in range(len(x))]
+        if fpn.extra_blocks is not None:
+            results, names = fpn.extra_blocks(results, x, names)
+        return OrderedDict((k, v.float()) for k, v in zip(names, results))
 
     def masks_for_boxes(self, image: np.ndarray, dets: Detections, *, source: str = "boxes",
                         min_iou: float = 0.3) -> list[dict]:

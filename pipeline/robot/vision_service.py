@@ -200,17 +200,21 @@ class VisionConfig:
     # 45 refusals, both trials timed out)
     held_ring_m: float = 0.03
     # A static object's mask and pose are not made again every frame: a tracked ring or pole
-    # whose box has not moved since its last view made with no tool near it (IoU >= 
-    # ``reuse_min_iou`` with that view's box, the same class), with no tool box within
+    # whose box has not moved since its last view made with no moving tool near it (IoU >=
+    # ``reuse_min_iou`` with that view's box, the same class), with no moving tool's box within
     # ``reuse_tool_margin_px`` of it now, keeps that view's mask (for the others' occluders and
-    # GrabCut's background) and its pose stands in the store, for up to ``reuse_static_frames``
+    # GrabCut's background) and what its pose published, seen again now (the executor waits for
+    # a pose newer than its approach began), for up to ``reuse_static_frames``
     # frames (each track's fresh view due on its own frame, staggered by its id, so that the
-    # work of a frame stays even). Tools, and anything a tool acts near (``disturb``), are seen
-    # afresh; rings every frame until the board's ring shape vote stands (``board_ring_shape``). The mask head, GrabCut and the pose are per-object work, ~80 % of the step with
-    # ~20 tracked objects of which one or two move (docs/robot.md). 0: every object every frame
-    # (before the fifty-second session). 4, not more: a fresh view every 5 frames is 3 s apart at
-    # the loop cells' 0.6 s a frame, inside ``max_pose_age_s`` (8 reused 70 % of the objects
-    # against 4's 62 %, a step 1.60x against 1.51x faster: `python benchmarks/bench_robot_vision.py`)
+    # work of a frame stays even). A tool is moving unless it is tracked and its box's IoU with
+    # its box in the last frame is >= ``reuse_min_iou`` (a parked tool moves nothing). Tools
+    # themselves, and anything a tool acts near (``disturb``), are seen afresh; rings every
+    # frame until the board's ring shape vote stands (``board_ring_shape``). The mask head,
+    # GrabCut and the pose are per-object work, ~80 % of the step with ~20 tracked objects of
+    # which one or two move (docs/robot.md). 0: every object every frame (before the
+    # fifty-second session). 4, not more: a fresh view every 5 frames is 3 s apart at the loop
+    # cells' 0.6 s a frame, inside ``max_pose_age_s`` (8 reused 70 % of the objects against 4's
+    # 62 %, a step 1.60x against 1.51x faster: `python benchmarks/bench_robot_vision.py`)
     reuse_static_frames: int = 4
     reuse_min_iou: float = 0.85
     reuse_tool_margin_px: float = 12.0
@@ -244,8 +248,8 @@ class Observation:
     # head), refine (GrabCut on the rings), pose (every tracked object's); they sum to it
     stages_s: dict[str, float] = field(default_factory=dict)
     # track ids whose mask and pose are their last fresh view's (``VisionConfig.
-    # reuse_static_frames``): their poses are in ``poses`` with that view's timestamp, and
-    # :meth:`VisionService.commit` publishes nothing new for them
+    # reuse_static_frames``), in ``poses`` with this frame's timestamp: :meth:`VisionService.
+    # commit` publishes again what that view published, and fuses nothing new
     reused: frozenset = frozenset()
 
 
@@ -431,6 +435,8 @@ class VisionService:
         self._start_seats: tuple[np.ndarray, float] | None = None   # ((S, 3) layout poles with a ring, base; when)
         self._features_shared: bool | None = None      # decided on first use (_detect)
         self._static: dict[int, _StaticView] = {}      # track id -> its last tool-free view (reuse_static_frames)
+        self._tool_boxes: dict[int, np.ndarray] = {}   # tool track id -> its (4,) box in the last frame
+        self._published: dict[int, ObjectPose | None] = {}   # track id -> what its last fresh view published (commit)
 
     def reset(self) -> None:
         """Forget everything seen and calibrated (a new trial: the camera may have moved)."""
@@ -454,6 +460,8 @@ class VisionService:
         self._pole_axes_cache = None
         self._start_seats = None
         self._static = {}
+        self._tool_boxes = {}
+        self._published = {}
 
     # ---------------------------------------------------------------------------- calibration
     @property
@@ -582,17 +590,27 @@ class VisionService:
         if self.T_base_cam is not None:
             # a weaker view of a ring at rest whose fused pose stands: that pose, seen again now
             # (its timestamp is the view's, so "seen at rest since t" holds: ``_at_rest_since``),
-            # or, with no depth under the view, nothing (such a view never counted as at rest)
+            # or, with no depth under the view, nothing (such a view never counted as at rest).
+            # A reused view (``Observation.reused``: the object's box unchanged, no moving tool
+            # near) publishes again what its fresh view published, seen again now; it is never
+            # fused twice into a ring's resting pose
             poses = []
             reused = getattr(obs, "reused", frozenset())      # an observation made elsewhere may say none
             for p in obs.poses:
-                if p.track_id is not None and int(p.track_id) in reused:
-                    continue        # its last fresh view, published then (reuse_static_frames)
+                track = None if p.track_id is None else int(p.track_id)
+                if track in reused and track in self._published:
+                    if self._published[track] is not None:
+                        self.store.update(dataclasses.replace(self._published[track], timestamp=p.timestamp))
+                    continue
                 kept = self._half_seen(p)
                 if kept is None:
                     poses.append(p)
+                    self._published[track] = p
                 elif p.height_source != "prior":
+                    self._published[track] = kept
                     self.store.update(dataclasses.replace(kept, timestamp=p.timestamp))
+                else:
+                    self._published[track] = None
             self.store.update_many(poses)
             # the store keeps a track's latest pose; a ring at rest keeps its fused resting pose
             # here too (and in the store), for when a later frame's pose of that track is
@@ -604,7 +622,9 @@ class VisionService:
                     if self.resting(sp) is not None:
                         fused = self._fuse_at_rest(pose)
                         self._at_rest[pose.track_id] = fused
+                        self._published[int(pose.track_id)] = fused
                         self.store.update(fused)
+            self._published.pop(None, None)
         self.last = obs
 
     def _half_seen(self, pose: ObjectPose) -> ObjectPose | None:
@@ -698,7 +718,7 @@ class VisionService:
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
         ids = matched[:, 4].astype(int)
-        near_tool = self._near_tool(dets.boxes, kept.boxes[kept.classes == CLASS_TOOL])
+        near_tool = self._near_tool(dets.boxes, self._moving_tools(kept, ids, dets))
         reuse = self._reusable(ids, dets, near_tool)
         lap("track")
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
@@ -728,6 +748,7 @@ class VisionService:
                 pose = None     # the poles are the placed layout's now (usable_poses): no pose needed
             elif reuse[k]:
                 pose = self._static[track].pose
+                pose = None if pose is None else dataclasses.replace(pose, timestamp=frame.timestamp)   # seen again now
             else:
                 pose = self.estimator.estimate(mask, frame.depth, frame.camera, board_frame.T_world_cam,
                                                category=category, occluders=union & ~mask, track_id=track,
@@ -753,6 +774,22 @@ class VisionService:
                           reused=frozenset(int(t) for t in ids[reuse]))
         self.frames_processed += 1
         return obs
+
+    def _moving_tools(self, kept: Detections, ids: np.ndarray, dets: Detections) -> np.ndarray:
+        """(T, 4) boxes of the tools in this frame's ``kept`` detections that may be moving: all
+        but the tracked ones whose box has an IoU >= ``reuse_min_iou`` with their track's box
+        in the last frame (a parked tool: it can move nothing). ``ids``, ``dets``: the tracked
+        detections and their track ids. Remembers the tracked tools' boxes for the next frame."""
+        from common.boxes import iou_matrix
+
+        tools = kept.boxes[kept.classes == CLASS_TOOL]
+        tracked = {int(t): b for t, b, c in zip(ids, dets.boxes, dets.classes) if c == CLASS_TOOL}
+        still = [b for t, b in tracked.items() if t in self._tool_boxes
+                 and iou_matrix(b[None], self._tool_boxes[t][None])[0, 0] >= self.config.reuse_min_iou]
+        self._tool_boxes = {t: np.asarray(b, float).copy() for t, b in tracked.items()}
+        if not still or not len(tools):
+            return tools
+        return tools[~(iou_matrix(tools, np.array(still)) > 0.999).any(axis=1)]
 
     def _near_tool(self, boxes: np.ndarray, tool_boxes: np.ndarray) -> np.ndarray:
         """bool (N,): which of ``boxes`` (N, 4) lie within ``reuse_tool_margin_px`` of one of
@@ -981,6 +1018,7 @@ class VisionService:
         seat as empty from then on (:meth:`on_emptied_seat`)."""
         if track is not None:
             self.store.forget(track)
+            self._published.pop(int(track), None)
             self._at_rest.pop(int(track), None)
             self._rest_views.pop(int(track), None)
         self.disturb(where, t)
