@@ -213,8 +213,9 @@ class VisionConfig:
     # GrabCut and the pose are per-object work, ~80 % of the step with ~20 tracked objects of
     # which one or two move (docs/robot.md). 0: every object every frame (before the
     # fifty-second session). 4, not more: a fresh view every 5 frames is 3 s apart at the loop
-    # cells' 0.6 s a frame, inside ``max_pose_age_s`` (8 reused 70 % of the objects against 4's
-    # 62 %, a step 1.60x against 1.51x faster: `python benchmarks/bench_robot_vision.py`)
+    # cells' 0.6 s a frame, inside ``max_pose_age_s``; with 4, 68 % of the objects are reused
+    # and the step is 1.8x faster (`python benchmarks/bench_robot_vision.py`; 8 gained little
+    # more in a first version: 1.60x against 1.51x)
     reuse_static_frames: int = 4
     reuse_min_iou: float = 0.85
     reuse_tool_margin_px: float = 12.0
@@ -255,7 +256,7 @@ class Observation:
 
 @dataclass
 class _StaticView:
-    """A tracked object's last view made with no tool near it (``VisionService._static``)."""
+    """A tracked object's last view made with no moving tool near it (``VisionService._static``)."""
 
     box: np.ndarray                 # (4,) its detection box then, xyxy px
     cls: int
@@ -434,7 +435,7 @@ class VisionService:
         self._pole_axes_cache: tuple | None = None     # ((clock, frames committed), (P, 2) axes)
         self._start_seats: tuple[np.ndarray, float] | None = None   # ((S, 3) layout poles with a ring, base; when)
         self._features_shared: bool | None = None      # decided on first use (_detect)
-        self._static: dict[int, _StaticView] = {}      # track id -> its last tool-free view (reuse_static_frames)
+        self._static: dict[int, _StaticView] = {}      # track id -> its last view to reuse (reuse_static_frames)
         self._tool_boxes: dict[int, np.ndarray] = {}   # tool track id -> its (4,) box in the last frame
         self._published: dict[int, ObjectPose | None] = {}   # track id -> what its last fresh view published (commit)
 
@@ -805,8 +806,9 @@ class VisionService:
 
     def _reusable(self, ids: np.ndarray, dets: Detections, near_tool: np.ndarray) -> np.ndarray:
         """bool (N,): which tracked detections (track ``ids`` (N,), ``dets``) keep their last
-        tool-free view this frame (``VisionConfig.reuse_static_frames``): one is kept, the
-        same class, its box's IoU with that view's >= ``reuse_min_iou``, no tool near it now,
+        view this frame (``VisionConfig.reuse_static_frames``): one is kept, the same class,
+        its box's IoU with that view's >= ``reuse_min_iou``, no moving tool near it now
+        (``near_tool`` (N,) bool),
         and this is not the track's frame for a fresh view (every ``reuse_static_frames``-th,
         offset by its id); rings once the board's ring shape is known."""
         n = self.config.reuse_static_frames
@@ -831,8 +833,8 @@ class VisionService:
 
     def _remember(self, track: int, box: np.ndarray, cls: int, mask: np.ndarray, pose: ObjectPose | None,
                   near_tool: bool) -> None:
-        """Keep a fresh view of ``track`` for :meth:`_reusable`, if no tool was near it (a view
-        with jaws over a ring is no view to repeat); a view with a tool near forgets the last."""
+        """Keep a fresh view of ``track`` for :meth:`_reusable`, if no moving tool was near it
+        (jaws moving over a ring: no view to repeat); such a view forgets the last kept one."""
         if self.config.reuse_static_frames <= 0:
             return
         if near_tool or CATEGORIES[cls] == "tool":
