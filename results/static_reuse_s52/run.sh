@@ -14,3 +14,5 @@ D=results/static_reuse_s52
 $A eval loop --delays 0,5 --modes asap --trials 10 --seed 40520 --workers 2 --vision-latency 0.6 --out $D/s40520_reuse4_moving
 # (cd /tmp/base && /work/main/.venv/bin/python -m pipeline.cli.main eval loop --delays 0,5 --modes asap --trials 10 \
 #   --seed 40520 --workers 2 --vision-latency 0.6 --out /work/main/$D/s40520_reuse0)
+# fresh worlds on the final code (nothing chosen on them)
+$A eval loop --delays 0,5 --modes asap --trials 10 --seed 40540 --workers 2 --vision-latency 0.6 --out $D/s40540
