@@ -781,6 +781,7 @@ def test_one_seeded_transfer_succeeds_end_to_end_at_turbulence_0():
         world.close()
     assert info["calibration"]["residual_rms_mm"] < 1.0
     assert info["vision_latency_s"] == 0.5 and 0.0 < info["vision_compute_s"] < 30.0     # applied vs measured
+    assert 0.2 < info["vision_reused_share"] < 0.95     # the still board's views reused, the tools' never
     rec = records[0]
     assert rec.success, rec
     assert [s[0] for s in rec.surgemes] == [f"S{i}" for i in range(1, 8)] and rec.time_s < 30

@@ -62,6 +62,9 @@ class RobotReport:
     # what the segmenter's mask head ran in on boxes ("bfloat16", "float32"; None: the world's
     # truth; its whole-model instances, VisionConfig.masks "instances" and the tools', are float32)
     segmenter_precision: str | None = None
+    # share of the tracked objects whose mask and pose were their last view's (VisionConfig.
+    # reuse_static_frames; None: no tracked object, or the world's truth)
+    vision_reused_share: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> "RobotReport":
@@ -87,6 +90,7 @@ class RobotEnd:
             log={seq: asdict(r) for seq, r in self.robot.log.items()}, rings_at_end=rings_at_end(self.world),
             link=session.stats.as_dict(), bytes_sent=int(sum(session.stats.bytes_sent.values())),
             frames_processed=rt.stats.frames_processed,
+            vision_reused_share=None if rt.stats.reused_share is None else round(rt.stats.reused_share, 4),
             vision_latency_s=float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else None,
             truth_probe=asdict(self.probe_log), calibration_rms_mm=self.calib.get("residual_rms_mm"),
             rgbd_frame_bytes=self.frame_bytes["n"],
@@ -245,6 +249,7 @@ def trial_result(cfg: LoopConfig, *, seed: int, subject: Subject, station: Opera
         "link_down": report.link,
         "frames_processed": report.frames_processed,
         "vision_latency_s": report.vision_latency_s,
+        "vision_reused_share": report.vision_reused_share,
         "truth_probe": report.truth_probe,
     }
     return TrialResult(mode="asap", delay_s=cfg.delay_s, seed=seed, subject=subject.name, success=success,

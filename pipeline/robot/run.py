@@ -207,7 +207,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
         # the robot refuses to work uncalibrated: every transfer of the trial fails, said so
         info = {"trial": trial, "seed": seed, "turbulence": turbulence, "calibration": {"error": str(exc),
                 "residual_rms_mm": None}, "wall_s": 0.0, "world_s": world.time, "frames_processed": 0,
-                "frames_dropped": 0, "vision_latency_s": 0.0, "vision_compute_s": None}
+                "frames_dropped": 0, "vision_latency_s": 0.0, "vision_compute_s": None, "vision_reused_share": None}
         return [TransferRecord(trial=trial, index=k, success=False, time_s=0.0, failure="calibration")
                 for k in range(transfers)], info
     rt = RobotRuntime(world, vision, latency_s=latency_s, on_frame=on_frame)
@@ -290,6 +290,7 @@ def run_trial(world, vision, *, trial: int, seed: int, turbulence: float, cap_s:
     info["frames_dropped"] = rt.stats.frames_dropped
     info["vision_latency_s"] = float(np.mean(rt.stats.latencies_s)) if rt.stats.latencies_s else 0.0
     info["vision_compute_s"] = rt.stats.vision_compute_s
+    info["vision_reused_share"] = rt.stats.reused_share
     return records, info
 
 

@@ -23,6 +23,13 @@ class RuntimeStats:
     vision_wall_s: float = 0.0
     render_wall_s: float = 0.0
     latencies_s: list = field(default_factory=list)
+    objects_tracked: int = 0        # tracked detections over the processed frames
+    objects_reused: int = 0         # ... of which the vision reused the last view (VisionConfig.reuse_static_frames)
+
+    @property
+    def reused_share(self) -> float | None:
+        """Share of the tracked objects whose mask and pose were their last view's, or None."""
+        return self.objects_reused / self.objects_tracked if self.objects_tracked else None
 
     @property
     def vision_compute_s(self) -> float | None:
@@ -88,6 +95,8 @@ class RobotRuntime:
         self.stats.render_wall_s += t1 - t0
         self.stats.vision_wall_s += t2 - t1
         self.stats.frames_processed += 1
+        self.stats.objects_tracked += int((obs.tracks[:, 7] >= 0).sum()) if len(obs.tracks) else 0
+        self.stats.objects_reused += len(getattr(obs, "reused", ()))
         latency = (t2 - t1) if self.latency_s is None else self.latency_s
         self.stats.latencies_s.append(latency)
         self._pending = (frame.timestamp + latency, obs)
