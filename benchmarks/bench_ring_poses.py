@@ -31,6 +31,7 @@ bench/ring_poses.json).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -59,7 +60,8 @@ def main(argv=None) -> int:
     from pipeline.robot.assemble import world_and_vision
 
     world, vision = world_and_vision()
-    base = vision.config
+    # every ring's pose made in the frame it records (no view reused: VisionConfig.reuse_static_frames)
+    base = dataclasses.replace(vision.config, reuse_static_frames=0)
     trials = {v: [] for v in args.variants}
     try:
         for seed in seeds(args.seeds):

@@ -1157,9 +1157,10 @@ def test_once_the_boards_shape_is_known_every_ring_is_fitted_as_that_shape():
     assert all(v >= 0.0 for v in stages.values()) and abs(sum(stages.values()) - vision.last.compute_s) < 1e-9
 
 
-def _static_scene_vision(reuse: int, tool_box, shape_views: int = 0):
+def _static_scene_vision(reuse: int, tool_box, shape_views: int = 0, air_x: int | None = None):
     """A VisionService on a scripted scene (three rings and a pole that stay put, a tool whose
-    box is ``tool_box(k)`` (4,) px in frame k; ``shape_views``: the board shape vote's views, 0 none) whose
+    box is ``tool_box(k)`` (4,) px in frame k; ``shape_views``: the board shape vote's views, 0 none;
+    ``air_x``: the ring whose box starts at this x is fitted 5 cm up, in the air) whose
     estimator and mask head count their calls, and a frame
     maker: (vision, frame(k), calls {"estimate": [(k, category, box x1)], "masks": [(k, n)]})."""
     from calibration.camera import PinholeCamera
@@ -1181,7 +1182,7 @@ def _static_scene_vision(reuse: int, tool_box, shape_views: int = 0):
     def estimate(mask, depth, camera, T_world_cam, *, category, track_id=None, timestamp=0.0, **_):
         ys, xs = np.nonzero(mask)
         calls["estimate"].append((clock.k, category, int(xs.min())))
-        z = {"pole": 0.0175, "peg": 0.006, "tool": 0.05}[category]
+        z = {"pole": 0.0175, "peg": 0.05 if int(xs.min()) == air_x else 0.006, "tool": 0.05}[category]
         return ObjectPose(category=category, valid=True, position=np.array([0.001 * xs.mean(), 0.001 * ys.mean(), z]),
                           rotation=np.eye(3), yaw=0.2, symmetry=6, shape="hex" if category == "peg" else "",
                           confidence=0.9, point_count=150, mask_pixels=int(mask.sum()),
@@ -1240,7 +1241,9 @@ def test_a_ring_with_a_moving_tool_near_it_is_seen_afresh_and_its_views_then_are
         return [205, 135, 225, 175] if 12 <= k <= 17 else [500, 200, 520, 240]
 
     vision, frame, calls = _static_scene_vision(4, tool_box)
+    before = {}
     for k in range(24):
+        before = {s.key: s.pose for s in vision.store.all()}
         vision.commit(vision.process(frame(k)))
         if k == 20:
             vision.disturb(np.array([0.1, 0.1, 0.0]), t=10.0)    # a tool acted: everything seen afresh next
@@ -1256,9 +1259,18 @@ def test_a_ring_with_a_moving_tool_near_it_is_seen_afresh_and_its_views_then_are
     assert obs.reused
     for p in obs.poses:
         if p.track_id in obs.reused:
-            stored = vision.store.get(int(p.track_id)).pose
-            assert p.timestamp == stored.timestamp == obs.frame_time
-            assert stored is not p and np.allclose(stored.position, vision._published[int(p.track_id)].position)
+            stored, earlier = vision.store.get(int(p.track_id)).pose, before[int(p.track_id)]
+            assert p.timestamp == stored.timestamp == obs.frame_time > earlier.timestamp
+            np.testing.assert_array_equal(stored.position, earlier.position)     # the same pose, seen now
+
+
+def test_a_ring_in_the_air_is_seen_afresh_every_frame_though_its_box_and_the_tool_stand_still():
+    # a ring held by a parked tool: every look at it counts (the lift's checks), none is reused
+    vision, frame, calls = _static_scene_vision(4, lambda k: [500, 200, 520, 240], air_x=200)
+    for k in range(16):
+        vision.commit(vision.process(frame(k)))
+    seen = {x: {k for k, c, xx in calls["estimate"] if c == "peg" and xx == x} for x in (100, 200)}
+    assert set(range(1, 16)) <= seen[200] and not set(range(4, 16)) <= seen[100]
 
 
 def test_rings_are_seen_afresh_every_frame_until_the_boards_shape_vote_stands():

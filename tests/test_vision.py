@@ -489,7 +489,8 @@ def test_the_shipped_segmenters_masks_on_the_cropped_fpn_are_the_whole_fpns(calm
             b = seg.masks_in_boxes(rgb, some, features=feats)
         finally:
             seg._pyramid = cropped
-        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+        # the same cells, summed in other tiles: equal to float rounding (a pixel at the threshold may flip)
+        assert all((x & y).sum() >= 0.999 * (x | y).sum() for x, y in zip(a, b))
 
 
 def test_eval_detection_command_scores_per_class_at_the_given_size(tiny_detector, tiny_dataset, tmp_path):

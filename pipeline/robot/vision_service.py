@@ -474,6 +474,7 @@ class VisionService:
     def set_extrinsics(self, T_base_cam: np.ndarray) -> None:
         """The calibrated camera pose in the robot base frame (hand-eye result)."""
         self.T_base_cam = np.asarray(T_base_cam, float)
+        self._published = {}        # published in the old base frame
 
     def fit_board(self, frames: RGBDFrame | Sequence[RGBDFrame]) -> np.ndarray:
         """Estimate the board plane from the tops of the pegs and poles in ``frames`` (one
@@ -493,7 +494,7 @@ class VisionService:
         if len(pts) < self.config.min_plane_points:
             raise VisionError(f"only {len(pts)} peg/pole tops with depth (need {self.config.min_plane_points}) "
                               "to fit the board plane")
-        self._static = {}           # views kept in the old board frame
+        self._static, self._published = {}, {}      # views kept in the old board frame
         self.T_cam_board = board_plane_from_tops(np.array(pts), np.array(hs) == self.config.peg_top_m,
                                                  peg_top_m=self.config.peg_top_m, pole_top_m=self.config.pole_top_m,
                                                  max_pole_bias_m=self.config.max_pole_bias_m)
@@ -742,9 +743,10 @@ class VisionService:
         # missed 15 times in a row (world 38997, twenty-second session: a timeout at 0 and 5 s)
         board_shape = self.board_ring_shape()
         for k, (row, cls, mask) in enumerate(zip(matched, dets.classes, masks)):
-            if mask is None:
-                continue
             category, track = CATEGORIES[cls], int(ids[k])
+            if mask is None:
+                self._static.pop(track, None)       # nothing seen there now: no older view stands for it
+                continue
             if category == "pole" and self.pole_layout is not None:
                 pose = None     # the poles are the placed layout's now (usable_poses): no pose needed
             elif reuse[k]:
@@ -769,6 +771,7 @@ class VisionService:
             poses.append(pose)
         alive = set(ids.tolist())
         self._static = {t: v for t, v in self._static.items() if t in alive}
+        self._published = {t: v for t, v in self._published.items() if t in alive}
         lap("pose")
         obs = Observation(frame_time=frame.timestamp, poses=poses, compute_s=last - t0,
                           detections=len(raw), tracks=tracks, camera=frame.camera, stages_s=stages,
@@ -820,7 +823,8 @@ class VisionService:
         # rings only once the board's shape vote stands: it counts fresh resting views (30),
         # which reuse would make ~5x rarer, and a ring fitted as the wrong shape meanwhile is
         # gripped wrong (world 38997)
-        rings_too = self.config.board_shape_min_views <= 0 or self.board_ring_shape() is not None
+        board_shape = self.board_ring_shape()
+        rings_too = self.config.board_shape_min_views <= 0 or board_shape is not None
         for k, track in enumerate(ids.tolist()):
             v = self._static.get(track)
             if (v is None or near_tool[k] or v.cls != int(dets.classes[k]) or CATEGORIES[v.cls] == "tool"
@@ -828,6 +832,9 @@ class VisionService:
                 continue
             if v.pose is None and not (CATEGORIES[v.cls] == "pole" and self.pole_layout is not None):
                 continue        # its last view gave no pose: try again
+            if CATEGORIES[v.cls] == "peg" and (v.pose.position[2] > self.config.ring_refine_max_height_m
+                                               or (board_shape is not None and v.pose.shape != board_shape)):
+                continue        # a ring in the air (held by a parked tool: each look counts), or fitted before the vote
             out[k] = iou_matrix(dets.boxes[k:k + 1], v.box[None])[0, 0] >= self.config.reuse_min_iou
         return out
 
