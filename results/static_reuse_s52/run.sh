@@ -17,3 +17,5 @@ $A eval loop --delays 0,5 --modes asap --trials 10 --seed 40520 --workers 2 --vi
 # fresh worlds on the final code (nothing chosen on them)
 $A eval loop --delays 0,5 --modes asap --trials 10 --seed 40540 --workers 2 --vision-latency 0.6 --out $D/s40540
 $A eval loop --delays 5 --modes asap --trials 20 --seed 40550 --workers 2 --vision-latency 0.6 --out $D/s40550_5s
+# after the review's fixes (rings reused only at rest and of the voted shape, ...)
+$A eval loop --delays 5 --modes asap --trials 10 --seed 40570 --workers 2 --vision-latency 0.6 --out $D/s40570_5s_review
