@@ -720,7 +720,7 @@ class VisionService:
         matched = tracks[tracks[:, 7] >= 0]
         dets = kept.select(matched[:, 7].astype(int))
         ids = matched[:, 4].astype(int)
-        near_tool = self._near_tool(dets.boxes, self._moving_tools(kept, ids, dets))
+        near_tool = self._near_tool(dets.boxes, self._moving_tools(kept, matched))
         reuse = self._reusable(ids, dets, near_tool)
         lap("track")
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
@@ -779,21 +779,25 @@ class VisionService:
         self.frames_processed += 1
         return obs
 
-    def _moving_tools(self, kept: Detections, ids: np.ndarray, dets: Detections) -> np.ndarray:
+    def _moving_tools(self, kept: Detections, matched: np.ndarray) -> np.ndarray:
         """(T, 4) boxes of the tools in this frame's ``kept`` detections that may be moving: all
         but the tracked ones whose box has an IoU >= ``reuse_min_iou`` with their track's box
-        in the last frame (a parked tool: it can move nothing). ``ids``, ``dets``: the tracked
-        detections and their track ids. Remembers the tracked tools' boxes for the next frame."""
+        in the last frame (a parked tool: it can move nothing). ``matched``: the tracker's rows
+        of the tracked detections (column 4 the track id, 7 the row in ``kept``). Remembers the
+        tracked tools' boxes for the next frame."""
         from common.boxes import iou_matrix
 
-        tools = kept.boxes[kept.classes == CLASS_TOOL]
-        tracked = {int(t): b for t, b, c in zip(ids, dets.boxes, dets.classes) if c == CLASS_TOOL}
-        still = [b for t, b in tracked.items() if t in self._tool_boxes
-                 and iou_matrix(b[None], self._tool_boxes[t][None])[0, 0] >= self.config.reuse_min_iou]
-        self._tool_boxes = {t: np.asarray(b, float).copy() for t, b in tracked.items()}
-        if not still or not len(tools):
-            return tools
-        return tools[~(iou_matrix(tools, np.array(still)) > 0.999).any(axis=1)]
+        moving = kept.classes == CLASS_TOOL
+        boxes: dict[int, np.ndarray] = {}
+        for track, j in zip(matched[:, 4].astype(int).tolist(), matched[:, 7].astype(int).tolist()):
+            if kept.classes[j] != CLASS_TOOL:
+                continue
+            boxes[track] = np.asarray(kept.boxes[j], float).copy()
+            last = self._tool_boxes.get(track)
+            if last is not None and iou_matrix(boxes[track][None], last[None])[0, 0] >= self.config.reuse_min_iou:
+                moving[j] = False
+        self._tool_boxes = boxes
+        return kept.boxes[moving]
 
     def _near_tool(self, boxes: np.ndarray, tool_boxes: np.ndarray) -> np.ndarray:
         """bool (N,): which of ``boxes`` (N, 4) lie within ``reuse_tool_margin_px`` of one of
