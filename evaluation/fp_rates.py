@@ -409,7 +409,8 @@ def _ends(ci) -> str:
 def report_markdown(result: dict) -> str:
     lines = [f"# {result.get('title', 'False positives under blood turbulence')}", "",
              f"Command: `{result.get('command', '')}`  ", f"Seed: {result.get('seed')}  ",
-             f"Weights: {result.get('weights')}  ", f"Versions: {result.get('versions')}", "",
+             f"Weights: {result.get('weights')}  ", f"Pole box refiner: {result.get('refiner') or 'none'}  ",
+             f"Versions: {result.get('versions')}", "",
              "FP ratio = FP / all detections; recall = TP / visible ground-truth instances; a TP needs "
              "IoU >= 0.5 with a same-class instance, one to one. Stages are cumulative.", "",
              "| turbulence | " + " | ".join(f"{s} FP ratio / recall" for s in result["stages"]) + " |",

@@ -33,6 +33,7 @@ class FpSweepRequest:
     seed: int = 9000
     weights: Path | None = None
     compare: Path | None = None          # a second detector's weights, reported side by side
+    refiner: str | Path | None = "auto"  # the pole box refiner: "auto" (the shipped one where it fits), "off", a path
     data: Path | None = None
     filters: Path | None = None
     tracker: Path | None = None          # tracker YAML (default tracking/sort.yaml); presence off is it with presence: false
@@ -153,6 +154,11 @@ def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool, tracker_
     return metrics, tracking
 
 
+def _refiner_name(detector) -> str | None:
+    """The pole refiner's weights a detector applies, or None."""
+    return None if detector.refiner is None else str(detector.refiner.weights)
+
+
 def run_fp_sweep(req: FpSweepRequest) -> dict:
     from vision.detector import Detector
     from vision.filters import FilterConfig
@@ -161,8 +167,8 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
         if not 0.0 <= lv <= 1.0:
             raise ValueError(f"turbulence levels must lie in [0, 1], got {lv}")
     # load every detector before the (long) generation, so bad weights fail at once
-    detector = Detector(req.weights, conf=req.raw_conf)
-    other = Detector(req.compare, conf=req.raw_conf) if req.compare is not None else None
+    detector = Detector(req.weights, conf=req.raw_conf, refiner=req.refiner)
+    other = Detector(req.compare, conf=req.raw_conf, refiner=req.refiner) if req.compare is not None else None
     datasets = ensure_datasets(req)
     filter_cfg = FilterConfig.load(req.filters)
     from tracking.sort import load_config
@@ -170,7 +176,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     tracker_cfg = load_config(req.tracker) if req.tracker is not None else None
     result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
               "raw_conf": req.raw_conf, "weights": str(detector.weights), "label": detector_label(detector.weights),
-              "datasets": {},
+              "refiner": _refiner_name(detector), "datasets": {},
               "command": req.command,
               "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
                              "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
@@ -195,6 +201,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     if other is not None:
         metrics, tracking = _sweep_detector(other, levels, filter_cfg, req.progress, tracker_cfg)
         result["compare"] = {"weights": str(other.weights), "label": detector_label(other.weights),
+                             "refiner": _refiner_name(other),
                              "metrics": metrics, "tracking": tracking}
     seeds = sorted({v["seed"] for v in result["datasets"].values()})
     result["seed"] = seeds[0] if len(seeds) == 1 else seeds

@@ -98,7 +98,7 @@ def draw_overlay(rgb: np.ndarray, dets: Detections, masks: list[dict] | None = N
 def detect_source(source: Path, *, out: Path, weights: Path | None = None, split: str | None = None,
                   masks: bool = False, segmenter_weights: Path | None = None, mask_source: str = "boxes",
                   conf: float = DEFAULT_CONF, imgsz: int | None = None, max_overlays: int = 50, progress: bool = True,
-                  backend: str = "auto") -> dict:
+                  backend: str = "auto", refiner: str | Path | None = "auto") -> dict:
     """Detect in every image of ``source``; returns a summary (also written to summary.json).
 
     With ``masks``, each detection gets a mask from the segmenter (``segmenter_weights``, default
@@ -120,7 +120,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     if weights is None:   # the shipped model of the dataset's task (meta.json "task"; peg if absent)
         weights = default_weights(task)
     try:
-        detector = Detector(weights, conf=conf, imgsz=imgsz, backend=backend)
+        detector = Detector(weights, conf=conf, imgsz=imgsz, backend=backend, refiner=refiner)
     except (WeightsError, ValueError) as exc:
         raise DetectError(str(exc)) from exc
     segmenter = None
@@ -173,6 +173,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
                "weights": str(detector.weights), "imgsz": detector.imgsz, "backend": detector.backend_in_use,
+               "refiner": None if detector.refiner is None else str(detector.refiner.weights),
                **({"mask_source": mask_source} if masks else {}),
                "detections_json": str(out / "detections.json")}
     atomic_write_json(out / "summary.json", summary)   # no timings in files: same input, same bytes

@@ -101,10 +101,15 @@ class Detector:
             needs its packages and a size that is a multiple of 32, else torch; torch too if
             the twin cannot be made, with a warning). Pre- and post-processing are
             ultralytics' either way.
+        refiner: the second stage on the pole boxes (:class:`vision.box_refiner.BoxRefiner`,
+            applied after NMS to every pole box): "auto" the shipped refiner when it was
+            trained on these weights' boxes (its record's ``detector_sha256``), else none;
+            None or "off": none; a path: that refiner's weights, whatever the detector.
     """
 
     def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = DEFAULT_CONF,
-                 iou: float = 0.6, max_det: int = 100, backend: str = "auto") -> None:
+                 iou: float = 0.6, max_det: int = 100, backend: str = "auto",
+                 refiner: str | Path | None = "auto") -> None:
         from vision import onnx_backend
 
         if backend not in BACKENDS:
@@ -138,6 +143,7 @@ class Detector:
         int8 = {"int8": "require", "onnxruntime": "prefer" if self._auto else "off"}.get(self.backend, "off")
         self._onnx = (onnx_backend.OnnxRunner(self.weights, int8=int8) if self.backend in ("onnxruntime", "int8")
                       else None)
+        self.refiner = _load_refiner(refiner, self.weights)
 
     @property
     def backend_in_use(self) -> str:
@@ -165,7 +171,7 @@ class Detector:
             try:
                 *dets, feats = self._onnx(image, self.imgsz, conf=conf, iou=self.iou, max_det=self.max_det,
                                           threads=torch.get_num_threads(), features=True)
-                return Detections(*dets), feats
+                return self._refined(image, Detections(*dets)), feats
             except WeightsError as exc:
                 if not self._auto:
                     raise
@@ -183,8 +189,9 @@ class Detector:
         threads = torch.get_num_threads()
         if self._onnx is not None:
             try:
-                return [Detections(*self._onnx(im, self.imgsz, conf=conf, iou=self.iou, max_det=self.max_det,
-                                               threads=threads)) for im in images]
+                return [self._refined(im, Detections(*self._onnx(im, self.imgsz, conf=conf, iou=self.iou,
+                                                                 max_det=self.max_det, threads=threads)))
+                        for im in images]
             except WeightsError as exc:
                 if not self._auto:
                     raise
@@ -201,7 +208,28 @@ class Detector:
             # for its training data loaders): on 2 cores that halves inference speed, for this model
             # and for every torch model run after it in the process (the segmenter)
             torch.set_num_threads(threads)
-        return [Detections(r.boxes.xyxy.numpy(), r.boxes.conf.numpy(), r.boxes.cls.numpy()) for r in results]
+        return [self._refined(im, Detections(r.boxes.xyxy.numpy(), r.boxes.conf.numpy(), r.boxes.cls.numpy()))
+                for im, r in zip(images, results)]
+
+    def _refined(self, image: np.ndarray, dets: Detections) -> Detections:
+        return dets if self.refiner is None else self.refiner.refine(image, dets)
+
+
+def _load_refiner(refiner, weights: Path):
+    """The :class:`~vision.box_refiner.BoxRefiner` a :class:`Detector` of ``weights`` applies
+    (its ``refiner`` argument), or None."""
+    if refiner is None or refiner == "off":
+        return None
+    from vision.box_refiner import DEFAULT_REFINER, BoxRefiner
+
+    if refiner != "auto":
+        return BoxRefiner(refiner)
+    if not DEFAULT_REFINER.is_file():
+        return None
+    from vision.onnx_backend import sha256
+
+    shipped = BoxRefiner(DEFAULT_REFINER)
+    return shipped if shipped.meta.get("detector_sha256") == sha256(Path(weights)) else None
 
 
 def provenance(weights: Path) -> dict | None:

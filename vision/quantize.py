@@ -129,7 +129,7 @@ def quantize_detector(weights: Path, images: list[Path], out: Path, *, imgsz: in
     if not images:
         raise ValueError("no calibration images")
     weights, out = Path(weights), Path(out)
-    det = Detector(weights, imgsz=imgsz, backend="torch")
+    det = Detector(weights, imgsz=imgsz, backend="torch", refiner=None)
 
     def load(path: Path) -> np.ndarray:
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)

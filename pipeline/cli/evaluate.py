@@ -92,7 +92,7 @@ def _run_detection(args: argparse.Namespace) -> int:
         for data in args.data:
             gt = open_dataset(data, split=args.split).coco(args.split)
             out = args.out / data.name
-            run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks,
+            run = detect_source(data, out=out, weights=args.weights, split=args.split, masks=args.masks, refiner=args.refiner,
                                 segmenter_weights=args.segmenter, mask_source=args.mask_source, conf=args.conf,
                                 imgsz=args.imgsz, max_overlays=8, progress=not args.quiet, backend=args.backend)
             if run["skipped"]:
@@ -210,6 +210,8 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compare", type=Path, default=None,
                    help="a second detector's weights (e.g. trained on calm blood only), run on the same "
                    "sequences and reported side by side")
+    p.add_argument("--refiner", default="auto",
+                   help="pole box refiner: auto (the shipped one, for the detector it was trained on), off, or its weights")
     p.add_argument("--turbulence", default=None, help="comma-separated levels in [0, 1] (default 0,0.25,0.5,0.75,1)")
     p.add_argument("--sequences", type=int, default=None, help="sequences per level (default 10; the intervals resample them)")
     p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 60)")
@@ -250,7 +252,7 @@ def _run_fp(args: argparse.Namespace) -> int:
                 load_config(args.tracker)
             except ConfigError as exc:
                 raise ValueError(f"--tracker: {exc}") from None
-        req = FpSweepRequest(out=args.out, weights=args.weights, compare=args.compare, data=args.data,
+        req = FpSweepRequest(out=args.out, weights=args.weights, compare=args.compare, data=args.data, refiner=args.refiner,
                              filters=args.filters, tracker=args.tracker, progress=not args.quiet,
                              command=" ".join(["asap", *sys.argv[1:]]), **given)
         if req.sequences < 1 or req.frames < 2:

@@ -1,4 +1,4 @@
-"""``asap train detector|segmenter`` and ``asap detect``: the vision models' command line."""
+"""``asap train detector|segmenter|refiner`` and ``asap detect``: the vision models' command line."""
 
 from __future__ import annotations
 
@@ -23,6 +23,9 @@ def add_detector_run_options(p: argparse.ArgumentParser) -> None:
                    help="who runs the detector network: onnxruntime = its float32 ONNX twin (same detections as "
                         "torch, faster); int8 = its int8 twin (asap quantize detector; faster again, AP50 within "
                         "0.001); auto = int8 where the weights have a twin, else onnxruntime when installed, else torch")
+    p.add_argument("--refiner", default="auto",
+                   help="pole box refiner (a second stage on the detector's pole boxes): auto = the shipped one "
+                        "when it was trained on these detector weights, off, or its weights file")
 
 
 def register(sub) -> None:
@@ -83,6 +86,23 @@ def register(sub) -> None:
     s.add_argument("--install", action="store_true", help="copy the weights to vision/weights/ (the default)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=run_train_segmenter)
+
+    r = models.add_parser("refiner", help="pole box refiner (a second stage on the detector's pole boxes)",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                          description="Train the small CNN that refines each pole box of the detector from "
+                          "the image around it (vision/box_refiner.py). Samples: the detector's pole boxes "
+                          "on the dataset's annotated poles plus jittered true boxes; the last 15 %% of the "
+                          "frames are held out and reported. Writes RUN/pole_refiner.pt and RUN/train.json.")
+    r.add_argument("--data", type=Path, required=True, help="dataset folder from `asap generate peg`")
+    r.add_argument("--out", type=Path, required=True, help="run folder")
+    r.add_argument("--detector-weights", type=Path, default=None,
+                   help="the detector whose pole boxes it learns to correct (default: the shipped one)")
+    r.add_argument("--epochs", type=int, default=8)
+    r.add_argument("--lr", type=float, default=2e-3)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--install", action="store_true", help="copy the weights to vision/weights/ (the default)")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+    r.set_defaults(func=run_train_refiner)
     recognition.register_train(models)
 
     q = sub.add_parser("quantize", help="make a model's int8 twin for faster CPU inference",
@@ -209,11 +229,36 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_train_refiner(args: argparse.Namespace) -> int:
+    from common.files import install_file
+    from vision.box_refiner import DEFAULT_REFINER, REFINER_FILE, BoxRefiner
+    from vision.detector import WeightsError
+    from vision.training.refiner import train_refiner
+
+    try:
+        meta = train_refiner(args.data, args.out, seed=args.seed, epochs=args.epochs, lr=args.lr,
+                             detector_weights=args.detector_weights, progress=not args.quiet,
+                             command=" ".join(["asap", *sys.argv[1:]]))
+    except (FileNotFoundError, ValueError, WeightsError) as exc:
+        print(f"asap train refiner: error: {exc}", file=sys.stderr)
+        return 2
+    last = meta["history"][-1]
+    print(f"trained the pole refiner on {meta['train_samples']} samples; held-out detector boxes at IoU >= 0.5 "
+          f"{last['det_hit_before']:.3f} -> {last['det_hit_after']:.3f}, mean IoU {last['det_iou_before']:.3f} -> "
+          f"{last['det_iou_after']:.3f}; weights {args.out / REFINER_FILE}")
+    if args.install:
+        BoxRefiner(args.out / REFINER_FILE)           # the run's weights load (checked) before they are installed
+        install_file(args.out / REFINER_FILE, DEFAULT_REFINER)
+        install_file(args.out / "train.json", DEFAULT_REFINER.with_suffix(".json"))
+        print(f"installed as the default pole refiner ({DEFAULT_REFINER})")
+    return 0
+
+
 def run_detect(args: argparse.Namespace) -> int:
     from vision.detect_run import DetectError, detect_source
 
     try:
-        summary = detect_source(args.source, out=args.out, weights=args.weights, split=args.split,
+        summary = detect_source(args.source, out=args.out, weights=args.weights, split=args.split, refiner=args.refiner,
                                 masks=args.masks, segmenter_weights=args.segmenter, mask_source=args.mask_source,
                                 conf=args.conf, imgsz=args.imgsz, backend=args.backend,
                                 max_overlays=args.max_overlays, progress=not args.quiet)

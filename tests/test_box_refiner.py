@@ -1,0 +1,130 @@
+"""The pole box refiner (vision/box_refiner.py): crop geometry, the untrained network's identity,
+training that must beat its input, the detector's choice of refiner, bad weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vision.box_refiner import DEFAULT_REFINER, POLE, BoxRefiner, CropSpec, build_network, crop_windows, crops, \
+    from_window, save_refiner, to_window
+from vision.detections import Detections
+from vision.detector import DEFAULT_WEIGHTS, WeightsError
+
+
+def _saved(tmp_path, net=None, **meta):
+    path = tmp_path / "refiner.pt"
+    save_refiner(net if net is not None else build_network(48), {"crop": CropSpec().__dict__, **meta}, path)
+    return path
+
+
+def test_windows_are_square_around_the_box_with_a_floor_and_round_trip():
+    spec = CropSpec(size=48, context=2.5, min_side=32)
+    boxes = np.array([[100, 50, 120, 90], [10, 10, 14, 16]], float)     # 20 x 40, and tiny
+    w = crop_windows(boxes, spec)
+    assert np.allclose(w[0], [110 - 50, 70 - 50, 110 + 50, 70 + 50])    # 2.5 x 40 = 100 px side
+    assert np.allclose(w[1, 2:] - w[1, :2], 32)                         # the floor
+    assert np.allclose(from_window(to_window(boxes, w), w), boxes)
+    assert np.allclose(to_window(boxes[:1], w[:1]), [[0.4, 0.3, 0.6, 0.7]])
+
+
+def test_crops_mark_the_box_and_leave_outside_the_image_black():
+    rgb = np.full((60, 80, 3), 200, np.uint8)
+    x, w = crops(rgb, np.array([[0, 0, 10, 20]], float), CropSpec())
+    assert x.shape == (1, 4, 48, 48) and x.dtype == np.uint8
+    mark = x[0, 3] > 0
+    ys, xs = np.nonzero(mark)
+    norm = to_window(np.array([[0, 0, 10, 20]], float), w)[0] * 48
+    assert abs(xs.min() - norm[0]) <= 1 and abs(xs.max() + 1 - norm[2]) <= 1 and abs(ys.max() + 1 - norm[3]) <= 1
+    assert x[0, :3, 0, 0].max() == 0              # the window's corner lies off the image
+    assert x[0, :3, 40, 40].min() == 200          # inside it the image
+
+
+def test_an_untrained_refiner_returns_the_detector_boxes_and_passes_other_classes(tmp_path):
+    ref = BoxRefiner(_saved(tmp_path))
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    dets = Detections(np.array([[20, 30, 40, 60], [50, 50, 60, 80], [5, 5, 30, 30]], np.float32),
+                      np.array([0.9, 0.5, 0.8]), np.array([POLE, POLE, 0]))
+    out = ref.refine(rgb, dets)
+    assert np.allclose(out.boxes, dets.boxes, atol=1e-4)       # zero-initialised correction
+    assert np.array_equal(out.classes, dets.classes) and np.array_equal(out.scores, dets.scores)
+    assert ref.refine(rgb, Detections(np.zeros((0, 4)), np.zeros(0), np.zeros(0))).boxes.shape == (0, 4)
+
+
+def _bars(n, rng, spec):
+    """Crops of a bright vertical bar on noise, the input box the true one shifted and scaled."""
+    import cv2
+
+    xs, target, inputs = [], [], []
+    for _ in range(n):
+        rgb = rng.integers(0, 60, (96, 96, 3), dtype=np.uint8)
+        cx, cy, w, h = rng.uniform(40, 56), rng.uniform(40, 56), rng.uniform(6, 12), rng.uniform(14, 26)
+        true = np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+        cv2.rectangle(rgb, tuple(np.round(true[:2]).astype(int)), tuple(np.round(true[2:]).astype(int) - 1), (230, 230, 230), -1)
+        shifted = true + np.r_[rng.normal(0, 0.25, 2) * [w, h], rng.normal(0, 0.25, 2) * [w, h]]
+        shifted[2:] = np.maximum(shifted[2:], shifted[:2] + 2)
+        x, win = crops(rgb, shifted[None], spec)
+        xs.append(x), target.append(to_window(true[None], win)), inputs.append(to_window(shifted[None], win))
+    return {"x": np.concatenate(xs), "target": np.concatenate(target).astype(np.float32),
+            "input": np.concatenate(inputs).astype(np.float32), "frame": np.arange(n),
+            "from_detector": np.ones(n, bool), "frames": n}
+
+
+def test_training_learns_to_move_a_box_onto_the_bar():
+    from vision.training.refiner import evaluate, train
+
+    spec = CropSpec()
+    samples = _bars(600, np.random.default_rng(1), spec)
+    net, report = train(samples, epochs=6, batch=64, lr=3e-3, seed=0, val_fraction=0.2, progress=False)
+    held = samples["frame"] >= 480
+    r = evaluate(net, samples, held)
+    assert r["det_samples"] == 120
+    assert r["det_iou_after"] > r["det_iou_before"] + 0.1, r      # the shifted boxes' IoU ~0.5 -> clearly better
+    assert report["history"][-1]["det_iou_after"] == pytest.approx(r["det_iou_after"])
+
+
+def test_bad_refiner_weights_are_a_clear_error(tmp_path):
+    with pytest.raises(WeightsError, match="no pole refiner weights"):
+        BoxRefiner(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(WeightsError, match="is not pole refiner weights.*asap train refiner"):
+        BoxRefiner(junk)
+
+
+def test_the_detector_takes_the_shipped_refiner_only_for_the_weights_it_was_trained_on(tmp_path, monkeypatch):
+    import vision.box_refiner as box_refiner
+    from vision.detector import _load_refiner
+    from vision.onnx_backend import sha256
+
+    weights = tmp_path / "det.pt"
+    weights.write_bytes(b"some detector")
+    fitting = _saved(tmp_path, detector_sha256=sha256(weights))
+    monkeypatch.setattr(box_refiner, "DEFAULT_REFINER", fitting)
+    assert _load_refiner("auto", weights).weights == fitting
+    other = tmp_path / "other.pt"
+    other.write_bytes(b"another detector")
+    assert _load_refiner("auto", other) is None
+    assert _load_refiner("off", weights) is None and _load_refiner(None, weights) is None
+    assert _load_refiner(str(fitting), other).weights == fitting      # named: whatever the detector
+    monkeypatch.setattr(box_refiner, "DEFAULT_REFINER", tmp_path / "none.pt")
+    assert _load_refiner("auto", weights) is None
+
+
+@pytest.mark.skipif(not DEFAULT_REFINER.is_file(), reason="no shipped pole refiner")
+def test_the_shipped_refiner_fits_the_shipped_detector_and_records_its_training():
+    from vision.onnx_backend import sha256
+
+    ref = BoxRefiner()
+    assert ref.meta["detector_sha256"] == sha256(DEFAULT_WEIGHTS)
+    assert ref.meta["command"].startswith("asap train refiner") and "seed" in ref.meta
+    last = ref.meta["history"][-1]
+    assert last["det_hit_after"] >= last["det_hit_before"] and last["det_iou_after"] > last["det_iou_before"]
+
+
+def test_train_refiner_cli_names_a_missing_dataset(tmp_path, capsys):
+    from pipeline.cli.main import main
+
+    assert main(["train", "refiner", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "asap train refiner: error:" in capsys.readouterr().err

@@ -1,0 +1,177 @@
+"""Second-stage box refinement for the pole class: a small CNN that looks at the image around a
+detector box, at the image's full resolution, and regresses the object's visible box.
+
+Why: the full stack's pole false positives are mostly boxes on real poles that miss IoU 0.5
+(``loose``, IoU 0.3-0.5, and ``partial``), on poles 6-10 px wide with a peg on them or a tool's
+jaws at them, where a 2 px offset halves the IoU. The detector predicts those boxes from stride-8
+maps of a 608 px letterbox; this stage sees each box's neighbourhood resampled so that the box
+spans ~half of a 48 px crop, the same idea as the second stage of a two-stage detector
+(Faster R-CNN's box head, Cascade R-CNN's refinement), on pixels instead of pooled features.
+
+Crop geometry (:func:`crop_windows`): a square window centred on the box, of side
+``context * max(w, h)`` but at least ``min_side`` px, resampled to ``size`` x ``size``; a fourth
+input channel marks the input box. The network predicts the visible box in the window's
+normalised coordinates [0, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.files import atomic_write_bytes
+from vision.detections import Detections
+
+#: class id the refiner is trained for and applied to (the pole)
+POLE = 1
+REFINER_FILE = "pole_refiner.pt"
+DEFAULT_REFINER = Path(__file__).resolve().parent / "weights" / REFINER_FILE
+TRAIN_HINT = ("train it with `asap train refiner --data DATASET --out RUN --install` "
+              "(results/pole_refiner_s53/run.sh has the shipped one's commands)")
+
+
+@dataclass(frozen=True)
+class CropSpec:
+    """Where a box's crop lies. size: crop side (px of the network input); context: window side
+    as a multiple of the box's larger side; min_side: smallest window side (image px)."""
+
+    size: int = 48
+    context: float = 2.5
+    min_side: float = 32.0
+
+
+def crop_windows(boxes: np.ndarray, spec: CropSpec) -> np.ndarray:
+    """float64 (N, 4) square windows x0, y0, x1, y1 (image px) around ``boxes`` (N, 4) xyxy."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+    side = np.maximum(spec.context * np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]), spec.min_side)
+    half = side[:, None] / 2
+    return np.hstack([centre - half, centre + half])
+
+
+def crops(rgb: np.ndarray, boxes: np.ndarray, spec: CropSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 (N, 4, S, S) crops: RGB and a 255/0 channel marking the box, float64 (N, 4)
+    windows). Pixels outside the image are black (cv2.BORDER_CONSTANT)."""
+    import cv2
+
+    windows = crop_windows(boxes, spec)
+    s = spec.size
+    out = np.zeros((len(windows), 4, s, s), np.uint8)
+    for k, (w, b) in enumerate(zip(windows, np.asarray(boxes, np.float64).reshape(-1, 4))):
+        scale = s / (w[2] - w[0])
+        m = np.array([[scale, 0, -w[0] * scale], [0, scale, -w[1] * scale]])
+        out[k, :3] = cv2.warpAffine(rgb, m, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).transpose(2, 0, 1)
+        x0, y0, x1, y1 = np.clip(np.round((b - np.tile(w[:2], 2)) * scale), 0, s).astype(int)
+        out[k, 3, y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)] = 255
+    return out, windows
+
+
+def to_window(boxes: np.ndarray, windows: np.ndarray) -> np.ndarray:
+    """float64 (N, 4): image boxes in their windows' normalised coordinates."""
+    side = (windows[:, 2] - windows[:, 0])[:, None]
+    return (np.asarray(boxes, np.float64) - np.tile(windows[:, :2], 2)) / side
+
+
+def from_window(norm: np.ndarray, windows: np.ndarray) -> np.ndarray:
+    """float64 (N, 4): :func:`to_window`'s inverse."""
+    side = (windows[:, 2] - windows[:, 0])[:, None]
+    return np.asarray(norm, np.float64) * side + np.tile(windows[:, :2], 2)
+
+
+def build_network(size: int = 48):
+    """The refiner (:class:`_Refiner`): 4 x ``size`` x ``size`` crops in [0, 1] and the input
+    boxes in window coordinates -> the refined boxes in window coordinates."""
+    return _Refiner(size)
+
+
+def _refiner_class():
+    import torch.nn as nn
+
+    class Refiner(nn.Module):
+        """A correction of the input box, not a box from scratch (the deltas of Faster R-CNN's
+        box head): the last layer starts at zero, so the untrained network returns the
+        detector's box, and training only has to learn where it is wrong."""
+
+        def __init__(self, size: int):
+            super().__init__()
+
+            def block(cin, cout, stride):
+                return [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+
+            # no global pooling: a box's coordinates are where things are, so the head reads
+            # the final (size / 8)^2 map whole
+            self.features = nn.Sequential(*block(4, 24, 1), *block(24, 32, 2), *block(32, 48, 1), *block(48, 64, 2),
+                                          *block(64, 64, 1), *block(64, 64, 2), nn.Flatten())
+            self.head = nn.Sequential(nn.Linear(64 * (size // 8) ** 2 + 4, 128), nn.ReLU(inplace=True), nn.Linear(128, 4))
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
+
+        def forward(self, x, boxes):
+            import torch
+
+            return boxes + 0.1 * self.head(torch.cat([self.features(x), boxes], dim=1))
+
+    return Refiner
+
+
+def _Refiner(size: int):
+    return _refiner_class()(size)
+
+
+class BoxRefiner:
+    """Refines the pole boxes of a frame's detections (:meth:`refine`); other classes pass."""
+
+    def __init__(self, weights: str | Path | None = None):
+        import torch
+
+        from vision.detector import WeightsError
+
+        path = Path(weights) if weights is not None else DEFAULT_REFINER
+        if not path.is_file():
+            raise WeightsError(f"no pole refiner weights at {path}; {TRAIN_HINT}")
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=False)
+            self.meta = blob["meta"]
+            self.spec = CropSpec(**self.meta["crop"])
+            self.net = build_network(self.spec.size)
+            self.net.load_state_dict(blob["state"])
+        except Exception as exc:        # a damaged or foreign file: say which and why
+            raise WeightsError(f"{path} is not pole refiner weights ({type(exc).__name__}: {exc}); {TRAIN_HINT}") from exc
+        self.net.eval()
+        self.weights = path
+
+    def predict(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """float64 (N, 4) refined boxes (image px) for ``boxes`` (N, 4) xyxy in ``rgb``."""
+        import torch
+
+        if len(boxes) == 0:
+            return np.zeros((0, 4))
+        x, windows = crops(rgb, boxes, self.spec)
+        with torch.inference_mode():
+            inputs = torch.from_numpy(to_window(boxes, windows)).float()
+            norm = self.net(torch.from_numpy(x).float().div_(255.0), inputs).double().numpy()
+        out = from_window(norm, windows)
+        out[:, 2:] = np.maximum(out[:, 2:], out[:, :2] + 1.0)
+        return out
+
+    def refine(self, rgb: np.ndarray, dets: Detections) -> Detections:
+        """``dets`` with each pole's box replaced by the refined one (scores, classes kept)."""
+        poles = np.flatnonzero(dets.classes == POLE)
+        if not len(poles):
+            return dets
+        boxes = dets.boxes.copy()
+        boxes[poles] = self.predict(rgb, dets.boxes[poles]).astype(np.float32)
+        return Detections(boxes, dets.scores, dets.classes, dets.masks)
+
+
+def save_refiner(net, meta: dict, path: str | Path) -> None:
+    """Write the network's state and ``meta`` (crop spec, training command, seed) atomically."""
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"state": net.state_dict(), "meta": meta}, buf)
+    atomic_write_bytes(Path(path), buf.getvalue())
