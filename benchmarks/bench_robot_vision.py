@@ -63,11 +63,11 @@ def main(argv=None) -> int:
     from vision.quantize import twin_paths
 
     world = PegWorld()
-    float32, segmenter = Detector(backend="onnxruntime"), Segmenter.load_default()
+    float32, segmenter = Detector(backend="onnxruntime", refiner="off"), Segmenter.load_default()   # as the robot runs it (pipeline/robot/assemble.py)
     reuse = args.reuse or VisionConfig().reuse_static_frames or 4
     ways = {"segmenter": (float32, "segmenter", segmenter, 0), "detector": (float32, "detector", segmenter, 0)}
     if twin_paths(float32.weights)[0].is_file():
-        ways["int8"] = (Detector(backend="int8"), "detector", segmenter, 0)
+        ways["int8"] = (Detector(backend="int8", refiner="off"), "detector", segmenter, 0)
         if segmenter.precision != "float32":
             ways["int8_float32_masks"] = (ways["int8"][0], "detector", Segmenter(precision="float32"), 0)
         ways["int8_reuse"] = (ways["int8"][0], "detector", segmenter, reuse)

@@ -130,11 +130,20 @@ def main(argv=None) -> int:
         else:
             det = Detector.__new__(Detector)
             det.model, det.imgsz, det.conf, det.iou, det.max_det = YOLO(MODEL_YAMLS["yolov3-tiny"]), imgsz, 0.25, 0.6, 100
-            det.backend, det._onnx = "torch", None
+            det.backend, det._onnx, det.refiner = "torch", None, None
         timing = _time(lambda: det.predict(frame), args.repeats)
         rows.append({"model": f"detector ({det.backend_in_use})",
                      "input": f"640x480 @ imgsz {imgsz}{' (default)' if imgsz == default else ''}",
                      "weights": "shipped" if trained else "random init", **timing})
+    from vision.box_refiner import DEFAULT_REFINER, BoxRefiner
+
+    if DEFAULT_REFINER.is_file():
+        # a board's worth of pole boxes (12, ~10 x 20 px), each refined from its own crop
+        refiner = BoxRefiner()
+        poles = np.array([[60 + 45 * (k % 6), 150 + 120 * (k // 6), 70 + 45 * (k % 6), 170 + 120 * (k // 6)]
+                          for k in range(12)], np.float64)
+        rows.append({"model": "pole box refiner (12 boxes)", "input": "640x480", "weights": "shipped",
+                     **_time(lambda: refiner.predict(frame, poles), args.repeats)})
     from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter, build_maskrcnn
 
     if SEG_WEIGHTS.is_file():

@@ -121,6 +121,9 @@ def test_the_shipped_refiner_fits_the_shipped_detector_and_records_its_training(
     assert ref.meta["command"].startswith("asap train refiner") and "seed" in ref.meta
     last = ref.meta["history"][-1]
     assert last["det_hit_after"] >= last["det_hit_before"] and last["det_iou_after"] > last["det_iou_before"]
+    from vision.detector import Detector
+
+    assert Detector().refiner is not None and Detector(refiner="off").refiner is None
 
 
 def test_train_refiner_cli_names_a_missing_dataset(tmp_path, capsys):
