@@ -10,8 +10,9 @@ spans ~half of a 48 px crop, the same idea as the second stage of a two-stage de
 
 Crop geometry (:func:`crop_windows`): a square window centred on the box, of side
 ``context * max(w, h)`` but at least ``min_side`` px, resampled to ``size`` x ``size``; a fourth
-input channel marks the input box. The network predicts the visible box in the window's
-normalised coordinates [0, 1].
+input channel marks the input box. The network predicts a correction of the input box in the
+window's normalised coordinates [0, 1] (the input box plus 0.1 x its output; the output layer
+starts at zero).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import atomic_write_bytes
+from common.files import atomic_write_bytes, first_line
 from vision.detections import Detections
 
 #: class id the refiner is trained for and applied to (the pole)
@@ -81,13 +82,13 @@ def from_window(norm: np.ndarray, windows: np.ndarray) -> np.ndarray:
 
 
 def build_network(size: int = 48):
-    """The refiner (:class:`_Refiner`): 4 x ``size`` x ``size`` crops in [0, 1] and the input
-    boxes in window coordinates -> the refined boxes in window coordinates."""
-    return _Refiner(size)
+    """The refiner, a torch module: (float32 (N, 4, ``size``, ``size``) crops in [0, 1], float32
+    (N, 4) input boxes in window coordinates) -> float32 (N, 4) refined boxes, the same units."""
+    return _refiner_class()(size)
 
 
 def _refiner_class():
-    import torch.nn as nn
+    import torch.nn as nn   # here, not at the top: importing vision.box_refiner needs no torch
 
     class Refiner(nn.Module):
         """A correction of the input box, not a box from scratch (the deltas of Faster R-CNN's
@@ -116,10 +117,6 @@ def _refiner_class():
     return Refiner
 
 
-def _Refiner(size: int):
-    return _refiner_class()(size)
-
-
 class BoxRefiner:
     """Refines the pole boxes of a frame's detections (:meth:`refine`); other classes pass."""
 
@@ -132,18 +129,20 @@ class BoxRefiner:
         if not path.is_file():
             raise WeightsError(f"no pole refiner weights at {path}; {TRAIN_HINT}")
         try:
-            blob = torch.load(path, map_location="cpu", weights_only=False)
+            blob = torch.load(path, map_location="cpu", weights_only=True)   # tensors and plain meta only
             self.meta = blob["meta"]
             self.spec = CropSpec(**self.meta["crop"])
             self.net = build_network(self.spec.size)
             self.net.load_state_dict(blob["state"])
         except Exception as exc:        # a damaged or foreign file: say which and why
-            raise WeightsError(f"{path} is not pole refiner weights ({type(exc).__name__}: {exc}); {TRAIN_HINT}") from exc
+            raise WeightsError(f"{path} is not pole refiner weights ({type(exc).__name__}: {first_line(exc)}); "
+                               f"{TRAIN_HINT}") from exc
         self.net.eval()
         self.weights = path
 
     def predict(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """float64 (N, 4) refined boxes (image px) for ``boxes`` (N, 4) xyxy in ``rgb``."""
+        """float64 (N, 4) refined boxes (image px, inside the image as the detector's are, at least
+        1 px wide and tall) for ``boxes`` (N, 4) xyxy in ``rgb`` (uint8 (H, W, 3))."""
         import torch
 
         if len(boxes) == 0:
@@ -152,8 +151,9 @@ class BoxRefiner:
         with torch.inference_mode():
             inputs = torch.from_numpy(to_window(boxes, windows)).float()
             norm = self.net(torch.from_numpy(x).float().div_(255.0), inputs).double().numpy()
-        out = from_window(norm, windows)
-        out[:, 2:] = np.maximum(out[:, 2:], out[:, :2] + 1.0)
+        h, w = rgb.shape[:2]
+        out = np.clip(from_window(norm, windows), 0.0, [w, h, w, h])
+        out[:, :2] = np.minimum(out[:, :2], out[:, 2:] - 1.0)
         return out
 
     def refine(self, rgb: np.ndarray, dets: Detections) -> Detections:
