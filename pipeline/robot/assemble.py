@@ -38,7 +38,7 @@ def world_and_vision(perception: str = "vision", *, config=None):
         # No pole box refiner on the robot (fifty-third session): the robot reads its poles from
         # their masks and depth through the layout fit, not from box IoU; paired on worlds
         # 40580-40589 at 0 s, the refiner changed 2 of 10 trials and failed one (40583: a
-        # triangle's grasp 30 deg off in yaw) that succeeds without it, at ~25 ms a frame
+        # triangle's grasp 30 deg off in yaw) that succeeds without it, at ~15 ms a frame (12 poles)
         return world, VisionService(detector=Detector(refiner="off"), segmenter=Segmenter.load_default(),
                                     clock=lambda: world.time, **kw)
     except BaseException:
