@@ -154,11 +154,6 @@ def _sweep_detector(detector, levels: dict, filter_cfg, progress: bool, tracker_
     return metrics, tracking
 
 
-def _refiner_name(detector) -> str | None:
-    """The pole refiner's weights a detector applies, or None."""
-    return None if detector.refiner is None else str(detector.refiner.weights)
-
-
 def run_fp_sweep(req: FpSweepRequest) -> dict:
     from vision.detector import Detector
     from vision.filters import FilterConfig
@@ -176,7 +171,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     tracker_cfg = load_config(req.tracker) if req.tracker is not None else None
     result = {"title": req.title, "levels": list(datasets), "stages": list(STAGES), "metrics": {}, "tracking": {},
               "raw_conf": req.raw_conf, "weights": str(detector.weights), "label": detector_label(detector.weights),
-              "refiner": _refiner_name(detector), "datasets": {},
+              "refiner": detector.refiner_in_use, "datasets": {},
               "command": req.command,
               "definition": {"fp_ratio": "FP / all detections", "fp_per_frame": "FP / frames",
                              "recall": "TP / visible ground-truth instances", "precision": "TP / detections",
@@ -201,7 +196,7 @@ def run_fp_sweep(req: FpSweepRequest) -> dict:
     if other is not None:
         metrics, tracking = _sweep_detector(other, levels, filter_cfg, req.progress, tracker_cfg)
         result["compare"] = {"weights": str(other.weights), "label": detector_label(other.weights),
-                             "refiner": _refiner_name(other),
+                             "refiner": other.refiner_in_use,
                              "metrics": metrics, "tracking": tracking}
     seeds = sorted({v["seed"] for v in result["datasets"].values()})
     result["seed"] = seeds[0] if len(seeds) == 1 else seeds

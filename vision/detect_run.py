@@ -173,7 +173,7 @@ def detect_source(source: Path, *, out: Path, weights: Path | None = None, split
     atomic_write_json(out / "detections.json", results, indent=None)
     summary = {"images": len(items) - len(skipped), "detections": len(results), "skipped": skipped,
                "weights": str(detector.weights), "imgsz": detector.imgsz, "backend": detector.backend_in_use,
-               "refiner": None if detector.refiner is None else str(detector.refiner.weights),
+               "refiner": detector.refiner_in_use,
                **({"mask_source": mask_source} if masks else {}),
                "detections_json": str(out / "detections.json")}
     atomic_write_json(out / "summary.json", summary)   # no timings in files: same input, same bytes

@@ -146,6 +146,11 @@ class Detector:
         self.refiner = _load_refiner(refiner, self.weights)
 
     @property
+    def refiner_in_use(self) -> str | None:
+        """The weights of the pole box refiner this detector applies, or None."""
+        return None if self.refiner is None else str(self.refiner.weights)
+
+    @property
     def backend_in_use(self) -> str:
         """Who ran the network so far: "torch", or "onnxruntime" with the graphs its sessions ran
         ("onnxruntime (int8)", "onnxruntime (float32)"; nothing added before the first image)."""

@@ -721,7 +721,12 @@ class VisionService:
         dets = kept.select(matched[:, 7].astype(int))
         ids = matched[:, 4].astype(int)
         near_tool = self._near_tool(dets.boxes, self._moving_tools(kept, matched))
-        reuse = self._reusable(ids, dets, near_tool)
+        # once the board's ring shape is known, every ring is fitted as that shape: the kit's
+        # six rings are one kind, and a ring whose every view fitted the other shape (under
+        # the blood) got its centre 2 mm off and a grasp planned for the wrong prism that
+        # missed 15 times in a row (world 38997, twenty-second session: a timeout at 0 and 5 s)
+        board_shape = self.board_ring_shape()
+        reuse = self._reusable(ids, dets, near_tool, board_shape)
         lap("track")
         board_frame = dataclasses.replace(frame, T_world_cam=invert(self.T_cam_board))
         masks: list[np.ndarray | None] = [self._static[t].mask if r else None for t, r in zip(ids, reuse)]
@@ -737,11 +742,6 @@ class VisionService:
             if mk is not None:
                 union |= mk
         poses = []
-        # once the board's ring shape is known, every ring is fitted as that shape: the kit's
-        # six rings are one kind, and a ring whose every view fitted the other shape (under
-        # the blood) got its centre 2 mm off and a grasp planned for the wrong prism that
-        # missed 15 times in a row (world 38997, twenty-second session: a timeout at 0 and 5 s)
-        board_shape = self.board_ring_shape()
         for k, (row, cls, mask) in enumerate(zip(matched, dets.classes, masks)):
             category, track = CATEGORIES[cls], int(ids[k])
             if mask is None:
@@ -811,13 +811,15 @@ class VisionService:
                  | (b[:, None, 1] > grown[None, :, 3]) | (b[:, None, 3] < grown[None, :, 1]))
         return ~apart.all(axis=1)
 
-    def _reusable(self, ids: np.ndarray, dets: Detections, near_tool: np.ndarray) -> np.ndarray:
+    def _reusable(self, ids: np.ndarray, dets: Detections, near_tool: np.ndarray,
+                  board_shape: str | None) -> np.ndarray:
         """bool (N,): which tracked detections (track ``ids`` (N,), ``dets``) keep their last
         view this frame (``VisionConfig.reuse_static_frames``): one is kept, the same class,
         its box's IoU with that view's >= ``reuse_min_iou``, no moving tool near it now
         (``near_tool`` (N,) bool),
         and this is not the track's frame for a fresh view (every ``reuse_static_frames``-th,
-        offset by its id); rings once the board's ring shape is known."""
+        offset by its id); rings once the board's ring shape (``board_shape``,
+        :meth:`board_ring_shape` this frame) is known, and only views fitted as it."""
         n = self.config.reuse_static_frames
         out = np.zeros(len(ids), bool)
         if n <= 0 or not self._static:
@@ -827,7 +829,6 @@ class VisionService:
         # rings only once the board's shape vote stands: it counts fresh resting views (30),
         # which reuse would make ~5x rarer, and a ring fitted as the wrong shape meanwhile is
         # gripped wrong (world 38997)
-        board_shape = self.board_ring_shape()
         rings_too = self.config.board_shape_min_views <= 0 or board_shape is not None
         for k, track in enumerate(ids.tolist()):
             v = self._static.get(track)

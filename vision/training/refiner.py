@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.boxes import iou_matrix
+from common.boxes import iou_matrix, xywh_to_xyxy
 from vision.box_refiner import POLE, REFINER_FILE, CropSpec, build_network, crops, save_refiner, to_window
 
 
@@ -33,8 +33,7 @@ def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Gen
     xs, tg, inp, fr, src = [], [], [], [], []
     frames = ds.frames(split)
     for k, f in enumerate(tqdm(frames, desc="refiner samples", unit="frame", disable=not progress, mininterval=5)):
-        gt = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
-                       for a in anns.get(f.image_id, []) if a["category_id"] - 1 == POLE], np.float64).reshape(-1, 4)
+        gt = xywh_to_xyxy([a["bbox"] for a in anns.get(f.image_id, []) if a["category_id"] - 1 == POLE])
         if not len(gt):
             continue
         rgb = read_rgb(f.image_path)
@@ -61,6 +60,13 @@ def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Gen
     return {"x": np.concatenate(xs), "target": np.concatenate(tg).astype(np.float32),
             "input": np.concatenate(inp).astype(np.float32), "frame": np.concatenate(fr),
             "from_detector": np.concatenate(src), "frames": len(frames)}
+
+
+def _mirrored(boxes):
+    """(N, 4) torch boxes in window coordinates, the window flipped left-right."""
+    import torch
+
+    return boxes[:, [2, 1, 0, 3]] * torch.tensor([-1.0, 1, -1, 1]) + torch.tensor([1.0, 0, 1, 0])
 
 
 def _iou_rows(a, b):
@@ -101,8 +107,7 @@ def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3
             xb = x[idx].float().div_(255.0)
             if rng.random() < 0.5:                      # left-right flip: boxes mirror
                 xb = xb.flip(-1)
-                mirror = lambda t: t[:, [2, 1, 0, 3]] * torch.tensor([-1.0, 1, -1, 1]) + torch.tensor([1.0, 0, 1, 0])  # noqa: E731
-                yb, bb = mirror(y[idx]), mirror(b[idx])
+                yb, bb = _mirrored(y[idx]), _mirrored(b[idx])
             else:
                 yb, bb = y[idx], b[idx]
             pred = net(xb, bb)
@@ -127,18 +132,20 @@ def evaluate(net, samples: dict, which: np.ndarray) -> dict:
     import torch
 
     sel = np.flatnonzero(which & samples["from_detector"])
+    if not len(sel):
+        return {"det_samples": 0, "det_hit_before": 0.0, "det_hit_after": 0.0, "det_iou_before": 0.0,
+                "det_iou_after": 0.0}
     net.eval()
     with torch.inference_mode():
         pred = torch.cat([net(torch.from_numpy(samples["x"][sel[s:s + 1024]]).float().div_(255.0),
                               torch.from_numpy(samples["input"][sel[s:s + 1024]]))
-                          for s in range(0, len(sel), 1024)]) if len(sel) else torch.zeros(0, 4)
+                          for s in range(0, len(sel), 1024)])
     y = torch.from_numpy(samples["target"][sel])
     before = _iou_rows(torch.from_numpy(samples["input"][sel]), y)
     after = _iou_rows(pred, y)
-    return {"det_samples": int(len(sel)), "det_hit_before": float((before >= 0.5).float().mean()) if len(sel) else 0.0,
-            "det_hit_after": float((after >= 0.5).float().mean()) if len(sel) else 0.0,
-            "det_iou_before": float(before.mean()) if len(sel) else 0.0,
-            "det_iou_after": float(after.mean()) if len(sel) else 0.0}
+    return {"det_samples": int(len(sel)), "det_hit_before": float((before >= 0.5).float().mean()),
+            "det_hit_after": float((after >= 0.5).float().mean()),
+            "det_iou_before": float(before.mean()), "det_iou_after": float(after.mean())}
 
 
 def train_refiner(data: str | Path, out: str | Path, *, split: str = "train", seed: int = 0, epochs: int = 8,
