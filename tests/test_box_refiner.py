@@ -84,6 +84,50 @@ def test_training_learns_to_move_a_box_onto_the_bar():
     assert report["history"][-1]["det_iou_after"] == pytest.approx(r["det_iou_after"])
 
 
+def _bars_and_blanks(n, rng, spec):
+    """``_bars``' samples (on a pole) and as many crops of noise alone (off a pole, no box target)."""
+    on = _bars(n, rng, spec)
+    blank = rng.integers(0, 60, (n, 4, spec.size, spec.size), dtype=np.uint8)
+    blank[:, 3] = on["x"][:, 3]                         # the same box marks: only the pixels differ
+    order = rng.permutation(2 * n)
+    both = {"x": np.concatenate([on["x"], blank]), "target": np.concatenate([on["target"], on["input"]]),
+            "input": np.concatenate([on["input"], on["input"]]), "frame": np.r_[on["frame"], on["frame"]],
+            "from_detector": np.ones(2 * n, bool), "has_target": np.r_[np.ones(n, bool), np.zeros(n, bool)],
+            "on_pole": np.r_[np.ones(n), np.zeros(n)].astype(np.float32),
+            "score": np.full(2 * n, 0.6, np.float32)}
+    return {k: v[order] for k, v in both.items()} | {"frames": n}
+
+
+def test_verification_learns_to_tell_a_bar_from_noise_and_rescores_the_poles(tmp_path):
+    from vision.training.refiner import evaluate, train
+
+    spec = CropSpec()
+    samples = _bars_and_blanks(400, np.random.default_rng(2), spec)
+    net, _ = train(samples, epochs=6, batch=64, lr=3e-3, seed=0, val_fraction=0.2, verify=True, progress=False)
+    r = evaluate(net, samples, samples["frame"] >= 320)
+    assert r["on_pole_samples"] == r["off_pole_samples"] == 80
+    assert r["on_pole_kept_before"] == r["off_pole_kept_before"] == 1.0      # every score 0.6 passes 0.25
+    assert r["on_pole_kept_after"] >= 0.9 and r["off_pole_kept_after"] <= 0.1, r
+    assert r["det_iou_after"] > r["det_iou_before"], r                       # the boxes still learn
+
+    ref = BoxRefiner(_saved(tmp_path, net, verify=True))
+    assert ref.verifies
+    rgb = np.random.default_rng(3).integers(0, 60, (96, 96, 3), dtype=np.uint8)
+    rgb[30:52, 44:52] = 230                                                  # one bar, and a box on noise
+    dets = Detections(np.array([[43, 29, 53, 53], [5, 60, 13, 82], [60, 5, 80, 25]], np.float32),
+                      np.array([0.8, 0.8, 0.7]), np.array([POLE, POLE, 0]))
+    out = ref.refine(rgb, dets)
+    assert out.scores[0] > 0.6 and out.scores[1] < 0.2, out.scores          # the box on noise loses its score
+    assert out.scores[2] == pytest.approx(0.7) and np.array_equal(out.boxes[2], dets.boxes[2])   # a peg passes
+    assert BoxRefiner(_saved(tmp_path)).refine(rgb, dets).scores.tolist() == pytest.approx(dets.scores.tolist())
+    from vision.detector import Detector
+
+    det = Detector.__new__(Detector)                  # the detector's last step, without its network
+    det.refiner = ref
+    kept = det._refined(rgb, dets, 0.25)               # its threshold applies to the rescored poles
+    assert kept.classes.tolist() == [POLE, 0] and kept.scores[0] == pytest.approx(out.scores[0])
+
+
 def test_bad_refiner_weights_are_a_clear_error(tmp_path):
     with pytest.raises(WeightsError, match="no pole refiner weights"):
         BoxRefiner(tmp_path / "missing.pt")
@@ -121,6 +165,9 @@ def test_the_shipped_refiner_fits_the_shipped_detector_and_records_its_training(
     assert ref.meta["command"].startswith("asap train refiner") and "seed" in ref.meta
     last = ref.meta["history"][-1]
     assert last["det_hit_after"] >= last["det_hit_before"] and last["det_iou_after"] > last["det_iou_before"]
+    if ref.verifies:         # the boxes off every pole lose far more to the score filter than those on one
+        assert last["off_pole_kept_before"] - last["off_pole_kept_after"] > \
+            5 * (last["on_pole_kept_before"] - last["on_pole_kept_after"])
     from vision.detector import Detector
 
     assert Detector().refiner is not None and Detector(refiner="off").refiner is None

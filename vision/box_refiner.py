@@ -13,6 +13,14 @@ Crop geometry (:func:`crop_windows`): a square window centred on the box, of sid
 input channel marks the input box. The network predicts a correction of the input box in the
 window's normalised coordinates [0, 1] (the input box plus 0.1 x its output; the output layer
 starts at zero).
+
+Verification (weights trained with it, meta ``verify``: true): the same network also gives a
+logit that the box lies on an annotated pole (IoU >= 0.25 with one, the boxes it can move onto
+the pole); :meth:`BoxRefiner.refine` multiplies each pole's score by its probability, so the
+score filter and the tracker's presence evidence see the second stage's opinion (Cascade R-CNN
+rescores its boxes the same way). Why: after refinement most of the pole false positives left
+are boxes where no annotated pole is: a pole guessed inside a peg's hole where blood or the peg
+hides it, a tool's jaws read as a pole (README, "Pole box verification").
 """
 
 from __future__ import annotations
@@ -81,10 +89,11 @@ def from_window(norm: np.ndarray, windows: np.ndarray) -> np.ndarray:
     return np.asarray(norm, np.float64) * side + np.tile(windows[:, :2], 2)
 
 
-def build_network(size: int = 48):
+def build_network(size: int = 48, verify: bool = False):
     """The refiner, a torch module: (float32 (N, 4, ``size``, ``size``) crops in [0, 1], float32
-    (N, 4) input boxes in window coordinates) -> float32 (N, 4) refined boxes, the same units."""
-    return _refiner_class()(size)
+    (N, 4) input boxes in window coordinates) -> (float32 (N, 4) refined boxes, the same units;
+    float32 (N,) logits that the box lies on a pole, or None without ``verify``)."""
+    return _refiner_class()(size, verify)
 
 
 def _refiner_class():
@@ -95,7 +104,7 @@ def _refiner_class():
         box head): the last layer starts at zero, so the untrained network returns the
         detector's box, and training only has to learn where it is wrong."""
 
-        def __init__(self, size: int):
+        def __init__(self, size: int, verify: bool):
             super().__init__()
 
             def block(cin, cout, stride):
@@ -108,17 +117,22 @@ def _refiner_class():
             self.head = nn.Sequential(nn.Linear(64 * (size // 8) ** 2 + 4, 128), nn.ReLU(inplace=True), nn.Linear(128, 4))
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
+            # reads the head's hidden layer: the features that place the box also judge it
+            self.verify = nn.Linear(128, 1) if verify else None
 
         def forward(self, x, boxes):
             import torch
 
-            return boxes + 0.1 * self.head(torch.cat([self.features(x), boxes], dim=1))
+            hidden = self.head[:2](torch.cat([self.features(x), boxes], dim=1))
+            logits = None if self.verify is None else self.verify(hidden)[:, 0]
+            return boxes + 0.1 * self.head[2](hidden), logits
 
     return Refiner
 
 
 class BoxRefiner:
-    """Refines the pole boxes of a frame's detections (:meth:`refine`); other classes pass."""
+    """Refines the pole boxes of a frame's detections (:meth:`refine`), and rescores them when
+    its weights verify (:attr:`verifies`); other classes pass."""
 
     def __init__(self, weights: str | Path | None = None):
         import torch
@@ -132,7 +146,8 @@ class BoxRefiner:
             blob = torch.load(path, map_location="cpu", weights_only=True)   # tensors and plain meta only
             self.meta = blob["meta"]
             self.spec = CropSpec(**self.meta["crop"])
-            self.net = build_network(self.spec.size)
+            self.verifies = bool(self.meta.get("verify", False))
+            self.net = build_network(self.spec.size, self.verifies)
             self.net.load_state_dict(blob["state"])
         except Exception as exc:        # a damaged or foreign file: say which and why
             raise WeightsError(f"{path} is not pole refiner weights ({type(exc).__name__}: {first_line(exc)}); "
@@ -143,27 +158,37 @@ class BoxRefiner:
     def predict(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         """float64 (N, 4) refined boxes (image px, inside the image as the detector's are, at least
         1 px wide and tall) for ``boxes`` (N, 4) xyxy in ``rgb`` (uint8 (H, W, 3))."""
+        return self.assess(rgb, boxes)[0]
+
+    def assess(self, rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(:meth:`predict`'s boxes, float64 (N,) probabilities in [0, 1] that each box lies on a
+        pole, or None when the weights do not verify)."""
         import torch
 
         if len(boxes) == 0:
-            return np.zeros((0, 4))
+            return np.zeros((0, 4)), (np.zeros(0) if self.verifies else None)
         x, windows = crops(rgb, boxes, self.spec)
         with torch.inference_mode():
             inputs = torch.from_numpy(to_window(boxes, windows)).float()
-            norm = self.net(torch.from_numpy(x).float().div_(255.0), inputs).double().numpy()
+            norm, logits = self.net(torch.from_numpy(x).float().div_(255.0), inputs)
         h, w = rgb.shape[:2]
-        out = np.clip(from_window(norm, windows), 0.0, [w, h, w, h])
+        out = np.clip(from_window(norm.double().numpy(), windows), 0.0, [w, h, w, h])
         out[:, :2] = np.minimum(out[:, :2], out[:, 2:] - 1.0)
-        return out
+        return out, (None if logits is None else torch.sigmoid(logits).double().numpy())
 
     def refine(self, rgb: np.ndarray, dets: Detections) -> Detections:
-        """``dets`` with each pole's box replaced by the refined one (scores, classes kept)."""
+        """``dets`` with each pole's box replaced by the refined one and, when the weights verify,
+        its score multiplied by the probability that it lies on a pole (classes kept)."""
         poles = np.flatnonzero(dets.classes == POLE)
         if not len(poles):
             return dets
-        boxes = dets.boxes.copy()
-        boxes[poles] = self.predict(rgb, dets.boxes[poles]).astype(np.float32)
-        return Detections(boxes, dets.scores, dets.classes, dets.masks)
+        boxes, scores = dets.boxes.copy(), dets.scores
+        refined, on_pole = self.assess(rgb, dets.boxes[poles])
+        boxes[poles] = refined.astype(np.float32)
+        if on_pole is not None:
+            scores = scores.copy()
+            scores[poles] = (scores[poles] * on_pole).astype(scores.dtype)
+        return Detections(boxes, scores, dets.classes, dets.masks)
 
 
 def save_refiner(net, meta: dict, path: str | Path) -> None:

@@ -104,7 +104,9 @@ class Detector:
         refiner: the second stage on the pole boxes (:class:`vision.box_refiner.BoxRefiner`,
             applied after NMS to every pole box): "auto" the shipped refiner when it was
             trained on these weights' boxes (its record's ``detector_sha256``), else none;
-            None or "off": none; a path: that refiner's weights, whatever the detector.
+            None or "off": none; a path: that refiner's weights, whatever the detector. A
+            refiner that verifies also multiplies each pole's score by its probability that the
+            box lies on a pole (``conf`` then applies to that product).
     """
 
     def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = DEFAULT_CONF,
@@ -176,7 +178,7 @@ class Detector:
             try:
                 *dets, feats = self._onnx(image, self.imgsz, conf=conf, iou=self.iou, max_det=self.max_det,
                                           threads=torch.get_num_threads(), features=True)
-                return self._refined(image, Detections(*dets)), feats
+                return self._refined(image, Detections(*dets), conf), feats
             except WeightsError as exc:
                 if not self._auto:
                     raise
@@ -195,7 +197,7 @@ class Detector:
         if self._onnx is not None:
             try:
                 return [self._refined(im, Detections(*self._onnx(im, self.imgsz, conf=conf, iou=self.iou,
-                                                                 max_det=self.max_det, threads=threads)))
+                                                                 max_det=self.max_det, threads=threads)), conf)
                         for im in images]
             except WeightsError as exc:
                 if not self._auto:
@@ -213,11 +215,16 @@ class Detector:
             # for its training data loaders): on 2 cores that halves inference speed, for this model
             # and for every torch model run after it in the process (the segmenter)
             torch.set_num_threads(threads)
-        return [self._refined(im, Detections(r.boxes.xyxy.numpy(), r.boxes.conf.numpy(), r.boxes.cls.numpy()))
+        return [self._refined(im, Detections(r.boxes.xyxy.numpy(), r.boxes.conf.numpy(), r.boxes.cls.numpy()), conf)
                 for im, r in zip(images, results)]
 
-    def _refined(self, image: np.ndarray, dets: Detections) -> Detections:
-        return dets if self.refiner is None else self.refiner.refine(image, dets)
+    def _refined(self, image: np.ndarray, dets: Detections, conf: float) -> Detections:
+        """``dets`` through the refiner; a verifying one rescores the poles, and those it takes
+        under ``conf`` are dropped, as the detector drops its own (the threshold is on the final score)."""
+        if self.refiner is None:
+            return dets
+        out = self.refiner.refine(image, dets)
+        return out.select(out.scores >= conf) if self.refiner.verifies else out
 
 
 def _load_refiner(refiner, weights: Path):

@@ -91,15 +91,21 @@ def register(sub) -> None:
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                           description="Train the small CNN that refines each pole box of the detector from "
                           "the image around it (vision/box_refiner.py). Samples: the detector's pole boxes "
-                          "on the dataset's annotated poles plus jittered true boxes; the last 15 %% of the "
-                          "frames are held out and reported. Writes RUN/pole_refiner.pt and RUN/train.json.")
-    r.add_argument("--data", type=Path, required=True, help="dataset folder from `asap generate peg`")
+                          "on the dataset's annotated poles plus jittered true boxes and, for its verification "
+                          "(the probability that a box lies on a pole, which multiplies the pole's score), the "
+                          "detector's pole boxes on no annotated pole; the last 15 %% of the frames are held out "
+                          "and reported. Writes RUN/pole_refiner.pt and RUN/train.json.")
+    r.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="dataset folder(s) from `asap generate peg` (the held-out frames are the last one's end)")
     r.add_argument("--out", type=Path, required=True, help="run folder")
     r.add_argument("--detector-weights", type=Path, default=None,
                    help="the detector whose pole boxes it learns to correct (default: the shipped one)")
     r.add_argument("--epochs", type=int, default=8)
     r.add_argument("--lr", type=float, default=2e-3)
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--no-verify", dest="verify", action="store_false",
+                   help="boxes only: no verification logit, the poles' scores pass unchanged (the fifty-third "
+                   "session's refiner)")
     r.add_argument("--install", action="store_true", help="copy the weights to vision/weights/ (the default)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=run_train_refiner)
@@ -237,7 +243,7 @@ def run_train_refiner(args: argparse.Namespace) -> int:
 
     try:
         meta = train_refiner(args.data, args.out, seed=args.seed, epochs=args.epochs, lr=args.lr,
-                             detector_weights=args.detector_weights, progress=not args.quiet,
+                             detector_weights=args.detector_weights, verify=args.verify, progress=not args.quiet,
                              command=" ".join(["asap", *sys.argv[1:]]))
     except (FileNotFoundError, ValueError, WeightsError) as exc:
         print(f"asap train refiner: error: {exc}", file=sys.stderr)
@@ -246,6 +252,10 @@ def run_train_refiner(args: argparse.Namespace) -> int:
     print(f"trained the pole refiner on {meta['train_samples']} samples; held-out detector boxes at IoU >= 0.5 "
           f"{last['det_hit_before']:.3f} -> {last['det_hit_after']:.3f}, mean IoU {last['det_iou_before']:.3f} -> "
           f"{last['det_iou_after']:.3f}; weights {args.out / REFINER_FILE}")
+    if args.verify:
+        print(f"held-out detector pole boxes the score filter keeps: on poles {last['on_pole_kept_before']:.3f} -> "
+              f"{last['on_pole_kept_after']:.3f}, off poles {last['off_pole_kept_before']:.3f} -> "
+              f"{last['off_pole_kept_after']:.3f}")
     if args.install:
         BoxRefiner(args.out / REFINER_FILE)           # the run's weights load (checked) before they are installed
         install_file(args.out / REFINER_FILE, DEFAULT_REFINER)

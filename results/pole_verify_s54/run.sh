@@ -1,0 +1,27 @@
+#!/bin/sh
+# Pole box verification (fifty-fourth session): retrain the pole refiner with its verification
+# logit (the probability that a box lies on an annotated pole, which multiplies the pole's score)
+# on the fifty-third session's data, then the full stack and box AP on fresh seeds, the
+# fifty-third session's refiner (boxes only) against the new one. Run from the repository root.
+set -e
+A=.venv/bin/asap
+export MUJOCO_GL=egl
+CFG=results/detector_v6_s44/peg_v8_at_grasp.yaml
+R=results/pole_verify_s54
+[ -f out/datasets/peg_refine_s1010/meta.json ] || $A generate peg --frames 1600 --seed 1010 --config $CFG --out out/datasets/peg_refine_s1010 --workers 2
+# the boxes-only refiner of s53, for the comparison (the same command as then, no verification)
+[ -f runs/pole_refiner_s53/pole_refiner.pt ] || $A train refiner --data out/datasets/peg_refine_s1010 --out runs/pole_refiner_s53 --seed 0 --epochs 8 --no-verify --quiet
+$A train refiner --data out/datasets/peg_refine_s1010 --out runs/pole_refiner_s54 --seed 0 --epochs 8 --install --quiet
+cp runs/pole_refiner_s54/train.json $R/train.json
+# development set (s51's; the verification's design was looked at on it)
+[ -f out/eval_fp_9808/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9808 --sequences 20 --workers 2 --out out/eval_fp_9808 --refiner off --quiet
+$A eval fp --data out/eval_fp_9808/data/turb_1.00 --out out/eval_fp_9808_verify --quiet
+# fresh: nothing chosen on it
+[ -f out/eval_fp_9813_verify/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9813 --sequences 20 --workers 2 --out out/eval_fp_9813_verify --quiet
+$A eval fp --data out/eval_fp_9813_verify/data/turb_1.00 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_fp_9813_s53 --quiet
+[ -f out/datasets/test_9814/meta.json ] || $A generate peg --frames 300 --seed 9814 --turbulence 1 --split test --out out/datasets/test_9814 --workers 2
+$A eval detection --data out/datasets/test_9814 --out out/eval_det_9814_verify
+$A eval detection --data out/datasets/test_9814 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_det_9814_s53
+for d in eval_fp_9808_verify eval_fp_9813_verify eval_fp_9813_s53; do
+  mkdir -p $R/$d && cp out/$d/report.md out/$d/fp.json $R/$d/
+done
