@@ -22,6 +22,8 @@ $A eval fp --data out/eval_fp_9813_verify/data/turb_1.00 --refiner runs/pole_ref
 [ -f out/datasets/test_9814/meta.json ] || $A generate peg --frames 300 --seed 9814 --turbulence 1 --split test --out out/datasets/test_9814 --workers 2
 $A eval detection --data out/datasets/test_9814 --out out/eval_det_9814_verify
 $A eval detection --data out/datasets/test_9814 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_det_9814_s53
-for d in eval_fp_9808_verify eval_fp_9813_verify eval_fp_9813_s53; do
+[ -f out/eval_fp_9815_v1/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9815 --sequences 20 --workers 2 --out out/eval_fp_9815_v1 --quiet
+$A eval fp --data out/eval_fp_9815_v1/data/turb_1.00 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_fp_9815_s53 --quiet
+for d in eval_fp_9808_verify eval_fp_9813_verify eval_fp_9813_s53 eval_fp_9815_v1 eval_fp_9815_s53; do
   mkdir -p $R/$d && cp out/$d/report.md out/$d/fp.json $R/$d/
 done
