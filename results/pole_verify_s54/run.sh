@@ -11,19 +11,32 @@ R=results/pole_verify_s54
 [ -f out/datasets/peg_refine_s1010/meta.json ] || $A generate peg --frames 1600 --seed 1010 --config $CFG --out out/datasets/peg_refine_s1010 --workers 2
 # the boxes-only refiner of s53, for the comparison (the same command as then, no verification)
 [ -f runs/pole_refiner_s53/pole_refiner.pt ] || $A train refiner --data out/datasets/peg_refine_s1010 --out runs/pole_refiner_s53 --seed 0 --epochs 8 --no-verify --quiet
-$A train refiner --data out/datasets/peg_refine_s1010 --out runs/pole_refiner_s54 --seed 0 --epochs 8 --install --quiet
+# verification on the same 1600 frames (measured on the fresh seeds first; not installed)
+$A train refiner --data out/datasets/peg_refine_s1010 --out runs/pole_refiner_s54 --seed 0 --epochs 8 --quiet
 cp runs/pole_refiner_s54/train.json $R/train.json
-# development set (s51's; the verification's design was looked at on it)
+# ... and on 3200 (a second 1600 of the same look): chosen on 9808, installed
+[ -f out/datasets/peg_refine_s1011/meta.json ] || $A generate peg --frames 1600 --seed 1011 --config $CFG --out out/datasets/peg_refine_s1011 --workers 2
+$A train refiner --data out/datasets/peg_refine_s1010 out/datasets/peg_refine_s1011 --out runs/pole_refiner_s54b --seed 0 --epochs 8 --install --quiet
+cp runs/pole_refiner_s54b/train.json $R/train_v2.json
+V1=runs/pole_refiner_s54/pole_refiner.pt
+S53=runs/pole_refiner_s53/pole_refiner.pt
+# development set (s51's; the failures were looked at and the version chosen on it)
 [ -f out/eval_fp_9808/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9808 --sequences 20 --workers 2 --out out/eval_fp_9808 --refiner off --quiet
-$A eval fp --data out/eval_fp_9808/data/turb_1.00 --out out/eval_fp_9808_verify --quiet
-# fresh: nothing chosen on it
-[ -f out/eval_fp_9813_verify/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9813 --sequences 20 --workers 2 --out out/eval_fp_9813_verify --quiet
-$A eval fp --data out/eval_fp_9813_verify/data/turb_1.00 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_fp_9813_s53 --quiet
+$A eval fp --data out/eval_fp_9808/data/turb_1.00 --refiner $V1 --out out/eval_fp_9808_verify --quiet
+$A eval fp --data out/eval_fp_9808/data/turb_1.00 --out out/eval_fp_9808_v2 --quiet
+# fresh: nothing chosen on them (the default refiner, then the 1600-frame one, then s53's)
+for S in 9813 9815; do
+  D=out/eval_fp_${S}_fresh
+  [ -f $D/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed $S --sequences 20 --workers 2 --out $D --refiner off --quiet
+  $A eval fp --data $D/data/turb_1.00 --out out/eval_fp_${S}_v2 --quiet
+  $A eval fp --data $D/data/turb_1.00 --refiner $V1 --out out/eval_fp_${S}_v1 --quiet
+  $A eval fp --data $D/data/turb_1.00 --refiner $S53 --out out/eval_fp_${S}_s53 --quiet
+done
 [ -f out/datasets/test_9814/meta.json ] || $A generate peg --frames 300 --seed 9814 --turbulence 1 --split test --out out/datasets/test_9814 --workers 2
-$A eval detection --data out/datasets/test_9814 --out out/eval_det_9814_verify
-$A eval detection --data out/datasets/test_9814 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_det_9814_s53
-[ -f out/eval_fp_9815_v1/data/turb_1.00/meta.json ] || $A eval fp --turbulence 1 --seed 9815 --sequences 20 --workers 2 --out out/eval_fp_9815_v1 --quiet
-$A eval fp --data out/eval_fp_9815_v1/data/turb_1.00 --refiner runs/pole_refiner_s53/pole_refiner.pt --out out/eval_fp_9815_s53 --quiet
-for d in eval_fp_9808_verify eval_fp_9813_verify eval_fp_9813_s53 eval_fp_9815_v1 eval_fp_9815_s53; do
+$A eval detection --data out/datasets/test_9814 --out out/eval_det_9814_v2
+$A eval detection --data out/datasets/test_9814 --refiner $V1 --out out/eval_det_9814_verify
+$A eval detection --data out/datasets/test_9814 --refiner $S53 --out out/eval_det_9814_s53
+for d in eval_fp_9808_verify eval_fp_9808_v2 eval_fp_9813_v1 eval_fp_9813_v2 eval_fp_9813_s53 eval_fp_9815_v1 eval_fp_9815_v2 eval_fp_9815_s53; do
   mkdir -p $R/$d && cp out/$d/report.md out/$d/fp.json $R/$d/
 done
+for d in eval_det_9814_v2 eval_det_9814_verify eval_det_9814_s53; do mkdir -p $R/$d && cp out/$d/detection.json $R/$d/; done
