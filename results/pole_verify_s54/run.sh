@@ -40,3 +40,7 @@ for d in eval_fp_9808_verify eval_fp_9808_v2 eval_fp_9813_v1 eval_fp_9813_v2 eva
   mkdir -p $R/$d && cp out/$d/report.md out/$d/fp.json $R/$d/
 done
 for d in eval_det_9814_v2 eval_det_9814_verify eval_det_9814_s53; do mkdir -p $R/$d && cp out/$d/detection.json $R/$d/; done
+# the loop on fresh worlds, the robot's vision without the refiner (main) and with it (a worktree
+# whose pipeline/robot/assemble.py builds Detector(refiner="auto")), run from each checkout:
+#   $A eval loop --delays 0 --modes asap --trials 10 --seed 40590 --workers 2 --vision-latency 0.6 --out $R/loop_40590_refiner_off
+#   (worktree) /path/to/main/.venv/bin/python -m pipeline.cli.main eval loop ... --out $R/loop_40590_refiner_on
