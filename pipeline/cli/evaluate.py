@@ -13,7 +13,7 @@ from pathlib import Path
 from common.dataset_format import dataset_problem, open_dataset
 from common.files import atomic_write_json, output_file_problem, output_folder_problem, read_json
 from pipeline.cli import loop, recognition
-from pipeline.cli.vision import add_detector_run_options
+from pipeline.cli.vision import add_detector_run_options, add_refiner_option
 
 
 def _register_tracking(sub: argparse._SubParsersAction) -> None:
@@ -210,8 +210,7 @@ def _register_fp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compare", type=Path, default=None,
                    help="a second detector's weights (e.g. trained on calm blood only), run on the same "
                    "sequences and reported side by side")
-    p.add_argument("--refiner", default="auto",
-                   help="pole box refiner: auto (the shipped one, for the detector it was trained on), off, or its weights")
+    add_refiner_option(p)
     p.add_argument("--turbulence", default=None, help="comma-separated levels in [0, 1] (default 0,0.25,0.5,0.75,1)")
     p.add_argument("--sequences", type=int, default=None, help="sequences per level (default 10; the intervals resample them)")
     p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 60)")

@@ -23,6 +23,11 @@ def add_detector_run_options(p: argparse.ArgumentParser) -> None:
                    help="who runs the detector network: onnxruntime = its float32 ONNX twin (same detections as "
                         "torch, faster); int8 = its int8 twin (asap quantize detector; faster again, AP50 within "
                         "0.001); auto = int8 where the weights have a twin, else onnxruntime when installed, else torch")
+    add_refiner_option(p)
+
+
+def add_refiner_option(p: argparse.ArgumentParser) -> None:
+    """``--refiner``, the detector's second stage on its pole boxes (``Detector(refiner=...)``)."""
     p.add_argument("--refiner", default="auto",
                    help="pole box refiner (a second stage on the detector's pole boxes): auto = the shipped one "
                         "when it was trained on these detector weights, off, or its weights file")

@@ -33,6 +33,7 @@ def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Gen
     (N,), "from_detector": bool (N,), "has_target": bool (N,), "on_pole": float32 (N,) 1/0,
     "score": float32 (N,) the detector's score (NaN for jittered boxes)}; ``negatives``: also the
     detector's pole boxes on no annotated pole (module docstring, (c))."""
+    import torch
     from tqdm import tqdm
 
     from common.images import read_rgb
@@ -67,7 +68,7 @@ def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Gen
             continue
         boxes, truths, kind = np.asarray(boxes), np.asarray(truths), np.asarray(kind)
         # jittered boxes that slid off their pole are not on it either
-        on_pole = (kind == 0) | ((kind == 2) & (np.diag(iou_matrix(boxes, truths)) >= min_iou))
+        on_pole = (kind == 0) | ((kind == 2) & (_iou_rows(torch.from_numpy(boxes), torch.from_numpy(truths)).numpy() >= min_iou))
         x, windows = crops(rgb, boxes, spec)
         for name, value in (("x", x), ("target", to_window(truths, windows)), ("input", to_window(boxes, windows)),
                             ("frame", np.full(len(boxes), k)), ("from_detector", kind < 2),
@@ -166,15 +167,12 @@ def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3
     return net, {"history": history, "train_samples": int(len(tr)), "val_samples": int(val.sum())}
 
 
-#: the pole class's score filter (vision/filters.yaml min_score), which the held-out report applies
-REPORT_MIN_SCORE = 0.25
-
-
 def evaluate(net, samples: dict, which: np.ndarray) -> dict:
     """On ``which`` samples that came from the detector: share at IoU >= 0.5 and mean IoU with
     the truth, of the input box and of the refined one; with a verifying network, also the share
-    of the boxes on poles and of those off them whose score passes ``REPORT_MIN_SCORE``, the
-    detector's score alone (before) and times the probability (after)."""
+    of the boxes on poles and of those off them whose score passes the pole class's score filter
+    (``min_score`` of the default vision/filters.yaml), the detector's score alone (before) and
+    times the probability (after)."""
     import torch
 
     det = which & samples["from_detector"]
@@ -198,13 +196,16 @@ def evaluate(net, samples: dict, which: np.ndarray) -> dict:
                    "det_hit_after": float((after >= 0.5).float().mean()),
                    "det_iou_before": float(before.mean()), "det_iou_after": float(after.mean())}
     if outs[0][1] is not None:
+        from vision.filters import FilterConfig
+
+        min_score = FilterConfig.load().limits(POLE).min_score
         p = torch.sigmoid(torch.cat([o[1] for o in outs])).numpy()
         score, on = samples["score"][sel], samples["on_pole"][sel] > 0.5
         for name, rows in (("on_pole", on), ("off_pole", ~on)):
             n = max(int(rows.sum()), 1)
             report |= {f"{name}_samples": int(rows.sum()),
-                       f"{name}_kept_before": float((score[rows] >= REPORT_MIN_SCORE).sum() / n),
-                       f"{name}_kept_after": float((score[rows] * p[rows] >= REPORT_MIN_SCORE).sum() / n)}
+                       f"{name}_kept_before": float((score[rows] >= min_score).sum() / n),
+                       f"{name}_kept_after": float((score[rows] * p[rows] >= min_score).sum() / n)}
     return report
 
 
