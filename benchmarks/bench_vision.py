@@ -126,16 +126,16 @@ def main(argv=None) -> int:
     default = Detector().imgsz if trained else 640
     for imgsz in sorted({480, default, 640}):
         if trained:
-            det = Detector(imgsz=imgsz)
+            det = Detector(imgsz=imgsz, refiner="off")      # the network alone; the refiners' rows follow
         else:
             det = Detector.__new__(Detector)
             det.model, det.imgsz, det.conf, det.iou, det.max_det = YOLO(MODEL_YAMLS["yolov3-tiny"]), imgsz, 0.25, 0.6, 100
-            det.backend, det._onnx, det.refiner = "torch", None, None
+            det.backend, det._onnx, det.refiners = "torch", None, ()
         timing = _time(lambda: det.predict(frame), args.repeats)
         rows.append({"model": f"detector ({det.backend_in_use})",
                      "input": f"640x480 @ imgsz {imgsz}{' (default)' if imgsz == default else ''}",
                      "weights": "shipped" if trained else "random init", **timing})
-    from vision.box_refiner import DEFAULT_REFINER, BoxRefiner
+    from vision.box_refiner import DEFAULT_REFINER, DEFAULT_TOOL_REFINER, BoxRefiner
 
     if DEFAULT_REFINER.is_file():
         # a board's worth of pole boxes (12, ~10 x 20 px), each refined from its own crop
@@ -144,6 +144,13 @@ def main(argv=None) -> int:
                           for k in range(12)], np.float64)
         rows.append({"model": "pole box refiner (12 boxes)", "input": "640x480", "weights": "shipped",
                      **_time(lambda: refiner.predict(frame, poles), args.repeats)})
+    if DEFAULT_TOOL_REFINER.is_file():
+        # its most candidates a frame (16 tool boxes, ~27 px), each judged from its own crop
+        tool = BoxRefiner(DEFAULT_TOOL_REFINER)
+        n = tool.max_candidates or 16
+        tips = np.array([[40 * k, 200, 40 * k + 27, 227] for k in range(n)], np.float64)
+        rows.append({"model": f"tool box refiner ({n} boxes)", "input": "640x480", "weights": "shipped",
+                     **_time(lambda: tool.predict(frame, tips, np.full(n, 0.1)), args.repeats)})
     from vision.segmenter import DEFAULT_WEIGHTS as SEG_WEIGHTS, Segmenter, build_maskrcnn
 
     if SEG_WEIGHTS.is_file():

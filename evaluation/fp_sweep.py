@@ -33,7 +33,7 @@ class FpSweepRequest:
     seed: int = 9000
     weights: Path | None = None
     compare: Path | None = None          # a second detector's weights, reported side by side
-    refiner: str | Path | None = "auto"  # the pole box refiner: "auto" (the shipped one where it fits), "off", a path
+    refiner: str | Path | list | None = "auto"  # box refiners: "auto" (the shipped ones where they fit), "off", path(s)
     data: Path | None = None
     filters: Path | None = None
     tracker: Path | None = None          # tracker YAML (default tracking/sort.yaml); presence off is it with presence: false

@@ -21,6 +21,14 @@ score filter and the tracker's presence evidence see the second stage's opinion 
 rescores its boxes the same way). Why: after refinement most of the pole false positives left
 are boxes where no annotated pole is: a pole guessed inside a peg's hole where blood or the peg
 hides it, a tool's jaws read as a pole (README, "Pole box verification").
+
+Tool tips (meta ``class`` 2, ``rescore`` "replace"): the detector scores a grasper's jaws at a
+ring next to nothing (median ~0.1, down to 0.001) although it often has a box on them, so
+multiplying its score cannot lift them. The tool refiner reads the detector's score as one more
+input, looks at the ``max_candidates`` best tool boxes down to ``candidate_conf``, moves each
+onto the tip and gives the probability that it is one as the box's new score (the second stage
+of a two-stage detector scores its proposals afresh); NMS then drops the refined boxes that
+landed on the same tip (README, "Tool tip second stage").
 """
 
 from __future__ import annotations
@@ -33,12 +41,24 @@ import numpy as np
 from common.files import atomic_write_bytes, first_line
 from vision.detections import Detections
 
-#: class id the refiner is trained for and applied to (the pole)
-POLE = 1
-REFINER_FILE = "pole_refiner.pt"
-DEFAULT_REFINER = Path(__file__).resolve().parent / "weights" / REFINER_FILE
+#: class ids a refiner is trained for and applied to
+POLE, TOOL = 1, 2
+CLASS_NAMES = {POLE: "pole", TOOL: "tool"}
+REFINER_FILES = {POLE: "pole_refiner.pt", TOOL: "tool_refiner.pt"}
+REFINER_FILE = REFINER_FILES[POLE]
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_REFINER = WEIGHTS_DIR / REFINER_FILE
+DEFAULT_TOOL_REFINER = WEIGHTS_DIR / REFINER_FILES[TOOL]
+RESCORE_MODES = ("multiply", "replace")
 TRAIN_HINT = ("train it with `asap train refiner --data DATASET --out RUN --install` "
               "(results/pole_refiner_s53/run.sh has the shipped one's commands)")
+
+
+def score_feature(scores: np.ndarray) -> np.ndarray:
+    """float32 (N, 1): the detector's scores (N,) in (0, 1] as the network's score input, their
+    log-odds over 4 (scores clipped to [1e-4, 1 - 1e-4]; ~[-2.3, 2.3])."""
+    s = np.clip(np.asarray(scores, np.float64).reshape(-1), 1e-4, 1 - 1e-4)
+    return (np.log(s / (1 - s)) / 4).astype(np.float32)[:, None]
 
 
 @dataclass(frozen=True)
@@ -89,11 +109,12 @@ def from_window(norm: np.ndarray, windows: np.ndarray) -> np.ndarray:
     return np.asarray(norm, np.float64) * side + np.tile(windows[:, :2], 2)
 
 
-def build_network(size: int = 48, verify: bool = False):
+def build_network(size: int = 48, verify: bool = False, score_input: bool = False):
     """The refiner, a torch module: (float32 (N, 4, ``size``, ``size``) crops in [0, 1], float32
-    (N, 4) input boxes in window coordinates) -> (float32 (N, 4) refined boxes, the same units;
-    float32 (N,) logits that the box lies on a pole, or None without ``verify``)."""
-    return _refiner_class()(size, verify)
+    (N, 4) input boxes in window coordinates[, float32 (N, 1) :func:`score_feature` of the
+    detector's scores, with ``score_input``]) -> (float32 (N, 4) refined boxes, the same units;
+    float32 (N,) logits that the box lies on an object of its class, or None without ``verify``)."""
+    return _refiner_class()(size, verify, score_input)
 
 
 def _refiner_class():
@@ -104,8 +125,9 @@ def _refiner_class():
         box head): the last layer starts at zero, so the untrained network returns the
         detector's box, and training only has to learn where it is wrong."""
 
-        def __init__(self, size: int, verify: bool):
+        def __init__(self, size: int, verify: bool, score_input: bool):
             super().__init__()
+            self.score_input = score_input
 
             def block(cin, cout, stride):
                 return [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
@@ -114,16 +136,17 @@ def _refiner_class():
             # the final (size / 8)^2 map whole
             self.features = nn.Sequential(*block(4, 24, 1), *block(24, 32, 2), *block(32, 48, 1), *block(48, 64, 2),
                                           *block(64, 64, 1), *block(64, 64, 2), nn.Flatten())
-            self.head = nn.Sequential(nn.Linear(64 * (size // 8) ** 2 + 4, 128), nn.ReLU(inplace=True), nn.Linear(128, 4))
+            self.head = nn.Sequential(nn.Linear(64 * (size // 8) ** 2 + 4 + score_input, 128), nn.ReLU(inplace=True), nn.Linear(128, 4))
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
             # reads the head's hidden layer: the features that place the box also judge it
             self.verify = nn.Linear(128, 1) if verify else None
 
-        def forward(self, x, boxes):
+        def forward(self, x, boxes, scores=None):
             import torch
 
-            hidden = self.head[:2](torch.cat([self.features(x), boxes], dim=1))
+            inputs = [self.features(x), boxes] + ([scores] if self.score_input else [])
+            hidden = self.head[:2](torch.cat(inputs, dim=1))
             logits = None if self.verify is None else self.verify(hidden)[:, 0]
             return boxes + 0.1 * self.head[2](hidden), logits
 
@@ -131,8 +154,15 @@ def _refiner_class():
 
 
 class BoxRefiner:
-    """Refines the pole boxes of a frame's detections (:meth:`refine`), and rescores them when
-    its weights verify (:attr:`verifies`); other classes pass."""
+    """Refines the boxes of one class (:attr:`cls`, the pole unless its weights say otherwise) in
+    a frame's detections (:meth:`refine`), and rescores them when its weights verify
+    (:attr:`verifies`); other classes pass.
+
+    Attributes from the weights' meta: ``cls``; ``rescore``: "multiply" (the score times the
+    probability) or "replace" (the probability is the score; the network reads the detector's
+    score); ``candidate_conf``: with "replace", the raw detector's score floor for this class
+    (:class:`vision.detector.Detector` runs its network that low); ``max_candidates``: with
+    "replace", at most this many of the class's best boxes a frame are looked at, the rest dropped."""
 
     def __init__(self, weights: str | Path | None = None):
         import torch
@@ -141,54 +171,84 @@ class BoxRefiner:
 
         path = Path(weights) if weights is not None else DEFAULT_REFINER
         if not path.is_file():
-            raise WeightsError(f"no pole refiner weights at {path}; {TRAIN_HINT}")
+            raise WeightsError(f"no box refiner weights at {path}; {TRAIN_HINT}")
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)   # tensors and plain meta only
             self.meta = blob["meta"]
             self.spec = CropSpec(**self.meta["crop"])
             self.verifies = bool(self.meta.get("verify", False))
-            self.net = build_network(self.spec.size, self.verifies)
+            self.cls = int(self.meta.get("class", POLE))
+            self.rescore = self.meta.get("rescore", "multiply")
+            if self.rescore not in RESCORE_MODES or (self.rescore == "replace" and not self.verifies):
+                raise ValueError(f"rescore {self.rescore!r} (verify {self.verifies}) is not one of "
+                                 f"{', '.join(RESCORE_MODES)} with verification")
+            self.candidate_conf = float(self.meta.get("candidate_conf", 0.0))
+            self.max_candidates = int(self.meta.get("max_candidates", 0))
+            self.net = build_network(self.spec.size, self.verifies, self.rescore == "replace")
             self.net.load_state_dict(blob["state"])
         except Exception as exc:        # a damaged or foreign file: say which and why
-            raise WeightsError(f"{path} is not pole refiner weights ({type(exc).__name__}: {first_line(exc)}); "
+            raise WeightsError(f"{path} is not box refiner weights ({type(exc).__name__}: {first_line(exc)}); "
                                f"{TRAIN_HINT}") from exc
         self.net.eval()
         self.weights = path
 
-    def predict(self, rgb: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """float64 (N, 4) refined boxes (image px, inside the image as the detector's are, at least
-        1 px wide and tall) for ``boxes`` (N, 4) xyxy in ``rgb`` (uint8 (H, W, 3))."""
-        return self.assess(rgb, boxes)[0]
+    @property
+    def reads_scores(self) -> bool:
+        """Whether the network takes the detector's scores (``rescore`` "replace")."""
+        return self.rescore == "replace"
 
-    def assess(self, rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(:meth:`predict`'s boxes, float64 (N,) probabilities in [0, 1] that each box lies on a
-        pole, or None when the weights do not verify)."""
+    def predict(self, rgb: np.ndarray, boxes: np.ndarray, scores: np.ndarray | None = None) -> np.ndarray:
+        """float64 (N, 4) refined boxes (image px, inside the image as the detector's are, at least
+        1 px wide and tall) for ``boxes`` (N, 4) xyxy in ``rgb`` (uint8 (H, W, 3)); ``scores``
+        (N,): the detector's, needed when :attr:`reads_scores`."""
+        return self.assess(rgb, boxes, scores)[0]
+
+    def assess(self, rgb: np.ndarray, boxes: np.ndarray,
+               scores: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(:meth:`predict`'s boxes, float64 (N,) probabilities in [0, 1] that each box lies on an
+        object of :attr:`cls`, or None when the weights do not verify)."""
         import torch
 
         if len(boxes) == 0:
             return np.zeros((0, 4)), (np.zeros(0) if self.verifies else None)
+        if self.reads_scores and (scores is None or len(scores) != len(boxes)):
+            raise ValueError(f"this refiner reads the detector's scores: {len(boxes)} boxes need as many scores")
         x, windows = crops(rgb, boxes, self.spec)
         with torch.inference_mode():
             inputs = torch.from_numpy(to_window(boxes, windows)).float()
-            norm, logits = self.net(torch.from_numpy(x).float().div_(255.0), inputs)
+            extra = (torch.from_numpy(score_feature(scores)),) if self.reads_scores else ()
+            norm, logits = self.net(torch.from_numpy(x).float().div_(255.0), inputs, *extra)
         h, w = rgb.shape[:2]
         out = np.clip(from_window(norm.double().numpy(), windows), 0.0, [w, h, w, h])
         out[:, :2] = np.minimum(out[:, :2], out[:, 2:] - 1.0)
         return out, (None if logits is None else torch.sigmoid(logits).double().numpy())
 
-    def refine(self, rgb: np.ndarray, dets: Detections) -> Detections:
-        """``dets`` with each pole's box replaced by the refined one and, when the weights verify,
-        its score multiplied by the probability that it lies on a pole (classes kept)."""
-        poles = np.flatnonzero(dets.classes == POLE)
-        if not len(poles):
+    def refine(self, rgb: np.ndarray, dets: Detections, *, nms_iou: float = 0.6) -> Detections:
+        """``dets`` with each box of :attr:`cls` replaced by the refined one and, when the weights
+        verify, its score multiplied by (``rescore`` "multiply") or replaced with ("replace") the
+        probability that it lies on such an object; other classes kept. "replace" looks at the
+        class's ``max_candidates`` best boxes only (the others are dropped) and then keeps, of
+        refined boxes overlapping by IoU > ``nms_iou``, the one with the highest new score."""
+        rows = np.flatnonzero(dets.classes == self.cls)
+        if not len(rows):
             return dets
-        boxes, scores = dets.boxes.copy(), dets.scores
-        refined, on_pole = self.assess(rgb, dets.boxes[poles])
-        boxes[poles] = refined.astype(np.float32)
-        if on_pole is not None:
-            scores = scores.copy()
-            scores[poles] = (scores[poles] * on_pole).astype(scores.dtype)
-        return Detections(boxes, scores, dets.classes, dets.masks)
+        if self.reads_scores and self.max_candidates and len(rows) > self.max_candidates:
+            best = rows[np.argsort(-dets.scores[rows], kind="stable")[:self.max_candidates]]
+            dets = dets.select(np.isin(np.arange(len(dets.scores)), best) | (dets.classes != self.cls))
+            rows = np.flatnonzero(dets.classes == self.cls)
+        boxes, scores = dets.boxes.copy(), dets.scores.copy()
+        refined, p = self.assess(rgb, dets.boxes[rows], dets.scores[rows])
+        boxes[rows] = refined.astype(boxes.dtype)
+        if p is not None:
+            scores[rows] = (p if self.reads_scores else scores[rows] * p).astype(scores.dtype)
+        out = Detections(boxes, scores, dets.classes, dets.masks)
+        if not self.reads_scores:
+            return out
+        import torch
+        from torchvision.ops import nms
+
+        kept = rows[nms(torch.from_numpy(refined).float(), torch.from_numpy(p).float(), nms_iou).numpy()]
+        return out.select(np.isin(np.arange(len(scores)), kept) | (dets.classes != self.cls))
 
 
 def save_refiner(net, meta: dict, path: str | Path) -> None:

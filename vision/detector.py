@@ -101,12 +101,13 @@ class Detector:
             needs its packages and a size that is a multiple of 32, else torch; torch too if
             the twin cannot be made, with a warning). Pre- and post-processing are
             ultralytics' either way.
-        refiner: the second stage on the pole boxes (:class:`vision.box_refiner.BoxRefiner`,
-            applied after NMS to every pole box): "auto" the shipped refiner when it was
-            trained on these weights' boxes (its record's ``detector_sha256``), else none;
-            None or "off": none; a path: that refiner's weights, whatever the detector. A
-            refiner that verifies also multiplies each pole's score by its probability that the
-            box lies on a pole (``conf`` then applies to that product).
+        refiner: the second stages (:class:`vision.box_refiner.BoxRefiner`, applied after NMS,
+            each to its class's boxes): "auto" the shipped pole refiner and tool refiner, each
+            when it was trained on these weights' boxes (its record's ``detector_sha256``);
+            None or "off": none; a path, or a list of paths: those refiners, whatever the
+            detector. A refiner that verifies rescores its class (``conf`` then applies to the
+            new score); one that replaces the scores has the network run down to its
+            ``candidate_conf`` for its class.
     """
 
     def __init__(self, weights: str | Path | None = None, *, imgsz: int | None = None, conf: float = DEFAULT_CONF,
@@ -145,12 +146,17 @@ class Detector:
         int8 = {"int8": "require", "onnxruntime": "prefer" if self._auto else "off"}.get(self.backend, "off")
         self._onnx = (onnx_backend.OnnxRunner(self.weights, int8=int8) if self.backend in ("onnxruntime", "int8")
                       else None)
-        self.refiner = _load_refiner(refiner, self.weights)
+        self.refiners = _load_refiners(refiner, self.weights)
 
     @property
     def refiner_in_use(self) -> str | None:
-        """The weights of the pole box refiner this detector applies, or None."""
-        return None if self.refiner is None else str(self.refiner.weights)
+        """The weights of the box refiners this detector applies (" + " between two), or None."""
+        return " + ".join(str(r.weights) for r in self.refiners) or None
+
+    def _raw_conf(self, conf: float) -> float:
+        """The network's score floor for a final threshold ``conf``: lower where a refiner
+        rescores a class from its candidates (:meth:`_refined` applies ``conf`` after it)."""
+        return min([conf] + [r.candidate_conf for r in self.refiners if r.reads_scores])
 
     @property
     def backend_in_use(self) -> str:
@@ -176,7 +182,7 @@ class Detector:
         conf = self.conf if conf is None else conf
         if self._onnx is not None:
             try:
-                *dets, feats = self._onnx(image, self.imgsz, conf=conf, iou=self.iou, max_det=self.max_det,
+                *dets, feats = self._onnx(image, self.imgsz, conf=self._raw_conf(conf), iou=self.iou, max_det=self.max_det,
                                           threads=torch.get_num_threads(), features=True)
                 return self._refined(image, Detections(*dets), conf), feats
             except WeightsError as exc:
@@ -196,7 +202,7 @@ class Detector:
         threads = torch.get_num_threads()
         if self._onnx is not None:
             try:
-                return [self._refined(im, Detections(*self._onnx(im, self.imgsz, conf=conf, iou=self.iou,
+                return [self._refined(im, Detections(*self._onnx(im, self.imgsz, conf=self._raw_conf(conf), iou=self.iou,
                                                                  max_det=self.max_det, threads=threads)), conf)
                         for im in images]
             except WeightsError as exc:
@@ -208,7 +214,7 @@ class Detector:
         bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
         try:
             with torch.inference_mode():
-                results = self.model.predict(bgr, imgsz=self.imgsz, conf=conf, iou=self.iou,
+                results = self.model.predict(bgr, imgsz=self.imgsz, conf=self._raw_conf(conf), iou=self.iou,
                                              max_det=self.max_det, device="cpu", verbose=False)
         finally:
             # ultralytics' CPU device set-up leaves torch at cpu_count - 1 threads (one core spared
@@ -219,29 +225,41 @@ class Detector:
                 for im, r in zip(images, results)]
 
     def _refined(self, image: np.ndarray, dets: Detections, conf: float) -> Detections:
-        """``dets`` through the refiner; a verifying one rescores the poles, and those it takes
-        under ``conf`` are dropped, as the detector drops its own (the threshold is on the final score)."""
-        if self.refiner is None:
+        """``dets`` (the network's, down to :meth:`_raw_conf`) through the refiners; the rows
+        under ``conf`` are dropped, after the refiners for the classes they rescore (the
+        threshold is on the final score), before them for the others."""
+        if not self.refiners:
             return dets
-        out = self.refiner.refine(image, dets)
-        return out.select(out.scores >= conf) if self.refiner.verifies else out
+        rescored = [r.cls for r in self.refiners if r.verifies]
+        dets = dets.select((dets.scores >= conf) | np.isin(dets.classes, [r.cls for r in self.refiners if r.reads_scores]))
+        for r in self.refiners:
+            dets = r.refine(image, dets, nms_iou=self.iou)
+        return dets.select((dets.scores >= conf) | ~np.isin(dets.classes, rescored)) if rescored else dets
 
 
-def _load_refiner(refiner, weights: Path):
-    """The :class:`~vision.box_refiner.BoxRefiner` a :class:`Detector` of ``weights`` applies
-    (its ``refiner`` argument), or None."""
+def _load_refiners(refiner, weights: Path) -> tuple:
+    """The :class:`~vision.box_refiner.BoxRefiner` s a :class:`Detector` of ``weights`` applies
+    (its ``refiner`` argument: "auto", "off", None, a path or a list of paths), in order."""
+    if isinstance(refiner, (list, tuple)) and len(refiner) == 1:     # the command line's one word
+        refiner = refiner[0]
     if refiner is None or refiner == "off":
-        return None
-    from vision.box_refiner import DEFAULT_REFINER, BoxRefiner
+        return ()
+    from vision.box_refiner import DEFAULT_REFINER, DEFAULT_TOOL_REFINER, BoxRefiner
 
     if refiner != "auto":
-        return BoxRefiner(refiner)
-    if not DEFAULT_REFINER.is_file():
-        return None
+        paths = [refiner] if isinstance(refiner, (str, Path)) else list(refiner)
+        out = tuple(BoxRefiner(p) for p in paths)
+        classes = [r.cls for r in out]
+        if len(set(classes)) < len(classes):
+            raise ValueError(f"two refiners for one class: {', '.join(map(str, paths))}")
+        return out
+    shipped = [BoxRefiner(p) for p in (DEFAULT_REFINER, DEFAULT_TOOL_REFINER) if p.is_file()]
+    if not shipped:
+        return ()
     from vision.onnx_backend import sha256
 
-    shipped = BoxRefiner(DEFAULT_REFINER)
-    return shipped if shipped.meta.get("detector_sha256") == sha256(Path(weights)) else None
+    digest = sha256(Path(weights))
+    return tuple(r for r in shipped if r.meta.get("detector_sha256") == digest)
 
 
 def provenance(weights: Path) -> dict | None:

@@ -28,9 +28,9 @@ def add_detector_run_options(p: argparse.ArgumentParser) -> None:
 
 def add_refiner_option(p: argparse.ArgumentParser) -> None:
     """``--refiner``, the detector's second stage on its pole boxes (``Detector(refiner=...)``)."""
-    p.add_argument("--refiner", default="auto",
-                   help="pole box refiner (a second stage on the detector's pole boxes): auto = the shipped one "
-                        "when it was trained on these detector weights, off, or its weights file")
+    p.add_argument("--refiner", nargs="+", default="auto", metavar="REFINER",
+                   help="box refiners (second stages on the detector's pole and tool boxes): auto = the shipped "
+                        "ones that were trained on these detector weights, off, or their weights files")
 
 
 def register(sub) -> None:
@@ -92,14 +92,19 @@ def register(sub) -> None:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=run_train_segmenter)
 
-    r = models.add_parser("refiner", help="pole box refiner (a second stage on the detector's pole boxes)",
+    r = models.add_parser("refiner", help="pole or tool box refiner (a second stage on the detector's boxes)",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-                          description="Train the small CNN that refines each pole box of the detector from "
-                          "the image around it (vision/box_refiner.py). Samples: the detector's pole boxes "
-                          "on the dataset's annotated poles plus jittered true boxes and, for its verification "
-                          "(the probability that a box lies on a pole, which multiplies the pole's score), the "
-                          "detector's pole boxes on no annotated pole; the last 15 %% of the frames are held out "
-                          "and reported. Writes RUN/pole_refiner.pt and RUN/train.json.")
+                          description="Train the small CNN that refines each pole (or tool tip) box of the "
+                          "detector from the image around it (vision/box_refiner.py). Samples: the detector's "
+                          "boxes on the dataset's annotated objects plus jittered true boxes and, for its "
+                          "verification (the probability that a box lies on such an object: it multiplies a "
+                          "pole's score, and replaces a tool tip's), the detector's boxes on none; the last "
+                          "15 %% of the frames are held out and reported. Writes RUN/pole_refiner.pt (or "
+                          "RUN/tool_refiner.pt) and RUN/train.json.")
+    r.add_argument("--class", dest="cls", choices=("pole", "tool"), default="pole",
+                   help="which class's boxes: pole (the detector's best box on each pole, scores multiplied) "
+                   "or tool (its 16 best tool boxes a frame down to score 0.001, the network reading their "
+                   "scores and giving new ones)")
     r.add_argument("--data", type=Path, nargs="+", required=True,
                    help="dataset folder(s) from `asap generate peg` (the held-out frames are the last one's end)")
     r.add_argument("--out", type=Path, required=True, help="run folder")
@@ -242,30 +247,32 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
 
 def run_train_refiner(args: argparse.Namespace) -> int:
     from common.files import install_file
-    from vision.box_refiner import DEFAULT_REFINER, REFINER_FILE, BoxRefiner
+    from vision.box_refiner import POLE, REFINER_FILES, TOOL, WEIGHTS_DIR, BoxRefiner
     from vision.detector import WeightsError
     from vision.training.refiner import train_refiner
 
+    cls, name = {"pole": POLE, "tool": TOOL}[args.cls], args.cls
     try:
-        meta = train_refiner(args.data, args.out, seed=args.seed, epochs=args.epochs, lr=args.lr,
+        meta = train_refiner(args.data, args.out, seed=args.seed, epochs=args.epochs, lr=args.lr, cls=cls,
                              detector_weights=args.detector_weights, verify=args.verify, progress=not args.quiet,
                              command=" ".join(["asap", *sys.argv[1:]]))
     except (FileNotFoundError, ValueError, WeightsError) as exc:
         print(f"asap train refiner: error: {exc}", file=sys.stderr)
         return 2
-    last = meta["history"][-1]
-    print(f"trained the pole refiner on {meta['train_samples']} samples; held-out detector boxes at IoU >= 0.5 "
+    last, weights = meta["history"][-1], args.out / REFINER_FILES[cls]
+    print(f"trained the {name} refiner on {meta['train_samples']} samples; held-out detector boxes at IoU >= 0.5 "
           f"{last['det_hit_before']:.3f} -> {last['det_hit_after']:.3f}, mean IoU {last['det_iou_before']:.3f} -> "
-          f"{last['det_iou_after']:.3f}; weights {args.out / REFINER_FILE}")
+          f"{last['det_iou_after']:.3f}; weights {weights}")
     if args.verify:
-        print(f"held-out detector pole boxes the score filter keeps: on poles {last['on_pole_kept_before']:.3f} -> "
-              f"{last['on_pole_kept_after']:.3f}, off poles {last['off_pole_kept_before']:.3f} -> "
-              f"{last['off_pole_kept_after']:.3f}")
+        print(f"held-out detector {name} boxes the score filter keeps: on {name}s "
+              f"{last[f'on_{name}_kept_before']:.3f} -> {last[f'on_{name}_kept_after']:.3f}, off {name}s "
+              f"{last[f'off_{name}_kept_before']:.3f} -> {last[f'off_{name}_kept_after']:.3f}")
     if args.install:
-        BoxRefiner(args.out / REFINER_FILE)           # the run's weights load (checked) before they are installed
-        install_file(args.out / REFINER_FILE, DEFAULT_REFINER)
-        install_file(args.out / "train.json", DEFAULT_REFINER.with_suffix(".json"))
-        print(f"installed as the default pole refiner ({DEFAULT_REFINER})")
+        BoxRefiner(weights)           # the run's weights load (checked) before they are installed
+        target = WEIGHTS_DIR / REFINER_FILES[cls]
+        install_file(weights, target)
+        install_file(args.out / "train.json", target.with_suffix(".json"))
+        print(f"installed as the default {name} refiner ({target})")
     return 0
 
 

@@ -12,6 +12,12 @@ logit joins the loss. The last ``val_fraction`` of the frames are held out and t
 on their detector boxes, the share at IoU >= 0.5 with the truth before and after refinement and,
 with verification, the share of the boxes on poles and of those off them that the score filter
 (``min_score`` 0.25 on the detector's score times the probability) keeps.
+
+The tool refiner (``cls`` TOOL) is trained the same way on the tool tips, with three
+differences: its samples are every one of the detector's best tool boxes a frame (not only the
+best one on each tip: at run time it judges them all, and NMS keeps one), down to a score of
+0.001 (the tips at rings score that low); the network reads the detector's score; and its
+probability is the box's new score.
 """
 
 from __future__ import annotations
@@ -22,39 +28,49 @@ from pathlib import Path
 import numpy as np
 
 from common.boxes import iou_matrix, xywh_to_xyxy
-from vision.box_refiner import POLE, REFINER_FILE, CropSpec, build_network, crops, save_refiner, to_window
+from vision.box_refiner import CLASS_NAMES, POLE, REFINER_FILES, CropSpec, build_network, crops, save_refiner, \
+    score_feature, to_window
 
 
-def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Generator, *,
-                    min_iou: float = 0.25, jitters: int = 1, jitter_sigma: float = 0.2,
-                    negatives: bool = False, progress: bool = True) -> dict:
+def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Generator, *, cls: int = POLE,
+                    min_iou: float = 0.25, jitters: int = 1, jitter_sigma: float = 0.2, negatives: bool = False,
+                    every_box: bool = False, max_candidates: int = 0, progress: bool = True) -> dict:
     """{"x": uint8 (N, 4, S, S), "target": float32 (N, 4) window coordinates (the input box where
     there is none), "input": float32 (N, 4) window coordinates of the input box, "frame": int
-    (N,), "from_detector": bool (N,), "has_target": bool (N,), "on_pole": float32 (N,) 1/0,
-    "score": float32 (N,) the detector's score (NaN for jittered boxes)}; ``negatives``: also the
-    detector's pole boxes on no annotated pole (module docstring, (c))."""
+    (N,), "from_detector": bool (N,), "has_target": bool (N,), "positive": float32 (N,) 1/0 (the
+    box lies on an object of class ``cls``), "score": float32 (N,) the detector's score (NaN for
+    jittered boxes)}; ``negatives``: also the detector's boxes on no annotated object (module
+    docstring, (c)); ``every_box``: every detector box at IoU >= ``min_iou`` with an object is a
+    sample with that object's box as target (else only the best one on each object);
+    ``max_candidates``: only the class's best-scored detector boxes of a frame (0: all)."""
     import torch
     from tqdm import tqdm
 
     from common.images import read_rgb
 
     anns = ds.annotations_by_image(split)
-    parts = {k: [] for k in ("x", "target", "input", "frame", "from_detector", "has_target", "on_pole", "score")}
+    parts = {k: [] for k in ("x", "target", "input", "frame", "from_detector", "has_target", "positive", "score")}
     frames = ds.frames(split)
     for k, f in enumerate(tqdm(frames, desc="refiner samples", unit="frame", disable=not progress, mininterval=5)):
-        gt = xywh_to_xyxy([a["bbox"] for a in anns.get(f.image_id, []) if a["category_id"] - 1 == POLE]).reshape(-1, 4)
+        gt = xywh_to_xyxy([a["bbox"] for a in anns.get(f.image_id, []) if a["category_id"] - 1 == cls]).reshape(-1, 4)
         if not len(gt) and not negatives:
             continue
         rgb = read_rgb(f.image_path)
         dets = detector.predict(rgb)
-        pole = dets.classes == POLE
-        d, d_score = dets.boxes[pole].astype(np.float64), dets.scores[pole].astype(np.float64)
+        mine = np.flatnonzero(dets.classes == cls)
+        if max_candidates:
+            mine = mine[np.argsort(-dets.scores[mine], kind="stable")[:max_candidates]]
+        d, d_score = dets.boxes[mine].astype(np.float64), dets.scores[mine].astype(np.float64)
         iou = iou_matrix(d, gt) if len(d) and len(gt) else np.zeros((len(d), len(gt)))
-        boxes, truths, scores, kind = [], [], [], []       # kind: 0 detector on a pole, 1 detector off, 2 jitter
+        boxes, truths, scores, kind = [], [], [], []       # kind: 0 detector on an object, 1 detector off, 2 jitter
         if len(d) and len(gt):
-            best = iou.argmax(axis=0)
-            for j in np.flatnonzero(iou.max(axis=0) >= min_iou):
-                boxes.append(d[best[j]]), truths.append(gt[j]), scores.append(d_score[best[j]]), kind.append(0)
+            if every_box:
+                pairs = [(i, iou[i].argmax()) for i in np.flatnonzero(iou.max(axis=1) >= min_iou)]
+            else:
+                best = iou.argmax(axis=0)
+                pairs = [(best[j], j) for j in np.flatnonzero(iou.max(axis=0) >= min_iou)]
+            for i, j in pairs:
+                boxes.append(d[i]), truths.append(gt[j]), scores.append(d_score[i]), kind.append(0)
         if negatives:
             for i in np.flatnonzero(iou.max(axis=1, initial=0.0) < min_iou):
                 boxes.append(d[i]), truths.append(d[i]), scores.append(d_score[i]), kind.append(1)
@@ -67,17 +83,17 @@ def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Gen
         if not boxes:
             continue
         boxes, truths, kind = np.asarray(boxes), np.asarray(truths), np.asarray(kind)
-        # jittered boxes that slid off their pole are not on it either
-        on_pole = (kind == 0) | ((kind == 2) & (_iou_rows(torch.from_numpy(boxes), torch.from_numpy(truths)).numpy() >= min_iou))
+        # jittered boxes that slid off their object are not on it either
+        positive = (kind == 0) | ((kind == 2) & (_iou_rows(torch.from_numpy(boxes), torch.from_numpy(truths)).numpy() >= min_iou))
         x, windows = crops(rgb, boxes, spec)
         for name, value in (("x", x), ("target", to_window(truths, windows)), ("input", to_window(boxes, windows)),
                             ("frame", np.full(len(boxes), k)), ("from_detector", kind < 2),
-                            ("has_target", kind != 1), ("on_pole", on_pole), ("score", scores)):
+                            ("has_target", kind != 1), ("positive", positive), ("score", scores)):
             parts[name].append(np.asarray(value))
     if not parts["x"] or not np.concatenate(parts["has_target"]).any():
-        raise ValueError(f"{ds.root} split {split!r} has no annotated poles")
+        raise ValueError(f"{ds.root} split {split!r} has no annotated {CLASS_NAMES[cls]}s")
     out = {k: np.concatenate(v) for k, v in parts.items()}
-    for name in ("target", "input", "on_pole", "score"):
+    for name in ("target", "input", "positive", "score"):
         out[name] = out[name].astype(np.float32)
     return out | {"frames": len(frames)}
 
@@ -110,14 +126,22 @@ def _iou_rows(a, b):
 
 
 def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3, seed: int = 0,
-          val_fraction: float = 0.15, verify: bool = False, progress: bool = True):
+          val_fraction: float = 0.15, verify: bool = False, score_input: bool = False, cls: int = POLE,
+          progress: bool = True):
     """(network, report dict). Frames in the last ``val_fraction`` are the held-out set;
     ``verify``: train the verification logit too (``samples`` from ``collect_samples(...,
-    negatives=True)``)."""
+    negatives=True)``); ``score_input``: the network reads the detector's score (jittered boxes,
+    which have none, get one drawn log-uniform in [0.001, 1], so that the image has to decide);
+    ``cls``: the class the samples are of (the report's score filter)."""
     import torch
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
+    if score_input:
+        filled = samples["score"].copy()
+        blank = np.isnan(filled)
+        filled[blank] = 10.0 ** rng.uniform(-3, 0, int(blank.sum()))
+        samples = samples | {"score_in": score_feature(filled)}
     n_frames = int(samples["frame"].max()) + 1
     val = samples["frame"] >= int(round(n_frames * (1 - val_fraction)))
     tr = np.flatnonzero(~val)
@@ -125,8 +149,9 @@ def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3
     y = torch.from_numpy(samples["target"])
     b = torch.from_numpy(samples["input"])
     has_target = torch.from_numpy(samples.get("has_target", np.ones(len(y), bool)))
-    on_pole = torch.from_numpy(samples.get("on_pole", np.ones(len(y), np.float32)))
-    net = build_network(samples["x"].shape[-1], verify)
+    positive = torch.from_numpy(samples.get("positive", np.ones(len(y), np.float32)))
+    score_in = torch.from_numpy(samples["score_in"]) if score_input else None
+    net = build_network(samples["x"].shape[-1], verify, score_input)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -144,35 +169,37 @@ def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3
                 yb, bb = _mirrored(y[idx]), _mirrored(b[idx])
             else:
                 yb, bb = y[idx], b[idx]
-            pred, logits = net(xb, bb)
+            pred, logits = net(xb, bb, *(() if score_in is None else (score_in[idx],)))
             t = has_target[idx]
             loss = (torch.nn.functional.smooth_l1_loss(pred[t], yb[t], beta=0.02) * 10
                     + (1 - _iou_rows(pred[t], yb[t])).mean()) if t.any() else pred.sum() * 0
             if logits is not None:
-                loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(logits, on_pole[idx])
+                loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(logits, positive[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
             total += float(loss.detach()) * len(idx)
-        report = evaluate(net, samples, val)
+        report = evaluate(net, samples, val, cls=cls)
         history.append({"epoch": epoch + 1, "loss": total / len(tr), **report, "seconds": time.perf_counter() - t0})
         if progress:
-            kept = (f"; score filter keeps on poles {report['on_pole_kept_before']:.3f} -> {report['on_pole_kept_after']:.3f}, "
-                    f"off poles {report['off_pole_kept_before']:.3f} -> {report['off_pole_kept_after']:.3f}"
-                    if verify else "")
+            name = CLASS_NAMES[cls]
+            kept = (f"; score filter keeps on {name}s {report[f'on_{name}_kept_before']:.3f} -> "
+                    f"{report[f'on_{name}_kept_after']:.3f}, off {name}s {report[f'off_{name}_kept_before']:.3f} -> "
+                    f"{report[f'off_{name}_kept_after']:.3f}" if verify else "")
             print(f"epoch {epoch + 1}/{epochs} loss {total / len(tr):.4f} held-out detector boxes at IoU>=0.5: "
                   f"{report['det_hit_before']:.3f} -> {report['det_hit_after']:.3f} (mean IoU "
                   f"{report['det_iou_before']:.3f} -> {report['det_iou_after']:.3f}){kept}", flush=True)
     return net, {"history": history, "train_samples": int(len(tr)), "val_samples": int(val.sum())}
 
 
-def evaluate(net, samples: dict, which: np.ndarray) -> dict:
+def evaluate(net, samples: dict, which: np.ndarray, *, cls: int = POLE) -> dict:
     """On ``which`` samples that came from the detector: share at IoU >= 0.5 and mean IoU with
     the truth, of the input box and of the refined one; with a verifying network, also the share
-    of the boxes on poles and of those off them whose score passes the pole class's score filter
-    (``min_score`` of the default vision/filters.yaml), the detector's score alone (before) and
-    times the probability (after)."""
+    of the boxes on objects of ``cls`` and of those off them whose score passes the class's score
+    filter (``min_score`` of the default vision/filters.yaml): the detector's score alone (before)
+    and the new score (after: times the probability, or the probability when the network reads
+    the scores). Keys ``on_<class>_*`` and ``off_<class>_*`` (``on_pole_kept_after``...)."""
     import torch
 
     det = which & samples["from_detector"]
@@ -185,7 +212,9 @@ def evaluate(net, samples: dict, which: np.ndarray) -> dict:
     net.eval()
     with torch.inference_mode():
         outs = [net(torch.from_numpy(samples["x"][sel[s:s + 1024]]).float().div_(255.0),
-                    torch.from_numpy(samples["input"][sel[s:s + 1024]])) for s in range(0, len(sel), 1024)]
+                    torch.from_numpy(samples["input"][sel[s:s + 1024]]),
+                    *((torch.from_numpy(score_feature(samples["score"][sel[s:s + 1024]])),) if net.score_input else ()))
+                for s in range(0, len(sel), 1024)]
     pred = torch.cat([o[0] for o in outs])
     t = torch.from_numpy(with_target[sel])
     if t.any():
@@ -198,45 +227,67 @@ def evaluate(net, samples: dict, which: np.ndarray) -> dict:
     if outs[0][1] is not None:
         from vision.filters import FilterConfig
 
-        min_score = FilterConfig.load().limits(POLE).min_score
+        min_score = FilterConfig.load().limits(cls).min_score
         p = torch.sigmoid(torch.cat([o[1] for o in outs])).numpy()
-        score, on = samples["score"][sel], samples["on_pole"][sel] > 0.5
-        for name, rows in (("on_pole", on), ("off_pole", ~on)):
+        score, on = samples["score"][sel], samples["positive"][sel] > 0.5
+        new = p if net.score_input else score * p
+        for name, rows in ((f"on_{CLASS_NAMES[cls]}", on), (f"off_{CLASS_NAMES[cls]}", ~on)):
             n = max(int(rows.sum()), 1)
             report |= {f"{name}_samples": int(rows.sum()),
                        f"{name}_kept_before": float((score[rows] >= min_score).sum() / n),
-                       f"{name}_kept_after": float((score[rows] * p[rows] >= min_score).sum() / n)}
+                       f"{name}_kept_after": float((new[rows] >= min_score).sum() / n)}
     return report
+
+
+#: the tool refiner's candidates: the detector's tool boxes down to this score, the best of them a frame
+TOOL_CANDIDATE_CONF = 0.001
+TOOL_MAX_CANDIDATES = 16
 
 
 def train_refiner(data: str | Path | list, out: str | Path, *, split: str = "train", seed: int = 0, epochs: int = 8,
                   lr: float = 2e-3, spec: CropSpec = CropSpec(), detector_weights: str | Path | None = None,
-                  verify: bool = True, command: str = "", progress: bool = True) -> dict:
+                  verify: bool = True, cls: int = POLE, command: str = "", progress: bool = True) -> dict:
     """Collect samples from ``data`` (one dataset folder or a list of them, in order: the held-out
     frames are the last ones) with the detector (the shipped one by default), train (with the
-    verification logit unless ``verify`` is false), and write ``out``/pole_refiner.pt (weights
-    with their meta) and ``out``/train.json; returns the meta."""
+    verification logit unless ``verify`` is false), and write ``out``/<class>_refiner.pt (weights
+    with their meta) and ``out``/train.json; returns the meta.
+
+    ``cls`` POLE: the detector's boxes at conf 0.1, the best one on each pole, the score
+    multiplied. TOOL: its :data:`TOOL_MAX_CANDIDATES` best tool boxes a frame down to
+    :data:`TOOL_CANDIDATE_CONF`, every one a sample, the network reading their scores and its
+    probability replacing them (``rescore`` "replace"; needs ``verify``)."""
     from common.dataset_format import open_dataset
     from common.files import atomic_write_json
     from vision.detector import Detector
     from vision.onnx_backend import sha256
 
+    if cls not in CLASS_NAMES:
+        raise ValueError(f"a refiner is for class {' or '.join(f'{k} ({v})' for k, v in CLASS_NAMES.items())}, got {cls}")
+    tool = cls != POLE
+    if tool and not verify:
+        raise ValueError("the tool refiner rescores its candidates: it needs verification (drop --no-verify)")
     folders = [data] if isinstance(data, (str, Path)) else list(data)
     datasets = [open_dataset(d, split=split) for d in folders]        # every folder checked before any work
-    detector = Detector(detector_weights, conf=0.1, refiner=None)      # it learns to correct the raw boxes
+    # it learns to correct the raw boxes
+    detector = Detector(detector_weights, conf=TOOL_CANDIDATE_CONF if tool else 0.1, refiner=None)
     rng = np.random.default_rng(seed)
-    parts = [collect_samples(ds, split, detector, spec, rng, negatives=verify, progress=progress) for ds in datasets]
+    parts = [collect_samples(ds, split, detector, spec, rng, cls=cls, negatives=verify, every_box=tool,
+                             max_candidates=TOOL_MAX_CANDIDATES if tool else 0, progress=progress)
+             for ds in datasets]
     samples = _joined(parts)
-    net, report = train(samples, epochs=epochs, lr=lr, seed=seed, verify=verify, progress=progress)
+    net, report = train(samples, epochs=epochs, lr=lr, seed=seed, verify=verify, score_input=tool, cls=cls,
+                        progress=progress)
     one = len(folders) == 1              # one dataset: the record's form before several were possible
-    meta = {"crop": dict(spec.__dict__), "class": POLE, "verify": verify, "seed": seed, "epochs": epochs, "lr": lr,
+    meta = {"crop": dict(spec.__dict__), "class": cls, "verify": verify, "seed": seed, "epochs": epochs, "lr": lr,
             "data": str(folders[0]) if one else [str(d) for d in folders], "split": split,
             "data_seed": datasets[0].meta.get("seed") if one else [ds.meta.get("seed") for ds in datasets],
             "frames": samples["frames"],
             "detector": str(detector.weights), "detector_sha256": sha256(Path(detector.weights)),
             "detector_backend": detector.backend_in_use, "command": command, **report}
+    if tool:
+        meta |= {"rescore": "replace", "candidate_conf": TOOL_CANDIDATE_CONF, "max_candidates": TOOL_MAX_CANDIDATES}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    save_refiner(net, meta, out / REFINER_FILE)
+    save_refiner(net, meta, out / REFINER_FILES[cls])
     atomic_write_json(out / "train.json", meta)
     return meta
