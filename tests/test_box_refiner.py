@@ -223,6 +223,7 @@ def test_the_shipped_tool_refiner_fits_the_shipped_detector_and_lifts_the_tips()
 
     ref = BoxRefiner(DEFAULT_TOOL_REFINER)
     assert ref.cls == TOOL and ref.reads_scores and ref.candidate_conf <= 0.01 and ref.max_candidates > 0
+    assert ref.nms_iou is not None and ref.nms_iou < 0.6          # its own NMS, stricter than the detector's
     assert ref.meta["detector_sha256"] == sha256(DEFAULT_WEIGHTS)
     assert ref.meta["command"].startswith("asap train refiner --class tool") and "seed" in ref.meta
     last = ref.meta["history"][-1]

@@ -162,7 +162,8 @@ class BoxRefiner:
     probability) or "replace" (the probability is the score; the network reads the detector's
     score); ``candidate_conf``: with "replace", the raw detector's score floor for this class
     (:class:`vision.detector.Detector` runs its network that low); ``max_candidates``: with
-    "replace", at most this many of the class's best boxes a frame are looked at, the rest dropped."""
+    "replace", at most this many of the class's best boxes a frame are looked at, the rest dropped;
+    ``nms_iou``: with "replace", its own NMS threshold on the refined boxes (None: the detector's)."""
 
     def __init__(self, weights: str | Path | None = None):
         import torch
@@ -184,6 +185,7 @@ class BoxRefiner:
                                  f"{', '.join(RESCORE_MODES)} with verification")
             self.candidate_conf = float(self.meta.get("candidate_conf", 0.0))
             self.max_candidates = int(self.meta.get("max_candidates", 0))
+            self.nms_iou = self.meta.get("nms_iou")
             self.net = build_network(self.spec.size, self.verifies, self.rescore == "replace")
             self.net.load_state_dict(blob["state"])
         except Exception as exc:        # a damaged or foreign file: say which and why
@@ -228,7 +230,8 @@ class BoxRefiner:
         verify, its score multiplied by (``rescore`` "multiply") or replaced with ("replace") the
         probability that it lies on such an object; other classes kept. "replace" looks at the
         class's ``max_candidates`` best boxes only (the others are dropped) and then keeps, of
-        refined boxes overlapping by IoU > ``nms_iou``, the one with the highest new score."""
+        refined boxes overlapping by IoU > ``nms_iou`` (or the weights' own :attr:`nms_iou`), the one
+        with the highest new score."""
         rows = np.flatnonzero(dets.classes == self.cls)
         if not len(rows):
             return dets
@@ -247,7 +250,8 @@ class BoxRefiner:
         import torch
         from torchvision.ops import nms
 
-        kept = rows[nms(torch.from_numpy(refined).float(), torch.from_numpy(p).float(), nms_iou).numpy()]
+        iou = nms_iou if self.nms_iou is None else float(self.nms_iou)
+        kept = rows[nms(torch.from_numpy(refined).float(), torch.from_numpy(p).float(), iou).numpy()]
         return out.select(np.isin(np.arange(len(scores)), kept) | (dets.classes != self.cls))
 
 

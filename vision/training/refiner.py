@@ -242,6 +242,9 @@ def evaluate(net, samples: dict, which: np.ndarray, *, cls: int = POLE) -> dict:
 #: the tool refiner's candidates: the detector's tool boxes down to this score, the best of them a frame
 TOOL_CANDIDATE_CONF = 0.001
 TOOL_MAX_CANDIDATES = 16
+#: ... and its NMS on the refined boxes (0.4 against the detector's 0.6 halved the full stack's tool
+#: false positives on the development seed 9808: refined duplicates of one tip; README, "Tool tip second stage")
+TOOL_NMS_IOU = 0.4
 
 
 def train_refiner(data: str | Path | list, out: str | Path, *, split: str = "train", seed: int = 0, epochs: int = 8,
@@ -285,7 +288,8 @@ def train_refiner(data: str | Path | list, out: str | Path, *, split: str = "tra
             "detector": str(detector.weights), "detector_sha256": sha256(Path(detector.weights)),
             "detector_backend": detector.backend_in_use, "command": command, **report}
     if tool:
-        meta |= {"rescore": "replace", "candidate_conf": TOOL_CANDIDATE_CONF, "max_candidates": TOOL_MAX_CANDIDATES}
+        meta |= {"rescore": "replace", "candidate_conf": TOOL_CANDIDATE_CONF, "max_candidates": TOOL_MAX_CANDIDATES,
+                 "nms_iou": TOOL_NMS_IOU}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_refiner(net, meta, out / REFINER_FILES[cls])
