@@ -61,6 +61,14 @@ def score_feature(scores: np.ndarray) -> np.ndarray:
     return (np.log(s / (1 - s)) / 4).astype(np.float32)[:, None]
 
 
+def best_rows(dets: Detections, cls: int, k: int = 0) -> np.ndarray:
+    """int (M,): the rows of ``dets`` of class ``cls``, best score first, at most ``k`` of them
+    (0: all); the candidates a score-reading refiner looks at, in training and at run time."""
+    rows = np.flatnonzero(dets.classes == cls)
+    rows = rows[np.argsort(-dets.scores[rows], kind="stable")]
+    return rows[:k] if k else rows
+
+
 @dataclass(frozen=True)
 class CropSpec:
     """Where a box's crop lies. size: crop side (px of the network input); context: window side
@@ -186,7 +194,7 @@ class BoxRefiner:
             self.candidate_conf = float(self.meta.get("candidate_conf", 0.0))
             self.max_candidates = int(self.meta.get("max_candidates", 0))
             self.nms_iou = self.meta.get("nms_iou")
-            self.net = build_network(self.spec.size, self.verifies, self.rescore == "replace")
+            self.net = build_network(self.spec.size, self.verifies, self.reads_scores)
             self.net.load_state_dict(blob["state"])
         except Exception as exc:        # a damaged or foreign file: say which and why
             raise WeightsError(f"{path} is not box refiner weights ({type(exc).__name__}: {first_line(exc)}); "
@@ -236,8 +244,7 @@ class BoxRefiner:
         if not len(rows):
             return dets
         if self.reads_scores and self.max_candidates and len(rows) > self.max_candidates:
-            best = rows[np.argsort(-dets.scores[rows], kind="stable")[:self.max_candidates]]
-            dets = dets.select(np.isin(np.arange(len(dets.scores)), best) | (dets.classes != self.cls))
+            dets = dets.select(self._others_and(dets, best_rows(dets, self.cls, self.max_candidates)))
             rows = np.flatnonzero(dets.classes == self.cls)
         boxes, scores = dets.boxes.copy(), dets.scores.copy()
         refined, p = self.assess(rgb, dets.boxes[rows], dets.scores[rows])
@@ -252,7 +259,13 @@ class BoxRefiner:
 
         iou = nms_iou if self.nms_iou is None else float(self.nms_iou)
         kept = rows[nms(torch.from_numpy(refined).float(), torch.from_numpy(p).float(), iou).numpy()]
-        return out.select(np.isin(np.arange(len(scores)), kept) | (dets.classes != self.cls))
+        return out.select(self._others_and(out, kept))
+
+    def _others_and(self, dets: Detections, rows: np.ndarray) -> np.ndarray:
+        """bool (N,): the rows of ``dets`` not of :attr:`cls`, and ``rows`` (indices)."""
+        keep = dets.classes != self.cls
+        keep[rows] = True
+        return keep
 
 
 def save_refiner(net, meta: dict, path: str | Path) -> None:

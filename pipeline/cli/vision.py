@@ -27,7 +27,7 @@ def add_detector_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_refiner_option(p: argparse.ArgumentParser) -> None:
-    """``--refiner``, the detector's second stage on its pole boxes (``Detector(refiner=...)``)."""
+    """``--refiner``, the detector's second stages on its pole and tool boxes (``Detector(refiner=...)``)."""
     p.add_argument("--refiner", nargs="+", default="auto", metavar="REFINER",
                    help="box refiners (second stages on the detector's pole and tool boxes): auto = the shipped "
                         "ones that were trained on these detector weights, off, or their weights files")
@@ -247,11 +247,12 @@ def run_train_segmenter(args: argparse.Namespace) -> int:
 
 def run_train_refiner(args: argparse.Namespace) -> int:
     from common.files import install_file
-    from vision.box_refiner import POLE, REFINER_FILES, TOOL, WEIGHTS_DIR, BoxRefiner
+    from vision.box_refiner import CLASS_NAMES, REFINER_FILES, WEIGHTS_DIR, BoxRefiner
     from vision.detector import WeightsError
     from vision.training.refiner import train_refiner
 
-    cls, name = {"pole": POLE, "tool": TOOL}[args.cls], args.cls
+    name = args.cls
+    cls = next(k for k, v in CLASS_NAMES.items() if v == name)
     try:
         meta = train_refiner(args.data, args.out, seed=args.seed, epochs=args.epochs, lr=args.lr, cls=cls,
                              detector_weights=args.detector_weights, verify=args.verify, progress=not args.quiet,

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from common.boxes import iou_matrix, xywh_to_xyxy
-from vision.box_refiner import CLASS_NAMES, POLE, REFINER_FILES, CropSpec, build_network, crops, save_refiner, \
-    score_feature, to_window
+from vision.box_refiner import CLASS_NAMES, POLE, REFINER_FILES, CropSpec, best_rows, build_network, crops, \
+    save_refiner, score_feature, to_window
 
 
 def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Generator, *, cls: int = POLE,
@@ -57,9 +57,7 @@ def collect_samples(ds, split: str, detector, spec: CropSpec, rng: np.random.Gen
             continue
         rgb = read_rgb(f.image_path)
         dets = detector.predict(rgb)
-        mine = np.flatnonzero(dets.classes == cls)
-        if max_candidates:
-            mine = mine[np.argsort(-dets.scores[mine], kind="stable")[:max_candidates]]
+        mine = best_rows(dets, cls, max_candidates) if max_candidates else np.flatnonzero(dets.classes == cls)
         d, d_score = dets.boxes[mine].astype(np.float64), dets.scores[mine].astype(np.float64)
         iou = iou_matrix(d, gt) if len(d) and len(gt) else np.zeros((len(d), len(gt)))
         boxes, truths, scores, kind = [], [], [], []       # kind: 0 detector on an object, 1 detector off, 2 jitter
@@ -137,11 +135,12 @@ def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
+    score_in = None
     if score_input:
         filled = samples["score"].copy()
         blank = np.isnan(filled)
         filled[blank] = 10.0 ** rng.uniform(-3, 0, int(blank.sum()))
-        samples = samples | {"score_in": score_feature(filled)}
+        score_in = torch.from_numpy(score_feature(filled))
     n_frames = int(samples["frame"].max()) + 1
     val = samples["frame"] >= int(round(n_frames * (1 - val_fraction)))
     tr = np.flatnonzero(~val)
@@ -150,7 +149,6 @@ def train(samples: dict, *, epochs: int = 12, batch: int = 256, lr: float = 2e-3
     b = torch.from_numpy(samples["input"])
     has_target = torch.from_numpy(samples.get("has_target", np.ones(len(y), bool)))
     positive = torch.from_numpy(samples.get("positive", np.ones(len(y), np.float32)))
-    score_in = torch.from_numpy(samples["score_in"]) if score_input else None
     net = build_network(samples["x"].shape[-1], verify, score_input)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
